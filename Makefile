@@ -1,0 +1,35 @@
+# Two commands on a fresh clone with only the machine's Python:
+#   make serve   set everything up, run the registry on the embedded default (SQLite + local blobs)
+#   make test    set everything up, run the whole test suite (what .ci/run calls)
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.coral-installed
+DATA_DIR ?= $(HOME)/.local/share/coral
+
+.PHONY: install serve test lint typecheck bench clean
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	# torch first, pinned: a plain requirement would pull a multi-GB CUDA build.
+	$(PY) -m pip install -q "torch==2.13.0"
+	$(PY) -m pip install -q -e ".[dev]"
+	@touch $(STAMP)
+
+install: $(STAMP)
+
+serve: $(STAMP)
+	$(VENV)/bin/coral serve --host 127.0.0.1 --port 8000 --data-dir $(DATA_DIR)
+
+test: $(STAMP)
+	bash scripts/services.sh
+	$(PY) -m ruff check registry manager sim_eval tests benchmarks
+	$(PY) -m mypy
+	$(PY) -m pytest -q
+
+bench: $(STAMP)
+	$(PY) benchmarks/run_all.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache test-artifacts

@@ -1,0 +1,739 @@
+"""The CORAL expert file format: the only module that knows tensor names and header keys.
+
+Importable with the standard library and numpy alone: the registry validates
+uploads with it (no torch), the robot reads experts with it.
+
+An expert is a `safetensors <https://github.com/huggingface/safetensors>`_ file::
+
+    +----------------+---------------------------+-------------------------------+
+    | u64 LE: N      | N bytes of JSON header    | tensor bytes, back to back    |
+    +----------------+---------------------------+-------------------------------+
+
+    header = {
+      "__metadata__": {                     # every value is a string
+        "format": "coral-expert",
+        "format_version": "1",
+        "task_instruction": "put the bowl on the plate",
+        "backbone_hash": "<64 hex: manager.backbone_hash of the frozen backbone>",
+        "rank": "16",  "alpha": "32",  "scaling": "standard",   # or "rslora"
+        "target_modules": "[\\"q_proj\\", \\"v_proj\\"]",          # JSON list
+        "modules_to_save": "[\\"action_head.decoder\\"]",       # JSON list
+        "dtype": "bfloat16",  "name": "...", "tags": "[...]"    # optional
+      },
+      "<module path>.lora_A": {"dtype": "BF16", "shape": [r, in_features],  "data_offsets": [s, e]},
+      "<module path>.lora_B": {"dtype": "BF16", "shape": [out_features, r], "data_offsets": [s, e]},
+      "<saved module path>.<param>": {...}  # full tensors of modules_to_save
+    }
+
+Rules (each broken rule raises a :class:`manager.errors.FormatError` subclass):
+
+* the header length is bounded and lies inside the file; the header is a JSON object;
+* every tensor has a known dtype, a shape of non-negative ints, and offsets
+  ``[s, e]`` with ``e - s == prod(shape) * itemsize``; tensors neither overlap
+  nor leave holes, and the last one ends exactly at the end of the file;
+* LoRA tensors pair up: ``X.lora_A`` [r, in] with ``X.lora_B`` [out, r], one r
+  for the whole expert; any other tensor belongs to a module named in
+  ``modules_to_save``;
+* values in the header metadata and metadata given beside the file (an
+  upload's multipart part) must agree; together they must give the task
+  instruction, the backbone hash and alpha;
+* no float tensor holds NaN or Inf.
+
+The delta merged into a target's weight is ``scale * B @ A`` with
+``scale = alpha / r`` (``standard``) or ``alpha / sqrt(r)`` (``rslora``).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import re
+import struct
+import tempfile
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import IO, Any, BinaryIO
+
+import numpy as np
+
+from manager.constants import FORMAT_VERSION
+from manager.errors import (
+    FileTooLargeError,
+    HeaderTooLargeError,
+    MetadataError,
+    NonFiniteError,
+    NotSafetensorsError,
+    OverlappingTensorsError,
+    RankMismatchError,
+    TensorSpecError,
+    TruncatedFileError,
+    UnpairedLoraError,
+)
+
+FORMAT_NAME = "coral-expert"
+LORA_A_SUFFIX = ".lora_A"
+LORA_B_SUFFIX = ".lora_B"
+
+#: Bound on the JSON header: an expert for a 0.8B model has a few hundred tensors (~50 KB).
+DEFAULT_MAX_HEADER_BYTES = 8 * 1024 * 1024
+MAX_TENSORS = 100_000
+MAX_NDIM = 8
+MAX_INSTRUCTION_CHARS = 2000
+
+#: safetensors dtype -> (itemsize in bytes, numpy view dtype for bit checks, kind)
+DTYPES: dict[str, tuple[int, str, str]] = {
+    "F64": (8, "<u8", "float"),
+    "F32": (4, "<u4", "float"),
+    "F16": (2, "<u2", "float"),
+    "BF16": (2, "<u2", "float"),
+    "F8_E4M3": (1, "u1", "float"),
+    "F8_E5M2": (1, "u1", "float"),
+    "I64": (8, "<i8", "int"),
+    "I32": (4, "<i4", "int"),
+    "I16": (2, "<i2", "int"),
+    "I8": (1, "i1", "int"),
+    "U64": (8, "<u8", "int"),
+    "U32": (4, "<u4", "int"),
+    "U16": (2, "<u2", "int"),
+    "U8": (1, "u1", "int"),
+    "BOOL": (1, "u1", "int"),
+}
+
+#: Exponent-all-ones mask per float dtype: a value is NaN or Inf iff (bits & mask) == mask.
+_NONFINITE_MASK: dict[str, int] = {
+    "F64": 0x7FF0000000000000,
+    "F32": 0x7F800000,
+    "F16": 0x7C00,
+    "BF16": 0x7F80,
+    "F8_E4M3": 0x7F,  # e4m3fn has no Inf; NaN is S.1111.111
+    "F8_E5M2": 0x7C,
+}
+
+#: safetensors dtype <-> the names torch and our metadata use.
+DTYPE_NAMES = {
+    "F64": "float64", "F32": "float32", "F16": "float16", "BF16": "bfloat16",
+    "F8_E4M3": "float8_e4m3fn", "F8_E5M2": "float8_e5m2",
+}
+_NAME_TO_DTYPE = {v: k for k, v in DTYPE_NAMES.items()}
+_NUMPY_TO_DTYPE = {
+    "float64": "F64", "float32": "F32", "float16": "F16", "int64": "I64", "int32": "I32",
+    "int16": "I16", "int8": "I8", "uint64": "U64", "uint32": "U32", "uint16": "U16",
+    "uint8": "U8", "bool": "BOOL",
+}
+
+SCALING_RULES = ("standard", "rslora")
+
+_TENSOR_NAME_RE = re.compile(r"^[A-Za-z0-9_\-]+(\.[A-Za-z0-9_\-]+)*$")
+_HASH_RE = re.compile(r"^[0-9a-f]{64}$")
+_FINITE_CHUNK_BYTES = 8 * 1024 * 1024
+
+
+# ============================================================================ header
+@dataclass(frozen=True)
+class TensorInfo:
+    """One tensor's entry in the header; offsets are relative to the data section."""
+
+    name: str
+    dtype: str
+    shape: tuple[int, ...]
+    start: int
+    end: int
+
+    @property
+    def nbytes(self) -> int:
+        return self.end - self.start
+
+    @property
+    def numel(self) -> int:
+        return math.prod(self.shape)
+
+
+@dataclass(frozen=True)
+class SafetensorsHeader:
+    tensors: dict[str, TensorInfo]
+    metadata: dict[str, str]
+    header_len: int
+    file_size: int
+
+    @property
+    def data_start(self) -> int:
+        return 8 + self.header_len
+
+
+def _source_size(fh: IO[bytes]) -> int:
+    pos = fh.tell()
+    fh.seek(0, os.SEEK_END)
+    size = fh.tell()
+    fh.seek(pos)
+    return size
+
+
+def parse_header(
+    source: str | os.PathLike[str] | BinaryIO | bytes,
+    *,
+    max_header_bytes: int = DEFAULT_MAX_HEADER_BYTES,
+) -> SafetensorsHeader:
+    """Read and structurally check a safetensors header without reading tensor data."""
+    if isinstance(source, (bytes, bytearray, memoryview)):
+        return parse_header(io.BytesIO(bytes(source)), max_header_bytes=max_header_bytes)
+    if isinstance(source, (str, os.PathLike)):
+        with open(source, "rb") as fh:
+            return parse_header(fh, max_header_bytes=max_header_bytes)
+    fh = source
+    file_size = _source_size(fh)
+    fh.seek(0)
+    prefix = fh.read(8)
+    if len(prefix) < 8:
+        raise NotSafetensorsError(
+            f"file is {file_size} bytes, too short to be safetensors (needs an 8-byte header length)",
+            field="file",
+        )
+    (header_len,) = struct.unpack("<Q", prefix)
+    if header_len == 0 or header_len > max_header_bytes:
+        if header_len > file_size:
+            raise NotSafetensorsError(
+                f"the first 8 bytes give a header length of {header_len}, larger than the file "
+                f"({file_size} bytes): this is not a safetensors file, or it is truncated",
+                field="file",
+            )
+        raise HeaderTooLargeError(
+            f"header length {header_len} is outside 1..{max_header_bytes} bytes",
+            field="file",
+            fix="An expert's header is a few KB; write the file with safetensors, not by hand.",
+        )
+    if 8 + header_len > file_size:
+        raise TruncatedFileError(
+            f"header length {header_len} is larger than the rest of the file ({file_size - 8} bytes)",
+            field="file",
+        )
+    raw = fh.read(header_len)
+    try:
+        header = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise NotSafetensorsError(f"the header is not valid UTF-8 JSON ({exc.__class__.__name__}: {exc})", field="file") from None
+    if not isinstance(header, dict):
+        raise NotSafetensorsError(f"the header is a JSON {type(header).__name__}, not an object", field="file")
+
+    metadata_raw = header.pop("__metadata__", None) or {}
+    if not isinstance(metadata_raw, dict) or not all(
+        isinstance(k, str) and isinstance(v, str) for k, v in metadata_raw.items()
+    ):
+        raise MetadataError("header '__metadata__' must map strings to strings", field="__metadata__")
+    if len(header) > MAX_TENSORS:
+        raise TensorSpecError(f"{len(header)} tensors is more than the {MAX_TENSORS} allowed", field="file")
+
+    data_len = file_size - 8 - header_len
+    tensors: dict[str, TensorInfo] = {}
+    for name, spec in header.items():
+        tensors[name] = _tensor_info(name, spec, data_len)
+    _check_layout(tensors, data_len)
+    return SafetensorsHeader(tensors=tensors, metadata=dict(metadata_raw), header_len=header_len, file_size=file_size)
+
+
+def _tensor_info(name: str, spec: Any, data_len: int) -> TensorInfo:
+    if not _TENSOR_NAME_RE.match(name) or len(name) > 1000:
+        raise TensorSpecError(
+            f"tensor name {name[:200]!r} is not a dotted module path",
+            field=name[:200],
+            fix="Name tensors '<module path>.lora_A', '<module path>.lora_B' or '<module path>.<param>'.",
+        )
+    if not isinstance(spec, dict):
+        raise TensorSpecError(f"tensor {name!r}: entry must be an object", field=name)
+    dtype, shape, offsets = spec.get("dtype"), spec.get("shape"), spec.get("data_offsets")
+    if dtype not in DTYPES:
+        raise TensorSpecError(f"tensor {name!r}: unknown dtype {dtype!r}", field=name, fix=f"Use one of {sorted(DTYPES)}.")
+    if (
+        not isinstance(shape, list)
+        or len(shape) > MAX_NDIM
+        or not all(isinstance(d, int) and not isinstance(d, bool) and 0 <= d < 2**40 for d in shape)
+    ):
+        raise TensorSpecError(f"tensor {name!r}: shape {shape!r} must be a list of at most {MAX_NDIM} non-negative ints", field=name)
+    if (
+        not isinstance(offsets, list)
+        or len(offsets) != 2
+        or not all(isinstance(o, int) and not isinstance(o, bool) and o >= 0 for o in offsets)
+        or offsets[0] > offsets[1]
+    ):
+        raise TensorSpecError(f"tensor {name!r}: data_offsets {offsets!r} must be [start, end] with 0 <= start <= end", field=name)
+    start, end = offsets
+    expected = math.prod(shape) * DTYPES[dtype][0]
+    if end - start != expected:
+        raise TensorSpecError(
+            f"tensor {name!r}: {dtype}{shape} needs {expected} bytes but its offsets span {end - start}",
+            field=name,
+        )
+    if end > data_len:
+        raise TruncatedFileError(
+            f"tensor {name!r} ends at byte {end} of the data section, which has only {data_len} bytes",
+            field=name,
+        )
+    return TensorInfo(name=name, dtype=dtype, shape=tuple(shape), start=start, end=end)
+
+
+def _check_layout(tensors: Mapping[str, TensorInfo], data_len: int) -> None:
+    cursor = 0
+    previous: TensorInfo | None = None
+    for info in sorted(tensors.values(), key=lambda t: (t.start, t.end)):
+        if info.start < cursor:
+            assert previous is not None
+            raise OverlappingTensorsError(
+                f"tensors {previous.name!r} [{previous.start}, {previous.end}) and {info.name!r} "
+                f"[{info.start}, {info.end}) overlap",
+                field=info.name,
+                fix="Each tensor needs its own bytes; re-save the file with safetensors.",
+            )
+        if info.start > cursor:
+            raise TensorSpecError(f"a hole of {info.start - cursor} bytes lies before tensor {info.name!r}", field=info.name)
+        cursor = info.end
+        previous = info
+    if cursor != data_len:
+        raise TensorSpecError(
+            f"the data section has {data_len} bytes but the tensors cover {cursor}: trailing bytes",
+            field="file",
+        )
+
+
+# ============================================================================ metadata
+def _json_list(value: Any, key: str) -> tuple[str, ...]:
+    if isinstance(value, str):
+        try:
+            value = json.loads(value)
+        except ValueError:
+            # A comma-separated string is a common hand-written form.
+            value = [v.strip() for v in value.split(",") if v.strip()]
+    if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+        raise MetadataError(f"{key} must be a list of strings, got {value!r}", field=key)
+    return tuple(value)
+
+
+@dataclass(frozen=True)
+class ExpertMetadata:
+    """What an expert says about itself. ``None`` means 'not given'."""
+
+    task_instruction: str | None = None
+    backbone_hash: str | None = None
+    rank: int | None = None
+    alpha: float | None = None
+    scaling: str = "standard"
+    target_modules: tuple[str, ...] | None = None
+    modules_to_save: tuple[str, ...] = ()
+    dtype: str | None = None
+    name: str | None = None
+    tags: tuple[str, ...] = ()
+    format_version: int = FORMAT_VERSION
+
+    @property
+    def scale(self) -> float:
+        if self.rank is None or self.alpha is None:
+            raise MetadataError("scale needs both rank and alpha", field="alpha")
+        return self.alpha / (math.sqrt(self.rank) if self.scaling == "rslora" else self.rank)
+
+    def to_header(self) -> dict[str, str]:
+        out = {"format": FORMAT_NAME, "format_version": str(self.format_version), "scaling": self.scaling}
+        if self.task_instruction is not None:
+            out["task_instruction"] = self.task_instruction
+        if self.backbone_hash is not None:
+            out["backbone_hash"] = self.backbone_hash
+        if self.rank is not None:
+            out["rank"] = str(self.rank)
+        if self.alpha is not None:
+            out["alpha"] = repr(float(self.alpha))
+        if self.target_modules is not None:
+            out["target_modules"] = json.dumps(list(self.target_modules))
+        out["modules_to_save"] = json.dumps(list(self.modules_to_save))
+        if self.dtype is not None:
+            out["dtype"] = self.dtype
+        if self.name is not None:
+            out["name"] = self.name
+        if self.tags:
+            out["tags"] = json.dumps(list(self.tags))
+        return out
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any], *, source: str = "metadata") -> ExpertMetadata:
+        """Parse header metadata (all strings) or an upload's metadata JSON (typed values)."""
+        kw: dict[str, Any] = {}
+        try:
+            if data.get("format_version") not in (None, ""):
+                version = int(data["format_version"])
+                if version > FORMAT_VERSION or version < 1:
+                    raise MetadataError(
+                        f"{source}: format_version {version} is not supported (this reader knows 1..{FORMAT_VERSION})",
+                        field="format_version",
+                        fix="Upgrade the coral package on this machine.",
+                    )
+                kw["format_version"] = version
+            if data.get("task_instruction") not in (None, ""):
+                text = data["task_instruction"]
+                if not isinstance(text, str) or not text.strip() or len(text) > MAX_INSTRUCTION_CHARS:
+                    raise MetadataError(
+                        f"{source}: task_instruction must be non-empty text of at most {MAX_INSTRUCTION_CHARS} characters",
+                        field="task_instruction",
+                    )
+                kw["task_instruction"] = text.strip()
+            if data.get("backbone_hash") not in (None, ""):
+                h = str(data["backbone_hash"]).strip().lower()
+                if not _HASH_RE.match(h):
+                    raise MetadataError(
+                        f"{source}: backbone_hash {data['backbone_hash']!r} is not 64 hex digits",
+                        field="backbone_hash",
+                        fix="Compute it with `coral backbone-hash MODEL`.",
+                    )
+                kw["backbone_hash"] = h
+            if data.get("rank") not in (None, ""):
+                rank = data["rank"]
+                if isinstance(rank, bool) or int(rank) != float(rank) or int(rank) <= 0:
+                    raise ValueError(rank)
+                kw["rank"] = int(rank)
+            if data.get("alpha") not in (None, ""):
+                alpha = float(data["alpha"])
+                if not math.isfinite(alpha) or alpha <= 0:
+                    raise MetadataError(f"{source}: alpha must be a positive number, got {data['alpha']!r}", field="alpha")
+                kw["alpha"] = alpha
+            if data.get("scaling") not in (None, ""):
+                if data["scaling"] not in SCALING_RULES:
+                    raise MetadataError(
+                        f"{source}: scaling {data['scaling']!r} is not one of {SCALING_RULES}", field="scaling"
+                    )
+                kw["scaling"] = data["scaling"]
+            if data.get("target_modules") not in (None, ""):
+                kw["target_modules"] = tuple(sorted(set(_json_list(data["target_modules"], "target_modules"))))
+            if data.get("modules_to_save") not in (None, ""):
+                kw["modules_to_save"] = tuple(sorted(set(_json_list(data["modules_to_save"], "modules_to_save"))))
+            if data.get("dtype") not in (None, ""):
+                dtype = str(data["dtype"])
+                dtype = DTYPE_NAMES.get(dtype, dtype)
+                if dtype not in _NAME_TO_DTYPE:
+                    raise MetadataError(f"{source}: dtype {data['dtype']!r} is not a float dtype", field="dtype")
+                kw["dtype"] = dtype
+            if data.get("name") not in (None, ""):
+                kw["name"] = str(data["name"])
+            if data.get("tags") not in (None, ""):
+                kw["tags"] = tuple(_json_list(data["tags"], "tags"))
+        except MetadataError:
+            raise
+        except (TypeError, ValueError) as exc:
+            bad = next(
+                (k for k in ("rank", "alpha", "format_version") if k in data and not _is_number(data[k])),
+                "metadata",
+            )
+            raise MetadataError(f"{source}: {bad} is malformed ({exc})", field=bad) from None
+        return cls(**kw)
+
+    def merged_with(self, other: ExpertMetadata, *, names: tuple[str, str] = ("file header", "metadata")) -> ExpertMetadata:
+        """Combine two sources; a field both give must agree."""
+        kw: dict[str, Any] = {}
+        for f in ("task_instruction", "backbone_hash", "rank", "alpha", "target_modules", "dtype", "name"):
+            a, b = getattr(self, f), getattr(other, f)
+            if a is not None and b is not None and a != b:
+                if f == "task_instruction" and a.strip() == b.strip():
+                    continue
+                raise MetadataError(f"{f} disagrees: the {names[0]} says {a!r}, the {names[1]} says {b!r}", field=f)
+            kw[f] = a if a is not None else b
+        for f, default in (("scaling", "standard"), ("modules_to_save", ())):
+            a, b = getattr(self, f), getattr(other, f)
+            if a != default and b != default and a != b:
+                raise MetadataError(f"{f} disagrees: the {names[0]} says {a!r}, the {names[1]} says {b!r}", field=f)
+            kw[f] = a if a != default else b
+        kw["tags"] = tuple(dict.fromkeys(self.tags + other.tags))
+        kw["format_version"] = min(self.format_version, other.format_version)
+        return ExpertMetadata(**kw)
+
+
+def _is_number(value: Any) -> bool:
+    try:
+        float(value)
+    except (TypeError, ValueError):
+        return False
+    return True
+
+
+# ============================================================================ expert layout
+@dataclass(frozen=True)
+class LoraPair:
+    module: str
+    a: TensorInfo  # [r, in_features]
+    b: TensorInfo  # [out_features, r]
+
+    @property
+    def rank(self) -> int:
+        return self.a.shape[0]
+
+    @property
+    def in_features(self) -> int:
+        return self.a.shape[1]
+
+    @property
+    def out_features(self) -> int:
+        return self.b.shape[0]
+
+
+@dataclass(frozen=True)
+class ExpertSpec:
+    """A validated expert file: resolved metadata plus where every tensor lies."""
+
+    metadata: ExpertMetadata
+    lora: dict[str, LoraPair]
+    full: dict[str, dict[str, TensorInfo]] = field(default_factory=dict)
+    header: SafetensorsHeader | None = None
+
+    @property
+    def rank(self) -> int:
+        assert self.metadata.rank is not None
+        return self.metadata.rank
+
+    @property
+    def target_paths(self) -> tuple[str, ...]:
+        return tuple(sorted(self.lora))
+
+
+def target_matches(module_path: str, target: str) -> bool:
+    """PEFT's rule: a target names a module by its full path or by a dotted suffix."""
+    return module_path == target or module_path.endswith("." + target)
+
+
+def leaf_targets(module_paths: Iterable[str]) -> tuple[str, ...]:
+    """The PEFT-style short target names (last path component) of a set of modules."""
+    return tuple(sorted({p.rsplit(".", 1)[-1] for p in module_paths}))
+
+
+def inspect_expert(
+    header: SafetensorsHeader,
+    declared: ExpertMetadata | Mapping[str, Any] | None = None,
+    *,
+    require: Iterable[str] = ("task_instruction", "backbone_hash", "alpha"),
+) -> ExpertSpec:
+    """Check an expert's tensors and metadata against each other (no tensor data read)."""
+    file_meta = ExpertMetadata.from_mapping(header.metadata, source="file header")
+    if header.metadata.get("format") not in (None, "", FORMAT_NAME, "pt"):
+        raise MetadataError(
+            f"file header says format {header.metadata['format']!r}, expected {FORMAT_NAME!r}", field="format"
+        )
+    if declared is None:
+        meta = file_meta
+    else:
+        if not isinstance(declared, ExpertMetadata):
+            declared = ExpertMetadata.from_mapping(declared, source="metadata")
+        meta = file_meta.merged_with(declared)
+
+    a_tensors: dict[str, TensorInfo] = {}
+    b_tensors: dict[str, TensorInfo] = {}
+    others: dict[str, TensorInfo] = {}
+    for name, info in header.tensors.items():
+        if name.endswith(LORA_A_SUFFIX):
+            a_tensors[name[: -len(LORA_A_SUFFIX)]] = info
+        elif name.endswith(LORA_B_SUFFIX):
+            b_tensors[name[: -len(LORA_B_SUFFIX)]] = info
+        else:
+            others[name] = info
+
+    for module in sorted(set(a_tensors) ^ set(b_tensors)):
+        have, missing = ("lora_A", "lora_B") if module in a_tensors else ("lora_B", "lora_A")
+        raise UnpairedLoraError(f"module {module!r} has {have} but no {missing}", field=f"{module}.{missing}")
+    if not a_tensors:
+        raise UnpairedLoraError(
+            "the file holds no LoRA pair ('<module>.lora_A' and '<module>.lora_B')",
+            field="file",
+            fix="An expert needs at least one LoRA target; check the tensor names of the export.",
+        )
+
+    pairs: dict[str, LoraPair] = {}
+    ranks: dict[int, str] = {}
+    dtypes: dict[str, str] = {}
+    for module in sorted(a_tensors):
+        a, b = a_tensors[module], b_tensors[module]
+        if len(a.shape) != 2 or len(b.shape) != 2:
+            raise TensorSpecError(
+                f"module {module!r}: lora_A {list(a.shape)} and lora_B {list(b.shape)} must both be 2-D",
+                field=module,
+            )
+        if a.shape[0] != b.shape[1] or a.shape[0] == 0:
+            raise RankMismatchError(
+                f"module {module!r}: lora_A {list(a.shape)} has rank {a.shape[0]} but lora_B {list(b.shape)} has {b.shape[1]}",
+                field=module,
+            )
+        for t in (a, b):
+            if DTYPES[t.dtype][2] != "float":
+                raise TensorSpecError(f"tensor {t.name!r}: LoRA weights must be floats, not {t.dtype}", field=t.name)
+            dtypes.setdefault(t.dtype, t.name)
+        ranks.setdefault(a.shape[0], module)
+        pairs[module] = LoraPair(module=module, a=a, b=b)
+    if len(ranks) > 1:
+        detail = ", ".join(f"{m!r} has rank {r}" for r, m in sorted(ranks.items()))
+        raise RankMismatchError(f"the expert mixes ranks: {detail}", field="rank")
+    rank = next(iter(ranks))
+    if meta.rank is not None and meta.rank != rank:
+        raise RankMismatchError(f"metadata says rank {meta.rank} but the LoRA tensors have rank {rank}", field="rank")
+    if len(dtypes) > 1:
+        raise TensorSpecError(f"LoRA tensors mix dtypes {sorted(dtypes)}", field="dtype", fix="Save all LoRA weights in one dtype.")
+    file_dtype = DTYPE_NAMES[next(iter(dtypes))]
+    if meta.dtype is not None and meta.dtype != file_dtype:
+        raise MetadataError(f"metadata says dtype {meta.dtype!r} but the LoRA tensors are {file_dtype}", field="dtype")
+
+    if meta.target_modules is not None:
+        for module in pairs:
+            if not any(target_matches(module, t) for t in meta.target_modules):
+                raise MetadataError(
+                    f"LoRA module {module!r} matches none of target_modules {list(meta.target_modules)}",
+                    field="target_modules",
+                )
+        for t in meta.target_modules:
+            if not any(target_matches(m, t) for m in pairs):
+                raise MetadataError(f"target {t!r} in target_modules has no LoRA pair in the file", field="target_modules")
+        targets = meta.target_modules
+    else:
+        targets = leaf_targets(pairs)
+
+    full: dict[str, dict[str, TensorInfo]] = {}
+    saved = sorted(meta.modules_to_save, key=len, reverse=True)
+    for name, info in sorted(others.items()):
+        owner = next((m for m in saved if name.startswith(m + ".")), None)
+        if owner is None:
+            raise MetadataError(
+                f"tensor {name!r} is neither a LoRA weight nor a parameter of a module in modules_to_save {list(meta.modules_to_save)}",
+                field="modules_to_save",
+                fix="Name the module in the metadata's modules_to_save, or drop the tensor.",
+            )
+        if DTYPES[info.dtype][2] == "float":
+            dtypes.setdefault(info.dtype, name)
+        full.setdefault(owner, {})[name[len(owner) + 1 :]] = info
+    for module in meta.modules_to_save:
+        if module not in full:
+            raise MetadataError(f"modules_to_save names {module!r} but the file holds none of its parameters", field="modules_to_save")
+
+    meta = replace(meta, rank=rank, target_modules=tuple(targets), dtype=file_dtype)
+    for key in require:
+        if getattr(meta, key) is None:
+            raise MetadataError(
+                f"{key} is missing: give it in the upload's metadata or the file header",
+                field=key,
+            )
+    return ExpertSpec(metadata=meta, lora=pairs, full=full, header=header)
+
+
+# ============================================================================ finiteness
+def check_finite(path: str | os.PathLike[str], header: SafetensorsHeader, *, chunk_bytes: int = _FINITE_CHUNK_BYTES) -> None:
+    """Scan every float tensor for NaN/Inf by exponent bits, in bounded memory."""
+    with open(path, "rb") as fh:
+        for info in sorted(header.tensors.values(), key=lambda t: t.start):
+            mask = _NONFINITE_MASK.get(info.dtype)
+            if mask is None or info.nbytes == 0:
+                continue
+            itemsize, view, _ = DTYPES[info.dtype]
+            step = max(itemsize, chunk_bytes - chunk_bytes % itemsize)
+            fh.seek(header.data_start + info.start)
+            remaining = info.nbytes
+            index = 0
+            while remaining:
+                buf = fh.read(min(step, remaining))
+                if not buf:
+                    raise TruncatedFileError(f"tensor {info.name!r} is cut short", field=info.name)
+                bits = np.frombuffer(buf, dtype=view)
+                bad = np.flatnonzero((bits & mask) == mask)
+                if bad.size:
+                    raise NonFiniteError(
+                        f"tensor {info.name!r} holds NaN or Inf (first at flat index {index + int(bad[0])})",
+                        field=info.name,
+                    )
+                remaining -= len(buf)
+                index += bits.size
+
+
+def validate_expert_file(
+    path: str | os.PathLike[str],
+    declared: ExpertMetadata | Mapping[str, Any] | None = None,
+    *,
+    max_bytes: int | None = None,
+    max_header_bytes: int = DEFAULT_MAX_HEADER_BYTES,
+    require: Iterable[str] = ("task_instruction", "backbone_hash", "alpha"),
+) -> ExpertSpec:
+    """Everything the registry checks before accepting an upload; reads the file once for finiteness."""
+    size = os.path.getsize(path)
+    if max_bytes is not None and size > max_bytes:
+        raise FileTooLargeError(f"the file is {size} bytes, over the limit of {max_bytes}", field="file")
+    header = parse_header(path, max_header_bytes=max_header_bytes)
+    spec = inspect_expert(header, declared, require=require)
+    check_finite(path, header)
+    return spec
+
+
+# ============================================================================ writing (numpy)
+@dataclass(frozen=True)
+class RawTensor:
+    """Tensor bytes in a dtype numpy lacks (BF16, F8): little-endian, C order."""
+
+    dtype: str
+    shape: tuple[int, ...]
+    data: bytes
+
+
+def dtype_of(array: np.ndarray | RawTensor) -> str:
+    if isinstance(array, RawTensor):
+        return array.dtype
+    try:
+        return _NUMPY_TO_DTYPE[array.dtype.name]
+    except KeyError:
+        raise TensorSpecError(f"numpy dtype {array.dtype} has no safetensors equivalent", field="dtype") from None
+
+
+def serialize(tensors: Mapping[str, np.ndarray | RawTensor], metadata: Mapping[str, str] | None = None) -> bytes:
+    """Bytes of a safetensors file (tensors laid out in name order, header 8-byte aligned)."""
+    header: dict[str, Any] = {}
+    if metadata:
+        header["__metadata__"] = dict(metadata)
+    chunks: list[bytes] = []
+    offset = 0
+    for name in sorted(tensors):
+        t = tensors[name]
+        if isinstance(t, RawTensor):
+            data, shape = t.data, list(t.shape)
+        else:
+            arr = np.ascontiguousarray(t)
+            data, shape = arr.astype(arr.dtype.newbyteorder("<"), copy=False).tobytes(), list(arr.shape)
+        header[name] = {"dtype": dtype_of(t), "shape": shape, "data_offsets": [offset, offset + len(data)]}
+        chunks.append(data)
+        offset += len(data)
+    raw = json.dumps(header, separators=(",", ":")).encode()
+    raw += b" " * (-len(raw) % 8)
+    return struct.pack("<Q", len(raw)) + raw + b"".join(chunks)
+
+
+def atomic_write(path: str | os.PathLike[str], data: bytes | Iterable[bytes]) -> Path:
+    """Write to a per-process temp file in the target folder, fsync, rename."""
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=f".{os.getpid()}.tmp", dir=target.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            for chunk in [data] if isinstance(data, (bytes, bytearray)) else data:
+                fh.write(chunk)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        with _suppress_oserror():
+            os.unlink(tmp)
+        raise
+    return target
+
+
+class _suppress_oserror:
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> bool:
+        return exc_type is not None and issubclass(exc_type, OSError)
+
+
+def write_expert_file(
+    path: str | os.PathLike[str],
+    tensors: Mapping[str, np.ndarray | RawTensor],
+    metadata: ExpertMetadata,
+) -> Path:
+    """Write an expert (numpy tensors) after validating it the way the registry will."""
+    data = serialize(tensors, metadata.to_header())
+    inspect_expert(parse_header(data), require=())
+    return atomic_write(path, data)

@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# Start what the tests need and this machine may not have running: PostgreSQL, Chromium.
+set -euo pipefail
+
+if ! pg_isready -h 127.0.0.1 -p 5432 -q 2>/dev/null; then
+  if command -v pg_ctlcluster >/dev/null; then
+    echo "services: starting PostgreSQL"
+    pg_ctlcluster --skip-systemctl-redirect "$(ls /etc/postgresql | head -n1)" main start || true
+    for _ in $(seq 30); do pg_isready -h 127.0.0.1 -p 5432 -q && break; sleep 1; done
+  else
+    echo "services: PostgreSQL is not installed; the PostgreSQL tests will be skipped"
+  fi
+fi
+
+if [ ! -x /usr/bin/chromium ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "services: installing Debian's chromium for the browser tests"
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) \
+      || echo "services: could not install chromium; browser tests will be skipped"
+  else
+    echo "services: /usr/bin/chromium missing and not root; browser tests will be skipped"
+  fi
+fi
