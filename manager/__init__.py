@@ -16,12 +16,13 @@ from manager.errors import CoralError
 __all__ = [
     "CoralError",
     "Expert",
-    "ExpertManager",
     "ExpertCache",
+    "ExpertManager",
     "InstructionRouter",
     "RegistryClient",
     "backbone_hash",
     "export_peft",
+    "import_peft",
     "load_expert",
     "save_expert",
 ]

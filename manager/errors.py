@@ -15,6 +15,7 @@ to the response status.
     CoralError
     ├── FormatError (ValueError)                 an expert file is malformed   [400/422]
     │   ├── NotSafetensorsError                  not a safetensors file at all
+    │   ├── HeaderLengthError                    header length larger than the file
     │   ├── HeaderTooLargeError                  header length over the bound
     │   ├── TruncatedFileError                   offsets point past the end
     │   ├── OverlappingTensorsError              two tensors share bytes
@@ -99,6 +100,10 @@ class FormatError(CoralError, ValueError):
 class NotSafetensorsError(FormatError):
     code = "not_safetensors"
     default_fix = "Upload a .safetensors file (8-byte header length, JSON header, tensor bytes)."
+
+
+class HeaderLengthError(NotSafetensorsError):
+    code = "header_length_exceeds_file"
 
 
 class HeaderTooLargeError(FormatError):

@@ -62,6 +62,7 @@ import numpy as np
 from manager.constants import FORMAT_VERSION
 from manager.errors import (
     FileTooLargeError,
+    HeaderLengthError,
     HeaderTooLargeError,
     MetadataError,
     NonFiniteError,
@@ -180,9 +181,9 @@ def parse_header(
     if isinstance(source, (bytes, bytearray, memoryview)):
         return parse_header(io.BytesIO(bytes(source)), max_header_bytes=max_header_bytes)
     if isinstance(source, (str, os.PathLike)):
-        with open(source, "rb") as fh:
-            return parse_header(fh, max_header_bytes=max_header_bytes)
-    fh = source
+        with open(source, "rb") as stream:
+            return parse_header(stream, max_header_bytes=max_header_bytes)
+    fh: IO[bytes] = source
     file_size = _source_size(fh)
     fh.seek(0)
     prefix = fh.read(8)
@@ -192,22 +193,19 @@ def parse_header(
             field="file",
         )
     (header_len,) = struct.unpack("<Q", prefix)
-    if header_len == 0 or header_len > max_header_bytes:
-        if header_len > file_size:
-            raise NotSafetensorsError(
-                f"the first 8 bytes give a header length of {header_len}, larger than the file "
-                f"({file_size} bytes): this is not a safetensors file, or it is truncated",
-                field="file",
-            )
+    if header_len == 0:
+        raise NotSafetensorsError("the header length is 0: this is not a safetensors file", field="file")
+    if 8 + header_len > file_size:
+        raise HeaderLengthError(
+            f"the first 8 bytes give a header length of {header_len}, larger than the rest of the file "
+            f"({file_size - 8} bytes): this is not a safetensors file, or it was cut short",
+            field="file",
+        )
+    if header_len > max_header_bytes:
         raise HeaderTooLargeError(
-            f"header length {header_len} is outside 1..{max_header_bytes} bytes",
+            f"header length {header_len} is over the limit of {max_header_bytes} bytes",
             field="file",
             fix="An expert's header is a few KB; write the file with safetensors, not by hand.",
-        )
-    if 8 + header_len > file_size:
-        raise TruncatedFileError(
-            f"header length {header_len} is larger than the rest of the file ({file_size - 8} bytes)",
-            field="file",
         )
     raw = fh.read(header_len)
     try:
@@ -385,9 +383,9 @@ class ExpertMetadata:
                 kw["backbone_hash"] = h
             if data.get("rank") not in (None, ""):
                 rank = data["rank"]
-                if isinstance(rank, bool) or int(rank) != float(rank) or int(rank) <= 0:
-                    raise ValueError(rank)
-                kw["rank"] = int(rank)
+                if isinstance(rank, bool) or not _is_number(rank) or int(float(rank)) != float(rank) or float(rank) <= 0:
+                    raise MetadataError(f"{source}: rank must be a positive whole number, got {rank!r}", field="rank")
+                kw["rank"] = int(float(rank))
             if data.get("alpha") not in (None, ""):
                 alpha = float(data["alpha"])
                 if not math.isfinite(alpha) or alpha <= 0:
@@ -555,10 +553,10 @@ def inspect_expert(
                 f"module {module!r}: lora_A {list(a.shape)} has rank {a.shape[0]} but lora_B {list(b.shape)} has {b.shape[1]}",
                 field=module,
             )
-        for t in (a, b):
-            if DTYPES[t.dtype][2] != "float":
-                raise TensorSpecError(f"tensor {t.name!r}: LoRA weights must be floats, not {t.dtype}", field=t.name)
-            dtypes.setdefault(t.dtype, t.name)
+        for info in (a, b):
+            if DTYPES[info.dtype][2] != "float":
+                raise TensorSpecError(f"tensor {info.name!r}: LoRA weights must be floats, not {info.dtype}", field=info.name)
+            dtypes.setdefault(info.dtype, info.name)
         ranks.setdefault(a.shape[0], module)
         pairs[module] = LoraPair(module=module, a=a, b=b)
     if len(ranks) > 1:

@@ -1,0 +1,80 @@
+"""Rules of the architecture that no single feature test would notice breaking."""
+
+from __future__ import annotations
+
+import ast
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+PACKAGES = ("registry", "manager", "sim_eval")
+
+
+def _imported_after(code: str) -> set[str]:
+    out = subprocess.run(
+        [sys.executable, "-c", f"import sys, json\n{code}\nprint(json.dumps(sorted(sys.modules)))"],
+        capture_output=True, text=True, cwd=REPO, check=True,
+    ).stdout
+    return {m.split(".")[0] for m in json.loads(out.strip().splitlines()[-1])}
+
+
+@pytest.mark.parametrize(
+    ("code", "forbidden"),
+    [
+        # The registry validates uploads with this module and must not need torch for it.
+        ("import manager.format, manager.errors, manager.text, manager.constants", {"torch", "fastapi", "sqlalchemy", "httpx"}),
+        # Robots install little: the public package imports lazily.
+        ("import manager", {"torch", "fastapi", "sqlalchemy", "sentence_transformers", "httpx"}),
+    ],
+)
+def test_manager_import_weight(code: str, forbidden: set[str]) -> None:
+    assert not (_imported_after(code) & forbidden)
+
+
+def test_manager_never_imports_server_packages() -> None:
+    offenders = []
+    for path in (REPO / "manager").rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            offenders += [f"{path.relative_to(REPO)}: {n}" for n in names if n.split(".")[0] in {"fastapi", "sqlalchemy", "registry", "alembic", "starlette"}]
+    assert not offenders
+
+
+def _python_files() -> list[Path]:
+    return [p for pkg in (*PACKAGES, "tests", "benchmarks") for p in (REPO / pkg).rglob("*.py")]
+
+
+def test_no_pickle_loading_anywhere() -> None:
+    """Expert and model files are never unpickled: `torch.load` only with weights_only=True, no pickle."""
+    offenders = []
+    for path in _python_files():
+        tree = ast.parse(path.read_text())
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute):
+                target = ast.unparse(node.func)
+                if target == "torch.load":
+                    ok = any(k.arg == "weights_only" and isinstance(k.value, ast.Constant) and k.value.value is True for k in node.keywords)
+                    if not ok:
+                        offenders.append(f"{path.relative_to(REPO)}:{node.lineno} torch.load without weights_only=True")
+                if target in {"pickle.load", "pickle.loads", "numpy.load", "np.load"}:
+                    allow = any(k.arg == "allow_pickle" and isinstance(k.value, ast.Constant) and k.value.value is True for k in node.keywords)
+                    if target.startswith("pickle") or allow:
+                        offenders.append(f"{path.relative_to(REPO)}:{node.lineno} {target}")
+    assert not offenders, offenders
+
+
+def test_format_module_owns_tensor_suffixes() -> None:
+    """Only manager/format.py spells the LoRA tensor suffixes; everyone else imports them."""
+    offenders = []
+    for pkg in PACKAGES:
+        for path in (REPO / pkg).rglob("*.py"):
+            if path == REPO / "manager" / "format.py":
+                continue
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, ast.Constant) and node.value in {".lora_A", ".lora_B"}:
+                    offenders.append(f"{path.relative_to(REPO)}:{node.lineno}")
+    assert not offenders, offenders
