@@ -24,7 +24,7 @@ serve: $(STAMP)
 
 test: $(STAMP)
 	bash scripts/services.sh
-	$(PY) -m ruff check registry manager sim_eval tests benchmarks
+	$(PY) -m ruff check registry manager sim_eval tests benchmarks fuzz
 	$(PY) -m mypy
 	$(PY) -m pytest -q
 
