@@ -1,0 +1,185 @@
+"""Behaviour cloning: the base, one LoRA expert per task, and the paper's two full fine-tuning baselines.
+
+* :func:`train_base` pre-trains the whole policy on demonstrations of every task.
+* :func:`train_expert` freezes the base and trains rank-16 / alpha-32 LoRA on
+  q, k, v, o of every attention layer of both the encoder and the action head
+  (the paper's dual-target injection) on one task's demonstrations only.
+* :func:`train_joint` fine-tunes a full copy of the base on all tasks at once.
+* :func:`train_sequential` fine-tunes a full copy task after task (the
+  continual-learning baseline whose earlier tasks are forgotten).
+
+The loss is the mean squared error over the whole predicted action chunk.
+Every run is deterministic for its seed (``torch.manual_seed`` plus a numpy
+generator for batches), on one thread.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import nn
+
+from manager.errors import ConfigError
+from sim_eval.demos import DemoSet
+from sim_eval.lora import DEFAULT_ALPHA, DEFAULT_RANK, inject_lora, lora_parameters, lora_tensors
+from sim_eval.policy import LORA_TARGETS, CoralPolicy, build_policy
+
+
+@dataclass
+class TrainResult:
+    losses: list[float] = field(default_factory=list)
+    seconds: float = 0.0
+    steps: int = 0
+
+    @property
+    def first_loss(self) -> float:
+        return float(np.mean(self.losses[: max(1, len(self.losses) // 10)]))
+
+    @property
+    def last_loss(self) -> float:
+        return float(np.mean(self.losses[-max(1, len(self.losses) // 10) :]))
+
+
+def _tensors(demos: DemoSet, chunk: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    if demos.chunk < chunk:
+        raise ConfigError(f"demonstrations hold chunks of {demos.chunk} actions, the policy predicts {chunk}", field="chunk")
+    return (
+        torch.from_numpy(demos.states),
+        torch.from_numpy(np.ascontiguousarray(demos.actions[:, :chunk])),
+        torch.from_numpy(demos.task_ids.astype(np.int64)),
+    )
+
+
+def behavior_clone(
+    model: CoralPolicy,
+    demos: DemoSet,
+    params: Sequence[nn.Parameter],
+    *,
+    steps: int,
+    lr: float,
+    batch_size: int = 64,
+    seed: int = 0,
+    weight_decay: float = 0.0,
+    warmup: int = 0,
+    log: Callable[[str], None] | None = None,
+) -> TrainResult:
+    """Minimise chunk MSE over ``params`` for ``steps`` AdamW steps with cosine decay."""
+    if len(demos) == 0:
+        raise ConfigError("no demonstrations to train on", field="demos")
+    if steps < 1:
+        raise ConfigError("steps must be >= 1", field="steps")
+    states, actions, task_ids = _tensors(demos, model.cfg.chunk)
+    # Tokenize each task once; a batch gathers rows.
+    ids_table, pad_table = model.tokenizer.encode(demos.instructions)
+    rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
+
+    def lr_at(step: int) -> float:
+        if step < warmup:
+            return lr * (step + 1) / warmup
+        progress = (step - warmup) / max(1, steps - warmup)
+        return lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * progress)))
+
+    result = TrainResult()
+    model.train()
+    start = time.perf_counter()
+    for step in range(steps):
+        idx = torch.from_numpy(rng.integers(0, len(demos), size=batch_size))
+        t = task_ids[idx]
+        pred = model(ids_table[t], pad_table[t], states[idx])
+        loss = torch.mean((pred - actions[idx]) ** 2)
+        for group in opt.param_groups:
+            group["lr"] = lr_at(step)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        result.losses.append(float(loss.detach()))
+        if log and (step + 1) % max(1, steps // 5) == 0:
+            log(f"  step {step + 1}/{steps} loss {np.mean(result.losses[-50:]):.4f}")
+    model.eval()
+    result.seconds = time.perf_counter() - start
+    result.steps = steps
+    return result
+
+
+def train_base(
+    demos: DemoSet, *, steps: int = 2000, lr: float = 1e-3, batch_size: int = 64, seed: int = 0,
+    log: Callable[[str], None] | None = None, **model_overrides: object,
+) -> tuple[CoralPolicy, TrainResult]:
+    """Pre-train a fresh policy on all of ``demos``."""
+    model = build_policy(demos.instructions, seed=seed, chunk=int(model_overrides.pop("chunk", demos.chunk)), **model_overrides)  # type: ignore[arg-type]
+    result = behavior_clone(
+        model, demos, list(model.parameters()), steps=steps, lr=lr, batch_size=batch_size, seed=seed,
+        weight_decay=1e-4, warmup=min(100, steps // 10), log=log,
+    )
+    return model, result
+
+
+@dataclass
+class TrainedExpert:
+    task: str
+    instruction: str
+    tensors: dict[str, np.ndarray]
+    targets: tuple[str, ...]
+    rank: int
+    alpha: float
+    result: TrainResult
+
+
+def train_expert(
+    base: CoralPolicy, demos: DemoSet, task: str, *, steps: int = 300, lr: float = 2e-3, rank: int = DEFAULT_RANK,
+    alpha: float = DEFAULT_ALPHA, batch_size: int = 64, seed: int = 0, targets: Sequence[str] = LORA_TARGETS,
+    log: Callable[[str], None] | None = None,
+) -> TrainedExpert:
+    """LoRA on a frozen copy of ``base`` with ``task``'s demonstrations; the base is not modified."""
+    model = copy.deepcopy(base)
+    wrapped = inject_lora(model, targets, rank=rank, alpha=alpha)
+    data = demos.subset([task])
+    result = behavior_clone(model, data, list(lora_parameters(wrapped)), steps=steps, lr=lr, batch_size=batch_size, seed=seed, log=log)
+    return TrainedExpert(
+        task=task,
+        instruction=demos.instructions[demos.task_names.index(task)],
+        tensors=lora_tensors(wrapped),
+        targets=tuple(targets),
+        rank=rank,
+        alpha=alpha,
+        result=result,
+    )
+
+
+def train_joint(
+    base: CoralPolicy, demos: DemoSet, *, steps: int, lr: float = 5e-4, batch_size: int = 64, seed: int = 0,
+    log: Callable[[str], None] | None = None,
+) -> tuple[CoralPolicy, TrainResult]:
+    """Full fine-tuning of a copy of ``base`` on every task's demonstrations at once."""
+    model = copy.deepcopy(base)
+    model.requires_grad_(True)
+    result = behavior_clone(model, demos, list(model.parameters()), steps=steps, lr=lr, batch_size=batch_size, seed=seed, log=log)
+    return model, result
+
+
+def train_sequential(
+    base: CoralPolicy, demos: DemoSet, tasks: Sequence[str], *, steps_per_task: int, lr: float = 5e-4,
+    batch_size: int = 64, seed: int = 0, on_stage: Callable[[int, str, CoralPolicy], None] | None = None,
+    log: Callable[[str], None] | None = None,
+) -> tuple[CoralPolicy, list[TrainResult]]:
+    """Full fine-tuning of one copy of ``base`` on ``tasks`` in order; ``on_stage`` sees the model after each."""
+    model = copy.deepcopy(base)
+    model.requires_grad_(True)
+    results = []
+    for i, task in enumerate(tasks):
+        results.append(behavior_clone(
+            model, demos.subset([task]), list(model.parameters()), steps=steps_per_task, lr=lr, batch_size=batch_size,
+            seed=seed + i, log=log,
+        ))
+        if on_stage is not None:
+            on_stage(i, task, model)
+    return model, results
