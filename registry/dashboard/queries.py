@@ -1,0 +1,375 @@
+"""The dashboard's reads. The overview's numbers come from ``crud.backbone_usage``, the
+function behind ``GET /api/v1/stats``; filters come from ``crud.expert_conditions``,
+the same WHERE clauses as ``GET /api/v1/experts``. What is added here is only
+what no API route needs: one page of the table with its sort, the upload series
+of the chart, the what-if candidates and a change token.
+
+Nothing here loads a whole table into Python for a page: the table is one
+indexed, ordered, offset page of at most 200 rows plus a count; the base
+success of the rows on the page is a second query over those ids only, unless
+the sort itself needs it for every row.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Sequence
+from dataclasses import dataclass
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import ColumnElement, Select, case, false, func, select
+from sqlalchemy.orm import Session, aliased
+
+from registry import crud
+from registry.dashboard import budget as budget_rule
+from registry.dashboard.charts import EvalPoint, evaluation_chart, library_size_chart
+from registry.dashboard.views import (
+    BackboneView,
+    ExpertRow,
+    Overview,
+    TablePage,
+    TableState,
+    WhatIf,
+    WhatIfRow,
+    budget_text,
+)
+from registry.models import Backbone, Evaluation, Expert
+
+#: Where an evaluation says how the base model (no expert) did on the same task, first match wins.
+#: sim_eval posts ``details.base_success_rate``; the others are accepted spellings from other farms.
+BASE_SUCCESS_KEYS = ("base_success_rate", "base_success", "baseline_success_rate")
+
+
+def base_success_of(details: dict[str, Any] | None) -> float | None:
+    """The base model's success rate recorded in one evaluation's details, if any."""
+    if not isinstance(details, dict):
+        return None
+    for key in BASE_SUCCESS_KEYS:
+        value = details.get(key)
+        if isinstance(value, dict):
+            value = value.get("success_rate")
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and 0 <= value <= 1:
+            return float(value)
+    return None
+
+
+# =========================================================================== overview
+def upload_series(session: Session, *, backbone_hash: str) -> list[tuple[datetime, int]]:
+    """(upload time, bytes) of the live experts of one backbone, oldest first: two columns, indexed order."""
+    stmt = (
+        select(Expert.created_at, Expert.size_bytes)
+        .where(Expert.backbone_hash == backbone_hash, Expert.yanked == false())
+        .order_by(Expert.created_at, Expert.id)
+    )
+    return [(created, int(size)) for created, size in session.execute(stmt)]
+
+
+def overview(
+    session: Session,
+    *,
+    default_budget_bytes: int,
+    whatif: tuple[str, str] | None = None,
+) -> Overview:
+    """Every backbone's card; ``whatif`` = (backbone hash, budget text) answers a no-JS what-if form."""
+    from registry.dashboard.views import parse_budget
+
+    stats = crud.library_stats(session, default_budget_bytes=default_budget_bytes)
+    meta = {b.hash: b for b in session.scalars(select(Backbone))}
+    cards: list[BackboneView] = []
+    for u in stats.backbones:
+        b = meta[u.hash]
+        w: WhatIf | None = None
+        w_err: str | None = None
+        w_text = ""
+        w_bytes: int | None = None
+        if whatif and whatif[0] == u.hash:
+            w_text = whatif[1]
+            try:
+                w_bytes = parse_budget(w_text)
+                w = what_if(session, backbone_hash=u.hash, budget_bytes=w_bytes)
+            except ValueError as exc:
+                w_err = str(exc)
+        chart = library_size_chart(
+            upload_series(session, backbone_hash=u.hash),
+            budget_bytes=u.budget_bytes,
+            whatif_bytes=w_bytes,
+            chart_id=f"size-chart-{u.hash[:12]}",
+        )
+        cards.append(
+            BackboneView(
+                usage=u,
+                architecture=b.architecture,
+                param_count=b.param_count,
+                chart=chart,
+                whatif=w,
+                whatif_error=w_err,
+                whatif_text=w_text,
+            )
+        )
+    return Overview(stats=stats, backbones=tuple(cards))
+
+
+# =========================================================================== what-if
+def whatif_candidates(session: Session, *, backbone_hash: str) -> list[dict[str, Any]]:
+    """The live experts of a backbone as API-shaped dicts (the fields ``select_for_budget`` reads)."""
+    stmt = select(
+        Expert.id,
+        Expert.task_instruction,
+        Expert.normalized_instruction,
+        Expert.backbone_hash,
+        Expert.size_bytes,
+        Expert.success_rate,
+        Expert.created_at,
+        Expert.version,
+        Expert.sha256,
+        Expert.name,
+        Expert.yanked,
+    ).where(Expert.backbone_hash == backbone_hash, Expert.yanked == false())
+    return [dict(row._mapping) for row in session.execute(stmt)]
+
+
+def what_if(session: Session, *, backbone_hash: str, budget_bytes: int) -> WhatIf:
+    """Which experts a robot with ``budget_bytes`` would keep, and the best ones that would not fit."""
+    crud.get_backbone(session, hash=backbone_hash)
+    candidates = whatif_candidates(session, backbone_hash=backbone_hash)
+    chosen = budget_rule.select_for_budget(candidates, budget_bytes)
+    everything = budget_rule.select_for_budget(candidates, sum(int(c["size_bytes"]) for c in candidates) + 1)
+    chosen_ids = {int(c["id"]) for c in chosen}
+
+    def row(c: Any) -> WhatIfRow:
+        return WhatIfRow(
+            id=int(c["id"]),
+            instruction=str(c["task_instruction"]),
+            size_bytes=int(c["size_bytes"]),
+            success_rate=c.get("success_rate"),
+            version=int(c.get("version") or 0),
+        )
+
+    return WhatIf(
+        backbone_hash=backbone_hash,
+        budget_bytes=budget_bytes,
+        budget_text=budget_text(budget_bytes),
+        tasks_total=len(everything),
+        bytes_total=sum(int(c["size_bytes"]) for c in everything),
+        selected=tuple(row(c) for c in chosen),
+        left_out=tuple(row(c) for c in everything if int(c["id"]) not in chosen_ids),
+    )
+
+
+# =========================================================================== experts table
+def _latest_evaluation_ids() -> Any:
+    return (
+        select(Evaluation.expert_id.label("expert_id"), func.max(Evaluation.id).label("eval_id"))
+        .group_by(Evaluation.expert_id)
+        .subquery("latest_eval")
+    )
+
+
+def _base_expr(ev: Any) -> ColumnElement[Any]:
+    exprs = [ev.details[k].as_float() for k in BASE_SUCCESS_KEYS]
+    return func.coalesce(*exprs) if len(exprs) > 1 else exprs[0]
+
+
+_ROW_COLUMNS = (
+    Expert.id,
+    Expert.name,
+    Expert.task_instruction,
+    Expert.backbone_hash,
+    Backbone.name.label("backbone_name"),
+    Expert.rank,
+    Expert.size_bytes,
+    Expert.version,
+    Expert.success_rate,
+    Expert.yanked,
+    Expert.created_at,
+)
+
+
+def _order(expr: ColumnElement[Any], descending: bool) -> list[ColumnElement[Any]]:
+    """Missing values (never evaluated, no base known) last in both directions, then a stable tie-break."""
+    nulls_last = case((expr.is_(None), 1), else_=0)
+    return [nulls_last, expr.desc() if descending else expr.asc()]
+
+
+def experts_page(session: Session, *, state: TableState) -> TablePage:
+    """One page of the experts table, sorted and filtered in the database."""
+    filters = crud.ExpertFilters(
+        backbone_hash=state.backbone or None,
+        q=state.q or None,
+        min_success_rate=state.min_success,
+        include_yanked=state.include_yanked,
+    )
+    conds = crud.expert_conditions(filters)
+    total = session.scalar(select(func.count(Expert.id)).where(*conds)) or 0
+    desc = state.order == "desc"
+    needs_base = state.sort in ("base", "gain")
+
+    stmt: Select[Any] = select(*_ROW_COLUMNS).join(Backbone, Backbone.hash == Expert.backbone_hash).where(*conds)
+    base_col: ColumnElement[Any] | None = None
+    if needs_base:
+        latest = _latest_evaluation_ids()
+        ev = aliased(Evaluation)
+        base_col = _base_expr(ev)
+        stmt = stmt.add_columns(base_col.label("base")).outerjoin(latest, latest.c.expert_id == Expert.id).outerjoin(
+            ev, ev.id == latest.c.eval_id
+        )
+    sort_expr: dict[str, ColumnElement[Any]] = {
+        "instruction": Expert.normalized_instruction,
+        "backbone": Backbone.name,
+        "rank": Expert.rank,
+        "size": Expert.size_bytes,
+        "version": Expert.version,
+        "success": Expert.success_rate,
+        "created": Expert.created_at,
+    }
+    if base_col is not None:
+        sort_expr["base"] = base_col
+        sort_expr["gain"] = Expert.success_rate - base_col
+    order = _order(sort_expr[state.sort], desc) if state.sort in ("success", "base", "gain") else [
+        sort_expr[state.sort].desc() if desc else sort_expr[state.sort].asc()
+    ]
+    order.append(Expert.id.desc() if desc else Expert.id.asc())
+    page_rows = session.execute(stmt.order_by(*order).limit(state.per_page).offset(state.offset)).all()
+
+    if needs_base:
+        bases = {r.id: (None if r.base is None else float(r.base)) for r in page_rows}
+    else:
+        bases = base_success_for(session, expert_ids=[r.id for r in page_rows])
+    rows = tuple(
+        ExpertRow(
+            id=r.id,
+            name=r.name,
+            task_instruction=r.task_instruction,
+            backbone_hash=r.backbone_hash,
+            backbone_name=r.backbone_name,
+            rank=r.rank,
+            size_bytes=int(r.size_bytes),
+            version=r.version,
+            success_rate=r.success_rate,
+            base_success_rate=bases.get(r.id),
+            yanked=bool(r.yanked),
+            created_at=r.created_at,
+        )
+        for r in page_rows
+    )
+    return TablePage(rows=rows, total=int(total), state=state)
+
+
+def base_success_for(session: Session, *, expert_ids: Sequence[int]) -> dict[int, float | None]:
+    """Base success from the latest evaluation of each of a page's experts."""
+    if not expert_ids:
+        return {}
+    latest = (
+        select(func.max(Evaluation.id))
+        .where(Evaluation.expert_id.in_(list(expert_ids)))
+        .group_by(Evaluation.expert_id)
+    )
+    rows = session.execute(select(Evaluation.expert_id, Evaluation.details).where(Evaluation.id.in_(latest)))
+    return {expert_id: base_success_of(details) for expert_id, details in rows}
+
+
+def backbone_choices(session: Session) -> list[Backbone]:
+    return list(session.scalars(select(Backbone).order_by(Backbone.name, Backbone.hash)))
+
+
+# =========================================================================== expert page
+@dataclass(frozen=True)
+class EvaluationRow:
+    created_at: datetime
+    suite: str
+    task: str
+    episodes: int
+    successes: int
+    success_rate: float
+    base_success_rate: float | None
+    simulator_version: str | None
+    suite_version: str | None
+    job_id: str
+
+
+@dataclass(frozen=True)
+class ExpertDetail:
+    expert: Expert
+    backbone_name: str
+    evaluations: tuple[EvaluationRow, ...]
+    siblings: tuple[Expert, ...]
+
+    @property
+    def latest(self) -> EvaluationRow | None:
+        return self.evaluations[-1] if self.evaluations else None
+
+    @property
+    def base_success_rate(self) -> float | None:
+        for ev in reversed(self.evaluations):
+            if ev.base_success_rate is not None:
+                return ev.base_success_rate
+        return None
+
+
+#: The expert page charts at most this many of the newest evaluations.
+MAX_EVALUATIONS = 500
+
+
+def expert_detail(session: Session, *, expert_id: int) -> ExpertDetail:
+    """An expert, its evaluations oldest first (``crud.list_evaluations``), other versions of its task."""
+    expert = crud.get_expert(session, expert_id=expert_id)
+    evals, _, _ = crud.list_evaluations(session, expert_id=expert_id, limit=MAX_EVALUATIONS)
+    rows = tuple(
+        EvaluationRow(
+            created_at=e.created_at,
+            suite=e.suite,
+            task=e.task,
+            episodes=e.episodes,
+            successes=e.successes,
+            success_rate=e.success_rate,
+            base_success_rate=base_success_of(e.details),
+            simulator_version=e.simulator_version,
+            suite_version=e.suite_version,
+            job_id=e.job_id,
+        )
+        for e in reversed(evals)
+    )
+    siblings = tuple(
+        session.scalars(
+            select(Expert)
+            .where(
+                Expert.backbone_hash == expert.backbone_hash,
+                Expert.normalized_instruction == expert.normalized_instruction,
+                Expert.id != expert.id,
+            )
+            .order_by(Expert.version.desc())
+            .limit(50)
+        )
+    )
+    name = session.scalar(select(Backbone.name).where(Backbone.hash == expert.backbone_hash)) or expert.backbone_hash[:12]
+    return ExpertDetail(expert=expert, backbone_name=name, evaluations=rows, siblings=siblings)
+
+
+def evaluation_history_chart(detail: ExpertDetail) -> Any:
+    return evaluation_chart(
+        [EvalPoint(e.created_at, e.success_rate, e.episodes, e.successes, e.suite) for e in detail.evaluations],
+        base_success_rate=detail.base_success_rate,
+        chart_id=f"eval-chart-{detail.expert.id}",
+    )
+
+
+# =========================================================================== live refresh
+def change_token(session: Session) -> str:
+    """Moves whenever an expert or evaluation arrives, is yanked or purged, or a budget changes.
+
+    Four aggregates over primary keys and one small table: cheap enough to poll every few seconds.
+    """
+    experts = session.execute(
+        select(
+            func.count(Expert.id),
+            func.coalesce(func.max(Expert.id), 0),
+            func.coalesce(func.sum(case((Expert.yanked, 1), else_=0)), 0),
+        )
+    ).one()
+    evaluations = session.execute(select(func.count(Evaluation.id), func.coalesce(func.max(Evaluation.id), 0))).one()
+    backbones = session.execute(
+        select(func.count(), func.coalesce(func.sum(func.coalesce(Backbone.budget_bytes, -1)), 0)).select_from(Backbone)
+    ).one()
+    raw = "/".join(str(v) for v in (*experts, *evaluations, *backbones))
+    return hashlib.sha256(raw.encode()).hexdigest()[:16]
