@@ -1,0 +1,1 @@
+"""Alembic migrations of the registry catalog (the only thing that creates or changes its schema)."""

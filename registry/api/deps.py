@@ -1,0 +1,94 @@
+"""FastAPI dependencies as ``Annotated`` aliases (full-stack-fastapi-template style).
+
+* ``SettingsDep``, ``DatabaseDep``, ``StoreDep``: the process-wide objects ``create_app`` put on ``app.state``.
+* ``SessionDep``: a read session (deferred transaction). ``WriteSessionDep``: a
+  session whose transaction takes the write lock up front (``BEGIN IMMEDIATE``
+  on SQLite, see ``registry.db``). Routes commit explicitly before answering,
+  so a 2xx always means the change is durable.
+* ``ReadDep`` / ``WriteDep`` / ``AdminDep``: the caller, checked for the scope.
+  Reads are open (``ReadDep`` is then None for anonymous callers) unless
+  ``CORAL_REQUIRE_READ_TOKEN=1``. A token that is present but bad is a 401 even
+  where none is needed, so a typo never passes silently.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Annotated
+
+from fastapi import Depends, Request
+from fastapi.security import HTTPBearer
+from sqlalchemy.orm import Session
+
+from registry.auth import Principal, authenticate, require_scope
+from registry.db import Database
+from registry.settings import Settings
+from registry.store import BlobStore
+
+#: Declares the scheme in OpenAPI (the "Authorize" button at /docs); parsing is ours.
+bearer_scheme = HTTPBearer(auto_error=False, description="A CORAL token: `coral token create --name N --scope S`.")
+
+
+def get_settings(request: Request) -> Settings:
+    settings: Settings = request.app.state.settings
+    return settings
+
+
+def get_db(request: Request) -> Database:
+    db: Database = request.app.state.db
+    return db
+
+
+def get_store(request: Request) -> BlobStore:
+    store: BlobStore = request.app.state.store
+    return store
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+DatabaseDep = Annotated[Database, Depends(get_db)]
+StoreDep = Annotated[BlobStore, Depends(get_store)]
+
+
+def get_session(db: DatabaseDep) -> Iterator[Session]:
+    with db.read_sessions() as session:
+        yield session
+
+
+def get_write_session(db: DatabaseDep) -> Iterator[Session]:
+    with db.write_sessions() as session:
+        yield session
+
+
+SessionDep = Annotated[Session, Depends(get_session)]
+WriteSessionDep = Annotated[Session, Depends(get_write_session)]
+
+
+def get_principal(request: Request, db: DatabaseDep, _: Annotated[object, Depends(bearer_scheme)]) -> Principal | None:
+    header = request.headers.get("authorization")
+    if header is None:
+        return None
+    # A short session of its own: the token check must not hold a connection for the whole request.
+    with db.read() as session:
+        return authenticate(session, header)
+
+
+PrincipalDep = Annotated[Principal | None, Depends(get_principal)]
+
+
+def require_read(principal: PrincipalDep, settings: SettingsDep) -> Principal | None:
+    if settings.require_read_token:
+        return require_scope(principal, "read")
+    return principal
+
+
+def require_write(principal: PrincipalDep) -> Principal:
+    return require_scope(principal, "write")
+
+
+def require_admin(principal: PrincipalDep) -> Principal:
+    return require_scope(principal, "admin")
+
+
+ReadDep = Annotated[Principal | None, Depends(require_read)]
+WriteDep = Annotated[Principal, Depends(require_write)]
+AdminDep = Annotated[Principal, Depends(require_admin)]

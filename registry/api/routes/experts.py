@@ -1,0 +1,239 @@
+"""``/experts``: upload (streamed multipart), list and look up, yank or purge, download with ETag and Range."""
+
+from __future__ import annotations
+
+import re
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Path, Query, Request, Response, status
+from fastapi.responses import JSONResponse, StreamingResponse
+from starlette.concurrency import run_in_threadpool
+
+from registry import crud
+from registry.api.deps import (
+    AdminDep,
+    DatabaseDep,
+    ReadDep,
+    SessionDep,
+    SettingsDep,
+    StoreDep,
+    WriteDep,
+    WriteSessionDep,
+)
+from registry.api.multipart import receive_upload
+from registry.api.routes import responses
+from registry.errors import BlobMissingError
+from registry.schemas import ExpertList, ExpertPublic, ExpertSort
+from registry.uploads import ingest
+
+router = APIRouter(prefix="/experts", tags=["experts"])
+ExpertId = Annotated[int, Path(ge=1, le=2**31 - 1, description="The expert's id.")]
+
+_UPLOAD_BODY: dict[str, Any] = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["file"],
+                    "properties": {
+                        "file": {"type": "string", "format": "binary", "description": "The expert (.safetensors)."},
+                        "metadata": {
+                            "type": "string",
+                            "description": (
+                                "JSON object: task_instruction, backbone_hash, alpha (required unless the file "
+                                "header gives them), optional name, tags, rank, target_modules, modules_to_save, "
+                                "scaling, dtype. Values the header also gives must agree."
+                            ),
+                        },
+                    },
+                },
+                "encoding": {"metadata": {"contentType": "application/json"}},
+            }
+        },
+    }
+}
+
+
+@router.post(
+    "",
+    response_model=ExpertPublic,
+    status_code=status.HTTP_201_CREATED,
+    openapi_extra=_UPLOAD_BODY,
+    responses={
+        200: {"model": ExpertPublic, "description": "The same bytes for the same task and backbone: the existing expert."},
+        **responses(400, 401, 403, 409, 413, 415, 422),
+    },
+)
+async def upload_expert(
+    request: Request, principal: WriteDep, db: DatabaseDep, store: StoreDep, settings: SettingsDep
+) -> JSONResponse:
+    """Upload an expert file: streamed to disk while hashed, validated without torch, stored once."""
+    received = await receive_upload(
+        request, store, max_file_bytes=settings.max_upload_bytes, max_metadata_bytes=settings.max_metadata_bytes
+    )
+    result = await run_in_threadpool(
+        lambda: ingest(
+            db=db,
+            store=store,
+            settings=settings,
+            writer=received.writer,
+            declared_raw=received.metadata,
+            uploader=principal.name,
+        )
+    )
+    body = ExpertPublic.model_validate(result.expert).model_dump(mode="json")
+    code = status.HTTP_201_CREATED if result.created else status.HTTP_200_OK
+    headers = {"Location": body["file_url"].rsplit("/file", 1)[0]}
+    return JSONResponse(body, status_code=code, headers=headers)
+
+
+@router.get("", response_model=ExpertList, responses=responses(401, 422))
+def list_experts(
+    session: SessionDep,
+    _: ReadDep,
+    backbone_hash: Annotated[str | None, Query(pattern=r"^[0-9a-fA-F]{64}$")] = None,
+    instruction: Annotated[
+        str | None, Query(max_length=4000, description="Exact task, compared after normalization (case, punctuation, spaces).")
+    ] = None,
+    q: Annotated[str | None, Query(max_length=200, description="Substring of the instruction or the name.")] = None,
+    tag: Annotated[list[str] | None, Query(description="Repeat for several; all must match.")] = None,
+    min_success_rate: Annotated[float | None, Query(ge=0, le=1, description="On the latest evaluation.")] = None,
+    include_yanked: bool = False,
+    latest: Annotated[bool, Query(description="Only the highest version per (backbone, task).")] = False,
+    sha256: Annotated[str | None, Query(pattern=r"^[0-9a-fA-F]{64}$")] = None,
+    sort: ExpertSort = "-created_at",
+    limit: Annotated[int, Query(ge=1, le=crud.MAX_LIMIT)] = crud.DEFAULT_LIMIT,
+    cursor: Annotated[str | None, Query(max_length=2000)] = None,
+) -> ExpertList:
+    filters = crud.ExpertFilters(
+        backbone_hash=backbone_hash,
+        instruction=instruction,
+        q=q,
+        tags=tuple(tag or ()),
+        min_success_rate=min_success_rate,
+        include_yanked=include_yanked,
+        latest=latest,
+        sha256=sha256,
+    )
+    rows, count, nxt = crud.list_experts(session, filters=filters, sort=sort, limit=limit, cursor=cursor)
+    return ExpertList(data=[ExpertPublic.model_validate(r) for r in rows], count=count, next=nxt)
+
+
+@router.get("/{expert_id}", response_model=ExpertPublic, responses=responses(401, 404, 422))
+def get_expert(expert_id: ExpertId, session: SessionDep, _: ReadDep) -> ExpertPublic:
+    return ExpertPublic.model_validate(crud.get_expert(session, expert_id=expert_id))
+
+
+@router.delete("/{expert_id}", response_model=ExpertPublic, responses=responses(401, 403, 404, 422))
+def delete_expert(
+    expert_id: ExpertId,
+    session: WriteSessionDep,
+    store: StoreDep,
+    _: AdminDep,
+    purge: Annotated[bool, Query(description="Delete the row, its evaluations and (if unused) the file, instead of yanking.")] = False,
+) -> ExpertPublic:
+    """Yank (hidden from lists, still downloadable by id), or with ``purge=true`` delete for good."""
+    if not purge:
+        expert = crud.yank_expert(session, expert_id=expert_id)
+        session.commit()
+        return ExpertPublic.model_validate(expert)
+    # Exclusive against upload commits: no upload can be re-using this blob while we delete it.
+    with store.gc_guard():
+        expert, unused = crud.delete_expert(session, expert_id=expert_id)
+        public = ExpertPublic.model_validate(expert)
+        session.commit()
+        if unused:
+            store.delete(expert.sha256)
+    return public
+
+
+_RANGE_RE = re.compile(r"^bytes=(\d*)-(\d*)$")
+
+
+def _parse_range(header: str, size: int) -> tuple[int, int] | None:
+    """A single ``bytes=`` range as [start, end) — None to serve the whole file (absent/multi/invalid)."""
+    m = _RANGE_RE.match(header.strip())
+    if not m or (not m.group(1) and not m.group(2)):
+        return None  # RFC 9110: a Range we do not understand is ignored
+    first, last = m.group(1), m.group(2)
+    if first:
+        start = int(first)
+        end = min(int(last) + 1, size) if last else size
+        if last and int(last) < start:
+            return None
+    else:
+        suffix = int(last)
+        if suffix == 0:
+            raise _Unsatisfiable
+        start, end = max(0, size - suffix), size
+    if start >= size:
+        raise _Unsatisfiable
+    return start, end
+
+
+class _Unsatisfiable(Exception):
+    pass
+
+
+def _etag_matches(header: str, etag: str) -> bool:
+    tags = [t.strip() for t in header.split(",")]
+    return "*" in tags or etag in tags or f"W/{etag}" in tags
+
+
+@router.api_route(
+    "/{expert_id}/file",
+    methods=["GET", "HEAD"],
+    response_class=Response,
+    responses={
+        200: {"content": {"application/octet-stream": {}}, "description": "The expert file."},
+        206: {"content": {"application/octet-stream": {}}, "description": "The requested byte range."},
+        304: {"description": "If-None-Match matched the ETag (the sha256)."},
+        416: {"description": "The range starts past the end of the file."},
+        **responses(401, 404, 422),
+    },
+)
+def download_expert(expert_id: ExpertId, request: Request, session: SessionDep, store: StoreDep, _: ReadDep) -> Response:
+    """The file, streamed from the store; ``ETag`` is its sha256, one ``Range`` gives 206."""
+    expert = crud.get_expert(session, expert_id=expert_id)
+    session.close()  # the rest only reads the blob; give the connection back
+    sha = expert.sha256
+    etag = f'"{sha}"'
+    headers = {
+        "ETag": etag,
+        "Accept-Ranges": "bytes",
+        # Content-addressed: these bytes never change under this ETag.
+        "Cache-Control": "private, max-age=31536000, immutable",
+        "Content-Disposition": f'attachment; filename="{expert.name}.safetensors"',
+        "X-Coral-Sha256": sha,
+    }
+    inm = request.headers.get("if-none-match")
+    if inm is not None and _etag_matches(inm, etag):
+        return Response(status_code=status.HTTP_304_NOT_MODIFIED, headers=headers)
+    info = store.stat(sha)
+    if info is None:
+        raise BlobMissingError(f"expert {expert_id}'s file {sha} is missing from the store", field="sha256")
+    size = info.size
+    start, end, code = 0, size, status.HTTP_200_OK
+    range_header = request.headers.get("range")
+    if_range = request.headers.get("if-range")
+    if range_header and (if_range is None or if_range.strip() == etag):
+        try:
+            rng = _parse_range(range_header, size)
+        except _Unsatisfiable:
+            return Response(
+                status_code=status.HTTP_416_RANGE_NOT_SATISFIABLE,
+                headers={**headers, "Content-Range": f"bytes */{size}"},
+            )
+        if rng is not None:
+            start, end = rng
+            code = status.HTTP_206_PARTIAL_CONTENT
+            headers["Content-Range"] = f"bytes {start}-{end - 1}/{size}"
+    headers["Content-Length"] = str(end - start)
+    if request.method == "HEAD":
+        return Response(status_code=code, headers=headers, media_type="application/octet-stream")
+    return StreamingResponse(
+        store.read(sha, start, end), status_code=code, headers=headers, media_type="application/octet-stream"
+    )
+

@@ -1,0 +1,101 @@
+"""``create_app(settings)``: the FastAPI application (API under ``/api/v1``, ``/healthz``, OpenAPI at ``/docs``).
+
+Start-up applies the Alembic migrations (locked, so many workers may start at
+once; see ``registry.migrate``). The web dashboard, when the package
+``registry.dashboard`` provides it, is mounted by :func:`include_dashboard`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import RedirectResponse
+
+import registry
+from registry import migrate
+from registry.api.errors import install_error_handlers
+from registry.api.routes import build_api_router
+from registry.api.routes.health import router as health_router
+from registry.db import Database
+from registry.schemas import API_PREFIX
+from registry.settings import Settings
+from registry.store import open_store
+
+log = logging.getLogger("registry")
+
+
+def include_dashboard(app: FastAPI) -> bool:
+    """Mount ``registry.dashboard`` if present: it exposes ``install(app)`` (preferred) or ``router``.
+
+    The dashboard reads ``app.state.settings`` / ``.db`` / ``.store`` through
+    ``registry.api.deps`` and its numbers through ``registry.crud``'s stats
+    functions, the same ones ``GET /api/v1/stats`` uses.
+    """
+    if importlib.util.find_spec("registry.dashboard") is None:
+        return False
+    try:
+        module = importlib.import_module("registry.dashboard")
+        install = getattr(module, "install", None)
+        if callable(install):
+            install(app)
+            return True
+        router = getattr(module, "router", None)
+        if router is not None:
+            app.include_router(router)
+            return True
+    except Exception:
+        # A broken dashboard must not take the API (and the robots that depend on it) down.
+        log.exception("registry.dashboard failed to load; serving the API without it")
+    return False
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+    db = Database(settings)
+    store = open_store(settings)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if settings.migrate_on_start:
+            migrate.upgrade(settings.database_url)
+        yield
+        db.dispose()
+
+    app = FastAPI(
+        title="CORAL Registry",
+        version=registry.__version__,
+        description="Catalog and content-addressed store of CORAL LoRA experts for frozen VLA backbones.",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.db = db
+    app.state.store = store
+    install_error_handlers(app)
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["GET", "HEAD", "POST", "PUT", "DELETE"],
+            allow_headers=["Authorization", "Content-Type", "Range", "If-None-Match"],
+            expose_headers=["ETag", "Content-Range", "Content-Length", "Location"],
+        )
+    app.include_router(health_router)
+    app.include_router(build_api_router(), prefix=API_PREFIX)
+    if not include_dashboard(app):
+
+        @app.get("/", include_in_schema=False)
+        def root() -> RedirectResponse:
+            return RedirectResponse("/docs")
+
+    return app
+
+
+def create_app_from_env() -> FastAPI:
+    """uvicorn factory (``registry.app:create_app_from_env``): settings from ``CORAL_*`` variables."""
+    return create_app(Settings())

@@ -1,0 +1,190 @@
+"""The catalog: typed SQLAlchemy 2 ORM tables.
+
+The schema is created only by the Alembic migrations in ``migrations/``; a test
+checks that autogenerate finds no difference between these models and the
+migrated database, on SQLite and PostgreSQL. Every filter ``GET /experts``
+offers has an index (``ix_*`` below, or the left edge of a unique constraint).
+"""
+
+from __future__ import annotations
+
+from datetime import datetime, timezone
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    BigInteger,
+    Boolean,
+    CheckConstraint,
+    DateTime,
+    Dialect,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    MetaData,
+    String,
+    Text,
+    UniqueConstraint,
+    false,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+from sqlalchemy.types import TypeDecorator
+
+NAMING_CONVENTION = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_N_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+
+def utcnow() -> datetime:
+    return datetime.now(timezone.utc)
+
+
+class UTCDateTime(TypeDecorator[datetime]):
+    """Timezone-aware UTC datetimes on every backend (SQLite stores naive text; we add UTC back)."""
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value: datetime | None, dialect: Dialect) -> datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            value = value.replace(tzinfo=timezone.utc)
+        value = value.astimezone(timezone.utc)
+        # SQLite compares datetimes as text: store one naive UTC form so ordering is right.
+        return value.replace(tzinfo=None) if dialect.name == "sqlite" else value
+
+    def process_result_value(self, value: datetime | None, dialect: Dialect) -> datetime | None:
+        if value is None:
+            return None
+        return value.replace(tzinfo=timezone.utc) if value.tzinfo is None else value.astimezone(timezone.utc)
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=NAMING_CONVENTION)
+    type_annotation_map: dict[Any, Any] = {datetime: UTCDateTime()}
+
+
+class Backbone(Base):
+    """A frozen VLA backbone, keyed by its content hash (``coral backbone-hash``)."""
+
+    __tablename__ = "backbones"
+
+    hash: Mapped[str] = mapped_column(String(64), primary_key=True)
+    name: Mapped[str] = mapped_column(String(200))
+    architecture: Mapped[str | None] = mapped_column(String(200))
+    param_count: Mapped[int | None] = mapped_column(BigInteger)
+    size_bytes: Mapped[int | None] = mapped_column(BigInteger)
+    #: Storage budget of this backbone's expert library on a robot; None: the settings' default.
+    budget_bytes: Mapped[int | None] = mapped_column(BigInteger)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+    experts: Mapped[list[Expert]] = relationship(back_populates="backbone", passive_deletes=True)
+
+
+class Expert(Base):
+    """One uploaded LoRA expert file and what it says about itself."""
+
+    __tablename__ = "experts"
+    __table_args__ = (
+        # One version number per (backbone, task); the left edge serves the exact-instruction lookup.
+        UniqueConstraint("backbone_hash", "normalized_instruction", "version"),
+        # The same bytes for the same task and backbone are one expert (upload dedupe).
+        UniqueConstraint("backbone_hash", "normalized_instruction", "sha256"),
+        Index("ix_experts_normalized_instruction", "normalized_instruction"),
+        Index("ix_experts_sha256", "sha256"),
+        Index("ix_experts_created_at", "created_at"),
+        Index("ix_experts_success_rate", "success_rate"),
+        Index("ix_experts_name", "name"),
+        CheckConstraint("rank > 0", name="rank_positive"),
+        CheckConstraint("version > 0", name="version_positive"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    name: Mapped[str] = mapped_column(String(200))
+    task_instruction: Mapped[str] = mapped_column(Text)
+    normalized_instruction: Mapped[str] = mapped_column(String(2000))
+    backbone_hash: Mapped[str] = mapped_column(ForeignKey("backbones.hash", ondelete="RESTRICT"))
+    rank: Mapped[int] = mapped_column(Integer)
+    alpha: Mapped[float] = mapped_column(Float)
+    scaling: Mapped[str] = mapped_column(String(16))
+    target_modules: Mapped[list[str]] = mapped_column(JSON)
+    modules_to_save: Mapped[list[str]] = mapped_column(JSON)
+    dtype: Mapped[str] = mapped_column(String(32))
+    size_bytes: Mapped[int] = mapped_column(BigInteger)
+    sha256: Mapped[str] = mapped_column(String(64))
+    format_version: Mapped[int] = mapped_column(Integer)
+    version: Mapped[int] = mapped_column(Integer)
+    #: Also in ``expert_tags`` (indexed, for the filter); this copy keeps reads to one query.
+    tags: Mapped[list[str]] = mapped_column(JSON)
+    uploader: Mapped[str | None] = mapped_column(String(200))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    yanked: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+    yanked_at: Mapped[datetime | None] = mapped_column()
+    #: Success rate of the latest evaluation, kept in step by ``crud.create_evaluation``
+    #: so ``min_success_rate`` and the sort by success are one indexed comparison.
+    success_rate: Mapped[float | None] = mapped_column(Float)
+
+    backbone: Mapped[Backbone] = relationship(back_populates="experts")
+    tag_rows: Mapped[list[ExpertTag]] = relationship(cascade="all, delete-orphan", passive_deletes=True)
+    evaluations: Mapped[list[Evaluation]] = relationship(
+        back_populates="expert", cascade="all, delete-orphan", passive_deletes=True
+    )
+
+
+class ExpertTag(Base):
+    """The tag filter's index: one row per (expert, tag)."""
+
+    __tablename__ = "expert_tags"
+
+    expert_id: Mapped[int] = mapped_column(ForeignKey("experts.id", ondelete="CASCADE"), primary_key=True)
+    tag: Mapped[str] = mapped_column(String(100), primary_key=True, index=True)
+
+
+class Evaluation(Base):
+    """One evaluation run of an expert (usually posted by ``coral-eval``)."""
+
+    __tablename__ = "evaluations"
+    __table_args__ = (
+        CheckConstraint("episodes > 0", name="episodes_positive"),
+        CheckConstraint("successes >= 0 AND successes <= episodes", name="successes_in_range"),
+        Index("ix_evaluations_expert_id_id", "expert_id", "id"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    expert_id: Mapped[int] = mapped_column(ForeignKey("experts.id", ondelete="CASCADE"))
+    suite: Mapped[str] = mapped_column(String(200))
+    task: Mapped[str] = mapped_column(String(2000))
+    episodes: Mapped[int] = mapped_column(Integer)
+    successes: Mapped[int] = mapped_column(Integer)
+    success_rate: Mapped[float] = mapped_column(Float)
+    seeds: Mapped[list[int]] = mapped_column(JSON)
+    simulator_version: Mapped[str | None] = mapped_column(String(100))
+    suite_version: Mapped[str | None] = mapped_column(String(100))
+    details: Mapped[dict[str, Any]] = mapped_column(JSON)
+    #: Unique: a retried post with the same job id returns the first one instead of duplicating it.
+    job_id: Mapped[str] = mapped_column(String(200), unique=True)
+    uploader: Mapped[str | None] = mapped_column(String(200))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+    expert: Mapped[Expert] = relationship(back_populates="evaluations")
+
+
+class ApiToken(Base):
+    """A bearer token: only the sha256 of its secret is stored."""
+
+    __tablename__ = "api_tokens"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    name: Mapped[str] = mapped_column(String(200), unique=True)
+    #: Space-separated granted scopes, already expanded (an admin token holds "read write admin").
+    scopes: Mapped[str] = mapped_column(String(100))
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    revoked: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+    revoked_at: Mapped[datetime | None] = mapped_column()

@@ -1,0 +1,256 @@
+"""API schemas per entity: ``Create`` (input), ``Update``, ``Public`` (output), ``List`` ``{data, count, next}``.
+
+Field names are part of the interface robots and other services rely on
+(issue 2, "The interface"): change them only together with ``manager.client``.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from datetime import datetime
+from typing import Annotated, Any, Generic, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, computed_field, field_validator, model_validator
+
+API_PREFIX = "/api/v1"
+Sha256 = Annotated[str, StringConstraints(pattern=r"^[0-9a-f]{64}$", to_lower=True, strip_whitespace=True)]
+Scope = Literal["read", "write", "admin"]
+#: Names end up in file names (downloads, robot caches): no path separators, no leading dot.
+NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+=@-]{0,199}$")
+TAG_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.:+/=@-]{0,99}$")
+MAX_TAGS = 32
+MAX_DETAILS_CHARS = 64 * 1024
+T = TypeVar("T")
+
+
+class ListPage(BaseModel, Generic[T]):
+    """A page of a list: ``next`` is the cursor of the following page (``?cursor=``), null on the last."""
+
+    data: list[T]
+    count: int = Field(description="Number of items matching the filters, over all pages.")
+    next: str | None = None
+
+
+class ErrorPublic(BaseModel):
+    """Every 4xx/5xx body."""
+
+    error: str = Field(description="Stable machine-readable code, e.g. 'unpaired_lora'.")
+    detail: str = Field(description="What is wrong and how to fix it.")
+    field: str | None = Field(None, description="The input at fault, where there is one.")
+
+
+# --------------------------------------------------------------------------- backbones
+class BackboneCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    hash: Sha256 = Field(description="manager.backbone_hash of the frozen backbone (64 hex).")
+    name: Annotated[str, StringConstraints(min_length=1, max_length=200, strip_whitespace=True)]
+    architecture: Annotated[str, StringConstraints(max_length=200)] | None = None
+    param_count: int | None = Field(None, ge=0)
+    size_bytes: int | None = Field(None, ge=0, description="Size of a full checkpoint of the backbone.")
+    budget_bytes: int | None = Field(None, ge=0, description="Storage budget of its expert library; null: the default.")
+
+
+class BackboneBudgetUpdate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    budget_bytes: int | None = Field(..., ge=0, description="Bytes; null resets to the registry's default budget.")
+
+
+class BackbonePublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    hash: str
+    name: str
+    architecture: str | None
+    param_count: int | None
+    size_bytes: int | None
+    budget_bytes: int | None
+    created_at: datetime
+
+
+BackboneList = ListPage[BackbonePublic]
+
+
+# --------------------------------------------------------------------------- experts
+class ExpertUploadMetadata(BaseModel):
+    """The multipart ``metadata`` part. Values the file header also gives must agree with it."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    task_instruction: str | None = None
+    backbone_hash: str | None = None
+    alpha: float | None = None
+    rank: int | None = None
+    scaling: str | None = None
+    target_modules: list[str] | None = None
+    modules_to_save: list[str] | None = None
+    dtype: str | None = None
+    name: str | None = None
+    tags: list[str] | None = None
+    format_version: int | None = None
+
+
+class ExpertPublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    name: str
+    task_instruction: str
+    normalized_instruction: str
+    backbone_hash: str
+    rank: int
+    alpha: float
+    scaling: str
+    target_modules: list[str]
+    modules_to_save: list[str]
+    dtype: str
+    size_bytes: int
+    sha256: str
+    format_version: int
+    version: int
+    tags: list[str]
+    uploader: str | None
+    created_at: datetime
+    yanked: bool
+    yanked_at: datetime | None
+    success_rate: float | None = Field(description="Success rate of the latest evaluation; null if never evaluated.")
+
+    @computed_field  # type: ignore[prop-decorator]
+    @property
+    def file_url(self) -> str:
+        return f"{API_PREFIX}/experts/{self.id}/file"
+
+
+ExpertList = ListPage[ExpertPublic]
+ExpertSort = Literal[
+    "created_at", "-created_at", "name", "-name", "instruction", "-instruction", "size_bytes", "-size_bytes",
+    "version", "-version", "success_rate", "-success_rate", "id", "-id",
+]
+
+
+# --------------------------------------------------------------------------- evaluations
+class EvaluationCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    suite: Annotated[str, StringConstraints(min_length=1, max_length=200)]
+    task: Annotated[str, StringConstraints(min_length=1, max_length=2000)]
+    episodes: int = Field(..., ge=1, le=10**9)
+    successes: int = Field(..., ge=0, le=10**9)
+    #: Optional: computed by the server; if given it must equal successes / episodes.
+    success_rate: float | None = Field(None, ge=0, le=1)
+    seeds: list[int] = Field(default_factory=list, max_length=100_000)
+    simulator_version: Annotated[str, StringConstraints(max_length=100)] | None = None
+    suite_version: Annotated[str, StringConstraints(max_length=100)] | None = None
+    details: dict[str, Any] = Field(default_factory=dict)
+    job_id: Annotated[str, StringConstraints(min_length=1, max_length=200, pattern=r"^[\x21-\x7e]+$")] | None = Field(
+        None, description="Unique per evaluation run: a retried post with the same job_id returns the first (200)."
+    )
+
+    @model_validator(mode="after")
+    def _consistent(self) -> EvaluationCreate:
+        if self.successes > self.episodes:
+            raise ValueError(f"successes ({self.successes}) cannot exceed episodes ({self.episodes})")
+        if self.success_rate is not None and not math.isclose(
+            self.success_rate, self.successes / self.episodes, abs_tol=1e-9
+        ):
+            raise ValueError(
+                f"success_rate {self.success_rate} disagrees with successes/episodes = {self.successes / self.episodes}; leave it out"
+            )
+        return self
+
+    @field_validator("details")
+    @classmethod
+    def _small(cls, value: dict[str, Any]) -> dict[str, Any]:
+        import json
+
+        if len(json.dumps(value, default=str)) > MAX_DETAILS_CHARS:
+            raise ValueError(f"details must serialize to at most {MAX_DETAILS_CHARS} characters")
+        return value
+
+
+class EvaluationPublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    expert_id: int
+    suite: str
+    task: str
+    episodes: int
+    successes: int
+    success_rate: float
+    seeds: list[int]
+    simulator_version: str | None
+    suite_version: str | None
+    details: dict[str, Any]
+    job_id: str
+    uploader: str | None
+    created_at: datetime
+
+
+EvaluationList = ListPage[EvaluationPublic]
+
+
+# --------------------------------------------------------------------------- tokens
+class TokenCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: Annotated[str, StringConstraints(pattern=NAME_RE.pattern)]
+    scope: Scope = "read"
+
+
+class TokenPublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    name: str
+    scopes: list[str]
+    created_at: datetime
+    revoked: bool
+    revoked_at: datetime | None
+
+    @field_validator("scopes", mode="before")
+    @classmethod
+    def _split(cls, value: Any) -> Any:
+        return value.split() if isinstance(value, str) else value
+
+
+class TokenCreated(TokenPublic):
+    token: str = Field(description="The secret, shown once; only its sha256 is stored.")
+
+
+TokenList = ListPage[TokenPublic]
+
+
+# --------------------------------------------------------------------------- stats / health
+class BackboneStats(BaseModel):
+    hash: str
+    name: str
+    expert_count: int
+    task_count: int = Field(description="Distinct normalized instructions with a live expert.")
+    total_bytes: int
+    median_expert_bytes: int | None
+    budget_bytes: int
+    budget_source: Literal["backbone", "default"]
+    used_fraction: float
+    experts_that_fit: int | None = Field(description="How many more experts of the median size fit the budget.")
+    backbone_size_bytes: int | None
+    full_checkpoint_bytes: int | None = Field(description="backbone size x tasks: the same library as full checkpoints.")
+
+
+class StatsPublic(BaseModel):
+    expert_count: int
+    yanked_count: int
+    evaluation_count: int
+    total_bytes: int = Field(description="Sum of the sizes of live (not yanked) experts.")
+    stored_bytes: int = Field(description="Bytes in the blob store: distinct files, yanked ones included.")
+    budget_bytes: int = Field(description="The registry's default storage budget per backbone.")
+    bytes_per_backbone: dict[str, int]
+    backbones: list[BackboneStats]
+
+
+class HealthPublic(BaseModel):
+    status: Literal["ok"]
+    version: str
+    database: str
+    storage: str

@@ -1,0 +1,112 @@
+"""The blob store protocol every backend implements (local folder now, S3 in issue 7).
+
+The upload flow is one way: :meth:`BlobStore.new_upload` gives a
+:class:`BlobWriter` (a temp file on local disk, hashed while written, so the
+format validator can read it) -> the caller validates it -> inside
+:meth:`BlobStore.commit_guard` it calls :meth:`BlobStore.commit` (the bytes
+become durable under their sha256) and then commits the catalog row. ``coral
+gc`` deletes blobs without rows inside :meth:`BlobStore.gc_guard`, which
+excludes every commit section, so it never deletes a blob whose row is about to
+be committed.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterator
+from contextlib import AbstractContextManager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol, runtime_checkable
+
+_SHA256_RE = re.compile(r"^[0-9a-f]{64}$")
+
+
+def is_sha256(value: str) -> bool:
+    return bool(_SHA256_RE.match(value))
+
+
+@dataclass(frozen=True)
+class BlobInfo:
+    sha256: str
+    size: int
+    #: Last modification (unix seconds); gc keeps blobs younger than its grace period.
+    mtime: float
+
+
+@dataclass
+class GcReport:
+    """What ``coral gc`` removed (or, with ``--dry-run``, would remove)."""
+
+    orphan_blobs: list[str] = field(default_factory=list)
+    orphan_bytes: int = 0
+    temp_files: list[str] = field(default_factory=list)
+    kept_young: int = 0
+    kept_in_flight: int = 0
+    dry_run: bool = False
+
+
+@runtime_checkable
+class BlobWriter(Protocol):
+    """An upload in flight: bytes go to a local temp file and into a running sha256."""
+
+    @property
+    def path(self) -> Path:
+        """The temp file (local), readable by the validator once :meth:`finish` returned."""
+        ...
+
+    @property
+    def size(self) -> int: ...
+
+    @property
+    def sha256(self) -> str | None:
+        """The hash, once :meth:`finish` returned."""
+        ...
+
+    def write(self, data: bytes) -> None: ...
+
+    def finish(self) -> str:
+        """Flush and fsync; returns the sha256 of everything written."""
+        ...
+
+    def abort(self) -> None:
+        """Remove the temp file; safe to call twice and after :meth:`BlobStore.commit`."""
+        ...
+
+
+@runtime_checkable
+class BlobStore(Protocol):
+    """Content-addressed, immutable blobs named by their sha256."""
+
+    def describe(self) -> str: ...
+
+    def new_upload(self) -> BlobWriter: ...
+
+    def commit(self, writer: BlobWriter) -> bool:
+        """Make the finished upload durable under its sha256; True if it was not stored before."""
+        ...
+
+    def stat(self, sha256: str) -> BlobInfo | None: ...
+
+    def read(self, sha256: str, start: int = 0, end: int | None = None, *, chunk_size: int = 1 << 20) -> Iterator[bytes]:
+        """Bytes ``[start, end)`` of a blob, in chunks, without holding it in memory."""
+        ...
+
+    def delete(self, sha256: str) -> bool: ...
+
+    def iter_blobs(self) -> Iterator[BlobInfo]: ...
+
+    def clean_temp(self, *, older_than: float, dry_run: bool = False) -> tuple[list[str], int]:
+        """Remove temp files last written before ``older_than`` (unix s) whose writer is gone.
+
+        Returns (removed names, number kept because an upload is still writing them).
+        """
+        ...
+
+    def commit_guard(self) -> AbstractContextManager[None]:
+        """Held (shared) from :meth:`commit` until the catalog row is committed."""
+        ...
+
+    def gc_guard(self) -> AbstractContextManager[None]:
+        """Held (exclusive) by gc and purge while they delete blobs."""
+        ...
