@@ -21,3 +21,11 @@ if [ ! -x /usr/bin/chromium ]; then
     echo "services: /usr/bin/chromium missing and not root; browser tests will be skipped"
   fi
 fi
+
+if ! command -v docker-compose >/dev/null; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "services: installing Debian's docker-compose (to validate docker-compose.yml; no engine needed)"
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq docker-compose >/dev/null) \
+      || echo "services: could not install docker-compose; the compose tests will be skipped"
+  fi
+fi
