@@ -465,6 +465,7 @@ def run_job(config: EvalConfig) -> JobReport:
                 continue
             try:
                 path, outcome.routing = _activate(client, base_model, backbone, expert, cache_dir, route=config.route)
+                log(f"expert {expert['id']}: rolling out {config.episodes} episodes of {info.name} ({outcome.routing.get('method')})")
                 runs = pool.evaluate(suite, [info.name], seeds, ModelSpec(str(base_path), str(path), backbone), execute=config.execute)
                 outcome.result = TaskResult.from_episodes(info.name, runs[info.name])
             except CoralError as exc:

@@ -85,6 +85,9 @@ class PolicyConfig:
     obs_tokens: int = 4
     obs_token_dim: int = 4
     obs_scale: float = 1.0 / 0.3  # positions and velocities are ~0.3 at most: scale to ~1
+    #: Add each object's (x, y) relative to the first object (the agent) to its token: pushing is
+    #: relative geometry, and giving it directly saves the tiny model most of its training.
+    relative_features: bool = True
     action_dim: int = 2
     chunk: int = 8
     d_model: int = 128
@@ -174,7 +177,7 @@ class Encoder(nn.Module):
         self.cfg = cfg
         self.token_embed = nn.Embedding(len(cfg.vocab), d, padding_idx=0)
         self.pos_embed = nn.Parameter(torch.randn(cfg.max_tokens, d) * 0.02)
-        self.obs_proj = nn.Linear(cfg.obs_token_dim, d)
+        self.obs_proj = nn.Linear(cfg.obs_token_dim + (2 if cfg.relative_features else 0), d)
         self.slot_embed = nn.Parameter(torch.randn(cfg.obs_tokens, d) * 0.02)
         self.layers = nn.ModuleList(Block(d, cfg.n_heads, cfg.mlp_ratio) for _ in range(cfg.encoder_layers))
         self.norm = nn.LayerNorm(d)
@@ -183,6 +186,8 @@ class Encoder(nn.Module):
         b = ids.shape[0]
         words = self.token_embed(ids) + self.pos_embed[: ids.shape[1]]
         objs = state.view(b, self.cfg.obs_tokens, self.cfg.obs_token_dim) * self.cfg.obs_scale
+        if self.cfg.relative_features:
+            objs = torch.cat([objs, objs[:, :, :2] - objs[:, :1, :2]], dim=-1)
         obs = self.obs_proj(objs) + self.slot_embed
         x = torch.cat([words, obs], dim=1)
         key_padding = torch.cat([pad, torch.zeros((b, self.cfg.obs_tokens), dtype=torch.bool, device=pad.device)], dim=1)
