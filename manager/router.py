@@ -183,7 +183,8 @@ class SentenceEncoder:
         self.model.eval()
         self._torch = torch
         self._direct = self._can_run_direct()
-        dim = self.model.get_sentence_embedding_dimension() if hasattr(self.model, "get_sentence_embedding_dimension") else None
+        getter = getattr(self.model, "get_embedding_dimension", None) or getattr(self.model, "get_sentence_embedding_dimension", None)
+        dim = getter() if getter is not None else None
         self.dim = int(dim or self.encode(["probe"]).shape[1])
         self.key = _model_key(self.path)
         self._lock = threading.Lock()
@@ -208,7 +209,7 @@ class SentenceEncoder:
             return np.ascontiguousarray(out, dtype=np.float32)
         torch = self._torch
         tok = self.model.tokenizer
-        bert = self.model[0].auto_model
+        bert: Any = self.model[0].auto_model
         max_len = int(getattr(self.model[0], "max_seq_length", 256) or 256)
         chunks = []
         with torch.inference_mode():
@@ -347,7 +348,7 @@ STOPWORDS = frozenset(
     and of to on onto in into inside at with for from by is are be there here
     up down pick put place set move grab take lift drop get carefully gently
     picking putting placing setting moving grabbing taking lifting dropping
-    me my your i we""".split()
+    me my your i we""".split()  # noqa: SIM905
 )
 
 #: Multi-word phrases rewritten before tokenizing (longest first).

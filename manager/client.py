@@ -1,0 +1,543 @@
+"""RegistryClient: typed calls to the CORAL registry over httpx, with retries and verified downloads.
+
+* Settings from :func:`manager.constants.load` (``CORAL_REGISTRY_URL``, ``CORAL_TOKEN`` or
+  the config file, ``CORAL_TIMEOUT``, ``CORAL_RETRIES``); arguments override them.
+* Retries with exponential backoff and full jitter on connection errors, timeouts and
+  5xx, never on 4xx (a 4xx will not get better by asking again). Every request the client
+  retries is idempotent: reads, uploads (the same bytes for the same task return the
+  existing expert) and evaluation posts (keyed by ``job_id``, generated when absent).
+* Error responses (``{"error", "detail", "field"}``) become :mod:`manager.errors`
+  classes: 401 AuthenticationError, 403 PermissionDeniedError, 404 NotFoundError,
+  409 ConflictError, anything else RegistryError; a registry that cannot be reached
+  RegistryUnavailableError. Each message names the request and says how to fix it.
+* Downloads (:meth:`RegistryClient.download`): disk space checked first; bytes go to a
+  ``.partial`` file keyed by the sha256 (held under an exclusive ``flock``, so it is this
+  process's alone while it writes) and resume with ``Range: bytes=N-`` guarded by
+  ``If-Range: "<sha256>"`` after an interruption, within this run (retries) and across
+  runs (the partial file survives a killed process). The sha256 is checked before the
+  file is renamed into place, so a corrupt or truncated file is never visible
+  (IntegrityError, partial deleted). Redirects (presigned URLs) are followed; the hash
+  check does not depend on who served the bytes. A progress bar (tqdm) on a terminal only.
+* Conditional requests: ``If-None-Match`` on metadata and files (:meth:`revalidate`,
+  :meth:`list_experts_conditional`): a 304 moves no body.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import json
+import os
+import random
+import shutil
+import sys
+import time
+import uuid
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import httpx
+
+from manager import constants
+from manager.constants import format_size
+from manager.errors import (
+    AuthenticationError,
+    ConflictError,
+    CoralError,
+    InsufficientDiskSpaceError,
+    IntegrityError,
+    NotFoundError,
+    PermissionDeniedError,
+    RegistryError,
+    RegistryUnavailableError,
+)
+
+API_PREFIX = "/api/v1"
+PAGE_LIMIT = 500
+CHUNK = 1024 * 1024
+#: Free space kept on top of a download (file systems misbehave when completely full).
+DISK_SLACK_BYTES = 16 * 1024 * 1024
+_RETRY_STATUSES = frozenset(range(500, 600))
+
+
+@dataclass(frozen=True)
+class DownloadResult:
+    """Where a file landed and how many bytes this call moved over the network."""
+
+    path: Path
+    sha256: str
+    size: int
+    downloaded_bytes: int
+    resumed_from: int
+    attempts: int
+
+
+@dataclass(frozen=True)
+class Conditional:
+    """A conditional GET's outcome: ``not_modified`` (304, no body) or fresh ``data`` with its ``etag``."""
+
+    not_modified: bool
+    data: Any
+    etag: str | None
+
+
+class RegistryClient:
+    """``RegistryClient(url=None, token=None, *, timeout=None, retries=None)``.
+
+    ``url`` is the registry's base URL (``http://host:8000``; an ``/api/v1`` suffix is
+    accepted). Use as a context manager, or call :meth:`close`.
+    """
+
+    def __init__(
+        self,
+        url: str | None = None,
+        token: str | None = None,
+        *,
+        timeout: float | None = None,
+        retries: int | None = None,
+        backoff: float = 0.25,
+        max_backoff: float = 8.0,
+        transport: httpx.BaseTransport | None = None,
+    ) -> None:
+        settings = constants.load()
+        base = (url or settings.registry_url).rstrip("/")
+        if base.endswith(API_PREFIX):
+            base = base[: -len(API_PREFIX)]
+        if not base.startswith(("http://", "https://")):
+            raise RegistryError(f"registry URL {base!r} is not an http(s) URL", field="CORAL_REGISTRY_URL",
+                                fix="Set CORAL_REGISTRY_URL (or --registry) to e.g. http://127.0.0.1:8000.")
+        self.url = base
+        self.api = base + API_PREFIX
+        self.token = token if token is not None else settings.token
+        self.timeout = float(settings.timeout if timeout is None else timeout)
+        self.retries = max(0, int(settings.retries if retries is None else retries))
+        self.backoff = backoff
+        self.max_backoff = max_backoff
+        headers = {"User-Agent": "coral-pull/0.1 (+manager.client)"}
+        if self.token:
+            headers["Authorization"] = f"Bearer {self.token}"
+        # httpx drops Authorization when a redirect leaves the origin (presigned URLs).
+        self._http = httpx.Client(
+            base_url=self.api,
+            headers=headers,
+            timeout=httpx.Timeout(self.timeout, connect=min(self.timeout, 10.0)),
+            follow_redirects=True,
+            transport=transport,
+        )
+        self.bytes_downloaded = 0  # file bytes received by download() over this client's life
+        self.requests_sent = 0
+
+    # ------------------------------------------------------------------ lifecycle
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> RegistryClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ transport
+    def _sleep_before_retry(self, attempt: int, response: httpx.Response | None = None) -> None:
+        delay = min(self.max_backoff, self.backoff * (2**attempt))
+        if response is not None and response.headers.get("retry-after", "").isdigit():
+            delay = min(self.max_backoff, float(response.headers["retry-after"]))
+        time.sleep(random.uniform(0.5, 1.0) * delay)  # jitter: robots restarting together do not stampede
+
+    def _request(
+        self,
+        method: str,
+        path: str,
+        *,
+        params: Any = None,
+        json_body: Any = None,
+        headers: Mapping[str, str] | None = None,
+        body_factory: Callable[[], dict[str, Any]] | None = None,
+        ok: Sequence[int] = (200, 201),
+    ) -> httpx.Response:
+        """One API call with retries; returns a response whose status is in ``ok`` (or 304)."""
+        last_exc: Exception | None = None
+        for attempt in range(self.retries + 1):
+            extra = body_factory() if body_factory is not None else {}
+            closer = extra.pop("_close", None)
+            try:
+                self.requests_sent += 1
+                resp = self._http.request(method, path, params=params, json=json_body, headers=headers, **extra)
+            except httpx.TransportError as exc:
+                last_exc = exc
+                if attempt < self.retries:
+                    self._sleep_before_retry(attempt)
+                    continue
+                raise self._unavailable(method, path, exc, attempt + 1) from None
+            finally:
+                if closer is not None:
+                    closer()
+            if resp.status_code in _RETRY_STATUSES and attempt < self.retries:
+                self._sleep_before_retry(attempt, resp)
+                continue
+            if resp.status_code in ok or resp.status_code == 304:
+                return resp
+            raise self._error(method, path, resp)
+        raise self._unavailable(method, path, last_exc, self.retries + 1)  # pragma: no cover
+
+    def _where(self, path: str) -> str:
+        return path if path.startswith(("http://", "https://")) else f"{self.api}{path}"
+
+    def _unavailable(self, method: str, path: str, exc: Exception | None, attempts: int) -> RegistryUnavailableError:
+        return RegistryUnavailableError(
+            f"{method} {self._where(path)} failed: cannot reach the registry at {self.url} "
+            f"({type(exc).__name__}: {exc}) after {attempts} attempt(s)",
+            field="CORAL_REGISTRY_URL",
+        )
+
+    def _error(self, method: str, path: str, resp: httpx.Response) -> RegistryError:
+        try:
+            body = resp.json()
+        except ValueError:
+            body = None
+        if isinstance(body, dict) and "error" in body:
+            code, detail, fld = str(body.get("error")), str(body.get("detail", "")), body.get("field")
+        else:
+            code, detail, fld = "http_error", resp.text[:500].strip() or resp.reason_phrase, None
+        message = f"{method} {self._where(path)} failed with {resp.status_code} {code}: {detail}"
+        # The registry's detail usually ends with its own "How to fix"; do not add a second one.
+        fix: str | None = "" if "How to fix" in detail else None
+        cls: type[RegistryError] = {
+            401: AuthenticationError,
+            403: PermissionDeniedError,
+            404: NotFoundError,
+            409: ConflictError,
+        }.get(resp.status_code, RegistryError)
+        if resp.status_code >= 500 and fix is None:
+            fix = "The registry failed; retry later or ask its operator to check the server log."
+        err = cls(message, status_code=resp.status_code, field=fld if isinstance(fld, str) else None, fix=fix)
+        err.code = code if code != "http_error" else err.code
+        return err
+
+    def _json(self, resp: httpx.Response) -> Any:
+        try:
+            return resp.json()
+        except ValueError:
+            raise RegistryError(f"{resp.request.method} {resp.request.url} answered {resp.status_code} with a body that is not JSON",
+                                status_code=resp.status_code, fix="Check that CORAL_REGISTRY_URL points at a CORAL registry.") from None
+
+    # ------------------------------------------------------------------ health / stats
+    def health(self) -> dict[str, Any]:
+        resp = self._request("GET", self.url + "/healthz")
+        return dict(self._json(resp))
+
+    def stats(self) -> dict[str, Any]:
+        return dict(self._json(self._request("GET", "/stats")))
+
+    # ------------------------------------------------------------------ backbones
+    def list_backbones(self) -> list[dict[str, Any]]:
+        return list(self._paginate("/backbones", {}))
+
+    def get_backbone(self, backbone_hash: str) -> dict[str, Any]:
+        return dict(self._json(self._request("GET", f"/backbones/{backbone_hash}")))
+
+    # ------------------------------------------------------------------ experts
+    def _paginate(self, path: str, params: Mapping[str, Any]) -> Iterator[dict[str, Any]]:
+        query: dict[str, Any] = {k: v for k, v in params.items() if v is not None}
+        query.setdefault("limit", PAGE_LIMIT)
+        while True:
+            page = self._json(self._request("GET", path, params=_params(query)))
+            yield from page.get("data", [])
+            nxt = page.get("next")
+            if not nxt:
+                return
+            query["cursor"] = nxt
+
+    def list_experts(self, **filters: Any) -> Iterator[dict[str, Any]]:
+        """Every expert matching the filters, following cursor pages.
+
+        Filters as the API names them: ``backbone_hash``, ``instruction`` (exact, normalized),
+        ``q``, ``tag`` (str or list), ``min_success_rate``, ``include_yanked``, ``latest``,
+        ``sha256``, ``sort``.
+        """
+        return self._paginate("/experts", filters)
+
+    def list_experts_conditional(self, etag: str | None = None, **filters: Any) -> Conditional:
+        """All pages, but first ask with ``If-None-Match``: a 304 returns ``not_modified`` and no data.
+
+        Works against any registry; one that sends no ``ETag`` on lists just always answers 200.
+        """
+        query: dict[str, Any] = {k: v for k, v in filters.items() if v is not None}
+        query.setdefault("limit", PAGE_LIMIT)
+        headers = {"If-None-Match": etag} if etag else None
+        resp = self._request("GET", "/experts", params=_params(query), headers=headers)
+        if resp.status_code == 304:
+            return Conditional(True, None, etag)
+        page = self._json(resp)
+        data = list(page.get("data", []))
+        if page.get("next"):
+            query["cursor"] = page["next"]
+            data.extend(self._paginate("/experts", query))
+        return Conditional(False, data, resp.headers.get("etag"))
+
+    def get_expert(self, expert_id: int) -> dict[str, Any]:
+        return dict(self._json(self._request("GET", f"/experts/{int(expert_id)}")))
+
+    def find(self, *, instruction: str, backbone_hash: str | None = None, include_yanked: bool = False) -> list[dict[str, Any]]:
+        """Experts for exactly this task (compared normalized by the server), newest version first."""
+        return list(self.list_experts(instruction=instruction, backbone_hash=backbone_hash,
+                                      include_yanked=include_yanked or None, sort="-version"))
+
+    def find_by_sha256(self, sha256: str) -> list[dict[str, Any]]:
+        return list(self.list_experts(sha256=sha256, include_yanked=True))
+
+    def push_expert(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        task_instruction: str,
+        backbone_hash: str,
+        alpha: float,
+        name: str | None = None,
+        tags: Sequence[str] = (),
+    ) -> dict[str, Any]:
+        """Upload an expert file, streamed from disk (never read whole). Returns the expert record.
+
+        Safe to retry: the registry answers 200 with the existing record for the same bytes.
+        """
+        p = Path(path)
+        if not p.is_file():
+            raise NotFoundError(f"expert file {p} does not exist", field="path", fix="Pass the path of a .safetensors expert file.")
+        meta: dict[str, Any] = {"task_instruction": task_instruction, "backbone_hash": backbone_hash, "alpha": alpha}
+        if name is not None:
+            meta["name"] = name
+        if tags:
+            meta["tags"] = list(tags)
+        meta_json = json.dumps(meta)
+
+        def body() -> dict[str, Any]:
+            fh = open(p, "rb")  # noqa: SIM115 - closed by _request after the attempt
+            return {
+                "files": {"file": (p.name, fh, "application/octet-stream")},
+                "data": {"metadata": meta_json},
+                "_close": fh.close,
+            }
+
+        resp = self._request("POST", "/experts", body_factory=body)
+        return dict(self._json(resp))
+
+    def yank_expert(self, expert_id: int, *, purge: bool = False) -> dict[str, Any]:
+        return dict(self._json(self._request("DELETE", f"/experts/{int(expert_id)}", params={"purge": "true"} if purge else None)))
+
+    # ------------------------------------------------------------------ evaluations
+    def post_evaluation(self, expert_id: int, payload: Mapping[str, Any]) -> dict[str, Any]:
+        """Record an evaluation. A ``job_id`` is added when absent, so retries never duplicate it."""
+        body = dict(payload)
+        body.setdefault("job_id", f"coral-{uuid.uuid4().hex}")
+        return dict(self._json(self._request("POST", f"/experts/{int(expert_id)}/evaluations", json_body=body)))
+
+    def list_evaluations(self, expert_id: int) -> list[dict[str, Any]]:
+        return list(self._paginate(f"/experts/{int(expert_id)}/evaluations", {}))
+
+    # ------------------------------------------------------------------ files
+    def revalidate(self, expert: Mapping[str, Any] | int, sha256: str | None = None) -> bool:
+        """True when the registry confirms (304, no body) that our copy with ``sha256`` is current."""
+        expert_id = int(expert) if isinstance(expert, int) else int(expert["id"])
+        sha = sha256 or (None if isinstance(expert, int) else str(expert["sha256"]))
+        if not sha:
+            raise IntegrityError("revalidate needs the sha256 of the local copy", field="sha256")
+        resp = self._request("HEAD", f"/experts/{expert_id}/file", headers={"If-None-Match": f'"{sha}"'})
+        return resp.status_code == 304
+
+    def download(
+        self,
+        expert: Mapping[str, Any] | int,
+        dest_dir: str | os.PathLike[str],
+        *,
+        filename: str | None = None,
+        partial_path: str | os.PathLike[str] | None = None,
+        progress: bool | None = None,
+        rate_limit: int | None = None,
+    ) -> DownloadResult:
+        """Download an expert's file into ``dest_dir`` (as ``filename``, default the sha256), verified.
+
+        Resumes a ``.partial`` left by an earlier attempt or run (``partial_path``, default
+        ``dest_dir/.<sha256>.partial``). ``progress``: None = a bar on a terminal only.
+        ``rate_limit``: bytes per second (weak links; also what lets tests interrupt a pull).
+        """
+        record = self.get_expert(expert) if isinstance(expert, int) else dict(expert)
+        sha = str(record["sha256"]).lower()
+        size = int(record["size_bytes"])
+        expert_id = int(record["id"])
+        dest_dir = Path(dest_dir)
+        dest_dir.mkdir(parents=True, exist_ok=True)
+        final = dest_dir / (filename or sha)
+        partial = Path(partial_path) if partial_path is not None else dest_dir / f".{sha}.partial"
+        partial.parent.mkdir(parents=True, exist_ok=True)
+
+        if final.exists() and final.stat().st_size == size and _sha256_file(final) == sha:
+            return DownloadResult(final, sha, size, 0, 0, 0)
+
+        lock_path = partial.with_name(partial.name + ".lock")
+        with open(lock_path, "a+") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # one writer per partial; a second process waits here
+            if final.exists() and final.stat().st_size == size and _sha256_file(final) == sha:
+                return DownloadResult(final, sha, size, 0, 0, 0)
+            have = partial.stat().st_size if partial.exists() else 0
+            if have > size:
+                partial.unlink()
+                have = 0
+            _check_disk(partial.parent, size - have, what=f"expert {expert_id} ({format_size(size)})")
+            resumed_from = have
+            downloaded, attempts = self._fetch_into(expert_id, sha, size, partial, progress=progress, rate_limit=rate_limit)
+            actual = _sha256_file(partial)
+            if actual != sha or partial.stat().st_size != size:
+                got = partial.stat().st_size
+                partial.unlink()
+                raise IntegrityError(
+                    f"expert {expert_id}'s download hashes to {actual} ({got} bytes), not {sha} ({size} bytes); "
+                    "the partial file was deleted",
+                    field="sha256",
+                    fix="Pull again; if it repeats, the registry's copy is damaged: run `coral fsck` on the server.",
+                )
+            with open(partial, "rb") as fh:
+                os.fsync(fh.fileno())
+            os.replace(partial, final)
+            _fsync_dir(final.parent)
+        with contextlib.suppress(FileNotFoundError):
+            lock_path.unlink()
+        return DownloadResult(final, sha, size, downloaded, resumed_from, attempts)
+
+    def _fetch_into(self, expert_id: int, sha: str, size: int, partial: Path, *, progress: bool | None,
+                    rate_limit: int | None) -> tuple[int, int]:
+        """Append the missing bytes to ``partial``, resuming after errors. Returns (bytes moved, attempts)."""
+        path = f"/experts/{expert_id}/file"
+        moved = 0
+        attempts = 0
+        failures = 0
+        bar = _progress_bar(size, partial.stat().st_size if partial.exists() else 0, progress, f"expert {expert_id}")
+        try:
+            while True:
+                have = partial.stat().st_size if partial.exists() else 0
+                if have >= size:
+                    return moved, attempts
+                attempts += 1
+                headers = {"Accept-Encoding": "identity"}
+                if have:
+                    # If-Range: resume only if the server still serves these very bytes.
+                    headers.update({"Range": f"bytes={have}-", "If-Range": f'"{sha}"'})
+                try:
+                    self.requests_sent += 1
+                    with self._http.stream("GET", path, headers=headers) as resp:
+                        if resp.status_code in _RETRY_STATUSES:
+                            raise _Retryable(f"{resp.status_code} from the registry")
+                        if resp.status_code == 416:
+                            partial.unlink(missing_ok=True)
+                            continue
+                        if resp.status_code not in (200, 206):
+                            resp.read()
+                            raise self._error("GET", path, resp)
+                        served = resp.headers.get("x-coral-sha256")
+                        if served and served.lower() != sha:
+                            raise IntegrityError(f"the registry serves {served} for expert {expert_id}, the catalog says {sha}",
+                                                 field="sha256", fix="The catalog changed under us: pull again.")
+                        mode = "ab"
+                        if resp.status_code == 200 or not _range_starts_at(resp.headers.get("content-range"), have):
+                            mode = "wb"  # full body (range ignored, If-Range failed, or a redirect target without ranges)
+                            if bar is not None:
+                                bar.reset(total=size)
+                        with open(partial, mode) as out:
+                            moved += self._copy(resp, out, bar, rate_limit)
+                            out.flush()
+                except (httpx.TransportError, _Retryable) as exc:
+                    failures += 1
+                    if failures > self.retries:
+                        raise RegistryUnavailableError(
+                            f"downloading expert {expert_id} from {self.url} failed after {failures} attempt(s) "
+                            f"({type(exc).__name__}: {exc}); {partial.stat().st_size if partial.exists() else 0} of "
+                            f"{size} bytes are kept in {partial} and the next pull resumes from there",
+                        ) from None
+                    self._sleep_before_retry(failures - 1)
+        finally:
+            if bar is not None:
+                bar.close()
+
+    def _copy(self, resp: httpx.Response, out: IO[bytes], bar: Any, rate_limit: int | None) -> int:
+        moved = 0
+        t0 = time.monotonic()
+        for chunk in resp.iter_raw(CHUNK if not rate_limit else max(1024, min(CHUNK, rate_limit // 10))):
+            out.write(chunk)
+            moved += len(chunk)
+            self.bytes_downloaded += len(chunk)
+            if bar is not None:
+                bar.update(len(chunk))
+            if rate_limit:
+                ahead = moved / rate_limit - (time.monotonic() - t0)
+                if ahead > 0:
+                    out.flush()  # what is on disk survives a kill; the next pull resumes from it
+                    time.sleep(ahead)
+        return moved
+
+
+class _Retryable(Exception):
+    pass
+
+
+def _params(query: Mapping[str, Any]) -> list[tuple[str, str]]:
+    out: list[tuple[str, str]] = []
+    for key, value in query.items():
+        if value is None:
+            continue
+        values = value if isinstance(value, (list, tuple)) else [value]
+        for v in values:
+            out.append((key, ("true" if v else "false") if isinstance(v, bool) else str(v)))
+    return out
+
+
+def _range_starts_at(content_range: str | None, start: int) -> bool:
+    if not content_range or not content_range.startswith("bytes "):
+        return False
+    try:
+        return int(content_range[6:].split("-", 1)[0]) == start
+    except ValueError:
+        return False
+
+
+def _check_disk(directory: Path, need: int, *, what: str) -> None:
+    free = shutil.disk_usage(directory).free
+    if need + DISK_SLACK_BYTES > free:
+        raise InsufficientDiskSpaceError(
+            f"{what} needs {format_size(need)} more on {directory}, which has {format_size(free)} free "
+            f"(plus {format_size(DISK_SLACK_BYTES)} kept spare)",
+            field="CORAL_CACHE_DIR",
+        )
+
+
+def _sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while chunk := fh.read(4 * CHUNK):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _fsync_dir(path: Path) -> None:
+    with contextlib.suppress(OSError):
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def _progress_bar(total: int, initial: int, progress: bool | None, desc: str) -> Any:
+    show = sys.stderr.isatty() if progress is None else progress
+    if not show:
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover - tqdm is a core dependency
+        return None
+    return tqdm(total=total, initial=initial, unit="B", unit_scale=True, unit_divisor=1024, desc=desc, file=sys.stderr,
+                leave=False)
+
+
+__all__ = ["Conditional", "CoralError", "DownloadResult", "RegistryClient"]
