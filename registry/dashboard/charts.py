@@ -29,10 +29,10 @@ from manager.constants import format_size
 MAX_POINTS = 240
 #: A budget more than this many times the library's size is drawn as an arrow
 #: label above the plot instead of squashing the curve flat against the axis.
-BUDGET_SCALE_LIMIT = 4.0
+BUDGET_SCALE_LIMIT = 8.0
 
 _TIME_STEPS = (
-    1, 2, 5, 10, 15, 30,
+    0.1, 0.2, 0.5, 1, 2, 5, 10, 15, 30,
     60, 120, 300, 600, 900, 1800,
     3600, 2 * 3600, 3 * 3600, 6 * 3600, 12 * 3600,
     86400, 2 * 86400, 7 * 86400, 14 * 86400, 30 * 86400, 91 * 86400, 182 * 86400, 365 * 86400,
@@ -150,7 +150,9 @@ def nice_max(value: float, target: int = 5) -> tuple[float, float]:
 def _time_ticks(t0: float, t1: float, x_of: _Scale) -> tuple[Tick, ...]:
     span = max(t1 - t0, 1.0)
     step = next((s for s in _TIME_STEPS if span / s <= 6), _TIME_STEPS[-1])
-    if step < 60:
+    if step < 1:
+        fmt = "%H:%M:%S.%f"
+    elif step < 60:
         fmt = "%H:%M:%S"
     elif step < 86400:
         fmt = "%H:%M"
@@ -162,7 +164,9 @@ def _time_ticks(t0: float, t1: float, x_of: _Scale) -> tuple[Tick, ...]:
     ticks = []
     t = first
     while t <= t1 + 1e-6:
-        label = datetime.fromtimestamp(t, tz=timezone.utc).strftime(fmt).lstrip("0") or "0"
+        label = datetime.fromtimestamp(t, tz=timezone.utc).strftime(fmt)
+        if step < 1:
+            label = label[:-5]  # tenths of a second
         ticks.append(Tick(x_of(t), label))
         t += step
     return tuple(ticks)
@@ -253,12 +257,12 @@ def library_size_chart(
     if buckets:
         t0 = buckets[0].end.timestamp()
         t_last = buckets[-1].end.timestamp()
-        # Run the line on to "now" so a library that stopped growing reads as flat, but keep a
-        # long quiet spell from squeezing the whole history into the left edge.
-        span = max(t_last - t0, 60.0)
-        t1 = min(max(now.timestamp(), t_last), t_last + span * 0.25)
-        t1 = max(t1, t0 + 60.0)
-        t0 -= (t1 - t0) * 0.02
+        # Run the line on towards "now" so a library that stopped growing reads as flat, but by at
+        # most a fifth of its history, so a quiet spell never squeezes the uploads into one edge.
+        span = t_last - t0 if t_last > t0 else 3600.0
+        t1 = t_last + min(max(now.timestamp() - t_last, 0.0), span * 0.2)
+        t1 = max(t1, t_last + span * 0.02)
+        t0 -= span * 0.02
     else:
         t1 = now.timestamp()
         t0 = t1 - 86400
@@ -356,11 +360,11 @@ def evaluation_chart(
     *,
     base_success_rate: float | None,
     chart_id: str,
-    width: int = 720,
-    height: int = 240,
+    width: int = 1080,
+    height: int = 260,
 ) -> Chart:
     """Success rate of each evaluation in posting order (0-100 %), base success as a dashed line."""
-    left, top, right, bottom = 52.0, 20.0, width - 20.0, height - 36.0
+    left, top, right, bottom = 52.0, 24.0, width - 20.0, height - 36.0
     y = _Scale(0.0, 1.0, bottom, top)
     n = len(evaluations)
     pad = (right - left) * (0.5 / n if n > 1 else 0.5)

@@ -40,6 +40,10 @@ def _date(d: datetime | None) -> str:
     return "" if d is None else d.astimezone(timezone.utc).strftime("%Y-%m-%d")
 
 
+def _hm(d: datetime | None) -> str:
+    return "" if d is None else d.astimezone(timezone.utc).strftime("%H:%M")
+
+
 def _datetime(d: datetime | None) -> str:
     return "" if d is None else d.astimezone(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
 
@@ -55,7 +59,7 @@ def environment() -> jinja2.Environment:
         undefined=jinja2.StrictUndefined,
     )
     env.filters.update(
-        size=_size, params=_params, ratio=_ratio, date=_date, datetime=_datetime, budget_text=budget_text
+        size=_size, params=_params, ratio=_ratio, date=_date, hm=_hm, datetime=_datetime, budget_text=budget_text
     )
     env.globals["static_url"] = static_url
     return env

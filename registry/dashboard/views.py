@@ -340,7 +340,7 @@ def parse_budget(text: str) -> int:
 
 def budget_text(n: int) -> str:
     """A size that :func:`parse_budget` reads back to (about) the same bytes, for the form's value."""
-    return format_size(n).replace(" ", "").replace("kB", "KB")
+    return format_size(n).replace(".0 ", " ").replace(" ", "").replace("kB", "KB")
 
 
 def _int(raw: str | None, default: int, *, lo: int) -> int:

@@ -38,7 +38,7 @@
     return String(n);
   }
   function compactSize(n) { return fmtSize(n).replace(".0 ", " "); }
-  function budgetText(n) { return fmtSize(n).replace(" ", "").replace("kB", "KB"); }
+  function budgetText(n) { return fmtSize(n).replace(".0 ", " ").replace(" ", "").replace("kB", "KB"); }
   function parseHTML(text) { return new DOMParser().parseFromString(text, "text/html"); }
   function nowText() { return new Date().toISOString().slice(11, 19); }
   function setStatus(text) {
@@ -176,7 +176,13 @@
     var svg = doc.getElementById(form.getAttribute("data-chart"));
     var g = svg && $("[data-ref='whatif']", svg);
     if (!g) { return; }
-    if (!bytes) { g.setAttribute("display", "none"); return; }
+    var budget = $("[data-ref='budget']", svg);
+    // At the budget in force the what-if line would only hide the budget line.
+    if (!bytes || (budget && parseInt(budget.getAttribute("data-value"), 10) === bytes)) {
+      g.setAttribute("display", "none");
+      g.setAttribute("data-value", String(bytes || ""));
+      return;
+    }
     var yMax = parseFloat(svg.getAttribute("data-y-max"));
     var top = parseFloat(svg.getAttribute("data-plot-top"));
     var bottom = parseFloat(svg.getAttribute("data-plot-bottom"));
