@@ -631,7 +631,8 @@ class InstructionRouter:
       (defaults ``CORAL_ROUTER_THRESHOLD`` / ``CORAL_ROUTER_MARGIN``).
     - ``discriminative``: the word-level check described in the module docstring
       (default on); ``min_coverage``, ``window``, ``top_k`` and ``lexicon`` tune it.
-    - ``embedding``: ``False`` gives an exact-only router that never loads a model.
+    - ``embedding``: ``False`` gives an exact-only router that never loads a model;
+      ``lazy=True`` loads it at the first query that is not an exact match.
     - ``model`` (name or folder, default ``CORAL_EMBEDDING_MODEL`` or packaged MiniLM)
       or ``encoder`` (any :class:`Encoder`).
     - ``cache_dir``: where catalog embeddings persist (default
@@ -650,6 +651,7 @@ class InstructionRouter:
         top_k: int = 8,
         embedding: bool = True,
         spell_correct: bool = True,
+        lazy: bool = False,
         model: str | os.PathLike[str] | None = None,
         encoder: Encoder | None = None,
         cache_dir: str | os.PathLike[str] | bool | None = None,
@@ -690,9 +692,25 @@ class InstructionRouter:
         self.matrix: np.ndarray | None = None
         self.embed_seconds = 0.0
         self.embedded_count = 0  # how many catalog rows this router had to embed (0 when cached)
-        if embedding and self.instructions:
-            self.encoder = encoder if encoder is not None else get_encoder(model)
-            self.matrix = self._catalog_matrix(self._resolve_cache_dir(cache_dir, settings))
+        self._embedding = embedding
+        self._model = model
+        self._cache_dir = self._resolve_cache_dir(cache_dir, settings)
+        if encoder is not None:
+            self.encoder = encoder
+        if embedding and self.instructions and not lazy:
+            self._ensure_embeddings()
+
+    def _ensure_embeddings(self) -> bool:
+        """Load the model and the catalog matrix if not done yet (``lazy=True`` defers it to
+        the first query that is not an exact match, so exact routing never loads torch)."""
+        if self.matrix is not None:
+            return True
+        if not self._embedding or not self.instructions:
+            return False
+        if self.encoder is None:
+            self.encoder = get_encoder(self._model)
+        self.matrix = self._catalog_matrix(self._cache_dir)
+        return True
 
     @classmethod
     def from_instructions(cls, instructions: Iterable[str], **options: Any) -> InstructionRouter:
@@ -742,7 +760,7 @@ class InstructionRouter:
         if idx is not None:
             return RouteResult(self.instructions[idx], 1.0, "exact", reason="exact match after normalization", query=norm,
                                candidate=self.instructions[idx])
-        if self.matrix is None or self.encoder is None:
+        if not self._ensure_embeddings() or self.matrix is None or self.encoder is None:
             return RouteResult(None, None, "none", reason="no exact match and the embedding fallback is off", query=norm)
 
         fixes: list[tuple[str, str]] = []
