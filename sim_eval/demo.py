@@ -182,13 +182,13 @@ def run_demo(
 ) -> dict[str, Any]:
     """Run the whole loop; returns the summary (also written to ``<data_dir>/demo-results.json``)."""
     import torch
+    from manager.hashing import backbone_hash
 
     from manager.client import RegistryClient
-    from manager.hashing import backbone_hash
     from sim_eval.demos import EVAL_SEED_BASE, record_demos
     from sim_eval.jobs import EvalConfig, RolloutPool, evaluate_checkpoint, mean_rate, run_job
     from sim_eval.lora import write_lora_expert
-    from sim_eval.policy import count_parameters, load_policy, save_policy
+    from sim_eval.policy import count_parameters, save_policy
     from sim_eval.suites import get_suite
     from sim_eval.train import train_base, train_expert, train_joint, train_sequential
 
@@ -244,7 +244,7 @@ def run_demo(
         def on_stage(i: int, task: str, model: Any) -> None:
             stage_paths[task] = save_policy(model, work / "sequential" / f"stage{i:02d}-{task}.safetensors")
 
-        seq, _ = train_sequential(base, demos, tasks, steps_per_task=cfg.sequential_steps, batch_size=cfg.batch_size, on_stage=on_stage)
+        train_sequential(base, demos, tasks, steps_per_task=cfg.sequential_steps, batch_size=cfg.batch_size, on_stage=on_stage)
         seq_path = stage_paths[tasks[-1]]
         timer.step(f"sequential fine-tuning ({cfg.sequential_steps} steps per task, {len(tasks)} stages)")
 
@@ -268,7 +268,7 @@ def run_demo(
         timer.step("baselines evaluated on the same seeds")
 
         posted = {e.task: e for e in job.experts}
-        rows = []
+        rows: list[dict[str, Any]] = []
         for t in tasks:
             e = posted.get(t)
             rows.append({
@@ -296,7 +296,7 @@ def run_demo(
             "joint": mean_rate(joint_res),
             "sequential_final": mean_rate(seq_res),
             "sequential_own_stage": mean_rate(seq_own),
-            "coral": float(sum(r["coral"] or 0.0 for r in rows) / len(rows)),
+            "coral": sum(float(r["coral"] or 0.0) for r in rows) / len(rows),
         }
         summary = {
             "config": asdict(cfg), "tasks": tasks, "rows": rows, "mean": means, "storage_bytes": storage,

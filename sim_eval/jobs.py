@@ -35,7 +35,6 @@ import multiprocessing
 import os
 import platform
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -75,8 +74,11 @@ class EvalConfig:
     results: Path | None = None
     outbox: Path | None = None
     cache_dir: Path | None = None
-    post_attempts: int = 4
-    post_backoff: float = 0.5
+    #: Each post is tried ``post_attempts`` times, ``post_backoff * 2**k`` s apart (1+2+4+8 s by default:
+    #: a registry restart), each try with ``client_retries`` quick retries inside the client.
+    post_attempts: int = 5
+    post_backoff: float = 1.0
+    client_retries: int = 1
     route: bool = True
     log: Callable[[str], None] | None = None
 
@@ -340,74 +342,56 @@ def post_with_retries(client: Any, expert_id: int, payload: dict[str, Any], *, a
     raise AssertionError("unreachable")
 
 
-def _client(url: str, token: str | None) -> Any:
+def _client(url: str, token: str | None, *, retries: int | None = None) -> Any:
     from manager.client import RegistryClient
 
-    return RegistryClient(url, token=token)
-
-
-def _as_dict(obj: Any) -> dict[str, Any]:
-    if isinstance(obj, dict):
-        return obj
-    if hasattr(obj, "model_dump"):
-        return dict(obj.model_dump())
-    if hasattr(obj, "__dataclass_fields__"):
-        return asdict(obj)
-    return dict(vars(obj))
-
-
-def _list_experts(client: Any, backbone: str) -> list[dict[str, Any]]:
-    page = client.list_experts(backbone_hash=backbone, limit=500)
-    items = page.get("data", page) if isinstance(page, dict) else page
-    return [_as_dict(e) for e in items]
+    return RegistryClient(url, token, retries=retries)
 
 
 def _activate(
-    client: Any, base_model: Any, backbone: str, expert: dict[str, Any], cache_dir: Path, *, route: bool
+    client: Any, base_model: Any, backbone: str, expert: dict[str, Any], cache_dir: Path | None, *, route: bool
 ) -> tuple[Path, dict[str, Any]]:
-    """Route the expert's instruction through the manager (the robot's path) and return the file to merge."""
+    """Route the expert's instruction as a robot would, merge it once here (validation), return its file.
+
+    The instruction goes through :class:`manager.resolver.RegistryResolver` (catalog,
+    router, verified download into the cache) into ``ExpertManager.activate``. The
+    router picks the *best* expert of that task; when that is not the expert this job
+    evaluates (an older version, say), the requested one is activated by id instead and
+    the routing outcome is recorded, so the posted number is always the requested expert's.
+    """
     from manager.merge import ExpertManager
 
-    routing: dict[str, Any] = {"method": "path"}
-    path: Path | None = None
-    manager = None
-    if route:
-        try:
-            from manager.resolver import RegistryResolver
+    from manager.cache import ExpertCache
+    from manager.resolver import RegistryResolver
 
-            resolver = RegistryResolver(client=client, backbone_hash=backbone, cache_dir=cache_dir)
-            manager = ExpertManager(base_model, backbone_hash=backbone, resolver=resolver)
-            outcome = manager.activate(expert["task_instruction"])
-            resolution = getattr(outcome, "resolution", outcome)
-            routing = {
-                "method": getattr(resolution, "method", None),
-                "score": getattr(resolution, "score", None),
-                "routed_expert_id": getattr(resolution, "expert_id", None),
-                "runner_up": getattr(resolution, "runner_up", None),
-            }
-            routed_path = getattr(resolution, "path", None)
-            if routing["routed_expert_id"] == expert["id"] and routed_path is not None:
-                path = Path(routed_path)
-            else:
-                routing["note"] = "routing chose another expert; the requested one was evaluated by path"
-        except (ImportError, TypeError) as exc:  # routing unavailable in this install: activate by path
-            routing = {"method": "path", "note": f"routing unavailable ({exc.__class__.__name__}: {exc})"}
-    if path is None:
-        dest = cache_dir / f"{expert['sha256']}.safetensors"
-        if not dest.exists():
-            client.download_expert(expert["id"], dest)
-        manager = manager or ExpertManager(base_model, backbone_hash=backbone)
-        manager.activate(dest)
-        path = dest
-    if manager is not None:
-        manager.deactivate()
-    return path, routing
+    resolver = RegistryResolver(client, ExpertCache(cache_dir), backbone_hash=backbone, progress=False, mark_active=False)
+    manager = ExpertManager(base_model, backbone_hash=backbone, resolver=resolver)
+    query = str(expert["task_instruction"])
+    routing: dict[str, Any] = {"method": "id"}
+    if route:
+        resolution = resolver.resolve(query)
+        routing = {
+            "method": resolution.method, "score": resolution.score, "routed_expert_id": resolution.expert_id,
+            "runner_up": resolution.runner_up, "reason": resolution.reason[:300],
+        }
+        if resolution.expert_id != int(expert["id"]):
+            routing["note"] = "routing chose another expert of this task; the requested one was activated by id"
+            query = str(expert["id"])
+    else:
+        query = str(expert["id"])
+    manager.activate(query)
+    resolution = resolver.resolve(query)  # a cache hit now: where the merged expert's file lies
+    manager.deactivate()
+    if resolution.path is None or resolution.sha256 != expert["sha256"]:
+        raise ConfigError(f"expert {expert['id']} resolved to {resolution.sha256}, not its sha256 {expert['sha256']}", field="expert")
+    return Path(resolution.path), routing
 
 
 # ============================================================================ the job
 def run_job(config: EvalConfig) -> JobReport:
     """Evaluate experts (and the base) and post each complete result; see the module docstring."""
     from manager.hashing import backbone_hash
+
     from sim_eval.policy import load_policy
 
     config.validate()
@@ -425,13 +409,13 @@ def run_job(config: EvalConfig) -> JobReport:
             fix="Pass the checkpoint the experts were trained on, or its hash (`coral backbone-hash FILE`).",
         )
     backbone = actual
-    client = _client(config.registry, config.token)
+    client = _client(config.registry, config.token, retries=config.client_retries)
     if config.all_experts:
-        experts = _list_experts(client, backbone)
+        experts = [dict(e) for e in client.list_experts(backbone_hash=backbone)]
         if not experts:
             log(f"the registry at {config.registry} holds no expert for backbone {backbone[:12]}")
     else:
-        experts = [_as_dict(client.get_expert(i)) for i in config.experts or []]
+        experts = [dict(client.get_expert(i)) for i in config.experts or []]
     seeds = config.seeds()
     report = JobReport(config={
         "suite": suite.name, "suite_version": suite.version, "backbone": backbone, "episodes": config.episodes,
@@ -439,8 +423,7 @@ def run_job(config: EvalConfig) -> JobReport:
         "simulator_version": simulator_version(),
     })
     outbox = Outbox(config.outbox)
-    cache_dir = Path(config.cache_dir) if config.cache_dir else Path(tempfile.mkdtemp(prefix="coral-eval-"))
-    cache_dir.mkdir(parents=True, exist_ok=True)
+    cache_dir = Path(config.cache_dir) if config.cache_dir else None  # None: the robot's cache (CORAL_CACHE_DIR)
 
     plan: list[tuple[dict[str, Any], TaskInfo | None]] = []
     for expert in experts:

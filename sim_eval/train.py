@@ -20,6 +20,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
@@ -112,10 +113,11 @@ def behavior_clone(
 
 def train_base(
     demos: DemoSet, *, steps: int = 2000, lr: float = 1e-3, batch_size: int = 64, seed: int = 0,
-    log: Callable[[str], None] | None = None, **model_overrides: object,
+    log: Callable[[str], None] | None = None, **model_overrides: Any,
 ) -> tuple[CoralPolicy, TrainResult]:
-    """Pre-train a fresh policy on all of ``demos``."""
-    model = build_policy(demos.instructions, seed=seed, chunk=int(model_overrides.pop("chunk", demos.chunk)), **model_overrides)  # type: ignore[arg-type]
+    """Pre-train a fresh policy on all of ``demos`` (``model_overrides``: PolicyConfig fields)."""
+    model_overrides.setdefault("chunk", demos.chunk)
+    model = build_policy(demos.instructions, seed=seed, **model_overrides)
     result = behavior_clone(
         model, demos, list(model.parameters()), steps=steps, lr=lr, batch_size=batch_size, seed=seed,
         weight_decay=1e-4, warmup=min(100, steps // 10), log=log,

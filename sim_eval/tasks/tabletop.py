@@ -31,7 +31,7 @@ layout to the policy (one token per object).
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -296,9 +296,12 @@ def make_suite() -> TabletopSuite:
 def _register() -> None:
     from sim_eval.tasks.registry import register_task
 
+    def factory(color: str, zone: str) -> Callable[[], Task]:
+        return lambda: PushTask(color, zone)
+
     for color in COLORS:
         for zone in ZONES:
-            register_task(SUITE_NAME, f"push-{color}-{zone}", lambda c=color, z=zone: PushTask(c, z))
+            register_task(SUITE_NAME, f"push-{color}-{zone}", factory(color, zone))
 
 
 _register()

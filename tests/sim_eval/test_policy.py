@@ -74,7 +74,7 @@ def test_checkpoint_round_trip(tmp_path: Path) -> None:
 
 
 def test_tiny_training_run_reduces_the_loss(demos: DemoSet) -> None:
-    model, result = train_base(demos, steps=80, batch_size=16, lr=3e-3, **TINY)  # type: ignore[arg-type]
+    _, result = train_base(demos, steps=80, batch_size=16, lr=3e-3, **TINY)  # type: ignore[arg-type]
     assert result.steps == 80 and all(np.isfinite(result.losses))
     assert result.last_loss < 0.7 * result.first_loss, (result.first_loss, result.last_loss)
 
