@@ -320,7 +320,7 @@ def referenced_blobs(session: Session, *, candidates: Sequence[str]) -> set[str]
     found: set[str] = set()
     for i in range(0, len(candidates), 500):
         chunk = list(candidates[i : i + 500])
-        found.update(session.scalars(select(distinct(Expert.sha256)).where(Expert.sha256.in_(chunk))))
+        found.update(session.scalars(select(Expert.sha256).where(Expert.sha256.in_(chunk)).distinct()))
     return found
 
 
