@@ -861,7 +861,8 @@ class InstructionRouter:
         first = order[0]
         if not survivors:
             second = order[1] if len(order) > 1 else None
-            reason = verdicts.get(first) or "no candidate passed the discriminative check"
+            shown = [verdicts[i] for i in order if i in verdicts][:2]
+            reason = "; ".join(shown) or "no candidate passed the discriminative check"
             return self._abstain(norm, first, best_s, second, float(scores[second]) if second is not None else None,
                                  f"discriminative check: {reason}{note}")
         win = survivors[0]

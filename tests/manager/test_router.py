@@ -1,0 +1,191 @@
+"""InstructionRouter with the real all-MiniLM-L6-v2 (loaded once per session) on the LIBERO catalog."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("sentence_transformers")
+
+from manager import InstructionRouter  # noqa: E402
+from manager.errors import ConfigError  # noqa: E402
+from manager.router import DifflibRouter, EmbeddingStore, get_encoder, resolve_model_path  # noqa: E402
+
+DATA = Path(__file__).resolve().parents[2] / "manager" / "data" / "routing_eval.json"
+
+
+@pytest.fixture(scope="module")
+def data() -> dict:
+    return json.loads(DATA.read_text())
+
+
+@pytest.fixture(scope="module")
+def catalog(data: dict) -> list[str]:
+    return [t["instruction"] for t in data["catalog"]]
+
+
+@pytest.fixture(scope="module")
+def router(catalog: list[str]) -> InstructionRouter:
+    torch.set_num_threads(1)
+    return InstructionRouter.from_instructions(catalog, threshold=0.75, margin=0.03, cache_dir=False)
+
+
+def test_exact_match_after_normalization(router: InstructionRouter) -> None:
+    r = router.route("  Put the BOWL on the plate. ")
+    assert (r.instruction, r.method, r.score) == ("put the bowl on the plate", "exact", 1.0)
+
+
+def test_paraphrase_routes_by_embedding_with_runner_up(router: InstructionRouter) -> None:
+    r = router.route("grab the black bowl beside the ramekin and put it on the plate")
+    assert r.method == "embedding"
+    assert r.instruction == "pick up the black bowl next to the ramekin and place it on the plate"
+    assert r.score is not None and r.score >= router.threshold
+    assert r.runner_up is not None and r.runner_up != r.instruction and r.runner_up_score is not None
+    # The runner-up is the best other candidate by cosine; here it even scores higher, and
+    # the reason says which word rules it out.
+    if r.runner_up_score > r.score:
+        assert "ruled out" in r.reason and "ramekin" in r.reason
+
+
+def test_typo_is_corrected_before_embedding(router: InstructionRouter) -> None:
+    r = router.route("turn on the stvoe")
+    assert r.instruction == "turn on the stove"
+    assert "'stvoe'->'stove'" in r.reason
+
+
+@pytest.mark.parametrize(
+    ("text", "word"),
+    [
+        # the closest task has the bowl *on the stove*; the query's "next (to the plate)" rules it out
+        ("pick up the black bowl next to the plate and place it on the stove", "next"),
+        ("close the middle drawer of the cabinet", "close"),
+        ("pick up the book and place it in the front compartment of the caddy", "front"),
+        ("take both moka pots off the stove", "off"),
+    ],
+)
+def test_near_miss_abstains_and_names_the_word(router: InstructionRouter, text: str, word: str) -> None:
+    r = router.route(text)
+    assert r.instruction is None and r.method == "none"
+    assert f"'{word}'" in r.reason
+    assert r.candidate is not None  # the closest instruction is still reported
+
+
+def test_swapped_goals_abstain(router: InstructionRouter) -> None:
+    """Same words as a catalog task, other goal: only the clause check can see it."""
+    r = router.route("put the white mug on the right plate and put the yellow and white mug on the left plate")
+    assert r.instruction is None
+    ok = router.route("put the yellow and white mug on the right plate and the white mug on the left plate")
+    assert ok.instruction == "put the white mug on the left plate and put the yellow and white mug on the right plate"
+
+
+def test_missing_goal_abstains(router: InstructionRouter) -> None:
+    r = router.route("put the black bowl on top of the wooden cabinet")
+    assert r.instruction is None and "goal" in r.reason
+
+
+def test_unrelated_instruction_is_below_threshold(router: InstructionRouter) -> None:
+    r = router.route("fold the towel")
+    assert r.instruction is None and "below the threshold" in r.reason
+
+
+def test_without_the_check_the_same_near_miss_goes_to_a_wrong_expert(catalog: list[str]) -> None:
+    """The ablation the routing evaluation measures, on one case."""
+    plain = InstructionRouter.from_instructions(catalog, threshold=0.75, margin=0.03, discriminative=False, cache_dir=False)
+    r = plain.route("put the black bowl in the top drawer of the cabinet and close it")
+    assert r.instruction == "put the black bowl in the bottom drawer of the cabinet and close it"  # wrong task
+
+
+def test_threshold_and_margin_are_configurable(catalog: list[str]) -> None:
+    strict = InstructionRouter.from_instructions(catalog, threshold=0.999, cache_dir=False)
+    r = strict.route("place the bowl on the plate")
+    assert r.instruction is None and "below the threshold 1.00" in r.reason
+    wide = InstructionRouter.from_instructions(catalog, threshold=0.5, margin=0.9, discriminative=False, cache_dir=False)
+    r = wide.route("place the bowl on the plate")
+    assert r.instruction is None and "margin" in r.reason
+    with pytest.raises(ConfigError):
+        InstructionRouter.from_instructions(catalog, threshold=3.0, cache_dir=False)
+
+
+def test_edge_cases(catalog: list[str]) -> None:
+    empty = InstructionRouter.from_instructions([], cache_dir=False)
+    assert empty.route("put the bowl on the plate").reason.startswith("the catalog is empty")
+    r = InstructionRouter.from_instructions(catalog, cache_dir=False)
+    assert r.route("  ?! ").instruction is None
+    exact_only = InstructionRouter.from_instructions(catalog, embedding=False)
+    assert exact_only.route("PUT THE BOWL ON THE PLATE").method == "exact"
+    assert "embedding fallback is off" in exact_only.route("place the bowl on the plate").reason
+    dup = InstructionRouter.from_instructions(["Put the bowl on the plate", "put the bowl on the plate."], embedding=False)
+    assert len(dup) == 1 and dup.route("put the bowl on the plate").instruction == "Put the bowl on the plate"
+
+
+def test_lazy_router_loads_nothing_for_exact_matches(catalog: list[str]) -> None:
+    lazy = InstructionRouter.from_instructions(catalog, lazy=True, cache_dir=False)
+    assert lazy.route("put the bowl on the plate").method == "exact"
+    assert lazy.matrix is None
+    assert lazy.route("place the bowl on the plate").instruction == "put the bowl on the plate"
+    assert lazy.matrix is not None
+
+
+def test_catalog_embeddings_persist_on_disk(tmp_path: Path, catalog: list[str]) -> None:
+    EmbeddingStore._memory.clear()
+    first = InstructionRouter.from_instructions(catalog, cache_dir=tmp_path)
+    assert first.embedded_count == len(catalog)
+    assert list(tmp_path.glob("*.npz"))
+    EmbeddingStore._memory.clear()  # a new process: only the disk knows them
+    second = InstructionRouter.from_instructions([*catalog, "put the ketchup in the microwave"], cache_dir=tmp_path)
+    assert second.embedded_count == 1
+    assert second.matrix is not None and first.matrix is not None
+    np.testing.assert_allclose(second.matrix[: len(catalog)], first.matrix, atol=1e-6)
+    # a damaged cache file is ignored, never fatal
+    for f in tmp_path.glob("*.npz"):
+        f.write_bytes(b"not a zip")
+    EmbeddingStore._memory.clear()
+    third = InstructionRouter.from_instructions(catalog, cache_dir=tmp_path)
+    assert third.embedded_count == len(catalog)
+
+
+def test_direct_encoder_matches_sentence_transformers() -> None:
+    enc = get_encoder(None)
+    texts = ["put the bowl on the plate", "pick up the black bowl next to the cookie box and place it on the plate"]
+    ours = enc.encode(texts)
+    ref = enc.model.encode(texts, normalize_embeddings=True, convert_to_numpy=True)
+    np.testing.assert_allclose(ours, ref, atol=1e-5)
+    assert ours.dtype == np.float32 and np.allclose(np.linalg.norm(ours, axis=1), 1.0, atol=1e-5)
+
+
+def test_model_path_is_configurable(monkeypatch: pytest.MonkeyPatch) -> None:
+    packaged = resolve_model_path(None)
+    assert Path(packaged, "model.safetensors").is_file()
+    monkeypatch.setenv("CORAL_EMBEDDING_MODEL", packaged)
+    assert resolve_model_path(None) == packaged
+    with pytest.raises(ConfigError, match="cannot load the embedding model"):
+        get_encoder("/nonexistent/model/folder")
+
+
+def test_difflib_baseline(catalog: list[str]) -> None:
+    base = DifflibRouter.from_instructions(catalog)
+    assert base.route("Put the bowl on the plate!").method == "exact"
+    r = base.route("put the bowl on the plat")
+    assert (r.method, r.instruction) == ("difflib", "put the bowl on the plate")
+    assert base.route("fold the towel").method == "none"
+    # the failure the issue describes: a near-identical instruction goes to the wrong expert
+    assert base.route("pick up the black bowl next to the plate and place it on the stove").instruction is not None
+
+
+def test_routing_evaluation_targets(router: InstructionRouter, data: dict) -> None:
+    """The data set's shape, and the issue's targets on all of it: no wrong expert, >= 90% paraphrases."""
+    from benchmarks.routing_eval import evaluate
+
+    per_task: dict[str, int] = {}
+    for p in data["paraphrases"]:
+        per_task[p["expected"]] = per_task.get(p["expected"], 0) + 1
+    assert len(data["catalog"]) == 40 and set(per_task) == {t["instruction"] for t in data["catalog"]}
+    assert min(per_task.values()) >= 4
+    assert len(data["out_of_catalog"]) >= 40
+    res = evaluate(router.route, data, None)
+    assert res["wrong_expert_rate"] == 0.0, res["misses"]
+    assert res["paraphrases"]["accuracy"] >= 0.9
