@@ -20,6 +20,7 @@ from fastapi.responses import RedirectResponse
 import registry
 from registry import migrate
 from registry.api.errors import install_error_handlers
+from registry.api.limits import BodyLimitMiddleware
 from registry.api.routes import build_api_router
 from registry.api.routes.health import router as health_router
 from registry.db import Database
@@ -77,6 +78,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.db = db
     app.state.store = store
     install_error_handlers(app)
+    upload_path = f"{API_PREFIX}/experts"
+    app.add_middleware(
+        BodyLimitMiddleware,
+        max_bytes=settings.max_json_bytes,
+        # The upload streams its own body and enforces CORAL_MAX_UPLOAD_BYTES itself.
+        exempt=lambda scope: scope["method"] == "POST" and scope["path"].rstrip("/") == upload_path,
+    )
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware,

@@ -355,11 +355,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     if func is None:
         parser.print_help()
         return 2
+    from pydantic import ValidationError
+
     try:
         return int(func(args) or 0)
     except CoralError as exc:
         print(f"coral: {exc}", file=sys.stderr)
         return 1
+    except ValidationError as exc:  # a CORAL_* setting or option that Settings refuses
+        problems = "; ".join(f"CORAL_{'_'.join(str(p) for p in e['loc']).upper()}: {e['msg']}" for e in exc.errors())
+        print(f"coral: invalid setting: {problems}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         return 130
 

@@ -16,6 +16,7 @@ CORAL_WORKERS               uvicorn worker processes                            
 CORAL_MAX_UPLOAD_BYTES      largest expert file accepted (413 above)              4GB
 CORAL_MAX_HEADER_BYTES      largest safetensors JSON header accepted              8MiB
 CORAL_MAX_METADATA_BYTES    largest multipart ``metadata`` part accepted          64KiB
+CORAL_MAX_JSON_BYTES        largest JSON request body (backbones, evaluations)    1MiB
 CORAL_MAX_HTTP_HEADER_BYTES largest HTTP request head (h11) accepted              64KiB
 CORAL_REQUIRE_READ_TOKEN    1: reads need a token with scope read                 0
 CORAL_STORAGE_BUDGET_BYTES  default storage budget per backbone (stats, pages)    4GB
@@ -59,6 +60,7 @@ class Settings(BaseSettings):
     max_upload_bytes: int = 4 * GB
     max_header_bytes: int = DEFAULT_MAX_HEADER_BYTES
     max_metadata_bytes: int = 64 * 1024
+    max_json_bytes: int = 1024 * 1024
     max_http_header_bytes: int = 64 * 1024
     require_read_token: bool = False
     storage_budget_bytes: int = 4 * GB
@@ -74,6 +76,7 @@ class Settings(BaseSettings):
         "max_upload_bytes",
         "max_header_bytes",
         "max_metadata_bytes",
+        "max_json_bytes",
         "max_http_header_bytes",
         "storage_budget_bytes",
         mode="before",

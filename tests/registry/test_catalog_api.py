@@ -71,6 +71,13 @@ def test_backbone_conflict_and_errors(reg: Reg) -> None:
     error_of(r)
 
 
+def test_oversize_json_body_is_413(reg: Reg) -> None:
+    body = {"hash": new_hash(), "name": "x", "architecture": "a" * 2_000_000}
+    r = reg.post("/backbones", json=body, headers=reg.writer)
+    assert r.status_code == 413 and (error_of(r)["error"], error_of(r)["field"]) == ("payload_too_large", "body")
+    assert reg.get(f"/backbones/{body['hash']}").status_code == 404
+
+
 def test_budget_needs_admin_and_feeds_stats(reg: Reg) -> None:
     h = new_hash()
     assert reg.post("/backbones", json={"hash": h, "name": "budgeted"}, headers=reg.writer).status_code == 201

@@ -105,6 +105,12 @@ def test_serve_reads_its_options_from_the_environment_with_two_workers(tmp_path:
     assert "Traceback" not in (tmp_path / "serve.log").read_text()
 
 
+def test_bad_setting_is_a_clear_error(tmp_path: Path) -> None:
+    env = base_env(CORAL_DATA_DIR=str(tmp_path), CORAL_MAX_UPLOAD_BYTES="lots")
+    res = subprocess.run([*CORAL, "db", "upgrade"], env=env, cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "CORAL_MAX_UPLOAD_BYTES" in res.stderr and "Traceback" not in res.stderr
+
+
 def test_module_entry_point() -> None:
     res = subprocess.run([sys.executable, "-m", "registry.cli", "db", "--help"], env=base_env(), cwd=REPO, capture_output=True, text=True, timeout=60)
     assert res.returncode == 0 and "upgrade" in res.stdout

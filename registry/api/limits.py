@@ -1,0 +1,63 @@
+"""Bound request bodies: JSON bodies to ``CORAL_MAX_JSON_BYTES``; the upload route bounds its own stream.
+
+A pure ASGI middleware, so nothing is buffered before the check: a declared
+``Content-Length`` over the bound is refused at once with 413, and a chunked
+body is cut off as soon as it passes the bound.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from registry.errors import PayloadTooLargeError
+
+
+class BodyLimitMiddleware:
+    def __init__(self, app: ASGIApp, *, max_bytes: int, exempt: Callable[[Scope], bool]) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+        self.exempt = exempt
+
+    def _error(self) -> PayloadTooLargeError:
+        return PayloadTooLargeError(
+            f"the request body is over {self.max_bytes} bytes", field="body",
+            fix="JSON bodies are small; raise CORAL_MAX_JSON_BYTES if you really need more.",
+        )
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or self.exempt(scope):
+            await self.app(scope, receive, send)
+            return
+        for name, value in scope.get("headers", ()):
+            if name == b"content-length":
+                try:
+                    declared = int(value)
+                except ValueError:
+                    declared = 0
+                if declared > self.max_bytes:
+                    await _send_error(send, self._error())
+                    return
+        seen = 0
+
+        async def limited() -> Message:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.max_bytes:
+                    raise self._error()
+            return message
+
+        await self.app(scope, limited, send)
+
+
+async def _send_error(send: Send, exc: PayloadTooLargeError) -> None:
+    import json
+
+    body = json.dumps(exc.to_dict()).encode()
+    headers: list[Any] = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()), (b"connection", b"close")]
+    await send({"type": "http.response.start", "status": exc.http_status, "headers": headers})
+    await send({"type": "http.response.body", "body": body})
