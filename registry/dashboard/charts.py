@@ -26,7 +26,7 @@ from datetime import datetime, timezone
 from manager.constants import format_size
 
 #: Above this many uploads the size chart groups uploads into time buckets.
-MAX_POINTS = 240
+MAX_POINTS = 160
 #: A budget more than this many times the library's size is drawn as an arrow
 #: label above the plot instead of squashing the curve flat against the axis.
 BUDGET_SCALE_LIMIT = 8.0
@@ -193,6 +193,41 @@ def _r(v: float) -> str:
 
 
 @dataclass(frozen=True)
+class Step:
+    """Uploads that the chart draws as one marker: ``uploads`` experts adding ``added`` bytes, the last at ``end``."""
+
+    end: datetime
+    added: int
+    uploads: int
+
+
+def bucket_edges(t0: float, t1: float, max_points: int) -> tuple[float, float]:
+    """Start and width (seconds) of the equal time buckets over [t0, t1]; shared with the SQL bucketing."""
+    return t0, max((t1 - t0) / max_points, 1e-6)
+
+
+def steps_from_uploads(uploads: Sequence[tuple[datetime, int]], max_points: int = MAX_POINTS) -> list[Step]:
+    """One step per upload, or equal time buckets when there are more than ``max_points`` uploads."""
+    uploads = sorted(uploads, key=lambda u: u[0])
+    if len(uploads) <= max_points:
+        return [Step(when, size, 1) for when, size in uploads]
+    start, width = bucket_edges(uploads[0][0].timestamp(), uploads[-1][0].timestamp(), max_points)
+    out: list[Step] = []
+    current: list[tuple[datetime, int]] = []
+    current_idx = -1
+    for when, size in uploads:
+        idx = min(int((when.timestamp() - start) / width), max_points - 1)
+        if idx != current_idx and current:
+            out.append(Step(current[-1][0], sum(s for _, s in current), len(current)))
+            current = []
+        current_idx = idx
+        current.append((when, size))
+    if current:
+        out.append(Step(current[-1][0], sum(s for _, s in current), len(current)))
+    return out
+
+
+@dataclass(frozen=True)
 class _Bucket:
     end: datetime
     added: int
@@ -200,37 +235,17 @@ class _Bucket:
     cumulative: int
 
 
-def _bucket(uploads: Sequence[tuple[datetime, int]], max_points: int) -> list[_Bucket]:
-    out: list[_Bucket] = []
+def _cumulate(steps: Sequence[Step]) -> list[_Bucket]:
     total = 0
-    if len(uploads) <= max_points:
-        for when, size in uploads:
-            total += size
-            out.append(_Bucket(when, size, 1, total))
-        return out
-    t0 = uploads[0][0].timestamp()
-    t1 = uploads[-1][0].timestamp()
-    width = max((t1 - t0) / max_points, 1e-6)
-    current: list[tuple[datetime, int]] = []
-    current_idx = -1
-    for when, size in uploads:
-        idx = min(int((when.timestamp() - t0) / width), max_points - 1)
-        if idx != current_idx and current:
-            added = sum(s for _, s in current)
-            total += added
-            out.append(_Bucket(current[-1][0], added, len(current), total))
-            current = []
-        current_idx = idx
-        current.append((when, size))
-    if current:
-        added = sum(s for _, s in current)
-        total += added
-        out.append(_Bucket(current[-1][0], added, len(current), total))
+    out = []
+    for st in sorted(steps, key=lambda st: st.end):
+        total += st.added
+        out.append(_Bucket(st.end, st.added, st.uploads, total))
     return out
 
 
 def library_size_chart(
-    uploads: Sequence[tuple[datetime, int]],
+    steps: Sequence[Step],
     *,
     budget_bytes: int | None,
     chart_id: str,
@@ -238,12 +253,10 @@ def library_size_chart(
     now: datetime | None = None,
     width: int = 720,
     height: int = 280,
-    max_points: int = MAX_POINTS,
 ) -> Chart:
-    """Cumulative library bytes over upload time (``uploads`` sorted by time) against the budget."""
-    uploads = sorted(uploads, key=lambda u: u[0])
+    """Cumulative library bytes over upload time against the budget (``steps``: see :func:`steps_from_uploads`)."""
     left, top, right, bottom = 64.0, 24.0, width - 20.0, height - 36.0
-    buckets = _bucket(uploads, max_points)
+    buckets = _cumulate(steps)
     total = buckets[-1].cumulative if buckets else 0
     now = now or datetime.now(timezone.utc)
 
@@ -308,7 +321,7 @@ def library_size_chart(
     y_ticks = tuple(Tick(y(v), compact_size(v)) for v in _frange(0.0, y_max, y_step))
     if buckets:
         desc = (
-            f"{len(uploads)} uploads from {_fmt_time(buckets[0].end)} to {_fmt_time(buckets[-1].end)}; "
+            f"{sum(b.uploads for b in buckets)} uploads from {_fmt_time(buckets[0].end)} to {_fmt_time(buckets[-1].end)}; "
             f"library now {format_size(total)}"
         )
     else:

@@ -13,17 +13,19 @@ the sort itself needs it for every row.
 from __future__ import annotations
 
 import hashlib
+import threading
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
-from datetime import datetime
+from datetime import datetime, timezone
 from typing import Any
 
-from sqlalchemy import ColumnElement, Select, case, false, func, select
+from sqlalchemy import ColumnElement, Integer, Select, case, cast, false, func, select
 from sqlalchemy.orm import Session, aliased
 
 from registry import crud
 from registry.dashboard import budget as budget_rule
-from registry.dashboard.charts import EvalPoint, evaluation_chart, library_size_chart
+from registry.dashboard.charts import MAX_POINTS, EvalPoint, Step, bucket_edges, evaluation_chart, library_size_chart
 from registry.dashboard.views import (
     BackboneView,
     ExpertRow,
@@ -55,14 +57,51 @@ def base_success_of(details: dict[str, Any] | None) -> float | None:
 
 
 # =========================================================================== overview
-def upload_series(session: Session, *, backbone_hash: str) -> list[tuple[datetime, int]]:
-    """(upload time, bytes) of the live experts of one backbone, oldest first: two columns, indexed order."""
+def epoch_seconds(session: Session, column: Any) -> ColumnElement[float]:
+    """Seconds since 1970 of a UTC datetime column, computed by the database (no per-row parsing in Python).
+
+    SQLite stores ``UTCDateTime`` as naive UTC text, which ``julianday`` reads; PostgreSQL has ``extract``.
+    """
+    if session.get_bind().dialect.name == "sqlite":
+        return (func.julianday(column) - 2440587.5) * 86400.0
+    return func.extract("epoch", column)
+
+
+def _int_floor(session: Session, value: ColumnElement[float]) -> ColumnElement[int]:
+    # CAST truncates on SQLite (exact floor for the non-negative values here); PostgreSQL's CAST rounds.
+    if session.get_bind().dialect.name == "sqlite":
+        return cast(value, Integer)
+    return cast(func.floor(value), Integer)
+
+
+def upload_steps(session: Session, *, backbone_hash: str, expert_count: int, max_points: int = MAX_POINTS) -> list[Step]:
+    """The size chart's steps for one backbone's live experts, oldest first.
+
+    Up to ``max_points`` uploads: one row per upload. Above that the database groups them into
+    equal time buckets (the same edges as :func:`charts.steps_from_uploads`), so a library of
+    10,000 experts sends the page at most ``max_points`` rows.
+    """
+    live = (Expert.backbone_hash == backbone_hash, Expert.yanked == false())
+    if expert_count <= max_points:
+        rows = session.execute(select(Expert.created_at, Expert.size_bytes).where(*live).order_by(Expert.created_at, Expert.id))
+        return [Step(created, int(size), 1) for created, size in rows]
+    ep = epoch_seconds(session, Expert.created_at)
+    lo, hi = session.execute(select(func.min(ep), func.max(ep)).where(*live)).one()
+    if lo is None:
+        return []
+    start, width = bucket_edges(float(lo), float(hi), max_points)
+    raw = _int_floor(session, (ep - start) / width)
+    bucket = case((raw > max_points - 1, max_points - 1), else_=raw).label("bucket")
     stmt = (
-        select(Expert.created_at, Expert.size_bytes)
-        .where(Expert.backbone_hash == backbone_hash, Expert.yanked == false())
-        .order_by(Expert.created_at, Expert.id)
+        select(bucket, func.max(ep), func.sum(Expert.size_bytes), func.count(Expert.id))
+        .where(*live)
+        .group_by(bucket)
+        .order_by(bucket)
     )
-    return [(created, int(size)) for created, size in session.execute(stmt)]
+    return [
+        Step(datetime.fromtimestamp(float(end), tz=timezone.utc), int(total), int(n))
+        for _, end, total, n in session.execute(stmt)
+    ]
 
 
 def overview(
@@ -91,7 +130,7 @@ def overview(
             except ValueError as exc:
                 w_err = str(exc)
         chart = library_size_chart(
-            upload_series(session, backbone_hash=u.hash),
+            upload_steps(session, backbone_hash=u.hash, expert_count=u.expert_count),
             budget_bytes=u.budget_bytes,
             whatif_bytes=w_bytes,
             chart_id=f"size-chart-{u.hash[:12]}",
@@ -111,22 +150,45 @@ def overview(
 
 
 # =========================================================================== what-if
+#: Candidates per (backbone, change token): dragging the slider asks again and again of an unchanged catalog.
+_CANDIDATES: OrderedDict[tuple[str, str], list[dict[str, Any]]] = OrderedDict()
+_CANDIDATES_LOCK = threading.Lock()
+_CANDIDATES_KEEP = 8
+
+
 def whatif_candidates(session: Session, *, backbone_hash: str) -> list[dict[str, Any]]:
-    """The live experts of a backbone as API-shaped dicts (the fields ``select_for_budget`` reads)."""
+    """The live experts of a backbone in the shape ``select_for_budget`` reads (API field names).
+
+    ``task_instruction`` carries the normalized form (normalizing it again is a no-op, so
+    the rule groups tasks exactly as on the robot) and ``created_at`` epoch seconds
+    computed by the database: 10,000 rows then cost no per-row string or date parsing.
+    """
+    token = change_token(session)
+    key = (backbone_hash, token)
+    with _CANDIDATES_LOCK:
+        if key in _CANDIDATES:
+            _CANDIDATES.move_to_end(key)
+            return _CANDIDATES[key]
     stmt = select(
         Expert.id,
-        Expert.task_instruction,
         Expert.normalized_instruction,
-        Expert.backbone_hash,
         Expert.size_bytes,
         Expert.success_rate,
-        Expert.created_at,
-        Expert.version,
-        Expert.sha256,
-        Expert.name,
-        Expert.yanked,
+        epoch_seconds(session, Expert.created_at),
     ).where(Expert.backbone_hash == backbone_hash, Expert.yanked == false())
-    return [dict(row._mapping) for row in session.execute(stmt)]
+    rows = [
+        {"id": i, "task_instruction": task, "size_bytes": size, "success_rate": rate, "created_at": float(created), "yanked": False}
+        for i, task, size, rate, created in session.execute(stmt)
+    ]
+    with _CANDIDATES_LOCK:
+        _CANDIDATES[key] = rows
+        while len(_CANDIDATES) > _CANDIDATES_KEEP:
+            _CANDIDATES.popitem(last=False)
+    return rows
+
+
+#: The what-if lists show at most this many experts each (the counts cover all of them).
+WHATIF_SHOWN = 50
 
 
 def what_if(session: Session, *, backbone_hash: str, budget_bytes: int) -> WhatIf:
@@ -136,14 +198,23 @@ def what_if(session: Session, *, backbone_hash: str, budget_bytes: int) -> WhatI
     chosen = budget_rule.select_for_budget(candidates, budget_bytes)
     everything = budget_rule.select_for_budget(candidates, sum(int(c["size_bytes"]) for c in candidates) + 1)
     chosen_ids = {int(c["id"]) for c in chosen}
+    left_out = [c for c in everything if int(c["id"]) not in chosen_ids]
+    shown = [int(c["id"]) for c in (*chosen[:WHATIF_SHOWN], *left_out[:WHATIF_SHOWN])]
+    info = {
+        i: (text, version)
+        for i, text, version in session.execute(
+            select(Expert.id, Expert.task_instruction, Expert.version).where(Expert.id.in_(shown))
+        )
+    } if shown else {}
 
     def row(c: Any) -> WhatIfRow:
+        text, version = info.get(int(c["id"]), (str(c["task_instruction"]), 0))
         return WhatIfRow(
             id=int(c["id"]),
-            instruction=str(c["task_instruction"]),
+            instruction=text,
             size_bytes=int(c["size_bytes"]),
             success_rate=c.get("success_rate"),
-            version=int(c.get("version") or 0),
+            version=int(version),
         )
 
     return WhatIf(
@@ -152,8 +223,12 @@ def what_if(session: Session, *, backbone_hash: str, budget_bytes: int) -> WhatI
         budget_text=budget_text(budget_bytes),
         tasks_total=len(everything),
         bytes_total=sum(int(c["size_bytes"]) for c in everything),
-        selected=tuple(row(c) for c in chosen),
-        left_out=tuple(row(c) for c in everything if int(c["id"]) not in chosen_ids),
+        selected=tuple(row(c) for c in chosen[:WHATIF_SHOWN]),
+        left_out=tuple(row(c) for c in left_out[:WHATIF_SHOWN]),
+        tasks_fit=len(chosen),
+        bytes_used=sum(int(c["size_bytes"]) for c in chosen),
+        selected_ids=tuple(int(c["id"]) for c in chosen),
+        left_out_ids=tuple(int(c["id"]) for c in left_out),
     )
 
 

@@ -33,7 +33,11 @@ class WhatIfRow:
 
 @dataclass(frozen=True)
 class WhatIf:
-    """The answer to "with this budget, which experts would a robot keep?"."""
+    """The answer to "with this budget, which experts would a robot keep?".
+
+    ``selected``/``left_out`` are the first rows of each list, for display; the counts,
+    bytes and id lists cover all of them.
+    """
 
     backbone_hash: str
     budget_bytes: int
@@ -42,14 +46,14 @@ class WhatIf:
     bytes_total: int
     selected: tuple[WhatIfRow, ...]
     left_out: tuple[WhatIfRow, ...]
+    tasks_fit: int
+    bytes_used: int
+    selected_ids: tuple[int, ...]
+    left_out_ids: tuple[int, ...]
 
     @property
-    def tasks_fit(self) -> int:
-        return len(self.selected)
-
-    @property
-    def bytes_used(self) -> int:
-        return sum(r.size_bytes for r in self.selected)
+    def left_out_count(self) -> int:
+        return len(self.left_out_ids)
 
     @property
     def share(self) -> float:
@@ -62,8 +66,8 @@ class WhatIf:
             "tasks_total": self.tasks_total,
             "tasks_fit": self.tasks_fit,
             "bytes_used": self.bytes_used,
-            "selected": [r.id for r in self.selected],
-            "left_out": [r.id for r in self.left_out],
+            "selected": list(self.selected_ids),
+            "left_out": list(self.left_out_ids),
         }
 
 

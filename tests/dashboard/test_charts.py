@@ -11,6 +11,7 @@ from registry.dashboard.charts import (
     evaluation_chart,
     library_size_chart,
     nice_max,
+    steps_from_uploads,
 )
 
 T0 = datetime(2026, 3, 1, 12, 0, tzinfo=timezone.utc)
@@ -22,7 +23,7 @@ def uploads(n: int, *, every: timedelta = timedelta(hours=7), size: int = 26_000
 
 def test_one_point_per_upload_with_the_running_total() -> None:
     ups = uploads(12)
-    c = library_size_chart(ups, budget_bytes=1_000_000_000, chart_id="c", now=T0 + timedelta(days=5))
+    c = library_size_chart(steps_from_uploads(ups), budget_bytes=1_000_000_000, chart_id="c", now=T0 + timedelta(days=5))
     assert len(c.points) == 12
     assert [p.raw for p in c.points] == [float(sum(s for _, s in ups[: i + 1])) for i in range(12)]
     ys = [p.y for p in c.points]
@@ -37,19 +38,19 @@ def test_one_point_per_upload_with_the_running_total() -> None:
 
 def test_large_libraries_are_bucketed_but_keep_the_total() -> None:
     ups = uploads(10_000, every=timedelta(minutes=3), size=1000)
-    c = library_size_chart(ups, budget_bytes=None, chart_id="c", now=T0)
+    c = library_size_chart(steps_from_uploads(ups), budget_bytes=None, chart_id="c", now=T0)
     assert len(c.points) <= MAX_POINTS
     assert c.points[-1].raw == sum(s for _, s in ups)
     assert "experts" in c.points[-1].value
 
 
 def test_a_budget_far_above_the_library_is_a_note_not_a_flat_line() -> None:
-    c = library_size_chart(uploads(3, size=1000), budget_bytes=4_000_000_000, chart_id="c", now=T0)
+    c = library_size_chart(steps_from_uploads(uploads(3, size=1000)), budget_bytes=4_000_000_000, chart_id="c", now=T0)
     (budget,) = c.lines
     assert budget.y is None and "above this scale" in c.note
     assert c.y_max < 10_000
     # Within scale the note is empty and the axis holds the budget.
-    c = library_size_chart(uploads(3, size=1000), budget_bytes=5000, chart_id="c", now=T0)
+    c = library_size_chart(steps_from_uploads(uploads(3, size=1000)), budget_bytes=5000, chart_id="c", now=T0)
     assert c.lines[0].y is not None and not c.note and c.y_max >= 5000
 
 
@@ -60,7 +61,7 @@ def test_what_if_line_and_empty_library() -> None:
 
 
 def test_single_upload_and_tick_labels() -> None:
-    c = library_size_chart(uploads(1), budget_bytes=100_000_000, chart_id="c", now=T0)
+    c = library_size_chart(steps_from_uploads(uploads(1)), budget_bytes=100_000_000, chart_id="c", now=T0)
     assert len(c.points) == 1 and c.x_ticks
     assert all(t.label for t in c.y_ticks) and c.y_ticks[0].label == "0"
 

@@ -92,7 +92,7 @@ def test_overview_chart_is_complete_without_javascript(seeded_registry: Seeded) 
         assert float(svg["data-plot-top"]) <= float(line["y1"]) <= float(svg["data-plot-bottom"])
         # The last point is the whole library.
         sizes = sum(e["size_bytes"] for e in live)
-        assert f"{sizes / 1000:.1f} kB total" in points[-1]["data-value"]
+        assert f"{sizes / 1000:.1f} kB total" in points[-1].text
 
 
 def test_what_if_form_without_javascript_uses_the_robot_rule(seeded_registry: Seeded) -> None:

@@ -126,12 +126,17 @@
     var fig = pt.closest(".chart");
     if (!fig) { return; }
     var title = pt.querySelector("title");
-    if (title) { pt.removeChild(title); } // our tooltip replaces the native one
+    if (title) {
+      // Our tooltip replaces the native one; the text stays on the element.
+      pt.setAttribute("data-tip", title.textContent);
+      pt.removeChild(title);
+    }
+    var parts = (pt.getAttribute("data-tip") || "").split(" — ");
     $all(".point.active", fig).forEach(function (p) { p.classList.remove("active"); });
     pt.classList.add("active");
     var tip = tooltipFor(fig);
-    tip.firstChild.textContent = pt.getAttribute("data-label") || "";
-    tip.lastChild.textContent = pt.getAttribute("data-value") || "";
+    tip.firstChild.textContent = parts[0] || "";
+    tip.lastChild.textContent = parts.slice(1).join(" — ");
     var fr = fig.getBoundingClientRect(), pr = pt.getBoundingClientRect();
     var x = pr.left + pr.width / 2 - fr.left;
     var half = Math.min(160, fr.width / 2);
