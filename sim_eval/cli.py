@@ -4,11 +4,11 @@
 
     coral-eval tasks [--suite coral-tabletop]
     coral-eval record-demos --out demos.npz [--episodes-per-task 40] [--seed 0]
-    coral-eval train-base --demos demos.npz --out base.safetensors [--steps 1500]
-    coral-eval train-experts --base base.safetensors --demos demos.npz --out-dir experts/ [--steps 200]
+    coral-eval train-base --demos demos.npz --out base.safetensors [--steps 1500 --batch-size 64]
+    coral-eval train-experts --base base.safetensors --demos demos.npz --out-dir experts/ [--steps 150]
                              [--push --registry URL --token T]
-    coral-eval train-joint --base base.safetensors --demos demos.npz --out joint.safetensors [--steps 2400]
-    coral-eval train-sequential --base base.safetensors --demos demos.npz --out-dir seq/ [--steps-per-task 150]
+    coral-eval train-joint --base base.safetensors --demos demos.npz --out joint.safetensors [--steps 1800]
+    coral-eval train-sequential --base base.safetensors --demos demos.npz --out-dir seq/ [--steps-per-task 100]
     coral-eval evaluate --model CKPT [--expert FILE] [--episodes 20] [--workers 2]   # local, posts nothing
     coral-eval run --suite coral-tabletop --backbone H (--expert ID ... | --all) --episodes N --workers W
                    --registry URL [--token T] --base-model PATH [--results out.json] [--outbox F]
@@ -216,7 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("record-demos", parents=[common], help="record oracle demonstrations (.npz)")
     p.add_argument("--out", required=True)
-    p.add_argument("--episodes-per-task", type=int, default=40)
+    p.add_argument("--episodes-per-task", type=int, default=30)
     p.add_argument("--tasks", nargs="*")
     p.set_defaults(func=cmd_record_demos)
 
@@ -229,12 +229,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=1500)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--d-model", type=int, default=128)
-    p.set_defaults(func=cmd_train_base)
+    p.set_defaults(func=cmd_train_base, batch_size=64)
 
     p = sub.add_parser("train-experts", parents=[train], help="one LoRA expert per task, in the CORAL expert format")
     p.add_argument("--base", required=True)
     p.add_argument("--out-dir", required=True)
-    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--steps", type=int, default=150)
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--rank", type=int, default=16)
     p.add_argument("--alpha", type=float, default=32.0)
@@ -247,14 +247,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train-joint", parents=[train], help="baseline: full fine-tuning on all tasks at once")
     p.add_argument("--base", required=True)
     p.add_argument("--out", required=True)
-    p.add_argument("--steps", type=int, default=2400)
+    p.add_argument("--steps", type=int, default=1800, help="default: 12 tasks x the experts' 150 steps")
     p.add_argument("--lr", type=float, default=5e-4)
     p.set_defaults(func=cmd_train_joint)
 
     p = sub.add_parser("train-sequential", parents=[train], help="baseline: full fine-tuning task after task")
     p.add_argument("--base", required=True)
     p.add_argument("--out-dir", required=True)
-    p.add_argument("--steps-per-task", type=int, default=150)
+    p.add_argument("--steps-per-task", type=int, default=100)
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--tasks", nargs="*")
     p.set_defaults(func=cmd_train_sequential)

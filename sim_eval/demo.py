@@ -51,10 +51,11 @@ class DemoConfig:
     episodes_per_task: int = 30
     d_model: int = 128
     base_steps: int = 1500
-    expert_steps: int = 200
+    base_batch_size: int = 64
+    expert_steps: int = 150
     joint_steps: int | None = None  # None: n_tasks * expert_steps (the experts' total compute)
-    sequential_steps: int = 150
-    batch_size: int = 32
+    sequential_steps: int = 100
+    batch_size: int = 32  # experts, joint and sequential fine-tuning
     eval_episodes: int = 20
     workers: int = 2
     suite: str = "coral-tabletop"
@@ -63,7 +64,7 @@ class DemoConfig:
     def quick(cls) -> DemoConfig:
         return cls(
             tasks=("push-red-left", "push-red-right", "push-blue-left"),
-            episodes_per_task=6, d_model=32, base_steps=60, expert_steps=30, sequential_steps=20,
+            episodes_per_task=6, d_model=32, base_steps=60, base_batch_size=16, expert_steps=30, sequential_steps=20,
             batch_size=16, eval_episodes=4, workers=2,
         )
 
@@ -215,7 +216,7 @@ def run_demo(
         demos.save(work / "demos.npz")
         timer.step(f"{len(demos)} demonstration samples recorded ({cfg.episodes_per_task} episodes x {len(tasks)} tasks)")
 
-        base, res = train_base(demos, steps=cfg.base_steps, batch_size=cfg.batch_size, d_model=cfg.d_model)
+        base, res = train_base(demos, steps=cfg.base_steps, batch_size=cfg.base_batch_size, d_model=cfg.d_model)
         base_path = save_policy(base, work / "base.safetensors")
         h = backbone_hash(base)
         _register_backbone(client, registry.url, token, backbone_hash=h, name=f"{cfg.suite}-base", param_count=count_parameters(base), size_bytes=base_path.stat().st_size)
