@@ -73,6 +73,7 @@ class DownloadResult:
     downloaded_bytes: int
     resumed_from: int
     attempts: int
+    verify_seconds: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -376,6 +377,10 @@ class RegistryClient:
         if final.exists() and final.stat().st_size == size and _sha256_file(final) == sha:
             return DownloadResult(final, sha, size, 0, 0, 0)
 
+        what = f"expert {expert_id} ({format_size(size)})"
+        _check_disk(partial.parent, size - (partial.stat().st_size if partial.exists() else 0), what=what)
+        # The lock file stays (empty): unlinking a lock file others may be waiting on lets
+        # two writers in at once.
         lock_path = partial.with_name(partial.name + ".lock")
         with open(lock_path, "a+") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)  # one writer per partial; a second process waits here
@@ -385,10 +390,12 @@ class RegistryClient:
             if have > size:
                 partial.unlink()
                 have = 0
-            _check_disk(partial.parent, size - have, what=f"expert {expert_id} ({format_size(size)})")
+            _check_disk(partial.parent, size - have, what=what)
             resumed_from = have
             downloaded, attempts = self._fetch_into(expert_id, sha, size, partial, progress=progress, rate_limit=rate_limit)
+            tv = time.perf_counter()
             actual = _sha256_file(partial)
+            verify_s = time.perf_counter() - tv
             if actual != sha or partial.stat().st_size != size:
                 got = partial.stat().st_size
                 partial.unlink()
@@ -402,15 +409,13 @@ class RegistryClient:
                 os.fsync(fh.fileno())
             os.replace(partial, final)
             _fsync_dir(final.parent)
-        with contextlib.suppress(FileNotFoundError):
-            lock_path.unlink()
-        return DownloadResult(final, sha, size, downloaded, resumed_from, attempts)
+        return DownloadResult(final, sha, size, downloaded, resumed_from, attempts, verify_s)
 
     def _fetch_into(self, expert_id: int, sha: str, size: int, partial: Path, *, progress: bool | None,
                     rate_limit: int | None) -> tuple[int, int]:
         """Append the missing bytes to ``partial``, resuming after errors. Returns (bytes moved, attempts)."""
         path = f"/experts/{expert_id}/file"
-        moved = 0
+        moved = [0]  # bytes written to disk, updated chunk by chunk (an error mid-body keeps the count)
         attempts = 0
         failures = 0
         bar = _progress_bar(size, partial.stat().st_size if partial.exists() else 0, progress, f"expert {expert_id}")
@@ -418,7 +423,7 @@ class RegistryClient:
             while True:
                 have = partial.stat().st_size if partial.exists() else 0
                 if have >= size:
-                    return moved, attempts
+                    return moved[0], attempts
                 attempts += 1
                 headers = {"Accept-Encoding": "identity"}
                 if have:
@@ -445,7 +450,7 @@ class RegistryClient:
                             if bar is not None:
                                 bar.reset(total=size)
                         with open(partial, mode) as out:
-                            moved += self._copy(resp, out, bar, rate_limit)
+                            self._copy(resp, out, bar, rate_limit, moved)
                             out.flush()
                 except (httpx.TransportError, _Retryable) as exc:
                     failures += 1
@@ -460,21 +465,22 @@ class RegistryClient:
             if bar is not None:
                 bar.close()
 
-    def _copy(self, resp: httpx.Response, out: IO[bytes], bar: Any, rate_limit: int | None) -> int:
-        moved = 0
+    def _copy(self, resp: httpx.Response, out: IO[bytes], bar: Any, rate_limit: int | None, moved: list[int]) -> None:
+        start = moved[0]
         t0 = time.monotonic()
-        for chunk in resp.iter_raw(CHUNK if not rate_limit else max(1024, min(CHUNK, rate_limit // 10))):
+        # iter_raw() without a size hands over bytes as they arrive, so a cut connection
+        # loses nothing that reached us.
+        for chunk in resp.iter_raw():
             out.write(chunk)
-            moved += len(chunk)
+            moved[0] += len(chunk)
             self.bytes_downloaded += len(chunk)
             if bar is not None:
                 bar.update(len(chunk))
             if rate_limit:
-                ahead = moved / rate_limit - (time.monotonic() - t0)
+                ahead = (moved[0] - start) / rate_limit - (time.monotonic() - t0)
                 if ahead > 0:
                     out.flush()  # what is on disk survives a kill; the next pull resumes from it
                     time.sleep(ahead)
-        return moved
 
 
 class _Retryable(Exception):
