@@ -75,8 +75,7 @@ def cmd_train_base(args: argparse.Namespace) -> int:
 
 
 def cmd_train_experts(args: argparse.Namespace) -> int:
-    from manager.hashing import backbone_hash
-
+    from sim_eval.compat import backbone_hash
     from sim_eval.demos import DemoSet
     from sim_eval.lora import write_lora_expert
     from sim_eval.policy import load_policy

@@ -183,9 +183,9 @@ def run_demo(
 ) -> dict[str, Any]:
     """Run the whole loop; returns the summary (also written to ``<data_dir>/demo-results.json``)."""
     import torch
-    from manager.hashing import backbone_hash
 
     from manager.client import RegistryClient
+    from sim_eval.compat import backbone_hash
     from sim_eval.demos import EVAL_SEED_BASE, record_demos
     from sim_eval.jobs import EvalConfig, RolloutPool, evaluate_checkpoint, mean_rate, run_job
     from sim_eval.lora import write_lora_expert

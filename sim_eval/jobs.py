@@ -146,10 +146,9 @@ def load_model(spec: ModelSpec) -> Any:
 
     model = load_policy(spec.checkpoint)
     if spec.expert is not None:
-        from manager.merge import ExpertManager
+        from sim_eval.compat import expert_manager
 
-        manager = ExpertManager(model, backbone_hash=spec.backbone_hash)
-        manager.activate(Path(spec.expert))
+        expert_manager(model, spec.backbone_hash).activate(Path(spec.expert))
     return model
 
 
@@ -359,13 +358,12 @@ def _activate(
     evaluates (an older version, say), the requested one is activated by id instead and
     the routing outcome is recorded, so the posted number is always the requested expert's.
     """
-    from manager.merge import ExpertManager
-
     from manager.cache import ExpertCache
     from manager.resolver import RegistryResolver
+    from sim_eval.compat import expert_manager
 
     resolver = RegistryResolver(client, ExpertCache(cache_dir), backbone_hash=backbone, progress=False, mark_active=False)
-    manager = ExpertManager(base_model, backbone_hash=backbone, resolver=resolver)
+    manager = expert_manager(base_model, backbone, resolver)
     query = str(expert["task_instruction"])
     routing: dict[str, Any] = {"method": "id"}
     if route:
@@ -390,8 +388,7 @@ def _activate(
 # ============================================================================ the job
 def run_job(config: EvalConfig) -> JobReport:
     """Evaluate experts (and the base) and post each complete result; see the module docstring."""
-    from manager.hashing import backbone_hash
-
+    from sim_eval.compat import backbone_hash, using_standins
     from sim_eval.policy import load_policy
 
     config.validate()
@@ -420,7 +417,7 @@ def run_job(config: EvalConfig) -> JobReport:
     report = JobReport(config={
         "suite": suite.name, "suite_version": suite.version, "backbone": backbone, "episodes": config.episodes,
         "workers": config.workers, "seeds": seeds, "registry": config.registry, "execute": config.execute,
-        "simulator_version": simulator_version(),
+        "simulator_version": simulator_version(), "merge_engine": "stand-in" if using_standins() else "manager.merge",
     })
     outbox = Outbox(config.outbox)
     cache_dir = Path(config.cache_dir) if config.cache_dir else None  # None: the robot's cache (CORAL_CACHE_DIR)

@@ -38,7 +38,7 @@ class Trained:
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory: pytest.TempPathFactory) -> Trained:
-    from manager.hashing import backbone_hash
+    from sim_eval.compat import backbone_hash
 
     root = tmp_path_factory.mktemp("sim-trained")
     demos = record_demos(tasks=TASKS, episodes_per_task=4)
