@@ -174,7 +174,14 @@ def time_fcp(base: str, paths: dict[str, str], loads: int) -> dict[str, Any]:
                     page = ctx.new_page()
                     page.goto(base + path, wait_until="load")
                     fcp = page.evaluate(
-                        "() => { const e = performance.getEntriesByName('first-contentful-paint')[0]; return e ? e.startTime : null; }"
+                        """() => new Promise((resolve) => {
+                            const done = (e) => resolve(e ? e.startTime : null);
+                            const seen = performance.getEntriesByName('first-contentful-paint')[0];
+                            if (seen) { done(seen); return; }
+                            new PerformanceObserver((list) => done(list.getEntriesByName('first-contentful-paint')[0]))
+                                .observe({ type: 'paint', buffered: true });
+                            setTimeout(() => done(null), 5000);
+                        })"""
                     )
                     nav = page.evaluate("() => performance.getEntriesByType('navigation')[0].domContentLoadedEventEnd")
                     if fcp is not None:

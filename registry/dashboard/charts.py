@@ -18,6 +18,7 @@ Two charts:
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -117,7 +118,7 @@ def compact_size(n: float) -> str:
     """Axis labels: ``200 MB``, ``1.5 GB`` (no trailing ``.0``)."""
     if n <= 0:
         return "0"
-    text = format_size(int(round(n)))
+    text = format_size(round(n))
     number, _, unit = text.partition(" ")
     if number.endswith(".0"):
         number = number[:-2]
@@ -298,7 +299,7 @@ def library_size_chart(
     area = ""
     if points:
         seg = [f"M{_r(points[0].x)},{_r(bottom)}", f"V{_r(points[0].y)}"]
-        for prev, p in zip(points, points[1:], strict=False):
+        for prev, p in itertools.pairwise(points):
             seg.append(f"H{_r(p.x)}")
             if p.y != prev.y:
                 seg.append(f"V{_r(p.y)}")
@@ -353,7 +354,7 @@ def library_size_chart(
 
 
 def _frange(start: float, stop: float, step: float) -> list[float]:
-    n = int(round((stop - start) / step))
+    n = round((stop - start) / step)
     return [start + i * step for i in range(n + 1)]
 
 

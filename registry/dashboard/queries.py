@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from typing import Any
 
-from sqlalchemy import ColumnElement, Integer, Select, case, cast, false, func, select
+from sqlalchemy import ColumnElement, Integer, case, cast, false, func, select
 from sqlalchemy.orm import Session, aliased
 
 from registry import crud
@@ -57,7 +57,7 @@ def base_success_of(details: dict[str, Any] | None) -> float | None:
 
 
 # =========================================================================== overview
-def epoch_seconds(session: Session, column: Any) -> ColumnElement[float]:
+def epoch_seconds(session: Session, column: Any) -> ColumnElement[Any]:
     """Seconds since 1970 of a UTC datetime column, computed by the database (no per-row parsing in Python).
 
     SQLite stores ``UTCDateTime`` as naive UTC text, which ``julianday`` reads; PostgreSQL has ``extract``.
@@ -67,7 +67,7 @@ def epoch_seconds(session: Session, column: Any) -> ColumnElement[float]:
     return func.extract("epoch", column)
 
 
-def _int_floor(session: Session, value: ColumnElement[float]) -> ColumnElement[int]:
+def _int_floor(session: Session, value: ColumnElement[Any]) -> ColumnElement[int]:
     # CAST truncates on SQLite (exact floor for the non-negative values here); PostgreSQL's CAST rounds.
     if session.get_bind().dialect.name == "sqlite":
         return cast(value, Integer)
@@ -85,11 +85,11 @@ def upload_steps(session: Session, *, backbone_hash: str, expert_count: int, max
     if expert_count <= max_points:
         rows = session.execute(select(Expert.created_at, Expert.size_bytes).where(*live).order_by(Expert.created_at, Expert.id))
         return [Step(created, int(size), 1) for created, size in rows]
-    ep = epoch_seconds(session, Expert.created_at)
-    lo, hi = session.execute(select(func.min(ep), func.max(ep)).where(*live)).one()
-    if lo is None:
+    first, last = session.execute(select(func.min(Expert.created_at), func.max(Expert.created_at)).where(*live)).one()
+    if first is None or last is None:
         return []
-    start, width = bucket_edges(float(lo), float(hi), max_points)
+    ep = epoch_seconds(session, Expert.created_at)
+    start, width = bucket_edges(first.timestamp(), last.timestamp(), max_points)
     raw = _int_floor(session, (ep - start) / width)
     bucket = case((raw > max_points - 1, max_points - 1), else_=raw).label("bucket")
     stmt = (
@@ -150,10 +150,11 @@ def overview(
 
 
 # =========================================================================== what-if
-#: Candidates per (backbone, change token): dragging the slider asks again and again of an unchanged catalog.
-_CANDIDATES: OrderedDict[tuple[str, str], list[dict[str, Any]]] = OrderedDict()
-_CANDIDATES_LOCK = threading.Lock()
-_CANDIDATES_KEEP = 8
+#: Each task's best expert, per (backbone, change token): dragging the slider asks again and again
+#: of an unchanged catalog, so the 10,000-row read and the grouping happen once per change.
+_BEST: OrderedDict[tuple[str, str], list[dict[str, Any]]] = OrderedDict()
+_BEST_LOCK = threading.Lock()
+_BEST_KEEP = 8
 
 
 def whatif_candidates(session: Session, *, backbone_hash: str) -> list[dict[str, Any]]:
@@ -163,12 +164,6 @@ def whatif_candidates(session: Session, *, backbone_hash: str) -> list[dict[str,
     the rule groups tasks exactly as on the robot) and ``created_at`` epoch seconds
     computed by the database: 10,000 rows then cost no per-row string or date parsing.
     """
-    token = change_token(session)
-    key = (backbone_hash, token)
-    with _CANDIDATES_LOCK:
-        if key in _CANDIDATES:
-            _CANDIDATES.move_to_end(key)
-            return _CANDIDATES[key]
     stmt = select(
         Expert.id,
         Expert.normalized_instruction,
@@ -176,15 +171,31 @@ def whatif_candidates(session: Session, *, backbone_hash: str) -> list[dict[str,
         Expert.success_rate,
         epoch_seconds(session, Expert.created_at),
     ).where(Expert.backbone_hash == backbone_hash, Expert.yanked == false())
-    rows = [
+    return [
         {"id": i, "task_instruction": task, "size_bytes": size, "success_rate": rate, "created_at": float(created), "yanked": False}
         for i, task, size, rate, created in session.execute(stmt)
     ]
-    with _CANDIDATES_LOCK:
-        _CANDIDATES[key] = rows
-        while len(_CANDIDATES) > _CANDIDATES_KEEP:
-            _CANDIDATES.popitem(last=False)
-    return rows
+
+
+def best_per_task(session: Session, *, backbone_hash: str) -> list[dict[str, Any]]:
+    """What a robot with unlimited room keeps: each task's best expert, best first (cached per change).
+
+    The rule only ever keeps a task's best expert and walks them in this order, so
+    ``select_for_budget(best, B) == select_for_budget(all, B)`` for every budget B;
+    ``tests/dashboard`` checks the what-if answers against the rule on the full API list.
+    """
+    key = (backbone_hash, change_token(session))
+    with _BEST_LOCK:
+        if key in _BEST:
+            _BEST.move_to_end(key)
+            return _BEST[key]
+    candidates = whatif_candidates(session, backbone_hash=backbone_hash)
+    best = [dict(c) for c in budget_rule.select_for_budget(candidates, sum(int(c["size_bytes"]) for c in candidates) + 1)]
+    with _BEST_LOCK:
+        _BEST[key] = best
+        while len(_BEST) > _BEST_KEEP:
+            _BEST.popitem(last=False)
+    return best
 
 
 #: The what-if lists show at most this many experts each (the counts cover all of them).
@@ -194,9 +205,8 @@ WHATIF_SHOWN = 50
 def what_if(session: Session, *, backbone_hash: str, budget_bytes: int) -> WhatIf:
     """Which experts a robot with ``budget_bytes`` would keep, and the best ones that would not fit."""
     crud.get_backbone(session, hash=backbone_hash)
-    candidates = whatif_candidates(session, backbone_hash=backbone_hash)
-    chosen = budget_rule.select_for_budget(candidates, budget_bytes)
-    everything = budget_rule.select_for_budget(candidates, sum(int(c["size_bytes"]) for c in candidates) + 1)
+    everything = best_per_task(session, backbone_hash=backbone_hash)
+    chosen = budget_rule.select_for_budget(everything, budget_bytes)
     chosen_ids = {int(c["id"]) for c in chosen}
     left_out = [c for c in everything if int(c["id"]) not in chosen_ids]
     shown = [int(c["id"]) for c in (*chosen[:WHATIF_SHOWN], *left_out[:WHATIF_SHOWN])]
@@ -280,7 +290,7 @@ def experts_page(session: Session, *, state: TableState) -> TablePage:
     desc = state.order == "desc"
     needs_base = state.sort in ("base", "gain")
 
-    stmt: Select[Any] = select(*_ROW_COLUMNS).join(Backbone, Backbone.hash == Expert.backbone_hash).where(*conds)
+    stmt: Any = select(*_ROW_COLUMNS).join(Backbone, Backbone.hash == Expert.backbone_hash).where(*conds)
     base_col: ColumnElement[Any] | None = None
     if needs_base:
         latest = _latest_evaluation_ids()
@@ -289,7 +299,7 @@ def experts_page(session: Session, *, state: TableState) -> TablePage:
         stmt = stmt.add_columns(base_col.label("base")).outerjoin(latest, latest.c.expert_id == Expert.id).outerjoin(
             ev, ev.id == latest.c.eval_id
         )
-    sort_expr: dict[str, ColumnElement[Any]] = {
+    sort_expr: dict[str, Any] = {
         "instruction": Expert.normalized_instruction,
         "backbone": Backbone.name,
         "rank": Expert.rank,

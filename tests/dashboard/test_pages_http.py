@@ -73,7 +73,7 @@ def test_overview_numbers_are_the_stats_endpoint(seeded_registry: Seeded) -> Non
         assert b["expert_count"] == len(live)
         assert b["total_bytes"] == sum(e["size_bytes"] for e in live)
         assert b["task_count"] == len({e["normalized_instruction"] for e in live})
-    small = [b for b in stats["backbones"] if b["name"] == "tiny-vla-0.1b"][0]
+    small = next(b for b in stats["backbones"] if b["name"] == "tiny-vla-0.1b")
     assert small["budget_source"] == "default" and small["budget_bytes"] == DEFAULT_BUDGET
 
 

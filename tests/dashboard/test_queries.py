@@ -114,9 +114,10 @@ def test_what_if_candidates_choose_what_the_api_shape_chooses(db: Database) -> N
             for row in session.query(Expert).filter(Expert.backbone_hash == BB, Expert.yanked.is_(False))
         ]
         for budget_bytes in (0, 50_000, 400_000, 2_000_000, 10**9):
-            assert [c["id"] for c in budget.select_for_budget(candidates, budget_bytes)] == [
-                e["id"] for e in budget.select_for_budget(api, budget_bytes)
-            ], budget_bytes
+            expected = [e["id"] for e in budget.select_for_budget(api, budget_bytes)]
+            assert [c["id"] for c in budget.select_for_budget(candidates, budget_bytes)] == expected, budget_bytes
+            # The page's answer (from the cached per-task bests) is the rule on the full list.
+            assert list(queries.what_if(session, backbone_hash=BB, budget_bytes=budget_bytes).selected_ids) == expected
         w = queries.what_if(session, backbone_hash=BB, budget_bytes=400_000)
     assert w.bytes_used <= 400_000 and w.tasks_fit == len(w.selected_ids)
     assert w.tasks_total == len({e["normalized_instruction"] for e in _live(db, BB)})
