@@ -249,6 +249,7 @@ class FetchResult:
     resumed_from: int = 0
     evicted: list[str] = field(default_factory=list)
     seconds: float = 0.0
+    verify_seconds: float = 0.0  # the integrity check's share of ``seconds``
 
 
 @dataclass(frozen=True)
@@ -623,12 +624,14 @@ class ExpertCache:
         sha = _check_sha(str(expert["sha256"]))
         size = int(expert["size_bytes"])
         with self.blob_lock(sha):
+            tv = time.perf_counter()
             path = self.path_for(sha)
+            verify_s = time.perf_counter() - tv
             if path is not None:
                 self.record_expert(expert, registry=registry)
                 if pin:
                     self.pin(sha)
-                return FetchResult(path, sha, True, seconds=time.perf_counter() - t0)
+                return FetchResult(path, sha, True, seconds=time.perf_counter() - t0, verify_seconds=verify_s)
             if client is None:
                 raise OfflineError(
                     f"expert {expert.get('id')} ({sha[:12]}…) is not in the cache at {self.root} and the registry is not used (offline)",
@@ -645,7 +648,7 @@ class ExpertCache:
             if pin:
                 self.pin(sha)
             return FetchResult(result.path, sha, False, result.downloaded_bytes, result.resumed_from, evicted,
-                               time.perf_counter() - t0)
+                               time.perf_counter() - t0, verify_s + result.verify_seconds)
 
     # ------------------------------------------------------------------ pins / actives
     def pin(self, sha256: str) -> None:
@@ -718,6 +721,9 @@ class ExpertCache:
         with self.blob_lock(sha):
             row = self._blob_row(sha)
             freed = int(row["size"]) if row else 0
+            if row is None and not self.blob_path(sha).exists() and not self.partial_path(sha).exists():
+                raise NotFoundError(f"blob {sha[:12]}… is not in the cache at {self.root}", field="sha256",
+                                    fix="`coral-pull ls` lists what the cache holds.")
             with self._tx() as db:
                 db.execute("DELETE FROM blobs WHERE sha256 = ?", (sha,))
                 db.execute("DELETE FROM active WHERE sha256 = ?", (sha,))
