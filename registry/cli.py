@@ -22,6 +22,7 @@ the exit code.
 from __future__ import annotations
 
 import argparse
+import copy
 import importlib
 import importlib.util
 import json
@@ -69,8 +70,14 @@ def cmd_serve(args: argparse.Namespace) -> int:
         f"coral: catalog {_redact(settings.database_url)} at revision {revision}; blobs in {settings.storage_url}",
         flush=True,
     )
+    # uvicorn's logging setup plus our "registry.*" loggers on the same handler.
+    from uvicorn.config import LOGGING_CONFIG
+
+    log_config = copy.deepcopy(LOGGING_CONFIG)
+    log_config["loggers"]["registry"] = {"handlers": ["default"], "level": settings.log_level.upper(), "propagate": False}
     uvicorn.run(
         "registry.app:create_app_from_env",
+        log_config=log_config,
         factory=True,
         host=settings.host,
         port=settings.port,

@@ -289,7 +289,12 @@ def list_experts(
             stmt = stmt.where(or_(expr > value, and_(expr == value, Expert.id > last_id)))
     order = (expr.desc(), Expert.id.desc()) if descending else (expr.asc(), Expert.id.asc())
     rows = list(session.scalars(stmt.order_by(*order).limit(limit + 1)))
-    count = (session.scalar(select(func.count(Expert.id)).where(*conds)) or 0) if with_count else -1
+    if not with_count:
+        count = -1
+    elif cursor is None and len(rows) <= limit:
+        count = len(rows)  # the first page holds every match: no COUNT query (the exact-lookup fast path)
+    else:
+        count = session.scalar(select(func.count(Expert.id)).where(*conds)) or 0
     nxt = None
     if len(rows) > limit:
         last = rows[limit - 1]

@@ -13,12 +13,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import AsyncIterator
 from typing import Annotated
 
 from fastapi import Depends, Request
 from fastapi.security import HTTPBearer
 from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
 
 from registry.auth import Principal, authenticate, require_scope
 from registry.db import Database
@@ -29,17 +30,19 @@ from registry.store import BlobStore
 bearer_scheme = HTTPBearer(auto_error=False, description="A CORAL token: `coral token create --name N --scope S`.")
 
 
-def get_settings(request: Request) -> Settings:
+# The cheap dependencies are `async def` so FastAPI runs them on the event loop
+# instead of hopping to the thread pool for each (that hop is most of a lookup's cost).
+async def get_settings(request: Request) -> Settings:
     settings: Settings = request.app.state.settings
     return settings
 
 
-def get_db(request: Request) -> Database:
+async def get_db(request: Request) -> Database:
     db: Database = request.app.state.db
     return db
 
 
-def get_store(request: Request) -> BlobStore:
+async def get_store(request: Request) -> BlobStore:
     store: BlobStore = request.app.state.store
     return store
 
@@ -49,43 +52,54 @@ DatabaseDep = Annotated[Database, Depends(get_db)]
 StoreDep = Annotated[BlobStore, Depends(get_store)]
 
 
-def get_session(db: DatabaseDep) -> Iterator[Session]:
-    with db.read_sessions() as session:
+async def get_session(db: DatabaseDep) -> AsyncIterator[Session]:
+    # Creating a session does no I/O; closing it (rollback, connection back to the pool) may.
+    session = db.read_sessions()
+    try:
         yield session
+    finally:
+        await run_in_threadpool(session.close)
 
 
-def get_write_session(db: DatabaseDep) -> Iterator[Session]:
-    with db.write_sessions() as session:
+async def get_write_session(db: DatabaseDep) -> AsyncIterator[Session]:
+    session = db.write_sessions()
+    try:
         yield session
+    finally:
+        await run_in_threadpool(session.close)
 
 
 SessionDep = Annotated[Session, Depends(get_session)]
 WriteSessionDep = Annotated[Session, Depends(get_write_session)]
 
 
-def get_principal(request: Request, db: DatabaseDep, _: Annotated[object, Depends(bearer_scheme)]) -> Principal | None:
+async def get_principal(request: Request, db: DatabaseDep, _: Annotated[object, Depends(bearer_scheme)]) -> Principal | None:
     header = request.headers.get("authorization")
     if header is None:
         return None
-    # A short session of its own: the token check must not hold a connection for the whole request.
-    with db.read() as session:
-        return authenticate(session, header)
+
+    def check() -> Principal | None:
+        # A short session of its own: the token check must not hold a connection for the whole request.
+        with db.read() as session:
+            return authenticate(session, header)
+
+    return await run_in_threadpool(check)
 
 
 PrincipalDep = Annotated[Principal | None, Depends(get_principal)]
 
 
-def require_read(principal: PrincipalDep, settings: SettingsDep) -> Principal | None:
+async def require_read(principal: PrincipalDep, settings: SettingsDep) -> Principal | None:
     if settings.require_read_token:
         return require_scope(principal, "read")
     return principal
 
 
-def require_write(principal: PrincipalDep) -> Principal:
+async def require_write(principal: PrincipalDep) -> Principal:
     return require_scope(principal, "write")
 
 
-def require_admin(principal: PrincipalDep) -> Principal:
+async def require_admin(principal: PrincipalDep) -> Principal:
     return require_scope(principal, "admin")
 
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import logging
 import re
+import time
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Path, Query, Request, Response, status
@@ -26,6 +28,7 @@ from registry.errors import BlobMissingError
 from registry.schemas import ExpertList, ExpertPublic, ExpertSort
 from registry.uploads import ingest
 
+log = logging.getLogger("registry.upload")
 router = APIRouter(prefix="/experts", tags=["experts"])
 ExpertId = Annotated[int, Path(ge=1, le=2**31 - 1, description="The expert's id.")]
 
@@ -70,9 +73,11 @@ async def upload_expert(
     request: Request, principal: WriteDep, db: DatabaseDep, store: StoreDep, settings: SettingsDep
 ) -> JSONResponse:
     """Upload an expert file: streamed to disk while hashed, validated without torch, stored once."""
+    t0 = time.perf_counter()
     received = await receive_upload(
         request, store, max_file_bytes=settings.max_upload_bytes, max_metadata_bytes=settings.max_metadata_bytes
     )
+    t1 = time.perf_counter()
     result = await run_in_threadpool(
         lambda: ingest(
             db=db,
@@ -82,6 +87,11 @@ async def upload_expert(
             declared_raw=received.metadata,
             uploader=principal.name,
         )
+    )
+    log.info(
+        "upload by %s: %d bytes streamed in %.2fs, validated and stored in %.2fs (%s, expert %d)",
+        principal.name, received.writer.size, t1 - t0, time.perf_counter() - t1,
+        "new" if result.created else "existing", result.expert.id,
     )
     body = ExpertPublic.model_validate(result.expert).model_dump(mode="json")
     code = status.HTTP_201_CREATED if result.created else status.HTTP_200_OK
