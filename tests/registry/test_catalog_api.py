@@ -270,3 +270,13 @@ def test_openapi_lists_the_api(reg: Reg) -> None:
         assert methods <= set(paths[path]), path
     assert "multipart/form-data" in paths["/api/v1/experts"]["post"]["requestBody"]["content"]
     assert httpx.get(f"{reg.live.url}/docs", timeout=10).status_code == 200
+
+
+def test_cors_is_off_by_default(reg: Reg) -> None:
+    origin = {"Origin": "http://evil.example"}
+    r = reg.get("/experts", headers=origin)
+    assert r.status_code == 200 and "access-control-allow-origin" not in r.headers
+    pre = reg.http.options(
+        f"{reg.api}/experts", headers={**origin, "Access-Control-Request-Method": "POST"}
+    )
+    assert "access-control-allow-origin" not in pre.headers
