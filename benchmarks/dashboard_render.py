@@ -208,6 +208,7 @@ def main() -> int:
     ap.add_argument("--output", type=Path, default=RESULTS)
     args = ap.parse_args()
 
+    load_before = os.getloadavg()[0]
     rng = random.Random(args.seed)
     with tempfile.TemporaryDirectory(prefix="coral-dash-bench-") as tmp:
         data = Path(tmp) / "data"
@@ -218,27 +219,28 @@ def main() -> int:
             with httpx.Client(base_url=reg.url, timeout=60) as client:
                 some = client.get("/api/v1/experts", params={"limit": 1}).json()["data"][0]["id"]
                 stats = client.get("/api/v1/stats").json()
+                bb = stats["backbones"][0]["hash"]
                 pages = {
-                    "overview  /": "/",
-                    "experts   /experts": "/experts",
-                    "experts   sort=gain desc": "/experts?sort=gain&order=desc",
-                    "experts   sort=success asc": "/experts?sort=success&order=asc",
-                    "experts   q=black bowl": "/experts?q=black+bowl",
-                    "experts   page 150 (offset 7450)": "/experts?page=150",
-                    "expert    /experts/{id}": f"/experts/{some}",
-                    "what-if   fragment 2GB": f"/dashboard/what-if?backbone={stats['backbones'][0]['hash']}&budget=2GB",
-                    "api       /api/v1/stats": "/api/v1/stats",
-                    "poll      /dashboard/changes": "/dashboard/changes",
+                    "overview": ("overview  /", "/"),
+                    "experts": ("experts   /experts", "/experts"),
+                    "experts_sort_gain": ("experts   sort=gain desc", "/experts?sort=gain&order=desc"),
+                    "experts_sort_success": ("experts   sort=success asc", "/experts?sort=success&order=asc"),
+                    "experts_filter_q": ("experts   q=black bowl", "/experts?q=black+bowl"),
+                    "experts_page_150": ("experts   page 150 (offset 7450)", "/experts?page=150"),
+                    "expert": ("expert    /experts/{id}", f"/experts/{some}"),
+                    "what_if": ("what-if   fragment, 2GB", f"/dashboard/what-if?backbone={bb}&budget=2GB"),
+                    "api_stats": ("api       /api/v1/stats", "/api/v1/stats"),
+                    "poll": ("poll      /dashboard/changes", "/dashboard/changes"),
                 }
-                http = {name: time_http(client, path, args.repeat) for name, path in pages.items()}
+                http = {key: {"path": path, **time_http(client, path, args.repeat)} for key, (_, path) in pages.items()}
             browser: dict[str, Any] = {"skipped": "--no-browser"}
             if not args.no_browser:
                 browser = time_fcp(reg.url, {"overview": "/", "experts": "/experts"}, args.loads)
 
-    print()
+    print(f"\nload average (1 min) {load_before:.2f} before, {os.getloadavg()[0]:.2f} after, on {os.cpu_count()} CPUs")
     print(f"{'page':<32} {'median ms':>10} {'p99 ms':>10} {'HTML kB':>9}")
-    for name, r in http.items():
-        print(f"{name:<32} {r['median_ms']:>10.1f} {r['p99_ms']:>10.1f} {r['bytes'] / 1000:>9.1f}")
+    for key, r in http.items():
+        print(f"{pages[key][0]:<32} {r['median_ms']:>10.1f} {r['p99_ms']:>10.1f} {r['bytes'] / 1000:>9.1f}")
     if "skipped" in browser:
         print(f"\nbrowser: skipped ({browser['skipped']})")
     else:
@@ -249,7 +251,12 @@ def main() -> int:
     result = {
         "benchmark": "dashboard_render",
         "when": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "machine": {"python": platform.python_version(), "platform": platform.platform(), "cpus": os.cpu_count()},
+        "machine": {
+            "python": platform.python_version(),
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+            "load_average_1m": {"before": round(load_before, 2), "after": round(os.getloadavg()[0], 2)},
+        },
         "catalog": seeded,
         "http": http,
         "browser": browser,

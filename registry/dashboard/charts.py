@@ -36,7 +36,7 @@ _TIME_STEPS = (
     0.1, 0.2, 0.5, 1, 2, 5, 10, 15, 30,
     60, 120, 300, 600, 900, 1800,
     3600, 2 * 3600, 3 * 3600, 6 * 3600, 12 * 3600,
-    86400, 2 * 86400, 7 * 86400, 14 * 86400, 30 * 86400, 91 * 86400, 182 * 86400, 365 * 86400,
+    86400, 2 * 86400, 7 * 86400, 14 * 86400, 30 * 86400, 61 * 86400, 91 * 86400, 182 * 86400, 365 * 86400,
 )
 
 
@@ -150,7 +150,7 @@ def nice_max(value: float, target: int = 5) -> tuple[float, float]:
 
 def _time_ticks(t0: float, t1: float, x_of: _Scale) -> tuple[Tick, ...]:
     span = max(t1 - t0, 1.0)
-    step = next((s for s in _TIME_STEPS if span / s <= 6), _TIME_STEPS[-1])
+    step = next((s for s in _TIME_STEPS if span / s <= 7), _TIME_STEPS[-1])
     if step < 1:
         fmt = "%H:%M:%S.%f"
     elif step < 60:

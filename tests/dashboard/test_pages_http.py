@@ -7,7 +7,9 @@ answer must be the robot's budget rule applied to the API's own expert list.
 
 from __future__ import annotations
 
+import hashlib
 import re
+from pathlib import Path
 from typing import Any
 
 import httpx
@@ -16,6 +18,7 @@ import pytest
 from registry.dashboard.budget import select_for_budget
 from tests.dashboard.conftest import DEFAULT_BUDGET, Seeded
 from tests.dashboard.htmlq import Page
+from tests.support.server import LiveRegistry
 
 
 def get(s: Seeded, path: str, **params: Any) -> httpx.Response:
@@ -205,8 +208,6 @@ def test_expert_page_shows_what_a_robot_needs(seeded_registry: Seeded) -> None:
     assert len(p.find("circle", within=svg)) == evals["count"] == 3
     (link,) = p.find("a", data_download=True)
     r = httpx.get(s.url + link["href"], timeout=30)
-    import hashlib
-
     assert r.status_code == 200 and hashlib.sha256(r.content).hexdigest() == e["sha256"]
     assert get(s, "/experts/999999").status_code == 404
     assert get(s, "/experts/not-a-number").status_code == 404
@@ -244,3 +245,24 @@ def test_change_token_moves_when_the_catalog_does(seeded_registry: Seeded) -> No
     r = httpx.put(f"{s.reg.api}/backbones/{h}/budget", json={"budget_bytes": 2_000_000}, headers=s.admin, timeout=30)
     assert r.status_code == 200
     assert get(s, "/dashboard/changes").json()["token"] != after_eval
+
+
+def test_pages_ask_for_a_token_when_reads_need_one(tmp_path: Path) -> None:
+    with LiveRegistry(tmp_path, env={"CORAL_REQUIRE_READ_TOKEN": "1"}) as reg:
+        read, write = reg.token("read"), reg.token("write")
+        r = httpx.get(reg.url + "/experts", timeout=30)
+        assert r.status_code == 401 and "Sign in" in r.text and 'name="token"' in r.text
+        assert httpx.get(reg.url + "/dashboard/changes", timeout=30).status_code == 401
+        assert httpx.get(reg.url + "/", headers=reg.headers(read), timeout=30).status_code == 200
+        bad = httpx.post(reg.url + "/dashboard/login", data={"token": "coral_nope", "next": "/experts"}, timeout=30)
+        assert bad.status_code == 401 and "not valid" in bad.text
+        with httpx.Client(base_url=reg.url, timeout=30) as browser_like:
+            ok = browser_like.post("/dashboard/login", data={"token": write, "next": "/experts"})
+            assert ok.status_code == 303 and ok.headers["location"] == "/experts"
+            cookie = ok.headers["set-cookie"].lower()
+            assert "httponly" in cookie and "samesite=strict" in cookie
+            assert browser_like.get("/experts").status_code == 200
+            assert browser_like.get("/dashboard/changes").json()["token"]
+        # An open redirect is refused: "next" must be a path on this server.
+        r = httpx.post(reg.url + "/dashboard/login", data={"token": read, "next": "//evil.example/"}, timeout=30)
+        assert r.status_code == 303 and r.headers["location"] == "/"
