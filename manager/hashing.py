@@ -27,6 +27,11 @@ or a sharded directory (with ``*.safetensors.index.json``) give the same digest:
 * wrappers removed, per key: PEFT's ``base_model.model.`` prefix, its ``.base_layer.``
   and ``.original_module.`` infixes, ``torch.compile``'s ``_orig_mod.`` prefix, and the
   ``module.`` prefix of DataParallel/DDP when *every* key carries it;
+* derived index buffers excluded (last name component ``position_ids``, ``token_type_ids``,
+  ``num_batches_tracked``, ``inv_freq``, ``masked_bias``): recomputed by the code, not
+  learned, and written into files by some library versions only (all-MiniLM-L6-v2's
+  ``model.safetensors`` has ``embeddings.position_ids``; the model transformers 5 builds
+  from it does not);
 * adapter tensors excluded: PEFT's ``lora_A``/``lora_B``/``lora_embedding_*``/
   ``lora_magnitude_vector`` entries and ``modules_to_save`` copies, so a PEFT-wrapped
   model hashes like its base model.
@@ -73,13 +78,17 @@ _ADAPTER_PARTS = (
 )
 
 
+#: Buffers recomputed from the config (not learned) that only some library versions save.
+_DERIVED_BUFFERS = frozenset({"position_ids", "token_type_ids", "num_batches_tracked", "inv_freq", "masked_bias"})
+
+
 def canonical_name(name: str) -> str | None:
-    """The name a tensor is hashed under, or ``None`` for adapter tensors (see the module docstring)."""
+    """The name a tensor is hashed under, or ``None`` if it is not hashed (see the module docstring)."""
     for prefix in ("_orig_mod.", "base_model.model."):
         if name.startswith(prefix):
             name = name[len(prefix):]
     parts = name.split(".")
-    if any(p in _ADAPTER_PARTS for p in parts):
+    if any(p in _ADAPTER_PARTS for p in parts) or parts[-1] in _DERIVED_BUFFERS:
         return None
     parts = [p for p in parts if p not in ("base_layer", "original_module", "_orig_mod")]
     return ".".join(parts)
