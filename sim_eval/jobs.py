@@ -38,6 +38,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -364,31 +365,30 @@ def _activate(
 
     resolver = RegistryResolver(client, ExpertCache(cache_dir), backbone_hash=backbone, progress=False, mark_active=False)
     manager = expert_manager(base_model, backbone, resolver)
-    query = str(expert["task_instruction"])
     routing: dict[str, Any] = {"method": "id"}
+    report = None
     if route:
-        resolution = resolver.resolve(query)
+        report = manager.activate(str(expert["task_instruction"]))  # route, fetch, verify, restore + merge
+        resolution = report.resolution
         routing = {
-            "method": resolution.method, "score": resolution.score, "routed_expert_id": resolution.expert_id,
-            "runner_up": resolution.runner_up, "reason": resolution.reason[:300],
+            "method": report.method, "score": report.score, "runner_up": report.runner_up,
+            "routed_expert_id": resolution.expert_id if resolution is not None else None, "reason": report.reason[:300],
         }
-        if resolution.expert_id != int(expert["id"]):
-            routing["note"] = "routing chose another expert of this task; the requested one was activated by id"
-            query = str(expert["id"])
-    else:
-        query = str(expert["id"])
-    manager.activate(query)
-    resolution = resolver.resolve(query)  # a cache hit now: where the merged expert's file lies
+        if report.sha256 != expert["sha256"]:
+            routing["note"] = "routing chose another expert (or none); the requested one was activated by id"
+            report = None
+    if report is None:
+        report = manager.activate(str(expert["id"]))
     manager.deactivate()
-    if resolution.path is None or resolution.sha256 != expert["sha256"]:
-        raise ConfigError(f"expert {expert['id']} resolved to {resolution.sha256}, not its sha256 {expert['sha256']}", field="expert")
-    return Path(resolution.path), routing
+    if report.path is None or report.sha256 != expert["sha256"]:
+        raise ConfigError(f"expert {expert['id']} resolved to {report.sha256}, not its sha256 {expert['sha256']}", field="expert")
+    return Path(report.path), routing
 
 
 # ============================================================================ the job
 def run_job(config: EvalConfig) -> JobReport:
     """Evaluate experts (and the base) and post each complete result; see the module docstring."""
-    from sim_eval.compat import backbone_hash, using_standins
+    from sim_eval.compat import backbone_hash
     from sim_eval.policy import load_policy
 
     config.validate()
@@ -417,7 +417,7 @@ def run_job(config: EvalConfig) -> JobReport:
     report = JobReport(config={
         "suite": suite.name, "suite_version": suite.version, "backbone": backbone, "episodes": config.episodes,
         "workers": config.workers, "seeds": seeds, "registry": config.registry, "execute": config.execute,
-        "simulator_version": simulator_version(), "merge_engine": "stand-in" if using_standins() else "manager.merge",
+        "simulator_version": simulator_version(),
     })
     outbox = Outbox(config.outbox)
     cache_dir = Path(config.cache_dir) if config.cache_dir else None  # None: the robot's cache (CORAL_CACHE_DIR)
@@ -448,8 +448,8 @@ def run_job(config: EvalConfig) -> JobReport:
                 log(f"expert {expert['id']}: rolling out {config.episodes} episodes of {info.name} ({outcome.routing.get('method')})")
                 runs = pool.evaluate(suite, [info.name], seeds, ModelSpec(str(base_path), str(path), backbone), execute=config.execute)
                 outcome.result = TaskResult.from_episodes(info.name, runs[info.name])
-            except CoralError as exc:
-                outcome.status, outcome.message = "failed", str(exc)
+            except (CoralError, RuntimeError, BrokenProcessPool) as exc:  # this expert fails; nothing partial is posted
+                outcome.status, outcome.message = "failed", f"{exc.__class__.__name__}: {exc}"
                 log(f"expert {expert['id']}: {exc}")
                 continue
             if outcome.result.episodes != config.episodes:  # never post a partial result

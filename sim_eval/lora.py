@@ -89,7 +89,7 @@ def write_lora_expert(
     name: str | None = None,
     tags: Sequence[str] = (),
 ) -> Path:
-    """Write the expert with ``manager.save_expert`` (our format, validated, atomic)."""
+    """Write the expert in the CORAL format (validated like an upload, atomic); see :mod:`sim_eval.compat`."""
     meta = ExpertMetadata(
         task_instruction=task_instruction,
         backbone_hash=backbone_hash,
@@ -104,16 +104,6 @@ def write_lora_expert(
 
 
 def _save(path: str | os.PathLike[str], tensors: dict[str, np.ndarray], meta: ExpertMetadata) -> Path:
-    try:
-        from manager.expert import Expert, save_expert
-    except ImportError:  # the merge engine is not installed: the format module writes the same bytes
-        from manager.format import write_expert_file
+    from sim_eval.compat import save_expert_tensors
 
-        return write_expert_file(path, tensors, meta)
-    expert = Expert.from_numpy(tensors, meta) if hasattr(Expert, "from_numpy") else None
-    if expert is None:
-        from manager.format import write_expert_file
-
-        return write_expert_file(path, tensors, meta)
-    save_expert(expert, path)
-    return Path(path)
+    return save_expert_tensors(Path(path), tensors, meta)

@@ -121,3 +121,31 @@ def test_demos_round_trip_and_labels(demos: DemoSet, tmp_path: Path) -> None:
     first = demos.episode_ids == demos.episode_ids[0]
     acts = demos.actions[first]
     np.testing.assert_array_equal(acts[1:, 0], acts[:-1, 1])
+
+
+def test_merged_expert_equals_the_lora_model_and_restores_exactly(demos: DemoSet, tmp_path: Path) -> None:
+    """What training optimised (base + LoRA branch) is what the evaluation runs (merged weights)."""
+    from sim_eval.compat import backbone_hash, expert_manager
+
+    base = build_policy(demos.instructions, **TINY)
+    h = backbone_hash(base)
+    ex = train_expert(base, demos, "push-blue-right", steps=30, batch_size=16)
+    path = write_lora_expert(
+        tmp_path / "e.safetensors", ex.tensors, task_instruction=ex.instruction, backbone_hash=h,
+        rank=ex.rank, alpha=ex.alpha, targets=ex.targets,
+    )
+    wrapped = copy.deepcopy(base)
+    for name, layer in inject_lora(wrapped, ex.targets, rank=ex.rank, alpha=ex.alpha).items():
+        layer.lora_A.data = torch.from_numpy(ex.tensors[name + LORA_A_SUFFIX])
+        layer.lora_B.data = torch.from_numpy(ex.tensors[name + LORA_B_SUFFIX])
+    merged = copy.deepcopy(base)
+    pristine = copy.deepcopy(merged.state_dict())
+    manager = expert_manager(merged, h)
+    manager.activate(path)
+    state = np.random.default_rng(2).normal(size=(5, base.cfg.state_dim)) * 0.1
+    instr = [ex.instruction] * 5
+    np.testing.assert_allclose(merged.act(instr, state), wrapped.act(instr, state), atol=1e-5)
+    assert not np.allclose(merged.act(instr, state), base.act(instr, state), atol=1e-4)
+    manager.deactivate()
+    for k, v in merged.state_dict().items():
+        assert torch.equal(v, pristine[k]), k
