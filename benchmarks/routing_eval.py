@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--margin", type=float, default=None, help="best-minus-runner-up margin (default CORAL_ROUTER_MARGIN)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (pinned, printed)")
     ap.add_argument("--errors", action="store_true", help="list every wrong or abstained row")
-    ap.add_argument("--split", choices=["dev", "test", "holdout", "all"], default=None, help="only this split in --errors")
+    ap.add_argument("--split", choices=["dev", "test", "holdout", "holdout2", "all"], default=None, help="only this split in --errors")
     ap.add_argument("--sweep", action="store_true", help="grid of threshold x margin on the dev split")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
@@ -131,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     exact_ok = all(ours.route(c).method == "exact" for c in catalog)
     rows: list[tuple[str, str, dict[str, Any]]] = []
     for name, route in routers:
-        for split in ("dev", "test", "holdout"):
+        for split in ("dev", "test", "holdout", "holdout2"):
             rows.append((name, split, evaluate(route, data, split)))
         rows.append((name, "all", evaluate(route, data, None)))
     print(f"catalog built in {build_s:.2f}s (model load + 40 embeddings); every catalog instruction routes exact: {exact_ok}\n")

@@ -345,7 +345,7 @@ class EmbeddingStore:
 STOPWORDS = frozenset(
     """a an the this that these those it its them they their s
     please kindly could can would will you robot now then just go ahead also
-    and of to on onto in into inside at with for from by is are be there here
+    and of to on onto in into inside at with for from is are be there here
     up down pick put place set move grab take lift drop get carefully gently
     picking putting placing setting moving grabbing taking lifting dropping
     me my your i we""".split()  # noqa: SIM905
@@ -382,7 +382,7 @@ SYNONYMS: Mapping[str, str] = {
     "upper": "top", "uppermost": "top", "topmost": "top",
     "center": "middle", "centre": "middle", "central": "middle",
     "rear": "back",
-    "beside": "next", "near": "next", "nearby": "next", "adjacent": "next", "alongside": "next",
+    "beside": "next", "by": "next", "near": "next", "nearby": "next", "adjacent": "next", "alongside": "next",
     "two": "both",
     "barbecue": "bbq", "barbeque": "bbq",
     "bin": "basket",
@@ -392,7 +392,7 @@ SYNONYMS: Mapping[str, str] = {
     "wood": "wooden",
     "cooktop": "stove", "stovetop": "stove", "burner": "stove", "hob": "stove",
     "slide": "push", "shove": "push",
-    "turn": "turn",
+    "switch": "turn",
 }
 
 #: Packaging nouns: they never contradict a candidate ("the ketchup bottle" is the
