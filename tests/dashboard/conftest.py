@@ -19,6 +19,7 @@ import os
 import shutil
 import uuid
 from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -122,24 +123,32 @@ def _seed(s: Seeded) -> None:
             assert r.status_code == 200, r.text
         s.backbones[h] = r.json()
 
-    # 24 LIBERO tasks on the big backbone; 4 of them get a second version (28 experts), sizes vary.
+    # 24 LIBERO tasks on the big backbone, then a second version of 4 of them (28 experts), sizes varied;
+    # 6 on the small backbone at the default budget. Uploads and posts run 4 at a time (order kept).
     tasks = [t["instruction"] for t in LIBERO]
-    for i, instruction in enumerate(tasks[:24]):
-        e = s.upload(instruction, big, extra_bytes=14_000 + 2_600 * (i % 9), seed=i)
-        base = 0.1 + 0.02 * (i % 10)
-        if i % 8 != 7:  # a few never evaluated
-            s.evaluate(e["id"], successes=20 + (i * 7) % 30, base=base)
-    for j, instruction in enumerate(tasks[:4]):
-        e = s.upload(instruction, big, extra_bytes=11_000 + 1_000 * j, seed=100 + j)
-        s.evaluate(e["id"], successes=45 - j, base=0.1 + 0.02 * j)
-    # One expert with a history of three evaluations.
+    firsts = [(instruction, big, 14_000 + 2_600 * (i % 9), i, 4) for i, instruction in enumerate(tasks[:24])]
+    smalls = [(instruction, small, 9_000 + 3_000 * k, 200 + k, 8) for k, instruction in enumerate(tasks[30:36])]
+    seconds = [(instruction, big, 11_000 + 1_000 * j, 100 + j, 4) for j, instruction in enumerate(tasks[:4])]
+
+    def up(args: tuple[str, str, int, int, int]) -> dict[str, Any]:
+        instruction, backbone, extra, seed, rank = args
+        return s.upload(instruction, backbone, extra_bytes=extra, seed=seed, rank=rank)
+
+    with ThreadPoolExecutor(4) as pool:
+        first_experts = list(pool.map(up, firsts + smalls))
+        second_experts = list(pool.map(up, seconds))  # after the firsts: these are version 2
+        s.experts[:] = first_experts[:24] + second_experts + first_experts[24:]
+        posts: list[tuple[int, int, float]] = []
+        for i, e in enumerate(first_experts[:24]):
+            if i % 8 != 7:  # a few never evaluated
+                posts.append((e["id"], 20 + (i * 7) % 30, 0.1 + 0.02 * (i % 10)))
+        posts += [(e["id"], 45 - j, 0.1 + 0.02 * j) for j, e in enumerate(second_experts)]
+        posts += [(e["id"], 10 + 6 * k, 0.2) for k, e in enumerate(first_experts[24:])]
+        list(pool.map(lambda p: s.evaluate(p[0], successes=p[1], base=p[2]), posts))
+    # One expert with a history of three evaluations, posted in order.
     history = s.experts[0]
     for k in (30, 36):
         s.evaluate(history["id"], successes=k, base=0.1)
-    # The small backbone: 6 experts at the default budget, one of them yanked afterwards.
-    for k, instruction in enumerate(tasks[30:36]):
-        e = s.upload(instruction, small, extra_bytes=9_000 + 3_000 * k, seed=200 + k, rank=8)
-        s.evaluate(e["id"], successes=10 + 6 * k, base=0.2)
     yanked = s.experts[-1]
     r = httpx.delete(f"{s.reg.api}/experts/{yanked['id']}", headers=s.admin, timeout=30)
     assert r.status_code == 200, r.text

@@ -55,15 +55,32 @@
     timer: null
   };
 
+  // What to highlight after a refresh: rows and figures that are new or changed, not whole regions.
+  function snapshot(el) {
+    var seen = {};
+    $all("tr[data-expert-id], [data-stat]", el).forEach(function (n) {
+      var key = n.hasAttribute("data-stat") ? "s:" + n.getAttribute("data-stat") : "r:" + n.getAttribute("data-expert-id");
+      seen[key] = n.hasAttribute("data-stat") ? n.getAttribute("data-value") : n.innerHTML;
+    });
+    return seen;
+  }
+  function flashChanges(el, before) {
+    $all("tr[data-expert-id], [data-stat]", el).forEach(function (n) {
+      var stat = n.hasAttribute("data-stat");
+      var key = stat ? "s:" + n.getAttribute("data-stat") : "r:" + n.getAttribute("data-expert-id");
+      var now = stat ? n.getAttribute("data-value") : n.innerHTML;
+      if (before[key] !== now) { n.classList.add("flash"); }
+    });
+  }
+
   function swapRegions(fresh) {
     var changed = 0;
     $all("[data-live-region][id]").forEach(function (el) {
       var next = fresh.getElementById(el.id);
       if (next && next.innerHTML !== el.innerHTML) {
+        var before = snapshot(el);
         el.innerHTML = next.innerHTML;
-        el.classList.remove("flash");
-        void el.offsetWidth; // restart the animation
-        el.classList.add("flash");
+        flashChanges(el, before);
         changed++;
       }
     });
