@@ -231,6 +231,7 @@ def main() -> int:
                     "what_if": ("what-if   fragment, 2GB", f"/dashboard/what-if?backbone={bb}&budget=2GB"),
                     "api_stats": ("api       /api/v1/stats", "/api/v1/stats"),
                     "poll": ("poll      /dashboard/changes", "/dashboard/changes"),
+                    "healthz": ("floor     /healthz", "/healthz"),
                 }
                 http = {key: {"path": path, **time_http(client, path, args.repeat)} for key, (_, path) in pages.items()}
             browser: dict[str, Any] = {"skipped": "--no-browser"}
@@ -238,9 +239,15 @@ def main() -> int:
                 browser = time_fcp(reg.url, {"overview": "/", "experts": "/experts"}, args.loads)
 
     print(f"\nload average (1 min) {load_before:.2f} before, {os.getloadavg()[0]:.2f} after, on {os.cpu_count()} CPUs")
-    print(f"{'page':<32} {'median ms':>10} {'p99 ms':>10} {'HTML kB':>9}")
+    # Baselines measured in the same run: the request floor (/healthz) and, for the overview,
+    # the JSON endpoint with the same numbers (/api/v1/stats): ratios survive a noisy machine.
+    floor = http["healthz"]["median_ms"]
+    http["overview"]["ratio_to_api_stats"] = round(http["overview"]["median_ms"] / http["api_stats"]["median_ms"], 2)
+    print(f"{'page':<32} {'median ms':>10} {'p99 ms':>10} {'x floor':>8} {'body kB':>9}")
     for key, r in http.items():
-        print(f"{pages[key][0]:<32} {r['median_ms']:>10.1f} {r['p99_ms']:>10.1f} {r['bytes'] / 1000:>9.1f}")
+        r["ratio_to_floor"] = round(r["median_ms"] / floor, 1) if floor else None
+        print(f"{pages[key][0]:<32} {r['median_ms']:>10.1f} {r['p99_ms']:>10.1f} {r['ratio_to_floor']:>8} {r['bytes'] / 1000:>9.1f}")
+    print(f"overview / api stats (same numbers as JSON): {http['overview']['ratio_to_api_stats']}x")
     if "skipped" in browser:
         print(f"\nbrowser: skipped ({browser['skipped']})")
     else:

@@ -443,18 +443,19 @@ def evaluation_history_chart(detail: ExpertDetail) -> Any:
 def change_token(session: Session) -> str:
     """Moves whenever an expert or evaluation arrives, is yanked or purged, or a budget changes.
 
-    Four aggregates over primary keys and one small table: cheap enough to poll every few seconds.
+    One statement of aggregates (counts and maximum ids, the yanked count, the budgets): one
+    round trip, cheap enough to poll every few seconds and to embed in every page.
     """
-    experts = session.execute(
+    row = session.execute(
         select(
-            func.count(Expert.id),
-            func.coalesce(func.max(Expert.id), 0),
-            func.coalesce(func.sum(case((Expert.yanked, 1), else_=0)), 0),
+            select(func.count(Expert.id)).scalar_subquery(),
+            select(func.max(Expert.id)).scalar_subquery(),
+            select(func.count(Expert.id)).where(Expert.yanked).scalar_subquery(),
+            select(func.count(Evaluation.id)).scalar_subquery(),
+            select(func.max(Evaluation.id)).scalar_subquery(),
+            select(func.count()).select_from(Backbone).scalar_subquery(),
+            select(func.sum(func.coalesce(Backbone.budget_bytes, -1))).scalar_subquery(),
         )
     ).one()
-    evaluations = session.execute(select(func.count(Evaluation.id), func.coalesce(func.max(Evaluation.id), 0))).one()
-    backbones = session.execute(
-        select(func.count(), func.coalesce(func.sum(func.coalesce(Backbone.budget_bytes, -1)), 0)).select_from(Backbone)
-    ).one()
-    raw = "/".join(str(v) for v in (*experts, *evaluations, *backbones))
+    raw = "/".join(str(v) for v in row)
     return hashlib.sha256(raw.encode()).hexdigest()[:16]
