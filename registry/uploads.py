@@ -134,8 +134,12 @@ def ingest(
 
     name = meta.name or default_name(normalized)
     with store.commit_guard():
+        try:
+            store.commit(writer)
+        except BaseException:
+            writer.abort()
+            raise
         # From here the bytes are durable; a failure below leaves at most an orphan blob for `coral gc`.
-        store.commit(writer)
         for _attempt in range(_INSERT_ATTEMPTS):
             try:
                 with db.write() as session:

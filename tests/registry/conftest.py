@@ -1,11 +1,12 @@
-"""Registry-area fixtures: one real server per test module and backend.
+"""Registry-area fixtures: real servers, each on SQLite and on the local PostgreSQL.
 
-``reg`` is module-scoped and parametrized over SQLite and the local
-PostgreSQL (a fresh database per module, dropped afterwards; skipped with the
-reason when the server is down). A module may define its own module-scoped
-``registry_env`` fixture to start its servers with extra ``CORAL_*`` settings.
-Tests share the module's server, so they use unique instructions, never an
-empty catalog, and compare before/after snapshots to prove nothing leaked.
+``reg`` is session-scoped and parametrized over the two backends (a fresh
+PostgreSQL database, dropped afterwards; skipped with the reason when the
+server is down): pytest runs every registry test against the SQLite server,
+then against the PostgreSQL one. ``strict_reg`` (module scope) runs with
+``CORAL_REQUIRE_READ_TOKEN=1``. Tests share a server, so they use unique
+instructions and tags, never assume an empty catalog, and compare
+before/after snapshots to prove nothing leaked.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from __future__ import annotations
 import json
 import uuid
 from collections.abc import Iterator
-from contextlib import ExitStack
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -114,15 +115,13 @@ def error_of(response: httpx.Response) -> dict[str, Any]:
     return dict(body)
 
 
-@pytest.fixture(scope="module")
-def registry_env() -> dict[str, str]:
-    """Extra CORAL_* settings for this module's servers (override in a module)."""
-    return {}
+#: Settings of the shared servers: a small upload limit so the oversize cases stay fast.
+SHARED_ENV = {"CORAL_MAX_UPLOAD_BYTES": "1000000"}
 
 
-@pytest.fixture(scope="module", params=BACKENDS)
+@pytest.fixture(scope="session", params=BACKENDS)
 def backend_url(request: pytest.FixtureRequest) -> Iterator[tuple[str, str | None]]:
-    """("sqlite", None) or ("postgres", URL of a fresh database)."""
+    """("sqlite", None) or ("postgres", URL of a fresh database, dropped afterwards)."""
     if request.param == "sqlite":
         yield "sqlite", None
         return
@@ -132,18 +131,15 @@ def backend_url(request: pytest.FixtureRequest) -> Iterator[tuple[str, str | Non
         yield "postgres", url
 
 
-@pytest.fixture(scope="module")
-def reg(
-    backend_url: tuple[str, str | None], registry_env: dict[str, str], tmp_path_factory: pytest.TempPathFactory
-) -> Iterator[Reg]:
-    backend, url = backend_url
-    root = tmp_path_factory.mktemp(f"reg-{backend}")
+@contextmanager
+def running_registry(backend: str, url: str | None, root: Path, env: dict[str, str]) -> Iterator[Reg]:
+    """A server on its own data dir with an admin, a write and a read token and one registered backbone."""
     with ExitStack() as stack:
-        live = stack.enter_context(LiveRegistry(root / "data", database_url=url, env=registry_env))
+        live = stack.enter_context(LiveRegistry(root / "data", database_url=url, env=env))
         http = stack.enter_context(httpx.Client(timeout=60))
         r = Reg(live=live, backend=backend, workdir=root, http=http)
         r.admin = live.headers(live.token("admin"))
-        # The other tokens through the API (one CLI process per module is enough).
+        # The other tokens through the API (one CLI process per server is enough).
         for scope in ("write", "read"):
             res = r.post("/tokens", json={"name": f"{scope}-{uuid.uuid4().hex[:8]}", "scope": scope}, headers=r.admin)
             assert res.status_code == 201, res.text
@@ -152,3 +148,22 @@ def reg(
         res = r.post("/backbones", json={"hash": r.backbone, "name": "tiny-vla", "size_bytes": 3_000_000}, headers=r.admin)
         assert res.status_code == 201, res.text
         yield r
+
+
+@pytest.fixture(scope="session")
+def reg(backend_url: tuple[str, str | None], tmp_path_factory: pytest.TempPathFactory) -> Iterator[Reg]:
+    """The registry area's shared server per backend (session scope: started once per backend)."""
+    backend, url = backend_url
+    with running_registry(backend, url, tmp_path_factory.mktemp(f"reg-{backend}"), SHARED_ENV) as r:
+        yield r
+
+
+@pytest.fixture(scope="module")
+def strict_reg(backend_url: tuple[str, str | None], tmp_path_factory: pytest.TempPathFactory) -> Iterator[Reg]:
+    """A server per backend with ``CORAL_REQUIRE_READ_TOKEN=1`` (reads need a token)."""
+    backend, url = backend_url
+    with ExitStack() as stack:
+        if url is not None:
+            url = stack.enter_context(TempPostgresDatabase())  # its own database beside the shared server's
+        env = {**SHARED_ENV, "CORAL_REQUIRE_READ_TOKEN": "1"}
+        yield stack.enter_context(running_registry(backend, url, tmp_path_factory.mktemp(f"strict-{backend}"), env))

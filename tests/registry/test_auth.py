@@ -1,7 +1,7 @@
 """Tokens: the CLI on the server's machine, the admin API, scopes, revocation, hash-only storage.
 
-This module's servers run with ``CORAL_REQUIRE_READ_TOKEN=1``; the open-read
-behaviour is checked on the session's default registry.
+This module's servers run with ``CORAL_REQUIRE_READ_TOKEN=1`` (``strict_reg``);
+the open-read behaviour is checked on the session's default registry.
 """
 
 from __future__ import annotations
@@ -20,9 +20,10 @@ from tests.support.server import LiveRegistry
 TOKEN_RE = re.compile(r"^coral_[A-Za-z0-9_-]{40,}$")
 
 
-@pytest.fixture(scope="module")
-def registry_env() -> dict[str, str]:
-    return {"CORAL_REQUIRE_READ_TOKEN": "1"}
+@pytest.fixture
+def reg(strict_reg: Reg) -> Reg:
+    """This module's tests run on the servers that require read tokens."""
+    return strict_reg
 
 
 def db_url(reg: Reg) -> str:

@@ -16,17 +16,12 @@ import numpy as np
 import pytest
 
 from manager.format import ExpertMetadata, serialize
-from tests.registry.conftest import Reg, error_of, unique_task
+from tests.registry.conftest import SHARED_ENV, Reg, error_of, unique_task
 from tests.support.factories import fake_backbone_hash
 
-LIMIT = 1_000_000  # CORAL_MAX_UPLOAD_BYTES of this module's servers
+LIMIT = int(SHARED_ENV["CORAL_MAX_UPLOAD_BYTES"])
 A = "encoder.layers.0.attn.q_proj"
 B = "encoder.layers.0.attn.v_proj"
-
-
-@pytest.fixture(scope="module")
-def registry_env() -> dict[str, str]:
-    return {"CORAL_MAX_UPLOAD_BYTES": str(LIMIT)}
 
 
 def _rng(seed: int = 0) -> np.random.Generator:
