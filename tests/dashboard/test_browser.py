@@ -26,6 +26,29 @@ def api_experts(s: Seeded, **params: Any) -> list[dict[str, Any]]:
     return data
 
 
+A11Y_CHECK = """() => {
+    const problems = [];
+    if (!document.documentElement.lang) problems.push("no lang on <html>");
+    if (document.querySelectorAll("h1").length !== 1) problems.push("not exactly one h1");
+    if (!document.querySelector("main")) problems.push("no <main>");
+    for (const el of document.querySelectorAll("input:not([type=hidden]), select, textarea")) {
+        if (!(el.labels && el.labels.length) && !el.getAttribute("aria-label")) problems.push("unlabelled " + (el.name || el.outerHTML.slice(0, 60)));
+    }
+    for (const el of document.querySelectorAll("a, button")) {
+        if (!(el.textContent.trim() || el.getAttribute("aria-label"))) problems.push("nameless " + el.outerHTML.slice(0, 60));
+    }
+    for (const svg of document.querySelectorAll("svg.chart-svg")) {
+        if (svg.getAttribute("role") !== "img" || !svg.querySelector("title") || !svg.querySelector("desc")) problems.push("chart without role/title/desc");
+    }
+    return problems;
+}"""
+
+
+def assert_accessible_basics(page: Any) -> None:
+    """Landmarks, one h1, labelled controls, named links and buttons, described charts."""
+    assert page.evaluate(A11Y_CHECK) == []
+
+
 def big_backbone(s: Seeded) -> str:
     return next(h for h, b in s.backbones.items() if b["name"] == "coral-vla-0.8b")
 
@@ -47,6 +70,7 @@ def test_overview_shows_the_stats_and_draws_the_charts(seeded_registry: Seeded, 
     ctx, _ = open_context()
     page = ctx.new_page()
     page.goto(s.url + "/")
+    assert_accessible_basics(page)
     stats = s.api_get("/stats")
     assert page.locator("[data-stat='total-experts']").get_attribute("data-value") == str(stats["expert_count"])
     for b in stats["backbones"]:
@@ -136,6 +160,7 @@ def test_table_sorts_filters_and_pages(seeded_registry: Seeded, open_context: An
     ctx, _ = open_context()
     page = ctx.new_page()
     page.goto(s.url + "/experts?per_page=25")
+    assert_accessible_basics(page)
     page.evaluate("window.__noReload = true")
     total = len(api_experts(s))
     rows = page.locator("#experts-table tbody tr[data-expert-id]")
@@ -194,6 +219,7 @@ def test_expert_page(seeded_registry: Seeded, open_context: Any) -> None:
     ctx, _ = open_context()
     page = ctx.new_page()
     page.goto(f"{s.url}/experts/{e['id']}")
+    assert_accessible_basics(page)
     assert page.locator("h1").inner_text() == e["task_instruction"]
     assert page.locator("[data-sha256]").inner_text() == e["sha256"]
     assert page.locator("[data-pull-command]").inner_text() == (
