@@ -27,8 +27,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -36,6 +38,7 @@ import tempfile
 import time
 import uuid
 from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -58,6 +61,7 @@ class DemoConfig:
     batch_size: int = 32  # experts, joint and sequential fine-tuning
     eval_episodes: int = 20
     workers: int = 2
+    parallel_training: bool = True  # baselines in a second process while the experts train
     suite: str = "coral-tabletop"
 
     @classmethod
@@ -152,6 +156,30 @@ class LocalRegistry:
         self.proc = None
 
 
+def train_baselines(
+    base_path: str, demos_path: str, work: str, tasks: list[str], joint_steps: int, sequential_steps: int, batch_size: int
+) -> tuple[str, dict[str, str]]:
+    """Joint and sequential fine-tuning from the saved base; returns the checkpoint paths (process entry point)."""
+    import torch
+
+    from sim_eval.demos import DemoSet
+    from sim_eval.policy import load_policy, save_policy
+    from sim_eval.train import train_joint, train_sequential
+
+    torch.set_num_threads(1)
+    base = load_policy(base_path)
+    demos = DemoSet.load(demos_path)
+    joint, _ = train_joint(base, demos, steps=joint_steps, batch_size=batch_size)
+    joint_path = save_policy(joint, Path(work) / "joint.safetensors")
+    stages: dict[str, str] = {}
+
+    def on_stage(i: int, task: str, model: Any) -> None:
+        stages[task] = str(save_policy(model, Path(work) / "sequential" / f"stage{i:02d}-{task}.safetensors"))
+
+    train_sequential(base, demos, tasks, steps_per_task=sequential_steps, batch_size=batch_size, on_stage=on_stage)
+    return str(joint_path), stages
+
+
 def _register_backbone(client: Any, url: str, token: str, *, backbone_hash: str, name: str, param_count: int, size_bytes: int) -> None:
     body = {"hash": backbone_hash, "name": name, "architecture": "sim_eval.policy.CoralPolicy", "param_count": param_count, "size_bytes": size_bytes}
     register = getattr(client, "register_backbone", None) or getattr(client, "create_backbone", None)
@@ -191,7 +219,7 @@ def run_demo(
     from sim_eval.lora import write_lora_expert
     from sim_eval.policy import count_parameters, save_policy
     from sim_eval.suites import get_suite
-    from sim_eval.train import train_base, train_expert, train_joint, train_sequential
+    from sim_eval.train import train_base, train_expert
 
     cfg = config or DemoConfig()
     torch.set_num_threads(1)
@@ -222,32 +250,35 @@ def run_demo(
         _register_backbone(client, registry.url, token, backbone_hash=h, name=f"{cfg.suite}-base", param_count=count_parameters(base), size_bytes=base_path.stat().st_size)
         timer.step(f"base pre-trained ({count_parameters(base)} params, loss {res.first_loss:.3f} -> {res.last_loss:.3f}), backbone {h[:12]}")
 
-        expert_files: dict[str, Path] = {}
-        expert_ids: dict[str, int] = {}
-        for task in tasks:
-            ex = train_expert(base, demos, task, steps=cfg.expert_steps, batch_size=cfg.batch_size)
-            path = write_lora_expert(
-                work / "experts" / f"{task}.safetensors", ex.tensors, task_instruction=ex.instruction, backbone_hash=h,
-                rank=ex.rank, alpha=ex.alpha, targets=ex.targets, name=task, tags=(cfg.suite, "demo"),
-            )
-            record = client.push_expert(path, task_instruction=ex.instruction, backbone_hash=h, alpha=ex.alpha, name=task, tags=(cfg.suite, "demo"))
-            expert_files[task] = path
-            expert_ids[task] = int(record["id"] if isinstance(record, dict) else record.id)
-        timer.step(f"{len(tasks)} LoRA experts trained and pushed")
-
+        # The baselines train in a second process while the experts train here: two cores, two jobs.
         joint_steps = cfg.joint_steps or cfg.expert_steps * len(tasks)
-        joint, _ = train_joint(base, demos, steps=joint_steps, batch_size=cfg.batch_size)
-        joint_path = save_policy(joint, work / "joint.safetensors")
-        timer.step(f"joint fine-tuning ({joint_steps} steps on all tasks)")
-
-        stage_paths: dict[str, Path] = {}
-
-        def on_stage(i: int, task: str, model: Any) -> None:
-            stage_paths[task] = save_policy(model, work / "sequential" / f"stage{i:02d}-{task}.safetensors")
-
-        train_sequential(base, demos, tasks, steps_per_task=cfg.sequential_steps, batch_size=cfg.batch_size, on_stage=on_stage)
+        baseline_args = (str(base_path), str(work / "demos.npz"), str(work), tasks, joint_steps, cfg.sequential_steps, cfg.batch_size)
+        trainer = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) if cfg.parallel_training else None
+        baselines = trainer.submit(train_baselines, *baseline_args) if trainer is not None else None
+        try:
+            expert_files: dict[str, Path] = {}
+            expert_ids: dict[str, int] = {}
+            for task in tasks:
+                ex = train_expert(base, demos, task, steps=cfg.expert_steps, batch_size=cfg.batch_size)
+                path = write_lora_expert(
+                    work / "experts" / f"{task}.safetensors", ex.tensors, task_instruction=ex.instruction, backbone_hash=h,
+                    rank=ex.rank, alpha=ex.alpha, targets=ex.targets, name=task, tags=(cfg.suite, "demo"),
+                )
+                record = client.push_expert(path, task_instruction=ex.instruction, backbone_hash=h, alpha=ex.alpha, name=task, tags=(cfg.suite, "demo"))
+                expert_files[task] = path
+                expert_ids[task] = int(record["id"])
+            timer.step(f"{len(tasks)} LoRA experts trained and pushed")
+            joint_name, stage_names = baselines.result() if baselines is not None else train_baselines(*baseline_args)
+        finally:
+            if trainer is not None:
+                trainer.shutdown(wait=True, cancel_futures=True)
+        joint_path = Path(joint_name)
+        stage_paths = {t: Path(p) for t, p in stage_names.items()}
         seq_path = stage_paths[tasks[-1]]
-        timer.step(f"sequential fine-tuning ({cfg.sequential_steps} steps per task, {len(tasks)} stages)")
+        timer.step(
+            f"baselines trained{' (in parallel)' if trainer is not None else ''}: joint ({joint_steps} steps on all tasks), "
+            f"sequential ({cfg.sequential_steps} steps per task, {len(tasks)} stages)"
+        )
 
         job = run_job(EvalConfig(
             suite=cfg.suite, backbone=h, base_model=base_path, all_experts=True, episodes=cfg.eval_episodes,
@@ -346,6 +377,8 @@ def format_table(summary: dict[str, Any]) -> list[str]:
 
 # ============================================================================ CLI
 def cmd_demo(args: argparse.Namespace) -> int:
+    # A SIGTERM (a CI timeout, `kill`) unwinds like Ctrl-C, so the registry subprocess is stopped too.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     cfg = DemoConfig.quick() if args.quick else DemoConfig()
     if args.workers is not None:
         cfg = DemoConfig(**{**asdict(cfg), "workers": args.workers, "tasks": tuple(cfg.tasks)})
