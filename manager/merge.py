@@ -453,16 +453,20 @@ def kernel_info() -> dict[str, Any]:
 
 # ============================================================================ locking and caching
 class _RWLock:
-    """Many readers (forward passes) or one writer (a switch); waiting writers block new readers.
+    """Many readers (forward passes) or one writer (a switch), phase-fair.
 
-    Reads nest within a thread (a nested read never waits for a queued writer).
+    A waiting writer blocks new readers (a switch is not starved by a stream of forward
+    passes), and the readers that queued while a writer held the lock go first when it
+    releases (back-to-back switches do not starve inference). Reads nest within a thread.
     """
 
     def __init__(self) -> None:
         self._cond = threading.Condition(threading.Lock())
         self._readers = 0
+        self._readers_waiting = 0
         self._writer = False
         self._writers_waiting = 0
+        self._reader_turn = False
         self._local = threading.local()
 
     def read_depth(self) -> int:
@@ -473,9 +477,16 @@ class _RWLock:
         depth = self.read_depth()
         if depth == 0:
             with self._cond:
-                while self._writer or self._writers_waiting:
-                    self._cond.wait()
-                self._readers += 1
+                self._readers_waiting += 1
+                try:
+                    while self._writer or (self._writers_waiting and not self._reader_turn):
+                        self._cond.wait()
+                    self._readers += 1
+                finally:
+                    self._readers_waiting -= 1
+                    if self._readers_waiting == 0 and self._reader_turn:
+                        self._reader_turn = False
+                        self._cond.notify_all()
         self._local.depth = depth + 1
         try:
             yield
@@ -492,7 +503,7 @@ class _RWLock:
         with self._cond:
             self._writers_waiting += 1
             try:
-                while self._writer or self._readers:
+                while self._writer or self._readers or self._reader_turn:
                     self._cond.wait()
             finally:
                 self._writers_waiting -= 1
@@ -502,6 +513,7 @@ class _RWLock:
         finally:
             with self._cond:
                 self._writer = False
+                self._reader_turn = self._readers_waiting > 0
                 self._cond.notify_all()
 
 
@@ -879,6 +891,14 @@ class ExpertManager:
                     f"expert {label!r}: LoRA target {path!r} lies inside saved module {inside[0]!r}", field=path,
                     fix="A module is either adapted by LoRA or saved whole, not both.",
                 )
+        if not any(self._module(path) is not None for path in expert.lora):
+            example = sorted(expert.lora)[0]
+            raise TargetNotFoundError(
+                f"expert {label!r} matches no module of this {type(self.model).__name__}: none of its "
+                f"{len(expert.lora)} targets exist (e.g. {example!r})",
+                field="lora",
+                fix="The expert was trained on another architecture; check its backbone hash and target module paths.",
+            )
         storages: dict[int, int] = {}
         for p in self.model.parameters():
             ptr = p.untyped_storage().data_ptr()
