@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from typing import Any
 
-from sqlalchemy import ColumnElement, Integer, case, cast, false, func, select
+from sqlalchemy import ColumnElement, Float, Integer, case, cast, false, func, literal, null, select, type_coerce
 from sqlalchemy.orm import Session, aliased
 
 from registry import crud
@@ -35,6 +35,7 @@ from registry.dashboard.views import (
     WhatIf,
     WhatIfRow,
     budget_text,
+    parse_budget,
 )
 from registry.models import Backbone, Evaluation, Expert
 
@@ -47,11 +48,10 @@ def base_success_of(details: dict[str, Any] | None) -> float | None:
     """The base model's success rate recorded in one evaluation's details, if any."""
     if not isinstance(details, dict):
         return None
+    # The same rule as the SQL of _base_expr (the table sorts by it): the first key holding a JSON number.
     for key in BASE_SUCCESS_KEYS:
         value = details.get(key)
-        if isinstance(value, dict):
-            value = value.get("success_rate")
-        if isinstance(value, (int, float)) and not isinstance(value, bool) and 0 <= value <= 1:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
             return float(value)
     return None
 
@@ -111,8 +111,6 @@ def overview(
     whatif: tuple[str, str] | None = None,
 ) -> Overview:
     """Every backbone's card; ``whatif`` = (backbone hash, budget text) answers a no-JS what-if form."""
-    from registry.dashboard.views import parse_budget
-
     stats = crud.library_stats(session, default_budget_bytes=default_budget_bytes)
     meta = {b.hash: b for b in session.scalars(select(Backbone))}
     cards: list[BackboneView] = []
@@ -251,8 +249,22 @@ def _latest_evaluation_ids() -> Any:
     )
 
 
-def _base_expr(ev: Any) -> ColumnElement[Any]:
-    exprs = [ev.details[k].as_float() for k in BASE_SUCCESS_KEYS]
+def _base_expr(session: Session, ev: Any) -> ColumnElement[Any]:
+    """SQL for :func:`base_success_of`: the first of ``BASE_SUCCESS_KEYS`` that holds a JSON number.
+
+    Checking the JSON type first keeps a malformed value (a string, a bool) from failing
+    the cast on PostgreSQL; it then sorts as unknown, as it shows.
+    """
+    exprs: list[ColumnElement[Any]] = []
+    for key in BASE_SUCCESS_KEYS:
+        if session.get_bind().dialect.name == "sqlite":
+            path = f'$."{key}"'
+            value: ColumnElement[Any] = type_coerce(func.json_extract(ev.details, path), Float)
+            is_number: ColumnElement[bool] = func.json_type(ev.details, path).in_(("real", "integer"))
+        else:
+            value = cast(ev.details.op("->>")(literal(key)), Float)
+            is_number = func.json_typeof(ev.details.op("->")(literal(key))) == "number"
+        exprs.append(case((is_number, value), else_=null()))
     return func.coalesce(*exprs) if len(exprs) > 1 else exprs[0]
 
 
@@ -295,7 +307,7 @@ def experts_page(session: Session, *, state: TableState) -> TablePage:
     if needs_base:
         latest = _latest_evaluation_ids()
         ev = aliased(Evaluation)
-        base_col = _base_expr(ev)
+        base_col = _base_expr(session, ev)
         stmt = stmt.add_columns(base_col.label("base")).outerjoin(latest, latest.c.expert_id == Expert.id).outerjoin(
             ev, ev.id == latest.c.eval_id
         )

@@ -26,6 +26,7 @@ from registry.dashboard import queries
 from registry.dashboard.assets import assets
 from registry.dashboard.render import render
 from registry.dashboard.views import PAGE_SIZES, TableState, parse_budget
+from registry.db import Database
 from registry.settings import Settings
 
 router = APIRouter(include_in_schema=False)
@@ -79,7 +80,7 @@ def _common(request: Request, session: Session, page: str, started: float) -> di
     }
 
 
-def _login_needed(request: Request, db: Any, settings: Settings) -> HTMLResponse | None:
+def _login_needed(request: Request, db: Database, settings: Settings) -> HTMLResponse | None:
     """None when the caller may read; else the page asking for a token."""
     if not settings.require_read_token:
         return None

@@ -64,7 +64,11 @@ def _seeded(settings: Settings) -> Iterator[Database]:
             "tags": [], "uploader": "t", "created_at": created, "yanked": i % 23 == 0, "yanked_at": None, "success_rate": rate,
         })
         if rate is not None:
-            details = {"base_success_rate": round(rng.random() * 0.5, 3)} if i % 4 else {}
+            details: dict[str, Any] = {"base_success_rate": round(rng.random() * 0.5, 3)} if i % 4 else {}
+            if i in (5, 6):  # malformed: shown and sorted as unknown, never a failed cast
+                details = {"base_success_rate": "n/a" if i == 5 else True}
+            if i == 10:  # another farm's spelling
+                details = {"baseline_success_rate": 0.3}
             for k in range(1 + i % 2):
                 last = k == i % 2  # an earlier evaluation says 0.99: the page must show the latest
                 evaluations.append({
