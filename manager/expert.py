@@ -21,10 +21,12 @@ from manager.format import (
     LORA_A_SUFFIX,
     LORA_B_SUFFIX,
     ExpertMetadata,
+    RawTensor,
     atomic_write,
     inspect_expert,
     leaf_targets,
     parse_header,
+    serialize,
     validate_expert_file,
 )
 
@@ -33,6 +35,11 @@ __all__ = ["Expert", "load_expert", "save_expert", "torch_dtype_name"]
 _TORCH_TO_ST = {
     torch.float64: "F64", torch.float32: "F32", torch.float16: "F16", torch.bfloat16: "BF16",
     torch.float8_e4m3fn: "F8_E4M3", torch.float8_e5m2: "F8_E5M2",
+}
+
+
+_INT_TO_ST = {
+    torch.int64: "I64", torch.int32: "I32", torch.int16: "I16", torch.int8: "I8", torch.uint8: "U8", torch.bool: "BOOL",
 }
 
 
@@ -155,19 +162,28 @@ def load_expert(path: str | os.PathLike[str], *, sha256: str | None = None, comp
 
 
 def save_expert(expert: Expert, path: str | os.PathLike[str]) -> Path:
-    """Write ``expert`` in the CORAL format, atomically; the bytes are validated before and after."""
-    from safetensors.torch import save as st_save
+    """Write ``expert`` in the CORAL format, atomically; the bytes are validated before and after.
 
-    tensors = {name: t.detach().to("cpu").contiguous() for name, t in expert.tensors().items()}
-    # safetensors refuses tensors sharing storage; a saved module may alias a LoRA factor's memory.
-    seen: set[int] = set()
-    for name, t in tensors.items():
-        ptr = t.untyped_storage().data_ptr()
-        if ptr in seen and t.numel():
-            tensors[name] = t.clone()
-        seen.add(ptr)
-    data = st_save(tensors, metadata=expert.metadata.to_header())
+    The bytes are reproducible (tensors in name order, header keys in a fixed order), so
+    one expert always has one sha256: the registry and the cache address files by it.
+    ``safetensors.torch.save`` is not used because it writes the header metadata in hash-map
+    order, which changes from run to run.
+    """
+    raw = {name: _raw(t) for name, t in expert.tensors().items()}
+    data = serialize(raw, expert.metadata.to_header())
     inspect_expert(parse_header(data), require=())  # nothing invalid reaches the disk
     target = atomic_write(path, data)
     validate_expert_file(target, require=())
     return target
+
+
+def _raw(t: torch.Tensor) -> RawTensor:
+    try:
+        st_dtype = _TORCH_TO_ST[t.dtype]
+    except KeyError:
+        st_dtype = _INT_TO_ST.get(t.dtype, "")
+        if not st_dtype:
+            raise TensorSpecError(f"tensors of dtype {t.dtype} cannot be written", field="dtype") from None
+    c = t.detach().to("cpu").contiguous()
+    data = c.reshape(-1).view(torch.uint8).numpy().tobytes() if c.numel() else b""
+    return RawTensor(dtype=st_dtype, shape=tuple(c.shape), data=data)

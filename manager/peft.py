@@ -267,7 +267,8 @@ class LibraryTask:
 
     @property
     def expert_name(self) -> str:
-        return f"{self.suite}/{self.slug}"
+        """``<suite>.<slug>``: the registry's names allow letters, digits and ``_ . + = @ -`` (no ``/``)."""
+        return re.sub(r"[^A-Za-z0-9_.+=@-]", "-", f"{self.suite}.{self.slug}")[:200].lstrip(".")
 
 
 def _index_entries(data: Any, where: Path) -> dict[tuple[str, str], str]:
