@@ -6,7 +6,9 @@ size it times, in this process and with a pinned torch thread count:
 
 * ``exact``: ``route()`` on catalog instructions with case and punctuation changed;
 * ``embedding``: ``route()`` on paraphrases (not exact), i.e. query embedding + one
-  matrix-vector product + the discriminative check; also the query embedding alone;
+  matrix-vector product + the discriminative check (query cache off); also the query
+  embedding alone, the router without the word check, and the same queries repeated
+  (answered from the router's query-embedding cache);
 * ``difflib``: the reference router (exact, then ``SequenceMatcher`` >= 0.8) on the same
   paraphrases: the baseline of the ratio printed;
 * catalog build: cold (embed every instruction) and warm (from the on-disk embedding
@@ -145,27 +147,36 @@ def main(argv: list[str] | None = None) -> int:
                 router.route(q)
             exact = stats_ms(timed(router.route, exact_q))
             assert all(router.route(q).method == "exact" for q in exact_q[:50])
+            router = InstructionRouter.from_instructions(catalog, encoder=enc, cache_dir=emb_dir, query_cache_size=0)
+            for q in para_q[:5]:  # warm-up (no query cache: every query below pays its forward pass)
+                router.route(q)
             emb = stats_ms(timed(router.route, para_q))
+            cached_router = InstructionRouter.from_instructions(catalog, encoder=enc, cache_dir=emb_dir)
+            for q in para_q:
+                cached_router.route(q)
+            repeat = stats_ms(timed(cached_router.route, para_q))  # the same instructions again
             encode = stats_ms(timed(lambda q: enc.encode([q]), para_q))
-            plain_router = InstructionRouter.from_instructions(catalog, encoder=enc, cache_dir=emb_dir, discriminative=False)
+            plain_router = InstructionRouter.from_instructions(catalog, encoder=enc, cache_dir=emb_dir, discriminative=False,
+                                                               query_cache_size=0)
             plain = stats_ms(timed(plain_router.route, para_q))
             base = DifflibRouter.from_instructions(catalog)
             base_q = para_q[: max(5, min(len(para_q), 200_000 // n))]
             difflib_ms = stats_ms(timed(base.route, base_q))
             row = {"catalog": n, "build_cold_s": round(cold, 2), "build_warm_s": round(warm, 3), "exact": exact,
-                   "embedding": emb, "embedding_no_check": plain, "query_encode": encode, "difflib": difflib_ms,
+                   "embedding": emb, "embedding_repeated_query": repeat, "embedding_no_check": plain, "query_encode": encode, "difflib": difflib_ms,
                    "embedding_vs_difflib_median": round(difflib_ms["median_ms"] / emb["median_ms"], 2)}
             rows.append(row)
             print(f"  {n:>6}: built cold {cold:.2f}s, warm {warm:.3f}s; exact {exact['median_ms']:.3f} ms; "
                   f"embedding {emb['median_ms']:.2f} ms (p99 {emb['p99_ms']:.2f}); difflib {difflib_ms['median_ms']:.2f} ms")
 
     print("\n| catalog | exact median / p99 (ms) | embedding fallback median / p99 (ms) | of which query embedding median (ms) "
-          "| embedding, no word check, median (ms) | difflib reference median (ms) | difflib / embedding | catalog build cold / warm (s) |")
-    print("|---|---|---|---|---|---|---|---|")
+          "| embedding, no word check, median (ms) | repeated query median (ms) | difflib reference median (ms) | difflib / embedding "
+          "| catalog build cold / warm (s) |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['catalog']:,} | {r['exact']['median_ms']:.3f} / {r['exact']['p99_ms']:.3f} | "
               f"{r['embedding']['median_ms']:.2f} / {r['embedding']['p99_ms']:.2f} | {r['query_encode']['median_ms']:.2f} | "
-              f"{r['embedding_no_check']['median_ms']:.2f} | {r['difflib']['median_ms']:.2f} | {r['embedding_vs_difflib_median']:.2f}x | "
+              f"{r['embedding_no_check']['median_ms']:.2f} | {r['embedding_repeated_query']['median_ms']:.3f} | {r['difflib']['median_ms']:.2f} | {r['embedding_vs_difflib_median']:.2f}x | "
               f"{r['build_cold_s']:.2f} / {r['build_warm_s']:.3f} |")
     print(f"load average at the end: {os.getloadavg()[0]:.2f}")
     big = max(rows, key=lambda r: r["catalog"])

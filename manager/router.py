@@ -63,7 +63,7 @@ import os
 import re
 import threading
 import time
-from collections import Counter
+from collections import Counter, OrderedDict
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -635,6 +635,8 @@ class InstructionRouter:
       ``lazy=True`` loads it at the first query that is not an exact match.
     - ``model`` (name or folder, default ``CORAL_EMBEDDING_MODEL`` or packaged MiniLM)
       or ``encoder`` (any :class:`Encoder`).
+    - ``query_cache_size``: how many recent query embeddings to remember (default 256;
+      a repeated instruction then costs no forward pass).
     - ``cache_dir``: where catalog embeddings persist (default
       ``$CORAL_CACHE_DIR/embeddings``; ``False`` keeps them in memory only).
     """
@@ -652,6 +654,7 @@ class InstructionRouter:
         embedding: bool = True,
         spell_correct: bool = True,
         lazy: bool = False,
+        query_cache_size: int = 256,
         model: str | os.PathLike[str] | None = None,
         encoder: Encoder | None = None,
         cache_dir: str | os.PathLike[str] | bool | None = None,
@@ -690,10 +693,15 @@ class InstructionRouter:
 
         self.encoder: Encoder | None = None
         self.matrix: np.ndarray | None = None
+        self._tmatrix: Any = None
         self.embed_seconds = 0.0
         self.embedded_count = 0  # how many catalog rows this router had to embed (0 when cached)
         self._embedding = embedding
         self._model = model
+        # Robots repeat instructions (every activation of the same task): remember the last
+        # few query embeddings so a repeat costs a dict lookup, not a forward pass.
+        self._query_cache: OrderedDict[str, np.ndarray] = OrderedDict()
+        self._query_cache_size = max(0, int(query_cache_size))
         self._cache_dir = self._resolve_cache_dir(cache_dir, settings)
         if encoder is not None:
             self.encoder = encoder
@@ -710,7 +718,22 @@ class InstructionRouter:
         if self.encoder is None:
             self.encoder = get_encoder(self._model)
         self.matrix = self._catalog_matrix(self._cache_dir)
+        try:  # score with torch's pinned intra-op threads: numpy's BLAS spins its own pool,
+            import torch  # which on a loaded 2-core robot made a 10,000-row product 12 ms instead of 1
+
+            self._tmatrix = torch.from_numpy(self.matrix)  # shares the memory
+        except ImportError:  # pragma: no cover - a custom encoder without torch
+            self._tmatrix = None
         return True
+
+    def _scores(self, q: np.ndarray) -> np.ndarray:
+        assert self.matrix is not None
+        if self._tmatrix is not None:
+            import torch
+
+            with torch.inference_mode():
+                return torch.mv(self._tmatrix, torch.from_numpy(np.ascontiguousarray(q, dtype=np.float32))).numpy()
+        return self.matrix @ q
 
     @classmethod
     def from_instructions(cls, instructions: Iterable[str], **options: Any) -> InstructionRouter:
@@ -772,8 +795,8 @@ class InstructionRouter:
             text_in, fixes = self._analyzer.correct(norm)
             clause_in, _ = self._analyzer.correct(clause_in)
         note = ("; spelling: " + ", ".join(f"{a!r}->{b!r}" for a, b in fixes)) if fixes else ""
-        q = self.encoder.encode([text_in])[0]
-        scores = self.matrix @ q
+        q = self._embed_query(text_in)
+        scores = self._scores(q)
         k = min(self.top_k, len(scores))
         top = np.argpartition(-scores, k - 1)[:k] if k < len(scores) else np.arange(len(scores))
         top = top[np.argsort(-scores[top], kind="stable")]
@@ -794,6 +817,19 @@ class InstructionRouter:
                                      f"are within the margin {self.margin:.2f}: ambiguous{note}")
             return self._match(norm, best, best_s, second, second_s, f"embedding match, cosine {best_s:.3f}{note}")
         return self._route_discriminative(norm, clause_in, order, scores, note)
+
+    def _embed_query(self, text: str) -> np.ndarray:
+        assert self.encoder is not None
+        vec = self._query_cache.get(text)
+        if vec is not None:
+            self._query_cache.move_to_end(text)
+            return vec
+        vec = self.encoder.encode([text])[0]
+        if self._query_cache_size:
+            self._query_cache[text] = vec
+            if len(self._query_cache) > self._query_cache_size:
+                self._query_cache.popitem(last=False)
+        return vec
 
     def explain(self, text: str) -> dict[str, Any]:
         """The word-level view of a query (bags, clauses, corrections), for debugging routes."""

@@ -115,6 +115,9 @@ def test_edge_cases(catalog: list[str]) -> None:
     assert empty.route("put the bowl on the plate").reason.startswith("the catalog is empty")
     r = InstructionRouter.from_instructions(catalog, cache_dir=False)
     assert r.route("  ?! ").instruction is None
+    first = r.route("place the bowl on the plate")
+    assert "place the bowl on the plate" in r._query_cache  # a repeat skips the forward pass
+    assert r.route("place the bowl on the plate").instruction == first.instruction == "put the bowl on the plate"
     exact_only = InstructionRouter.from_instructions(catalog, embedding=False)
     assert exact_only.route("PUT THE BOWL ON THE PLATE").method == "exact"
     assert "embedding fallback is off" in exact_only.route("place the bowl on the plate").reason
