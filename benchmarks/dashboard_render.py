@@ -33,6 +33,7 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
 from typing import Any
@@ -144,12 +145,15 @@ def percentile(values: list[float], q: float) -> float:
     return ordered[k]
 
 
-def time_http(client: httpx.Client, url: str, repeat: int) -> dict[str, Any]:
+def time_http(client: httpx.Client, url: str, repeat: int, before: Callable[[], None] | None = None) -> dict[str, Any]:
+    """Median and p99 of ``repeat`` GETs after 3 warm-up ones; ``before`` runs (untimed) ahead of each."""
     for _ in range(3):
         client.get(url).raise_for_status()
     times = []
     size = 0
     for _ in range(repeat):
+        if before is not None:
+            before()
         t = time.perf_counter()
         r = client.get(url)
         times.append((time.perf_counter() - t) * 1000)
@@ -234,6 +238,21 @@ def main() -> int:
                     "healthz": ("floor     /healthz", "/healthz"),
                 }
                 http = {key: {"path": path, **time_http(client, path, args.repeat)} for key, (_, path) in pages.items()}
+                # The overview memoizes its reads per change token; this row pays them every time:
+                # an evaluation is posted (untimed) before each request, so the token always moves.
+                admin = reg.headers(reg.token("admin"))
+                posted = iter(range(10**9))
+
+                def change() -> None:
+                    r = client.post(
+                        f"/api/v1/experts/{some}/evaluations",
+                        json={"suite": "libero", "task": "t", "episodes": 50, "successes": 25, "job_id": f"bench-cold-{next(posted)}"},
+                        headers=admin,
+                    )
+                    r.raise_for_status()
+
+                pages["overview_after_change"] = ("overview  / after each change", "/")
+                http["overview_after_change"] = {"path": "/", **time_http(client, "/", args.repeat, before=change)}
             browser: dict[str, Any] = {"skipped": "--no-browser"}
             if not args.no_browser:
                 browser = time_fcp(reg.url, {"overview": "/", "experts": "/experts"}, args.loads)
@@ -242,12 +261,16 @@ def main() -> int:
     # Baselines measured in the same run: the request floor (/healthz) and, for the overview,
     # the JSON endpoint with the same numbers (/api/v1/stats): ratios survive a noisy machine.
     floor = http["healthz"]["median_ms"]
-    http["overview"]["ratio_to_api_stats"] = round(http["overview"]["median_ms"] / http["api_stats"]["median_ms"], 2)
+    for key in ("overview", "overview_after_change"):
+        http[key]["ratio_to_api_stats"] = round(http[key]["median_ms"] / http["api_stats"]["median_ms"], 2)
     print(f"{'page':<32} {'median ms':>10} {'p99 ms':>10} {'x floor':>8} {'body kB':>9}")
     for key, r in http.items():
         r["ratio_to_floor"] = round(r["median_ms"] / floor, 1) if floor else None
         print(f"{pages[key][0]:<32} {r['median_ms']:>10.1f} {r['p99_ms']:>10.1f} {r['ratio_to_floor']:>8} {r['bytes'] / 1000:>9.1f}")
-    print(f"overview / api stats (same numbers as JSON): {http['overview']['ratio_to_api_stats']}x")
+    print(
+        f"overview / api stats (same numbers as JSON): {http['overview']['ratio_to_api_stats']}x, "
+        f"after each change {http['overview_after_change']['ratio_to_api_stats']}x"
+    )
     if "skipped" in browser:
         print(f"\nbrowser: skipped ({browser['skipped']})")
     else:

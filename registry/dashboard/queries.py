@@ -20,7 +20,21 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from typing import Any
 
-from sqlalchemy import ColumnElement, Float, Integer, case, cast, false, func, literal, null, select, type_coerce
+from sqlalchemy import (
+    ColumnElement,
+    Engine,
+    Float,
+    Integer,
+    case,
+    cast,
+    false,
+    func,
+    literal,
+    null,
+    select,
+    true,
+    type_coerce,
+)
 from sqlalchemy.orm import Session, aliased
 
 from registry import crud
@@ -104,18 +118,62 @@ def upload_steps(session: Session, *, backbone_hash: str, expert_count: int, max
     ]
 
 
+@dataclass(frozen=True)
+class OverviewData:
+    """What the overview reads from the database; unchanged while the change token stands."""
+
+    stats: crud.LibraryStats
+    backbone_meta: dict[str, tuple[str | None, int | None]]
+    steps: dict[str, list[Step]]
+
+
+_OVERVIEW: OrderedDict[tuple[str, int, str], OverviewData] = OrderedDict()
+_OVERVIEW_LOCK = threading.Lock()
+_CACHE_KEEP = 8
+
+
+def _db_key(session: Session) -> str:
+    """Caches are per database: one process may serve (or test) several."""
+    bind = session.get_bind()
+    engine = bind if isinstance(bind, Engine) else bind.engine
+    return engine.url.render_as_string(hide_password=True)
+
+
+def overview_data(session: Session, *, default_budget_bytes: int, token: str | None = None) -> OverviewData:
+    """``crud.library_stats`` (the ``/stats`` numbers) and the charts' steps, memoized per change token.
+
+    Dashboards are reloaded far more often than experts arrive; the token moves with every
+    upload, yank, purge, evaluation and budget change, so a cached answer is never stale.
+    """
+    token = token or change_token(session)
+    key = (_db_key(session), default_budget_bytes, token)
+    with _OVERVIEW_LOCK:
+        if key in _OVERVIEW:
+            _OVERVIEW.move_to_end(key)
+            return _OVERVIEW[key]
+    stats = crud.library_stats(session, default_budget_bytes=default_budget_bytes)
+    meta = {b.hash: (b.architecture, b.param_count) for b in session.scalars(select(Backbone))}
+    steps = {u.hash: upload_steps(session, backbone_hash=u.hash, expert_count=u.expert_count) for u in stats.backbones}
+    data = OverviewData(stats=stats, backbone_meta=meta, steps=steps)
+    with _OVERVIEW_LOCK:
+        _OVERVIEW[key] = data
+        while len(_OVERVIEW) > _CACHE_KEEP:
+            _OVERVIEW.popitem(last=False)
+    return data
+
+
 def overview(
     session: Session,
     *,
     default_budget_bytes: int,
     whatif: tuple[str, str] | None = None,
+    token: str | None = None,
 ) -> Overview:
     """Every backbone's card; ``whatif`` = (backbone hash, budget text) answers a no-JS what-if form."""
-    stats = crud.library_stats(session, default_budget_bytes=default_budget_bytes)
-    meta = {b.hash: b for b in session.scalars(select(Backbone))}
+    data = overview_data(session, default_budget_bytes=default_budget_bytes, token=token)
     cards: list[BackboneView] = []
-    for u in stats.backbones:
-        b = meta[u.hash]
+    for u in data.stats.backbones:
+        architecture, param_count = data.backbone_meta.get(u.hash, (None, None))
         w: WhatIf | None = None
         w_err: str | None = None
         w_text = ""
@@ -124,11 +182,11 @@ def overview(
             w_text = whatif[1]
             try:
                 w_bytes = parse_budget(w_text)
-                w = what_if(session, backbone_hash=u.hash, budget_bytes=w_bytes)
+                w = what_if(session, backbone_hash=u.hash, budget_bytes=w_bytes, token=token)
             except ValueError as exc:
                 w_err = str(exc)
         chart = library_size_chart(
-            upload_steps(session, backbone_hash=u.hash, expert_count=u.expert_count),
+            data.steps[u.hash],
             budget_bytes=u.budget_bytes,
             whatif_bytes=w_bytes,
             chart_id=f"size-chart-{u.hash[:12]}",
@@ -136,23 +194,22 @@ def overview(
         cards.append(
             BackboneView(
                 usage=u,
-                architecture=b.architecture,
-                param_count=b.param_count,
+                architecture=architecture,
+                param_count=param_count,
                 chart=chart,
                 whatif=w,
                 whatif_error=w_err,
                 whatif_text=w_text,
             )
         )
-    return Overview(stats=stats, backbones=tuple(cards))
+    return Overview(stats=data.stats, backbones=tuple(cards))
 
 
 # =========================================================================== what-if
 #: Each task's best expert, per (backbone, change token): dragging the slider asks again and again
 #: of an unchanged catalog, so the 10,000-row read and the grouping happen once per change.
-_BEST: OrderedDict[tuple[str, str], list[dict[str, Any]]] = OrderedDict()
+_BEST: OrderedDict[tuple[str, str, str], list[dict[str, Any]]] = OrderedDict()
 _BEST_LOCK = threading.Lock()
-_BEST_KEEP = 8
 
 
 def whatif_candidates(session: Session, *, backbone_hash: str) -> list[dict[str, Any]]:
@@ -175,14 +232,14 @@ def whatif_candidates(session: Session, *, backbone_hash: str) -> list[dict[str,
     ]
 
 
-def best_per_task(session: Session, *, backbone_hash: str) -> list[dict[str, Any]]:
+def best_per_task(session: Session, *, backbone_hash: str, token: str | None = None) -> list[dict[str, Any]]:
     """What a robot with unlimited room keeps: each task's best expert, best first (cached per change).
 
     The rule only ever keeps a task's best expert and walks them in this order, so
     ``select_for_budget(best, B) == select_for_budget(all, B)`` for every budget B;
     ``tests/dashboard`` checks the what-if answers against the rule on the full API list.
     """
-    key = (backbone_hash, change_token(session))
+    key = (_db_key(session), backbone_hash, token or change_token(session))
     with _BEST_LOCK:
         if key in _BEST:
             _BEST.move_to_end(key)
@@ -191,7 +248,7 @@ def best_per_task(session: Session, *, backbone_hash: str) -> list[dict[str, Any
     best = [dict(c) for c in budget_rule.select_for_budget(candidates, sum(int(c["size_bytes"]) for c in candidates) + 1)]
     with _BEST_LOCK:
         _BEST[key] = best
-        while len(_BEST) > _BEST_KEEP:
+        while len(_BEST) > _CACHE_KEEP:
             _BEST.popitem(last=False)
     return best
 
@@ -200,10 +257,10 @@ def best_per_task(session: Session, *, backbone_hash: str) -> list[dict[str, Any
 WHATIF_SHOWN = 50
 
 
-def what_if(session: Session, *, backbone_hash: str, budget_bytes: int) -> WhatIf:
+def what_if(session: Session, *, backbone_hash: str, budget_bytes: int, token: str | None = None) -> WhatIf:
     """Which experts a robot with ``budget_bytes`` would keep, and the best ones that would not fit."""
     crud.get_backbone(session, hash=backbone_hash)
-    everything = best_per_task(session, backbone_hash=backbone_hash)
+    everything = best_per_task(session, backbone_hash=backbone_hash, token=token)
     chosen = budget_rule.select_for_budget(everything, budget_bytes)
     chosen_ids = {int(c["id"]) for c in chosen}
     left_out = [c for c in everything if int(c["id"]) not in chosen_ids]
@@ -455,19 +512,20 @@ def evaluation_history_chart(detail: ExpertDetail) -> Any:
 def change_token(session: Session) -> str:
     """Moves whenever an expert or evaluation arrives, is yanked or purged, or a budget changes.
 
-    One statement of aggregates (counts and maximum ids, the yanked count, the budgets): one
-    round trip, cheap enough to poll every few seconds and to embed in every page.
+    One statement of aggregates (experts: count, maximum id, yanked count, total bytes, so a
+    purge followed by an upload that reuses the id still moves it; evaluations: count and
+    maximum id) plus the few backbones' budgets: cheap enough to poll every few seconds and
+    to compute for every page. The caches in this module are keyed by it.
     """
-    row = session.execute(
-        select(
-            select(func.count(Expert.id)).scalar_subquery(),
-            select(func.max(Expert.id)).scalar_subquery(),
-            select(func.count(Expert.id)).where(Expert.yanked).scalar_subquery(),
-            select(func.count(Evaluation.id)).scalar_subquery(),
-            select(func.max(Evaluation.id)).scalar_subquery(),
-            select(func.count()).select_from(Backbone).scalar_subquery(),
-            select(func.sum(func.coalesce(Backbone.budget_bytes, -1))).scalar_subquery(),
-        )
-    ).one()
-    raw = "/".join(str(v) for v in row)
+    experts = select(
+        func.count(Expert.id).label("n"),
+        func.max(Expert.id).label("last"),
+        func.sum(case((Expert.yanked, 1), else_=0)).label("yanked"),
+        func.sum(Expert.size_bytes).label("bytes"),
+    ).subquery()
+    evaluations = select(func.count(Evaluation.id).label("n"), func.max(Evaluation.id).label("last")).subquery()
+    # Two one-row aggregates side by side: an intended cross join.
+    row = session.execute(select(experts, evaluations).join_from(experts, evaluations, true())).one()
+    budgets = session.execute(select(Backbone.hash, Backbone.budget_bytes).order_by(Backbone.hash)).all()
+    raw = "/".join(str(v) for v in row) + "|" + ",".join(f"{h}={b}" for h, b in budgets)
     return hashlib.sha256(raw.encode()).hexdigest()[:16]

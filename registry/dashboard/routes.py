@@ -68,10 +68,10 @@ def _page(template: str, *, status: int = 200, **context: Any) -> HTMLResponse:
     return HTMLResponse(render(template, **context), status_code=status, headers=SECURITY_HEADERS)
 
 
-def _common(request: Request, session: Session, page: str, started: float) -> dict[str, Any]:
+def _common(request: Request, session: Session, page: str, started: float, token: str | None = None) -> dict[str, Any]:
     return {
         "page": page,
-        "change_token": queries.change_token(session),
+        "change_token": token or queries.change_token(session),
         "changes_url": "/dashboard/changes",
         "poll_ms": poll_ms(),
         "base_url": str(request.base_url),
@@ -153,12 +153,15 @@ def overview_page(
     if (denied := _login_needed(request, db, settings)) is not None:
         return denied
     started = time.perf_counter()
+    # One token for the whole page: the data below is the catalog as of (or after) it.
+    token = queries.change_token(session)
     ov = queries.overview(
         session,
         default_budget_bytes=settings.storage_budget_bytes,
         whatif=(whatif_backbone, whatif) if whatif_backbone and whatif else None,
+        token=token,
     )
-    return _page("overview.html", ov=ov, **_common(request, session, "overview", started))
+    return _page("overview.html", ov=ov, **_common(request, session, "overview", started, token))
 
 
 @router.get("/experts", response_class=HTMLResponse)
