@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import hashlib
 import re
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +20,7 @@ import pytest
 from registry.dashboard.budget import select_for_budget
 from tests.dashboard.conftest import DEFAULT_BUDGET, Seeded
 from tests.dashboard.htmlq import Page
-from tests.support.server import LiveRegistry
+from tests.support.server import REPO, LiveRegistry, base_env
 
 
 def get(s: Seeded, path: str, **params: Any) -> httpx.Response:
@@ -123,6 +125,22 @@ def test_what_if_form_without_javascript_uses_the_robot_rule(seeded_registry: Se
     assert r.status_code == 400 and r.json()["field"] == "budget"
     r = get(s, "/dashboard/what-if", backbone="0" * 64, budget="1GB", format="json")
     assert r.status_code == 404 and r.json()["error"] == "not_found"
+
+
+def test_what_if_is_what_coral_pull_sync_chooses(seeded_registry: Seeded, tmp_path: Path) -> None:
+    """The robot's own command, run against the same server, picks the same experts in the same order."""
+    s = seeded_registry
+    big = next(h for h, b in s.backbones.items() if b["name"] == "coral-vla-0.8b")
+    for budget in ("60KB", "250KB"):
+        out = subprocess.run(
+            [sys.executable, "-m", "manager.cli", "sync", "--registry", s.url, "--cache-dir", str(tmp_path / "cache"),
+             "--cache-budget", "1GB", "--backbone", big, "--budget", budget, "--dry-run", "-q"],
+            env=base_env(), capture_output=True, text=True, timeout=120, cwd=REPO,
+        )
+        assert out.returncode == 0, out.stdout + out.stderr
+        chosen = [int(m.group(1)) for m in re.finditer(r"^\s+(?:would pull|cached)\s+(\d+)\s+v", out.stdout, re.M)]
+        assert chosen, out.stdout
+        assert chosen == s_json(s, big, budget)["selected"], out.stdout
 
 
 def s_json(s: Seeded, backbone: str, budget: str) -> dict[str, Any]:
