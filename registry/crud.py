@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import base64
 import binascii
+import functools
 import json
 import statistics
 from collections.abc import Sequence
@@ -254,15 +255,21 @@ def expert_conditions(filters: ExpertFilters) -> list[ColumnElement[bool]]:
     if filters.sha256:
         conds.append(Expert.sha256 == filters.sha256.lower())
     if filters.latest:
-        other = aliased(Expert)
-        newest = select(func.max(other.version)).where(
-            other.backbone_hash == Expert.backbone_hash,
-            other.normalized_instruction == Expert.normalized_instruction,
-        )
-        if not filters.include_yanked:
-            newest = newest.where(other.yanked == false())
-        conds.append(Expert.version == newest.scalar_subquery())
+        conds.append(Expert.version == _newest_version(filters.include_yanked))
     return conds
+
+
+@functools.cache
+def _newest_version(include_yanked: bool) -> Any:
+    """The correlated "highest version of this task" subquery, built once (aliasing costs ms per build)."""
+    other = aliased(Expert, name="newer")
+    newest = select(func.max(other.version)).where(
+        other.backbone_hash == Expert.backbone_hash,
+        other.normalized_instruction == Expert.normalized_instruction,
+    )
+    if not include_yanked:
+        newest = newest.where(other.yanked == false())
+    return newest.scalar_subquery()
 
 
 def list_experts(

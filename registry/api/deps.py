@@ -53,12 +53,13 @@ StoreDep = Annotated[BlobStore, Depends(get_store)]
 
 
 async def get_session(db: DatabaseDep) -> AsyncIterator[Session]:
-    # Creating a session does no I/O; closing it (rollback, connection back to the pool) may.
+    # Creating a session does no I/O. Closing it is a rollback and a return to the
+    # pool (microseconds, never a wait for the pool): cheaper on the loop than a thread hop.
     session = db.read_sessions()
     try:
         yield session
     finally:
-        await run_in_threadpool(session.close)
+        session.close()
 
 
 async def get_write_session(db: DatabaseDep) -> AsyncIterator[Session]:
@@ -66,7 +67,7 @@ async def get_write_session(db: DatabaseDep) -> AsyncIterator[Session]:
     try:
         yield session
     finally:
-        await run_in_threadpool(session.close)
+        session.close()
 
 
 SessionDep = Annotated[Session, Depends(get_session)]

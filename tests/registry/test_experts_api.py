@@ -236,6 +236,12 @@ def test_get_unknown_and_malformed_ids(reg: Reg) -> None:
     assert r.status_code == 422 and error_of(r)["field"] == "expert_id"
     r = reg.get("/experts/987654/file")
     assert r.status_code == 404 and error_of(r)["error"] == "not_found"
+    r = reg.http.delete(f"{reg.api}/experts/987654", headers=reg.admin)
+    assert r.status_code == 404 and error_of(r)["error"] == "not_found"
+    r = reg.http.delete(f"{reg.api}/experts/987654", params={"purge": "true"}, headers=reg.admin)
+    assert r.status_code == 404 and error_of(r)["error"] == "not_found"
+    r = reg.http.put(f"{reg.api}/experts/1")
+    assert r.status_code == 405 and error_of(r)["error"] == "method_not_allowed"
     r = reg.get("/no/such/route")
     assert r.status_code == 404 and error_of(r)["error"] == "not_found"
 
