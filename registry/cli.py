@@ -83,6 +83,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
         port=settings.port,
         workers=settings.workers,
         log_level=settings.log_level,
+        # h11, not httptools: only h11 bounds the request head (httptools buffers any size).
+        http="h11",
         h11_max_incomplete_event_size=settings.max_http_header_bytes,
         timeout_graceful_shutdown=10,
         server_header=False,

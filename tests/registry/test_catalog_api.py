@@ -280,3 +280,13 @@ def test_cors_is_off_by_default(reg: Reg) -> None:
         f"{reg.api}/experts", headers={**origin, "Access-Control-Request-Method": "POST"}
     )
     assert "access-control-allow-origin" not in pre.headers
+
+
+def test_huge_request_head_is_refused_and_the_server_lives_on(reg: Reg) -> None:
+    """The request head is bounded (CORAL_MAX_HTTP_HEADER_BYTES): 2 MB of headers never reach the app."""
+    try:
+        r = httpx.get(f"{reg.live.url}/healthz", headers={"X-Big": "a" * 2_000_000}, timeout=30)
+        assert r.status_code in (400, 413, 431), r.status_code
+    except httpx.TransportError:
+        pass  # the server closed the connection on the oversized head: also a refusal
+    assert httpx.get(f"{reg.live.url}/healthz", timeout=10).status_code == 200
