@@ -1003,7 +1003,7 @@ class ExpertManager:
         """``out = cast(W0 + scale * L @ R)`` for each (target, out); returns (kernel, non-finite targets)."""
         native_jobs: list[tuple[_Target, torch.Tensor, torch.Tensor]] = []
         bad: list[str] = []
-        used_torch = False
+        flags: list[tuple[str, torch.Tensor]] = []
         for target, out in outs:
             w0 = self._pristine_of(target)
             if self._native_ok(out) and self._native_ok(w0):
@@ -1011,9 +1011,11 @@ class ExpertManager:
             elif target.amx:  # factors packed for AMX but this tensor cannot take the native path
                 raise AssertionError("unreachable: AMX factors are only built for native CPU tensors")
             else:
-                used_torch = True
-                if not self._merge_torch(out, w0, target.L, target.R, scale):
-                    bad.append(target.path)
+                flags.append((target.path, self._merge_torch(out, w0, target.L, target.R, scale)))
+        used_torch = bool(flags)
+        if flags:  # one device sync for all tensors (a sync per tensor costs milliseconds on a GPU)
+            finite = torch.stack([f for _, f in flags]).cpu().tolist()
+            bad += [path for (path, _), ok in zip(flags, finite, strict=True) if not ok]
         if native_jobs:
             bad += self._run_native(native_jobs, scale)
         kernel = "torch" if used_torch and not native_jobs else ("amx" if any(t.amx for t, _, _ in native_jobs) else "avx512")
@@ -1066,8 +1068,11 @@ class ExpertManager:
         return sorted(set(bad))
 
     @staticmethod
-    def _merge_torch(out: torch.Tensor, w0: torch.Tensor, L: torch.Tensor, R: torch.Tensor, scale: float) -> bool:
-        """The portable path (CUDA, other CPUs): blocks of rows, addmm in float32, one cast. True if finite."""
+    def _merge_torch(out: torch.Tensor, w0: torch.Tensor, L: torch.Tensor, R: torch.Tensor, scale: float) -> torch.Tensor:
+        """The portable path (CUDA, other CPUs): blocks of rows, addmm in float32, one cast.
+
+        Returns a 0-d bool tensor on the weight's device: whether every result is finite.
+        """
         m, n = out.shape
         rows = max(1, _TORCH_BLOCK_ELEMS // max(1, n)) if out.device.type == "cpu" else max(1, (1 << 24) // max(1, n))
         finite = torch.ones((), dtype=torch.bool, device=out.device)
@@ -1080,7 +1085,7 @@ class ExpertManager:
             dst = out[i:i + k]
             dst.copy_(blk)
             finite &= torch.isfinite(dst).all()
-        return bool(finite)  # one device sync per tensor
+        return finite
 
     def _switch_to(self, plan: _Plan | None) -> tuple[str, int]:
         """Restore the old expert's tensors and merge the new one's, under the write lock."""
