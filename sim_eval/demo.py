@@ -156,28 +156,37 @@ class LocalRegistry:
         self.proc = None
 
 
-def train_baselines(
-    base_path: str, demos_path: str, work: str, tasks: list[str], joint_steps: int, sequential_steps: int, batch_size: int
-) -> tuple[str, dict[str, str]]:
-    """Joint and sequential fine-tuning from the saved base; returns the checkpoint paths (process entry point)."""
+def train_joint_baseline(base_path: str, demos_path: str, out: str, steps: int, batch_size: int) -> str:
+    """Joint fine-tuning from the saved base (a process entry point); returns the checkpoint path."""
     import torch
 
     from sim_eval.demos import DemoSet
     from sim_eval.policy import load_policy, save_policy
-    from sim_eval.train import train_joint, train_sequential
+    from sim_eval.train import train_joint
 
     torch.set_num_threads(1)
-    base = load_policy(base_path)
-    demos = DemoSet.load(demos_path)
-    joint, _ = train_joint(base, demos, steps=joint_steps, batch_size=batch_size)
-    joint_path = save_policy(joint, Path(work) / "joint.safetensors")
+    joint, _ = train_joint(load_policy(base_path), DemoSet.load(demos_path), steps=steps, batch_size=batch_size)
+    return str(save_policy(joint, out))
+
+
+def train_sequential_baseline(
+    base_path: str, demos_path: str, out_dir: str, tasks: list[str], steps_per_task: int, batch_size: int
+) -> dict[str, str]:
+    """Sequential fine-tuning from the saved base (a process entry point); returns each stage's checkpoint."""
+    import torch
+
+    from sim_eval.demos import DemoSet
+    from sim_eval.policy import load_policy, save_policy
+    from sim_eval.train import train_sequential
+
+    torch.set_num_threads(1)
     stages: dict[str, str] = {}
 
     def on_stage(i: int, task: str, model: Any) -> None:
-        stages[task] = str(save_policy(model, Path(work) / "sequential" / f"stage{i:02d}-{task}.safetensors"))
+        stages[task] = str(save_policy(model, Path(out_dir) / f"stage{i:02d}-{task}.safetensors"))
 
-    train_sequential(base, demos, tasks, steps_per_task=sequential_steps, batch_size=batch_size, on_stage=on_stage)
-    return str(joint_path), stages
+    train_sequential(load_policy(base_path), DemoSet.load(demos_path), tasks, steps_per_task=steps_per_task, batch_size=batch_size, on_stage=on_stage)
+    return stages
 
 
 def _register_backbone(client: Any, url: str, token: str, *, backbone_hash: str, name: str, param_count: int, size_bytes: int) -> None:
@@ -250,11 +259,14 @@ def run_demo(
         _register_backbone(client, registry.url, token, backbone_hash=h, name=f"{cfg.suite}-base", param_count=count_parameters(base), size_bytes=base_path.stat().st_size)
         timer.step(f"base pre-trained ({count_parameters(base)} params, loss {res.first_loss:.3f} -> {res.last_loss:.3f}), backbone {h[:12]}")
 
-        # The baselines train in a second process while the experts train here: two cores, two jobs.
+        # The two baselines train in two more processes while the experts train and are evaluated here.
         joint_steps = cfg.joint_steps or cfg.expert_steps * len(tasks)
-        baseline_args = (str(base_path), str(work / "demos.npz"), str(work), tasks, joint_steps, cfg.sequential_steps, cfg.batch_size)
-        trainer = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) if cfg.parallel_training else None
-        baselines = trainer.submit(train_baselines, *baseline_args) if trainer is not None else None
+        joint_args = (str(base_path), str(work / "demos.npz"), str(work / "joint.safetensors"), joint_steps, cfg.batch_size)
+        seq_args = (str(base_path), str(work / "demos.npz"), str(work / "sequential"), tasks, cfg.sequential_steps, cfg.batch_size)
+        trainer = ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) if cfg.parallel_training else None
+        joint_future = trainer.submit(train_joint_baseline, *joint_args) if trainer is not None else None
+        seq_future = trainer.submit(train_sequential_baseline, *seq_args) if trainer is not None else None
+        pool = RolloutPool(cfg.workers)
         try:
             expert_files: dict[str, Path] = {}
             expert_ids: dict[str, int] = {}
@@ -268,28 +280,25 @@ def run_demo(
                 expert_files[task] = path
                 expert_ids[task] = int(record["id"])
             timer.step(f"{len(tasks)} LoRA experts trained and pushed")
-            joint_name, stage_names = baselines.result() if baselines is not None else train_baselines(*baseline_args)
-        finally:
-            if trainer is not None:
-                trainer.shutdown(wait=True, cancel_futures=True)
-        joint_path = Path(joint_name)
-        stage_paths = {t: Path(p) for t, p in stage_names.items()}
-        seq_path = stage_paths[tasks[-1]]
-        timer.step(
-            f"baselines trained{' (in parallel)' if trainer is not None else ''}: joint ({joint_steps} steps on all tasks), "
-            f"sequential ({cfg.sequential_steps} steps per task, {len(tasks)} stages)"
-        )
 
-        job = run_job(EvalConfig(
-            suite=cfg.suite, backbone=h, base_model=base_path, all_experts=True, episodes=cfg.eval_episodes,
-            workers=cfg.workers, registry=registry.url, token=token, seed=EVAL_SEED_BASE,
-            results=root / "eval-job.json", outbox=root / "eval-outbox.jsonl", cache_dir=work / "cache", log=out,
-        ))
-        if not job.ok:
-            raise RuntimeError(f"the evaluation job failed: {[e.message for e in job.experts if e.status == 'failed']}")
-        timer.step(f"evaluation job: base + {len(job.experts)} experts x {cfg.eval_episodes} episodes, posted to the registry")
+            job = run_job(EvalConfig(
+                suite=cfg.suite, backbone=h, base_model=base_path, all_experts=True, episodes=cfg.eval_episodes,
+                workers=cfg.workers, registry=registry.url, token=token, seed=EVAL_SEED_BASE,
+                results=root / "eval-job.json", outbox=root / "eval-outbox.jsonl", cache_dir=work / "cache", log=out,
+            ), pool=pool)
+            if not job.ok:
+                raise RuntimeError(f"the evaluation job failed: {[e.message for e in job.experts if e.status == 'failed']}")
+            timer.step(f"evaluation job: base + {len(job.experts)} experts x {cfg.eval_episodes} episodes, posted to the registry")
 
-        with RolloutPool(cfg.workers) as pool:
+            joint_path = Path(joint_future.result() if joint_future is not None else train_joint_baseline(*joint_args))
+            stage_names = seq_future.result() if seq_future is not None else train_sequential_baseline(*seq_args)
+            stage_paths = {t: Path(p) for t, p in stage_names.items()}
+            seq_path = stage_paths[tasks[-1]]
+            timer.step(
+                f"baselines trained{' (in parallel)' if trainer is not None else ''}: joint ({joint_steps} steps on all tasks), "
+                f"sequential ({cfg.sequential_steps} steps per task, {len(tasks)} stages)"
+            )
+
             common = {"suite": cfg.suite, "tasks": tasks, "episodes": cfg.eval_episodes, "seed": EVAL_SEED_BASE, "pool": pool}
             joint_res = evaluate_checkpoint(joint_path, **common)  # type: ignore[arg-type]
             seq_res = evaluate_checkpoint(seq_path, **common)  # type: ignore[arg-type]
@@ -297,7 +306,11 @@ def run_demo(
                 t: evaluate_checkpoint(stage_paths[t], **{**common, "tasks": [t]})[t]  # type: ignore[arg-type]
                 for t in tasks
             }
-        timer.step("baselines evaluated on the same seeds")
+            timer.step("baselines evaluated on the same seeds")
+        finally:
+            pool.close()
+            if trainer is not None:
+                trainer.shutdown(wait=True, cancel_futures=True)
 
         posted = {e.task: e for e in job.experts}
         rows: list[dict[str, Any]] = []
@@ -333,7 +346,8 @@ def run_demo(
         summary = {
             "config": asdict(cfg), "tasks": tasks, "rows": rows, "mean": means, "storage_bytes": storage,
             "timings_s": timer.marks, "wall_s": timer.total, "backbone_hash": h, "registry": registry.url,
-            "data_dir": str(root), "episodes": cfg.eval_episodes,
+            "data_dir": str(root), "episodes": cfg.eval_episodes, "load_average_end": list(os.getloadavg()),
+            "cpus": os.cpu_count(),
         }
         (root / "demo-results.json").write_text(json.dumps(summary, indent=2))
         for line in format_table(summary):
@@ -370,7 +384,8 @@ def format_table(summary: dict[str, Any]) -> list[str]:
         f"  joint: one full checkpoint    {_fmt_bytes(s['joint']):>10}",
         f"  sequential: {k} full checkpoints {_fmt_bytes(s['sequential_all_stages']):>8}  (final model only {_fmt_bytes(s['sequential_final'])}, which forgets)",
         "",
-        f"wall time {summary['wall_s']:.0f}s",
+        f"wall time {summary['wall_s']:.0f}s on {summary.get('cpus')} CPUs, load average at the end "
+        f"{', '.join(f'{x:.1f}' for x in summary.get('load_average_end', []))} (1, 5, 15 min)",
     ]
     return lines
 

@@ -386,8 +386,11 @@ def _activate(
 
 
 # ============================================================================ the job
-def run_job(config: EvalConfig) -> JobReport:
-    """Evaluate experts (and the base) and post each complete result; see the module docstring."""
+def run_job(config: EvalConfig, *, pool: RolloutPool | None = None) -> JobReport:
+    """Evaluate experts (and the base) and post each complete result; see the module docstring.
+
+    ``pool``: reuse running workers (the caller closes it); by default ``config.workers`` are spawned.
+    """
     from sim_eval.compat import backbone_hash
     from sim_eval.policy import load_policy
 
@@ -432,7 +435,9 @@ def run_job(config: EvalConfig) -> JobReport:
             plan.append((expert, None))
             log(f"expert {expert['id']}: skipped, {exc.message}")
     tasks = sorted({t.name for _, t in plan if t is not None})
-    with RolloutPool(config.workers) as pool:
+    own_pool = pool is None
+    pool = pool or RolloutPool(config.workers)
+    try:
         if tasks:
             log(f"base model on {len(tasks)} task(s) x {config.episodes} episodes ...")
             base_runs = pool.evaluate(suite, tasks, seeds, ModelSpec(str(base_path)), execute=config.execute)
@@ -460,6 +465,9 @@ def run_job(config: EvalConfig) -> JobReport:
                 routing=outcome.routing, execute=config.execute, backbone=backbone,
             )
             _deliver(client, config, outbox, outcome, log)
+    finally:
+        if own_pool:
+            pool.close()
     report.seconds = time.perf_counter() - started
     if config.results:
         atomic_write(config.results, json.dumps(report.to_dict(), indent=2).encode())
