@@ -279,7 +279,13 @@ static int merge_amx(coral_job* J) {
       __mmask16 m = 0;
       for (int a = 0; a < rows; a++) {
         char* wr = (char*)J->w + ((i + a) * n + j0) * es; const char* w0r = (const char*)J->w0 + ((i + a) * n + j0) * es;
-        for (int64_t q = 0; q < CW * es; q += 64) _mm_prefetch(w0r + PFD + q, _MM_HINT_T0);
+        /* near the end of a row, fetch the start of the same row of the next block instead: its
+         * 16 streams would otherwise start cold at every block */
+        for (int64_t q = 0; q < CW * es; q += 64) {
+          const int64_t off = j0 * es + PFD + q;
+          if (off < n * es) _mm_prefetch(w0r + PFD + q, _MM_HINT_T0);
+          else if (i + a + 16 < J->m1) _mm_prefetch((const char*)J->w0 + (i + a + 16) * n * es + (off - n * es), _MM_HINT_T0);
+        }
         for (int v = 0; v < CW / 16; v++) m |= stv(wr + 16 * v * es, _mm512_fmadd_ps(_mm512_load_ps(C + a * CW + 16 * v), sv, ldv(w0r + 16 * v * es, dt)), dt, nt);
       }
       bad |= m != 0;
