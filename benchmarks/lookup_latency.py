@@ -11,8 +11,9 @@ each, on one backbone.
 Then ``coral serve`` runs on it and one keep-alive client sends
 ``GET /api/v1/experts?instruction=<task>&backbone_hash=<h>`` for random tasks
 (written with other case and punctuation, so normalization is exercised), and
-the same with ``latest=true``. Baseline in the same run: ``GET /healthz``
-(HTTP + framework + one ``SELECT 1``), the floor under any API call.
+the same with ``latest=true``. Baseline in the same run, interleaved request by
+request so both see the same machine load: ``GET /healthz`` (HTTP + framework
++ one ``SELECT 1``), the floor under any API call.
 
     .venv/bin/python benchmarks/lookup_latency.py [--experts 10000] [--requests 2000] [--database-url URL]
 """
@@ -159,9 +160,12 @@ def main(argv: list[str] | None = None) -> int:
             experts = f"{reg.api}/experts"
             measure(http, health, [{}] * 100)
             measure(http, experts, queries(200), check_all)
-            base = measure(http, health, [{}] * args.requests)
-            exact = measure(http, experts, queries(args.requests), check_all)
-            latest = measure(http, experts, queries(args.requests, latest="true"), check_latest)
+            # Interleaved, so the baseline and the lookups see the same machine load.
+            base, exact, latest = [], [], []
+            for q_all, q_latest in zip(queries(args.requests), queries(args.requests, latest="true"), strict=True):
+                base += measure(http, health, [{}])
+                exact += measure(http, experts, [q_all], check_all)
+                latest += measure(http, experts, [q_latest], check_latest)
             backend = http.get(health).json()["database"]
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -188,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
         "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
-    print(f"\n{args.requests} sequential requests per row, one keep-alive client, {backend}, {args.experts} experts\n")
+    print(f"\n{args.requests} requests per row (rows interleaved), one keep-alive client, {backend}, {args.experts} experts\n")
     print(f"{'request':<52} {'median':>8} {'p90':>8} {'p99':>8}   (ms)")
     for label, key in (
         ("GET /healthz (baseline)", "baseline_healthz"),
