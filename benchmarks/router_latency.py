@@ -113,7 +113,8 @@ def stats_ms(xs: list[float]) -> dict[str, float]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (pinned and printed)")
-    ap.add_argument("--queries", type=int, default=200, help="embedding-fallback queries per size")
+    ap.add_argument("--queries", type=int, default=100, help="embedding-fallback queries per size and round")
+    ap.add_argument("--rounds", type=int, default=5, help="interleaved timing rounds per size")
     ap.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 10000])
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
@@ -148,34 +149,56 @@ def main(argv: list[str] | None = None) -> int:
             exact = stats_ms(timed(router.route, exact_q))
             assert all(router.route(q).method == "exact" for q in exact_q[:50])
             router = InstructionRouter.from_instructions(catalog, encoder=enc, cache_dir=emb_dir, query_cache_size=0)
+            plain_router = InstructionRouter.from_instructions(catalog, encoder=enc, cache_dir=emb_dir, discriminative=False,
+                                                               query_cache_size=0)
             for q in para_q[:5]:  # warm-up (no query cache: every query below pays its forward pass)
                 router.route(q)
-            emb = stats_ms(timed(router.route, para_q))
+                plain_router.route(q)
+            # The three variants are timed query by query, interleaved, in several rounds, so
+            # they see the same background load; each round's median is kept too.
+            variants = {"embedding": router.route, "embedding_no_check": plain_router.route,
+                        "query_encode": lambda q: enc.encode([q])}
+            samples: dict[str, list[float]] = {k: [] for k in variants}
+            round_medians: dict[str, list[float]] = {k: [] for k in variants}
+            for rnd in range(args.rounds):
+                order = para_q[:]
+                random.Random(rnd).shuffle(order)
+                this: dict[str, list[float]] = {k: [] for k in variants}
+                for i, q in enumerate(order):
+                    names = list(variants)
+                    names = names[i % 3:] + names[: i % 3]
+                    for name in names:
+                        t1 = time.perf_counter()
+                        variants[name](q)
+                        this[name].append((time.perf_counter() - t1) * 1000)
+                for k, xs in this.items():
+                    samples[k].extend(xs)
+                    round_medians[k].append(statistics.median(xs))
+            emb, plain, encode = (dict(stats_ms(samples[k]), best_round_median_ms=round(min(round_medians[k]), 3))
+                                  for k in ("embedding", "embedding_no_check", "query_encode"))
             cached_router = InstructionRouter.from_instructions(catalog, encoder=enc, cache_dir=emb_dir)
             for q in para_q:
                 cached_router.route(q)
             repeat = stats_ms(timed(cached_router.route, para_q))  # the same instructions again
-            encode = stats_ms(timed(lambda q: enc.encode([q]), para_q))
-            plain_router = InstructionRouter.from_instructions(catalog, encoder=enc, cache_dir=emb_dir, discriminative=False,
-                                                               query_cache_size=0)
-            plain = stats_ms(timed(plain_router.route, para_q))
             base = DifflibRouter.from_instructions(catalog)
-            base_q = para_q[: max(5, min(len(para_q), 200_000 // n))]
+            base_q = para_q[: max(5, min(len(para_q), 50_000 // n))]
             difflib_ms = stats_ms(timed(base.route, base_q))
             row = {"catalog": n, "build_cold_s": round(cold, 2), "build_warm_s": round(warm, 3), "exact": exact,
                    "embedding": emb, "embedding_repeated_query": repeat, "embedding_no_check": plain, "query_encode": encode, "difflib": difflib_ms,
                    "embedding_vs_difflib_median": round(difflib_ms["median_ms"] / emb["median_ms"], 2)}
             rows.append(row)
             print(f"  {n:>6}: built cold {cold:.2f}s, warm {warm:.3f}s; exact {exact['median_ms']:.3f} ms; "
-                  f"embedding {emb['median_ms']:.2f} ms (p99 {emb['p99_ms']:.2f}); difflib {difflib_ms['median_ms']:.2f} ms")
+                  f"embedding {emb['median_ms']:.2f} ms (p99 {emb['p99_ms']:.2f}, best round {emb['best_round_median_ms']:.2f}); "
+                  f"difflib {difflib_ms['median_ms']:.2f} ms; load {os.getloadavg()[0]:.2f}")
 
-    print("\n| catalog | exact median / p99 (ms) | embedding fallback median / p99 (ms) | of which query embedding median (ms) "
+    print("\n| catalog | exact median / p99 (ms) | embedding fallback median / p99 (ms) [best round] | query embedding alone, median (ms) "
           "| embedding, no word check, median (ms) | repeated query median (ms) | difflib reference median (ms) | difflib / embedding "
           "| catalog build cold / warm (s) |")
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['catalog']:,} | {r['exact']['median_ms']:.3f} / {r['exact']['p99_ms']:.3f} | "
-              f"{r['embedding']['median_ms']:.2f} / {r['embedding']['p99_ms']:.2f} | {r['query_encode']['median_ms']:.2f} | "
+              f"{r['embedding']['median_ms']:.2f} / {r['embedding']['p99_ms']:.2f} [{r['embedding']['best_round_median_ms']:.2f}] | "
+              f"{r['query_encode']['median_ms']:.2f} | "
               f"{r['embedding_no_check']['median_ms']:.2f} | {r['embedding_repeated_query']['median_ms']:.3f} | {r['difflib']['median_ms']:.2f} | {r['embedding_vs_difflib_median']:.2f}x | "
               f"{r['build_cold_s']:.2f} / {r['build_warm_s']:.3f} |")
     print(f"load average at the end: {os.getloadavg()[0]:.2f}")
