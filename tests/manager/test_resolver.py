@@ -112,3 +112,29 @@ def test_unreachable_registry_falls_back_and_backs_off(catalog: dict[str, Any], 
         sent = dead.requests_sent
         assert resolver.resolve(TASKS[2]).path is not None
         assert dead.requests_sent == sent  # within retry_after the dead registry is not asked again
+
+
+def test_expert_manager_activates_an_instruction_through_the_resolver(live_registry: LiveRegistry, catalog: dict[str, Any],
+                                                                     tmp_path: Path) -> None:
+    """The paper's algorithm end to end: route, fetch if missing, verify, restore and merge."""
+    torch = pytest.importorskip("torch")
+    merge = pytest.importorskip("manager.merge")
+    torch.manual_seed(0)
+    attn = torch.nn.Module()
+    attn.q_proj, attn.v_proj = torch.nn.Linear(32, 32), torch.nn.Linear(32, 32)
+    layer = torch.nn.Module()
+    layer.attn = attn
+    model = torch.nn.Module()
+    model.encoder = torch.nn.Module()
+    model.encoder.layers = torch.nn.ModuleList([layer])  # paths match tests.support.factories' default targets
+    w0 = attn.q_proj.weight.detach().clone()
+    with RegistryClient(live_registry.url) as client:
+        resolver = RegistryResolver(client, ExpertCache(tmp_path / "cache"), backbone_hash=catalog["backbone"])
+        manager = merge.ExpertManager(model, catalog["backbone"], resolver=resolver)
+        report = manager.activate("Put the cream cheese in the bowl!")
+        assert report.method == "exact" and report.sha256 == catalog["experts"][TASKS[0]][0]["sha256"]
+        assert any(k.startswith("resolve.") for k in report.timings) and "merge" in report.timings
+        assert not torch.equal(attn.q_proj.weight, w0)
+        off = manager.activate("put the wine bottle in the basket")  # not in the catalog: abstain, base model
+        assert off.path is None and off.method == "none"
+        assert torch.equal(attn.q_proj.weight, w0)
