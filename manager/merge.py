@@ -808,6 +808,8 @@ class ExpertManager:
     def prepare(self, expert: Expert | str | os.PathLike[str], *, background: bool = False) -> PreparedExpert | Future[PreparedExpert]:
         """Build the merged weights of ``expert`` now, so that activating it is a pointer swap.
 
+        ``expert`` may be an instruction when a resolver is set (it is resolved, fetched and
+        decoded ahead; a later ``activate`` of the same instruction finds it prepared).
         ``background=True`` returns a :class:`concurrent.futures.Future` (one background
         thread; inference and switches continue meanwhile). See the module docstring for
         the memory it costs.
@@ -1180,7 +1182,18 @@ class ExpertManager:
 
     def _prepare(self, expert: Expert | str | os.PathLike[str]) -> PreparedExpert:
         t0 = time.perf_counter()
-        obj = expert if isinstance(expert, Expert) else self._load(Path(os.fspath(expert)))
+        if isinstance(expert, Expert):
+            obj = expert
+        else:
+            text = os.fspath(expert)
+            if not isinstance(expert, os.PathLike) and not os.path.exists(text) and self.resolver is not None:
+                resolution = self.resolver.resolve(text)  # the next instruction's expert, fetched ahead
+                if resolution.path is None:
+                    raise RoutingError(f"nothing to prepare for {text!r}: {resolution.reason or 'the resolver abstained'}",
+                                       field="expert")
+                obj = self._load(Path(resolution.path), sha256=resolution.sha256)
+            else:
+                obj = self._load(Path(text))
         plan = self._plan(obj)
         with self._switch:  # pristine copies read live weights; no switch may write them meanwhile
             active = {t.path for t in self._active_plan.targets} if self._active_plan else set()

@@ -457,6 +457,12 @@ def test_activate_by_instruction_and_abstain(tmp_path: Path, minilm_model: Calla
     assert report.abstained and report.method == "none" and "close enough" in report.reason
     assert manager.active is None
     assert_bit_identical(model, pristine)
+    manager.prepare("put the bowl on the plate")  # resolved and merged ahead: the switch is a swap
+    assert manager.activate("put the bowl on the plate").kernel == "swap"
+    with pytest.raises(RoutingError, match="close enough"):
+        manager.prepare("dance the tango")
+    manager.deactivate()
+    assert_bit_identical(model, pristine)
 
 
 def test_lru_of_decoded_experts_is_bounded_in_bytes(tmp_path: Path, minilm_model: Callable[..., nn.Module],
