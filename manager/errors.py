@@ -42,6 +42,7 @@ to the response status.
     │   ├── InsufficientDiskSpaceError           the disk is too full
     │   ├── IntegrityError                       bytes do not hash to their sha256
     │   └── OfflineError (ConnectionError)       offline and not in the cache
+    ├── PolicyServerError (ConnectionError)      a policy server is unreachable, slow or failed
     └── ConfigError (ValueError)                 a CORAL_* setting is malformed
 """
 
@@ -244,6 +245,13 @@ class IntegrityError(CacheError):
 class OfflineError(CacheError, ConnectionError):
     code = "offline_cache_miss"
     default_fix = "Connect to the registry once to fetch it, or `coral-pull sync` before going offline."
+
+
+# --------------------------------------------------------------------------- policy server
+class PolicyServerError(CoralError, ConnectionError):
+    code = "policy_server_error"
+    http_status = 502
+    default_fix = "Check that the policy server runs at that ws:// address (`coral-eval serve-policy`) and answers in time."
 
 
 # --------------------------------------------------------------------------- config
