@@ -13,6 +13,8 @@
     coral-eval run --suite coral-tabletop --backbone H (--expert ID ... | --all) --episodes N --workers W
                    --registry URL [--token T] --base-model PATH [--results out.json] [--outbox F]
     coral-eval flush [--registry URL] [--token T] [--outbox F]
+    coral-eval serve-policy --base-model PATH (--registry URL | --experts-dir DIR) [--port 8765]
+    coral-eval run --suite libero_spatial --policy-server ws://HOST:PORT [--expert ID ... | --tasks T ...] --episodes N
 
 Every command prints a clear error (and exits 1) on bad input; ``run`` exits 1
 if any expert's result could neither be posted nor queued.
@@ -163,6 +165,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from sim_eval.jobs import EvalConfig, run_job
 
+    if args.policy_server:
+        return _run_through_server(args)
+
     config = EvalConfig(
         suite=args.suite, backbone=args.backbone or "", base_model=Path(args.base_model) if args.base_model else None,
         experts=args.expert or None, all_experts=args.all, episodes=args.episodes, workers=args.workers,
@@ -184,6 +189,41 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(json.dumps({"ok": report.ok, "seconds": round(report.seconds, 1), "posted": sum(e.status == "posted" for e in report.experts),
                       "queued": sum(e.status == "queued" for e in report.experts)}))
     return 0 if report.ok else 1
+
+
+def _run_through_server(args: argparse.Namespace) -> int:
+    """``run --policy-server``: the server's policy (it reports its expert), this process's simulator."""
+    from manager.errors import ConfigError
+    from sim_eval.policy_server import ServerEvalConfig, run_server_job
+    from sim_eval.suites import get_suite
+
+    if args.all:
+        raise ConfigError("--all does not apply with --policy-server (the server runs one policy)", field="all",
+                         fix="Name --expert ID (repeatable), or --tasks to post for the experts the server reports.")
+    suite = get_suite(args.suite)
+    report = run_server_job(ServerEvalConfig(
+        suite=args.suite, server=args.policy_server, experts=args.expert or None, tasks=args.tasks or None,
+        episodes=args.episodes, seed=args.seed, execute=args.execute, registry=args.registry, token=args.token,
+        results=Path(args.results) if args.results else None, outbox=Path(args.outbox) if args.outbox else None,
+        timeout=args.policy_timeout, lockstep=int(getattr(suite, "lockstep", 8)), log=_log,
+    ))
+    for e in report.experts:
+        r = e.result
+        print(f"expert {e.expert_id if e.expert_id >= 0 else '-'}\t{e.task}\t{f'{r.successes}/{r.episodes}' if r else '-'}\t{e.status}\t{e.message}")
+    print(json.dumps({"ok": report.ok, "seconds": round(report.seconds, 1), "posted": sum(e.status == "posted" for e in report.experts),
+                      "queued": sum(e.status == "queued" for e in report.experts)}))
+    return 0 if report.ok else 1
+
+
+def cmd_serve_policy(args: argparse.Namespace) -> int:
+    from sim_eval.policy_server import CoralPolicy, PolicyServer
+
+    _threads(args)
+    policy = CoralPolicy.from_files(args.base_model, registry=args.registry if not args.experts_dir else None, token=args.token,
+                                    experts_dir=args.experts_dir, cache_dir=args.cache_dir)
+    server = PolicyServer(policy, args.host, args.port)
+    server.serve_forever(lambda port: print(f"serving {policy.metadata['policy']} on ws://{args.host}:{port}", flush=True))
+    return 0
 
 
 def cmd_flush(args: argparse.Namespace) -> int:
@@ -278,7 +318,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--base-model", default=os.environ.get("CORAL_BASE_MODEL"),
         help="the backbone checkpoint (train-base output; default $CORAL_BASE_MODEL)",
     )
-    group = p.add_mutually_exclusive_group(required=True)
+    group = p.add_mutually_exclusive_group()  # one of them is required (checked), except with --policy-server
     group.add_argument("--expert", type=int, action="append", help="expert id (repeatable)")
     group.add_argument("--all", action="store_true", help="every expert of the backbone in the registry")
     p.add_argument("--registry", default=env_registry)
@@ -287,7 +327,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--outbox", help="where unposted results wait for `coral-eval flush`")
     p.add_argument("--cache-dir", help="where expert files are downloaded")
     p.add_argument("--no-route", action="store_true", help="activate experts by path, without the instruction router")
+    p.add_argument("--policy-server", help="ws://HOST:PORT: evaluate the policy an openpi-style server runs (posts for the expert it reports, or --expert)")
+    p.add_argument("--policy-timeout", type=float, default=60.0, help="with --policy-server: seconds one reply may take")
+    p.add_argument("--tasks", nargs="*", help="with --policy-server and no --expert: the suite tasks to run (default: all)")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("serve-policy", help="serve the base model + ExpertManager (routing by prompt) as an openpi-style policy server")
+    p.add_argument("--base-model", default=os.environ.get("CORAL_BASE_MODEL"), required=os.environ.get("CORAL_BASE_MODEL") is None)
+    p.add_argument("--registry", default=env_registry, help="route prompts through this registry's catalog")
+    p.add_argument("--token", default=env_token)
+    p.add_argument("--experts-dir", help="route prompts over a folder of expert files instead of a registry")
+    p.add_argument("--cache-dir", help="where expert files are downloaded")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8765, help="0: any free port (printed)")
+    p.add_argument("--threads", type=int, default=1)
+    p.set_defaults(func=cmd_serve_policy)
 
     p = sub.add_parser("flush", help="post the results waiting in the outbox")
     p.add_argument("--outbox")
