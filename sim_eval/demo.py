@@ -5,16 +5,21 @@
 2. record oracle demonstrations of every ``coral-tabletop`` task;
 3. pre-train the base policy on all of them, register it as a backbone;
 4. train one LoRA expert per task (rank 16, alpha 32, q/k/v/o of the encoder
-   and the action head), push each to the registry;
-5. train the paper's baselines: one full model fine-tuned on all tasks
-   jointly, and one fine-tuned on the tasks one after the other;
-6. run the evaluation job (``coral-eval run --all``: route, merge, roll out in
-   worker processes, post to the registry) and evaluate the baselines locally on
-   the same seeds;
-7. print per task the success of the base, joint, sequential (the final model
+   and the action head), push each to the registry; meanwhile, in two more
+   processes, the paper's baselines: one full model fine-tuned on all tasks
+   jointly (as many steps as all experts together), and one fine-tuned on the
+   tasks one after the other;
+5. run the evaluation job (``coral-eval run --all``: route, merge, roll out in
+   worker processes, post to the registry) while the baselines finish, then
+   evaluate the baselines locally on the same seeds;
+6. print per task the success of the base, joint, sequential (the final model
    on every task, i.e. earlier tasks after the later ones, and each stage on
    its own task right after training it) and the CORAL experts, and the
    storage each approach needs.
+
+Everything is seeded and runs one torch thread per process, so a rerun prints
+the same table (measured: every full run printed the same table, whether the
+baselines trained in series or in parallel).
 
 ``--quick`` shrinks everything (3 tasks, a small model, few steps and
 episodes) into a smoke run of a minute or two, used by the tests.

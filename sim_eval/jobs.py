@@ -120,18 +120,26 @@ def simulator_version() -> str:
 # ============================================================================ workers
 @dataclass(frozen=True)
 class ModelSpec:
-    """What a worker loads: a checkpoint, optionally with one expert merged through ExpertManager."""
+    """What a worker loads: a checkpoint, optionally with one expert merged through ExpertManager.
+
+    ``factory`` (``"package.module:function"``) plugs in any other policy without touching
+    the runner: the worker calls ``function(spec)`` once and uses the returned
+    :class:`sim_eval.rollout.ChunkPolicy` (a policy-server client, say; ``options`` carries
+    its settings as ``(key, value)`` pairs, e.g. ``(("url", "ws://host:8000"),)``).
+    """
 
     checkpoint: str
     expert: str | None = None
     backbone_hash: str | None = None
+    factory: str | None = None
+    options: tuple[tuple[str, str], ...] = ()
 
     @property
-    def key(self) -> tuple[str, str | None]:
-        return (self.checkpoint, self.expert)
+    def key(self) -> tuple[Any, ...]:
+        return (self.checkpoint, self.expert, self.factory, self.options)
 
 
-_WORKER_MODELS: dict[tuple[str, str | None], Any] = {}
+_WORKER_MODELS: dict[tuple[Any, ...], Any] = {}
 
 
 def _worker_init() -> None:
@@ -153,19 +161,25 @@ def load_model(spec: ModelSpec) -> Any:
     return model
 
 
-def _model(spec: ModelSpec) -> Any:
-    model = _WORKER_MODELS.get(spec.key)
-    if model is None:
+def _policy(spec: ModelSpec) -> Any:
+    policy = _WORKER_MODELS.get(spec.key)
+    if policy is None:
         if len(_WORKER_MODELS) >= 4:  # a worker sees a few models per job; keep memory flat
             _WORKER_MODELS.clear()
-        model = _WORKER_MODELS[spec.key] = load_model(spec)
-    return model
+        if spec.factory:
+            from sim_eval.suites import _load_target
+
+            policy = _load_target(spec.factory)(spec)  # type: ignore[call-arg]
+        else:
+            policy = TorchChunkPolicy(load_model(spec))
+        _WORKER_MODELS[spec.key] = policy
+    return policy
 
 
 def run_episodes(suite_name: str, task: str, seeds: Sequence[int], spec: ModelSpec, execute: int) -> list[dict[str, Any]]:
     """Worker entry point (module-level so spawn can pickle it)."""
     suite = get_suite(suite_name)
-    results = rollout(suite, task, seeds, TorchChunkPolicy(_model(spec)), execute=execute)
+    results = rollout(suite, task, seeds, _policy(spec), execute=execute)
     return [r.to_dict() for r in results]
 
 
