@@ -26,6 +26,15 @@ CORAL_DB_POOL_SIZE          PostgreSQL pool size per worker                     
 CORAL_DB_MAX_OVERFLOW       PostgreSQL extra connections under load               20
 CORAL_LOG_LEVEL             uvicorn log level                                     info
 CORAL_MIGRATE_ON_START      apply pending migrations when the app starts          1
+CORAL_S3_ENDPOINT_URL       S3-compatible endpoint (else ``AWS_ENDPOINT_URL``)    (AWS default)
+CORAL_S3_REGION             region (else ``AWS_REGION``/``AWS_DEFAULT_REGION``)   us-east-1
+CORAL_S3_ACCESS_KEY_ID      key id (else ``AWS_ACCESS_KEY_ID``, boto3's chain)    (boto3's chain)
+CORAL_S3_SECRET_ACCESS_KEY  secret (else ``AWS_SECRET_ACCESS_KEY``)               (boto3's chain)
+CORAL_S3_PRESIGN_ENDPOINT_URL  endpoint put into presigned URLs                  (the S3 endpoint)
+CORAL_S3_PART_BYTES         multipart part size for uploads to S3 (>= 5MiB)       16MiB
+CORAL_PRESIGN_DOWNLOADS     1: S3 downloads answer 307 to a presigned GET URL     0
+CORAL_PRESIGN_EXPIRES_SECONDS  lifetime of a presigned download URL               900
+CORAL_DASHBOARD_POLL_MS     dashboard change-token poll interval (>= 250)         5000
 ==========================  ====================================================  ==============================
 """
 
@@ -52,7 +61,7 @@ class Settings(BaseSettings):
     data_dir: Path = DEFAULT_DATA_DIR
     #: Empty means the embedded default, ``sqlite:///<data_dir>/coral.db`` (filled in after validation).
     database_url: str = ""
-    #: Empty means ``<data_dir>/blobs``. Issue 7 adds ``s3://bucket/prefix``.
+    #: Empty means ``<data_dir>/blobs``; ``s3://bucket/prefix`` selects :mod:`registry.store.s3`.
     storage_url: str = ""
     host: str = "127.0.0.1"
     port: int = Field(default=8000, ge=0, le=65535)
@@ -71,6 +80,20 @@ class Settings(BaseSettings):
     log_level: str = "info"
     #: Apply pending migrations when the app starts (locked; safe with many workers).
     migrate_on_start: bool = True
+    #: S3 backend: empty values fall back to boto3's own chain (``AWS_*`` variables, config files).
+    s3_endpoint_url: str = ""
+    s3_region: str = ""
+    s3_access_key_id: str = ""
+    s3_secret_access_key: str = ""
+    #: S3 requires parts of at least 5 MiB (except the last); 16 MiB keeps a 4 GB upload under 10,000 parts.
+    #: Endpoint written into presigned URLs when robots reach the store by another address (compose: MinIO's public port).
+    s3_presign_endpoint_url: str = ""
+    s3_part_bytes: int = Field(default=16 * 1024 * 1024, ge=5 * 1024 * 1024)
+    #: Answer S3 downloads with a 307 to a presigned URL instead of proxying the bytes.
+    presign_downloads: bool = False
+    presign_expires_seconds: int = Field(default=900, ge=1, le=7 * 24 * 3600)
+    #: Milliseconds between the dashboard's change-token polls.
+    dashboard_poll_ms: int = Field(default=5000, ge=250)
 
     @field_validator(
         "max_upload_bytes",
@@ -79,6 +102,7 @@ class Settings(BaseSettings):
         "max_json_bytes",
         "max_http_header_bytes",
         "storage_budget_bytes",
+        "s3_part_bytes",
         mode="before",
     )
     @classmethod

@@ -8,7 +8,7 @@ import time
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Path, Query, Request, Response, status
-from fastapi.responses import JSONResponse, StreamingResponse
+from fastapi.responses import JSONResponse, RedirectResponse, StreamingResponse
 from starlette.concurrency import run_in_threadpool
 
 from registry import crud
@@ -204,8 +204,16 @@ def _etag_matches(header: str, etag: str) -> bool:
         **responses(401, 404, 422),
     },
 )
-def download_expert(expert_id: ExpertId, request: Request, session: SessionDep, store: StoreDep, _: ReadDep) -> Response:
-    """The file, streamed from the store; ``ETag`` is its sha256, one ``Range`` gives 206."""
+def download_expert(
+    expert_id: ExpertId, request: Request, session: SessionDep, store: StoreDep, settings: SettingsDep, _: ReadDep
+) -> Response:
+    """The file, streamed from the store; ``ETag`` is its sha256, one ``Range`` gives 206.
+
+    With ``CORAL_PRESIGN_DOWNLOADS=1`` on a store that can presign (S3), a GET is
+    answered 307 to a time-limited URL of the object instead: the bytes go from
+    the object store to the robot, which follows the redirect (keeping its
+    ``Range``) and still checks the sha256 named in ``ETag``/``X-Coral-Sha256``.
+    """
     expert = crud.get_expert(session, expert_id=expert_id)
     session.close()  # the rest only reads the blob; give the connection back
     sha = expert.sha256
@@ -225,6 +233,10 @@ def download_expert(expert_id: ExpertId, request: Request, session: SessionDep, 
     if info is None:
         raise BlobMissingError(f"expert {expert_id}'s file {sha} is missing from the store", field="sha256")
     size = info.size
+    presign = getattr(store, "presigned_url", None)
+    if settings.presign_downloads and presign is not None and request.method == "GET":
+        headers["Cache-Control"] = "no-store"  # the URL expires; the bytes behind it do not
+        return RedirectResponse(presign(sha), status_code=status.HTTP_307_TEMPORARY_REDIRECT, headers=headers)
     start, end, code = 0, size, status.HTTP_200_OK
     range_header = request.headers.get("range")
     if_range = request.headers.get("if-range")

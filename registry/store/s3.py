@@ -1,0 +1,309 @@
+"""Blobs in an S3-compatible object store (AWS S3, MinIO, moto): ``s3://bucket/prefix``.
+
+Keys are the local store's layout under the prefix: ``<prefix>/ab/cd/<sha256>``.
+
+Uploads: spool locally, then one multipart upload to the final key
+------------------------------------------------------------------
+The request body is spooled to a local temp file (hashed while written, exactly
+as in :mod:`registry.store.local`, whose writer and locks we reuse) because
+:func:`manager.format.validate_expert_file` needs random access to the whole
+file and the content address is only known once the last byte is hashed. Only
+after validation does :meth:`S3BlobStore.commit` stream the spool to its final
+key as a multipart upload (one ``s3_part_bytes`` part in memory at a time),
+re-hashing the bytes it sends; ``CompleteMultipartUpload`` makes the object
+appear atomically, so a reader never sees half an object. On any failure
+(network, a spool that changed under us) the multipart upload is aborted and
+nothing remains in the bucket.
+
+Trade-off, against streaming each request straight to a temp key while it
+arrives and then copying it server side: that overlaps the transfer to S3 with
+the client's upload, but needs the validator to read the object back from S3
+(ranged GETs over the network), a server-side copy of every byte to the final
+key, and leaves temp keys to collect after crashes. Spooling costs local disk
+for the uploads in flight and a second pass over the bytes after the upload,
+but refused files never reach the bucket at all, and an interrupted commit
+leaves only an incomplete multipart upload that S3 does not list as an object
+(``coral gc`` aborts those once older than the grace period).
+
+Downloads: :meth:`read` streams ``GetObject`` with a ``Range``; with
+``CORAL_PRESIGN_DOWNLOADS=1`` the API answers 307 to :meth:`presigned_url`.
+
+Guards: commits (shared) and gc/purge (exclusive) take the spool folder's file
+lock, which orders every process on one host. Across hosts gc relies on its
+grace period, and an upload that finds its bytes already stored refreshes the
+object's ``LastModified`` (a self-copy) so a pending gc keeps it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+from collections.abc import Iterator
+from contextlib import AbstractContextManager
+from typing import Any
+from urllib.parse import urlparse
+
+from manager.errors import ConfigError
+from registry.settings import Settings
+from registry.store.base import BlobInfo, BlobWriter, is_sha256
+from registry.store.local import LocalBlobStore, LocalBlobWriter
+
+log = logging.getLogger("registry.store.s3")
+MIN_PART_BYTES = 5 * 1024 * 1024
+MULTIPART_PREFIX = "s3-multipart:"
+
+
+def _error_code(exc: Exception) -> str:
+    response: dict[str, Any] = getattr(exc, "response", None) or {}
+    return str(response.get("Error", {}).get("Code", ""))
+
+
+def _is_not_found(exc: Exception) -> bool:
+    return _error_code(exc) in {"404", "NoSuchKey", "NotFound", "NoSuchBucket"}
+
+
+def parse_s3_url(url: str) -> tuple[str, str]:
+    """``s3://bucket/some/prefix`` -> ("bucket", "some/prefix")."""
+    parsed = urlparse(url)
+    if parsed.scheme != "s3" or not parsed.netloc:
+        raise ConfigError(
+            f"CORAL_STORAGE_URL {url!r} is not an s3://bucket[/prefix] URL",
+            field="CORAL_STORAGE_URL",
+            fix="Use s3://BUCKET or s3://BUCKET/PREFIX, e.g. s3://coral-experts/prod.",
+        )
+    return parsed.netloc, parsed.path.strip("/")
+
+
+class S3BlobStore:
+    """Content-addressed blobs in one bucket under one prefix (see module docstring)."""
+
+    def __init__(
+        self,
+        *,
+        bucket: str,
+        prefix: str,
+        client: Any,
+        spool_dir: str | os.PathLike[str],
+        part_bytes: int = 16 * 1024 * 1024,
+        presign_client: Any = None,
+        presign_expires_seconds: int = 900,
+    ) -> None:
+        self.bucket = bucket
+        self.prefix = prefix.strip("/")
+        self.client = client
+        self.presign_client = presign_client or client
+        self.presign_expires_seconds = presign_expires_seconds
+        self.part_bytes = max(MIN_PART_BYTES, part_bytes)
+        # The local spool: temp files, their flocks and the commit/gc lock, as in the local store.
+        self.spool = LocalBlobStore(spool_dir)
+
+    @classmethod
+    def from_settings(cls, settings: Settings) -> S3BlobStore:
+        import boto3
+        from botocore.config import Config
+
+        bucket, prefix = parse_s3_url(settings.storage_url)
+        endpoint = settings.s3_endpoint_url or os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL") or None
+        region = settings.s3_region or os.environ.get("AWS_REGION") or os.environ.get("AWS_DEFAULT_REGION") or "us-east-1"
+        config = Config(
+            signature_version="s3v4",
+            retries={"max_attempts": 5, "mode": "standard"},
+            max_pool_connections=64,
+            # MinIO and most S3-compatible servers want path-style URLs; AWS picks its own.
+            s3={"addressing_style": "path"} if endpoint else {},
+        )
+        kwargs: dict[str, Any] = {"region_name": region, "config": config}
+        if settings.s3_access_key_id:
+            kwargs["aws_access_key_id"] = settings.s3_access_key_id
+            kwargs["aws_secret_access_key"] = settings.s3_secret_access_key
+        session = boto3.session.Session()
+        client = session.client("s3", endpoint_url=endpoint, **kwargs)
+        presign_client = None
+        if settings.s3_presign_endpoint_url:
+            presign_client = session.client("s3", endpoint_url=settings.s3_presign_endpoint_url, **kwargs)
+        store = cls(
+            bucket=bucket,
+            prefix=prefix,
+            client=client,
+            spool_dir=settings.data_dir / "s3-spool",
+            part_bytes=settings.s3_part_bytes,
+            presign_client=presign_client,
+            presign_expires_seconds=settings.presign_expires_seconds,
+        )
+        store.ensure_bucket()
+        return store
+
+    def ensure_bucket(self) -> None:
+        """Fail at start, with a clear message, if the bucket cannot be reached; create it if missing."""
+        try:
+            self.client.head_bucket(Bucket=self.bucket)
+            return
+        except Exception as exc:
+            if not _is_not_found(exc):
+                raise ConfigError(
+                    f"cannot reach bucket {self.bucket!r}: {exc}",
+                    field="CORAL_STORAGE_URL",
+                    fix="Check AWS_ENDPOINT_URL / CORAL_S3_ENDPOINT_URL and the credentials (AWS_ACCESS_KEY_ID, ...).",
+                ) from None
+        try:
+            self.client.create_bucket(Bucket=self.bucket)
+            log.info("created bucket %s", self.bucket)
+        except Exception as exc:
+            if _error_code(exc) not in {"BucketAlreadyOwnedByYou", "BucketAlreadyExists"}:
+                raise ConfigError(
+                    f"bucket {self.bucket!r} does not exist and could not be created: {exc}",
+                    field="CORAL_STORAGE_URL",
+                    fix="Create the bucket first (e.g. `mc mb`, `aws s3 mb`) or grant s3:CreateBucket.",
+                ) from None
+
+    def describe(self) -> str:
+        endpoint = getattr(getattr(self.client, "meta", None), "endpoint_url", "")
+        return f"s3://{self.bucket}/{self.prefix} at {endpoint}"
+
+    def key_for(self, sha256: str) -> str:
+        if not is_sha256(sha256):
+            raise ValueError(f"not a sha256: {sha256[:80]!r}")
+        tail = f"{sha256[:2]}/{sha256[2:4]}/{sha256}"
+        return f"{self.prefix}/{tail}" if self.prefix else tail
+
+    # ------------------------------------------------------------------ writing
+    def new_upload(self) -> LocalBlobWriter:
+        return self.spool.new_upload()
+
+    def commit(self, writer: BlobWriter) -> bool:
+        assert isinstance(writer, LocalBlobWriter)
+        sha = writer.sha256
+        if sha is None:
+            raise RuntimeError("commit() before finish()")
+        key = self.key_for(sha)
+        try:
+            if self.stat(sha) is not None:
+                self._touch(key)
+                return False
+            self._multipart_upload(writer, key, sha)
+            return True
+        finally:
+            writer.abort()  # the spool file is no longer needed either way
+
+    def _touch(self, key: str) -> None:
+        """Refresh ``LastModified`` (self-copy with new metadata) so gc's grace period restarts."""
+        try:
+            self.client.copy_object(
+                Bucket=self.bucket,
+                Key=key,
+                CopySource={"Bucket": self.bucket, "Key": key},
+                MetadataDirective="REPLACE",
+                ContentType="application/octet-stream",
+                Metadata={"coral-touched": "1"},
+            )
+        except Exception as exc:  # best effort: the object is there, the row will be committed
+            log.warning("could not refresh %s: %s", key, exc)
+
+    def _multipart_upload(self, writer: LocalBlobWriter, key: str, sha: str) -> None:
+        upload_id = self.client.create_multipart_upload(
+            Bucket=self.bucket, Key=key, ContentType="application/octet-stream", Metadata={"sha256": sha}
+        )["UploadId"]
+        try:
+            parts: list[dict[str, Any]] = []
+            digest = hashlib.sha256()
+            with open(writer.path, "rb", buffering=0) as fh:
+                number = 1
+                while True:
+                    data = fh.read(self.part_bytes)
+                    if not data and parts:
+                        break
+                    digest.update(data)
+                    etag = self.client.upload_part(
+                        Bucket=self.bucket, Key=key, UploadId=upload_id, PartNumber=number, Body=data
+                    )["ETag"]
+                    parts.append({"PartNumber": number, "ETag": etag})
+                    number += 1
+                    if len(data) < self.part_bytes:
+                        break
+            if digest.hexdigest() != sha:
+                raise OSError(f"spooled upload changed on disk: hashed {sha}, re-read {digest.hexdigest()}")
+            self.client.complete_multipart_upload(
+                Bucket=self.bucket, Key=key, UploadId=upload_id, MultipartUpload={"Parts": parts}
+            )
+        except BaseException:
+            try:
+                self.client.abort_multipart_upload(Bucket=self.bucket, Key=key, UploadId=upload_id)
+            except Exception as exc:
+                log.warning("could not abort multipart upload %s of %s (gc will): %s", upload_id, key, exc)
+            raise
+
+    # ------------------------------------------------------------------ reading
+    def stat(self, sha256: str) -> BlobInfo | None:
+        try:
+            head = self.client.head_object(Bucket=self.bucket, Key=self.key_for(sha256))
+        except ValueError:
+            return None
+        except Exception as exc:
+            if _is_not_found(exc):
+                return None
+            raise
+        return BlobInfo(sha256=sha256, size=int(head["ContentLength"]), mtime=head["LastModified"].timestamp())
+
+    def read(self, sha256: str, start: int = 0, end: int | None = None, *, chunk_size: int = 1 << 20) -> Iterator[bytes]:
+        kwargs: dict[str, Any] = {"Bucket": self.bucket, "Key": self.key_for(sha256)}
+        if start or end is not None:
+            kwargs["Range"] = f"bytes={start}-" + ("" if end is None else str(end - 1))
+        if end is not None and end <= start:
+            return
+        body = self.client.get_object(**kwargs)["Body"]
+        try:
+            yield from body.iter_chunks(chunk_size)
+        finally:
+            body.close()
+
+    def presigned_url(self, sha256: str) -> str:
+        """A time-limited GET URL for the blob (``CORAL_PRESIGN_DOWNLOADS=1``)."""
+        url: str = self.presign_client.generate_presigned_url(
+            "get_object",
+            Params={"Bucket": self.bucket, "Key": self.key_for(sha256)},
+            ExpiresIn=self.presign_expires_seconds,
+        )
+        return url
+
+    # ------------------------------------------------------------------ maintenance
+    def delete(self, sha256: str) -> bool:
+        if self.stat(sha256) is None:
+            return False
+        self.client.delete_object(Bucket=self.bucket, Key=self.key_for(sha256))
+        return True
+
+    def iter_blobs(self) -> Iterator[BlobInfo]:
+        paginator = self.client.get_paginator("list_objects_v2")
+        root = f"{self.prefix}/" if self.prefix else ""
+        for page in paginator.paginate(Bucket=self.bucket, Prefix=root):
+            for obj in page.get("Contents", []):
+                key: str = obj["Key"]
+                sha = key.rsplit("/", 1)[-1]
+                if is_sha256(sha) and key == self.key_for(sha):
+                    yield BlobInfo(sha256=sha, size=int(obj["Size"]), mtime=obj["LastModified"].timestamp())
+
+    def clean_temp(self, *, older_than: float, dry_run: bool = False) -> tuple[list[str], int]:
+        """Spool files of dead uploads, and multipart uploads started before ``older_than`` and never completed."""
+        removed, in_flight = self.spool.clean_temp(older_than=older_than, dry_run=dry_run)
+        paginator = self.client.get_paginator("list_multipart_uploads")
+        root = f"{self.prefix}/" if self.prefix else ""
+        for page in paginator.paginate(Bucket=self.bucket, Prefix=root):
+            for up in page.get("Uploads", []):
+                if up["Initiated"].timestamp() >= older_than:
+                    in_flight += 1
+                    continue
+                if not dry_run:
+                    try:
+                        self.client.abort_multipart_upload(Bucket=self.bucket, Key=up["Key"], UploadId=up["UploadId"])
+                    except Exception as exc:
+                        if not _is_not_found(exc) and _error_code(exc) != "NoSuchUpload":
+                            raise
+                removed.append(f"{MULTIPART_PREFIX}{up['Key']}")
+        return removed, in_flight
+
+    def commit_guard(self) -> AbstractContextManager[None]:
+        return self.spool.commit_guard()
+
+    def gc_guard(self) -> AbstractContextManager[None]:
+        return self.spool.gc_guard()
