@@ -7,6 +7,8 @@ On the server's machine (read ``--data-dir`` / ``CORAL_*``; no token needed)::
     coral token create --name N --scope read|write|admin     # the token alone on the last line
     coral token list | revoke NAME
     coral gc [--dry-run] [--grace-seconds S]
+    coral fsck [--repair]                 # every blob against the catalog (registry/fsck.py)
+    coral backup OUT | restore ARCHIVE --data-dir NEW [--force]   (registry/backup.py)
 
 Anywhere (``--registry URL`` / ``CORAL_REGISTRY_URL``, ``--token`` / ``CORAL_TOKEN``)::
 
@@ -308,6 +310,11 @@ def build_parser() -> tuple[argparse.ArgumentParser, Any]:
     p.add_argument("--dry-run", action="store_true", help="only list what would be removed")
     p.add_argument("--grace-seconds", type=float, help="keep files younger than this (CORAL_GC_GRACE_SECONDS, default 3600)")
     p.set_defaults(func=cmd_gc)
+
+    from registry import backup, fsck
+
+    fsck.add_subcommand(sub, local)
+    backup.add_subcommands(sub, local)
 
     p = sub.add_parser("backbone", help="backbones (client of the API)")
     bsub = p.add_subparsers(dest="backbone_command", metavar="ACTION", required=True)

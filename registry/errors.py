@@ -10,7 +10,7 @@ subclasses, so ``registry.api.errors`` renders them like every other::
     │   ├── UnsupportedMediaTypeError         not multipart/form-data               [415]
     │   └── PayloadTooLargeError              a part or body over its bound         [413]
     ├── UnknownBackboneError (LookupError)    an upload names an unregistered one   [422]
-    └── BlobMissingError (OSError)            a catalog row whose blob is gone      [500]
+    └── BlobMissingError (OSError)            a catalog row whose blob is gone      [410]
 """
 
 from __future__ import annotations
@@ -52,6 +52,7 @@ class UnknownBackboneError(CoralError, LookupError):
 
 
 class BlobMissingError(CoralError, OSError):
+    # 410, not 500: the bytes are gone (lost, or quarantined by `coral fsck --repair`); retrying cannot help.
     code = "blob_missing"
-    http_status = 500
+    http_status = 410
     default_fix = "The registry's storage lost this file: run `coral fsck` on the server and re-upload the expert."

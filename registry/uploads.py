@@ -125,7 +125,9 @@ def ingest(
             existing = crud.find_expert_by_content(
                 session, backbone_hash=meta.backbone_hash, normalized_instruction=normalized, sha256=sha
             )
-            if existing is not None:
+            # A row whose blob is gone (lost, or quarantined by `coral fsck --repair`) gets these
+            # verified bytes back below instead of a 200 that points at nothing.
+            if existing is not None and store.stat(sha) is not None:
                 writer.abort()
                 return IngestResult(existing, False)
     except BaseException:
