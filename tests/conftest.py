@@ -30,6 +30,8 @@ from tests.support.factories import fake_backbone_hash
 from tests.support.server import LiveRegistry
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
+# MuJoCo picks its GL backend at first import; whichever test imports it first must not get GLFW (no display).
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 @pytest.fixture(scope="session")
