@@ -7,7 +7,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
-import mujoco
 import pytest
 import torch
 
@@ -24,6 +23,13 @@ from tests.support.server import LiveRegistry
 
 torch.set_num_threads(1)
 TASKS = ["push-red-left", "push-blue-right"]
+
+
+def mujoco_version() -> str:
+    import mujoco
+
+    return str(mujoco.__version__)
+
 EPISODES = 4
 SMALL = {"d_model": 32, "n_heads": 2, "encoder_layers": 1, "head_layers": 1}
 
@@ -116,9 +122,9 @@ def test_job_posts_exactly_the_episodes_it_ran(registry: tuple[LiveRegistry, str
         assert details["outcomes"] == [int(o) for o in local.outcomes]
         assert details["episode_steps"] == local.steps
         assert details["base_successes"] == base_local.successes
-        assert details["mujoco_version"] == mujoco.__version__
+        assert details["mujoco_version"] == mujoco_version()
         assert details["suite_version"] == posted["suite_version"] == get_suite("coral-tabletop").version
-        assert posted["simulator_version"] == f"mujoco {mujoco.__version__}"
+        assert posted["simulator_version"] == f"mujoco {mujoco_version()}"
         expert_sha = httpx.get(f"{reg.api}/experts/{ids[task]}", timeout=30).json()["sha256"]
         assert posted["job_id"] == job_id(expert_sha, "coral-tabletop", posted["suite_version"], seeds)  # type: ignore[arg-type]
     saved = json.loads((tmp_path / "job.json").read_text())
