@@ -108,6 +108,7 @@ def test_job_posts_exactly_the_episodes_it_ran(registry: tuple[LiveRegistry, str
     report = run_job(_config(reg, token, trained, tmp_path, all_experts=True))
     assert report.ok and sorted(e.task for e in report.experts) == sorted(TASKS)
     seeds = list(range(EVAL_SEED_BASE, EVAL_SEED_BASE + EPISODES))
+    successes = 0
     for task in TASKS:
         # Re-run the same episodes here, in this process, through the same merge path: the registry must hold these.
         local = evaluate_checkpoint(trained.base, tasks=[task], episodes=EPISODES, workers=0, expert=trained.experts[task], backbone_hash=trained.backbone)[task]
@@ -116,6 +117,7 @@ def test_job_posts_exactly_the_episodes_it_ran(registry: tuple[LiveRegistry, str
         assert posted["suite"] == "coral-tabletop" and posted["task"] == task
         assert posted["episodes"] == EPISODES and posted["seeds"] == seeds
         assert posted["successes"] == local.successes
+        successes += local.successes
         assert posted["success_rate"] == pytest.approx(local.successes / EPISODES)
         details = posted["details"]
         assert isinstance(details, dict)
@@ -127,6 +129,7 @@ def test_job_posts_exactly_the_episodes_it_ran(registry: tuple[LiveRegistry, str
         assert posted["simulator_version"] == f"mujoco {mujoco_version()}"
         expert_sha = httpx.get(f"{reg.api}/experts/{ids[task]}", timeout=30).json()["sha256"]
         assert posted["job_id"] == job_id(expert_sha, "coral-tabletop", posted["suite_version"], seeds)  # type: ignore[arg-type]
+    assert successes > 0, "no episode succeeded: the comparison above would not tell outcomes apart"
     saved = json.loads((tmp_path / "job.json").read_text())
     assert set(saved["base"]) == set(TASKS) and len(saved["experts"]) == len(TASKS)
 
