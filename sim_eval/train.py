@@ -72,7 +72,12 @@ def behavior_clone(
 ) -> TrainResult:
     """Minimise chunk MSE over ``params`` for ``steps`` AdamW steps with cosine decay."""
     if len(demos) == 0:
-        raise ConfigError("no demonstrations to train on", field="demos")
+        tasks = demos.meta.get("tasks")
+        raise ConfigError(
+            "no demonstrations to train on" + (f" (the file holds tasks {tasks})" if tasks else ""),
+            field="demos",
+            fix="Record demonstrations of the tasks to train: coral-eval record-demos --tasks TASK ... --out demos.npz.",
+        )
     if steps < 1:
         raise ConfigError("steps must be >= 1", field="steps")
     states, actions, task_ids = _tensors(demos, model.cfg.chunk)
