@@ -220,9 +220,14 @@ class CoralPolicy:
             return
         report = self.manager.activate(prompt)  # route, fetch, verify, restore the previous expert, merge
         res = report.resolution
+        sha = report.sha256 or (res.sha256 if res is not None else None)
+        if sha is None and report.path is not None and Path(report.path).is_file():
+            import hashlib  # the identity we report must be the bytes that were merged
+
+            sha = hashlib.sha256(Path(report.path).read_bytes()).hexdigest()
         self._route = {
             "expert_id": res.expert_id if res is not None else None,
-            "expert_sha256": report.sha256,
+            "expert_sha256": sha,
             "expert_name": report.expert,
             "route_method": report.method,
             "route_score": report.score,
@@ -241,7 +246,8 @@ class CoralPolicy:
         state = _state(observation)
         want = self.metadata.get("state_dim")
         if want is not None and (state.ndim not in (1, 2) or state.shape[-1] != want):
-            raise ConfigError(f"the state has shape {list(state.shape)}; this policy takes [{want}] (or [B, {want}])", field="state")
+            raise ConfigError(f"the state has shape {list(state.shape)}; this policy takes [{want}] (or [B, {want}])", field="state",
+                              fix="Send the state vector the served policy was trained on.")
         batched = state.ndim == 2  # our extension: [B, D] states -> [B, H, A] actions for lockstep rollouts
         with self.manager.inference():
             actions = np.asarray(self.model.act([prompt] * (len(state) if batched else 1), state if batched else state[None]))
@@ -283,14 +289,17 @@ class PolicyServer:
                     raise ConfigError("text frames are not requests", field="message", fix="Send msgpack bytes.")
                 obs = unpackb(message)
                 if not isinstance(obs, dict):
-                    raise ConfigError(f"a request must be a dict, got {type(obs).__name__}", field="message")
+                    raise ConfigError(f"a request must be a dict, got {type(obs).__name__}", field="message", fix="Send a msgpack map.")
                 reply = await loop.run_in_executor(self._executor, self.policy.infer, obs)
                 self.requests += 1
                 await ws.send(packb(reply))
             except ConnectionClosed:
                 return
             except Exception as exc:  # openpi's convention: the error as text, then close 1011
-                text = f"{exc.__class__.__name__}: {exc}" if isinstance(exc, CoralError) else traceback.format_exc()
+                if isinstance(exc, CoralError):
+                    text = f"{exc.__class__.__name__}: {exc.message}" + (f" (how to fix: {exc.fix})" if exc.fix else "")
+                else:
+                    text = traceback.format_exc()
                 with contextlib.suppress(ConnectionClosed):
                     await ws.send(text)
                     await ws.close(code=1011, reason="policy error"[:120])
@@ -424,10 +433,11 @@ class PolicyClient:
                     raise PolicyServerError(f"the policy server at {self.url} dropped the connection ({exc})", field="policy_server") from exc
                 self.reconnects += 1
                 continue
-            if isinstance(reply, str):
+            if isinstance(reply, str):  # the server's error (one line for ours; a traceback from openpi's)
                 self.close()
-                raise PolicyServerError(f"the policy server failed on this request: {reply.strip().splitlines()[-1] if reply.strip() else reply}",
-                                        field="observation", fix="Read the server's log; fix the observation or the policy.")
+                lines = reply.strip().splitlines() or [""]
+                raise PolicyServerError(f"the policy server failed on this request: {lines[0] if len(lines) == 1 else lines[-1]}",
+                                        field="observation", fix="Fix the observation as the server says, or read the server's log.")
             out = unpackb(reply)
             if not isinstance(out, dict) or "actions" not in out:
                 raise PolicyServerError(f"the policy server replied without 'actions' (keys: {sorted(out) if isinstance(out, dict) else type(out).__name__})",
@@ -454,7 +464,8 @@ class ServerChunkPolicy:
         self.experts: list[dict[str, Any]] = []  # the distinct (expert_id, sha256, method) the server reported
 
     def _note(self, reply: Mapping[str, Any]) -> None:
-        who = {k: reply.get(k) for k in ("expert_id", "expert_sha256", "route_method", "route_score")}
+        who = {k: reply.get(k) for k in ("expert_id", "expert_sha256", "route_method", "route_score", "route_reason")}
+        who["reports_identity"] = "expert_sha256" in reply
         if who not in self.experts:
             self.experts.append(who)
 
@@ -595,6 +606,12 @@ def run_server_job(config: ServerEvalConfig) -> Any:
             elif reported_sha is not None and reported_sha != expert["sha256"]:
                 outcome.status = "failed"
                 outcome.message = f"the server ran expert {reported_sha[:12]} for this instruction, not expert {expert['id']} ({expert['sha256'][:12]}); nothing posted"
+                log(f"{info.name}: {outcome.message}")
+                continue
+            elif reported_sha is None and who.get("reports_identity"):
+                outcome.status = "failed"
+                outcome.message = (f"the server ran no expert (the base model) for this instruction, not expert {expert['id']}"
+                                   f" (its router: {who.get('route_reason') or who.get('route_method')}); nothing posted")
                 log(f"{info.name}: {outcome.message}")
                 continue
             elif reported_sha is None:
