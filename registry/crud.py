@@ -11,7 +11,6 @@ import base64
 import binascii
 import functools
 import json
-import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -466,8 +465,15 @@ def backbone_usage(session: Session, *, default_budget_bytes: int) -> list[Backb
         n = int(n or 0)
         median: int | None = None
         if n:
-            sizes = list(session.scalars(select(Expert.size_bytes).where(live, Expert.backbone_hash == backbone.hash)))
-            median = int(statistics.median_low(sizes))
+            # The low median in SQL (an index range scan on ix_experts_backbone_hash_yanked), not every size in Python.
+            median_size = session.scalar(
+                select(Expert.size_bytes)
+                .where(live, Expert.backbone_hash == backbone.hash)
+                .order_by(Expert.size_bytes)
+                .limit(1)
+                .offset((n - 1) // 2)
+            )
+            median = None if median_size is None else int(median_size)
         budget = backbone.budget_bytes if backbone.budget_bytes is not None else default_budget_bytes
         out.append(
             BackboneUsage(

@@ -101,6 +101,8 @@ class Expert(Base):
         Index("ix_experts_created_at", "created_at"),
         Index("ix_experts_success_rate", "success_rate"),
         Index("ix_experts_name", "name"),
+        # /stats and the dashboard: per-backbone live counts, sums and the SQL median (migration 0002).
+        Index("ix_experts_backbone_hash_yanked", "backbone_hash", "yanked", "created_at", "size_bytes"),
         CheckConstraint("rank > 0", name="rank_positive"),
         CheckConstraint("version > 0", name="version_positive"),
     )

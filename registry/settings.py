@@ -34,6 +34,7 @@ CORAL_S3_PRESIGN_ENDPOINT_URL  endpoint put into presigned URLs                 
 CORAL_S3_PART_BYTES         multipart part size for uploads to S3 (>= 5MiB)       16MiB
 CORAL_PRESIGN_DOWNLOADS     1: S3 downloads answer 307 to a presigned GET URL     0
 CORAL_PRESIGN_EXPIRES_SECONDS  lifetime of a presigned download URL               900
+CORAL_ACCEL_REDIRECT_PREFIX nginx internal location for local blobs; empty: off   (empty)
 CORAL_DASHBOARD_POLL_MS     dashboard change-token poll interval (>= 250)         5000
 ==========================  ====================================================  ==============================
 """
@@ -92,6 +93,9 @@ class Settings(BaseSettings):
     #: Answer S3 downloads with a 307 to a presigned URL instead of proxying the bytes.
     presign_downloads: bool = False
     presign_expires_seconds: int = Field(default=900, ge=1, le=7 * 24 * 3600)
+    #: Local blobs behind nginx: answer GETs with ``X-Accel-Redirect: <prefix>ab/cd/<sha256>`` and let
+    #: nginx send the file (sendfile, Range) after the registry did auth, ETag and 304. Empty: off.
+    accel_redirect_prefix: str = ""
     #: Milliseconds between the dashboard's change-token polls.
     dashboard_poll_ms: int = Field(default=5000, ge=250)
 

@@ -10,7 +10,6 @@ once and keep it in an HttpOnly, SameSite=Strict cookie.
 
 from __future__ import annotations
 
-import os
 import time
 from datetime import datetime, timezone
 from typing import Annotated, Any
@@ -57,11 +56,10 @@ SECURITY_HEADERS = {
 }
 
 
-def poll_ms() -> int:
-    try:
-        return max(250, int(os.environ.get("CORAL_DASHBOARD_POLL_MS", DEFAULT_POLL_MS)))
-    except ValueError:
-        return DEFAULT_POLL_MS
+def poll_ms(request: Request) -> int:
+    """``Settings.dashboard_poll_ms`` (``CORAL_DASHBOARD_POLL_MS``, validated when the app starts)."""
+    settings: Settings | None = getattr(request.app.state, "settings", None)
+    return settings.dashboard_poll_ms if settings is not None else DEFAULT_POLL_MS
 
 
 def _page(template: str, *, status: int = 200, **context: Any) -> HTMLResponse:
@@ -73,7 +71,7 @@ def _common(request: Request, session: Session, page: str, started: float, token
         "page": page,
         "change_token": token or queries.change_token(session),
         "changes_url": "/dashboard/changes",
-        "poll_ms": poll_ms(),
+        "poll_ms": poll_ms(request),
         "base_url": str(request.base_url),
         "rendered_at": datetime.now(timezone.utc).strftime("%H:%M:%S"),
         "query_ms": f"{(time.perf_counter() - started) * 1000:.0f}",
@@ -107,7 +105,7 @@ def _login_page(request: Request, error: str, status: int = 401) -> HTMLResponse
         page="login",
         change_token="",
         changes_url="",
-        poll_ms=poll_ms(),
+        poll_ms=poll_ms(request),
         base_url=str(request.base_url),
         rendered_at=datetime.now(timezone.utc).strftime("%H:%M:%S"),
         query_ms="0",

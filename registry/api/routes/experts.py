@@ -159,6 +159,11 @@ def delete_expert(
     return public
 
 
+#: Bigger chunks mean fewer worker-thread hops and event-loop turns per byte (profiled: 1 MiB chunks
+#: spent most of the time on per-chunk overhead, not on copying).
+DOWNLOAD_CHUNK = 4 << 20
+
+
 _RANGE_RE = re.compile(r"^bytes=(\d*)-(\d*)$")
 
 
@@ -237,6 +242,10 @@ def download_expert(
     if settings.presign_downloads and presign is not None and request.method == "GET":
         headers["Cache-Control"] = "no-store"  # the URL expires; the bytes behind it do not
         return RedirectResponse(presign(sha), status_code=status.HTTP_307_TEMPORARY_REDIRECT, headers=headers)
+    if settings.accel_redirect_prefix and request.method == "GET" and getattr(store, "local_path", None) is not None:
+        # nginx serves the bytes (sendfile, its own Range handling) from the same blob folder.
+        headers["X-Accel-Redirect"] = f"{settings.accel_redirect_prefix.rstrip('/')}/{sha[:2]}/{sha[2:4]}/{sha}"
+        return Response(status_code=status.HTTP_200_OK, headers=headers, media_type="application/octet-stream")
     start, end, code = 0, size, status.HTTP_200_OK
     range_header = request.headers.get("range")
     if_range = request.headers.get("if-range")
@@ -256,6 +265,6 @@ def download_expert(
     if request.method == "HEAD":
         return Response(status_code=code, headers=headers, media_type="application/octet-stream")
     return StreamingResponse(
-        store.read(sha, start, end), status_code=code, headers=headers, media_type="application/octet-stream"
+        store.read(sha, start, end, chunk_size=DOWNLOAD_CHUNK), status_code=code, headers=headers, media_type="application/octet-stream"
     )
 
