@@ -521,6 +521,7 @@ class ServerEvalConfig:
     outbox: Path | None = None
     timeout: float = 60.0
     lockstep: int = 8
+    env_options: dict[str, Any] | None = None  # passed to suite.make_env (LIBERO: cameras, max_steps)
     post_attempts: int = 5
     post_backoff: float = 1.0
     client_retries: int = 1
@@ -576,7 +577,8 @@ def run_server_job(config: ServerEvalConfig) -> Any:
                 log(f"{info.name}: {config.episodes} episodes through {config.server} ...")
                 episodes = []
                 for i in range(0, len(seeds), max(1, config.lockstep)):
-                    episodes.extend(rollout(suite, info.name, seeds[i : i + config.lockstep], policy, execute=config.execute))
+                    episodes.extend(rollout(suite, info.name, seeds[i : i + config.lockstep], policy, execute=config.execute,
+                                            env_options=config.env_options))
                 outcome.result = TaskResult.from_episodes(info.name, episodes)
             except (CoralError, RuntimeError) as exc:
                 outcome.status, outcome.message = "failed", f"{exc.__class__.__name__}: {exc}"
