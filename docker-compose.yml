@@ -100,8 +100,9 @@ services:
       CORAL_REGISTRY_URL: http://lb:8080
       CORAL_TOKEN: ${CORAL_EVAL_TOKEN:-}
       CORAL_CACHE_DIR: /cache
+      CORAL_BASE_MODEL: /models/base.safetensors   # the frozen backbone checkpoint (coral-eval train-base output)
       CORAL_EVAL_INTERVAL: "600"
-    volumes: ["eval-cache:/cache"]
+    volumes: ["eval-cache:/cache", "./models:/models:ro"]
     depends_on:
       lb: { condition: service_healthy }
     command: ["sh", "-c", "while true; do coral-eval run --suite coral-tabletop --all --episodes 50 --workers 4 || true; sleep $${CORAL_EVAL_INTERVAL}; done"]

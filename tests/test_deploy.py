@@ -44,7 +44,7 @@ def test_settings_know_every_coral_variable_compose_sets() -> None:
 
     fields = {f"CORAL_{name.upper()}" for name in Settings.model_fields}
     services = _compose_config()["services"]
-    robot_side = {"CORAL_REGISTRY_URL", "CORAL_TOKEN", "CORAL_CACHE_DIR", "CORAL_EVAL_INTERVAL"}
+    robot_side = {"CORAL_REGISTRY_URL", "CORAL_TOKEN", "CORAL_CACHE_DIR", "CORAL_EVAL_INTERVAL", "CORAL_BASE_MODEL"}
     for name, svc in services.items():
         for key in (svc.get("environment") or {}):
             if key.startswith("CORAL_"):
