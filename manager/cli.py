@@ -24,7 +24,7 @@ import argparse
 import json
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -83,7 +83,7 @@ def _client(args: argparse.Namespace) -> Any:
     return RegistryClient(args.registry, args.token)
 
 
-def _rate(e: dict[str, Any]) -> str:
+def _rate(e: Mapping[str, Any]) -> str:
     r = e.get("success_rate")
     return "  -  " if r is None else f"{float(r):.2f}"
 
