@@ -65,6 +65,9 @@ class Worker:
         self.suites: dict[str, Any] = {}
         self.envs: dict[int, dict[str, Any]] = {}
         self.next_id = 1
+        # Closed envs wait here for the next episode of the same task: building a scene costs ~10-20 s,
+        # a reset to an official initial state a fraction of that (openpi also keeps one env per task).
+        self.idle: dict[tuple[str, int, bool, int], list[Any]] = {}
 
     def suite(self, name: str) -> Any:
         if name not in self.suites:
@@ -89,13 +92,17 @@ class Worker:
         task = s.get_task(int(req["task_index"]))
         cams = bool(req.get("cameras", False))
         size = int(req.get("image_size", 128))
-        bddl = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
-        env = OffScreenRenderEnv(bddl_file_name=bddl, camera_heights=size, camera_widths=size,
-                                 has_offscreen_renderer=cams, use_camera_obs=cams)
+        key = (str(req["suite"]), int(req["task_index"]), cams, size)
+        if self.idle.get(key):
+            env = self.idle[key].pop()
+        else:
+            bddl = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
+            env = OffScreenRenderEnv(bddl_file_name=bddl, camera_heights=size, camera_widths=size,
+                                     has_offscreen_renderer=cams, use_camera_obs=cams)
         states = s.get_task_init_states(int(req["task_index"]))
         handle = self.next_id
         self.next_id += 1
-        self.envs[handle] = {"env": env, "states": states, "cams": cams, "seed": int(req.get("seed", 0))}
+        self.envs[handle] = {"env": env, "states": states, "cams": cams, "seed": int(req.get("seed", 0)), "key": key}
         return {"env": handle, "n_init_states": len(states)}
 
     def _obs(self, e: dict[str, Any], raw: dict[str, Any]) -> dict[str, Any]:
@@ -132,7 +139,11 @@ class Worker:
     def op_close(self, req: dict[str, Any]) -> dict[str, Any]:
         e = self.envs.pop(int(req["env"]), None)
         if e is not None:
-            e["env"].close()
+            pool = self.idle.setdefault(e["key"], [])
+            if len(pool) < 2:
+                pool.append(e["env"])  # reset() + set_init_state() start the next episode cleanly
+            else:
+                e["env"].close()
         return {}
 
 
