@@ -69,6 +69,11 @@ def make_engine(url: str, *, pool_size: int = 10, max_overflow: int = 20) -> Eng
         engine = create_engine(
             url,
             connect_args={"timeout": SQLITE_BUSY_TIMEOUT_MS / 1000, "check_same_thread": False},
+            # Unbounded overflow: writers queueing on the write lock (busy_timeout) each hold a
+            # connection; a bounded pool then starved readers into "QueuePool limit reached" 500s
+            # under load (benchmarks/load.py, 200 clients). SQLite connections are only file handles.
+            pool_size=pool_size,
+            max_overflow=-1,
         )
         event.listen(engine, "connect", _on_sqlite_connect)
         event.listen(engine, "begin", _on_sqlite_begin)

@@ -41,17 +41,37 @@ class BodyLimitMiddleware:
                     await _send_error(send, self._error())
                     return
         seen = 0
+        overflow = False
+        started = False
 
         async def limited() -> Message:
-            nonlocal seen
+            nonlocal seen, overflow
+            if overflow:
+                return {"type": "http.disconnect"}
             message = await receive()
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
                 if seen > self.max_bytes:
+                    overflow = True
                     raise self._error()
             return message
 
-        await self.app(scope, limited, send)
+        async def guarded(message: Message) -> None:
+            # Whatever the app answers to a body we cut off (FastAPI turns the error
+            # raised in receive() into "400 error parsing the body") is replaced by the 413.
+            nonlocal started
+            if overflow and not started:
+                return
+            started = True
+            await send(message)
+
+        try:
+            await self.app(scope, limited, guarded)
+        except Exception:
+            if not overflow:
+                raise
+        if overflow and not started:
+            await _send_error(send, self._error())
 
 
 async def _send_error(send: Send, exc: PayloadTooLargeError) -> None:
