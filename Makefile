@@ -24,6 +24,9 @@ serve: $(STAMP)
 
 test: $(STAMP)
 	bash scripts/services.sh
+	# LIBERO needs mujoco<4, so it gets its own venv (~1 min with a warm pip cache, ~4.5 min cold);
+	# if it cannot be built, its smoke test skips with the reason instead of failing the suite.
+	bash scripts/setup_libero.sh $(PYTHON) || echo "LIBERO environment not built; tests/sim_eval/test_libero.py will skip"
 	$(PY) -m ruff check registry manager sim_eval tests benchmarks fuzz
 	$(PY) -m mypy
 	$(PY) -m pytest -q
@@ -32,4 +35,4 @@ bench: $(STAMP)
 	$(PY) benchmarks/run_all.py
 
 clean:
-	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache test-artifacts
+	rm -rf $(VENV) .venv-libero .pytest_cache .mypy_cache .ruff_cache test-artifacts
