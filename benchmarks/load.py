@@ -132,7 +132,9 @@ class Run:
 
 async def drive(api: str, writer: dict[str, str], backbone: str, seeded: list[dict[str, Any]], clients: int, seconds: float, seed: int) -> Run:
     run = Run(api, writer, backbone, seeded, random.Random(seed))
-    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
+    # Idle connections expire before uvicorn's 5 s keep-alive does: a request sent on a connection the
+    # server is closing at that instant fails with "Server disconnected" (seen once at 200 clients).
+    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients, keepalive_expiry=2.0)
     async with httpx.AsyncClient(limits=limits, timeout=httpx.Timeout(120.0)) as http:
         deadline = time.monotonic() + seconds
         await asyncio.gather(*(run.client(http, deadline) for _ in range(clients)))
@@ -232,12 +234,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=20.0, help="duration per backend (bounded to 600)")
     ap.add_argument("--backends", default="sqlite,postgresql")
     ap.add_argument("--seed", type=int, default=8)
+    ap.add_argument("--work-dir", type=Path, help="keep data dirs and server logs here (default: a temp dir, removed)")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "load.json")
     args = ap.parse_args(argv)
     clients = max(1, min(args.clients, 1000))
     seconds = max(1.0, min(args.seconds, 600.0))
     results = []
-    with tempfile.TemporaryDirectory(prefix="coral-load-") as tmp:
+    with contextlib.ExitStack() as stack:
+        tmp = str(args.work_dir) if args.work_dir else stack.enter_context(tempfile.TemporaryDirectory(prefix="coral-load-"))
         for backend in [b.strip() for b in args.backends.split(",") if b.strip()]:
             if backend == "postgresql":
                 if not postgres_available():

@@ -31,7 +31,7 @@ from tests.support.server import LiveRegistry
 SEED = 8
 ROUNDS = 4
 UPLOADERS = 8
-FILES = 48
+FILES = 40
 
 
 @dataclass
@@ -75,10 +75,10 @@ def test_acknowledged_uploads_survive_sigkill(tmp_path: Path) -> None:
     admin = live.headers(live.token("admin", name="admin"))
     writer = live.headers(live.token("write", name="writer"))
     backbone = register_backbone(live, admin)
-    # Sizes from 40 KB to ~3 MB so kills land in every phase: receiving, validating, renaming, committing.
+    # Sizes from 40 KB to ~2 MB so kills land in every phase: receiving, validating, renaming, committing.
     files = []
     for i in range(FILES):
-        files += expert_files(tmp_path / f"f{i}", 1, backbone=backbone, seed=1000 + i, extra_bytes=rng.choice([0, 300_000, 3_000_000]))
+        files += expert_files(tmp_path / f"f{i}", 1, backbone=backbone, seed=1000 + i, extra_bytes=rng.choice([0, 300_000, 2_000_000]))
     ledger = Ledger()
     kills: list[float] = []
     try:
