@@ -9,7 +9,8 @@ What is checked at the end, on the data the killed servers left behind:
   files of killed uploads, blobs stored just before a kill but never catalogued),
   after which fsck reports no orphan and no temp file.
 
-The kill moments are random but seeded (printed on failure), so a failure replays.
+The kill moments (after a random number of acknowledged uploads, plus a random
+few milliseconds) are random but seeded (printed on failure), so a failure replays.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from tests.support.server import LiveRegistry
 SEED = 8
 ROUNDS = 4
 UPLOADERS = 8
-FILES = 40
+FILES = 48
 
 
 @dataclass
@@ -75,12 +76,12 @@ def test_acknowledged_uploads_survive_sigkill(tmp_path: Path) -> None:
     admin = live.headers(live.token("admin", name="admin"))
     writer = live.headers(live.token("write", name="writer"))
     backbone = register_backbone(live, admin)
-    # Sizes from 40 KB to ~2 MB so kills land in every phase: receiving, validating, renaming, committing.
+    # Sizes from 40 KB to ~3 MB so kills land in every phase: receiving, validating, renaming, committing.
     files = []
     for i in range(FILES):
-        files += expert_files(tmp_path / f"f{i}", 1, backbone=backbone, seed=1000 + i, extra_bytes=rng.choice([0, 300_000, 2_000_000]))
+        files += expert_files(tmp_path / f"f{i}", 1, backbone=backbone, seed=1000 + i, extra_bytes=rng.choice([0, 300_000, 3_000_000]))
     ledger = Ledger()
-    kills: list[float] = []
+    kills: list[tuple[int, float]] = []  # (acknowledgments before the kill, extra seconds)
     try:
         for _round in range(ROUNDS):
             work: queue.Queue[tuple[Path, str]] = queue.Queue()
@@ -95,9 +96,16 @@ def test_acknowledged_uploads_survive_sigkill(tmp_path: Path) -> None:
             ]
             for t in threads:
                 t.start()
-            delay = rng.uniform(0.3, 2.5)
-            kills.append(round(delay, 2))
-            time.sleep(delay)
+            # Kill after a random number of acknowledgments (plus a random few ms), not after a
+            # fixed time: on a fast or an idle machine a timed kill may land after all uploads ended.
+            start_acks = len(ledger.acked)
+            target = rng.randint(1, max(1, len(pending) // 2))
+            jitter = rng.uniform(0.0, 0.2)
+            kills.append((target, round(jitter, 3)))
+            deadline = time.monotonic() + 60
+            while len(ledger.acked) - start_acks < target and time.monotonic() < deadline and any(t.is_alive() for t in threads):
+                time.sleep(0.002)
+            time.sleep(jitter)
             live.kill()  # SIGKILL: no shutdown, no cleanup, as in a power cut
             stop.set()
             for t in threads:
@@ -113,7 +121,7 @@ def test_acknowledged_uploads_survive_sigkill(tmp_path: Path) -> None:
                 assert r.status_code in (200, 201), r.text
                 ledger.acked[str(path)] = (int(r.json()["id"]), r.json()["sha256"])
 
-        note = f"seed {SEED}, kill delays {kills}, {ledger.failed_in_flight} uploads cut by a kill"
+        note = f"seed {SEED}, kills after (acks, s) {kills}, {ledger.failed_in_flight} uploads cut by a kill"
         assert ledger.failed_in_flight > 0, f"no kill hit an upload in flight; the test proved nothing ({note})"
         by_name = {str(p): p for p, _ in files}
         listed = httpx.get(f"{live.api}/experts", params={"limit": 1000}, timeout=30).json()
