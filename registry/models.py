@@ -96,7 +96,9 @@ class Expert(Base):
         UniqueConstraint("backbone_hash", "normalized_instruction", "version"),
         # The same bytes for the same task and backbone are one expert (upload dedupe).
         UniqueConstraint("backbone_hash", "normalized_instruction", "sha256"),
-        Index("ix_experts_normalized_instruction", "normalized_instruction"),
+        # Exact-instruction lookups: three equality columns and the default sort, so SQLite's planner (no ANALYZE stats)
+        # prefers it to the per-backbone stats index below, which matches only two (migration 0003).
+        Index("ix_experts_instruction_lookup", "normalized_instruction", "backbone_hash", "yanked", "created_at"),
         Index("ix_experts_sha256", "sha256"),
         Index("ix_experts_created_at", "created_at"),
         Index("ix_experts_success_rate", "success_rate"),
