@@ -20,7 +20,7 @@ from fastapi.responses import RedirectResponse
 import registry
 from registry import migrate
 from registry.api.errors import install_error_handlers
-from registry.api.limits import BodyLimitMiddleware
+from registry.api.limits import BodyLimitMiddleware, HeaderLimitMiddleware
 from registry.api.routes import build_api_router
 from registry.api.routes.health import router as health_router
 from registry.db import Database
@@ -85,6 +85,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # The upload streams its own body and enforces CORAL_MAX_UPLOAD_BYTES itself.
         exempt=lambda scope: scope["method"] == "POST" and scope["path"].rstrip("/") == upload_path,
     )
+    # Added last, so it runs first: an oversized head is refused before anything else reads it.
+    app.add_middleware(HeaderLimitMiddleware, max_bytes=settings.max_http_header_bytes)
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware,

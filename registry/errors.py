@@ -8,7 +8,8 @@ subclasses, so ``registry.api.errors`` renders them like every other::
     ├── RequestError (ValueError)             the request itself is wrong           [422]
     │   ├── MalformedRequestError             unparseable multipart body            [400]
     │   ├── UnsupportedMediaTypeError         not multipart/form-data               [415]
-    │   └── PayloadTooLargeError              a part or body over its bound         [413]
+    │   ├── PayloadTooLargeError              a part or body over its bound         [413]
+    │   └── HeadersTooLargeError              the request head over its bound       [431]
     ├── UnknownBackboneError (LookupError)    an upload names an unregistered one   [422]
     └── BlobMissingError (OSError)            a catalog row whose blob is gone      [410]
 """
@@ -40,6 +41,12 @@ class PayloadTooLargeError(RequestError):
     code = "payload_too_large"
     http_status = 413
     default_fix = "Keep the metadata part and JSON bodies small; put tensors in the file part."
+
+
+class HeadersTooLargeError(RequestError):
+    code = "headers_too_large"
+    http_status = 431
+    default_fix = "Send fewer or shorter headers; raise CORAL_MAX_HTTP_HEADER_BYTES on the registry if they are needed."
 
 
 class UnknownBackboneError(CoralError, LookupError):

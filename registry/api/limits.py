@@ -1,4 +1,6 @@
-"""Bound request bodies: JSON bodies to ``CORAL_MAX_JSON_BYTES``; the upload route bounds its own stream.
+"""Bound requests: heads to ``CORAL_MAX_HTTP_HEADER_BYTES``, JSON bodies to ``CORAL_MAX_JSON_BYTES``.
+
+The upload route bounds its own stream.
 
 A pure ASGI middleware, so nothing is buffered before the check: a declared
 ``Content-Length`` over the bound is refused at once with 413, and a chunked
@@ -12,7 +14,28 @@ from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from registry.errors import PayloadTooLargeError
+from registry.errors import HeadersTooLargeError, PayloadTooLargeError
+
+
+class HeaderLimitMiddleware:
+    """h11 bounds a head only while it is incomplete; one that arrives whole in a single read
+    passes it, so the total is checked again here, before any route sees the request."""
+
+    def __init__(self, app: ASGIApp, *, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http":
+            # name + ": " + value + CRLF per header, plus the request line's target.
+            size = len(scope.get("raw_path") or b"") + len(scope.get("query_string") or b"")
+            size += sum(len(name) + len(value) + 4 for name, value in scope.get("headers", ()))
+            if size > self.max_bytes:
+                await _send_error(
+                    send, HeadersTooLargeError(f"the request head is {size} bytes, over the limit of {self.max_bytes}", field="headers")
+                )
+                return
+        await self.app(scope, receive, send)
 
 
 class BodyLimitMiddleware:
@@ -74,7 +97,7 @@ class BodyLimitMiddleware:
             await _send_error(send, self._error())
 
 
-async def _send_error(send: Send, exc: PayloadTooLargeError) -> None:
+async def _send_error(send: Send, exc: PayloadTooLargeError | HeadersTooLargeError) -> None:
     import json
 
     body = json.dumps(exc.to_dict()).encode()

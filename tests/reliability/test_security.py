@@ -148,8 +148,11 @@ def test_body_part_upload_and_header_sizes_are_bounded(sec: Seeded, tmp_path: Pa
     # Sent in pieces, as a slow client does: h11 refuses once its buffer of an unfinished head passes the bound.
     status_line = _raw_request(port, huge, piece=4096).split(b"\r\n", 1)[0]
     assert status_line.split()[1] in (b"431", b"400"), status_line
-    # 2 MB at once is refused too. (A head that arrives whole in ONE socket read is parsed by h11 even
-    # past the bound: 100 KB in one write was answered 200. docs/reliability.md lists this.)
+    # The same 100 KB head in ONE write: h11 parses a complete head past its bound, so the app's own
+    # check (HeaderLimitMiddleware) must answer 431.
+    status_line = _raw_request(port, huge).split(b"\r\n", 1)[0]
+    assert status_line.split()[1] == b"431", status_line
+    # 2 MB at once is refused too.
     many = b"GET /healthz HTTP/1.1\r\nHost: x\r\n" + b"".join(b"X-Pad-%d: %s\r\n" % (i, b"p" * 1000) for i in range(2000)) + b"\r\n"
     status_line = _raw_request(port, many).split(b"\r\n", 1)[0]
     assert status_line.split()[1] in (b"431", b"400"), status_line
