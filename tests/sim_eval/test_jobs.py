@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
@@ -12,13 +11,11 @@ import torch
 
 from manager.errors import BackboneMismatchError, ConfigError
 from sim_eval.cli import main as coral_eval
-from sim_eval.demos import EVAL_SEED_BASE, record_demos
+from sim_eval.demos import EVAL_SEED_BASE
 from sim_eval.jobs import EvalConfig, ModelSpec, RolloutPool, evaluate_checkpoint, job_id, run_job
-from sim_eval.lora import write_lora_expert
 from sim_eval.outbox import Outbox
-from sim_eval.policy import save_policy
 from sim_eval.suites import get_suite
-from sim_eval.train import train_base, train_expert
+from tests.sim_eval.conftest import Trained, train_tiny_library
 from tests.support.server import LiveRegistry
 
 torch.set_num_threads(1)
@@ -31,35 +28,11 @@ def mujoco_version() -> str:
     return str(mujoco.__version__)
 
 EPISODES = 4
-SMALL = {"d_model": 32, "n_heads": 2, "encoder_layers": 1, "head_layers": 1}
-
-
-@dataclass
-class Trained:
-    base: Path
-    backbone: str
-    experts: dict[str, Path]
-    instructions: dict[str, str]
 
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory: pytest.TempPathFactory) -> Trained:
-    from sim_eval.compat import backbone_hash
-
-    root = tmp_path_factory.mktemp("sim-trained")
-    demos = record_demos(tasks=TASKS, episodes_per_task=4)
-    base, _ = train_base(demos, steps=150, batch_size=32, lr=3e-3, **SMALL)  # type: ignore[arg-type]
-    base_path = save_policy(base, root / "base.safetensors")
-    h = backbone_hash(base)
-    experts, instructions = {}, {}
-    for task in TASKS:
-        ex = train_expert(base, demos, task, steps=60, batch_size=32, rank=16, alpha=32)
-        experts[task] = write_lora_expert(
-            root / f"{task}.safetensors", ex.tensors, task_instruction=ex.instruction, backbone_hash=h,
-            rank=ex.rank, alpha=ex.alpha, targets=ex.targets, name=task,
-        )
-        instructions[task] = ex.instruction
-    return Trained(base_path, h, experts, instructions)
+    return train_tiny_library(tmp_path_factory.mktemp("sim-trained"), TASKS, base_steps=150, expert_steps=60)
 
 
 def _setup_registry(reg: LiveRegistry, trained: Trained) -> tuple[str, dict[str, int]]:

@@ -14,7 +14,6 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -29,17 +28,14 @@ pytest.importorskip("msgpack", reason="the policy-server extra is not installed 
 
 from manager.errors import PolicyServerError
 from sim_eval.cli import main as coral_eval
-from sim_eval.demos import EVAL_SEED_BASE, record_demos
+from sim_eval.demos import EVAL_SEED_BASE
 from sim_eval.jobs import ModelSpec, evaluate_checkpoint, load_model
-from sim_eval.lora import write_lora_expert
-from sim_eval.policy import save_policy
 from sim_eval.policy_server import NDARRAY_EXT, PolicyClient, PolicyServer, pack_ext, packb, unpackb
-from sim_eval.train import train_base, train_expert
+from tests.sim_eval.conftest import Trained, train_tiny_library
 from tests.support.server import LiveRegistry, base_env, free_port
 
 torch.set_num_threads(1)
 TASKS = ["push-red-left", "push-red-right"]  # same object, other goal: routing must tell them apart
-SMALL = {"d_model": 32, "n_heads": 2, "encoder_layers": 1, "head_layers": 1}
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -110,30 +106,9 @@ def test_reply_timeout_is_an_error_and_the_next_request_gets_its_own_reply() -> 
 
 
 # ============================================================================ end to end
-@dataclass
-class Trained:
-    base: Path
-    backbone: str
-    experts: dict[str, Path]
-    instructions: dict[str, str]
-
-
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory: pytest.TempPathFactory) -> Trained:
-    from sim_eval.compat import backbone_hash
-
-    root = tmp_path_factory.mktemp("ps-trained")
-    demos = record_demos(tasks=TASKS, episodes_per_task=4)
-    base, _ = train_base(demos, steps=120, batch_size=32, lr=3e-3, seed=7, **SMALL)  # type: ignore[arg-type]
-    base_path = save_policy(base, root / "base.safetensors")
-    h = backbone_hash(base)
-    experts, instructions = {}, {}
-    for task in TASKS:
-        ex = train_expert(base, demos, task, steps=40, batch_size=32, rank=16, alpha=32)
-        experts[task] = write_lora_expert(root / f"{task}.safetensors", ex.tensors, task_instruction=ex.instruction, backbone_hash=h,
-                                          rank=ex.rank, alpha=ex.alpha, targets=ex.targets, name=task)
-        instructions[task] = ex.instruction
-    return Trained(base_path, h, experts, instructions)
+    return train_tiny_library(tmp_path_factory.mktemp("ps-trained"), TASKS, base_steps=120, expert_steps=40, seed=7)
 
 
 @pytest.fixture(scope="module")
