@@ -53,7 +53,6 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-import hashlib
 import json
 import os
 import re
@@ -69,6 +68,7 @@ from typing import TYPE_CHECKING, Any
 from manager import constants
 from manager.constants import format_size
 from manager.errors import CacheBudgetError, CacheError, IntegrityError, NotFoundError
+from manager.format import fsync_dir, sha256_file
 from manager.text import normalize_instruction
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -135,14 +135,6 @@ def _pid_alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
-
-
-def sha256_file(path: str | os.PathLike[str]) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while chunk := fh.read(_HASH_CHUNK):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 # --------------------------------------------------------------------------- selection rule
@@ -819,9 +811,7 @@ def _check_sha(sha256: str) -> str:
 
 
 def _fsync_dir(path: Path) -> None:
+    # Best effort, as before the helper moved: some filesystems refuse fsync on a directory,
+    # and the file itself is already fsynced.
     with contextlib.suppress(OSError):
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+        fsync_dir(path)

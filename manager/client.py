@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-import hashlib
 import json
 import os
 import random
@@ -54,6 +53,7 @@ from manager.errors import (
     RegistryError,
     RegistryUnavailableError,
 )
+from manager.format import fsync_dir, sha256_file
 
 API_PREFIX = "/api/v1"
 PAGE_LIMIT = 500
@@ -374,7 +374,7 @@ class RegistryClient:
         partial = Path(partial_path) if partial_path is not None else dest_dir / f".{sha}.partial"
         partial.parent.mkdir(parents=True, exist_ok=True)
 
-        if final.exists() and final.stat().st_size == size and _sha256_file(final) == sha:
+        if final.exists() and final.stat().st_size == size and sha256_file(final) == sha:
             return DownloadResult(final, sha, size, 0, 0, 0)
 
         what = f"expert {expert_id} ({format_size(size)})"
@@ -384,7 +384,7 @@ class RegistryClient:
         lock_path = partial.with_name(partial.name + ".lock")
         with open(lock_path, "a+") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)  # one writer per partial; a second process waits here
-            if final.exists() and final.stat().st_size == size and _sha256_file(final) == sha:
+            if final.exists() and final.stat().st_size == size and sha256_file(final) == sha:
                 return DownloadResult(final, sha, size, 0, 0, 0)
             have = partial.stat().st_size if partial.exists() else 0
             if have > size:
@@ -394,7 +394,7 @@ class RegistryClient:
             resumed_from = have
             downloaded, attempts = self._fetch_into(expert_id, sha, size, partial, progress=progress, rate_limit=rate_limit)
             tv = time.perf_counter()
-            actual = _sha256_file(partial)
+            actual = sha256_file(partial)
             verify_s = time.perf_counter() - tv
             if actual != sha or partial.stat().st_size != size:
                 got = partial.stat().st_size
@@ -517,21 +517,11 @@ def _check_disk(directory: Path, need: int, *, what: str) -> None:
         )
 
 
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while chunk := fh.read(4 * CHUNK):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def _fsync_dir(path: Path) -> None:
+    # Best effort, as before the helper moved: some filesystems refuse fsync on a directory,
+    # and the file itself is already fsynced.
     with contextlib.suppress(OSError):
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+        fsync_dir(path)
 
 
 def _progress_bar(total: int, initial: int, progress: bool | None, desc: str) -> Any:

@@ -45,6 +45,7 @@ The delta merged into a target's weight is ``scale * B @ A`` with
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import math
@@ -697,6 +698,24 @@ def serialize(tensors: Mapping[str, np.ndarray | RawTensor], metadata: Mapping[s
     raw = json.dumps(header, separators=(",", ":")).encode()
     raw += b" " * (-len(raw) % 8)
     return struct.pack("<Q", len(raw)) + raw + b"".join(chunks)
+
+
+def sha256_file(path: str | os.PathLike[str], *, chunk_bytes: int = 4 * 1024 * 1024) -> str:
+    """Hex sha256 of a file, read in bounded chunks: the address of an expert everywhere."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while chunk := fh.read(chunk_bytes):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def fsync_dir(path: str | os.PathLike[str]) -> None:
+    """fsync a directory so a rename or a new entry in it survives a power cut (raises on failure)."""
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def atomic_write(path: str | os.PathLike[str], data: bytes | Iterable[bytes]) -> Path:

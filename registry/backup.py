@@ -47,6 +47,7 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
 from manager.errors import ConflictError, CoralError
+from manager.format import fsync_dir
 
 if TYPE_CHECKING:
     from registry.db import Database
@@ -181,19 +182,11 @@ def backup(*, db: Database, store: BlobStore, out: Path) -> BackupSummary:
             raw.flush()
             os.fsync(raw.fileno())
         os.replace(partial, out)
-        _fsync_dir(out.parent)
+        fsync_dir(out.parent)
     except BaseException:
         partial.unlink(missing_ok=True)
         raise
     return BackupSummary(out, manifest["rows"], len(blobs), sum(blobs.values()), time.monotonic() - t0)
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _read_member(tar: tarfile.TarFile, name: str) -> bytes:

@@ -23,18 +23,11 @@ from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
 from typing import IO
 
+from manager.format import fsync_dir
 from registry.store.base import BlobInfo, BlobWriter, is_sha256
 
 INCOMING = ".incoming"
 TEMP_SUFFIX = ".part"
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _makedirs_durable(path: Path, stop: Path) -> None:
@@ -49,7 +42,7 @@ def _makedirs_durable(path: Path, stop: Path) -> None:
             d.mkdir()
         except FileExistsError:
             continue
-        _fsync_dir(d.parent)
+        fsync_dir(d.parent)
 
 
 class LocalBlobWriter:
@@ -141,7 +134,7 @@ class LocalBlobStore:
             _makedirs_durable(dest.parent, self.root)
             os.chmod(writer.path, 0o444)  # content-addressed blobs never change
             os.replace(writer.path, dest)
-            _fsync_dir(dest.parent)
+            fsync_dir(dest.parent)
             return True
         finally:
             writer.close()
@@ -177,7 +170,7 @@ class LocalBlobStore:
             path.unlink()
         except FileNotFoundError:
             return False
-        _fsync_dir(path.parent)
+        fsync_dir(path.parent)
         return True
 
     def iter_blobs(self) -> Iterator[BlobInfo]:

@@ -12,8 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from manager.cache import ExpertCache, select_for_budget, sha256_file
+from manager.cache import ExpertCache, select_for_budget
 from manager.errors import CacheBudgetError, CacheError, IntegrityError, NotFoundError
+from manager.format import sha256_file
 from tests.support.server import REPO, base_env
 
 
