@@ -192,3 +192,28 @@ class ApiToken(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     revoked: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
     revoked_at: Mapped[datetime | None] = mapped_column()
+
+
+class UploadIntent(Base):
+    """An upload in flight, so that ``coral gc`` on any host keeps its blob (``registry.intents``).
+
+    Not catalog content: ``coral backup`` does not archive these rows and ``coral restore`` leaves them alone.
+    """
+
+    __tablename__ = "upload_intents"
+    __table_args__ = (
+        Index("ix_upload_intents_sha256", "sha256"),
+        Index("ix_upload_intents_expires_at", "expires_at"),
+        {"info": {"catalog": False}},
+    )
+
+    #: A random upload id, inserted before the first byte is streamed.
+    id: Mapped[str] = mapped_column(String(32), primary_key=True)
+    #: Set once the bytes are hashed, before the blob is stored under its address.
+    sha256: Mapped[str | None] = mapped_column(String(64))
+    #: Who is uploading (for the operator reading ``coral gc``'s report of stale intents).
+    host: Mapped[str] = mapped_column(String(255))
+    pid: Mapped[int] = mapped_column(Integer)
+    started_at: Mapped[datetime] = mapped_column(default=utcnow)
+    #: Past this the intent is stale (its uploader crashed): gc deletes it and stops protecting its blob.
+    expires_at: Mapped[datetime] = mapped_column()
