@@ -59,7 +59,7 @@ def _on_sqlite_begin(conn: Any) -> None:
     conn.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
 
 
-def make_engine(url: str, *, pool_size: int = 10, max_overflow: int = 20) -> Engine:
+def make_engine(url: str, *, pool_size: int = 10, max_overflow: int = 20, pool_timeout: float = 30.0) -> Engine:
     """An engine with the pragmas or pool settings this module's docstring explains."""
     backend = make_url(url).get_backend_name()
     if backend == "sqlite":
@@ -82,6 +82,7 @@ def make_engine(url: str, *, pool_size: int = 10, max_overflow: int = 20) -> Eng
         url,
         pool_size=pool_size,
         max_overflow=max_overflow,
+        pool_timeout=pool_timeout,
         pool_pre_ping=True,
         pool_recycle=1800,
     )
@@ -92,7 +93,12 @@ class Database:
 
     def __init__(self, settings: Settings) -> None:
         self.url = settings.database_url
-        self.engine = make_engine(self.url, pool_size=settings.db_pool_size, max_overflow=settings.db_max_overflow)
+        self.engine = make_engine(
+            self.url,
+            pool_size=settings.db_pool_size,
+            max_overflow=settings.db_max_overflow,
+            pool_timeout=settings.db_pool_timeout_seconds,
+        )
         self.read_sessions = sessionmaker(bind=self.engine, expire_on_commit=False, autoflush=False)
         self.write_sessions = sessionmaker(
             bind=self.engine.execution_options(**{WRITE_OPTION: True}), expire_on_commit=False, autoflush=False

@@ -24,6 +24,7 @@ CORAL_CORS_ORIGINS          comma-separated allowed origins; empty: CORS off    
 CORAL_GC_GRACE_SECONDS      ``coral gc`` keeps blobs/temp files younger than this 3600
 CORAL_DB_POOL_SIZE          PostgreSQL pool size per worker                       10
 CORAL_DB_MAX_OVERFLOW       PostgreSQL extra connections under load               20
+CORAL_DB_POOL_TIMEOUT_SECONDS  wait for a pooled connection before answering 503  30
 CORAL_LOG_LEVEL             uvicorn log level                                     info
 CORAL_MIGRATE_ON_START      apply pending migrations when the app starts          1
 CORAL_S3_ENDPOINT_URL       S3-compatible endpoint (else ``AWS_ENDPOINT_URL``)    (AWS default)
@@ -78,6 +79,8 @@ class Settings(BaseSettings):
     gc_grace_seconds: float = Field(default=3600.0, ge=0)
     db_pool_size: int = Field(default=10, ge=1)
     db_max_overflow: int = Field(default=20, ge=0)
+    #: How long a request waits for a pooled PostgreSQL connection before it is answered 503.
+    db_pool_timeout_seconds: float = Field(default=30.0, gt=0)
     log_level: str = "info"
     #: Apply pending migrations when the app starts (locked; safe with many workers).
     migrate_on_start: bool = True

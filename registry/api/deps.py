@@ -4,7 +4,8 @@
 * ``SessionDep``: a read session (deferred transaction). ``WriteSessionDep``: a
   session whose transaction takes the write lock up front (``BEGIN IMMEDIATE``
   on SQLite, see ``registry.db``). Routes commit explicitly before answering,
-  so a 2xx always means the change is durable.
+  so a 2xx always means the change is durable. Routers use
+  ``SessionReleasingRoute`` so a route's sessions close when it returns.
 * ``ReadDep`` / ``WriteDep`` / ``AdminDep``: the caller, checked for the scope.
   Reads are open (``ReadDep`` is then None for anonymous callers) unless
   ``CORAL_REQUIRE_READ_TOKEN=1``. A token that is present but bad is a 401 even
@@ -13,10 +14,13 @@
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator
-from typing import Annotated
+import functools
+import inspect
+from collections.abc import AsyncIterator, Callable
+from typing import Annotated, Any
 
 from fastapi import Depends, Request
+from fastapi.routing import APIRoute
 from fastapi.security import HTTPBearer
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
@@ -72,6 +76,40 @@ async def get_write_session(db: DatabaseDep) -> AsyncIterator[Session]:
 
 SessionDep = Annotated[Session, Depends(get_session)]
 WriteSessionDep = Annotated[Session, Depends(get_write_session)]
+
+
+class SessionReleasingRoute(APIRoute):
+    """A route whose sync endpoint closes its sessions in its own thread, the moment it returns.
+
+    FastAPI closes a yield dependency only after the response is serialized (scope
+    "function") or sent (scope "request"), and it serializes a sync endpoint's
+    result on the thread pool. A finished request then kept its pooled connection
+    while it queued for a thread, while the threads ran routes waiting for a
+    connection: with more requests in flight than threads, every connection ended up
+    held that way and requests failed at the pool timeout (PostgreSQL at 200 clients
+    in ``benchmarks/load.py``; ``tests/registry/test_pool.py``). Routes therefore
+    return schemas built while the session was open, never ORM objects to load later.
+    """
+
+    def __init__(self, path: str, endpoint: Callable[..., Any], **kwargs: Any) -> None:
+        if not inspect.iscoroutinefunction(endpoint) and not getattr(endpoint, "_coral_releases_sessions", False):
+            endpoint = _release_sessions_after(endpoint)
+        super().__init__(path, endpoint, **kwargs)
+
+
+def _release_sessions_after(endpoint: Callable[..., Any]) -> Callable[..., Any]:
+    # functools.wraps keeps the signature and (through __wrapped__) the globals FastAPI reads.
+    @functools.wraps(endpoint)
+    def run(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return endpoint(*args, **kwargs)
+        finally:
+            for value in kwargs.values():
+                if isinstance(value, Session):
+                    value.close()
+
+    run._coral_releases_sessions = True  # type: ignore[attr-defined]
+    return run
 
 
 async def get_principal(request: Request, db: DatabaseDep, _: Annotated[object, Depends(bearer_scheme)]) -> Principal | None:

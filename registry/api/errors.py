@@ -7,6 +7,7 @@
   clashes 409.
 * FastAPI's request validation -> 422 ``invalid_request`` naming the first bad field.
 * Starlette HTTP errors (unknown route, wrong method) -> their status with a code.
+* The PostgreSQL pool staying exhausted for its timeout -> 503 ``overloaded`` with ``Retry-After``.
 * Anything else -> 500 ``internal_error`` without a stack trace (it is logged).
 """
 
@@ -18,6 +19,7 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from manager.errors import CoralError
@@ -77,6 +79,22 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _http(_: Request, exc: StarletteHTTPException) -> JSONResponse:
         code = _HTTP_CODES.get(exc.status_code, "http_error")
         return JSONResponse(error_body(code, str(exc.detail)), status_code=exc.status_code, headers=exc.headers)
+
+    @app.exception_handler(PoolTimeoutError)
+    async def _pool_exhausted(request: Request, exc: PoolTimeoutError) -> JSONResponse:
+        # Overload, not a bug: every pooled connection stayed busy for the pool timeout.
+        # 503 + Retry-After lets clients (the robot's retrying client) back off and come back.
+        log.warning("database pool exhausted on %s %s: %s", request.method, request.url.path, exc)
+        return JSONResponse(
+            error_body(
+                "overloaded",
+                "every database connection of this registry worker stayed busy for CORAL_DB_POOL_TIMEOUT_SECONDS; "
+                "retry later, or raise CORAL_DB_POOL_SIZE / CORAL_DB_MAX_OVERFLOW (within the server's max_connections) "
+                "or add replicas",
+            ),
+            status_code=503,
+            headers={"Retry-After": "1"},
+        )
 
     @app.exception_handler(Exception)
     async def _internal(request: Request, exc: Exception) -> JSONResponse:

@@ -19,7 +19,7 @@ from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse, Resp
 from sqlalchemy.orm import Session
 
 from manager.errors import CoralError, NotFoundError
-from registry.api.deps import DatabaseDep, SessionDep, SettingsDep
+from registry.api.deps import DatabaseDep, SessionDep, SessionReleasingRoute, SettingsDep
 from registry.auth import authenticate
 from registry.dashboard import queries
 from registry.dashboard.assets import assets
@@ -28,7 +28,7 @@ from registry.dashboard.views import PAGE_SIZES, TableState, parse_budget
 from registry.db import Database
 from registry.settings import Settings
 
-router = APIRouter(include_in_schema=False)
+router = APIRouter(include_in_schema=False, route_class=SessionReleasingRoute)
 
 #: Milliseconds between the page's change-token polls (``CORAL_DASHBOARD_POLL_MS``).
 DEFAULT_POLL_MS = 5000

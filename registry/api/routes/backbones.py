@@ -7,11 +7,11 @@ from typing import Annotated
 from fastapi import APIRouter, Path, Query, Response, status
 
 from registry import crud
-from registry.api.deps import AdminDep, ReadDep, SessionDep, WriteDep, WriteSessionDep
+from registry.api.deps import AdminDep, ReadDep, SessionDep, SessionReleasingRoute, WriteDep, WriteSessionDep
 from registry.api.routes import responses
 from registry.schemas import BackboneBudgetUpdate, BackboneCreate, BackboneList, BackbonePublic
 
-router = APIRouter(prefix="/backbones", tags=["backbones"])
+router = APIRouter(prefix="/backbones", tags=["backbones"], route_class=SessionReleasingRoute)
 HashPath = Annotated[str, Path(pattern=r"^[0-9a-f]{64}$", description="The backbone's content hash (64 lowercase hex).")]
 
 

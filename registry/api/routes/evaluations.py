@@ -9,11 +9,11 @@ from fastapi import APIRouter, Path, Query, Response, status
 from sqlalchemy.exc import IntegrityError
 
 from registry import crud
-from registry.api.deps import ReadDep, SessionDep, WriteDep, WriteSessionDep
+from registry.api.deps import ReadDep, SessionDep, SessionReleasingRoute, WriteDep, WriteSessionDep
 from registry.api.routes import responses
 from registry.schemas import EvaluationCreate, EvaluationList, EvaluationPublic
 
-router = APIRouter(prefix="/experts/{expert_id}/evaluations", tags=["evaluations"])
+router = APIRouter(prefix="/experts/{expert_id}/evaluations", tags=["evaluations"], route_class=SessionReleasingRoute)
 ExpertId = Annotated[int, Path(ge=1, le=2**31 - 1)]
 
 

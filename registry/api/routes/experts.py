@@ -13,6 +13,7 @@ from starlette.concurrency import run_in_threadpool
 
 from registry import crud
 from registry.api.deps import (
+    SessionReleasingRoute,
     AdminDep,
     DatabaseDep,
     ReadDep,
@@ -29,7 +30,7 @@ from registry.schemas import ExpertList, ExpertPublic, ExpertSort
 from registry.uploads import ingest
 
 log = logging.getLogger("registry.upload")
-router = APIRouter(prefix="/experts", tags=["experts"])
+router = APIRouter(prefix="/experts", tags=["experts"], route_class=SessionReleasingRoute)
 ExpertId = Annotated[int, Path(ge=1, le=2**31 - 1, description="The expert's id.")]
 
 _UPLOAD_BODY: dict[str, Any] = {

@@ -6,10 +6,10 @@ from fastapi import APIRouter
 from sqlalchemy import text
 
 import registry
-from registry.api.deps import SessionDep, StoreDep
+from registry.api.deps import SessionDep, SessionReleasingRoute, StoreDep
 from registry.schemas import HealthPublic
 
-router = APIRouter(tags=["health"])
+router = APIRouter(tags=["health"], route_class=SessionReleasingRoute)
 
 
 @router.get("/healthz", response_model=HealthPublic)

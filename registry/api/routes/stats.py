@@ -5,11 +5,11 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from registry import crud
-from registry.api.deps import ReadDep, SessionDep, SettingsDep
+from registry.api.deps import ReadDep, SessionDep, SessionReleasingRoute, SettingsDep
 from registry.api.routes import responses
 from registry.schemas import BackboneStats, StatsPublic
 
-router = APIRouter(tags=["stats"])
+router = APIRouter(tags=["stats"], route_class=SessionReleasingRoute)
 
 
 def stats_public(stats: crud.LibraryStats) -> StatsPublic:

@@ -12,11 +12,11 @@ from typing import Annotated
 from fastapi import APIRouter, Path, status
 
 from registry import crud
-from registry.api.deps import AdminDep, SessionDep, WriteSessionDep
+from registry.api.deps import AdminDep, SessionDep, SessionReleasingRoute, WriteSessionDep
 from registry.api.routes import responses
 from registry.schemas import NAME_RE, TokenCreate, TokenCreated, TokenList, TokenPublic
 
-router = APIRouter(prefix="/tokens", tags=["tokens"])
+router = APIRouter(prefix="/tokens", tags=["tokens"], route_class=SessionReleasingRoute)
 TokenName = Annotated[str, Path(pattern=NAME_RE.pattern)]
 
 
