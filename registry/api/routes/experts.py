@@ -198,16 +198,31 @@ def _etag_matches(header: str, etag: str) -> bool:
     return "*" in tags or etag in tags or f"W/{etag}" in tags
 
 
-@router.api_route(
+_FILE_RESPONSES: dict[int | str, dict[str, Any]] = {
+    200: {"content": {"application/octet-stream": {}}, "description": "The expert file."},
+    206: {"content": {"application/octet-stream": {}}, "description": "The requested byte range."},
+    304: {"description": "If-None-Match matched the ETag (the sha256)."},
+    416: {"description": "The range starts past the end of the file."},
+    **responses(401, 404, 410, 422),
+}
+
+
+@router.head(
     "/{expert_id}/file",
-    methods=["GET", "HEAD"],
     response_class=Response,
+    operation_id="head_expert_file",
+    summary="Expert file headers",
+    description="The headers a GET would answer (size, ETag = sha256, Accept-Ranges), without the bytes.",
+    responses=_FILE_RESPONSES,
+)
+@router.get(
+    "/{expert_id}/file",
+    response_class=Response,
+    operation_id="download_expert_file",
+    summary="Download expert file",
     responses={
-        200: {"content": {"application/octet-stream": {}}, "description": "The expert file."},
-        206: {"content": {"application/octet-stream": {}}, "description": "The requested byte range."},
-        304: {"description": "If-None-Match matched the ETag (the sha256)."},
-        416: {"description": "The range starts past the end of the file."},
-        **responses(401, 404, 422),
+        **_FILE_RESPONSES,
+        307: {"description": "CORAL_PRESIGN_DOWNLOADS=1 on S3: a time-limited URL of the object; ETag still names the sha256."},
     },
 )
 def download_expert(
