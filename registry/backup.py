@@ -4,7 +4,8 @@ The archive is one uncompressed tar (expert files are float tensors; they do not
 compress) holding
 
 * ``catalog.json``: every row of every catalog table (backbones, experts, tags,
-  evaluations, API tokens as their hashes) and the Alembic revision, exported
+  evaluations, API tokens as their hashes; not ``upload_intents``, which are
+  uploads in flight, not content) and the Alembic revision, exported
   through SQLAlchemy in ONE read transaction — a snapshot on both SQLite (WAL:
   a read transaction sees one commit point) and PostgreSQL (``REPEATABLE
   READ``). The same code serves both, and an archive taken on one restores on
@@ -16,9 +17,12 @@ compress) holding
   ``catalog.json``.
 
 Consistency with a running server: the backup holds the store's commit guard
-(shared) from the snapshot until the last blob is copied. Uploads take the same
-guard shared, so they go on; purge and ``coral gc`` take it exclusively, so no
-blob a snapshot row points to can be deleted under the backup. Blobs are
+(shared) from the snapshot until the last blob is copied. Uploads do not take
+it, so they go on; purge and ``coral gc`` on the same host take it exclusively,
+so no blob a snapshot row points to can be deleted under the backup. (A purge
+followed by gc on *another* host during the backup can still remove a blob the
+snapshot names; the backup then fails reading it and leaves no archive, never
+one with a row but no blob.) Blobs are
 immutable and every row's blob is stored before the row is committed, so every
 snapshot row's blob is there. The archive is written to ``OUT.partial``,
 fsynced and renamed: a crash never leaves a half archive under ``OUT``.
@@ -103,9 +107,10 @@ class _IterReader(io.RawIOBase):
 
 
 def _tables() -> list[Any]:
+    """The catalog's tables; not ``upload_intents`` (``info={"catalog": False}``: uploads in flight, not content)."""
     from registry.models import Base
 
-    return list(Base.metadata.sorted_tables)
+    return [t for t in Base.metadata.sorted_tables if t.info.get("catalog", True)]
 
 
 def _jsonable(value: Any) -> Any:

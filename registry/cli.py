@@ -162,10 +162,13 @@ def cmd_gc(args: argparse.Namespace) -> int:
         print(f"{verb} orphan blob {sha}")
     for name in report.temp_files:
         print(f"{verb} stale upload {name}")
+    for intent in report.stale_intents:
+        print(f"{verb} stale upload intent {intent}")
     print(
         f"gc: {verb} {len(report.orphan_blobs)} orphan blobs ({report.orphan_bytes} bytes) and "
         f"{len(report.temp_files)} stale temp files; kept {report.kept_young} blobs younger than {grace:g}s "
-        f"and {report.kept_in_flight} uploads in flight"
+        f"and {report.kept_in_flight} uploads in flight; {verb} {len(report.stale_intents)} stale upload intents, "
+        f"kept {report.kept_intent} blobs named by the {report.live_intents} live ones"
     )
     return 0
 

@@ -11,7 +11,8 @@ subclasses, so ``registry.api.errors`` renders them like every other::
     │   ├── PayloadTooLargeError              a part or body over its bound         [413]
     │   └── HeadersTooLargeError              the request head over its bound       [431]
     ├── UnknownBackboneError (LookupError)    an upload names an unregistered one   [422]
-    └── BlobMissingError (OSError)            a catalog row whose blob is gone      [410]
+    ├── BlobMissingError (OSError)            a catalog row whose blob is gone      [410]
+    └── UploadInterruptedError (OSError)      gc removed the blob before the row     [503]
 """
 
 from __future__ import annotations
@@ -63,3 +64,13 @@ class BlobMissingError(CoralError, OSError):
     code = "blob_missing"
     http_status = 410
     default_fix = "The registry's storage lost this file: run `coral fsck` on the server and re-upload the expert."
+
+
+class UploadInterruptedError(CoralError, OSError):
+    # 503: nothing was cataloged and the same upload again succeeds (robots and clients retry 5xx).
+    code = "upload_interrupted"
+    http_status = 503
+    default_fix = (
+        "Retry the upload. The stored bytes were removed (by `coral gc` or `coral fsck --repair`) before the "
+        "catalog row was committed, which happens only when committing took longer than CORAL_UPLOAD_INTENT_TTL_SECONDS."
+    )

@@ -63,6 +63,10 @@ class FsckReport:
     orphans: list[str] = field(default_factory=list)
     temp_files: list[str] = field(default_factory=list)
     quarantined: list[str] = field(default_factory=list)
+    #: Blobs without a row that a live upload intent names: an upload between storing and cataloging them.
+    in_flight: list[str] = field(default_factory=list)
+    #: Upload intents past their expiry (crashed uploaders); ``coral gc`` removes them.
+    stale_intents: list[str] = field(default_factory=list)
     #: Missing blobs an earlier ``--repair`` quarantined, all of whose rows are yanked: handled, not bad.
     already_quarantined: list[str] = field(default_factory=list)
     yanked_ids: list[int] = field(default_factory=list)
@@ -102,7 +106,8 @@ def check(*, db: Database, store: BlobStore, quarantine_dir: Path | None = None)
     """Read-only: compare every row's blob with its sha256 and size; list orphans and temp files."""
     from sqlalchemy import select
 
-    from registry.models import Expert
+    from registry import crud, intents
+    from registry.models import Expert, UploadIntent
 
     report = FsckReport()
     with db.read() as session:
@@ -136,7 +141,17 @@ def check(*, db: Database, store: BlobStore, quarantine_dir: Path | None = None)
         report.checked_bytes += n
         if digest != sha:
             report.bad.append(BadBlob(sha, "hash", f"the bytes hash to {digest}", tuple(ids)))
-    report.orphans = sorted(b.sha256 for b in store.iter_blobs() if b.sha256 not in by_sha)
+    unreferenced = sorted(b.sha256 for b in store.iter_blobs() if b.sha256 not in by_sha)
+    # Read after the listing (registry.intents): a blob listed while its upload commits is named by a live
+    # intent or, by now, by a row; upload intents are bookkeeping, not catalog content, and never fail the check.
+    now = datetime.now(timezone.utc)
+    with db.read() as session:
+        pending = intents.live_sha256s(session, now=now)
+        committed = crud.referenced_blobs(session, candidates=unreferenced)
+        stale = session.scalars(select(UploadIntent).where(UploadIntent.expires_at <= now).order_by(UploadIntent.started_at)).all()
+        report.stale_intents = [f"{s.id} by {s.host} pid {s.pid} ({s.sha256 or 'no sha256 yet'})" for s in stale]
+    report.in_flight = [sha for sha in unreferenced if sha in pending or sha in committed]
+    report.orphans = [sha for sha in unreferenced if sha not in pending and sha not in committed]
     report.temp_files = _temp_files(store)
     return report
 
@@ -149,7 +164,11 @@ def repair(*, db: Database, store: BlobStore, data_dir: Path, report: FsckReport
     qdir = data_dir / QUARANTINE
     # Unique per run: a second quarantine of the same sha256 never replaces the first one's bytes.
     stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S%fZ")
-    with store.gc_guard():  # no upload may re-commit this sha256 while we move it away
+    from registry import intents
+
+    # The guard keeps a backup on this host whole; the blob's lock (registry.intents) orders the move with every
+    # upload's row commit on every host: an upload that commits after it finds the blob gone and stores it again.
+    with store.gc_guard():
         for bad in report.bad:
             note = {
                 "sha256": bad.sha256,
@@ -160,21 +179,22 @@ def repair(*, db: Database, store: BlobStore, data_dir: Path, report: FsckReport
             }
             qdir.mkdir(parents=True, exist_ok=True)
             dest = qdir / f"{bad.sha256}.{stamp}"
-            if bad.problem != "missing":
-                if local_path is None:
-                    raise NotImplementedError(f"{store.describe()}: quarantine needs a local folder store")
-                src = Path(local_path(bad.sha256))
-                note["from"] = str(src)
-                os.replace(src, dest)
-                fd = os.open(src.parent, os.O_RDONLY | os.O_DIRECTORY)
-                try:
-                    os.fsync(fd)
-                finally:
-                    os.close(fd)
-                report.quarantined.append(bad.sha256)
-            # The note makes the next fsck count this sha256 as handled; written after the move.
-            Path(f"{dest}.json").write_text(json.dumps(note, indent=2) + "\n")
             with db.write() as session:
+                intents.lock_blob(session, bad.sha256)
+                if bad.problem != "missing":
+                    if local_path is None:
+                        raise NotImplementedError(f"{store.describe()}: quarantine needs a local folder store")
+                    src = Path(local_path(bad.sha256))
+                    note["from"] = str(src)
+                    os.replace(src, dest)
+                    fd = os.open(src.parent, os.O_RDONLY | os.O_DIRECTORY)
+                    try:
+                        os.fsync(fd)
+                    finally:
+                        os.close(fd)
+                    report.quarantined.append(bad.sha256)
+                # The note makes the next fsck count this sha256 as handled; written after the move.
+                Path(f"{dest}.json").write_text(json.dumps(note, indent=2) + "\n")
                 for expert_id in bad.expert_ids:
                     expert = session.get(Expert, expert_id)
                     if expert is not None and not expert.yanked:
@@ -192,6 +212,10 @@ def format_report(report: FsckReport, *, repair_requested: bool, elapsed_s: floa
         lines.append(f"ORPHAN   {sha} (no row points to it; `coral gc` removes it)")
     for name in report.temp_files:
         lines.append(f"TEMP     {name} (an upload's temp file; `coral gc` removes dead ones)")
+    for sha in report.in_flight:
+        lines.append(f"IN FLIGHT {sha} (an upload is cataloging it; `coral gc` keeps it)")
+    for intent in report.stale_intents:
+        lines.append(f"STALE INTENT {intent} (its uploader is gone; `coral gc` removes it)")
     for sha in report.quarantined:
         lines.append(f"QUARANTINED {sha}")
     for sha in report.already_quarantined:

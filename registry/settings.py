@@ -22,6 +22,7 @@ CORAL_REQUIRE_READ_TOKEN    1: reads need a token with scope read               
 CORAL_STORAGE_BUDGET_BYTES  default storage budget per backbone (stats, pages)    4GB
 CORAL_CORS_ORIGINS          comma-separated allowed origins; empty: CORS off      (empty)
 CORAL_GC_GRACE_SECONDS      ``coral gc`` keeps blobs/temp files younger than this 3600
+CORAL_UPLOAD_INTENT_TTL_SECONDS  an upload's intent protects its blob this long   21600
 CORAL_DB_POOL_SIZE          PostgreSQL pool size per worker                       10
 CORAL_DB_MAX_OVERFLOW       PostgreSQL extra connections under load               20
 CORAL_DB_POOL_TIMEOUT_SECONDS  wait for a pooled connection before answering 503  30
@@ -77,6 +78,9 @@ class Settings(BaseSettings):
     storage_budget_bytes: int = 4 * GB
     cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
     gc_grace_seconds: float = Field(default=3600.0, ge=0)
+    #: How long an upload's intent (``registry.intents``) keeps gc on every host off its blob; past it, the
+    #: intent counts as a crashed uploader's and gc removes it. Storing the blob and committing the row must fit.
+    upload_intent_ttl_seconds: float = Field(default=6 * 3600.0, gt=0)
     db_pool_size: int = Field(default=10, ge=1)
     db_max_overflow: int = Field(default=20, ge=0)
     #: How long a request waits for a pooled PostgreSQL connection before it is answered 503.

@@ -2,8 +2,10 @@
 
 One way, no back and forth (DESIGN.md, "Flows"): the temp file written by
 ``registry.api.multipart`` is checked by :func:`manager.format.validate_expert_file`
-(no torch), its backbone must be registered, then — inside the store's commit
-guard — the blob is made durable and only then is the catalog row committed.
+(no torch), its backbone must be registered, then the upload's intent is given
+the sha256, the blob is made durable and only then is the catalog row committed
+(with the intent deleted in the same transaction): the protocol in
+:mod:`registry.intents` keeps ``coral gc`` on any host off the blob meanwhile.
 Any failure before the blob is stored removes the temp file and leaves no row.
 
 Everything here is blocking (file reads, fsync, database); the API runs it in
@@ -23,9 +25,9 @@ from sqlalchemy.exc import IntegrityError
 from manager.errors import ConflictError, MetadataError
 from manager.format import ExpertMetadata, validate_expert_file
 from manager.text import normalize_instruction
-from registry import crud
+from registry import crud, intents
 from registry.db import Database
-from registry.errors import UnknownBackboneError
+from registry.errors import UnknownBackboneError, UploadInterruptedError
 from registry.models import Backbone, Expert
 from registry.schemas import MAX_TAGS, NAME_RE, TAG_RE, ExpertUploadMetadata
 from registry.settings import Settings
@@ -92,8 +94,33 @@ def ingest(
     writer: BlobWriter,
     declared_raw: dict[str, Any] | None,
     uploader: str | None,
+    intent_id: str | None = None,
 ) -> IngestResult:
-    """Validate a finished upload and catalog it (201) or find the same expert already there (200)."""
+    """Validate a finished upload and catalog it (201) or find the same expert already there (200).
+
+    ``intent_id`` is the upload's intent (:func:`registry.intents.begin`, before streaming); one is
+    recorded here if it is None. It is deleted on every way out: with the row, or on failure.
+    """
+    if intent_id is None:
+        intent_id = intents.begin(db, ttl_seconds=settings.upload_intent_ttl_seconds)
+    try:
+        return _ingest(db=db, store=store, settings=settings, writer=writer, declared_raw=declared_raw,
+                       uploader=uploader, intent_id=intent_id)
+    except BaseException:
+        intents.drop(db, intent_id)
+        raise
+
+
+def _ingest(
+    *,
+    db: Database,
+    store: BlobStore,
+    settings: Settings,
+    writer: BlobWriter,
+    declared_raw: dict[str, Any] | None,
+    uploader: str | None,
+    intent_id: str,
+) -> IngestResult:
     try:
         declared = parse_declared(declared_raw)
         spec = validate_expert_file(
@@ -127,38 +154,44 @@ def ingest(
             )
             # A row whose blob is gone (lost, or quarantined by `coral fsck --repair`) gets these
             # verified bytes back below instead of a 200 that points at nothing.
-            if existing is not None and store.stat(sha) is not None:
-                writer.abort()
-                return IngestResult(existing, False)
+            duplicate = existing if existing is not None and store.stat(sha) is not None else None
+        if duplicate is not None:
+            writer.abort()
+            intents.drop(db, intent_id)
+            return IngestResult(duplicate, False)
+        # U3 then U4 (registry.intents): the intent names the sha256 before the blob has its address.
+        intents.bind(db, intent_id, sha, ttl_seconds=settings.upload_intent_ttl_seconds)
+        store.commit(writer)
     except BaseException:
         writer.abort()
         raise
 
     name = meta.name or default_name(normalized)
-    with store.commit_guard():
+    # From here the bytes are durable; a failure below leaves at most an orphan blob for `coral gc`.
+    for _attempt in range(_INSERT_ATTEMPTS):
         try:
-            store.commit(writer)
-        except BaseException:
-            writer.abort()
-            raise
-        # From here the bytes are durable; a failure below leaves at most an orphan blob for `coral gc`.
-        for _attempt in range(_INSERT_ATTEMPTS):
-            try:
-                with db.write() as session:
-                    existing = crud.find_expert_by_content(
-                        session, backbone_hash=meta.backbone_hash, normalized_instruction=normalized, sha256=sha
+            with db.write() as session:
+                # U5: under the blob's lock, so no gc or purge deletes it between this check and the commit.
+                intents.lock_blob(session, sha)
+                if store.stat(sha) is None:
+                    raise UploadInterruptedError(
+                        f"the stored bytes {sha} were removed before the catalog row was committed", field="file"
                     )
-                    if existing is not None:
-                        return IngestResult(existing, False)
-                    expert = crud.create_expert(
-                        session, metadata=meta, name=name, sha256=sha, size_bytes=writer.size, uploader=uploader
-                    )
-                return IngestResult(expert, True)
-            except IntegrityError as exc:
-                # Two uploads for one task raced for a version number (PostgreSQL; SQLite
-                # serializes writers): the loser retries with the next one.
-                log.info("upload insert clashed, retrying: %s", exc.orig)
-                continue
+                existing = crud.find_expert_by_content(
+                    session, backbone_hash=meta.backbone_hash, normalized_instruction=normalized, sha256=sha
+                )
+                intents.finish(session, intent_id)
+                if existing is not None:
+                    return IngestResult(existing, False)
+                expert = crud.create_expert(
+                    session, metadata=meta, name=name, sha256=sha, size_bytes=writer.size, uploader=uploader
+                )
+            return IngestResult(expert, True)
+        except IntegrityError as exc:
+            # Two uploads for one task raced for a version number (PostgreSQL; SQLite
+            # serializes writers): the loser retries with the next one.
+            log.info("upload insert clashed, retrying: %s", exc.orig)
+            continue
     raise ConflictError(
         f"could not assign a version to {meta.task_instruction!r} after {_INSERT_ATTEMPTS} attempts",
         fix="Too many concurrent uploads for one task; retry the upload.",

@@ -2,18 +2,19 @@
 
 The upload flow is one way: :meth:`BlobStore.new_upload` gives a
 :class:`BlobWriter` (a temp file on local disk, hashed while written, so the
-format validator can read it) -> the caller validates it -> inside
-:meth:`BlobStore.commit_guard` it calls :meth:`BlobStore.commit` (the bytes
-become durable under their sha256) and then commits the catalog row. ``coral
-gc`` deletes blobs without rows inside :meth:`BlobStore.gc_guard`, which
-excludes every commit section, so it never deletes a blob whose row is about to
-be committed.
+format validator can read it) -> the caller validates it -> it calls
+:meth:`BlobStore.commit` (the bytes become durable under their sha256) and then
+commits the catalog row. What keeps ``coral gc`` on any host from deleting a blob
+whose row is about to be committed is in the database, not in the store
+(:mod:`registry.intents`). The store's guards order only processes on one
+host: a backup (:meth:`BlobStore.commit_guard`, shared) against gc, purge and
+fsck repair (:meth:`BlobStore.gc_guard`, exclusive).
 """
 
 from __future__ import annotations
 
 import re
-from collections.abc import Iterator
+from collections.abc import Callable, Collection, Iterator
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,7 +43,14 @@ class GcReport:
     orphan_bytes: int = 0
     temp_files: list[str] = field(default_factory=list)
     kept_young: int = 0
+    #: Temp files still locked by their writer, and S3 multipart uploads that are young or have a live intent.
     kept_in_flight: int = 0
+    #: Blobs without a row kept because a live upload intent names them (an upload between store and row).
+    kept_intent: int = 0
+    #: Upload intents not yet expired (uploads in flight on any host).
+    live_intents: int = 0
+    #: Intents past their expiry that gc removed (or would remove), described for the operator.
+    stale_intents: list[str] = field(default_factory=list)
     dry_run: bool = False
 
 
@@ -96,17 +104,21 @@ class BlobStore(Protocol):
 
     def iter_blobs(self) -> Iterator[BlobInfo]: ...
 
-    def clean_temp(self, *, older_than: float, dry_run: bool = False) -> tuple[list[str], int]:
+    def clean_temp(
+        self, *, older_than: float, dry_run: bool = False, in_use: Callable[[], Collection[str]] | None = None
+    ) -> tuple[list[str], int]:
         """Remove temp files last written before ``older_than`` (unix s) whose writer is gone.
 
+        ``in_use`` gives the sha256s that live upload intents name; a store whose temp objects are
+        named by their sha256 (S3 multipart uploads) calls it *after* listing them and keeps those.
         Returns (removed names, number kept because an upload is still writing them).
         """
         ...
 
     def commit_guard(self) -> AbstractContextManager[None]:
-        """Held (shared) from :meth:`commit` until the catalog row is committed."""
+        """Held (shared) by ``coral backup`` so that gc and purge on this host delete nothing under it."""
         ...
 
     def gc_guard(self) -> AbstractContextManager[None]:
-        """Held (exclusive) by gc and purge while they delete blobs."""
+        """Held (exclusive) by gc, purge and ``fsck --repair`` while they delete or move blobs."""
         ...

@@ -7,8 +7,9 @@ caller commit the catalog row.
 
 Uploads in flight hold an exclusive ``flock`` on their temp file, so ``coral
 gc`` can tell a live upload (locked) from the leftover of a crashed one (the
-kernel drops the lock with the process). ``<root>/.lock`` orders commits
-(shared) against gc and purge (exclusive).
+kernel drops the lock with the process). ``<root>/.lock`` orders a backup
+(shared) against gc, purge and fsck repair (exclusive) on this host; uploads
+and gc are ordered through the database (:mod:`registry.intents`).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import fcntl
 import hashlib
 import os
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Collection, Iterator
 from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
 from typing import IO
@@ -188,7 +189,10 @@ class LocalBlobStore:
                             continue
                         yield BlobInfo(sha256=f.name, size=st.st_size, mtime=st.st_mtime)
 
-    def clean_temp(self, *, older_than: float, dry_run: bool = False) -> tuple[list[str], int]:
+    def clean_temp(
+        self, *, older_than: float, dry_run: bool = False, in_use: Callable[[], Collection[str]] | None = None
+    ) -> tuple[list[str], int]:
+        # Temp files are named by a uuid and held by their writer's flock; ``in_use`` is not needed here.
         removed: list[str] = []
         in_flight = 0
         for f in sorted(self.incoming.glob(f"*{TEMP_SUFFIX}")):

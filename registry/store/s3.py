@@ -28,10 +28,12 @@ leaves only an incomplete multipart upload that S3 does not list as an object
 Downloads: :meth:`read` streams ``GetObject`` with a ``Range``; with
 ``CORAL_PRESIGN_DOWNLOADS=1`` the API answers 307 to :meth:`presigned_url`.
 
-Guards: commits (shared) and gc/purge (exclusive) take the spool folder's file
-lock, which orders every process on one host. Across hosts gc relies on its
-grace period, and an upload that finds its bytes already stored refreshes the
-object's ``LastModified`` (a self-copy) so a pending gc keeps it.
+Uploads against gc, on every host: the database orders them (upload intents,
+:mod:`registry.intents`); gc keeps blobs and multipart uploads whose sha256 a
+live intent names. The spool folder's file lock orders only a backup (shared)
+against gc and purge (exclusive) on one host. An upload that finds its bytes
+already stored still refreshes the object's ``LastModified`` (a self-copy), so
+the grace period restarts too.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Collection, Iterator
 from contextlib import AbstractContextManager
 from typing import Any
 from urllib.parse import urlparse
@@ -283,23 +285,30 @@ class S3BlobStore:
                 if is_sha256(sha) and key == self.key_for(sha):
                     yield BlobInfo(sha256=sha, size=int(obj["Size"]), mtime=obj["LastModified"].timestamp())
 
-    def clean_temp(self, *, older_than: float, dry_run: bool = False) -> tuple[list[str], int]:
-        """Spool files of dead uploads, and multipart uploads started before ``older_than`` and never completed."""
+    def clean_temp(
+        self, *, older_than: float, dry_run: bool = False, in_use: Callable[[], Collection[str]] | None = None
+    ) -> tuple[list[str], int]:
+        """Spool files of dead uploads, and multipart uploads started before ``older_than`` and never completed.
+
+        A multipart upload to the key of a sha256 that ``in_use()`` names (a live upload intent, read
+        after the listing: any upload listed here had its intent before) is kept, however old.
+        """
         removed, in_flight = self.spool.clean_temp(older_than=older_than, dry_run=dry_run)
         paginator = self.client.get_paginator("list_multipart_uploads")
         root = f"{self.prefix}/" if self.prefix else ""
-        for page in paginator.paginate(Bucket=self.bucket, Prefix=root):
-            for up in page.get("Uploads", []):
-                if up["Initiated"].timestamp() >= older_than:
-                    in_flight += 1
-                    continue
-                if not dry_run:
-                    try:
-                        self.client.abort_multipart_upload(Bucket=self.bucket, Key=up["Key"], UploadId=up["UploadId"])
-                    except Exception as exc:
-                        if not _is_not_found(exc) and _error_code(exc) != "NoSuchUpload":
-                            raise
-                removed.append(f"{MULTIPART_PREFIX}{up['Key']}")
+        listed = [up for page in paginator.paginate(Bucket=self.bucket, Prefix=root) for up in page.get("Uploads", [])]
+        protected = set(in_use()) if in_use is not None and listed else set()
+        for up in listed:
+            if up["Initiated"].timestamp() >= older_than or up["Key"].rsplit("/", 1)[-1] in protected:
+                in_flight += 1
+                continue
+            if not dry_run:
+                try:
+                    self.client.abort_multipart_upload(Bucket=self.bucket, Key=up["Key"], UploadId=up["UploadId"])
+                except Exception as exc:
+                    if not _is_not_found(exc) and _error_code(exc) != "NoSuchUpload":
+                        raise
+            removed.append(f"{MULTIPART_PREFIX}{up['Key']}")
         return removed, in_flight
 
     def commit_guard(self) -> AbstractContextManager[None]:

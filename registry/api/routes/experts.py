@@ -11,7 +11,7 @@ from fastapi import APIRouter, Path, Query, Request, Response, status
 from fastapi.responses import JSONResponse, RedirectResponse, StreamingResponse
 from starlette.concurrency import run_in_threadpool
 
-from registry import crud
+from registry import crud, intents
 from registry.api.deps import (
     SessionReleasingRoute,
     AdminDep,
@@ -26,6 +26,7 @@ from registry.api.deps import (
 from registry.api.multipart import receive_upload
 from registry.api.routes import responses
 from registry.errors import BlobMissingError
+from registry.gc import delete_blob_if_unused
 from registry.schemas import ExpertList, ExpertPublic, ExpertSort
 from registry.uploads import ingest
 
@@ -75,9 +76,15 @@ async def upload_expert(
 ) -> JSONResponse:
     """Upload an expert file: streamed to disk while hashed, validated without torch, stored once."""
     t0 = time.perf_counter()
-    received = await receive_upload(
-        request, store, max_file_bytes=settings.max_upload_bytes, max_metadata_bytes=settings.max_metadata_bytes
-    )
+    # U1 (registry.intents): the upload is recorded before its first byte; ingest deletes the intent.
+    intent_id = await run_in_threadpool(intents.begin, db, ttl_seconds=settings.upload_intent_ttl_seconds)
+    try:
+        received = await receive_upload(
+            request, store, max_file_bytes=settings.max_upload_bytes, max_metadata_bytes=settings.max_metadata_bytes
+        )
+    except BaseException:
+        await run_in_threadpool(intents.drop, db, intent_id)
+        raise
     t1 = time.perf_counter()
     result = await run_in_threadpool(
         lambda: ingest(
@@ -87,6 +94,7 @@ async def upload_expert(
             writer=received.writer,
             declared_raw=received.metadata,
             uploader=principal.name,
+            intent_id=intent_id,
         )
     )
     log.info(
@@ -141,6 +149,7 @@ def get_expert(expert_id: ExpertId, session: SessionDep, _: ReadDep) -> ExpertPu
 def delete_expert(
     expert_id: ExpertId,
     session: WriteSessionDep,
+    db: DatabaseDep,
     store: StoreDep,
     _: AdminDep,
     purge: Annotated[bool, Query(description="Delete the row, its evaluations and (if unused) the file, instead of yanking.")] = False,
@@ -150,13 +159,14 @@ def delete_expert(
         expert = crud.yank_expert(session, expert_id=expert_id)
         session.commit()
         return ExpertPublic.model_validate(expert)
-    # Exclusive against upload commits: no upload can be re-using this blob while we delete it.
+    # The row goes first; its blob only if no other row or upload in flight (on any host) names it,
+    # checked and deleted under the blob's lock (registry.intents). The guard keeps a backup on this host whole.
     with store.gc_guard():
         expert, unused = crud.delete_expert(session, expert_id=expert_id)
         public = ExpertPublic.model_validate(expert)
         session.commit()
         if unused:
-            store.delete(expert.sha256)
+            delete_blob_if_unused(db=db, store=store, sha256=expert.sha256)
     return public
 
 
