@@ -16,9 +16,11 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import RedirectResponse
+from starlette.types import Receive, Scope, Send
 
 import registry
 from registry import migrate
+from registry.api import zerocopy
 from registry.api.errors import install_error_handlers
 from registry.api.limits import BodyLimitMiddleware, HeaderLimitMiddleware
 from registry.api.routes import build_api_router
@@ -56,6 +58,19 @@ def include_dashboard(app: FastAPI) -> bool:
     return False
 
 
+class RegistryApp(FastAPI):
+    """FastAPI plus, at its outermost layer, zero-copy file bodies where the server allows them."""
+
+    zero_copy = True
+    stall_seconds = zerocopy.SEND_STALL_SECONDS
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        # Outermost so that ``send`` is still uvicorn's own (registry.api.zerocopy.offer).
+        if self.zero_copy and scope["type"] == "http":
+            scope, send = zerocopy.offer(scope, send, stall_seconds=self.stall_seconds)
+        await super().__call__(scope, receive, send)
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
     db = Database(settings)
@@ -68,12 +83,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         yield
         db.dispose()
 
-    app = FastAPI(
+    app = RegistryApp(
         title="CORAL Registry",
         version=registry.__version__,
         description="Catalog and content-addressed store of CORAL LoRA experts for frozen VLA backbones.",
         lifespan=lifespan,
     )
+    app.zero_copy = settings.zero_copy_downloads
+    app.stall_seconds = settings.download_stall_seconds
     app.state.settings = settings
     app.state.db = db
     app.state.store = store

@@ -37,6 +37,8 @@ CORAL_S3_PART_BYTES         multipart part size for uploads to S3 (>= 5MiB)     
 CORAL_PRESIGN_DOWNLOADS     1: S3 downloads answer 307 to a presigned GET URL     0
 CORAL_PRESIGN_EXPIRES_SECONDS  lifetime of a presigned download URL               900
 CORAL_ACCEL_REDIRECT_PREFIX nginx internal location for local blobs; empty: off   (empty)
+CORAL_ZERO_COPY_DOWNLOADS   1: local blobs go to the socket with sendfile          1
+CORAL_DOWNLOAD_STALL_SECONDS  drop a download whose client takes no byte this long 60
 CORAL_DASHBOARD_POLL_MS     dashboard change-token poll interval (>= 250)         5000
 ==========================  ====================================================  ==============================
 """
@@ -103,6 +105,11 @@ class Settings(BaseSettings):
     #: Local blobs behind nginx: answer GETs with ``X-Accel-Redirect: <prefix>ab/cd/<sha256>`` and let
     #: nginx send the file (sendfile, Range) after the registry did auth, ETag and 304. Empty: off.
     accel_redirect_prefix: str = ""
+    #: Local blobs go from the page cache to the socket with ``os.sendfile`` (registry.api.zerocopy);
+    #: 0 streams them through Python in chunks instead.
+    zero_copy_downloads: bool = True
+    #: A download whose client accepts no byte for this long is dropped (frees its thread and file).
+    download_stall_seconds: float = Field(default=60.0, gt=0)
     #: Milliseconds between the dashboard's change-token polls.
     dashboard_poll_ms: int = Field(default=5000, ge=250)
 

@@ -25,6 +25,7 @@ from registry.api.deps import (
 )
 from registry.api.multipart import receive_upload
 from registry.api.routes import responses
+from registry.api.zerocopy import FileRangeResponse
 from registry.errors import BlobMissingError
 from registry.gc import delete_blob_if_unused
 from registry.schemas import ExpertList, ExpertPublic, ExpertSort
@@ -290,6 +291,15 @@ def download_expert(
     headers["Content-Length"] = str(end - start)
     if request.method == "HEAD":
         return Response(status_code=code, headers=headers, media_type="application/octet-stream")
+    local_path = getattr(store, "local_path", None)
+    if local_path is not None:
+        # Opened here, on the route's thread: from now on a concurrent delete cannot take the bytes away.
+        try:
+            fh = open(local_path(sha), "rb")  # noqa: SIM115 - FileRangeResponse closes it
+        except FileNotFoundError:
+            raise BlobMissingError(f"expert {expert_id}'s file {sha} is missing from the store", field="sha256") from None
+        del headers["Content-Length"]  # FileRangeResponse sets it from the count
+        return FileRangeResponse(fh, offset=start, count=end - start, status_code=code, headers=headers)
     return StreamingResponse(
         store.read(sha, start, end, chunk_size=DOWNLOAD_CHUNK), status_code=code, headers=headers, media_type="application/octet-stream"
     )
