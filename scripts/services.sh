@@ -29,3 +29,11 @@ if ! command -v docker-compose >/dev/null; then
       || echo "services: could not install docker-compose; the compose tests will be skipped"
   fi
 fi
+
+if ! command -v nginx >/dev/null && [ ! -x /usr/sbin/nginx ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "services: installing Debian's nginx-light (X-Accel-Redirect test, download benchmark)"
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nginx-light >/dev/null) \
+      || echo "services: could not install nginx; the X-Accel-Redirect test will be skipped"
+  fi
+fi

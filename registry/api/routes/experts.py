@@ -272,6 +272,7 @@ def download_expert(
     if settings.accel_redirect_prefix and request.method == "GET" and getattr(store, "local_path", None) is not None:
         # nginx serves the bytes (sendfile, its own Range handling) from the same blob folder.
         headers["X-Accel-Redirect"] = f"{settings.accel_redirect_prefix.rstrip('/')}/{sha[:2]}/{sha[2:4]}/{sha}"
+        del headers["Accept-Ranges"]  # nginx adds its own; two would be sent (deploy/nginx-accel-location.conf)
         return Response(status_code=status.HTTP_200_OK, headers=headers, media_type="application/octet-stream")
     start, end, code = 0, size, status.HTTP_200_OK
     range_header = request.headers.get("range")
