@@ -3,7 +3,11 @@
 All on loopback with real processes:
 
 1. starts ``coral serve`` (SQLite, local blobs; ``--workers N``) and uploads a
-   ~26 MB expert (rank-16 LoRA pairs, float32);
+   ~26 MB expert (rank-16 LoRA pairs, float32); two more registries serve the
+   same data dir: one behind nginx with ``X-Accel-Redirect``
+   (``deploy/nginx-accel-location.conf``) and one with
+   ``CORAL_ZERO_COPY_DOWNLOADS=0`` (bytes streamed through Python in chunks,
+   the path before ``registry.api.zerocopy``), as same-run baselines;
 2. starts Debian's ``nginx`` on a free loopback port with its own temp config
    whose root is the registry's blob folder, so both serve the same file
    (``/ab/cd/<sha256>``), ``sendfile on``, as many worker processes as the
@@ -79,10 +83,7 @@ http {{
             proxy_http_version 1.1;
             proxy_set_header Connection "";
         }}
-        location /_coral_blobs/ {{
-            internal;
-            alias {root}/;
-        }}
+        include {accel_location};
     }}
 }}
 """
@@ -202,7 +203,16 @@ def main(argv: list[str] | None = None) -> int:
             conf = tmp / "nginx.conf"
             # As root, nginx's workers would switch to www-data and not read our 0700 temp dir.
             user = "user root;" if os.geteuid() == 0 else ""
-            conf.write_text(NGINX_CONF.format(user=user, workers=args.workers, accel_reg_port=accel.port, accel_port=accel_port, tmp=tmp, port=nport, root=reg.data_dir / "blobs"))
+            # The shipped X-Accel location (keeps the sha256 ETag), pointed at this blob folder.
+            accel_location = tmp / "accel-location.conf"
+            accel_location.write_text((REPO / "deploy" / "nginx-accel-location.conf").read_text()
+                                      .replace("/var/lib/coral/blobs/", f"{reg.data_dir / 'blobs'}/"))
+            conf.write_text(NGINX_CONF.format(user=user, workers=args.workers, accel_reg_port=accel.port, accel_port=accel_port,
+                                              tmp=tmp, port=nport, root=reg.data_dir / "blobs", accel_location=accel_location))
+            # The same blobs streamed through Python in chunks (CORAL_ZERO_COPY_DOWNLOADS=0): the path before sendfile.
+            chunked = LiveRegistry(tmp / "reg", env={"CORAL_LOG_LEVEL": "warning", "CORAL_ZERO_COPY_DOWNLOADS": "0"},
+                                   workers=args.workers)
+            chunked.start()
             nginx_proc = subprocess.Popen([nginx, "-c", str(conf), "-p", str(tmp)], stdout=subprocess.DEVNULL,
                                           stderr=subprocess.DEVNULL)
             ngx_path = f"/{sha[:2]}/{sha[2:4]}/{sha}"
@@ -220,26 +230,32 @@ def main(argv: list[str] | None = None) -> int:
                   f"load {os.getloadavg()[0]:.1f}", flush=True)
             rows = []
             for clients in [int(c) for c in args.clients.split(",")]:
-                runs: dict[str, list[dict[str, Any]]] = {"registry": [], "nginx": [], "registry_accel": []}
+                runs: dict[str, list[dict[str, Any]]] = {"registry": [], "nginx": [], "registry_accel": [], "registry_chunked": []}
                 for _ in range(args.rounds):
                     runs["nginx"].append(measure(nport, ngx_path, size, clients, args.seconds))
                     runs["registry"].append(measure(reg.port, reg_path, size, clients, args.seconds))
                     runs["registry_accel"].append(measure(accel_port, reg_path, size, clients, args.seconds))
+                    runs["registry_chunked"].append(measure(chunked.port, reg_path, size, clients, args.seconds))
                 best = {k: max(v, key=lambda x: x["mb_s"]) for k, v in runs.items()}
                 med = {k: sorted(x["mb_s"] for x in v)[len(v) // 2] for k, v in runs.items()}
                 ratio = med["registry"] / med["nginx"] if med["nginx"] else 0.0
                 accel_ratio = med["registry_accel"] / med["nginx"] if med["nginx"] else 0.0
+                chunked_ratio = med["registry_chunked"] / med["nginx"] if med["nginx"] else 0.0
                 rows.append({"clients": clients, "registry_mb_s_median": med["registry"], "nginx_mb_s_median": med["nginx"],
                              "ratio_median": round(ratio, 3), "registry_accel_mb_s_median": med["registry_accel"],
-                             "accel_ratio_median": round(accel_ratio, 3), "registry_best": best["registry"], "nginx_best": best["nginx"],
+                             "accel_ratio_median": round(accel_ratio, 3), "registry_chunked_mb_s_median": med["registry_chunked"],
+                             "chunked_ratio_median": round(chunked_ratio, 3), "registry_best": best["registry"], "nginx_best": best["nginx"],
                              "runs": runs})
                 print(f"{clients:>3} clients: registry {med['registry']:8.1f} MB/s  nginx {med['nginx']:8.1f} MB/s  "
                       f"ratio {ratio:.2f} {'OK' if ratio >= TARGET else 'below target'} | registry+nginx X-Accel-Redirect "
-                      f"{med['registry_accel']:8.1f} MB/s ratio {accel_ratio:.2f} (target {TARGET:.2f})", flush=True)
+                      f"{med['registry_accel']:8.1f} MB/s ratio {accel_ratio:.2f} | chunked (no sendfile) "
+                      f"{med['registry_chunked']:8.1f} MB/s ratio {chunked_ratio:.2f} (target {TARGET:.2f})", flush=True)
         finally:
             reg.stop()
             if "accel" in locals():
                 accel.stop()
+            if "chunked" in locals():
+                chunked.stop()
     finally:
         if nginx_proc is not None and nginx_proc.poll() is None:
             nginx_proc.send_signal(signal.SIGQUIT)
