@@ -19,7 +19,7 @@ from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse, Resp
 from sqlalchemy.orm import Session
 
 from manager.errors import CoralError, NotFoundError
-from registry.api.deps import DatabaseDep, SessionDep, SessionReleasingRoute, SettingsDep
+from registry.api.deps import DatabaseDep, SessionDep, SessionReleasingRoute, SettingsDep, StoreDep
 from registry.auth import authenticate
 from registry.dashboard import queries
 from registry.dashboard.assets import assets
@@ -216,6 +216,20 @@ def expert_page(expert_id: str, request: Request, session: SessionDep, db: Datab
         curl=f"curl -fLo {x.name}.safetensors {registry}/api/v1/experts/{x.id}/file",
         **_common(request, session, "expert", started),
     )
+
+
+@router.get("/experts/{expert_id}/download")
+def download(expert_id: int, request: Request, session: SessionDep, db: DatabaseDep, store: StoreDep, settings: SettingsDep) -> Response:
+    """The file for the page's Download button: the API's download, authorised by the dashboard's cookie.
+
+    A link cannot send an ``Authorization`` header, so with ``CORAL_REQUIRE_READ_TOKEN=1`` the
+    API's own URL answered the signed-in user 401. The cookie is SameSite=strict and HttpOnly.
+    """
+    if (denied := _login_needed(request, db, settings)) is not None:
+        return denied
+    from registry.api.routes.experts import download_expert
+
+    return download_expert(expert_id, request, session, store, settings, None)
 
 
 def _shell_quote(text: str) -> str:

@@ -20,6 +20,7 @@ import pytest
 from registry.dashboard.budget import select_for_budget
 from tests.dashboard.conftest import DEFAULT_BUDGET, Seeded
 from tests.dashboard.htmlq import Page
+from tests.support.factories import fake_backbone_hash, make_expert_file
 from tests.support.server import REPO, LiveRegistry, base_env
 
 
@@ -281,6 +282,19 @@ def test_pages_ask_for_a_token_when_reads_need_one(tmp_path: Path) -> None:
             assert "httponly" in cookie and "samesite=strict" in cookie
             assert browser_like.get("/experts").status_code == 200
             assert browser_like.get("/dashboard/changes").json()["token"]
+            # The page's Download button: a plain link, authorised by the cookie (the API URL needs a header).
+            backbone = fake_backbone_hash("dashboard-download")
+            admin = reg.headers(reg.token("admin"))
+            assert httpx.post(reg.api + "/backbones", json={"hash": backbone, "name": "b"}, headers=admin).status_code == 201
+            data = make_expert_file(tmp_path / "e.safetensors", backbone_hash=backbone).read_bytes()
+            e = httpx.post(reg.api + "/experts", files={"file": ("e.safetensors", data)}, headers=admin).json()
+            page = browser_like.get(f"/experts/{e['id']}").text
+            assert f'href="/experts/{e["id"]}/download"' in page
+            got = browser_like.get(f"/experts/{e['id']}/download")
+            assert got.status_code == 200 and got.content == data and got.headers["etag"] == f'"{e["sha256"]}"'
+            assert browser_like.get("/experts/999999/download").status_code == 404
+        assert httpx.get(f"{reg.url}/experts/{e['id']}/download", timeout=30).status_code == 401
+        assert httpx.get(f"{reg.api}/experts/{e['id']}/file", timeout=30).status_code == 401
         # An open redirect is refused: "next" must be a path on this server.
         r = httpx.post(reg.url + "/dashboard/login", data={"token": read, "next": "//evil.example/"}, timeout=30)
         assert r.status_code == 303 and r.headers["location"] == "/"
