@@ -9,7 +9,8 @@ as in :mod:`registry.store.local`, whose writer and locks we reuse) because
 :func:`manager.format.validate_expert_file` needs random access to the whole
 file and the content address is only known once the last byte is hashed. Only
 after validation does :meth:`S3BlobStore.commit` stream the spool to its final
-key as a multipart upload (one ``s3_part_bytes`` part in memory at a time),
+key as a multipart upload (one ``s3_part_bytes`` part in memory at a time:
+the registry's RSS grows by about one part, ``benchmarks/upload_memory.py``),
 re-hashing the bytes it sends; ``CompleteMultipartUpload`` makes the object
 appear atomically, so a reader never sees half an object. On any failure
 (network, a spool that changed under us) the multipart upload is aborted and
@@ -47,6 +48,7 @@ from typing import Any
 from urllib.parse import urlparse
 
 from manager.errors import ConfigError
+from registry.errors import UploadInterruptedError
 from registry.settings import Settings
 from registry.store.base import BlobInfo, BlobWriter, is_sha256
 from registry.store.local import LocalBlobStore, LocalBlobWriter
@@ -221,19 +223,42 @@ class S3BlobStore:
                     )["ETag"]
                     parts.append({"PartNumber": number, "ETag": etag})
                     number += 1
-                    if len(data) < self.part_bytes:
+                    last = len(data) < self.part_bytes
+                    # Let go of this part before reading the next: `data = fh.read(...)` alone keeps the old
+                    # part alive until the new one is read, two parts in memory (measured: 141 MB growth at 64 MiB).
+                    del data
+                    if last:
                         break
             if digest.hexdigest() != sha:
                 raise OSError(f"spooled upload changed on disk: hashed {sha}, re-read {digest.hexdigest()}")
             self.client.complete_multipart_upload(
                 Bucket=self.bucket, Key=key, UploadId=upload_id, MultipartUpload={"Parts": parts}
             )
-        except BaseException:
-            try:
-                self.client.abort_multipart_upload(Bucket=self.bucket, Key=key, UploadId=upload_id)
-            except Exception as exc:
-                log.warning("could not abort multipart upload %s of %s (gc will): %s", upload_id, key, exc)
+        except BaseException as failure:
+            gone = isinstance(failure, Exception) and self._upload_gone(key, upload_id, failure)
+            if not gone:
+                try:
+                    self.client.abort_multipart_upload(Bucket=self.bucket, Key=key, UploadId=upload_id)
+                except Exception as exc:
+                    log.warning("could not abort multipart upload %s of %s (gc will): %s", upload_id, key, exc)
+            if gone:
+                # Only `coral gc` aborts other processes' multipart uploads, and only those no live intent names.
+                raise UploadInterruptedError(
+                    f"the multipart upload of {key} was aborted before it completed", field="file"
+                ) from failure
             raise
+
+    def _upload_gone(self, key: str, upload_id: str, failure: Exception) -> bool:
+        """Did someone else abort this multipart upload? (S3 says NoSuchUpload; moto answers 500, so ask.)"""
+        if _error_code(failure) == "NoSuchUpload":
+            return True
+        if not getattr(failure, "response", None):
+            return False  # not an S3 answer (network, our own check)
+        try:
+            self.client.list_parts(Bucket=self.bucket, Key=key, UploadId=upload_id, MaxParts=1)
+        except Exception as exc:
+            return _error_code(exc) in {"NoSuchUpload", "404", "NotFound"}
+        return False
 
     # ------------------------------------------------------------------ reading
     def stat(self, sha256: str) -> BlobInfo | None:

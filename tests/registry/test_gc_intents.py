@@ -219,12 +219,11 @@ def test_gc_elsewhere_between_store_and_row(
             assert again.orphan_blobs == [] and store.stat(sha) is not None
         else:
             # gc took the blob (or aborted the multipart upload): the upload must fail and catalog nothing.
-            with pytest.raises(Exception) as caught:
+            with pytest.raises(UploadInterruptedError):  # a 503: retry
                 upload()
             if moment == "during_multipart":
                 assert reports[0].temp_files and reports[0].temp_files[0].startswith("s3-multipart:")
             else:
-                assert caught.type is UploadInterruptedError
                 assert reports[0].orphan_blobs == [sha]
             assert store.stat(sha) is None
             with db.read() as session:
