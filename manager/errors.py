@@ -43,6 +43,7 @@ to the response status.
     │   ├── IntegrityError                       bytes do not hash to their sha256
     │   └── OfflineError (ConnectionError)       offline and not in the cache
     ├── PolicyServerError (ConnectionError)      a policy server is unreachable, slow or failed
+    ├── ClusterError (RuntimeError)              a Ray cluster is unreachable, or its workers failed
     └── ConfigError (ValueError)                 a CORAL_* setting is malformed
 """
 
@@ -82,10 +83,22 @@ class CoralError(Exception):
             text = f"{text}\n  How to fix: {self.fix}"
         return text
 
+    def __reduce__(self) -> Any:
+        # Rebuilt from its parts when it crosses a process (worker pools, Ray): the default,
+        # ``cls(*args)``, would take the rendered text for the message and append the fix twice.
+        return (_rebuild_error, (type(self), self.__dict__.copy()))
+
     def to_dict(self) -> dict[str, Any]:
         """The registry's JSON error body."""
         detail = self.message if not self.fix else f"{self.message} How to fix: {self.fix}"
         return {"error": self.code, "detail": detail, "field": self.field}
+
+
+def _rebuild_error(cls: type[CoralError], state: dict[str, Any]) -> CoralError:
+    err = cls.__new__(cls)
+    err.__dict__.update(state)
+    Exception.__init__(err, err._render())
+    return err
 
 
 # --------------------------------------------------------------------------- format
@@ -252,6 +265,13 @@ class PolicyServerError(CoralError, ConnectionError):
     code = "policy_server_error"
     http_status = 502
     default_fix = "Check that the policy server runs at that ws:// address (`coral-eval serve-policy`) and answers in time."
+
+
+# --------------------------------------------------------------------------- evaluation cluster
+class ClusterError(CoralError, RuntimeError):
+    code = "cluster_error"
+    http_status = 502
+    default_fix = "Check the cluster (`ray status` on a node) and the address given to --ray; a rerun gives the same result."
 
 
 # --------------------------------------------------------------------------- config
