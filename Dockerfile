@@ -19,7 +19,8 @@ COPY registry registry
 COPY manager manager
 COPY sim_eval sim_eval
 COPY migrations migrations
-RUN pip install ".[registry,robot,s3,sim]"
+# ray: coral-eval run --ray (the eval-worker), and this image as a Ray node (`ray start --address HEAD:6379 --block`).
+RUN pip install ".[registry,robot,s3,sim,ray]"
 
 USER coral
 VOLUME ["/data"]

@@ -102,10 +102,12 @@ services:
       CORAL_CACHE_DIR: /cache
       CORAL_BASE_MODEL: /models/base.safetensors   # the frozen backbone checkpoint (coral-eval train-base output)
       CORAL_EVAL_INTERVAL: "600"
+      # Set CORAL_EVAL_RAY_ADDRESS on the host (e.g. ray://ray-head:10001) to run the episodes on a Ray cluster.
+      RAY_ADDRESS: ${CORAL_EVAL_RAY_ADDRESS:-}
     volumes: ["eval-cache:/cache", "./models:/models:ro"]
     depends_on:
       lb: { condition: service_healthy }
-    command: ["sh", "-c", "while true; do coral-eval run --suite coral-tabletop --all --episodes 50 --workers 4 || true; sleep $${CORAL_EVAL_INTERVAL}; done"]
+    command: ["sh", "-c", "while true; do coral-eval run --suite coral-tabletop --all --episodes 50 --workers 4 $${RAY_ADDRESS:+--ray $$RAY_ADDRESS} || true; sleep $${CORAL_EVAL_INTERVAL}; done"]
 
 volumes:
   coral-data:

@@ -12,6 +12,7 @@
     coral-eval evaluate --model CKPT [--expert FILE] [--episodes 20] [--workers 2]   # local, posts nothing
     coral-eval run --suite coral-tabletop --backbone H (--expert ID ... | --all) --episodes N --workers W
                    --registry URL [--token T] --base-model PATH [--results out.json] [--outbox F]
+                   [--ray auto|local|ray://HOST:PORT|HOST:PORT]     # episodes as Ray tasks on a cluster
     coral-eval flush [--registry URL] [--token T] [--outbox F]
     coral-eval serve-policy --base-model PATH (--registry URL | --experts-dir DIR) [--port 8765]
     coral-eval run --suite libero_spatial --policy-server ws://HOST:PORT [--expert ID ... | --tasks T ...] --episodes N
@@ -152,7 +153,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     results = evaluate_checkpoint(
         args.model, suite=args.suite, tasks=args.tasks or None, episodes=args.episodes, seed=args.seed,
-        workers=args.workers, execute=args.execute, expert=args.expert,
+        workers=args.workers, execute=args.execute, expert=args.expert, ray=args.ray,
     )
     for task, r in results.items():
         print(f"{task}\t{r.successes}/{r.episodes}\t{r.success_rate:.2f}")
@@ -166,6 +167,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     from sim_eval.jobs import EvalConfig, run_job
 
     if args.policy_server:
+        if args.ray:
+            from manager.errors import ConfigError
+
+            raise ConfigError("--ray does not apply with --policy-server (the server runs the policy)", field="ray",
+                              fix="Drop --ray, or evaluate the experts themselves: --ray with --expert ID / --all and --base-model.")
         return _run_through_server(args)
 
     config = EvalConfig(
@@ -173,7 +179,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         experts=args.expert or None, all_experts=args.all, episodes=args.episodes, workers=args.workers,
         registry=args.registry, token=args.token, seed=args.seed, execute=args.execute,
         results=Path(args.results) if args.results else None, outbox=Path(args.outbox) if args.outbox else None,
-        cache_dir=Path(args.cache_dir) if args.cache_dir else None, route=not args.no_route, log=_log,
+        cache_dir=Path(args.cache_dir) if args.cache_dir else None, route=not args.no_route, log=_log, ray=args.ray,
     )
     report = run_job(config)
     base = report.base
@@ -304,6 +310,11 @@ def build_parser() -> argparse.ArgumentParser:
     evalp.add_argument("--workers", type=int, default=2, help="worker processes (0: in this process)")
     evalp.add_argument("--seed", type=int, default=EVAL_SEED_BASE, help="first episode seed (episodes use seed, seed+1, ...)")
     evalp.add_argument("--execute", type=int, default=4, help="actions of each predicted chunk run before re-planning")
+    evalp.add_argument(
+        "--ray", metavar="ADDRESS",
+        help="run the episode batches as Ray tasks: auto, local, ray://HOST:PORT or HOST:PORT (pip install "
+             "'coral-registry[ray]'); --workers is then the batches per task, and the same --workers gives the same result",
+    )
 
     p = sub.add_parser("evaluate", parents=[evalp], help="evaluate a checkpoint locally (posts nothing)")
     p.add_argument("--model", required=True)

@@ -11,9 +11,12 @@ One job (:func:`run_job`, ``coral-eval run``)::
                     (the robot's path: route, fetch, verify, restore + merge);
                     if routing picks another expert, the requested one is
                     activated by path and the routing outcome is recorded
-        rollouts  = N seeded episodes, split over W spawned worker processes;
-                    each builds its own envs and loads base + expert itself
-                    (one torch thread each)
+        rollouts  = N seeded episodes, split into W batches run by W spawned
+                    worker processes (or, with --ray, as Ray tasks on a cluster:
+                    sim_eval.ray_pool); each builds its own envs and loads
+                    base + expert itself (one torch thread each). Every
+                    expert's rollouts are submitted as soon as it is
+                    activated, so a large pool is kept busy across experts
         post      = only when all N episodes finished: POST /experts/{id}/evaluations
                     with a job_id derived from (expert sha256, suite, suite
                     version, seeds), so a retried or re-run job records once;
@@ -41,7 +44,7 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -82,6 +85,11 @@ class EvalConfig:
     client_retries: int = 1
     route: bool = True
     log: Callable[[str], None] | None = None
+    #: Run the episodes as Ray tasks on this cluster (``auto``, ``local``, ``ray://host:port``, ``host:port``;
+    #: :mod:`sim_eval.ray_pool`); ``None``: local worker processes. A chunk whose worker died is re-run up to
+    #: ``ray_retries`` times (each episode is seeded, so a retry gives the same result).
+    ray: str | None = None
+    ray_retries: int = 3
 
     def seeds(self) -> list[int]:
         return [self.seed + i for i in range(self.episodes)]
@@ -91,6 +99,8 @@ class EvalConfig:
             raise ConfigError(f"--episodes must be >= 1, got {self.episodes}", field="episodes")
         if self.workers < 0:
             raise ConfigError(f"--workers must be >= 0, got {self.workers}", field="workers")
+        if self.ray_retries < 0:
+            raise ConfigError(f"ray_retries must be >= 0, got {self.ray_retries}", field="ray_retries")
         if self.seed < EVAL_SEED_BASE:
             raise ConfigError(
                 f"--seed {self.seed} lies in the range demonstrations are recorded from",
@@ -183,8 +193,54 @@ def run_episodes(suite_name: str, task: str, seeds: Sequence[int], spec: ModelSp
     return [r.to_dict() for r in results]
 
 
+def split_batches(tasks: Sequence[str], seeds: Sequence[int], workers: int) -> list[tuple[str, list[int]]]:
+    """Each task's seeds in ``max(1, workers)`` consecutive batches: the unit a worker (or a Ray task) runs.
+
+    The batches are part of the result, not only of the schedule: the episodes of a
+    batch run in lockstep through one batched forward, and a batched forward is not
+    bit-identical to smaller ones, so an episode can end a step earlier or later in
+    another batch. Every runner therefore splits the same way for the same ``workers``.
+    """
+    parts = max(1, workers)
+    size = max(1, -(-len(seeds) // parts))
+    return [(task, [int(s) for s in seeds[i : i + size]]) for task in tasks for i in range(0, len(seeds), size)]
+
+
+def assemble(
+    tasks: Sequence[str], seeds: Sequence[int], parts: Sequence[tuple[str, Sequence[dict[str, Any]]]]
+) -> dict[str, list[EpisodeResult]]:
+    """Batch results back into one list per task, in episode (seed) order; raises unless every seed ran once."""
+    out: dict[str, list[EpisodeResult]] = {t: [] for t in tasks}
+    for task, results in parts:
+        out[task].extend(EpisodeResult(**r) for r in results)
+    order = {int(s): i for i, s in enumerate(seeds)}
+    for task in tasks:
+        got = sorted(r.seed for r in out[task])
+        if got != sorted(int(s) for s in seeds):
+            raise RuntimeError(f"task {task}: ran seeds {got[:5]}..., expected {list(seeds)[:5]}...: incomplete result")
+        out[task].sort(key=lambda r: order[r.seed])
+    return out
+
+
+class PendingRollouts:
+    """Rollouts submitted to a pool; :meth:`result` waits for them (and raises if any batch failed)."""
+
+    def __init__(self, collect: Callable[[], dict[str, list[EpisodeResult]]]) -> None:
+        self._collect = collect
+        self._result: dict[str, list[EpisodeResult]] | None = None
+
+    def result(self) -> dict[str, list[EpisodeResult]]:
+        if self._result is None:
+            self._result = self._collect()
+        return self._result
+
+
 class RolloutPool:
-    """Spawned worker processes (``workers=0``: in this process, for debugging)."""
+    """Spawned worker processes (``workers=0``: in this process, for debugging).
+
+    :class:`sim_eval.ray_pool.RayPool` has the same ``submit``/``evaluate``/``close``
+    and runs the same batches as Ray tasks.
+    """
 
     def __init__(self, workers: int) -> None:
         self.workers = workers
@@ -206,29 +262,51 @@ class RolloutPool:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
 
+    def submit(
+        self, suite: Suite, tasks: Sequence[str], seeds: Sequence[int], spec: ModelSpec, *, execute: int = 4
+    ) -> PendingRollouts:
+        """Start all ``seeds`` on every task (``workers=0``: they run when the result is asked for)."""
+        batches = split_batches(tasks, seeds, self.workers)
+        pool = self._pool
+        if pool is None:
+            return PendingRollouts(lambda: assemble(tasks, seeds, [
+                (task, run_episodes(suite.name, task, batch, spec, execute)) for task, batch in batches
+            ]))
+        futures: list[tuple[str, Future[list[dict[str, Any]]]]] = [
+            (task, pool.submit(run_episodes, suite.name, task, batch, spec, execute)) for task, batch in batches
+        ]
+        return PendingRollouts(lambda: assemble(tasks, seeds, [(task, fut.result()) for task, fut in futures]))
+
     def evaluate(
         self, suite: Suite, tasks: Sequence[str], seeds: Sequence[int], spec: ModelSpec, *, execute: int = 4
     ) -> dict[str, list[EpisodeResult]]:
         """All ``seeds`` on every task; raises if any episode batch failed (nothing partial is returned)."""
-        parts = max(1, self.workers)
-        size = max(1, -(-len(seeds) // parts))
-        batches = [(task, list(seeds[i : i + size])) for task in tasks for i in range(0, len(seeds), size)]
-        out: dict[str, list[EpisodeResult]] = {t: [] for t in tasks}
-        if self._pool is None:
-            for task, batch in batches:
-                out[task].extend(EpisodeResult(**r) for r in run_episodes(suite.name, task, batch, spec, execute))
-        else:
-            futures: list[tuple[str, Future[list[dict[str, Any]]]]] = [
-                (task, self._pool.submit(run_episodes, suite.name, task, batch, spec, execute)) for task, batch in batches
-            ]
-            for task, fut in futures:
-                out[task].extend(EpisodeResult(**r) for r in fut.result())
-        for task in tasks:
-            got = sorted(r.seed for r in out[task])
-            if got != sorted(int(s) for s in seeds):
-                raise RuntimeError(f"task {task}: ran seeds {got[:5]}..., expected {list(seeds)[:5]}...: incomplete result")
-            out[task].sort(key=lambda r: r.seed)
-        return out
+        return self.submit(suite, tasks, seeds, spec, execute=execute).result()
+
+
+class EpisodePool(Protocol):
+    """What runs a job's rollouts: :class:`RolloutPool` (processes here) or :class:`sim_eval.ray_pool.RayPool`."""
+
+    def submit(
+        self, suite: Suite, tasks: Sequence[str], seeds: Sequence[int], spec: ModelSpec, *, execute: int = 4
+    ) -> PendingRollouts: ...
+
+    def evaluate(
+        self, suite: Suite, tasks: Sequence[str], seeds: Sequence[int], spec: ModelSpec, *, execute: int = 4
+    ) -> dict[str, list[EpisodeResult]]: ...
+
+    def close(self) -> None: ...
+
+
+def make_pool(
+    workers: int, ray: str | None = None, *, ray_retries: int = 3, log: Callable[[str], None] | None = None
+) -> EpisodePool:
+    """Local worker processes, or (``ray``: a cluster address) Ray tasks that run the same batches."""
+    if ray is None:
+        return RolloutPool(workers)
+    from sim_eval.ray_pool import RayPool  # imports ray only here
+
+    return RayPool(ray, workers=workers, max_retries=ray_retries, log=log)
 
 
 # ============================================================================ results
@@ -400,10 +478,13 @@ def _activate(
 
 
 # ============================================================================ the job
-def run_job(config: EvalConfig, *, pool: RolloutPool | None = None) -> JobReport:
+def run_job(config: EvalConfig, *, pool: EpisodePool | None = None) -> JobReport:
     """Evaluate experts (and the base) and post each complete result; see the module docstring.
 
-    ``pool``: reuse running workers (the caller closes it); by default ``config.workers`` are spawned.
+    ``pool``: reuse running workers, a :class:`RolloutPool` or a :class:`sim_eval.ray_pool.RayPool`
+    (the caller closes it); by default ``config.workers`` are spawned, or Ray tasks are sent to
+    ``config.ray``. Each expert's rollouts are submitted right after it is activated, then the
+    results are collected, checked and posted in expert order, here on the driver.
     """
     from sim_eval.compat import backbone_hash
     from sim_eval.policy import load_policy
@@ -450,12 +531,14 @@ def run_job(config: EvalConfig, *, pool: RolloutPool | None = None) -> JobReport
             log(f"expert {expert['id']}: skipped, {exc.message}")
     tasks = sorted({t.name for _, t in plan if t is not None})
     own_pool = pool is None
-    pool = pool or RolloutPool(config.workers)
+    pool = pool or make_pool(config.workers, config.ray, ray_retries=config.ray_retries, log=log)
+    failures = (CoralError, RuntimeError, BrokenProcessPool)
     try:
+        base_runs: PendingRollouts | None = None
         if tasks:
             log(f"base model on {len(tasks)} task(s) x {config.episodes} episodes ...")
-            base_runs = pool.evaluate(suite, tasks, seeds, ModelSpec(str(base_path)), execute=config.execute)
-            report.base = {t: TaskResult.from_episodes(t, r) for t, r in base_runs.items()}
+            base_runs = pool.submit(suite, tasks, seeds, ModelSpec(str(base_path)), execute=config.execute)
+        submitted: list[tuple[ExpertOutcome, dict[str, Any], TaskInfo, PendingRollouts]] = []
         for expert, info in plan:
             outcome = ExpertOutcome(expert_id=int(expert["id"]), instruction=expert["task_instruction"], task=info.name if info else None)
             report.experts.append(outcome)
@@ -465,11 +548,18 @@ def run_job(config: EvalConfig, *, pool: RolloutPool | None = None) -> JobReport
             try:
                 path, outcome.routing = _activate(client, base_model, backbone, expert, cache_dir, route=config.route)
                 log(f"expert {expert['id']}: rolling out {config.episodes} episodes of {info.name} ({outcome.routing.get('method')})")
-                runs = pool.evaluate(suite, [info.name], seeds, ModelSpec(str(base_path), str(path), backbone), execute=config.execute)
-                outcome.result = TaskResult.from_episodes(info.name, runs[info.name])
-            except (CoralError, RuntimeError, BrokenProcessPool) as exc:  # this expert fails; nothing partial is posted
-                outcome.status, outcome.message = "failed", f"{exc.__class__.__name__}: {exc}"
-                log(f"expert {expert['id']}: {exc}")
+                runs = pool.submit(suite, [info.name], seeds, ModelSpec(str(base_path), str(path), backbone), execute=config.execute)
+            except failures as exc:  # this expert fails; nothing partial is posted
+                _failed(outcome, exc, log)
+                continue
+            submitted.append((outcome, expert, info, runs))
+        if base_runs is not None:
+            report.base = {t: TaskResult.from_episodes(t, r) for t, r in base_runs.result().items()}
+        for outcome, expert, info, runs in submitted:
+            try:
+                outcome.result = TaskResult.from_episodes(info.name, runs.result()[info.name])
+            except failures as exc:
+                _failed(outcome, exc, log)
                 continue
             if outcome.result.episodes != config.episodes:  # never post a partial result
                 outcome.status, outcome.message = "failed", "incomplete rollouts"
@@ -486,6 +576,11 @@ def run_job(config: EvalConfig, *, pool: RolloutPool | None = None) -> JobReport
     if config.results:
         atomic_write(config.results, json.dumps(report.to_dict(), indent=2).encode())
     return report
+
+
+def _failed(outcome: ExpertOutcome, exc: BaseException, log: Callable[[str], None]) -> None:
+    outcome.status, outcome.message = "failed", f"{exc.__class__.__name__}: {exc}"
+    log(f"expert {outcome.expert_id}: {exc}")
 
 
 def _deliver(client: Any, config: EvalConfig, outbox: Outbox, outcome: ExpertOutcome, log: Callable[[str], None]) -> None:
@@ -522,15 +617,19 @@ def flush_outbox(outbox_path: Path | None, *, token: str | None, registry: str |
 def evaluate_checkpoint(
     checkpoint: str | os.PathLike[str], *, suite: str = "coral-tabletop", tasks: Sequence[str] | None = None,
     episodes: int = 20, seed: int = EVAL_SEED_BASE, workers: int = 2, execute: int = 4,
-    expert: str | os.PathLike[str] | None = None, backbone_hash: str | None = None, pool: RolloutPool | None = None,
+    expert: str | os.PathLike[str] | None = None, backbone_hash: str | None = None, pool: EpisodePool | None = None,
+    ray: str | None = None,
 ) -> dict[str, TaskResult]:
-    """Local evaluation of one model (a baseline, the base, base + an expert file); nothing is posted."""
+    """Local evaluation of one model (a baseline, the base, base + an expert file); nothing is posted.
+
+    ``ray``: run the batches as Ray tasks on that cluster instead (same results for the same ``workers``).
+    """
     s = get_suite(suite)
     names = list(tasks) if tasks else [t.name for t in s.tasks()]
     seeds = [seed + i for i in range(episodes)]
     spec = ModelSpec(str(checkpoint), str(expert) if expert else None, backbone_hash)
     own = pool is None
-    pool = pool or RolloutPool(workers)
+    pool = pool or make_pool(workers, ray)
     try:
         runs = pool.evaluate(s, names, seeds, spec, execute=execute)
     finally:
