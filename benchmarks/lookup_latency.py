@@ -93,7 +93,7 @@ def seed_catalog(settings: Settings, n_experts: int, backbone: str) -> list[str]
             session.add(Backbone(hash=backbone, name="bench-vla", size_bytes=3_000_000_000))
             session.add_all(rows)
             session.flush()
-            tags = [ExpertTag(expert_id=r.id, tag="libero") for r in rows]
+            tags = [ExpertTag(expert_id=r.id, tag="libero", backbone_hash=backbone, yanked=False) for r in rows]
             session.add_all(tags)
     finally:
         db.dispose()

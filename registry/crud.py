@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from typing import Any
 
-from sqlalchemy import ColumnElement, and_, distinct, exists, false, func, or_, select
+from sqlalchemy import ColumnElement, distinct, exists, false, func, literal_column, or_, select
 from sqlalchemy.orm import Session, aliased
 
 from manager.errors import ConflictError, NotFoundError
@@ -184,7 +184,9 @@ def create_expert(
         uploader=uploader,
         yanked=False,
     )
-    expert.tag_rows = [ExpertTag(tag=t) for t in dict.fromkeys(metadata.tags)]
+    expert.tag_rows = [
+        ExpertTag(tag=t, backbone_hash=metadata.backbone_hash, yanked=False) for t in dict.fromkeys(metadata.tags)
+    ]
     session.add(expert)
     session.flush()
     return expert
@@ -210,8 +212,9 @@ def _sort_spec(key: str) -> tuple[Any, str]:
         "instruction": (Expert.normalized_instruction, "str"),
         "size_bytes": (Expert.size_bytes, "int"),
         "version": (Expert.version, "int"),
-        # Never-evaluated experts sort as -1: below every real rate.
-        "success_rate": (func.coalesce(Expert.success_rate, -1.0), "float"),
+        # Never-evaluated experts sort as -1: below every real rate. Written as ix_experts_backbone_success
+        # is (a literal -1.0), so the planners read that index in order.
+        "success_rate": (func.coalesce(Expert.success_rate, literal_column("-1.0")), "float"),
         "id": (Expert.id, "int"),
     }
     if key not in specs:
@@ -246,7 +249,8 @@ def expert_conditions(filters: ExpertFilters) -> list[ColumnElement[bool]]:
             )
         )
     for tag in filters.tags:
-        conds.append(exists().where(ExpertTag.expert_id == Expert.id, ExpertTag.tag == tag))
+        # SELECT of a key column, not *: the probe stays inside the primary-key index (expert_id, tag).
+        conds.append(select(ExpertTag.tag).where(ExpertTag.expert_id == Expert.id, ExpertTag.tag == tag).exists())
     if filters.min_success_rate is not None:
         conds.append(Expert.success_rate >= filters.min_success_rate)
     if not filters.include_yanked:
@@ -289,10 +293,13 @@ def list_experts(
     stmt = select(Expert).where(*conds)
     if cursor:
         value, last_id = decode_cursor(cursor, [kind, "int"])
+        # "after (value, last_id)", with the bound on the sort key alone stated separately: the planners
+        # take it as an index range and start at the cursor, instead of reading every row before it
+        # (an OR of the two terms is no range; measured 30,000 rows deep: 6.9 -> 0.4 ms on SQLite).
         if descending:
-            stmt = stmt.where(or_(expr < value, and_(expr == value, Expert.id < last_id)))
+            stmt = stmt.where(expr <= value, or_(expr < value, Expert.id < last_id))
         else:
-            stmt = stmt.where(or_(expr > value, and_(expr == value, Expert.id > last_id)))
+            stmt = stmt.where(expr >= value, or_(expr > value, Expert.id > last_id))
     order = (expr.desc(), Expert.id.desc()) if descending else (expr.asc(), Expert.id.asc())
     rows = list(session.scalars(stmt.order_by(*order).limit(limit + 1)))
     if not with_count:
@@ -300,12 +307,32 @@ def list_experts(
     elif cursor is None and len(rows) <= limit:
         count = len(rows)  # the first page holds every match: no COUNT query (the exact-lookup fast path)
     else:
-        count = session.scalar(select(func.count(Expert.id)).where(*conds)) or 0
+        count = _count_experts(session, filters, conds)
     nxt = None
     if len(rows) > limit:
         last = rows[limit - 1]
         nxt = encode_cursor([_sort_value(last, key), last.id])
     return rows[:limit], count, nxt
+
+
+def _count_experts(session: Session, filters: ExpertFilters, conds: list[ColumnElement[bool]]) -> int:
+    """How many experts match: for tag (+ backbone) filters a range of ix_expert_tags_tag_backbone, else a COUNT."""
+    only_tags = filters.tags and not (
+        filters.instruction is not None or filters.q or filters.min_success_rate is not None or filters.sha256
+        or filters.latest
+    )
+    if not only_tags:
+        return session.scalar(select(func.count(Expert.id)).where(*conds)) or 0
+    first, *others = filters.tags
+    stmt = select(func.count()).select_from(ExpertTag).where(ExpertTag.tag == first)
+    if filters.backbone_hash:
+        stmt = stmt.where(ExpertTag.backbone_hash == filters.backbone_hash.lower())
+    if not filters.include_yanked:
+        stmt = stmt.where(ExpertTag.yanked == false())
+    for tag in others:
+        also = aliased(ExpertTag)
+        stmt = stmt.where(select(also.tag).where(also.expert_id == ExpertTag.expert_id, also.tag == tag).exists())
+    return session.scalar(stmt) or 0
 
 
 def yank_expert(session: Session, *, expert_id: int) -> Expert:

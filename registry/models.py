@@ -26,7 +26,10 @@ from sqlalchemy import (
     String,
     Text,
     UniqueConstraint,
+    event,
     false,
+    func,
+    literal_column,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 from sqlalchemy.types import TypeDecorator
@@ -105,6 +108,15 @@ class Expert(Base):
         Index("ix_experts_name", "name"),
         # /stats and the dashboard: per-backbone live counts, sums and the SQL median (migration 0002).
         Index("ix_experts_backbone_hash_yanked", "backbone_hash", "yanked", "created_at", "size_bytes"),
+        # A backbone's list sorted by success (the expression ``crud`` sorts by) or by name, read in index
+        # order down to the page's last row instead of sorting every match (migration 0005).
+        # The expression must be written as ``crud._sort_spec`` writes it (-1.0 a literal, not a bound parameter),
+        # or the planners do not match the two.
+        Index(
+            "ix_experts_backbone_success",
+            "backbone_hash", "yanked", func.coalesce(literal_column("success_rate"), literal_column("-1.0")), "id",
+        ),
+        Index("ix_experts_backbone_name", "backbone_hash", "yanked", "name", "id"),
         CheckConstraint("rank > 0", name="rank_positive"),
         CheckConstraint("version > 0", name="version_positive"),
     )
@@ -142,12 +154,28 @@ class Expert(Base):
 
 
 class ExpertTag(Base):
-    """The tag filter's index: one row per (expert, tag)."""
+    """The tag filter's index: one row per (expert, tag).
+
+    ``backbone_hash`` and ``yanked`` repeat the expert's, so that the ``count`` of a
+    tag-filtered list (``?backbone_hash=&tag=``) is a range of one covering index
+    instead of a probe per expert of the backbone (migration 0005). The expert's
+    backbone never changes; its ``yanked`` flag is copied here whenever it is set
+    (the attribute event below), by whatever code sets it.
+    """
 
     __tablename__ = "expert_tags"
+    __table_args__ = (Index("ix_expert_tags_tag_backbone", "tag", "backbone_hash", "yanked", "expert_id"),)
 
     expert_id: Mapped[int] = mapped_column(ForeignKey("experts.id", ondelete="CASCADE"), primary_key=True)
-    tag: Mapped[str] = mapped_column(String(100), primary_key=True, index=True)
+    tag: Mapped[str] = mapped_column(String(100), primary_key=True)
+    backbone_hash: Mapped[str] = mapped_column(String(64))
+    yanked: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+
+
+@event.listens_for(Expert.yanked, "set")
+def _tags_follow_yanked(target: Expert, value: bool, _old: Any, _initiator: Any) -> None:
+    for row in target.tag_rows:
+        row.yanked = bool(value)
 
 
 class Evaluation(Base):
