@@ -13,11 +13,11 @@ from starlette.concurrency import run_in_threadpool
 
 from registry import crud, intents
 from registry.api.deps import (
-    SessionReleasingRoute,
     AdminDep,
     DatabaseDep,
     ReadDep,
     SessionDep,
+    SessionReleasingRoute,
     SettingsDep,
     StoreDep,
     WriteDep,
