@@ -106,6 +106,7 @@ VERSION_CHOICES = [1, 1, 2, 2, 3, 3, 4, 4, 5, 6, 8, 12]  # per (task, backbone);
 BATCH = 2000
 KINDS = ("healthz", "exact", "filtered", "cursor")
 CHECK_EVERY = 10
+OPEN_SPREAD_S = 0.5  # each client process opens its connections over this long
 CURSOR_LIMIT = 100
 FILTER_SORTS = ("-created_at", "-success_rate", "name")
 FILTER_LIMITS = (20, 50)
@@ -498,7 +499,10 @@ def client_process(conn: Any, host: str, port: int, clients: int, first_client: 
     async def phase(reqs: list[tuple[str, str, Any]], kind: str, seconds: float, rate: float | None, seed: int) -> dict[str, Any]:
         conns = [Connection(host, port) for _ in range(clients)]
         for c in conns:
+            # Spread out, as robots connect at random times: a burst of connects is accepted by whichever
+            # uvicorn worker wakes first, which then serves most of the keep-alive connections alone.
             await c.open()
+            await asyncio.sleep(OPEN_SPREAD_S / clients)
         conn.send("ready")
         start_wall = conn.recv()
         start = time.monotonic() + (start_wall - time.time())
@@ -529,6 +533,7 @@ class ClientPool:
 
     def __init__(self, host: str, port: int, clients: int, procs: int) -> None:
         ctx = mp.get_context("spawn")
+        self.port = port
         self.clients = clients
         self.pipes: list[Any] = []
         self.procs: list[Any] = []
@@ -576,38 +581,52 @@ class ClientPool:
 
 
 # =========================================================================== measuring one phase
-def _tree_cpu(pid: int) -> dict[int, float]:
-    """CPU seconds so far of a process and its descendants, per pid."""
+def _cpu_of(procs: list[Any]) -> float:
+    """CPU seconds so far of these processes plus their children that have exited (reaped), so that the
+    difference of two samples counts short-lived children too (PostgreSQL's parallel workers, closed backends)."""
     import psutil
 
-    out: dict[int, float] = {}
+    total = 0.0
+    for p in procs:
+        with contextlib.suppress(psutil.Error):
+            t = p.cpu_times()
+            total += t.user + t.system + t.children_user + t.children_system
+    return total
+
+
+def _tree_cpu(pid: int) -> float:
+    """CPU seconds so far of a process and its descendants (``coral serve`` and its uvicorn workers)."""
+    import psutil
+
     try:
         root = psutil.Process(pid)
-        for p in [root, *root.children(recursive=True)]:
-            with contextlib.suppress(psutil.Error):
-                t = p.cpu_times()
-                out[p.pid] = t.user + t.system
+        return _cpu_of([root, *root.children(recursive=True)])
     except psutil.Error:
-        pass
-    return out
+        return 0.0
 
 
-def _postgres_cpu() -> dict[int, float]:
-    """CPU seconds so far of every PostgreSQL process (server and backends), per pid."""
+def _postgres_cpu() -> float:
+    """CPU seconds so far of the PostgreSQL server (postmaster, backends, workers)."""
     import psutil
 
-    out: dict[int, float] = {}
-    for p in psutil.process_iter(["name"]):
-        if p.info["name"] and p.info["name"].startswith("postgres"):
-            with contextlib.suppress(psutil.Error):
-                t = p.cpu_times()
-                out[p.pid] = t.user + t.system
-    return out
+    return _cpu_of([p for p in psutil.process_iter(["name"]) if (p.info["name"] or "").startswith("postgres")])
 
 
-def _delta(before: dict[int, float], after: dict[int, float]) -> float:
-    """CPU spent between two samples by the processes alive at the second (a process that exited is not counted)."""
-    return sum(max(0.0, t - before.get(pid, 0.0)) for pid, t in after.items())
+def _connections_per_worker(server_pid: int, port: int) -> list[int]:
+    """Established client connections held by each process of the server, most first."""
+    import psutil
+
+    counts = []
+    try:
+        procs = [psutil.Process(server_pid), *psutil.Process(server_pid).children(recursive=True)]
+    except psutil.Error:
+        return []
+    for p in procs:
+        with contextlib.suppress(psutil.Error):
+            n = sum(1 for c in p.net_connections(kind="tcp") if c.laddr and c.laddr.port == port and c.status == "ESTABLISHED")
+            if n:
+                counts.append(n)
+    return sorted(counts, reverse=True)
 
 
 def pct(values: list[float], q: float) -> float:
@@ -620,6 +639,7 @@ def run_phase(pool: ClientPool, server_pid: int, reqs: list[tuple[str, str, Any]
     import psutil
 
     pool.run(reqs, kind, seconds, rate, seed)
+    split = _connections_per_worker(server_pid, pool.port)
     cpu0, srv0, pg0 = psutil.cpu_times(), _tree_cpu(server_pid), _postgres_cpu()
     t0 = time.monotonic()
     results = pool.collect(seconds)
@@ -655,14 +675,16 @@ def run_phase(pool: ClientPool, server_pid: int, reqs: list[tuple[str, str, Any]
         "errors": len(errors),
         "first_errors": errors[:3],
         "checked_bodies": sum(r["checked"] for r in results),
+        # How the keep-alive connections landed on the uvicorn worker processes (accepted by whichever woke first).
+        "connections_per_worker": split,
         "reconnects": sum(r["reconnects"] for r in results),
         "cpu": {
             "machine_busy_share": round(busy / elapsed_cpu, 3) if elapsed_cpu else None,
             "client_share": round(client_cpu / (span * ncpu), 3),
-            "server_share": round(_delta(srv0, srv1) / (span * ncpu), 3),
-            "postgres_share": round(_delta(pg0, pg1) / (span * ncpu), 3),
+            "server_share": round((srv1 - srv0) / (span * ncpu), 3),
+            "postgres_share": round((pg1 - pg0) / (span * ncpu), 3),
             # Everything else on the machine (other users' work, the kernel's share not charged to us).
-            "other_share": round(max(0.0, busy / elapsed_cpu - (client_cpu + _delta(srv0, srv1) + _delta(pg0, pg1))
+            "other_share": round(max(0.0, busy / elapsed_cpu - (client_cpu + (srv1 - srv0) + (pg1 - pg0))
                                      / (span * ncpu)), 3) if elapsed_cpu else None,
             "loadavg_1m": round(os.getloadavg()[0], 2),
         },
@@ -782,6 +804,7 @@ def bench_backend(backend: str, catalog: Path, work: Path, args: argparse.Namesp
                 print(f"  {kind:<9}{mode:<10}{r['rps']:>8.1f}{r['p50_ms']!s:>9}{r['p95_ms']!s:>9}{r['p99_ms']!s:>9}"
                       f"{r['errors']:>7}   client {r['cpu']['client_share']:.0%} server {r['cpu']['server_share']:.0%}"
                       f" pg {r['cpu']['postgres_share']:.0%} other {r['cpu']['other_share']:.0%}"
+                      f" conns/worker {'+'.join(map(str, r['connections_per_worker']))}"
                       f" load {r['cpu']['loadavg_1m']}", flush=True)
         health = reg.proc is not None and reg.proc.poll() is None
     base = phases["healthz"]
