@@ -1,12 +1,15 @@
 """``create_app(settings)``: the FastAPI application (API under ``/api/v1``, ``/healthz``, OpenAPI at ``/docs``).
 
 Start-up applies the Alembic migrations (locked, so many workers may start at
-once; see ``registry.migrate``). The web dashboard, when the package
-``registry.dashboard`` provides it, is mounted by :func:`include_dashboard`.
+once; see ``registry.migrate``), then takes the objects that live as long as the
+process out of the garbage collector's full passes (:func:`freeze_startup_objects`).
+The web dashboard, when the package ``registry.dashboard`` provides it, is mounted
+by :func:`include_dashboard`.
 """
 
 from __future__ import annotations
 
+import gc
 import importlib
 import importlib.util
 import logging
@@ -71,6 +74,20 @@ class RegistryApp(FastAPI):
         await super().__call__(scope, receive, send)
 
 
+def freeze_startup_objects() -> int:
+    """Move everything alive once the app is built (modules, routes, schemas, ORM mappers) out of the
+    cyclic garbage collector's reach; returns how many objects that is.
+
+    Those ~130,000 objects never die, yet every full collection walked them all: measured in a
+    uvicorn worker under ``benchmarks/lookup_scale.py`` (64 clients), a full collection every ~2 s
+    took 110-160 ms of CPU with the GIL held, stalling every request of that worker and setting
+    the p99. Frozen, a full collection walks only what requests allocate: ~10 ms.
+    """
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
     db = Database(settings)
@@ -80,6 +97,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         if settings.migrate_on_start:
             migrate.upgrade(settings.database_url)
+        freeze_startup_objects()
         yield
         db.dispose()
 
