@@ -40,12 +40,14 @@ CPU per request, much less than httpx), so the 2 cores go to the server. Per kin
 * ``cursor``    ``GET /api/v1/experts?backbone_hash=H&limit=100&cursor=C``: keyset pages deep inside a
                 backbone's catalog (the walk ``coral-pull sync`` and the resolver's catalog fetch do).
 
-Each kind runs twice for ``--seconds``: **closed loop** (every client sends its next
+Each kind runs for ``--seconds`` in **closed loop** (every client sends its next
 request when the last answer arrived: throughput at saturation, and latency that is
-mostly queueing, ≈ clients / rps), then **paced** (open loop: the clients together
-offer ``--paced-fraction`` of that kind's closed-loop rate on a fixed schedule; a
-request's latency counts from its scheduled send time, so a stall is not hidden by
-the client waiting). Every answer's status is checked, every 10th body too (counts
+mostly queueing, ≈ clients / rps), then **paced** once per ``--paced-fraction`` (open
+loop: the clients together offer that share of the kind's closed-loop rate on a fixed
+schedule; a request's latency counts from its scheduled send time, so a stall is not
+hidden by the client waiting). On a shared machine ``--repeats N`` runs each phase N
+times and keeps the one during which other processes used the least CPU (all are
+recorded). Every answer's status is checked, every 10th body too (counts
 and rows against the catalog). Measured alongside: the client processes' own CPU,
 the server's (all uvicorn processes) and PostgreSQL's, the whole machine's busy
 share and load average, so the client's share is reported, not assumed.
@@ -55,7 +57,8 @@ share and load average, so the client's share is reported, not assumed.
 itself, and its in-process database time.
 
     .venv/bin/python benchmarks/lookup_scale.py [--experts 100000] [--clients 64] [--seconds 10]
-        [--backends sqlite,postgresql] [--workers 2] [--cache-dir DIR] [--explain] [--quick]
+        [--backends sqlite,postgresql] [--workers 2] [--paced-fraction 0.5,0.25] [--repeats 1]
+        [--cache-dir DIR] [--explain | --explain-only] [--quick]
 
 ``--quick`` is the smoke size (``--experts 2000 --seconds 2``). Results:
 ``benchmarks/results/lookup_scale.json`` (``--out``; a ``--quick`` run writes to the
@@ -794,18 +797,29 @@ def bench_backend(backend: str, catalog: Path, work: Path, args: argparse.Namesp
         run_phase(pool, server_pid, reqs["exact"] + reqs["filtered"] + reqs["cursor"], "mixed",
                   min(3.0, args.seconds), None, args.seed)
         phases: dict[str, Any] = {}
-        for kind in KINDS:
-            closed = run_phase(pool, server_pid, reqs[kind], kind, args.seconds, None, args.seed)
-            phases[kind] = {"closed": closed}
-            for fraction in args.fractions:
-                rate = max(1.0, fraction * closed["rps"])
-                phases[kind][paced_mode(fraction)] = run_phase(pool, server_pid, reqs[kind], kind, args.seconds, rate, args.seed)
-            for mode, r in phases[kind].items():
-                print(f"  {kind:<9}{mode:<10}{r['rps']:>8.1f}{r['p50_ms']!s:>9}{r['p95_ms']!s:>9}{r['p99_ms']!s:>9}"
+
+        def measured(kind: str, rate: float | None) -> dict[str, Any]:
+            """The phase ``--repeats`` times; the run on the quietest machine (least CPU used by others) counts."""
+            runs = [run_phase(pool, server_pid, reqs[kind], kind, args.seconds, rate, args.seed + i) for i in range(args.repeats)]
+            for r in runs:
+                mode = "closed" if rate is None else f"paced at {rate:.0f}/s"
+                print(f"  {kind:<9}{mode:<18}{r['rps']:>8.1f}{r['p50_ms']!s:>9}{r['p95_ms']!s:>9}{r['p99_ms']!s:>9}"
                       f"{r['errors']:>7}   client {r['cpu']['client_share']:.0%} server {r['cpu']['server_share']:.0%}"
                       f" pg {r['cpu']['postgres_share']:.0%} other {r['cpu']['other_share']:.0%}"
                       f" conns/worker {'+'.join(map(str, r['connections_per_worker']))}"
                       f" load {r['cpu']['loadavg_1m']}", flush=True)
+            best = dict(min(runs, key=lambda r: r["cpu"]["other_share"] or 0.0))
+            if len(runs) > 1:
+                best["repeats"] = [{k: r[k] for k in ("rps", "p50_ms", "p95_ms", "p99_ms", "errors")}
+                                   | {"other_share": r["cpu"]["other_share"]} for r in runs]
+                best["errors_in_all_repeats"] = sum(r["errors"] for r in runs)
+            return best
+
+        for kind in KINDS:
+            closed = measured(kind, None)
+            phases[kind] = {"closed": closed}
+            for fraction in args.fractions:
+                phases[kind][paced_mode(fraction)] = measured(kind, max(1.0, fraction * closed["rps"]))
         health = reg.proc is not None and reg.proc.poll() is None
     base = phases["healthz"]
     for kind in KINDS[1:]:
@@ -833,6 +847,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2, help="uvicorn workers of `coral serve`")
     ap.add_argument("--paced-fraction", default="0.5",
                     help="paced runs offer this share of the closed-loop rps (comma-separated for several, e.g. 0.5,0.25)")
+    ap.add_argument("--repeats", type=int, default=1,
+                    help="run each phase this many times and keep the one with the least CPU used by other processes "
+                         "(a shared machine); all are recorded")
     ap.add_argument("--cache-dir", type=Path, default=Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "coral-bench",
                     help="where the seeded catalog is kept between runs")
     ap.add_argument("--seed", type=int, default=7)
@@ -849,6 +866,7 @@ def main(argv: list[str] | None = None) -> int:
     args.experts = max(100, min(args.experts, 1_000_000))
     args.clients = max(1, min(args.clients, 1000))
     args.seconds = max(1.0, min(args.seconds, 600.0))
+    args.repeats = max(1, min(args.repeats, 10))
     try:
         args.fractions = [float(f) for f in args.paced_fraction.split(",") if f.strip()]
     except ValueError:
@@ -890,7 +908,7 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             print(f"\n{backend}: {args.experts} experts, coral serve --workers {args.workers}, {args.clients} clients in "
                   f"{args.client_procs} processes, {args.seconds:g}s per phase", flush=True)
-            print(f"  {'kind':<9}{'mode':<10}{'rps':>8}{'p50 ms':>9}{'p95 ms':>9}{'p99 ms':>9}{'errors':>7}")
+            print(f"  {'kind':<9}{'mode':<18}{'rps':>8}{'p50 ms':>9}{'p95 ms':>9}{'p99 ms':>9}{'errors':>7}")
             results.append(bench_backend(backend, catalog, work, args))
     doc = {
         "benchmark": "lookup_scale",
@@ -905,6 +923,8 @@ def main(argv: list[str] | None = None) -> int:
         "client_processes": args.client_procs,
         "client": "asyncio keep-alive HTTP/1.1, one connection per client, every 10th body checked",
         "seconds_per_phase": args.seconds,
+        "repeats": args.repeats,
+        "repeat_kept": "the one with the least CPU used by processes outside the benchmark (other_share)",
         "paced_fractions": args.fractions,
         "target": "p99 < 50 ms",
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform(),
@@ -928,7 +948,7 @@ def main(argv: list[str] | None = None) -> int:
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_text(json.dumps(doc, indent=2) + "\n")
     print(f"\nwrote {out_path}")
-    bad = any(ph["errors"] for r in results for k in KINDS for ph in r["phases"][k].values())
+    bad = any(ph.get("errors_in_all_repeats", ph["errors"]) for r in results for k in KINDS for ph in r["phases"][k].values())
     return 1 if bad else 0
 
 
