@@ -9,9 +9,10 @@ workers (the head runs with the repository on ``PYTHONPATH``).
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 import json
+import multiprocessing as mp
 import os
-import pickle
 import re
 import shutil
 import signal
@@ -352,9 +353,15 @@ def test_sim_eval_and_local_runs_never_import_ray(trained: Trained) -> None:
     subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO, timeout=120)
 
 
+def _raise_not_found() -> None:
+    raise NotFoundError("expert 3 is gone", status_code=404, field="expert", expert_id=3)
+
+
 def test_errors_cross_processes_intact() -> None:
-    """Worker errors are pickled (process pools, Ray): message, fix and context survive, the fix once."""
-    err = pickle.loads(pickle.dumps(NotFoundError("expert 3 is gone", status_code=404, field="expert", expert_id=3)))
+    """Worker errors cross a real process boundary (as in process pools and Ray): message, fix and context survive, the fix once."""
+    with cf.ProcessPoolExecutor(1, mp_context=mp.get_context("fork")) as pool, pytest.raises(NotFoundError) as caught:
+        pool.submit(_raise_not_found).result(timeout=60)
+    err = caught.value
     assert isinstance(err, NotFoundError) and isinstance(err, LookupError)
     assert str(err).count("How to fix") == 1 and err.message == "expert 3 is gone"
     assert (err.status_code, err.field, err.context) == (404, "expert", {"expert_id": 3})
