@@ -29,7 +29,7 @@ test: $(STAMP)
 	bash scripts/setup_libero.sh $(PYTHON) || echo "LIBERO environment not built; tests/sim_eval/test_libero.py will skip"
 	$(PY) -m ruff check registry manager sim_eval tests benchmarks fuzz
 	$(PY) -m mypy
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=15
 
 bench: $(STAMP)
 	$(PY) benchmarks/run_all.py
