@@ -46,8 +46,9 @@ mostly queueing, ≈ clients / rps), then **paced** once per ``--paced-fraction`
 loop: the clients together offer that share of the kind's closed-loop rate on a fixed
 schedule; a request's latency counts from its scheduled send time, so a stall is not
 hidden by the client waiting). On a shared machine ``--repeats N`` runs each phase N
-times and keeps the one during which other processes used the least CPU (all are
-recorded). Every answer's status is checked, every 10th body too (counts
+times and reports the worst p99 among the runs during which other processes used
+under 10% of the CPU (else the least disturbed run, flagged ``disturbed``); all are
+recorded. Every answer's status is checked, every 10th body too (counts
 and rows against the catalog). Measured alongside: the client processes' own CPU,
 the server's (all uvicorn processes) and PostgreSQL's, the whole machine's busy
 share and load average, so the client's share is reported, not assumed.
@@ -110,6 +111,9 @@ BATCH = 2000
 KINDS = ("healthz", "exact", "filtered", "cursor")
 CHECK_EVERY = 10
 OPEN_SPREAD_S = 0.5  # each client process opens its connections over this long
+#: With --repeats, a run counts as quiet when processes outside the benchmark used less than this share of the
+#: CPU; the worst p99 among quiet runs is reported (conservative), else the least disturbed run, flagged.
+QUIET_OTHER_SHARE = 0.10
 CURSOR_LIMIT = 100
 FILTER_SORTS = ("-created_at", "-success_rate", "name")
 FILTER_LIMITS = (20, 50)
@@ -799,7 +803,7 @@ def bench_backend(backend: str, catalog: Path, work: Path, args: argparse.Namesp
         phases: dict[str, Any] = {}
 
         def measured(kind: str, rate: float | None) -> dict[str, Any]:
-            """The phase ``--repeats`` times; the run on the quietest machine (least CPU used by others) counts."""
+            """The phase ``--repeats`` times; which run counts: see ``QUIET_OTHER_SHARE``."""
             runs = [run_phase(pool, server_pid, reqs[kind], kind, args.seconds, rate, args.seed + i) for i in range(args.repeats)]
             for r in runs:
                 mode = "closed" if rate is None else f"paced at {rate:.0f}/s"
@@ -808,7 +812,12 @@ def bench_backend(backend: str, catalog: Path, work: Path, args: argparse.Namesp
                       f" pg {r['cpu']['postgres_share']:.0%} other {r['cpu']['other_share']:.0%}"
                       f" conns/worker {'+'.join(map(str, r['connections_per_worker']))}"
                       f" load {r['cpu']['loadavg_1m']}", flush=True)
-            best = dict(min(runs, key=lambda r: r["cpu"]["other_share"] or 0.0))
+            # The worst p99 among the runs on a quiet machine (others under QUIET_OTHER_SHARE of the CPU);
+            # if none was quiet, the least disturbed one, flagged.
+            quiet = [r for r in runs if (r["cpu"]["other_share"] or 0.0) < QUIET_OTHER_SHARE]
+            best = dict(max(quiet, key=lambda r: r["p99_ms"] or 0.0) if quiet
+                        else min(runs, key=lambda r: r["cpu"]["other_share"] or 0.0))
+            best["disturbed"] = not quiet
             if len(runs) > 1:
                 best["repeats"] = [{k: r[k] for k in ("rps", "p50_ms", "p95_ms", "p99_ms", "errors")}
                                    | {"other_share": r["cpu"]["other_share"]} for r in runs]
@@ -848,8 +857,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--paced-fraction", default="0.5",
                     help="paced runs offer this share of the closed-loop rps (comma-separated for several, e.g. 0.5,0.25)")
     ap.add_argument("--repeats", type=int, default=1,
-                    help="run each phase this many times and keep the one with the least CPU used by other processes "
-                         "(a shared machine); all are recorded")
+                    help="run each phase this many times (a shared machine): the worst p99 among runs with under 10%% "
+                         "of the CPU used by other processes is reported; all are recorded")
     ap.add_argument("--cache-dir", type=Path, default=Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "coral-bench",
                     help="where the seeded catalog is kept between runs")
     ap.add_argument("--seed", type=int, default=7)
@@ -924,7 +933,8 @@ def main(argv: list[str] | None = None) -> int:
         "client": "asyncio keep-alive HTTP/1.1, one connection per client, every 10th body checked",
         "seconds_per_phase": args.seconds,
         "repeats": args.repeats,
-        "repeat_kept": "the one with the least CPU used by processes outside the benchmark (other_share)",
+        "repeat_kept": (f"the worst p99 among runs where processes outside the benchmark used < {QUIET_OTHER_SHARE:.0%} "
+                        "of the CPU; if none, the least disturbed run ('disturbed': true)"),
         "paced_fractions": args.fractions,
         "target": "p99 < 50 ms",
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform(),
@@ -943,8 +953,11 @@ def main(argv: list[str] | None = None) -> int:
             for m in modes:
                 ph = r["phases"][kind][m]
                 met = "" if kind == "healthz" else (" ok" if ph["p99_under_50ms"] else " no")
-                cells.append(f"{ph['rps']:>8} / {ph['p99_ms']!s:>7}{met:>3}")
+                mark = "*" if ph.get("disturbed") else ""
+                cells.append(f"{ph['rps']:>8} / {ph['p99_ms']!s:>7}{mark}{met:>3}")
             print(f"  {r['backend']:<11}{kind:<10}" + "".join(f"{c:>20}" for c in cells))
+    if any(ph.get("disturbed") for r in results for k in KINDS for ph in r["phases"][k].values()):
+        print(f"  * every run of that phase shared the machine with other work (>= {QUIET_OTHER_SHARE:.0%} of the CPU)")
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_text(json.dumps(doc, indent=2) + "\n")
     print(f"\nwrote {out_path}")
