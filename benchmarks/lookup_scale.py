@@ -29,8 +29,11 @@ ANALYZE`` — what autovacuum does within a minute of a bulk load; SQLite gets n
 on loopback, default pool settings, warning-level logs.
 
 **The load.** ``--clients`` keep-alive HTTP/1.1 connections, spread over
-``--client-procs`` processes running a minimal asyncio client (a few dozen µs of
-CPU per request, much less than httpx), so the 2 cores go to the server. Per kind:
+``--client-procs`` processes running a minimal asyncio client (~0.1 ms of CPU per
+request, measured, a fraction of httpx's), so the 2 cores go to the server. The
+connections are opened spread out over half a second: a burst of connects is accepted
+by whichever uvicorn worker wakes first, which would then serve most of the load
+alone; the split per worker is recorded. Per kind:
 
 * ``healthz``   ``GET /healthz`` (HTTP + framework + ``SELECT 1``): the baseline floor;
 * ``exact``     ``GET /api/v1/experts?instruction=<task, retyped>&backbone_hash=H&sort=-version&limit=500``,
