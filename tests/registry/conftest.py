@@ -23,7 +23,7 @@ import httpx
 import pytest
 
 from tests.support.factories import fake_backbone_hash, make_expert_file
-from tests.support.server import LiveRegistry, TempPostgresDatabase, postgres_available
+from tests.support.server import LiveRegistry, TempPostgresDatabase, free_port, postgres_available
 
 BACKENDS = ["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)]
 
@@ -167,3 +167,21 @@ def strict_reg(backend_url: tuple[str, str | None], tmp_path_factory: pytest.Tem
             url = stack.enter_context(TempPostgresDatabase())  # its own database beside the shared server's
         env = {**SHARED_ENV, "CORAL_REQUIRE_READ_TOKEN": "1"}
         yield stack.enter_context(running_registry(backend, url, tmp_path_factory.mktemp(f"strict-{backend}"), env))
+
+
+#: Credentials moto accepts; servers pointed at the moto endpoint get them as AWS_* variables.
+S3_CREDS = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1"}
+
+
+@pytest.fixture(scope="module")
+def s3_endpoint() -> Iterator[str]:
+    """moto's S3 server (a real HTTP endpoint) on a loopback port, one per test module."""
+    moto_server = pytest.importorskip("moto.server")
+    pytest.importorskip("boto3")
+    port = free_port()
+    server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
+    server.start()
+    try:
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.stop()

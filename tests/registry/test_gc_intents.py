@@ -39,7 +39,7 @@ from registry.models import Backbone, Expert, UploadIntent
 from registry.settings import Settings
 from registry.store import BlobStore, open_store
 from registry.uploads import ingest
-from tests.registry.conftest import Reg, unique_task
+from tests.registry.conftest import S3_CREDS, Reg, unique_task
 from tests.support.factories import fake_backbone_hash, make_expert_file
 from tests.support.server import (
     CORAL,
@@ -47,27 +47,14 @@ from tests.support.server import (
     LiveRegistry,
     TempPostgresDatabase,
     base_env,
-    free_port,
     postgres_available,
 )
 
 BUCKET = "coral-intents"
-CREDS = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1"}
 HOUR = 3600
 
 
 # =========================================================================== fixtures
-@pytest.fixture(scope="module")
-def s3_endpoint() -> Iterator[str]:
-    moto_server = pytest.importorskip("moto.server")
-    pytest.importorskip("boto3")
-    port = free_port()
-    server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
-    server.start()
-    try:
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        server.stop()
 
 
 @pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
@@ -346,7 +333,7 @@ def s3_replicas(request: pytest.FixtureRequest, s3_endpoint: str, tmp_path: Path
             if not postgres_available():
                 pytest.skip("PostgreSQL is not reachable at CORAL_TEST_DATABASE_URL (start it: scripts/services.sh)")
             url = stack.enter_context(TempPostgresDatabase())
-        env = {"CORAL_STORAGE_URL": f"s3://{BUCKET}/{prefix}", "AWS_ENDPOINT_URL": s3_endpoint, **CREDS}
+        env = {"CORAL_STORAGE_URL": f"s3://{BUCKET}/{prefix}", "AWS_ENDPOINT_URL": s3_endpoint, **S3_CREDS}
         live = stack.enter_context(LiveRegistry(tmp_path / "host-a", database_url=url, env=env))
         admin = live.headers(live.token("admin"))
         backbone = fake_backbone_hash(f"s3-replicas-{uuid.uuid4().hex}")

@@ -19,25 +19,16 @@ import httpx
 import pytest
 
 from manager.client import RegistryClient
+from tests.registry.conftest import S3_CREDS
 from tests.support.factories import fake_backbone_hash, make_expert_file
-from tests.support.server import CORAL, REPO, LiveRegistry, base_env, free_port
+from tests.support.server import CORAL, REPO, LiveRegistry, base_env
 
 boto3 = pytest.importorskip("boto3")
-moto_server = pytest.importorskip("moto.server")
+pytest.importorskip("moto.server")
 
 BUCKET = "coral-test"
-CREDS = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1"}
 
 
-@pytest.fixture(scope="module")
-def s3_endpoint() -> Iterator[str]:
-    port = free_port()
-    server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
-    server.start()
-    try:
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        server.stop()
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +38,7 @@ def s3(s3_endpoint: str) -> Any:
 
 
 def _registry(tmp: Path, endpoint: str, prefix: str, **extra: str) -> LiveRegistry:
-    env = {"CORAL_STORAGE_URL": f"s3://{BUCKET}/{prefix}", "AWS_ENDPOINT_URL": endpoint, **CREDS, **extra}
+    env = {"CORAL_STORAGE_URL": f"s3://{BUCKET}/{prefix}", "AWS_ENDPOINT_URL": endpoint, **S3_CREDS, **extra}
     return LiveRegistry(tmp, env=env)
 
 

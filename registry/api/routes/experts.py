@@ -299,7 +299,6 @@ def download_expert(
             fh = open(local_path(sha), "rb")  # noqa: SIM115 - FileRangeResponse closes it
         except FileNotFoundError:
             raise BlobMissingError(f"expert {expert_id}'s file {sha} is missing from the store", field="sha256") from None
-        del headers["Content-Length"]  # FileRangeResponse sets it from the count
         return FileRangeResponse(fh, offset=start, count=end - start, status_code=code, headers=headers)
     return StreamingResponse(
         store.read(sha, start, end, chunk_size=DOWNLOAD_CHUNK), status_code=code, headers=headers, media_type="application/octet-stream"
