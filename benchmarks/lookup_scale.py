@@ -85,7 +85,9 @@ import sqlite3
 import statistics
 import sys
 import tempfile
+import threading
 import time
+import uuid
 from collections import Counter, defaultdict
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -420,7 +422,7 @@ class Connection:
         self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
         self.reconnects += 1
 
-    async def get(self, path: str) -> tuple[int, bytes]:
+    async def get(self, path: str) -> tuple[int, bytes, dict[str, str]]:
         for attempt in (0, 1):
             if self.writer is None or self.writer.is_closing():
                 await self.open()
@@ -450,7 +452,7 @@ class Connection:
             if headers.get("connection", "").lower() == "close":
                 self.writer.close()
                 self.writer = None
-            return status, body
+            return status, body, headers
         raise AssertionError("unreachable")
 
 
@@ -477,12 +479,13 @@ async def _client_loop(conn: Connection, reqs: list[tuple[str, str, Any]], kind:
         label, path, expect = reqs[i % len(reqs)]
         i += 1
         try:
-            status, body = await conn.get(path)
+            status, body, headers = await conn.get(path)
         except (OSError, asyncio.IncompleteReadError, ValueError) as exc:
             out["errors"].append(f"{type(exc).__name__}: {exc}")
             conn.writer = None
             continue
         done = time.monotonic()
+        out["cache_hits"] += headers.get("x-coral-cache") == "hit"
         if status != 200:
             out["errors"].append(f"{status} {body[:200]!r}")
         else:
@@ -516,7 +519,7 @@ def client_process(conn: Any, host: str, port: int, clients: int, first_client: 
         conn.send("ready")
         start_wall = conn.recv()
         start = time.monotonic() + (start_wall - time.time())
-        out: dict[str, Any] = {"lat": defaultdict(list), "errors": [], "checked": 0}
+        out: dict[str, Any] = {"lat": defaultdict(list), "errors": [], "checked": 0, "cache_hits": 0}
         interval = None if rate is None else total_clients / rate
         rng = random.Random(seed)
         cpu0 = time.process_time()
@@ -644,16 +647,67 @@ def pct(values: list[float], q: float) -> float:
     return s[min(len(s) - 1, round(q * (len(s) - 1)))] if s else float("nan")
 
 
+class Writer:
+    """Posts evaluations through the API at a steady rate while a phase runs: each one changes an expert's
+    success rate, so it moves the catalog generation and empties every worker's page cache."""
+
+    def __init__(self, api: str, token: str, expert_ids: list[int], per_second: float, seed: int) -> None:
+        self.api, self.token, self.ids, self.per_second = api, token, expert_ids, per_second
+        self.rng = random.Random(seed)
+        self.done = 0
+        self.errors: list[str] = []
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def stop(self) -> dict[str, Any]:
+        self._stop.set()
+        if self._thread:
+            self._thread.join(30)
+        out = {"writes": self.done, "write_errors": len(self.errors), "first_write_errors": self.errors[:3]}
+        self.done, self.errors = 0, []
+        return out
+
+    def _run(self) -> None:
+        import httpx
+
+        interval = 1.0 / self.per_second
+        due = time.monotonic()
+        with httpx.Client(timeout=30, headers={"Authorization": f"Bearer {self.token}"}) as client:
+            while not self._stop.is_set():
+                due += interval
+                expert_id = self.rng.choice(self.ids)
+                episodes = 20
+                body = {"suite": "bench", "task": "bench", "episodes": episodes, "successes": self.rng.randrange(episodes + 1),
+                        "job_id": uuid.uuid4().hex}
+                try:
+                    r = client.post(f"{self.api}/experts/{expert_id}/evaluations", json=body)
+                    if r.status_code == 201:
+                        self.done += 1
+                    else:
+                        self.errors.append(f"{r.status_code} {r.text[:200]}")
+                except httpx.HTTPError as exc:
+                    self.errors.append(repr(exc))
+                self._stop.wait(max(0.0, due - time.monotonic()))
+
+
 def run_phase(pool: ClientPool, server_pid: int, reqs: list[tuple[str, str, Any]], kind: str, seconds: float,
-              rate: float | None, seed: int) -> dict[str, Any]:
+              rate: float | None, seed: int, writer: Writer | None = None) -> dict[str, Any]:
     import psutil
 
     pool.run(reqs, kind, seconds, rate, seed)
+    if writer is not None:
+        writer.start()
     split = _connections_per_worker(server_pid, pool.port)
     cpu0, srv0, pg0 = psutil.cpu_times(), _tree_cpu(server_pid), _postgres_cpu()
     t0 = time.monotonic()
     results = pool.collect(seconds)
     wall = time.monotonic() - t0
+    writes = writer.stop() if writer is not None else None
     cpu1, srv1, pg1 = psutil.cpu_times(), _tree_cpu(server_pid), _postgres_cpu()
     busy = (sum(cpu1) - cpu1.idle - getattr(cpu1, "iowait", 0)) - (sum(cpu0) - cpu0.idle - getattr(cpu0, "iowait", 0))
     elapsed_cpu = sum(cpu1) - sum(cpu0)
@@ -680,11 +734,14 @@ def run_phase(pool: ClientPool, server_pid: int, reqs: list[tuple[str, str, Any]
 
     res: dict[str, Any] = {
         **stats(every),
-        "mode": "closed" if rate is None else "paced",
+        "mode": ("closed" if rate is None else "paced") + ("+writes" if writes is not None else ""),
+        **(writes or {}),
         "offered_rps": None if rate is None else round(rate, 1),
         "errors": len(errors),
         "first_errors": errors[:3],
         "checked_bodies": sum(r["checked"] for r in results),
+        # Answered from the replica's page cache (registry.catalog_cache), by the X-Coral-Cache header.
+        "cache_hit_share": round(sum(r["cache_hits"] for r in results) / max(1, len(every)), 3),
         # How the keep-alive connections landed on the uvicorn worker processes (accepted by whichever woke first).
         "connections_per_worker": split,
         "reconnects": sum(r["reconnects"] for r in results),
@@ -766,11 +823,12 @@ def _one_per_label(reqs: list[tuple[str, str, Any]]) -> list[tuple[str, str, Any
 
 
 # =========================================================================== one backend
-def bench_backend(backend: str, catalog: Path, work: Path, args: argparse.Namespace) -> dict[str, Any]:
+def bench_backend(backend: str, catalog: Path, work: Path, args: argparse.Namespace,
+                  server_env: dict[str, str] | None = None, label: str = "") -> dict[str, Any]:
     from registry import migrate
     from tests.support.server import LiveRegistry, TempPostgresDatabase
 
-    data = work / backend
+    data = work / (backend + (f"-{label}" if label else ""))
     data.mkdir(parents=True, exist_ok=True)
     sqlite_file = data / "coral.db"
     shutil.copyfile(catalog, sqlite_file)
@@ -795,7 +853,7 @@ def bench_backend(backend: str, catalog: Path, work: Path, args: argparse.Namesp
                         print(f"      {line}")
         if args.explain_only:
             return {"backend": backend, "phases": {}, "plans": plans}
-        env = {"CORAL_LOG_LEVEL": "warning"}
+        env = {"CORAL_LOG_LEVEL": "warning", **(server_env or {})}
         reg = stack.enter_context(LiveRegistry(data, database_url=database_url, env=env, workers=args.workers))
         server_pid = reg.proc.pid if reg.proc else 0
         pool = ClientPool("127.0.0.1", reg.port, args.clients, args.client_procs)
@@ -805,16 +863,23 @@ def bench_backend(backend: str, catalog: Path, work: Path, args: argparse.Namesp
                   min(3.0, args.seconds), None, args.seed)
         phases: dict[str, Any] = {}
 
-        def measured(kind: str, rate: float | None) -> dict[str, Any]:
+        writer = None
+        if args.writes_per_second > 0:
+            with contextlib.closing(sqlite3.connect(sqlite_file)) as conn:
+                live_ids = [i for (i,) in conn.execute("SELECT id FROM experts WHERE NOT yanked")]
+            writer = Writer(reg.api, reg.token("write"), live_ids, args.writes_per_second, args.seed)
+
+        def measured(kind: str, rate: float | None, with_writes: bool = False) -> dict[str, Any]:
             """The phase ``--repeats`` times; which run counts: see ``QUIET_OTHER_SHARE``."""
-            runs = [run_phase(pool, server_pid, reqs[kind], kind, args.seconds, rate, args.seed + i) for i in range(args.repeats)]
+            runs = [run_phase(pool, server_pid, reqs[kind], kind, args.seconds, rate, args.seed + i,
+                              writer if with_writes else None) for i in range(args.repeats)]
             for r in runs:
-                mode = "closed" if rate is None else f"paced at {rate:.0f}/s"
+                mode = ("closed" if rate is None else f"paced at {rate:.0f}/s") + (f"+{r['writes']}w" if with_writes else "")
                 print(f"  {kind:<9}{mode:<18}{r['rps']:>8.1f}{r['p50_ms']!s:>9}{r['p95_ms']!s:>9}{r['p99_ms']!s:>9}"
                       f"{r['errors']:>7}   client {r['cpu']['client_share']:.0%} server {r['cpu']['server_share']:.0%}"
                       f" pg {r['cpu']['postgres_share']:.0%} other {r['cpu']['other_share']:.0%}"
                       f" conns/worker {'+'.join(map(str, r['connections_per_worker']))}"
-                      f" load {r['cpu']['loadavg_1m']}", flush=True)
+                      f" load {r['cpu']['loadavg_1m']} cache hits {r['cache_hit_share']:.0%}", flush=True)
             # The worst p99 among the runs on a quiet machine (others under QUIET_OTHER_SHARE of the CPU);
             # if none was quiet, the least disturbed one, flagged.
             quiet = [r for r in runs if (r["cpu"]["other_share"] or 0.0) < QUIET_OTHER_SHARE]
@@ -832,6 +897,8 @@ def bench_backend(backend: str, catalog: Path, work: Path, args: argparse.Namesp
             phases[kind] = {"closed": closed}
             for fraction in args.fractions:
                 phases[kind][paced_mode(fraction)] = measured(kind, max(1.0, fraction * closed["rps"]))
+            if writer is not None:
+                phases[kind]["closed_writes"] = measured(kind, None, with_writes=True)
         health = reg.proc is not None and reg.proc.poll() is None
     base = phases["healthz"]
     for kind in KINDS[1:]:
@@ -842,7 +909,8 @@ def bench_backend(backend: str, catalog: Path, work: Path, args: argparse.Namesp
                 "p99_ratio": round(r["p99_ms"] / b["p99_ms"], 2) if b["p99_ms"] else None,
             }
             r["p99_under_50ms"] = bool(r["p99_ms"] is not None and r["p99_ms"] < 50 and r["errors"] == 0)
-    return {"backend": backend, "server_alive_after": health, "phases": phases, "plans": plans}
+    return {"backend": backend, "variant": label or "default", "server_env": env, "server_alive_after": health,
+            "phases": phases, "plans": plans}
 
 
 def paced_mode(fraction: float) -> str:
@@ -870,7 +938,27 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="smoke size: --experts 2000 --seconds 2")
     ap.add_argument("--work-dir", type=Path, help="keep data dirs and server logs here (default: a temp dir, removed)")
     ap.add_argument("--out", type=Path)
+    ap.add_argument("--writes-per-second", type=float, default=0.0,
+                    help="also run each kind closed-loop while evaluations are posted at this rate (each one empties "
+                         "the page caches)")
+    ap.add_argument("--server-env", action="append", default=[], metavar="CORAL_X=V",
+                    help="environment of the measured `coral serve` (repeat for several)")
+    ap.add_argument("--baseline-env", action="append", default=[], metavar="CORAL_X=V",
+                    help="also measure, first and in the same run, a `coral serve` with these variables (e.g. "
+                         "CORAL_HTTP_PARSER=h11), and print the ratios against it")
     args = ap.parse_args(argv)
+
+    def env_pairs(items: list[str], flag: str) -> dict[str, str]:
+        out = {}
+        for item in items:
+            key, sep, value = item.partition("=")
+            if not sep or not key.startswith("CORAL_"):
+                ap.error(f"{flag} {item!r}: give CORAL_NAME=value")
+            out[key] = value
+        return out
+
+    args.server_env_map = env_pairs(args.server_env, "--server-env")
+    args.baseline_env_map = env_pairs(args.baseline_env, "--baseline-env")
     if args.explain_only:
         args.explain = True
     if args.quick:
@@ -921,7 +1009,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"\n{backend}: {args.experts} experts, coral serve --workers {args.workers}, {args.clients} clients in "
                   f"{args.client_procs} processes, {args.seconds:g}s per phase", flush=True)
             print(f"  {'kind':<9}{'mode':<18}{'rps':>8}{'p50 ms':>9}{'p95 ms':>9}{'p99 ms':>9}{'errors':>7}")
-            results.append(bench_backend(backend, catalog, work, args))
+            if args.baseline_env_map:
+                print(f"  baseline: {' '.join(f'{k}={v}' for k, v in args.baseline_env_map.items())}", flush=True)
+                results.append(bench_backend(backend, catalog, work, args, args.baseline_env_map, "baseline"))
+                print("  measured: " + (" ".join(f"{k}={v}" for k, v in args.server_env_map.items()) or "defaults"), flush=True)
+            results.append(bench_backend(backend, catalog, work, args, args.server_env_map))
     doc = {
         "benchmark": "lookup_scale",
         "command": "benchmarks/lookup_scale.py " + " ".join(argv if argv is not None else sys.argv[1:]),
@@ -944,10 +1036,12 @@ def main(argv: list[str] | None = None) -> int:
                     "loadavg_before": [round(x, 2) for x in load0], "loadavg_after": [round(x, 2) for x in os.getloadavg()]},
         "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "results": results,
+        "server_env": args.server_env_map,
+        "baseline_env": args.baseline_env_map,
     }
     if args.explain_only:
         return 0
-    modes = ["closed", *(paced_mode(f) for f in args.fractions)]
+    modes = ["closed", *(paced_mode(f) for f in args.fractions), *(["closed_writes"] if args.writes_per_second > 0 else [])]
     print("\nsummary: rps / p99 ms (target p99 < 50 ms)")
     print(f"  {'backend':<11}{'kind':<10}" + "".join(f"{m:>20}" for m in modes))
     for r in results:
@@ -958,7 +1052,21 @@ def main(argv: list[str] | None = None) -> int:
                 met = "" if kind == "healthz" else (" ok" if ph["p99_under_50ms"] else " no")
                 mark = "*" if ph.get("disturbed") else ""
                 cells.append(f"{ph['rps']:>8} / {ph['p99_ms']!s:>7}{mark}{met:>3}")
-            print(f"  {r['backend']:<11}{kind:<10}" + "".join(f"{c:>20}" for c in cells))
+            name = r["backend"] + ("[base]" if r.get("variant") == "baseline" else "")
+            print(f"  {name:<11}{kind:<10}" + "".join(f"{c:>20}" for c in cells))
+    pairs = [(b, r) for b in results for r in results
+             if b.get("variant") == "baseline" and r.get("variant") == "default" and b["backend"] == r["backend"]]
+    if pairs:
+        print("\nagainst the baseline in this run: rps ratio / p99 ratio (measured / baseline)")
+        for b, r in pairs:
+            for kind in KINDS:
+                cells = []
+                for m in modes:
+                    x, y = r["phases"][kind][m], b["phases"][kind][m]
+                    rps = x["rps"] / y["rps"] if y["rps"] else float("nan")
+                    p99 = x["p99_ms"] / y["p99_ms"] if y["p99_ms"] else float("nan")
+                    cells.append(f"{rps:>7.2f}x / {p99:>5.2f}x")
+                print(f"  {r['backend']:<11}{kind:<10}" + "".join(f"{c:>20}" for c in cells))
     if any(ph.get("disturbed") for r in results for k in KINDS for ph in r["phases"][k].values()):
         print(f"  * every run of that phase shared the machine with other work (>= {QUIET_OTHER_SHARE:.0%} of the CPU)")
     out_path.parent.mkdir(parents=True, exist_ok=True)

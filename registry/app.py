@@ -16,6 +16,7 @@ import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
+import anyio.to_thread
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import RedirectResponse
@@ -28,6 +29,7 @@ from registry.api.errors import install_error_handlers
 from registry.api.limits import BodyLimitMiddleware, HeaderLimitMiddleware
 from registry.api.routes import build_api_router
 from registry.api.routes.health import router as health_router
+from registry.catalog_cache import GenerationReader, PageCache
 from registry.db import Database
 from registry.schemas import API_PREFIX
 from registry.settings import Settings
@@ -93,12 +95,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     db = Database(settings)
     store = open_store(settings)
 
+    generations = GenerationReader(settings.database_url)
+
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         if settings.migrate_on_start:
             migrate.upgrade(settings.database_url)
+        anyio.to_thread.current_default_thread_limiter().total_tokens = settings.threads
         freeze_startup_objects()
         yield
+        await generations.aclose()
         db.dispose()
 
     app = RegistryApp(
@@ -112,6 +118,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.db = db
     app.state.store = store
+    app.state.page_cache = PageCache(settings.list_cache_bytes)
+    app.state.generations = generations
     install_error_handlers(app)
     upload_path = f"{API_PREFIX}/experts"
     app.add_middleware(

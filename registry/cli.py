@@ -59,6 +59,17 @@ def _redact(url: str) -> str:
     return make_url(url).render_as_string(hide_password=True)
 
 
+def _http_protocol(parser: str) -> Any:
+    """httptools with the head bounded (registry.api.protocol), or h11 where asked or httptools is missing."""
+    if parser == "httptools":
+        try:
+            from registry.api.protocol import BoundedHttpToolsProtocol
+        except ImportError:  # uvicorn without its [standard] extra
+            return "h11"
+        return BoundedHttpToolsProtocol
+    return "h11"
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -85,8 +96,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         port=settings.port,
         workers=settings.workers,
         log_level=settings.log_level,
-        # h11, not httptools: only h11 bounds the request head (httptools buffers any size).
-        http="h11",
+        http=_http_protocol(settings.http_parser),
         h11_max_incomplete_event_size=settings.max_http_header_bytes,
         timeout_graceful_shutdown=10,
         server_header=False,

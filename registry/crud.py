@@ -11,7 +11,7 @@ import base64
 import binascii
 import functools
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from typing import Any
@@ -222,7 +222,7 @@ def _sort_spec(key: str) -> tuple[Any, str]:
     return specs[key]
 
 
-def _sort_value(expert: Expert, key: str) -> Any:
+def _sort_value(expert: Any, key: str) -> Any:
     if key == "instruction":
         return expert.normalized_instruction
     if key == "success_rate":
@@ -285,12 +285,47 @@ def list_experts(
     with_count: bool = True,
 ) -> tuple[list[Expert], int, str | None]:
     """One page of experts (keyset pagination on (sort key, id)), the total count, and the next cursor."""
+    return _list_experts(session, filters=filters, sort=sort, limit=limit, cursor=cursor, with_count=with_count,
+                         stmt=select(Expert), scalars=True)
+
+
+#: The columns of ``ExpertPublic`` (all of ``experts``), for the list route's rows without ORM objects.
+EXPERT_COLUMNS = tuple(Expert.__table__.c)
+
+
+def list_expert_rows(
+    session: Session,
+    *,
+    filters: ExpertFilters,
+    sort: str = "-created_at",
+    limit: int = DEFAULT_LIMIT,
+    cursor: str | None = None,
+    count: Callable[[], int] | None = None,
+) -> tuple[list[Any], int, str | None]:
+    """``list_experts`` as SQLAlchemy Core rows (attribute access by column name; several times cheaper
+    than ORM objects for a page of 500). ``count``, when given, replaces the COUNT query (a cached count)."""
+    return _list_experts(session, filters=filters, sort=sort, limit=limit, cursor=cursor, with_count=True,
+                         stmt=select(*EXPERT_COLUMNS), scalars=False, count=count)
+
+
+def _list_experts(
+    session: Session,
+    *,
+    filters: ExpertFilters,
+    sort: str,
+    limit: int,
+    cursor: str | None,
+    with_count: bool,
+    stmt: Any,
+    scalars: bool,
+    count: Callable[[], int] | None = None,
+) -> tuple[list[Any], int, str | None]:
     _check_limit(limit)
     descending = sort.startswith("-")
     key = sort.lstrip("-")
     expr, kind = _sort_spec(key)
     conds = expert_conditions(filters)
-    stmt = select(Expert).where(*conds)
+    stmt = stmt.where(*conds)
     if cursor:
         value, last_id = decode_cursor(cursor, [kind, "int"])
         # "after (value, last_id)", with the bound on the sort key alone stated separately: the planners
@@ -301,18 +336,30 @@ def list_experts(
         else:
             stmt = stmt.where(expr >= value, or_(expr > value, Expert.id > last_id))
     order = (expr.desc(), Expert.id.desc()) if descending else (expr.asc(), Expert.id.asc())
-    rows = list(session.scalars(stmt.order_by(*order).limit(limit + 1)))
-    if not with_count:
-        count = -1
-    elif cursor is None and len(rows) <= limit:
-        count = len(rows)  # the first page holds every match: no COUNT query (the exact-lookup fast path)
+    page = stmt.order_by(*order).limit(limit + 1)
+    rows: list[Any]
+    if scalars:
+        rows = list(session.scalars(page))
     else:
-        count = _count_experts(session, filters, conds)
+        rows = list(session.execute(page).all())
+    if not with_count:
+        total = -1
+    elif cursor is None and len(rows) <= limit:
+        total = len(rows)  # the first page holds every match: no COUNT query (the exact-lookup fast path)
+    elif count is not None:
+        total = count()
+    else:
+        total = _count_experts(session, filters, conds)
     nxt = None
     if len(rows) > limit:
         last = rows[limit - 1]
         nxt = encode_cursor([_sort_value(last, key), last.id])
-    return rows[:limit], count, nxt
+    return rows[:limit], total, nxt
+
+
+def count_experts(session: Session, *, filters: ExpertFilters) -> int:
+    """How many experts ``filters`` match (the ``count`` of a list)."""
+    return _count_experts(session, filters, expert_conditions(filters))
 
 
 def _count_experts(session: Session, filters: ExpertFilters, conds: list[ColumnElement[bool]]) -> int:

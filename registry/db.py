@@ -56,7 +56,8 @@ def _on_sqlite_connect(dbapi_connection: sqlite3.Connection, _record: Any) -> No
 
 def _on_sqlite_begin(conn: Any) -> None:
     immediate = conn.get_execution_options().get(WRITE_OPTION, False)
-    conn.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
+    # On the DBAPI connection: through exec_driver_sql this was 8% of a lookup's CPU (py-spy, lookup_scale).
+    conn.connection.driver_connection.execute("BEGIN IMMEDIATE" if immediate else "BEGIN")
 
 
 def make_engine(url: str, *, pool_size: int = 10, max_overflow: int = 20, pool_timeout: float = 30.0) -> Engine:
@@ -73,7 +74,7 @@ def make_engine(url: str, *, pool_size: int = 10, max_overflow: int = 20, pool_t
             # connection; a bounded pool then starved readers into "QueuePool limit reached" 500s
             # under load (benchmarks/load.py, 200 clients). SQLite connections are only file handles.
             pool_size=pool_size,
-            max_overflow=-1,
+            max_overflow=-1,  # connections over pool_size are closed on return: pool_size must cover the threads
         )
         event.listen(engine, "connect", _on_sqlite_connect)
         event.listen(engine, "begin", _on_sqlite_begin)
@@ -93,9 +94,12 @@ class Database:
 
     def __init__(self, settings: Settings) -> None:
         self.url = settings.database_url
+        sqlite = make_url(self.url).get_backend_name() == "sqlite"
         self.engine = make_engine(
             self.url,
-            pool_size=settings.db_pool_size,
+            # SQLite: one kept connection per thread (a file handle each). With fewer, every request past
+            # pool_size opened and closed a connection and ran the PRAGMAs (py-spy: 17% of a lookup's CPU).
+            pool_size=max(settings.db_pool_size, settings.threads) if sqlite else settings.db_pool_size,
             max_overflow=settings.db_max_overflow,
             pool_timeout=settings.db_pool_timeout_seconds,
         )

@@ -245,3 +245,22 @@ class UploadIntent(Base):
     started_at: Mapped[datetime] = mapped_column(default=utcnow)
     #: Past this the intent is stale (its uploader crashed): gc deletes it and stops protecting its blob.
     expires_at: Mapped[datetime] = mapped_column()
+
+
+class CatalogState(Base):
+    """One row: the catalog's generation, moved by the database itself on every change (migration 0006).
+
+    Triggers on ``experts``, ``expert_tags``, ``evaluations`` and ``backbones`` add one to
+    ``generation`` in the writing transaction, whatever code writes (the API, ``coral fsck --repair``,
+    ``coral restore``, a hand-written ``UPDATE``). A reader that sees generation *g* sees the
+    catalog as it was at *g*, so what it computed from the catalog can be kept under *g* and served
+    again while the generation stands (``registry.catalog_cache``). It only ever grows: not catalog
+    content, so ``coral backup`` does not archive it and ``coral restore`` (whose inserts fire the
+    triggers) never sets it back.
+    """
+
+    __tablename__ = "catalog_state"
+    __table_args__ = ({"info": {"catalog": False}},)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=False)
+    generation: Mapped[int] = mapped_column(BigInteger, default=0, server_default="0")

@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Sequence
 from datetime import datetime
 from typing import Annotated, Any, Generic, Literal, TypeVar
 
+import pydantic_core
 from pydantic import (
     BaseModel,
     BeforeValidator,
@@ -137,6 +139,23 @@ class ExpertPublic(BaseModel):
 
 
 ExpertList = ListPage[ExpertPublic]
+#: ExpertPublic's fields that are columns of ``experts`` (all but the computed ``file_url``), in order.
+_EXPERT_COLUMN_FIELDS = tuple(ExpertPublic.model_fields)
+
+
+def expert_page_json(rows: Sequence[Any], count: int, next_cursor: str | None) -> bytes:
+    """The JSON of ``ExpertList`` for rows with ExpertPublic's fields as attributes (Core rows of ``experts``).
+
+    The same bytes as ``ExpertList(...).model_dump_json()`` (``tests/registry/test_catalog_cache.py``
+    compares them), without validating each row again: the rows come from our own typed columns, and
+    validating a page of 500 cost more than reading it.
+    """
+    data = []
+    for row in rows:
+        item = {name: getattr(row, name) for name in _EXPERT_COLUMN_FIELDS}
+        item["file_url"] = f"{API_PREFIX}/experts/{item['id']}/file"
+        data.append(item)
+    return pydantic_core.to_json({"data": data, "count": count, "next": next_cursor})
 ExpertSort = Literal[
     "created_at", "-created_at", "name", "-name", "instruction", "-instruction", "size_bytes", "-size_bytes",
     "version", "-version", "success_rate", "-success_rate", "id", "-id",

@@ -46,7 +46,7 @@ CORAL_DASHBOARD_POLL_MS     dashboard change-token poll interval (>= 250)       
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
@@ -76,6 +76,8 @@ class Settings(BaseSettings):
     max_metadata_bytes: int = 64 * 1024
     max_json_bytes: int = 1024 * 1024
     max_http_header_bytes: int = 64 * 1024
+    #: HTTP/1.1 parser of ``coral serve``: httptools (C, bounded by ``registry.api.protocol``) or h11 (pure Python).
+    http_parser: Literal["httptools", "h11"] = "httptools"
     require_read_token: bool = False
     storage_budget_bytes: int = 4 * GB
     cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
@@ -110,6 +112,12 @@ class Settings(BaseSettings):
     zero_copy_downloads: bool = True
     #: A download whose client accepts no byte for this long is dropped (frees its thread and file).
     download_stall_seconds: float = Field(default=60.0, gt=0)
+    #: Bytes of ``GET /experts`` pages each worker process keeps for the current catalog generation
+    #: (``registry.catalog_cache``); 0 turns the cache off.
+    list_cache_bytes: int = 64 * 1024 * 1024
+    #: Threads per worker process for sync routes and database work (anyio's pool; SQLite keeps this many
+    #: connections open so none is opened per request).
+    threads: int = Field(default=40, ge=1, le=1024)
     #: Milliseconds between the dashboard's change-token polls.
     dashboard_poll_ms: int = Field(default=5000, ge=250)
 
@@ -121,6 +129,7 @@ class Settings(BaseSettings):
         "max_http_header_bytes",
         "storage_budget_bytes",
         "s3_part_bytes",
+        "list_cache_bytes",
         mode="before",
     )
     @classmethod

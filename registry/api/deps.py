@@ -1,6 +1,7 @@
 """FastAPI dependencies as ``Annotated`` aliases (full-stack-fastapi-template style).
 
-* ``SettingsDep``, ``DatabaseDep``, ``StoreDep``: the process-wide objects ``create_app`` put on ``app.state``.
+* ``SettingsDep``, ``DatabaseDep``, ``StoreDep``, ``PageCacheDep``, ``GenerationDep``: the process-wide
+  objects ``create_app`` put on ``app.state`` (the last two: ``registry.catalog_cache``).
 * ``SessionDep``: a read session (deferred transaction). ``WriteSessionDep``: a
   session whose transaction takes the write lock up front (``BEGIN IMMEDIATE``
   on SQLite, see ``registry.db``). Routes commit explicitly before answering,
@@ -26,6 +27,7 @@ from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from registry.auth import Principal, authenticate, require_scope
+from registry.catalog_cache import GenerationReader, PageCache
 from registry.db import Database
 from registry.settings import Settings
 from registry.store import BlobStore
@@ -51,7 +53,19 @@ async def get_store(request: Request) -> BlobStore:
     return store
 
 
+async def get_page_cache(request: Request) -> PageCache:
+    cache: PageCache = request.app.state.page_cache
+    return cache
+
+
+async def get_generations(request: Request) -> GenerationReader:
+    reader: GenerationReader = request.app.state.generations
+    return reader
+
+
 SettingsDep = Annotated[Settings, Depends(get_settings)]
+PageCacheDep = Annotated[PageCache, Depends(get_page_cache)]
+GenerationDep = Annotated[GenerationReader, Depends(get_generations)]
 DatabaseDep = Annotated[Database, Depends(get_db)]
 StoreDep = Annotated[BlobStore, Depends(get_store)]
 

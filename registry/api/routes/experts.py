@@ -11,10 +11,13 @@ from fastapi import APIRouter, Path, Query, Request, Response, status
 from fastapi.responses import JSONResponse, RedirectResponse, StreamingResponse
 from starlette.concurrency import run_in_threadpool
 
+from manager.text import normalize_instruction
 from registry import crud, intents
 from registry.api.deps import (
     AdminDep,
     DatabaseDep,
+    GenerationDep,
+    PageCacheDep,
     ReadDep,
     SessionDep,
     SessionReleasingRoute,
@@ -26,9 +29,11 @@ from registry.api.deps import (
 from registry.api.multipart import receive_upload
 from registry.api.routes import responses
 from registry.api.zerocopy import FileRangeResponse
+from registry.catalog_cache import Page, PageCache, read_generation
+from registry.db import Database
 from registry.errors import BlobMissingError
 from registry.gc import delete_blob_if_unused
-from registry.schemas import ExpertList, ExpertPublic, ExpertSort
+from registry.schemas import ExpertList, ExpertPublic, ExpertSort, expert_page_json
 from registry.uploads import ingest
 
 log = logging.getLogger("registry.upload")
@@ -109,9 +114,19 @@ async def upload_expert(
     return JSONResponse(body, status_code=code, headers=headers)
 
 
-@router.get("", response_model=ExpertList, responses=responses(401, 422))
-def list_experts(
-    session: SessionDep,
+@router.get(
+    "",
+    response_model=ExpertList,
+    responses={
+        **responses(401, 422),
+        304: {"description": "If-None-Match matched the page's ETag: the catalog has not changed that page."},
+    },
+)
+async def list_experts(
+    request: Request,
+    db: DatabaseDep,
+    cache: PageCacheDep,
+    generations: GenerationDep,
     _: ReadDep,
     backbone_hash: Annotated[str | None, Query(pattern=r"^[0-9a-fA-F]{64}$")] = None,
     instruction: Annotated[
@@ -126,19 +141,57 @@ def list_experts(
     sort: ExpertSort = "-created_at",
     limit: Annotated[int, Query(ge=1, le=crud.MAX_LIMIT)] = crud.DEFAULT_LIMIT,
     cursor: Annotated[str | None, Query(max_length=2000)] = None,
-) -> ExpertList:
+) -> Response:
+    """A page of experts, newest first by default; the ETag changes only when the catalog does.
+
+    Pages are kept per catalog generation (``registry.catalog_cache``): a repeated query reads one
+    counter and sends bytes it already has; any write to the catalog moves the counter first.
+    """
     filters = crud.ExpertFilters(
-        backbone_hash=backbone_hash,
-        instruction=instruction,
+        backbone_hash=backbone_hash.lower() if backbone_hash else None,
+        instruction=None if instruction is None else normalize_instruction(instruction),
         q=q,
         tags=tuple(tag or ()),
         min_success_rate=min_success_rate,
         include_yanked=include_yanked,
         latest=latest,
-        sha256=sha256,
+        sha256=sha256.lower() if sha256 else None,
     )
-    rows, count, nxt = crud.list_experts(session, filters=filters, sort=sort, limit=limit, cursor=cursor)
-    return ExpertList(data=[ExpertPublic.model_validate(r) for r in rows], count=count, next=nxt)
+    key = (filters, sort, limit, cursor)
+    generation = await generations.current() if cache.max_bytes else None
+    page = cache.page(generation, key) if generation is not None else None
+    served = "hit"
+    if page is None:
+        served = "miss"
+        page = await run_in_threadpool(_compute_page, db, cache, filters, sort, limit, cursor)
+    # X-Coral-Cache: whether this replica had the page (benchmarks count it; a proxy may ignore it).
+    headers = {"ETag": page.etag, "Cache-Control": "no-cache", "X-Coral-Cache": served}
+    inm = request.headers.get("if-none-match")
+    if inm is not None and _etag_matches(inm, page.etag):
+        return Response(status_code=status.HTTP_304_NOT_MODIFIED, headers=headers)
+    return Response(page.body, media_type="application/json", headers=headers)
+
+
+def _compute_page(
+    db: Database, cache: PageCache, filters: crud.ExpertFilters, sort: str, limit: int, cursor: str | None
+) -> Page:
+    """One read transaction: the generation first, then rows and count as new as it (registry.catalog_cache)."""
+    with db.read() as session:
+        generation = read_generation(session) if cache.max_bytes else None
+
+        def count() -> int:
+            if generation is not None and (hit := cache.count(generation, filters)) is not None:
+                return hit
+            n = crud.count_experts(session, filters=filters)
+            if generation is not None:
+                cache.put_count(generation, filters, n)
+            return n
+
+        rows, total, nxt = crud.list_expert_rows(session, filters=filters, sort=sort, limit=limit, cursor=cursor, count=count)
+    page = Page.of(expert_page_json(rows, total, nxt))
+    if generation is not None:
+        cache.put_page(generation, (filters, sort, limit, cursor), page)
+    return page
 
 
 @router.get("/{expert_id}", response_model=ExpertPublic, responses=responses(401, 404, 422))

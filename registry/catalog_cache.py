@@ -1,0 +1,230 @@
+"""Pages of ``GET /experts`` kept per catalog generation, and the generation read without a thread.
+
+Why: at 100,000 experts a filtered first page or a cursor page spent most of its time counting the
+~40,000 matches again for every request (``benchmarks/lookup_scale.py``), and every lookup paid a
+worker-thread hop, an ORM session and pydantic validation, though the catalog changes far less often
+than robots read it. The database says when it changed: ``catalog_state.generation``, moved by
+triggers on every write (migration 0006, :class:`registry.models.CatalogState`).
+
+How a lookup runs (``registry.api.routes.experts.list_experts``)::
+
+    request ──► generation g, read on the event loop (GenerationReader: SQLite directly,
+    │           PostgreSQL on one async connection, batched; None if it cannot say)
+    ├─ PageCache has (g, query) ──► its bytes (and ETag); If-None-Match ──► 304
+    └─ else, in a worker thread, one read transaction:
+           generation g' (>= g) first ──► rows (SQLAlchemy Core, no ORM objects) ──► count
+           (PageCache keeps counts per (g', filters): later pages and other sorts skip it)
+           ──► JSON bytes ──► PageCache under (g', query)
+
+Why it is exact: a reader that reads generation g' and then the rows in one snapshot (SQLite) or
+the generation first and the rows after (PostgreSQL READ COMMITTED) got rows at least as new as
+g'. A write moves the generation in its own transaction, so no page computed before it is served
+after it commits: every later request reads a newer generation and misses. The cache holds one
+generation at a time; the first page of a newer one empties it. Bounded by ``CORAL_LIST_CACHE_BYTES``
+per worker process (least recently used out first); 0 turns it off.
+
+The ETag of a page is the sha256 of its bytes (strong: the same generation and query give the same
+bytes on every worker and replica).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import logging
+import sqlite3
+import threading
+from collections import OrderedDict
+from collections.abc import Hashable
+from dataclasses import dataclass
+from typing import Any
+
+from sqlalchemy.engine import make_url
+from sqlalchemy.orm import Session
+
+log = logging.getLogger("registry.catalog_cache")
+
+GENERATION_SQL = "SELECT generation FROM catalog_state WHERE id = 1"
+#: A generation read that takes longer than this is given up (the request then reads it in its thread).
+READ_TIMEOUT_SECONDS = 2.0
+
+
+def read_generation(session: Session) -> int | None:
+    """The generation inside ``session``'s transaction (None on a schema older than 0006)."""
+    # On the session's connection, not through the ORM: a third of the cost, and the same transaction.
+    value = session.connection().exec_driver_sql(GENERATION_SQL).scalar()
+    return None if value is None else int(value)
+
+
+@dataclass(frozen=True)
+class Page:
+    body: bytes
+    etag: str
+
+    @classmethod
+    def of(cls, body: bytes) -> Page:
+        return cls(body, '"' + hashlib.sha256(body).hexdigest()[:32] + '"')
+
+
+class PageCache:
+    """One generation's pages (by query) and counts (by filters); thread-safe, bounded in bytes."""
+
+    def __init__(self, max_bytes: int) -> None:
+        self.max_bytes = max_bytes
+        self._lock = threading.Lock()
+        self._generation: int | None = None
+        self._pages: OrderedDict[Hashable, Page] = OrderedDict()
+        self._counts: dict[Hashable, int] = {}
+        self._bytes = 0
+        self.hits = self.misses = 0
+
+    def _at(self, generation: int) -> bool:
+        """Move to ``generation`` if it is newer (dropping the older one); False if it is older."""
+        if self._generation is None or generation > self._generation:
+            self._generation = generation
+            self._pages.clear()
+            self._counts.clear()
+            self._bytes = 0
+        return generation == self._generation
+
+    def page(self, generation: int, key: Hashable) -> Page | None:
+        with self._lock:
+            if generation != self._generation:
+                self.misses += 1
+                return None
+            page = self._pages.get(key)
+            if page is None:
+                self.misses += 1
+                return None
+            self._pages.move_to_end(key)
+            self.hits += 1
+            return page
+
+    def put_page(self, generation: int, key: Hashable, page: Page) -> None:
+        size = len(page.body) + 200
+        if size > self.max_bytes:
+            return
+        with self._lock:
+            if not self._at(generation):
+                return
+            old = self._pages.pop(key, None)
+            if old is not None:
+                self._bytes -= len(old.body) + 200
+            self._pages[key] = page
+            self._bytes += size
+            while self._bytes > self.max_bytes and self._pages:
+                _, dropped = self._pages.popitem(last=False)
+                self._bytes -= len(dropped.body) + 200
+
+    def count(self, generation: int, key: Hashable) -> int | None:
+        with self._lock:
+            return self._counts.get(key) if generation == self._generation else None
+
+    def put_count(self, generation: int, key: Hashable, count: int) -> None:
+        with self._lock:
+            if self._at(generation):
+                if len(self._counts) > 100_000:  # distinct filter sets, not pages: a bound against abuse only
+                    self._counts.clear()
+                self._counts[key] = count
+
+    def stats(self) -> dict[str, Any]:
+        with self._lock:
+            return {"generation": self._generation, "pages": len(self._pages), "bytes": self._bytes,
+                    "counts": len(self._counts), "hits": self.hits, "misses": self.misses}
+
+
+class GenerationReader:
+    """Reads ``catalog_state.generation`` from the event loop, with no worker thread.
+
+    SQLite: a plain query on a connection of its own (WAL: a reader takes no lock a writer holds;
+    ``busy_timeout`` 0, so it never sleeps on the loop: if SQLite is busy it answers None).
+    PostgreSQL: one autocommit ``psycopg.AsyncConnection`` per worker process. Requests that arrive
+    while a read is in flight wait for the *next* read, which starts after they arrived, so every
+    request gets a generation at least as new as its own arrival; one round trip then serves them all.
+
+    ``current()`` returns None whenever it cannot say (no such table yet, a connection error, a
+    timeout): the caller then takes the path that reads the generation in its own transaction.
+    """
+
+    def __init__(self, database_url: str) -> None:
+        self.url = make_url(database_url)
+        self.backend = self.url.get_backend_name()
+        self._sqlite: sqlite3.Connection | None = None
+        self._pg: Any = None
+        self._waiters: list[asyncio.Future[int | None]] = []
+        self._pumping = False
+        self._task: asyncio.Task[None] | None = None
+        self._closed = False
+
+    # ------------------------------------------------------------------ SQLite
+    def _sqlite_read(self) -> int | None:
+        if self._sqlite is None:
+            path = self.url.database
+            if not path or path == ":memory:" or self.url.query.get("mode") == "memory":
+                return None
+            conn = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
+            conn.execute("PRAGMA busy_timeout=0")
+            self._sqlite = conn
+        try:
+            row = self._sqlite.execute(GENERATION_SQL).fetchone()
+        except sqlite3.Error:
+            return None
+        return None if row is None else int(row[0])
+
+    # ------------------------------------------------------------------ PostgreSQL
+    async def _pg_read(self) -> int | None:
+        import psycopg
+
+        if self._pg is None or self._pg.closed:
+            conninfo = self.url.set(drivername="postgresql").render_as_string(hide_password=False)
+            self._pg = await psycopg.AsyncConnection.connect(conninfo, autocommit=True, connect_timeout=5)
+        cur = await self._pg.execute(GENERATION_SQL)
+        row = await cur.fetchone()
+        return None if row is None else int(row[0])
+
+    async def _pump(self) -> None:
+        self._pumping = True
+        try:
+            while self._waiters:
+                batch, self._waiters = self._waiters, []
+                try:
+                    value: int | None = await asyncio.wait_for(self._pg_read(), READ_TIMEOUT_SECONDS)
+                except Exception as exc:
+                    log.warning("catalog generation read failed (%s); lookups read it in their transaction", exc)
+                    value = None
+                    await self._drop_pg()
+                for fut in batch:
+                    if not fut.done():
+                        fut.set_result(value)
+        finally:
+            self._pumping = False
+
+    async def _drop_pg(self) -> None:
+        conn, self._pg = self._pg, None
+        if conn is not None:
+            try:
+                await conn.close()
+            except Exception:
+                pass
+
+    # ------------------------------------------------------------------ public
+    async def current(self) -> int | None:
+        if self._closed:
+            return None
+        if self.backend == "sqlite":
+            return self._sqlite_read()
+        if self.backend != "postgresql":
+            return None
+        fut: asyncio.Future[int | None] = asyncio.get_running_loop().create_future()
+        self._waiters.append(fut)
+        if not self._pumping:
+            self._pumping = True  # before the task runs: the next arrival must not start a second one
+            self._task = asyncio.get_running_loop().create_task(self._pump())
+        return await fut
+
+    async def aclose(self) -> None:
+        self._closed = True
+        if self._sqlite is not None:
+            self._sqlite.close()
+            self._sqlite = None
+        await self._drop_pg()
