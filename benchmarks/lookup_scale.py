@@ -311,10 +311,12 @@ def copy_sqlite_to(src_url: str, dst_url: str) -> None:
     try:
         with src.connect() as s, dst.begin() as d:
             for table in Base.metadata.sorted_tables:  # parents before children
+                if table.name == "catalog_state":
+                    continue  # the migration's own row; the copy's inserts move it
                 result = s.execution_options(yield_per=5000).execute(select(table))
                 for chunk in result.mappings().partitions(5000):
                     d.execute(table.insert(), [dict(r) for r in chunk])
-                if "id" in table.c:
+                if "id" in table.c and table.c.id.autoincrement is not False:
                     top = d.scalar(select(func.max(table.c.id)))
                     if top:
                         d.execute(text(f"SELECT setval(pg_get_serial_sequence('{table.name}', 'id'), {int(top)})"))

@@ -20,6 +20,7 @@ import anyio.to_thread
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import RedirectResponse
+from sqlalchemy import inspect
 from starlette.types import Receive, Scope, Send
 
 import registry
@@ -102,6 +103,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if settings.migrate_on_start:
             migrate.upgrade(settings.database_url)
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.threads
+        if app.state.page_cache.max_bytes and not inspect(db.engine).has_table("catalog_state"):
+            # A schema older than 0006 (CORAL_MIGRATE_ON_START=0): no generation, so no page may be kept.
+            log.warning("the catalog has no catalog_state table (schema older than 0006): GET /experts pages "
+                        "are not cached; run `coral db upgrade` to enable the cache")
+            app.state.page_cache = PageCache(0)
         freeze_startup_objects()
         yield
         await generations.aclose()

@@ -60,7 +60,7 @@ def _on_sqlite_begin(conn: Any) -> None:
     conn.connection.driver_connection.execute("BEGIN IMMEDIATE" if immediate else "BEGIN")
 
 
-def make_engine(url: str, *, pool_size: int = 10, max_overflow: int = 20, pool_timeout: float = 30.0) -> Engine:
+def make_engine(url: str, *, pool_size: int = 10, max_overflow: int = 0, pool_timeout: float = 30.0) -> Engine:
     """An engine with the pragmas or pool settings this module's docstring explains."""
     backend = make_url(url).get_backend_name()
     if backend == "sqlite":

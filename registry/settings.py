@@ -17,14 +17,17 @@ CORAL_MAX_UPLOAD_BYTES      largest expert file accepted (413 above)            
 CORAL_MAX_HEADER_BYTES      largest safetensors JSON header accepted              8MiB
 CORAL_MAX_METADATA_BYTES    largest multipart ``metadata`` part accepted          64KiB
 CORAL_MAX_JSON_BYTES        largest JSON request body (backbones, evaluations)    1MiB
-CORAL_MAX_HTTP_HEADER_BYTES largest HTTP request head (h11) accepted              64KiB
+CORAL_MAX_HTTP_HEADER_BYTES largest HTTP request head accepted (431 above)       64KiB
 CORAL_REQUIRE_READ_TOKEN    1: reads need a token with scope read                 0
 CORAL_STORAGE_BUDGET_BYTES  default storage budget per backbone (stats, pages)    4GB
 CORAL_CORS_ORIGINS          comma-separated allowed origins; empty: CORS off      (empty)
 CORAL_GC_GRACE_SECONDS      ``coral gc`` keeps blobs/temp files younger than this 3600
 CORAL_UPLOAD_INTENT_TTL_SECONDS  an upload's intent protects its blob this long   21600
 CORAL_DB_POOL_SIZE          PostgreSQL pool size per worker                       10
-CORAL_DB_MAX_OVERFLOW       PostgreSQL extra connections under load               20
+CORAL_DB_MAX_OVERFLOW       PostgreSQL extra connections under load               0
+CORAL_HTTP_PARSER           httptools (bounded head) or h11                       httptools
+CORAL_LIST_CACHE_BYTES      GET /experts pages kept per worker and generation     64MiB
+CORAL_THREADS               threads per worker for sync routes and the database   40
 CORAL_DB_POOL_TIMEOUT_SECONDS  wait for a pooled connection before answering 503  30
 CORAL_LOG_LEVEL             uvicorn log level                                     info
 CORAL_MIGRATE_ON_START      apply pending migrations when the app starts          1
@@ -86,7 +89,10 @@ class Settings(BaseSettings):
     #: intent counts as a crashed uploader's and gc removes it. Storing the blob and committing the row must fit.
     upload_intent_ttl_seconds: float = Field(default=6 * 3600.0, gt=0)
     db_pool_size: int = Field(default=10, ge=1)
-    db_max_overflow: int = Field(default=20, ge=0)
+    #: 0: an overflow connection is closed when it is returned, so under steady load every request past
+    #: the pool opened a PostgreSQL connection (a backend process) and closed it: measured with
+    #: benchmarks/lookup_scale.py, PostgreSQL's CPU went to forking. Requests wait for a pooled one instead.
+    db_max_overflow: int = Field(default=0, ge=0)
     #: How long a request waits for a pooled PostgreSQL connection before it is answered 503.
     db_pool_timeout_seconds: float = Field(default=30.0, gt=0)
     log_level: str = "info"

@@ -11,9 +11,10 @@ the data after, so the data is as new as *g* or newer) can keep what it computed
 
 Triggers, not application code, so that every writer moves it: the API, ``coral fsck --repair``,
 ``coral restore``, a hand-written SQL ``UPDATE``. SQLite has row triggers only (one small update
-per changed row, microseconds); PostgreSQL gets statement triggers calling one function. The
-counter row is locked by the first write of a transaction until it commits, so writers of the
-catalog commit one after another on PostgreSQL, as they already do on SQLite.
+per changed row, microseconds); PostgreSQL gets statement triggers calling one function, which
+bumps once per transaction (a transaction-local setting remembers it did). The counter row is
+locked by the first write of a transaction until it commits, so writers of the catalog commit
+one after another on PostgreSQL, as they already do on SQLite.
 
 A later migration that makes Alembic's batch mode *recreate* one of the four tables on SQLite
 drops that table's triggers with it: create them again there (``tests/registry/test_catalog_cache.py``
@@ -50,9 +51,15 @@ def upgrade() -> None:
     )
     op.execute("INSERT INTO catalog_state (id, generation) VALUES (1, 1)")
     if op.get_bind().dialect.name == "postgresql":
+        # Once per transaction: the statement triggers of a bulk insert (an executemany, `coral restore`)
+        # otherwise update the one row once per statement, and PostgreSQL then walks a chain of row versions
+        # that grows with every update (a 100,000-row copy went from seconds to many minutes).
         op.execute(
-            "CREATE FUNCTION coral_bump_generation() RETURNS trigger LANGUAGE plpgsql AS "
-            f"$$ BEGIN {BUMP}; RETURN NULL; END $$"
+            "CREATE FUNCTION coral_bump_generation() RETURNS trigger LANGUAGE plpgsql AS $$ BEGIN "
+            "IF current_setting('coral.generation_bumped_by', true) IS DISTINCT FROM txid_current()::text THEN "
+            f"{BUMP}; "
+            "PERFORM set_config('coral.generation_bumped_by', txid_current()::text, true); "
+            "END IF; RETURN NULL; END $$"
         )
         for table in TABLES:
             op.execute(

@@ -35,9 +35,11 @@ from sqlalchemy import (
     true,
     type_coerce,
 )
+from sqlalchemy import inspect as sa_inspect
 from sqlalchemy.orm import Session, aliased
 
 from registry import crud
+from registry.catalog_cache import read_generation
 from registry.dashboard import budget as budget_rule
 from registry.dashboard.charts import MAX_POINTS, EvalPoint, Step, bucket_edges, evaluation_chart, library_size_chart
 from registry.dashboard.views import (
@@ -512,11 +514,18 @@ def evaluation_history_chart(detail: ExpertDetail) -> Any:
 def change_token(session: Session) -> str:
     """Moves whenever an expert or evaluation arrives, is yanked or purged, or a budget changes.
 
-    One statement of aggregates (experts: count, maximum id, yanked count, total bytes, so a
+    The catalog generation (migration 0006), which the database moves on every write to the
+    catalog's tables: one indexed row, where the aggregates below read every expert (at 100,000
+    experts a full scan on every poll of every open dashboard). On a schema older than 0006 the
+    aggregates: one statement of aggregates (experts: count, maximum id, yanked count, total bytes, so a
     purge followed by an upload that reuses the id still moves it; evaluations: count and
     maximum id) plus the few backbones' budgets: cheap enough to poll every few seconds and
     to compute for every page. The caches in this module are keyed by it.
     """
+    if _has_generation(session):
+        generation = read_generation(session)
+        if generation is not None:
+            return f"g{generation}"
     experts = select(
         func.count(Expert.id).label("n"),
         func.max(Expert.id).label("last"),
@@ -529,3 +538,14 @@ def change_token(session: Session) -> str:
     budgets = session.execute(select(Backbone.hash, Backbone.budget_bytes).order_by(Backbone.hash)).all()
     raw = "/".join(str(v) for v in row) + "|" + ",".join(f"{h}={b}" for h, b in budgets)
     return hashlib.sha256(raw.encode()).hexdigest()[:16]
+
+
+_GENERATION_TABLES: dict[str, bool] = {}
+
+
+def _has_generation(session: Session) -> bool:
+    """Whether this database has ``catalog_state`` (once found, not asked again by this process)."""
+    key = session.get_bind().url.render_as_string(hide_password=True)
+    if not _GENERATION_TABLES.get(key):
+        _GENERATION_TABLES[key] = sa_inspect(session.connection()).has_table("catalog_state")
+    return _GENERATION_TABLES[key]

@@ -91,6 +91,16 @@ def test_every_write_to_the_catalog_moves_the_generation(fresh_url: str) -> None
                 step(session)
             seen.append(_generation(db))
             assert seen[-1] > seen[-2], f"{label} did not move the generation ({seen})"
+        # Many statements in one transaction (a bulk load): it moves, and on PostgreSQL by one (bumped once).
+        g0 = seen[-1]
+        with db.write() as session:
+            for i in range(300):
+                session.execute(text("INSERT INTO backbones (hash, name, created_at) VALUES (:h, 'bulk', :t)"),
+                                {"h": f"{i:064x}", "t": "2026-01-01 00:00:00"})
+        seen.append(_generation(db))
+        assert seen[-1] > g0
+        if db.dialect == "postgresql":
+            assert seen[-1] == g0 + 1
         # A read moves nothing.
         with db.read() as session:
             session.execute(select(Expert.id)).all()
