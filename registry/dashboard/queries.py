@@ -545,7 +545,7 @@ _GENERATION_TABLES: dict[str, bool] = {}
 
 def _has_generation(session: Session) -> bool:
     """Whether this database has ``catalog_state`` (once found, not asked again by this process)."""
-    key = session.get_bind().url.render_as_string(hide_password=True)
+    key = session.connection().engine.url.render_as_string(hide_password=True)
     if not _GENERATION_TABLES.get(key):
         _GENERATION_TABLES[key] = sa_inspect(session.connection()).has_table("catalog_state")
     return _GENERATION_TABLES[key]
