@@ -487,7 +487,7 @@ async def _client_loop(conn: Connection, reqs: list[tuple[str, str, Any]], kind:
             conn.writer = None
             continue
         done = time.monotonic()
-        out["cache_hits"] += headers.get("x-coral-cache") == "hit"
+        out["cache_hits"] += headers.get("x-coral-cache", "").startswith("hit")
         if status != 200:
             out["errors"].append(f"{status} {body[:200]!r}")
         else:

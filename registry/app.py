@@ -30,13 +30,14 @@ from registry.api.errors import install_error_handlers
 from registry.api.limits import BodyLimitMiddleware, HeaderLimitMiddleware
 from registry.api.routes import build_api_router
 from registry.api.routes.health import router as health_router
-from registry.catalog_cache import GenerationReader, PageCache
+from registry.catalog_cache import GenerationReader, PageCache, serve_cached_list
 from registry.db import Database
 from registry.schemas import API_PREFIX
 from registry.settings import Settings
 from registry.store import open_store
 
 log = logging.getLogger("registry")
+LIST_PATH = f"{API_PREFIX}/experts"
 
 
 def include_dashboard(app: FastAPI) -> bool:
@@ -70,7 +71,15 @@ class RegistryApp(FastAPI):
     zero_copy = True
     stall_seconds = zerocopy.SEND_STALL_SECONDS
 
+    fast_lists = False  # set by create_app where reads need no token
+    max_head_bytes = 64 * 1024
+
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if (
+            self.fast_lists and scope["type"] == "http" and scope["method"] == "GET" and scope["path"] == LIST_PATH
+            and await serve_cached_list(scope, send, self.state.page_cache, self.state.generations, self.max_head_bytes)
+        ):
+            return
         # Outermost so that ``send`` is still uvicorn's own (registry.api.zerocopy.offer).
         if self.zero_copy and scope["type"] == "http":
             scope, send = zerocopy.offer(scope, send, stall_seconds=self.stall_seconds)
@@ -120,6 +129,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
     )
     app.zero_copy = settings.zero_copy_downloads
+    # Cached list pages before FastAPI only where the route would check nothing per caller (registry.catalog_cache).
+    app.fast_lists = not settings.require_read_token and not settings.cors_origins
+    app.max_head_bytes = settings.max_http_header_bytes
     app.stall_seconds = settings.download_stall_seconds
     app.state.settings = settings
     app.state.db = db

@@ -10,6 +10,9 @@ How a lookup runs (``registry.api.routes.experts.list_experts``)::
 
     request ──► generation g, read on the event loop (GenerationReader: SQLite directly,
     │           PostgreSQL on one async connection, batched; None if it cannot say)
+    ├─ the same query string already answered at g, no Authorization header, reads open, no CORS:
+    │     answered before FastAPI (``serve_cached_list``, from ``RegistryApp``): no routing, no
+    │     validation, no dependencies; the string was validated when the route first answered it
     ├─ PageCache has (g, query) ──► its bytes (and ETag); If-None-Match ──► 304
     └─ else, in a worker thread, one read transaction:
            generation g' (>= g) first ──► rows (SQLAlchemy Core, no ORM objects) ──► count
@@ -75,6 +78,8 @@ class PageCache:
         self._generation: int | None = None
         self._pages: OrderedDict[Hashable, Page] = OrderedDict()
         self._counts: dict[Hashable, int] = {}
+        #: raw query string -> page key, for queries the route has validated once (the ASGI fast path).
+        self._queries: dict[bytes, Hashable] = {}
         self._bytes = 0
         self.hits = self.misses = 0
 
@@ -84,6 +89,7 @@ class PageCache:
             self._generation = generation
             self._pages.clear()
             self._counts.clear()
+            self._queries.clear()
             self._bytes = 0
         return generation == self._generation
 
@@ -115,6 +121,25 @@ class PageCache:
             while self._bytes > self.max_bytes and self._pages:
                 _, dropped = self._pages.popitem(last=False)
                 self._bytes -= len(dropped.body) + 200
+
+    def remember_query(self, generation: int, query_string: bytes, key: Hashable) -> None:
+        """``query_string`` (as sent) was validated by the route and means ``key``."""
+        with self._lock:
+            if generation == self._generation and key in self._pages and len(self._queries) < 100_000:
+                self._queries[query_string] = key
+
+    def page_for_query(self, generation: int, query_string: bytes) -> Page | None:
+        """The page of a query string the route has already validated at this generation, else None."""
+        with self._lock:
+            if generation != self._generation:
+                return None
+            key = self._queries.get(query_string)
+            page = None if key is None else self._pages.get(key)
+            if page is None:
+                return None
+            self._pages.move_to_end(key)
+            self.hits += 1
+            return page
 
     def count(self, generation: int, key: Hashable) -> int | None:
         with self._lock:
@@ -228,3 +253,47 @@ class GenerationReader:
             self._sqlite.close()
             self._sqlite = None
         await self._drop_pg()
+
+
+def _etag_matches(header: str, etag: str) -> bool:
+    tags = {t.strip() for t in header.split(",")}
+    return "*" in tags or etag in tags or f"W/{etag}" in tags
+
+
+def list_headers(page: Page, served: str) -> list[tuple[bytes, bytes]]:
+    # X-Coral-Cache: whether this replica had the page (benchmarks count it; a proxy may ignore it).
+    return [(b"etag", page.etag.encode()), (b"cache-control", b"no-cache"), (b"x-coral-cache", served.encode())]
+
+
+async def serve_cached_list(
+    scope: Any, send: Any, cache: PageCache, generations: GenerationReader, max_head_bytes: int
+) -> bool:
+    """Answer a ``GET /experts`` whose exact query string the route answered at the current generation;
+    False (nothing sent) for anything else, which then takes the full route."""
+    if not cache.max_bytes:
+        return False
+    inm = None
+    size = len(scope.get("raw_path") or b"") + len(scope.get("query_string") or b"")
+    for name, value in scope["headers"]:
+        size += len(name) + len(value) + 4
+        if name in (b"authorization", b"origin"):
+            return False  # the token must be checked; CORS headers must be added: the full route does both
+        if name == b"if-none-match":
+            inm = value.decode("latin-1")
+    if size > max_head_bytes:
+        return False  # HeaderLimitMiddleware answers it
+    generation = await generations.current()
+    if generation is None:
+        return False
+    page = cache.page_for_query(generation, scope.get("query_string", b""))
+    if page is None:
+        return False
+    headers = list_headers(page, "hit-early")
+    if inm is not None and _etag_matches(inm, page.etag):
+        await send({"type": "http.response.start", "status": 304, "headers": headers})
+        await send({"type": "http.response.body", "body": b""})
+        return True
+    headers += [(b"content-type", b"application/json"), (b"content-length", str(len(page.body)).encode())]
+    await send({"type": "http.response.start", "status": 200, "headers": headers})
+    await send({"type": "http.response.body", "body": page.body})
+    return True

@@ -346,3 +346,30 @@ def test_cache_off_serves_the_same_pages(tmp_path: Path) -> None:
         fresh = _list(off, {"backbone_hash": backbone})
     assert fresh.content == cached.content and fresh.headers["etag"] == cached.headers["etag"]
     assert json.loads(fresh.content)["count"] == 1
+
+
+def test_early_answers_only_where_nothing_is_checked_per_caller(tmp_path: Path) -> None:
+    """A query string answered once is then answered before FastAPI (``hit-early``), but never when a
+    token is sent (it must be checked: a bad one is a 401) or reads need a token."""
+    with LiveRegistry(tmp_path / "d") as reg:
+        admin = reg.headers(reg.token("admin"))
+        backbone = fake_backbone_hash("early")
+        assert httpx.post(f"{reg.api}/backbones", json={"hash": backbone, "name": "v"}, headers=admin, timeout=30).status_code == 201
+        q = {"backbone_hash": backbone, "limit": 3}
+        served = [_list(reg, q).headers["x-coral-cache"] for _ in range(3)]
+        assert served == ["miss", "hit-early", "hit-early"], served
+        assert _list(reg, {**q, "limit": "3 "}).status_code == 200  # another string of the same query: the route
+        r = httpx.get(f"{reg.api}/experts", params=q, headers={"Authorization": "Bearer not-a-token"}, timeout=30)
+        assert r.status_code == 401, r.text
+        r = httpx.get(f"{reg.api}/experts", params=q, headers=admin, timeout=30)
+        assert r.status_code == 200 and r.headers["x-coral-cache"] == "hit", r.headers
+        etag = r.headers["etag"]
+        assert httpx.get(f"{reg.api}/experts", params=q, headers={"If-None-Match": etag}, timeout=30).status_code == 304
+        bad = httpx.get(f"{reg.api}/experts", params={**q, "limit": 0}, timeout=30)
+        assert bad.status_code == 422 and httpx.get(f"{reg.api}/experts", params={**q, "limit": 0}, timeout=30).status_code == 422
+    with LiveRegistry(tmp_path / "d", env={"CORAL_REQUIRE_READ_TOKEN": "1"}) as strict:
+        reader = strict.headers(strict.token("read"))
+        for _ in range(2):
+            assert httpx.get(f"{strict.api}/experts", params=q, headers=reader, timeout=30).status_code == 200
+        r = httpx.get(f"{strict.api}/experts", params=q, timeout=30)
+        assert r.status_code == 401, r.text

@@ -29,7 +29,7 @@ from registry.api.deps import (
 from registry.api.multipart import receive_upload
 from registry.api.routes import responses
 from registry.api.zerocopy import FileRangeResponse
-from registry.catalog_cache import Page, PageCache, read_generation
+from registry.catalog_cache import Page, PageCache, list_headers, read_generation
 from registry.db import Database
 from registry.errors import BlobMissingError
 from registry.gc import delete_blob_if_unused
@@ -159,13 +159,16 @@ async def list_experts(
     )
     key = (filters, sort, limit, cursor)
     generation = await generations.current() if cache.max_bytes else None
-    page = cache.page(generation, key) if generation is not None else None
+    cached = cache.page(generation, key) if generation is not None else None
     served = "hit"
-    if page is None:
+    if cached is None:
         served = "miss"
-        page = await run_in_threadpool(_compute_page, db, cache, filters, sort, limit, cursor)
-    # X-Coral-Cache: whether this replica had the page (benchmarks count it; a proxy may ignore it).
-    headers = {"ETag": page.etag, "Cache-Control": "no-cache", "X-Coral-Cache": served}
+        generation, page = await run_in_threadpool(_compute_page, db, cache, filters, sort, limit, cursor)
+    else:
+        page = cached
+    if generation is not None:
+        cache.remember_query(generation, request.scope.get("query_string", b""), key)
+    headers = {k.decode(): v.decode() for k, v in list_headers(page, served)}
     inm = request.headers.get("if-none-match")
     if inm is not None and _etag_matches(inm, page.etag):
         return Response(status_code=status.HTTP_304_NOT_MODIFIED, headers=headers)
@@ -174,7 +177,7 @@ async def list_experts(
 
 def _compute_page(
     db: Database, cache: PageCache, filters: crud.ExpertFilters, sort: str, limit: int, cursor: str | None
-) -> Page:
+) -> tuple[int | None, Page]:
     """One read transaction: the generation first, then rows and count as new as it (registry.catalog_cache)."""
     with db.read() as session:
         generation = read_generation(session) if cache.max_bytes else None
@@ -191,7 +194,7 @@ def _compute_page(
     page = Page.of(expert_page_json(rows, total, nxt))
     if generation is not None:
         cache.put_page(generation, (filters, sort, limit, cursor), page)
-    return page
+    return generation, page
 
 
 @router.get("/{expert_id}", response_model=ExpertPublic, responses=responses(401, 404, 422))
