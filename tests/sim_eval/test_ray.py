@@ -13,6 +13,7 @@ import concurrent.futures as cf
 import json
 import multiprocessing as mp
 import os
+import secrets
 import re
 import shutil
 import signal
@@ -119,6 +120,11 @@ def cluster() -> Iterator[Cluster]:
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
            "OMP_NUM_THREADS": "1", "TMPDIR": temp_dir}  # the workers' copies of shipped files go there too
     env.pop("RAY_ADDRESS", None)
+    # Ray >= 2.5x refuses to start a head without a token (RAY_AUTH_MODE=token by default): this cluster
+    # gets one, and the drivers (this process, the coral-eval subprocesses) get it through the environment.
+    saved = {k: os.environ.get(k) for k in ("RAY_AUTH_MODE", "RAY_AUTH_TOKEN")}
+    os.environ.update({"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(32)})
+    env.update({k: os.environ[k] for k in saved})
     log_path = Path(temp_dir) / "head.log"
     with open(log_path, "wb") as log:
         head = subprocess.Popen(
@@ -141,6 +147,11 @@ def cluster() -> Iterator[Cluster]:
         for proc in left:  # only processes of this head (they have its TMPDIR)
             proc.kill()
         shutil.rmtree(temp_dir, ignore_errors=True)
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
         assert not left, f"Ray processes outlived the head: {[p.pid for p in left]}"
 
 
