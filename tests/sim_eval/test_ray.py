@@ -13,8 +13,8 @@ import concurrent.futures as cf
 import json
 import multiprocessing as mp
 import os
-import secrets
 import re
+import secrets
 import shutil
 import signal
 import socket
