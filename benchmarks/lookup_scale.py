@@ -114,6 +114,7 @@ BACKBONES = [
 VERSION_CHOICES = [1, 1, 2, 2, 3, 3, 4, 4, 5, 6, 8, 12]  # per (task, backbone); mean 4.25
 BATCH = 2000
 KINDS = ("healthz", "exact", "filtered", "cursor")
+PRIME_SECONDS = 10.0
 CHECK_EVERY = 10
 OPEN_SPREAD_S = 0.5  # each client process opens its connections over this long
 #: With --repeats, a run counts as quiet when processes outside the benchmark used less than this share of the
@@ -894,7 +895,18 @@ def bench_backend(backend: str, catalog: Path, work: Path, args: argparse.Namesp
                 best["errors_in_all_repeats"] = sum(r["errors"] for r in runs)
             return best
 
+        def prime(kind: str) -> dict[str, Any]:
+            """10 s of the kind's own closed-loop traffic, unmeasured, before its phases: the steady state of a
+            read-mostly catalog (queries asked before at this generation) instead of first sightings. Through the
+            same 64 connections, so both workers' caches warm (each keeps its own)."""
+            r = run_phase(pool, server_pid, reqs[kind], kind, PRIME_SECONDS, None, args.seed + 99)
+            return {"requests": r["requests"], "seconds": PRIME_SECONDS, "cache_hit_share": r["cache_hit_share"]}
+
         for kind in KINDS:
+            if args.prime and kind != "healthz":
+                primed = prime(kind)
+                print(f"  {kind:<9}primed: {primed['requests']} requests in {primed['seconds']}s, "
+                      f"cache hits {primed['cache_hit_share']:.0%}", flush=True)
             closed = measured(kind, None)
             phases[kind] = {"closed": closed}
             for fraction in args.fractions:
@@ -943,6 +955,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--writes-per-second", type=float, default=0.0,
                     help="also run each kind closed-loop while evaluations are posted at this rate (each one empties "
                          "the page caches)")
+    ap.add_argument("--prime", action="store_true",
+                    help="before each kind's phases, 10 s of its own traffic, unmeasured (the steady state of a read-mostly "
+                         "catalog: queries seen before at this generation; the cache still holds only what fits)")
     ap.add_argument("--server-env", action="append", default=[], metavar="CORAL_X=V",
                     help="environment of the measured `coral serve` (repeat for several)")
     ap.add_argument("--baseline-env", action="append", default=[], metavar="CORAL_X=V",
@@ -1039,6 +1054,7 @@ def main(argv: list[str] | None = None) -> int:
         "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "results": results,
         "server_env": args.server_env_map,
+        "primed": args.prime,
         "baseline_env": args.baseline_env_map,
     }
     if args.explain_only:
