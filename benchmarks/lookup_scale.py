@@ -896,11 +896,11 @@ def bench_backend(backend: str, catalog: Path, work: Path, args: argparse.Namesp
             return best
 
         def prime(kind: str) -> dict[str, Any]:
-            """10 s of the kind's own closed-loop traffic, unmeasured, before its phases: the steady state of a
+            """``--prime-seconds`` of the kind's own closed-loop traffic, unmeasured, before its phases: the steady state of a
             read-mostly catalog (queries asked before at this generation) instead of first sightings. Through the
             same 64 connections, so both workers' caches warm (each keeps its own)."""
-            r = run_phase(pool, server_pid, reqs[kind], kind, PRIME_SECONDS, None, args.seed + 99)
-            return {"requests": r["requests"], "seconds": PRIME_SECONDS, "cache_hit_share": r["cache_hit_share"]}
+            r = run_phase(pool, server_pid, reqs[kind], kind, args.prime_seconds, None, args.seed + 99)
+            return {"requests": r["requests"], "seconds": args.prime_seconds, "cache_hit_share": r["cache_hit_share"]}
 
         for kind in KINDS:
             if args.prime and kind != "healthz":
@@ -956,8 +956,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="also run each kind closed-loop while evaluations are posted at this rate (each one empties "
                          "the page caches)")
     ap.add_argument("--prime", action="store_true",
-                    help="before each kind's phases, 10 s of its own traffic, unmeasured (the steady state of a read-mostly "
+                    help="before each kind's phases, --prime-seconds of its own traffic, unmeasured (the steady state of a read-mostly "
                          "catalog: queries seen before at this generation; the cache still holds only what fits)")
+    ap.add_argument("--prime-seconds", type=float, default=PRIME_SECONDS, help="length of each --prime phase")
     ap.add_argument("--server-env", action="append", default=[], metavar="CORAL_X=V",
                     help="environment of the measured `coral serve` (repeat for several)")
     ap.add_argument("--baseline-env", action="append", default=[], metavar="CORAL_X=V",
@@ -1055,6 +1056,7 @@ def main(argv: list[str] | None = None) -> int:
         "results": results,
         "server_env": args.server_env_map,
         "primed": args.prime,
+        "prime_seconds": args.prime_seconds if args.prime else None,
         "baseline_env": args.baseline_env_map,
     }
     if args.explain_only:
