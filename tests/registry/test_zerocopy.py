@@ -82,7 +82,11 @@ def test_whole_file_ranges_and_keep_alive_through_sendfile(tmp_path: Path) -> No
         status, _, body = get_on(conn, path)
         assert status == 200 and body == data
         conn.close()
-        # Every body above (whole and ranges) went by sendfile, not by the chunked fallback.
+        # Every body above (whole and ranges) went by sendfile, not by the chunked fallback. The server logs
+        # it after the last byte left, so the client can read the body before the line is written: wait for it.
+        deadline = time.monotonic() + 10
+        while sendfile_lines(live.log()) < 2 + len(cases) and time.monotonic() < deadline:
+            time.sleep(0.05)
         assert sendfile_lines(live.log()) == 2 + len(cases)
 
 
