@@ -255,7 +255,8 @@ class GenerationReader:
         await self._drop_pg()
 
 
-def _etag_matches(header: str, etag: str) -> bool:
+def etag_matches(header: str, etag: str) -> bool:
+    """``If-None-Match`` against a strong ETag (weak comparison, RFC 9110 13.1.2; ``*`` matches any)."""
     tags = {t.strip() for t in header.split(",")}
     return "*" in tags or etag in tags or f"W/{etag}" in tags
 
@@ -289,7 +290,7 @@ async def serve_cached_list(
     if page is None:
         return False
     headers = list_headers(page, "hit-early")
-    if inm is not None and _etag_matches(inm, page.etag):
+    if inm is not None and etag_matches(inm, page.etag):
         await send({"type": "http.response.start", "status": 304, "headers": headers})
         await send({"type": "http.response.body", "body": b""})
         return True

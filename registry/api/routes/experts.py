@@ -29,7 +29,7 @@ from registry.api.deps import (
 from registry.api.multipart import receive_upload
 from registry.api.routes import responses
 from registry.api.zerocopy import FileRangeResponse
-from registry.catalog_cache import Page, PageCache, list_headers, read_generation
+from registry.catalog_cache import Page, PageCache, etag_matches, list_headers, read_generation
 from registry.db import Database
 from registry.errors import BlobMissingError
 from registry.gc import delete_blob_if_unused
@@ -170,7 +170,7 @@ async def list_experts(
         cache.remember_query(generation, request.scope.get("query_string", b""), key)
     headers = {k.decode(): v.decode() for k, v in list_headers(page, served)}
     inm = request.headers.get("if-none-match")
-    if inm is not None and _etag_matches(inm, page.etag):
+    if inm is not None and etag_matches(inm, page.etag):
         return Response(status_code=status.HTTP_304_NOT_MODIFIED, headers=headers)
     return Response(page.body, media_type="application/json", headers=headers)
 
@@ -260,11 +260,6 @@ class _Unsatisfiable(Exception):
     pass
 
 
-def _etag_matches(header: str, etag: str) -> bool:
-    tags = [t.strip() for t in header.split(",")]
-    return "*" in tags or etag in tags or f"W/{etag}" in tags
-
-
 _FILE_RESPONSES: dict[int | str, dict[str, Any]] = {
     200: {"content": {"application/octet-stream": {}}, "description": "The expert file."},
     206: {"content": {"application/octet-stream": {}}, "description": "The requested byte range."},
@@ -315,7 +310,7 @@ def download_expert(
         "X-Coral-Sha256": sha,
     }
     inm = request.headers.get("if-none-match")
-    if inm is not None and _etag_matches(inm, etag):
+    if inm is not None and etag_matches(inm, etag):
         return Response(status_code=status.HTTP_304_NOT_MODIFIED, headers=headers)
     info = store.stat(sha)
     if info is None:
