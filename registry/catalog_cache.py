@@ -52,8 +52,14 @@ GENERATION_SQL = "SELECT generation FROM catalog_state WHERE id = 1"
 READ_TIMEOUT_SECONDS = 2.0
 
 
+#: Where ``serve_cached_list`` leaves the generation it read for a request it could not answer, so the
+#: route does not read it again (read at the request's arrival either way).
+SCOPE_KEY = "coral.catalog_generation"
+
+
 def read_generation(session: Session) -> int | None:
-    """The generation inside ``session``'s transaction (None on a schema older than 0006)."""
+    """The generation inside ``session``'s transaction (None if its row is missing; the table must exist,
+    as it does from migration 0006 on)."""
     # On the session's connection, not through the ORM: a third of the cost, and the same transaction.
     value = session.connection().exec_driver_sql(GENERATION_SQL).scalar()
     return None if value is None else int(value)
@@ -81,7 +87,6 @@ class PageCache:
         #: raw query string -> page key, for queries the route has validated once (the ASGI fast path).
         self._queries: dict[bytes, Hashable] = {}
         self._bytes = 0
-        self.hits = self.misses = 0
 
     def _at(self, generation: int) -> bool:
         """Move to ``generation`` if it is newer (dropping the older one); False if it is older."""
@@ -95,15 +100,9 @@ class PageCache:
 
     def page(self, generation: int, key: Hashable) -> Page | None:
         with self._lock:
-            if generation != self._generation:
-                self.misses += 1
-                return None
-            page = self._pages.get(key)
-            if page is None:
-                self.misses += 1
-                return None
-            self._pages.move_to_end(key)
-            self.hits += 1
+            page = self._pages.get(key) if generation == self._generation else None
+            if page is not None:
+                self._pages.move_to_end(key)
             return page
 
     def put_page(self, generation: int, key: Hashable, page: Page) -> None:
@@ -131,15 +130,8 @@ class PageCache:
     def page_for_query(self, generation: int, query_string: bytes) -> Page | None:
         """The page of a query string the route has already validated at this generation, else None."""
         with self._lock:
-            if generation != self._generation:
-                return None
-            key = self._queries.get(query_string)
-            page = None if key is None else self._pages.get(key)
-            if page is None:
-                return None
-            self._pages.move_to_end(key)
-            self.hits += 1
-            return page
+            key = self._queries.get(query_string) if generation == self._generation else None
+        return None if key is None else self.page(generation, key)
 
     def count(self, generation: int, key: Hashable) -> int | None:
         with self._lock:
@@ -151,11 +143,6 @@ class PageCache:
                 if len(self._counts) > 100_000:  # distinct filter sets, not pages: a bound against abuse only
                     self._counts.clear()
                 self._counts[key] = count
-
-    def stats(self) -> dict[str, Any]:
-        with self._lock:
-            return {"generation": self._generation, "pages": len(self._pages), "bytes": self._bytes,
-                    "counts": len(self._counts), "hits": self.hits, "misses": self.misses}
 
 
 class GenerationReader:
@@ -208,7 +195,6 @@ class GenerationReader:
         return None if row is None else int(row[0])
 
     async def _pump(self) -> None:
-        self._pumping = True
         try:
             while self._waiters:
                 batch, self._waiters = self._waiters, []
@@ -288,6 +274,7 @@ async def serve_cached_list(
         return False
     page = cache.page_for_query(generation, scope.get("query_string", b""))
     if page is None:
+        scope[SCOPE_KEY] = generation
         return False
     headers = list_headers(page, "hit-early")
     if inm is not None and etag_matches(inm, page.etag):

@@ -143,24 +143,17 @@ ExpertList = ListPage[ExpertPublic]
 _EXPERT_COLUMN_FIELDS = tuple(ExpertPublic.model_fields)
 
 
-def _in_order(row: Any) -> bool:
-    """A Core row of ``experts`` whose columns are ExpertPublic's fields in order (then zip, not getattr)."""
-    fields = getattr(row, "_fields", None)
-    return fields is not None and tuple(fields) == _EXPERT_COLUMN_FIELDS
-
-
 def expert_page_json(rows: Sequence[Any], count: int, next_cursor: str | None) -> bytes:
-    """The JSON of ``ExpertList`` for rows with ExpertPublic's fields as attributes (Core rows of ``experts``).
+    """The JSON of ``ExpertList`` for Core rows of every ``experts`` column (``crud.list_expert_rows``), whose
+    order is ExpertPublic's field order.
 
     The same bytes as ``ExpertList(...).model_dump_json()`` (``tests/registry/test_catalog_cache.py``
     compares them), without validating each row again: the rows come from our own typed columns, and
     validating a page of 500 cost more than reading it.
     """
-    fields = _EXPERT_COLUMN_FIELDS
-    in_order = bool(rows) and _in_order(rows[0])
     data = []
     for row in rows:
-        item = dict(zip(fields, row, strict=True)) if in_order else {name: getattr(row, name) for name in fields}
+        item = dict(zip(_EXPERT_COLUMN_FIELDS, row, strict=True))
         item["file_url"] = f"{API_PREFIX}/experts/{item['id']}/file"
         data.append(item)
     return pydantic_core.to_json({"data": data, "count": count, "next": next_cursor})

@@ -18,7 +18,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.support.server import LiveRegistry
+from tests.support.server import LiveRegistry, read_until_closed
 
 LIMIT = 16 * 1024
 
@@ -46,16 +46,7 @@ def _trickle(port: int, head: bytes, *, piece: int, total: int) -> tuple[bytes, 
                 time.sleep(0.0005)
         except (BrokenPipeError, ConnectionResetError):
             pass
-        chunks = []
-        while True:
-            try:
-                data = s.recv(65536)
-            except (ConnectionResetError, TimeoutError):
-                break
-            if not data:
-                break
-            chunks.append(data)
-    return b"".join(chunks), sent
+        return read_until_closed(s), sent
 
 
 @pytest.fixture(scope="module", params=["httptools", "h11"])
@@ -77,9 +68,7 @@ def test_serves_keep_alive_and_pipelined_requests(live: tuple[str, LiveRegistry]
     two = b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\nGET /api/v1/experts?limit=1 HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"
     with socket.create_connection(("127.0.0.1", reg.port), timeout=30) as s:
         s.sendall(two)
-        out = b""
-        while data := s.recv(65536):
-            out += data
+        out = read_until_closed(s)
     assert out.count(b"HTTP/1.1 200") == 2, out[:500]
     assert b'"count":0' in out.replace(b" ", b"")
 
@@ -109,9 +98,7 @@ def test_complete_head_over_the_bound_gets_431_from_the_app(live: tuple[str, Liv
     head = b"GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\n" + b"X-Pad: " + b"p" * (LIMIT + 100) + b"\r\n\r\n"
     with socket.create_connection(("127.0.0.1", reg.port), timeout=30) as s:
         s.sendall(head)
-        out = b""
-        while data := s.recv(65536):
-            out += data
+        out = read_until_closed(s)
     assert out.split(b"\r\n", 1)[0].split()[1] in ((b"431",) if parser == "httptools" else (b"431", b"400")), out[:300]
     fine = b"GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\nX-Pad: " + b"p" * (LIMIT // 2) + b"\r\n\r\n"
     with socket.create_connection(("127.0.0.1", reg.port), timeout=30) as s:

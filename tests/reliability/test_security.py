@@ -27,7 +27,7 @@ import pytest
 
 from registry import auth
 from tests.reliability.conftest import Seeded, expert_files, register_backbone
-from tests.support.server import LiveRegistry
+from tests.support.server import LiveRegistry, read_until_closed
 
 pytestmark = pytest.mark.slow
 
@@ -106,16 +106,7 @@ def _raw_request(port: int, head: bytes, piece: int = 0) -> bytes:
                 s.sendall(head)
         except (BrokenPipeError, ConnectionResetError):
             pass  # the server answered and closed before the whole head was sent
-        chunks = []
-        while True:
-            try:
-                data = s.recv(65536)
-            except (ConnectionResetError, TimeoutError):
-                break
-            if not data:
-                break
-            chunks.append(data)
-    return b"".join(chunks)
+        return read_until_closed(s)
 
 
 def test_body_part_upload_and_header_sizes_are_bounded(sec: Seeded, tmp_path: Path) -> None:

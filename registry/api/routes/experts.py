@@ -29,7 +29,7 @@ from registry.api.deps import (
 from registry.api.multipart import receive_upload
 from registry.api.routes import responses
 from registry.api.zerocopy import FileRangeResponse
-from registry.catalog_cache import Page, PageCache, etag_matches, list_headers, read_generation
+from registry.catalog_cache import SCOPE_KEY, Page, PageCache, etag_matches, list_headers, read_generation
 from registry.db import Database
 from registry.errors import BlobMissingError
 from registry.gc import delete_blob_if_unused
@@ -158,7 +158,9 @@ async def list_experts(
         sha256=sha256.lower() if sha256 else None,
     )
     key = (filters, sort, limit, cursor)
-    generation = await generations.current() if cache.max_bytes else None
+    generation = request.scope.get(SCOPE_KEY) if cache.max_bytes else None
+    if generation is None and cache.max_bytes:
+        generation = await generations.current()
     cached = cache.page(generation, key) if generation is not None else None
     served = "hit"
     if cached is None:
