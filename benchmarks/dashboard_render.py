@@ -44,6 +44,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from manager.text import normalize_instruction  # noqa: E402
+from sim_eval.libero import task_list as libero_task_list  # noqa: E402
 from tests.support.server import LiveRegistry  # noqa: E402
 
 RESULTS = REPO / "benchmarks" / "results" / "dashboard_render.json"
@@ -52,7 +53,7 @@ CHROMIUM_ARGS = [
     "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
     "--disable-sync", "--no-first-run", "--disable-quic",
 ]
-LIBERO = json.loads((REPO.parent / "shared" / "libero_tasks.json").read_text())["tasks"]
+LIBERO = libero_task_list()
 SCENES = ("", " in the kitchen", " in the living room", " on the left table", " on the right table")
 
 

@@ -46,18 +46,15 @@ from registry import migrate  # noqa: E402
 from registry.db import Database  # noqa: E402
 from registry.models import Backbone, Expert, ExpertTag  # noqa: E402
 from registry.settings import Settings  # noqa: E402
+from sim_eval.libero import task_list as libero_task_list  # noqa: E402
 from tests.support.factories import fake_backbone_hash  # noqa: E402
 from tests.support.server import LiveRegistry  # noqa: E402
 
 VERSIONS = 4
-LIBERO = REPO.parent / "shared" / "libero_tasks.json"
 
 
 def task_names(n_tasks: int) -> list[str]:
-    try:
-        base = [t["instruction"] for t in json.loads(LIBERO.read_text())["tasks"]]
-    except (OSError, ValueError, KeyError):
-        base = ["put the bowl on the plate", "open the top drawer", "turn on the stove"]
+    base = [t["instruction"] for t in libero_task_list()]
     return [f"{base[i % len(base)]} in scene {i // len(base)}" for i in range(n_tasks)]
 
 
@@ -132,6 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--experts", type=int, default=10_000)
     ap.add_argument("--requests", type=int, default=2000)
     ap.add_argument("--database-url", help="default: SQLite in a temp data dir")
+    ap.add_argument("--out", type=Path, help="where to write the JSON (default benchmarks/results/lookup_latency[_BACKEND].json)")
     args = ap.parse_args(argv)
     work = Path(tempfile.mkdtemp(prefix="coral-lookup-bench-"))
     backbone = fake_backbone_hash("lookup-bench")
@@ -203,10 +201,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{label:<52} {s['median_ms']:>8.2f} {s['p90_ms']:>8.2f} {s['p99_ms']:>8.2f}")
     print(f"\nexact lookup median / healthz median: {result['exact_vs_healthz_median']}")
     name = "lookup_latency.json" if backend == "sqlite" else f"lookup_latency_{backend}.json"
-    out = REPO / "benchmarks" / "results" / name
+    out = args.out or REPO / "benchmarks" / "results" / name
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {out.relative_to(REPO)}")
+    print(f"wrote {out}")
     return 0
 
 

@@ -12,7 +12,7 @@ because 100,000 HTTP uploads on 2 cores take far longer than the lookups they
 would let us measure. **No blob files exist**: ``sha256`` and ``size_bytes`` are
 made up (sizes as a LoRA of that rank on that backbone would have), so downloads
 and ``coral fsck`` would fail; lookups never open a blob. Contents: the 40 LIBERO
-task instructions (``../shared/libero_tasks.json``) x scene variants, on four
+task instructions (``sim_eval/data/libero_tasks.json``) x scene variants, on four
 backbones of unequal popularity, 1 to 12 versions per (task, backbone), tags
 (the LIBERO suite, ``r<rank>``, ``sim``/``real``, some ``curated``/``nightly``),
 about 30% evaluated once or twice, 3% yanked.
@@ -100,8 +100,8 @@ sys.path.insert(0, str(REPO))
 
 from manager.format import ExpertMetadata  # noqa: E402
 from manager.text import normalize_instruction  # noqa: E402
+from sim_eval.libero import task_list as libero_task_list  # noqa: E402
 
-LIBERO = REPO.parent / "shared" / "libero_tasks.json"
 #: Bump when the generated catalog changes, so an old cached file is not reused.
 GENERATOR_VERSION = 1
 #: name, share of the uploads, hidden size, layers, parameters
@@ -128,11 +128,7 @@ FILTER_LIMITS = (20, 50)
 # =========================================================================== the catalog
 def libero_tasks() -> list[tuple[str, str]]:
     """(suite, instruction) of the 40 LIBERO tasks."""
-    try:
-        return [(t["suite"], t["instruction"]) for t in json.loads(LIBERO.read_text())["tasks"]]
-    except (OSError, ValueError, KeyError):
-        return [("libero_spatial", "put the bowl on the plate"), ("libero_goal", "open the top drawer"),
-                ("libero_goal", "turn on the stove")]
+    return [(t["suite"], t["instruction"]) for t in libero_task_list()]
 
 
 @dataclass(frozen=True)

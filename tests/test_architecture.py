@@ -78,3 +78,28 @@ def test_format_module_owns_tensor_suffixes() -> None:
                 if isinstance(node, ast.Constant) and node.value in {".lora_A", ".lora_B"}:
                     offenders.append(f"{path.relative_to(REPO)}:{node.lineno}")
     assert not offenders, offenders
+
+
+def test_nothing_reads_outside_the_repository() -> None:
+    """A user's clone has nothing beside it: no code, script or build file may reach the team's folder next to it."""
+    import re
+
+    # Path arithmetic that climbs out of the repository to the team's material beside it.
+    folder = "sha" + "red"  # spelled apart so this file does not match its own rule
+    pattern = re.compile(rf"""\.\./{folder}|parent\s*/\s*["']{folder}["']|["']{folder}["']\s*/""")
+    tracked = subprocess.run(["git", "ls-files"], capture_output=True, text=True, cwd=REPO, check=True).stdout.split()
+    offenders = []
+    for name in tracked:
+        if name.endswith(".md"):
+            continue
+        path = REPO / name
+        try:
+            text = path.read_text(encoding="utf-8")
+        except (UnicodeDecodeError, OSError):
+            continue
+        offenders += [f"{name}:{i}" for i, line in enumerate(text.splitlines(), 1) if pattern.search(line)]
+    assert not offenders, f"these lines read the folder beside the repository, which a fresh clone lacks: {offenders}"
+    # The project's own copy is what they read instead.
+    from sim_eval.libero import task_list
+
+    assert len(task_list()) == 40

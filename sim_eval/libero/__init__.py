@@ -215,3 +215,16 @@ def make_goal() -> LiberoSuite:
 
 def make_10() -> LiberoSuite:
     return LiberoSuite("libero_10")
+
+
+def task_list() -> list[dict[str, str]]:
+    """The 40 instructions of LIBERO's four standard suites, as ``{"suite", "instruction"}`` dicts.
+
+    Shipped as package data (``sim_eval/data/libero_tasks.json``) so catalogs, tests and
+    benchmarks have realistic instructions without LIBERO installed.
+    """
+    import json
+    from importlib import resources
+
+    text = resources.files("sim_eval").joinpath("data", "libero_tasks.json").read_text(encoding="utf-8")
+    return list(json.loads(text)["tasks"])

@@ -28,11 +28,12 @@ from urllib.parse import urlparse
 import httpx
 import pytest
 
+from sim_eval.libero import task_list as libero_task_list
 from tests.support.factories import fake_backbone_hash, make_expert_file
 from tests.support.server import LiveRegistry
 
 REPO = Path(__file__).resolve().parents[2]
-LIBERO = json.loads((REPO.parent / "shared" / "libero_tasks.json").read_text())["tasks"]
+LIBERO = libero_task_list()
 SCREENSHOTS = REPO / "test-artifacts" / "screenshots"
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [
