@@ -16,6 +16,9 @@ network call at all; an unreachable registry also falls back to the cache). Sett
 Exit status: 0 done; 1 no expert matched (the reason is on stderr: the robot runs the
 base model); 2 bad usage or settings; 3 not available offline / registry unreachable;
 4 refused by the registry (token, scope, not found); 5 cache, disk or integrity trouble.
+An error's first stderr line is ``coral-pull: [<code>] <message>``, where ``<code>`` is the
+error's stable machine-readable name (``integrity_error``, ``offline``, ...): scripts match
+on it and the exit status, never on the wording.
 """
 
 from __future__ import annotations
@@ -354,7 +357,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except CoralError as exc:
-        _err(str(exc))
+        _err(f"[{exc.code}] {exc}")
         return _exit_code(exc)
     except KeyboardInterrupt:
         _err("interrupted; an unfinished download is kept and resumes on the next pull")

@@ -107,7 +107,7 @@ def test_killed_pulls_never_leave_a_served_bad_file(seeded: Seeded, tmp_path: Pa
     last = _run(["expert", str(expert_id), "-q"], cache, registry)
     if corrupted and last.returncode != 0:
         # A resumed download from the damaged partial fails its hash check and is thrown away; the retry is clean.
-        assert "sha256" in (last.stderr + last.stdout).lower(), last.stderr
+        assert last.returncode == 5 and "[integrity_error]" in last.stderr, last.stderr
         last = _run(["expert", str(expert_id), "-q"], cache, registry)
     assert last.returncode == 0, last.stdout + last.stderr
     got = Path(last.stdout.strip().splitlines()[-1])
