@@ -27,6 +27,10 @@ test: $(STAMP)
 	# LIBERO needs mujoco<4, so it gets its own venv (~1 min with a warm pip cache, ~4.5 min cold);
 	# if it cannot be built, its smoke test skips with the reason instead of failing the suite.
 	bash scripts/setup_libero.sh $(PYTHON) || echo "LIBERO environment not built; tests/sim_eval/test_libero.py will skip"
+	# Third-party clients in their own venvs, so their pins never clash with ours; each test skips with the
+	# reason if its venv could not be built.
+	bash scripts/setup_openpi.sh $(PYTHON) || echo "openpi-client environment not built; tests/sim_eval/test_openpi_client.py will skip"
+	bash scripts/setup_lerobot.sh $(PYTHON) || echo "LeRobot environment not built; tests/manager/test_lerobot.py will skip"
 	$(PY) -m ruff check registry manager sim_eval tests benchmarks fuzz
 	$(PY) -m mypy
 	$(PY) -m pytest -q --durations=15
@@ -35,4 +39,4 @@ bench: $(STAMP)
 	$(PY) benchmarks/run_all.py
 
 clean:
-	rm -rf $(VENV) .venv-libero .pytest_cache .mypy_cache .ruff_cache test-artifacts
+	rm -rf $(VENV) .venv-libero .venv-openpi .venv-lerobot .pytest_cache .mypy_cache .ruff_cache test-artifacts

@@ -173,6 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=3, help="alternating rounds per server and concurrency")
     ap.add_argument("--clients", default="1,32")
     ap.add_argument("--tag", default="", help="label stored in the JSON (e.g. before/after a change)")
+    ap.add_argument("--out", type=Path, help="where to write the JSON (default benchmarks/results/download_vs_nginx[_TAG].json)")
     args = ap.parse_args(argv)
     nginx = find_nginx()
     tmp = Path(tempfile.mkdtemp(prefix="coral-dl-bench-"))
@@ -267,10 +268,10 @@ def main(argv: list[str] | None = None) -> int:
     result = {"benchmark": "download_vs_nginx", "tag": args.tag, "file_bytes": size, "workers": args.workers,
               "seconds_per_round": args.seconds, "rounds": args.rounds, "target_ratio": TARGET, "rows": rows,
               "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "load_1m": os.getloadavg()[0]}}
-    out = REPO / "benchmarks" / "results" / ("download_vs_nginx" + (f"_{args.tag}" if args.tag else "") + ".json")
+    out = args.out or REPO / "benchmarks" / "results" / ("download_vs_nginx" + (f"_{args.tag}" if args.tag else "") + ".json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {out.relative_to(REPO)}")
+    print(f"wrote {out}")
     return 0
 
 

@@ -107,6 +107,7 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--suites", default="libero_spatial,libero_object,libero_goal,libero_10")
     p.add_argument("--no-episodes", action="store_true")
+    p.add_argument("--out", type=Path, help="where to write the JSON (default benchmarks/results/libero_steps.json)")
     args = p.parse_args()
     torch.set_num_threads(THREADS)
     print(f"torch threads: {THREADS}", flush=True)
@@ -117,7 +118,7 @@ def main() -> None:
     print("steps:", json.dumps(result["steps"]), flush=True)
     if not args.no_episodes:
         result["episodes"] = bench_episodes(args.suites.split(","))
-    out = Path(__file__).parent / "results" / "libero_steps.json"
+    out = args.out or Path(__file__).parent / "results" / "libero_steps.json"
     out.write_text(json.dumps(result, indent=2))
     print(f"-> {out}")
 

@@ -249,6 +249,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--s3-part-mb", type=int, nargs="+", default=[16],
                     help="CORAL_S3_PART_BYTES for the S3 run, in MiB (default 16, min 5); several values: one S3 run each")
     ap.add_argument("--keep", action="store_true", help="keep the temp dir")
+    ap.add_argument("--out", type=Path, help="where to write the JSON (default benchmarks/results/upload_memory.json)")
     args = ap.parse_args(argv)
     if args.storage_url:
         parse_s3_url(args.storage_url)  # a clear error for anything but s3://bucket[/prefix]
@@ -336,10 +337,10 @@ def main(argv: list[str] | None = None) -> int:
     widths = [max(len(str(r[i])) for r in rows) for i in range(len(rows[0]))]
     for r in rows:
         print("  ".join(f"{c:<{w}}" for c, w in zip(r, widths, strict=True)).rstrip())
-    out = REPO / "benchmarks" / "results" / "upload_memory.json"
+    out = args.out or REPO / "benchmarks" / "results" / "upload_memory.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"\nwrote {out.relative_to(REPO)}")
+    print(f"\nwrote {out}")
     return 0 if result["passes"] else 1
 
 
