@@ -33,7 +33,9 @@ test: $(STAMP)
 	bash scripts/setup_lerobot.sh $(PYTHON) || echo "LeRobot environment not built; tests/manager/test_lerobot.py will skip"
 	$(PY) -m ruff check registry manager sim_eval tests benchmarks fuzz
 	$(PY) -m mypy
-	$(PY) -m pytest -q --durations=15
+	$(PY) -m pytest -q --durations=15 --ignore=tests/sim_eval/test_ray.py
+	# Ray listens on every interface whatever its node address: its tests run where loopback is the only one.
+	bash scripts/loopback_only.sh $(PY) -m pytest -q --durations=5 tests/sim_eval/test_ray.py
 
 bench: $(STAMP)
 	$(PY) benchmarks/run_all.py

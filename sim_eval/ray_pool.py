@@ -78,6 +78,10 @@ def import_ray() -> Any:
     return ray
 
 
+#: The address a ``--ray local`` cluster advertises.
+LOOPBACK = "127.0.0.1"
+
+
 def parse_address(address: str) -> tuple[str, str | None, int | None]:
     """``(kind, host, port)``; kind is ``local``, ``auto``, ``client`` (``ray://``) or ``gcs`` (``HOST:PORT``)."""
     text = address.strip()
@@ -130,7 +134,10 @@ def connect(address: str, log: Callable[[str], None]) -> tuple[Any, bool]:
     for attempt in range(1, CLIENT_ATTEMPTS + 1):
         try:
             if kind == "local":
-                ray.init(address="local", include_dashboard=False, **options)
+                # A cluster started here serves this process only: advertise loopback, so its nodes, workers
+                # and this driver talk over 127.0.0.1 instead of the machine's network address.
+                ray.init(address="local", include_dashboard=False, _node_ip_address=LOOPBACK, **options)
+                log(f"ray: started a local cluster on {ray.util.get_node_ip_address()} (this machine only)")
             else:
                 ray.init(address=address.strip(), **options)
             return ray, True

@@ -223,6 +223,47 @@ def local_job(registry: tuple[LiveRegistry, str, dict[str, int]], trained: Train
 
 
 # ============================================================================ same results
+def _non_loopback(ip: str) -> bool:
+    import ipaddress
+
+    addr = ipaddress.ip_address(ip.split("%")[0])
+    mapped = getattr(addr, "ipv4_mapped", None)  # ::ffff:127.0.0.1 (Python < 3.13 calls it non-loopback)
+    return not (mapped or addr).is_loopback
+
+
+def test_cluster_reachable_on_loopback_only(cluster: Cluster) -> None:
+    """Every socket the head's processes listen on is reachable from loopback only.
+
+    Ray binds its gRPC servers to every interface whatever ``--node-ip-address`` says, so this
+    holds only where every interface is loopback: ``make test`` runs this module through
+    ``scripts/loopback_only.sh`` (a network namespace of its own). Run directly on a host network,
+    this test fails and says so, rather than let a cluster listen on the machine's address unseen.
+    """
+    import psutil
+
+    cluster.ready()
+    other_interfaces = sorted(
+        name for name, addrs in psutil.net_if_addrs().items()
+        if any(a.family in (socket.AF_INET, socket.AF_INET6) and _non_loopback(a.address) for a in addrs)
+    )
+    exposed = []
+    for proc in _processes_of(cluster.temp_dir):
+        try:
+            conns = proc.net_connections(kind="inet")
+        except (psutil.NoSuchProcess, psutil.AccessDenied):
+            continue
+        for c in conns:
+            if c.status != psutil.CONN_LISTEN:
+                continue
+            wildcard = c.laddr.ip in ("0.0.0.0", "::")
+            if (wildcard and other_interfaces) or (not wildcard and _non_loopback(c.laddr.ip)):
+                exposed.append(f"{proc.name()} {c.laddr.ip}:{c.laddr.port}")
+    assert not exposed, (
+        f"the Ray head listens beyond loopback ({exposed}; interfaces {other_interfaces}): run this module as "
+        "`bash scripts/loopback_only.sh .venv/bin/python -m pytest tests/sim_eval/test_ray.py`, as `make test` does"
+    )
+
+
 def test_job_on_ray_equals_local_job(
     cluster: Cluster, registry: tuple[LiveRegistry, str, dict[str, int]], trained: Trained, local_job: Any, tmp_path: Path
 ) -> None:
@@ -262,7 +303,9 @@ def test_cli_run_with_ray_client_address(
     assert_same(_untimed(json.loads((tmp_path / "r.json").read_text())), _untimed(local_job.to_dict()))
 
 
-def test_cli_evaluate_on_a_local_cluster(trained: Trained, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_cli_evaluate_on_a_local_cluster(
+    trained: Trained, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     """``--ray local`` starts a cluster in this process (and stops it): the numbers of two local worker processes."""
     pytest.importorskip("ray", reason=RAY_REASON)
     suite, seeds = get_suite("coral-tabletop"), list(range(EVAL_SEED_BASE, EVAL_SEED_BASE + 4))
@@ -282,6 +325,7 @@ def test_cli_evaluate_on_a_local_cluster(trained: Trained, tmp_path: Path, monke
             proc.kill()
         shutil.rmtree(temp_dir, ignore_errors=True)
     assert rc == 0
+    assert "ray: started a local cluster on 127.0.0.1 (this machine only)" in capsys.readouterr().err
     assert not left, f"the local cluster outlived the command: {[p.pid for p in left]}"
     assert_same(json.loads((tmp_path / "ray.json").read_text()), {t: TaskResult.from_episodes(t, r).to_dict() for t, r in _local(suite, TASKS, seeds, spec).items()})
 
