@@ -12,9 +12,9 @@ if ! unshare --net true 2>/dev/null; then
   if unshare --net --map-root-user true 2>/dev/null; then
     exec unshare --net --map-root-user -- env CORAL_LOOPBACK_ONLY=1 sh -c 'ip link set lo up && exec "$@"' sh "$@"
   fi
-  echo "loopback_only.sh: cannot create a network namespace here (unshare --net refused)." >&2
-  echo "  Run as root, enable user namespaces (sysctl kernel.unprivileged_userns_clone=1), or run the command directly" >&2
-  echo "  on a machine whose other interfaces are firewalled." >&2
-  exit 2
+  # No namespace to be had: the command runs, told so, and tests that would listen beyond loopback skip.
+  echo "loopback_only.sh: cannot create a network namespace here (unshare --net refused); the tests that need one" >&2
+  echo "  skip. To run them: run as root, or enable user namespaces (sysctl kernel.unprivileged_userns_clone=1)." >&2
+  exec env CORAL_NO_LOOPBACK_NAMESPACE=1 "$@"
 fi
 exec unshare --net -- env CORAL_LOOPBACK_ONLY=1 sh -c 'ip link set lo up && exec "$@"' sh "$@"

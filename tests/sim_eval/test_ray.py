@@ -51,6 +51,9 @@ from tests.sim_eval.conftest import Trained, train_tiny_library
 from tests.sim_eval.test_jobs import _setup_registry
 from tests.support.server import LiveRegistry
 
+if os.environ.get("CORAL_NO_LOOPBACK_NAMESPACE") == "1":
+    pytest.skip("no loopback-only network namespace could be made here, and a Ray head listens on every interface "
+                "(scripts/loopback_only.sh says how to allow one)", allow_module_level=True)
 torch.set_num_threads(1)
 pytestmark = pytest.mark.slow  # a Ray head, an in-process cluster, fresh Ray workers: 1-2 min on 2 loaded cores
 REPO = Path(__file__).resolve().parents[2]
