@@ -1,4 +1,4 @@
-"""Download throughput of a 26 MB expert: the registry against nginx serving the same file (issue 7).
+"""Download throughput of a 26 MB expert: the registry against nginx serving the same file.
 
 All on loopback with real processes:
 

@@ -1,4 +1,4 @@
-"""Exact-instruction lookups on a catalog of 10,000 experts: median and p99 over HTTP (issue 2: "a few ms").
+"""Exact-instruction lookups on a catalog of 10,000 experts: median and p99 over HTTP (target: "a few ms").
 
 How the catalog is made: rows are inserted **directly through the ORM**
 (``registry.models``, one transaction) into the database the server then

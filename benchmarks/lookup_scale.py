@@ -1,4 +1,4 @@
-"""Lookups at scale (issue 7): ``GET /experts`` on 100,000 experts, SQLite and PostgreSQL, 64 concurrent clients.
+"""Lookups at scale: ``GET /experts`` on 100,000 experts, SQLite and PostgreSQL, 64 concurrent clients.
 
 **The catalog.** 100,000 experts made by the registry's own code: the schema is
 the one ``registry.migrate`` (= ``coral db upgrade``) creates, backbones are

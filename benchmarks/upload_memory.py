@@ -1,4 +1,4 @@
-"""A 1 GB expert upload: the registry's memory must grow by less than 100 MB (issue 2), on local and S3 storage.
+"""A 1 GB expert upload: the registry's memory must grow by less than 100 MB, on local and S3 storage.
 
 What it does, all on loopback with real processes:
 

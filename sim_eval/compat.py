@@ -1,7 +1,7 @@
 """The merge engine's entry points as sim_eval uses them (one place, so the calls stay uniform).
 
 ``manager.hashing.backbone_hash``, ``manager.merge.ExpertManager`` and
-``manager.expert.save_expert`` belong to the merge engine (issue 3); sim_eval
+``manager.expert.save_expert`` belong to the merge engine; sim_eval
 adds nothing to them, it only adapts its numpy LoRA tensors to ``Expert``.
 """
 

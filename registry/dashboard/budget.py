@@ -8,7 +8,7 @@ calls it; :func:`select_for_budget_reference` is the registry-side statement
 of the same rule, used until then, and ``tests/dashboard/test_budget.py``
 checks that the two agree on the same catalog whenever both exist.
 
-The rule (issue 4): the best expert per task (normalized instruction) by latest
+The rule: the best expert per task (normalized instruction) by latest
 evaluation success rate, unevaluated experts last, ties to the newest; then the
 tasks' best experts in that same order, each taken if it still fits in what is
 left of the budget (a large expert that does not fit does not stop smaller ones

@@ -1,4 +1,4 @@
-"""Every bad upload of issue 2 gets its own clear 4xx and leaves no blob, temp file or row behind.
+"""Every bad upload gets its own clear 4xx and leaves no blob, temp file or row behind.
 
 Each case runs against a real server on SQLite and on PostgreSQL; the files
 are real bytes on the wire, built with numpy and ``manager.format``.
