@@ -7,21 +7,31 @@ with keys ``base_model.model.<path>.lora_A.weight`` / ``.lora_B.weight`` and, fo
 in-memory form, which older exports contain). ``adapter_model.bin`` is a pickle and is
 never loaded.
 
-A library (the reference training code's output) is laid out as::
+A library (the reference training code's output, its ``--lora-dir``) is laid out as::
 
-    <root>/
-    ├── task_index.json
-    └── <suite>/<task_slug>/lora-<name>-step<N>/   one PEFT adapter folder per checkpoint
+    <root>/<suite>/<task_slug>/lora-<suite>_<task_slug>-step<N>/   one PEFT adapter folder per checkpoint
 
-``task_index.json`` gives each task's instruction, in any of these shapes::
+(any ``lora-<name>-step<N>`` folder name; other files and folders beside them are ignored).
+The checkpoint with the highest step of each task is imported. The instructions come from a
+task index: ``<root>/task_index.json``, or one given by path (``task_index=``, ``coral import
+--task-index``), as the reference keeps it apart in ``datasets/coral_metas/task_index.json``
+and writes it::
 
-    [{"suite": "libero_10", "slug": "put_the_bowl_on_the_plate", "instruction": "put the bowl on the plate"}, ...]
-    {"tasks": [ ...the same list... ]}
-    {"libero_10/put_the_bowl_on_the_plate": "put the bowl on the plate", ...}
-    {"libero_10": {"put_the_bowl_on_the_plate": "put the bowl on the plate"}, ...}
+    [{"suite": "libero_10", "slug": "put_the_bowl_on_the_plate",
+      "meta_path": "./datasets/coral_metas/libero_10_put_the_bowl_on_the_plate.json",
+      "task": "put the bowl on the plate"}, ...]
 
-(``task_instruction`` or ``language`` are accepted for ``instruction``, ``task`` for
-``slug``.) The checkpoint with the highest step of each task is imported.
+``instruction``, ``task_instruction``, ``language``, ``prompt`` or ``language_instruction``
+may stand for ``task``. An entry without an instruction takes it from its ``meta_path`` file
+(an absolute path, a path relative to the index, or the file's name beside the index): a
+top-level instruction key, or the one ``task`` its ``datalist`` items agree on. Also read: ``{"tasks": [...the same list...]}``,
+``{"libero_10/put_the_bowl_on_the_plate": "put the bowl on the plate"}``,
+``{"libero_10": {"put_the_bowl_on_the_plate": "put the bowl on the plate"}}`` and entries
+``{"suite", "task": <slug>, "instruction"}`` (an older shape: ``task`` is the slug there).
+
+Without an index the instruction is the slug with ``_`` (and ``-``) as spaces, the prompt the
+reference server derives then; the reference cuts slugs (``re.sub("[^a-z0-9]+", "_", text.lower())``) at
+80 characters, so a slug that long gives a warning: its instruction is probably cut short.
 """
 
 from __future__ import annotations
@@ -30,6 +40,7 @@ import json
 import math
 import os
 import re
+import warnings
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -41,13 +52,20 @@ from manager.errors import MetadataError, NotSafetensorsError, TensorSpecError, 
 from manager.expert import Expert, save_expert
 from manager.format import LORA_A_SUFFIX, LORA_B_SUFFIX, ExpertMetadata, atomic_write, target_matches
 
-__all__ = ["LibraryTask", "export_peft", "find_library", "import_library", "import_peft"]
+__all__ = [
+    "LibraryTask", "export_peft", "find_checkpoints", "find_library", "import_library", "import_peft",
+    "instruction_from_slug",
+]
 
 CONFIG_NAME = "adapter_config.json"
 WEIGHTS_NAME = "adapter_model.safetensors"
 PICKLE_WEIGHTS_NAME = "adapter_model.bin"
 PEFT_PREFIX = "base_model.model."
 TASK_INDEX = "task_index.json"
+SLUG_MAX = 80  # the reference training script cuts slugs at 80 characters
+# "task" is the reference's key for the instruction; "prompt" and "language_instruction"
+# are the keys its server and the LIBERO data read it from.
+_INSTRUCTION_KEYS: tuple[str, ...] = ("task", "instruction", "task_instruction", "language", "prompt", "language_instruction")
 
 _A = LORA_A_SUFFIX[1:]  # "lora_A": PEFT's module name for the factor
 _B = LORA_B_SUFFIX[1:]
@@ -264,29 +282,124 @@ class LibraryTask:
     adapter_dir: Path
     checkpoint: str  # the lora-<name>-step<N> folder name
     step: int
+    instruction_from: str = "index"  # "index", "meta" (the entry's meta_path file) or "slug" (no index)
 
     @property
     def expert_name(self) -> str:
         """``<suite>.<slug>``: the registry's names allow letters, digits and ``_ . + = @ -`` (no ``/``)."""
         return re.sub(r"[^A-Za-z0-9_.+=@-]", "-", f"{self.suite}.{self.slug}")[:200].lstrip(".")
 
+    @property
+    def maybe_truncated(self) -> bool:
+        """The instruction was read off a slug as long as the reference's cut, so it may end early."""
+        return self.instruction_from == "slug" and len(self.slug) >= SLUG_MAX
 
-def _index_entries(data: Any, where: Path) -> dict[tuple[str, str], str]:
-    def from_list(items: Any) -> dict[tuple[str, str], str]:
-        out: dict[tuple[str, str], str] = {}
+
+_INDEX_FIX = ('Write each entry as the reference training script does: {"suite": "libero_10", "slug": "<the folder name>", '
+              '"task": "<the instruction>"} ("instruction" may stand for "task"; "meta_path" is optional).')
+
+
+def instruction_from_slug(slug: str) -> str:
+    """The reference server's prompt for a task without an index: the slug with separators as spaces."""
+    return " ".join(slug.replace("_", " ").replace("-", " ").split())
+
+
+def _text_field(obj: Mapping[str, Any], keys: Iterable[str], where: str, fix: str, prefix: str = "") -> str | None:
+    """The first of ``keys`` present in ``obj``, which must then hold a non-empty string (error field: prefix + key)."""
+    for key in keys:
+        if key in obj:
+            value = obj[key]
+            if not isinstance(value, str) or not value.strip():
+                raise MetadataError(f"{where}: {key!r} must be a non-empty string, not {value!r}",
+                                    field=prefix + key, fix=fix)
+            return value.strip()
+    return None
+
+
+def _meta_candidates(meta_path: str, index_path: Path) -> list[Path]:
+    # The reference writes meta_path relative to the directory training ran in
+    # ("./datasets/coral_metas/<suite>_<slug>.json") and the meta files beside the index,
+    # so the file's name beside the index is tried after the path itself.
+    p = Path(meta_path)
+    if p.is_absolute():
+        return [p, index_path.parent / p.name]
+    return list(dict.fromkeys([index_path.parent / p, index_path.parent / p.name]))
+
+
+def _instruction_from_meta(meta_path: Any, index_path: Path, where: str) -> str:
+    """The instruction of a reference meta file (``datalist[*].task``, or a top-level key)."""
+    fix = f'Add "task": "<the instruction>" to the entry, or point "meta_path" at the task\'s meta file (beside {index_path.name} or relative to it).'
+    if not isinstance(meta_path, str) or not meta_path.strip():
+        raise MetadataError(f"{where} has no instruction, and its 'meta_path' is not a path: {meta_path!r}",
+                            field="meta_path", fix=fix)
+    tried = _meta_candidates(meta_path.strip(), index_path)
+    found = next((c for c in tried if c.is_file()), None)
+    if found is None:
+        raise MetadataError(f"{where} has no instruction ('task'), and its meta_path {meta_path!r} is no readable file "
+                            f"(looked at {', '.join(str(c) for c in tried)})", field="meta_path", fix=fix)
+    try:
+        meta = json.loads(found.read_text())
+    except (OSError, ValueError) as exc:
+        raise MetadataError(f"{where}: its meta file {found} is not JSON: {exc}", field="meta_path", fix=fix) from None
+    if not isinstance(meta, dict):
+        raise MetadataError(f"{where}: its meta file {found} does not hold a JSON object", field="meta_path", fix=fix)
+    here = f"{where}: its meta file {found}"
+    text = _text_field(meta, _INSTRUCTION_KEYS, here, fix, prefix="meta_path.")
+    if text is not None:
+        return text
+    items = meta.get("datalist")
+    found_texts = set()
+    for n, item in enumerate(items if isinstance(items, list) else []):
+        if isinstance(item, dict):
+            found_texts.add(_text_field(item, _INSTRUCTION_KEYS, f"{here} datalist[{n}]", fix, prefix="meta_path."))
+    texts = sorted(t for t in found_texts if t is not None)
+    if len(texts) == 1:
+        return texts[0]
+    if texts:
+        raise MetadataError(f"{here} holds {len(texts)} different instructions in its datalist: {texts}",
+                            field="meta_path", fix='Give the entry its own "task" (the instruction this expert is for).')
+    raise MetadataError(f"{here} names no instruction (no 'task', 'prompt' or 'language_instruction', "
+                        f"at the top or in 'datalist')", field="meta_path", fix=fix)
+
+
+def _index_entries(data: Any, where: Path) -> dict[tuple[str, str], tuple[str, str]]:
+    """``{(suite, slug): (instruction, where it was read: "index" or "meta")}``."""
+
+    def from_list(items: Any) -> dict[tuple[str, str], tuple[str, str]]:
+        out: dict[tuple[str, str], tuple[str, str]] = {}
+        first: dict[tuple[str, str], int] = {}
         if not isinstance(items, list):
-            raise MetadataError(f"{where}: 'tasks' must be a list", field=TASK_INDEX)
+            raise MetadataError(f"{where}: 'tasks' must be a list", field=TASK_INDEX, fix=_INDEX_FIX)
         for i, item in enumerate(items):
             if not isinstance(item, dict):
-                raise MetadataError(f"{where}: entry {i} is not an object", field=TASK_INDEX)
-            suite = item.get("suite")
-            slug = item.get("slug", item.get("task"))
-            text = item.get("instruction", item.get("task_instruction", item.get("language")))
-            if not (isinstance(suite, str) and isinstance(slug, str) and isinstance(text, str)
-                    and suite.strip() and slug.strip() and text.strip()):
-                raise MetadataError(f"{where}: entry {i} needs non-empty 'suite', 'slug' and 'instruction': {item!r}",
-                                    field=TASK_INDEX, fix='Write entries like {"suite": "libero_10", "slug": "...", "instruction": "..."}.')
-            out[(suite, slug)] = text.strip()
+                raise MetadataError(f"{where}: entry {i} is not an object: {item!r}", field=f"{TASK_INDEX}[{i}]", fix=_INDEX_FIX)
+            slug_key, text_keys = "slug", _INSTRUCTION_KEYS
+            if "slug" not in item and "task" in item and any(k in item for k in _INSTRUCTION_KEYS[1:]):
+                slug_key, text_keys = "task", _INSTRUCTION_KEYS[1:]  # the older shape: "task" names the slug
+            names = []
+            for key in ("suite", slug_key):
+                value = item.get(key)
+                if not isinstance(value, str) or not value.strip():
+                    got = "it is missing" if key not in item else f"it is {value!r}"
+                    raise MetadataError(f"{where}: entry {i} needs a non-empty string {key!r} ({got}): {item!r}",
+                                        field=f"{TASK_INDEX}[{i}].{key}", fix=_INDEX_FIX)
+                names.append(value.strip())
+            key2 = (names[0], names[1])
+            label = f"{where}: entry {i} ({names[0]}/{names[1]})"
+            text = _text_field(item, text_keys, label, _INDEX_FIX, prefix=f"{TASK_INDEX}[{i}].")
+            source = "index"
+            if text is None:
+                if "meta_path" not in item:
+                    raise MetadataError(f"{label} has no instruction: none of {list(text_keys)} is there",
+                                        field=f"{TASK_INDEX}[{i}].task", fix=_INDEX_FIX)
+                text, source = _instruction_from_meta(item["meta_path"], where, label), "meta"
+            if key2 in out and out[key2][0] != text:
+                raise MetadataError(
+                    f"{where}: entries {first[key2]} and {i} both name {names[0]}/{names[1]}, with different instructions "
+                    f"({out[key2][0]!r} and {text!r})", field=f"{TASK_INDEX}[{i}].slug",
+                    fix="Give each task its own slug (and adapter folder); slugs cut at 80 characters can collide.")
+            first.setdefault(key2, i)
+            out[key2] = (text, source)
         return out
 
     if isinstance(data, list):
@@ -294,36 +407,37 @@ def _index_entries(data: Any, where: Path) -> dict[tuple[str, str], str]:
     if isinstance(data, dict) and "tasks" in data:
         return from_list(data["tasks"])
     if isinstance(data, dict):
-        out: dict[tuple[str, str], str] = {}
+        mapping_fix = 'Use {"<suite>/<slug>": "<instruction>"} or the reference\'s list of {"suite", "slug", "task"}.'
+        out: dict[tuple[str, str], tuple[str, str]] = {}
         for key, value in data.items():
-            if isinstance(value, str) and "/" in key:
-                suite, slug = key.split("/", 1)
-                out[(suite, slug)] = value.strip()
-            elif isinstance(value, dict) and all(isinstance(v, str) for v in value.values()):
-                for slug, text in value.items():
-                    out[(key, slug)] = text.strip()
-            else:
-                raise MetadataError(f"{where}: cannot read entry {key!r}", field=TASK_INDEX,
-                                    fix='Use {"<suite>/<slug>": "<instruction>"} or a list of {"suite", "slug", "instruction"}.')
+            pairs = ([(key.split("/", 1), value)] if isinstance(value, str) and "/" in key
+                     else [([key, slug], text) for slug, text in value.items()] if isinstance(value, dict) else [])
+            if not pairs or not all(isinstance(t, str) and t.strip() and all(n.strip() for n in ss) for ss, t in pairs):
+                raise MetadataError(f"{where}: cannot read entry {key!r}: {value!r}", field=f"{TASK_INDEX}[{key!r}]",
+                                    fix=mapping_fix)
+            for (suite, slug), text in pairs:
+                out[(suite, slug)] = (text.strip(), "index")
         return out
-    raise MetadataError(f"{where}: must be a JSON list or object", field=TASK_INDEX)
+    raise MetadataError(f"{where}: must be a JSON list or object", field=TASK_INDEX, fix=_INDEX_FIX)
 
 
-def find_library(root: str | os.PathLike[str]) -> list[LibraryTask]:
-    """The tasks of a library with the checkpoint to import for each (highest step wins)."""
-    base = Path(root)
-    index_path = base / TASK_INDEX
+def _read_index(index_path: Path) -> dict[tuple[str, str], tuple[str, str]]:
     if not index_path.is_file():
-        raise MetadataError(f"{base} has no {TASK_INDEX}", field=TASK_INDEX,
-                            fix="A library root holds task_index.json and <suite>/<task_slug>/lora-<name>-step<N>/ folders.")
+        raise MetadataError(f"task index {index_path} is not a file", field="task_index",
+                            fix="Give the path of the library's task_index.json (the reference training script "
+                                "writes it to datasets/coral_metas/task_index.json).")
     try:
-        index = _index_entries(json.loads(index_path.read_text()), index_path)
-    except ValueError as exc:
-        if isinstance(exc, MetadataError):
-            raise
-        raise MetadataError(f"{index_path} is not JSON: {exc}", field=TASK_INDEX) from None
+        data = json.loads(index_path.read_text())
+    except (OSError, ValueError) as exc:
+        raise MetadataError(f"{index_path} is not JSON: {exc}", field=TASK_INDEX,
+                            fix="Fix the file, or leave it out to take the instructions from the folder names.") from None
+    return _index_entries(data, index_path)
+
+
+def find_checkpoints(root: str | os.PathLike[str]) -> dict[tuple[str, str], tuple[int, Path]]:
+    """``{(suite, slug): (step, folder)}`` of the highest ``lora-<name>-step<N>`` under each task."""
     best: dict[tuple[str, str], tuple[int, Path]] = {}
-    for cfg in sorted(base.glob(f"*/*/*/{CONFIG_NAME}")):
+    for cfg in sorted(Path(root).glob(f"*/*/*/{CONFIG_NAME}")):
         ckpt = cfg.parent
         m = _CHECKPOINT_RE.match(ckpt.name)
         if not m:
@@ -332,12 +446,49 @@ def find_library(root: str | os.PathLike[str]) -> list[LibraryTask]:
         step = int(m.group("step"))
         if key not in best or step > best[key][0]:
             best[key] = (step, ckpt)
+    return best
+
+
+def find_library(root: str | os.PathLike[str], *, task_index: str | os.PathLike[str] | None = None) -> list[LibraryTask]:
+    """The tasks of a library with the checkpoint to import for each (highest step wins).
+
+    The instructions come from ``task_index`` when given, else from ``<root>/task_index.json``
+    when there is one, else from the slugs (warning when one may be cut short).
+    """
+    base = Path(root)
+    index_path = Path(task_index) if task_index is not None else base / TASK_INDEX
+    index = _read_index(index_path) if task_index is not None or index_path.is_file() else None
+    best = find_checkpoints(base)
+    if not best:
+        raise MetadataError(f"{base} holds no <suite>/<task_slug>/lora-<name>-step<N>/ adapter folders", field="path",
+                            fix="Point at the training output root (the reference's --lora-dir, e.g. lora_adapters/coral_libero_r16).")
+    if index is None:
+        tasks = []
+        for (s, t), (step, ckpt) in sorted(best.items()):
+            text = instruction_from_slug(t)
+            if not text:
+                raise MetadataError(f"{base}/{s}/{t}: the folder name gives no instruction", field="task_index",
+                                    fix="Pass the task index (coral import --task-index FILE).")
+            tasks.append(LibraryTask(suite=s, slug=t, instruction=text, adapter_dir=ckpt, checkpoint=ckpt.name, step=step,
+                                     instruction_from="slug"))
+        cut = [f"{t.suite}/{t.slug}" for t in tasks if t.maybe_truncated]
+        if cut:
+            warnings.warn(
+                f"no task index, so the instructions are the folder names; {len(cut)} of them are {SLUG_MAX} characters "
+                f"long, where the reference training script cuts slugs, so their instructions are probably cut short: "
+                f"{', '.join(cut)}. Pass the task index (coral import --task-index FILE; the reference writes "
+                f"datasets/coral_metas/task_index.json) to import the full instructions.",
+                UserWarning, stacklevel=2,
+            )
+        return tasks
     unknown = sorted(f"{s}/{t}" for s, t in best if (s, t) not in index)
     if unknown:
         raise MetadataError(f"{index_path} gives no instruction for {unknown}", field=TASK_INDEX,
-                            fix="Add an entry with the task's suite, slug and instruction.")
+                            fix="Add an entry with the task's suite, slug (its folder name) and instruction, or pass "
+                                "the index the library was trained from with --task-index.")
     return [
-        LibraryTask(suite=s, slug=t, instruction=index[(s, t)], adapter_dir=ckpt, checkpoint=ckpt.name, step=step)
+        LibraryTask(suite=s, slug=t, instruction=index[(s, t)][0], adapter_dir=ckpt, checkpoint=ckpt.name, step=step,
+                    instruction_from=index[(s, t)][1])
         for (s, t), (step, ckpt) in sorted(best.items())
     ]
 
@@ -348,20 +499,21 @@ def import_library(
     *,
     backbone_hash: str | None,
     tags: Iterable[str] = (),
+    task_index: str | os.PathLike[str] | None = None,
 ) -> list[tuple[LibraryTask, Path]]:
-    """Turn every task's best checkpoint into ``<out_dir>/<suite>/<slug>.safetensors``."""
+    """Turn every task's best checkpoint into ``<out_dir>/<suite>/<slug>.safetensors``.
+
+    Every checkpoint is read and checked before the first file is written, so a library
+    with one bad adapter or index entry leaves ``out_dir`` as it was.
+    """
     out = Path(out_dir)
-    done: list[tuple[LibraryTask, Path]] = []
-    for task in find_library(root):
-        expert = import_peft(
-            task.adapter_dir,
-            task_instruction=task.instruction,
-            backbone_hash=backbone_hash,
-            name=task.expert_name,
-            tags=(task.suite, f"step{task.step}", *tags),
-        )
-        done.append((task, save_expert(expert, out / task.suite / f"{task.slug}.safetensors")))
-    return done
+    tags = tuple(tags)
+    experts = [
+        (task, import_peft(task.adapter_dir, task_instruction=task.instruction, backbone_hash=backbone_hash,
+                           name=task.expert_name, tags=(task.suite, f"step{task.step}", *tags)))
+        for task in find_library(root, task_index=task_index)
+    ]
+    return [(task, save_expert(expert, out / task.suite / f"{task.slug}.safetensors")) for task, expert in experts]
 
 
 def scale_of(r: int, alpha: float, rslora: bool) -> float:
