@@ -12,6 +12,7 @@ import argparse
 import json
 import re
 import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -39,14 +40,18 @@ def register(subparsers: Any) -> None:
         help="PEFT adapter (or a library of them) -> CORAL expert files; optionally push them",
         description=(
             "PATH is a PEFT adapter folder (adapter_config.json + adapter_model.safetensors), a library root "
-            "(task_index.json + <suite>/<task_slug>/lora-<name>-step<N>/; the highest step per task is imported) "
-            "or an expert file in the CORAL format (validated, then pushed)."
+            "(<suite>/<task_slug>/lora-<name>-step<N>/, the reference training's --lora-dir; the highest step per "
+            "task is imported, with the instructions of its task_index.json, of --task-index FILE, or else of the "
+            "folder names) or an expert file in the CORAL format (validated, then pushed)."
         ),
     )
     p.add_argument("path", help="adapter folder, library root, or .safetensors expert")
     p.add_argument("--out", help="output file (one adapter) or folder (default: ./<adapter>.safetensors, ./coral-experts/ for a library)")
     p.add_argument("--backbone", help="backbone hash (64 hex), or a model file/folder to hash")
     p.add_argument("--instruction", help="task instruction (one adapter)")
+    p.add_argument("--task-index", metavar="FILE",
+                   help="a library's task index, kept apart from it (the reference's datasets/coral_metas/task_index.json; "
+                        "default: PATH/task_index.json, else the instructions are the folder names)")
     p.add_argument("--name", help="expert name (one adapter)")
     p.add_argument("--tag", action="append", default=[], help="tag (repeatable)")
     p.add_argument("--push", action="store_true", help="upload each expert to the registry")
@@ -86,21 +91,36 @@ def _backbone(value: str | None) -> str | None:
 def cmd_import(args: argparse.Namespace) -> int:
     from manager.expert import save_expert
     from manager.format import validate_expert_file
-    from manager.peft import CONFIG_NAME, TASK_INDEX, import_library, import_peft
+    from manager.peft import CONFIG_NAME, TASK_INDEX, find_checkpoints, import_library, import_peft
 
     src = Path(args.path)
     backbone = _backbone(args.backbone)
     written: list[tuple[Path, dict[str, Any]]] = []
-    if (src / TASK_INDEX).is_file():
+    adapter = (src / CONFIG_NAME).is_file()
+    library = src.is_dir() and ((src / TASK_INDEX).is_file()
+                                or (not adapter and (args.task_index is not None or bool(find_checkpoints(src)))))
+    if args.task_index is not None and not library:
+        raise ConfigError(f"--task-index names the instructions of a library; {src} is not a library root", field="task_index",
+                          fix="Point PATH at the folder holding <suite>/<task_slug>/lora-<name>-step<N>/, or drop --task-index.")
+    if library:
         if args.instruction or args.name:
-            raise ConfigError("--instruction/--name apply to one adapter; a library's task_index.json names its tasks",
+            raise ConfigError("--instruction/--name apply to one adapter; a library's task index names its tasks",
                               field="instruction")
         out = Path(args.out or "coral-experts")
-        for task, path in import_library(src, out, backbone_hash=backbone, tags=args.tag):
-            print(f"{task.expert_name}: {task.checkpoint} -> {path}")
+        if args.task_index is None and not (src / TASK_INDEX).is_file():
+            print(f"{src} has no {TASK_INDEX}: the instructions are the folder names with '_' as spaces "
+                  f"(pass --task-index FILE for the instructions the library was trained with)", file=sys.stderr)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", UserWarning)
+            done = import_library(src, out, backbone_hash=backbone, tags=args.tag, task_index=args.task_index)
+        for w in caught:
+            print(f"coral: warning: {w.message}", file=sys.stderr)
+        origin = {"slug": " (instruction from the folder name)", "meta": " (instruction from its meta file)"}
+        for task, path in done:
+            print(f"{task.expert_name}: {task.checkpoint} -> {path}{origin.get(task.instruction_from, '')}")
             written.append((path, {"task_instruction": task.instruction, "name": task.expert_name,
                                    "tags": [task.suite, f"step{task.step}", *args.tag]}))
-    elif (src / CONFIG_NAME).is_file():
+    elif adapter:
         expert = import_peft(src, task_instruction=args.instruction, backbone_hash=backbone, name=args.name, tags=args.tag)
         if args.out and args.out.endswith(".safetensors"):
             out_file = Path(args.out)
@@ -117,7 +137,8 @@ def cmd_import(args: argparse.Namespace) -> int:
         written.append((src, {}))
     else:
         raise ConfigError(f"{src} is not an adapter folder, a library root or an expert file", field="path",
-                          fix=f"Point at a folder with {CONFIG_NAME}, a library root with {TASK_INDEX}, or a .safetensors expert.")
+                          fix=f"Point at a folder with {CONFIG_NAME}, a library root (<suite>/<task_slug>/lora-<name>-step<N>/), "
+                              "or a .safetensors expert.")
     if args.push:
         from manager import constants
 
