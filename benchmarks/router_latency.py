@@ -37,7 +37,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from manager.router import DifflibRouter, EmbeddingStore, InstructionRouter, get_encoder  # noqa: E402
+from benchmarks.difflib_router import DifflibRouter  # noqa: E402
+from manager.router import EmbeddingStore, InstructionRouter, get_encoder  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results" / "router_latency.json"
 

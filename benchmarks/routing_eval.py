@@ -30,7 +30,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from manager.router import DifflibRouter, InstructionRouter, RouteResult  # noqa: E402
+from benchmarks.difflib_router import DifflibRouter  # noqa: E402
+from manager.router import InstructionRouter, RouteResult  # noqa: E402
 
 DATA = ROOT / "manager" / "data" / "routing_eval.json"
 RESULTS = ROOT / "benchmarks" / "results" / "routing_eval.json"

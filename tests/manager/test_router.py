@@ -11,9 +11,10 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("sentence_transformers")
 
+from benchmarks.difflib_router import DifflibRouter  # noqa: E402
 from manager import InstructionRouter  # noqa: E402
 from manager.errors import ConfigError  # noqa: E402
-from manager.router import DifflibRouter, EmbeddingStore, get_encoder, resolve_model_path  # noqa: E402
+from manager.router import EmbeddingStore, get_encoder, resolve_model_path  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "manager" / "data" / "routing_eval.json"
 
