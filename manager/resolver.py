@@ -25,7 +25,6 @@ from __future__ import annotations
 import re
 import time
 from collections.abc import Mapping
-from pathlib import Path
 from typing import Any
 
 from manager import constants
@@ -288,21 +287,3 @@ class RegistryResolver:
 def _rate(e: Mapping[str, Any]) -> str:
     r = e.get("success_rate")
     return "not evaluated" if r is None else f"{float(r):.2f}"
-
-
-def open_resolver(
-    *,
-    backbone_hash: str | None,
-    registry: str | None = None,
-    token: str | None = None,
-    cache_dir: str | Path | None = None,
-    budget: int | str | None = None,
-    offline: bool | None = None,
-    **options: Any,
-) -> RegistryResolver:
-    """A resolver from settings (``CORAL_*``) with explicit overrides: what ``coral-pull`` uses."""
-    settings = constants.load()
-    off = settings.offline if offline is None else offline
-    cache = ExpertCache(cache_dir, budget)
-    client = None if off else RegistryClient(registry, token)
-    return RegistryResolver(client, cache, backbone_hash=backbone_hash, offline=off, **options)

@@ -1,5 +1,9 @@
 """``create_app(settings)``: the FastAPI application (API under ``/api/v1``, ``/healthz``, OpenAPI at ``/docs``).
 
+The OpenAPI document says what this app, built with these settings, does: reads list
+"no token" as an alternative unless ``CORAL_REQUIRE_READ_TOKEN`` (:meth:`RegistryApp.openapi`),
+and a 405 lists in ``Allow`` every method of the path (:func:`method_not_allowed`).
+
 Start-up applies the Alembic migrations (locked, so many workers may start at
 once; see ``registry.migrate``), then takes the objects that live as long as the
 process out of the garbage collector's full passes (:func:`freeze_startup_objects`).
@@ -13,22 +17,27 @@ import gc
 import importlib
 import importlib.util
 import logging
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Sequence
 from contextlib import asynccontextmanager
+from typing import Any
 
 import anyio.to_thread
-from fastapi import FastAPI
+from fastapi import FastAPI, Request
+from fastapi.dependencies.models import Dependant
 from fastapi.middleware.cors import CORSMiddleware
-from fastapi.responses import RedirectResponse
+from fastapi.responses import JSONResponse, RedirectResponse
+from fastapi.routing import APIRoute, iter_route_contexts
 from sqlalchemy import inspect
+from starlette.routing import BaseRoute, Match
 from starlette.types import Receive, Scope, Send
 
 import registry
 from registry import migrate
 from registry.api import zerocopy
-from registry.api.errors import install_error_handlers
+from registry.api.deps import require_read
+from registry.api.errors import error_body, install_error_handlers
 from registry.api.limits import BodyLimitMiddleware, HeaderLimitMiddleware
-from registry.api.routes import build_api_router
+from registry.api.routes import COMMON_ERRORS, build_api_router, responses
 from registry.api.routes.health import router as health_router
 from registry.catalog_cache import GenerationReader, PageCache, serve_cached_list
 from registry.db import Database
@@ -41,7 +50,7 @@ LIST_PATH = f"{API_PREFIX}/experts"
 
 
 def include_dashboard(app: FastAPI) -> bool:
-    """Mount ``registry.dashboard`` if present: it exposes ``install(app)`` (preferred) or ``router``.
+    """Mount ``registry.dashboard``'s ``router`` if the package is present.
 
     The dashboard reads ``app.state.settings`` / ``.db`` / ``.store`` through
     ``registry.api.deps`` and its numbers through ``registry.crud``'s stats
@@ -50,15 +59,8 @@ def include_dashboard(app: FastAPI) -> bool:
     if importlib.util.find_spec("registry.dashboard") is None:
         return False
     try:
-        module = importlib.import_module("registry.dashboard")
-        install = getattr(module, "install", None)
-        if callable(install):
-            install(app)
-            return True
-        router = getattr(module, "router", None)
-        if router is not None:
-            app.include_router(router)
-            return True
+        app.include_router(importlib.import_module("registry.dashboard").router)
+        return True
     except Exception:
         # A broken dashboard must not take the API (and the robots that depend on it) down.
         log.exception("registry.dashboard failed to load; serving the API without it")
@@ -73,6 +75,7 @@ class RegistryApp(FastAPI):
 
     fast_lists = False  # set by create_app where reads need no token
     max_head_bytes = 64 * 1024
+    reads_need_token = True  # CORAL_REQUIRE_READ_TOKEN, set by create_app
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if (
@@ -84,6 +87,65 @@ class RegistryApp(FastAPI):
         if self.zero_copy and scope["type"] == "http":
             scope, send = zerocopy.offer(scope, send, stall_seconds=self.stall_seconds)
         await super().__call__(scope, receive, send)
+
+    def openapi(self) -> dict[str, Any]:
+        """FastAPI's document, with the security of read operations as this app enforces it.
+
+        FastAPI declares the bearer scheme of every operation whose caller is checked as required.
+        Reads take a token only if ``CORAL_REQUIRE_READ_TOKEN``; otherwise their requirement also lists
+        the empty alternative ``{}`` (OpenAPI: no credentials), so generated clients make the header
+        optional there. A token that is sent is still checked (401 if bad).
+        """
+        document = super().openapi()  # cached by FastAPI; the edit below is idempotent
+        if not self.reads_need_token:
+            for path, method in read_operations(self.routes):
+                security = document["paths"][path][method].setdefault("security", [])
+                if {} not in security:
+                    security.append({})
+        return document
+
+
+def _depends_on(dependant: Dependant, call: object) -> bool:
+    return any(d.call is call or _depends_on(d, call) for d in dependant.dependencies)
+
+
+def read_operations(routes: Sequence[BaseRoute]) -> list[tuple[str, str]]:
+    """(OpenAPI path, lowercase method) of every documented operation whose caller is checked by
+    ``require_read`` (``ReadDep``): found in the routes' own dependencies, so no list can drift."""
+    return [
+        (route.path_format, method.lower())
+        for route in iter_route_contexts(routes)
+        if isinstance(route.original_route, APIRoute)
+        and route.include_in_schema
+        and _depends_on(route.original_route.dependant, require_read)
+        for method in sorted(route.methods or ())
+    ]
+
+
+def allowed_methods(routes: Sequence[BaseRoute], scope: Scope) -> list[str]:
+    """Every method some route serves at this request's path: those that match it but for the method."""
+    methods: set[str] = set()
+    for route in iter_route_contexts(routes):
+        match, _ = route.matches(scope)
+        if match is not Match.NONE and route.methods:
+            methods |= route.methods
+    return sorted(methods)
+
+
+async def method_not_allowed(request: Request, exc: Exception) -> JSONResponse:
+    """405 with ``Allow`` naming every method of the path (RFC 9110).
+
+    Starlette's 405 comes from the one route it tried and names only that route's methods; FastAPI
+    makes one route per method, so GET and POST of one path are two routes. Every route of the app
+    (``fastapi.routing.iter_route_contexts`` flattens the included routers) is asked whether it
+    matches the path (``matches``, the router's own test).
+    """
+    allow = ", ".join(allowed_methods(request.app.router.routes, request.scope))
+    return JSONResponse(
+        error_body("method_not_allowed", f"{request.method} is not allowed here; this path answers {allow}"),
+        status_code=405,
+        headers={"Allow": allow},
+    )
 
 
 def freeze_startup_objects() -> int:
@@ -132,6 +194,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # Cached list pages before FastAPI only where the route would check nothing per caller (registry.catalog_cache).
     app.fast_lists = not settings.require_read_token and not settings.cors_origins
     app.max_head_bytes = settings.max_http_header_bytes
+    app.reads_need_token = settings.require_read_token
     app.stall_seconds = settings.download_stall_seconds
     app.state.settings = settings
     app.state.db = db
@@ -139,6 +202,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.page_cache = PageCache(settings.list_cache_bytes)
     app.state.generations = generations
     install_error_handlers(app)
+    # By status code: looked up before the handler of Starlette's HTTPException class.
+    app.add_exception_handler(405, method_not_allowed)
     upload_path = f"{API_PREFIX}/experts"
     app.add_middleware(
         BodyLimitMiddleware,
@@ -156,8 +221,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             allow_headers=["Authorization", "Content-Type", "Range", "If-None-Match"],
             expose_headers=["ETag", "Content-Range", "Content-Length", "Location"],
         )
-    app.include_router(health_router)
-    app.include_router(build_api_router(), prefix=API_PREFIX)
+    # The head bound and the database pool apply to every operation.
+    app.include_router(health_router, responses=responses(*COMMON_ERRORS))
+    app.include_router(build_api_router(), prefix=API_PREFIX, responses=responses(*COMMON_ERRORS))
     if not include_dashboard(app):
 
         @app.get("/", include_in_schema=False)

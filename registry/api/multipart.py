@@ -59,7 +59,6 @@ class _State:
     pending_bytes: int = 0
     metadata: bytearray = field(default_factory=bytearray)
     filename: str | None = None
-    file_started: bool = False
     ended: bool = False
 
     # ------------------------------------------------------------------ parser callbacks
@@ -94,7 +93,6 @@ class _State:
         self.seen.add(name)
         self.part = name
         if name == "file":
-            self.file_started = True
             raw = params.get(b"filename")
             # Kept for logs only: a client's file name never reaches the filesystem.
             self.filename = raw.decode("utf-8", "replace")[:200] if raw else None
