@@ -20,7 +20,8 @@ def _runner():
 
 
 def test_runner_lists_every_benchmark_script() -> None:
-    scripts = {p.name for p in (REPO / "benchmarks").glob("*.py")} - {"run_all.py"}
+    # A script is a file that runs as a program; the rest are modules the scripts share.
+    scripts = {p.name for p in (REPO / "benchmarks").glob("*.py") if "__main__" in p.read_text()} - {"run_all.py"}
     assert {b.script for b in _runner().BENCHES} == scripts
 
 
