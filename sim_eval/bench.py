@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from manager.errors import ConfigError
-from sim_eval.demos import EVAL_SEED_BASE
+from sim_eval.demonstrations import EVAL_SEED_BASE
 from sim_eval.suites import get_suite
 
 

@@ -56,7 +56,7 @@ def cmd_tasks(args: argparse.Namespace) -> int:
 
 
 def cmd_record_demos(args: argparse.Namespace) -> int:
-    from sim_eval.demos import record_demos
+    from sim_eval.demonstrations import record_demos
 
     demos = record_demos(args.suite, tasks=args.tasks or None, episodes_per_task=args.episodes_per_task, seed=args.seed)
     demos.save(args.out)
@@ -65,7 +65,7 @@ def cmd_record_demos(args: argparse.Namespace) -> int:
 
 
 def cmd_train_base(args: argparse.Namespace) -> int:
-    from sim_eval.demos import DemoSet
+    from sim_eval.demonstrations import DemoSet
     from sim_eval.policy import count_parameters, save_policy
     from sim_eval.train import train_base
 
@@ -79,7 +79,7 @@ def cmd_train_base(args: argparse.Namespace) -> int:
 
 def cmd_train_experts(args: argparse.Namespace) -> int:
     from sim_eval.compat import backbone_hash
-    from sim_eval.demos import DemoSet
+    from sim_eval.demonstrations import DemoSet
     from sim_eval.lora import write_lora_expert
     from sim_eval.policy import load_policy
     from sim_eval.train import train_expert
@@ -113,7 +113,7 @@ def _field(obj: Any, name: str) -> Any:
 
 
 def cmd_train_joint(args: argparse.Namespace) -> int:
-    from sim_eval.demos import DemoSet
+    from sim_eval.demonstrations import DemoSet
     from sim_eval.policy import load_policy, save_policy
     from sim_eval.train import train_joint
 
@@ -126,7 +126,7 @@ def cmd_train_joint(args: argparse.Namespace) -> int:
 
 
 def cmd_train_sequential(args: argparse.Namespace) -> int:
-    from sim_eval.demos import DemoSet
+    from sim_eval.demonstrations import DemoSet
     from sim_eval.policy import load_policy, save_policy
     from sim_eval.train import train_sequential
 
@@ -244,7 +244,7 @@ def cmd_flush(args: argparse.Namespace) -> int:
 
 # ============================================================================ parser
 def build_parser() -> argparse.ArgumentParser:
-    from sim_eval.demos import EVAL_SEED_BASE
+    from sim_eval.demonstrations import EVAL_SEED_BASE
 
     env_registry = os.environ.get("CORAL_REGISTRY_URL", "http://127.0.0.1:8000")
     env_token = os.environ.get("CORAL_TOKEN")

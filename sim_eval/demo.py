@@ -165,7 +165,7 @@ def train_joint_baseline(base_path: str, demos_path: str, out: str, steps: int, 
     """Joint fine-tuning from the saved base (a process entry point); returns the checkpoint path."""
     import torch
 
-    from sim_eval.demos import DemoSet
+    from sim_eval.demonstrations import DemoSet
     from sim_eval.policy import load_policy, save_policy
     from sim_eval.train import train_joint
 
@@ -180,7 +180,7 @@ def train_sequential_baseline(
     """Sequential fine-tuning from the saved base (a process entry point); returns each stage's checkpoint."""
     import torch
 
-    from sim_eval.demos import DemoSet
+    from sim_eval.demonstrations import DemoSet
     from sim_eval.policy import load_policy, save_policy
     from sim_eval.train import train_sequential
 
@@ -228,7 +228,7 @@ def run_demo(
 
     from manager.client import RegistryClient
     from sim_eval.compat import backbone_hash
-    from sim_eval.demos import EVAL_SEED_BASE, record_demos
+    from sim_eval.demonstrations import EVAL_SEED_BASE, record_demos
     from sim_eval.jobs import EvalConfig, RolloutPool, evaluate_checkpoint, mean_rate, run_job
     from sim_eval.lora import write_lora_expert
     from sim_eval.policy import count_parameters, save_policy

@@ -50,7 +50,7 @@ import numpy as np
 
 from manager.errors import BackboneMismatchError, ConfigError, CoralError, RegistryUnavailableError
 from manager.format import atomic_write
-from sim_eval.demos import EVAL_SEED_BASE
+from sim_eval.demonstrations import EVAL_SEED_BASE
 from sim_eval.outbox import Outbox
 from sim_eval.rollout import EpisodeResult, TorchChunkPolicy, rollout
 from sim_eval.suites import Suite, TaskInfo, find_task, get_suite

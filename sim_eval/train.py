@@ -27,7 +27,7 @@ import torch
 from torch import nn
 
 from manager.errors import ConfigError
-from sim_eval.demos import DemoSet
+from sim_eval.demonstrations import DemoSet
 from sim_eval.lora import DEFAULT_ALPHA, DEFAULT_RANK, inject_lora, lora_parameters, lora_tensors
 from sim_eval.policy import LORA_TARGETS, CoralPolicy, build_policy
 

@@ -36,7 +36,7 @@ def train_tiny_library(
 ) -> Trained:
     """Demonstrations, a base and one rank-16 expert per task, written as real files under ``root``."""
     from sim_eval.compat import backbone_hash
-    from sim_eval.demos import record_demos
+    from sim_eval.demonstrations import record_demos
     from sim_eval.lora import write_lora_expert
     from sim_eval.policy import save_policy
     from sim_eval.train import train_base, train_expert

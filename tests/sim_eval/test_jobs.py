@@ -11,7 +11,7 @@ import torch
 
 from manager.errors import BackboneMismatchError, ConfigError
 from sim_eval.cli import main as coral_eval
-from sim_eval.demos import EVAL_SEED_BASE
+from sim_eval.demonstrations import EVAL_SEED_BASE
 from sim_eval.jobs import EvalConfig, ModelSpec, RolloutPool, evaluate_checkpoint, job_id, run_job
 from sim_eval.outbox import Outbox
 from sim_eval.suites import get_suite

@@ -12,7 +12,7 @@ from torch import nn
 
 from manager.errors import ConfigError, FormatError, TargetNotFoundError
 from manager.format import LORA_A_SUFFIX, LORA_B_SUFFIX, validate_expert_file
-from sim_eval.demos import DemoSet, record_demos
+from sim_eval.demonstrations import DemoSet, record_demos
 from sim_eval.lora import inject_lora, write_lora_expert
 from sim_eval.policy import LORA_TARGETS, build_policy, load_policy, save_policy
 from sim_eval.suites import get_suite

@@ -28,7 +28,7 @@ pytest.importorskip("msgpack", reason="the policy-server extra is not installed 
 
 from manager.errors import PolicyServerError
 from sim_eval.cli import main as coral_eval
-from sim_eval.demos import EVAL_SEED_BASE
+from sim_eval.demonstrations import EVAL_SEED_BASE
 from sim_eval.jobs import ModelSpec, evaluate_checkpoint, load_model
 from sim_eval.policy_server import NDARRAY_EXT, PolicyClient, PolicyServer, pack_ext, packb, unpackb
 from tests.sim_eval.conftest import Trained, train_tiny_library

@@ -32,7 +32,7 @@ import torch
 
 from manager.errors import ClusterError, ConfigError, FormatError, NotFoundError
 from sim_eval.cli import main as coral_eval
-from sim_eval.demos import EVAL_SEED_BASE
+from sim_eval.demonstrations import EVAL_SEED_BASE
 from sim_eval.jobs import (
     EvalConfig,
     ModelSpec,

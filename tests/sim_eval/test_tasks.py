@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from manager.errors import ConfigError
-from sim_eval.demos import EVAL_SEED_BASE
+from sim_eval.demonstrations import EVAL_SEED_BASE
 from sim_eval.suites import Env, Suite, available_suites, find_task, get_suite, register_suite
 from sim_eval.tasks import make
 from sim_eval.tasks.registry import registered_tasks
