@@ -149,7 +149,8 @@ def cmd_train_sequential(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from sim_eval.jobs import evaluate_checkpoint, mean_rate
+    from sim_eval.jobs import evaluate_checkpoint
+    from sim_eval.results import mean_rate
 
     results = evaluate_checkpoint(
         args.model, suite=args.suite, tasks=args.tasks or None, episodes=args.episodes, seed=args.seed,
@@ -222,8 +223,12 @@ def _run_through_server(args: argparse.Namespace) -> int:
 
 
 def cmd_serve_policy(args: argparse.Namespace) -> int:
+    import logging
+
     from sim_eval.policy_server import CoralPolicy, PolicyServer
 
+    # Each refused request is logged on stderr with its time and peer (the client got the same line).
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     _threads(args)
     policy = CoralPolicy.from_files(args.base_model, registry=args.registry if not args.experts_dir else None, token=args.token,
                                     experts_dir=args.experts_dir, cache_dir=args.cache_dir)
@@ -233,7 +238,7 @@ def cmd_serve_policy(args: argparse.Namespace) -> int:
 
 
 def cmd_flush(args: argparse.Namespace) -> int:
-    from sim_eval.jobs import flush_outbox
+    from sim_eval.delivery import flush_outbox
 
     report = flush_outbox(Path(args.outbox) if args.outbox else None, token=args.token, registry=args.registry_filter)
     for err in report.errors or []:
@@ -347,8 +352,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--base-model", default=os.environ.get("CORAL_BASE_MODEL"), required=os.environ.get("CORAL_BASE_MODEL") is None)
     p.add_argument("--registry", default=env_registry, help="route prompts through this registry's catalog")
     p.add_argument("--token", default=env_token)
-    p.add_argument("--experts-dir", help="route prompts over a folder of expert files instead of a registry")
-    p.add_argument("--cache-dir", help="where expert files are downloaded")
+    p.add_argument("--experts-dir", help="route prompts over a folder of expert files instead of a registry (the same router: "
+                                         "exact, then embedding; the base model when it abstains)")
+    p.add_argument("--cache-dir", help="where expert files are downloaded and the router keeps its catalog embeddings")
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8765, help="0: any free port (printed)")
     p.add_argument("--threads", type=int, default=1)

@@ -229,9 +229,11 @@ def run_demo(
     from manager.client import RegistryClient
     from sim_eval.compat import backbone_hash
     from sim_eval.demonstrations import EVAL_SEED_BASE, record_demos
-    from sim_eval.jobs import EvalConfig, RolloutPool, evaluate_checkpoint, mean_rate, run_job
+    from sim_eval.episodes import RolloutPool
+    from sim_eval.jobs import EvalConfig, evaluate_checkpoint, run_job
     from sim_eval.lora import write_lora_expert
     from sim_eval.policy import count_parameters, save_policy
+    from sim_eval.results import mean_rate
     from sim_eval.suites import get_suite
     from sim_eval.train import train_base, train_expert
 

@@ -32,31 +32,24 @@ JSON result file (``--results``).
 
 from __future__ import annotations
 
-import hashlib
 import json
-import multiprocessing
 import os
-import platform
 import sys
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
-import numpy as np
-
-from manager.errors import BackboneMismatchError, ConfigError, CoralError, RegistryUnavailableError
+from manager.errors import BackboneMismatchError, ConfigError, CoralError
 from manager.format import atomic_write
+from sim_eval.delivery import deliver, registry_client
 from sim_eval.demonstrations import EVAL_SEED_BASE
+from sim_eval.episodes import EpisodePool, ModelSpec, PendingRollouts, RolloutPool, simulator_version
 from sim_eval.outbox import Outbox
-from sim_eval.rollout import EpisodeResult, TorchChunkPolicy, rollout
-from sim_eval.suites import Suite, TaskInfo, find_task, get_suite
-
-JOB_ID_PREFIX = "coral-eval-v1"
-MAX_DETAIL_EPISODES = 2000  # per-episode outcomes kept in details (the registry bounds details at 64 KB)
+from sim_eval.results import ExpertOutcome, JobReport, TaskResult, build_payload
+from sim_eval.suites import TaskInfo, find_task, get_suite
 
 
 # ============================================================================ config
@@ -115,188 +108,6 @@ class EvalConfig:
             raise ConfigError("--base-model is required", field="base_model", fix="Point it at the backbone checkpoint (coral-eval train-base).")
 
 
-def job_id(expert_sha256: str, suite: str, suite_version: str, seeds: Sequence[int]) -> str:
-    """Deterministic: the same expert bytes on the same suite version and seeds is the same job."""
-    key = json.dumps([expert_sha256, suite, suite_version, [int(s) for s in seeds]], separators=(",", ":"))
-    return f"{JOB_ID_PREFIX}-{hashlib.sha256(key.encode()).hexdigest()[:40]}"
-
-
-def simulator_version() -> str:
-    import mujoco
-
-    return f"mujoco {mujoco.__version__}"
-
-
-# ============================================================================ workers
-@dataclass(frozen=True)
-class ModelSpec:
-    """What a worker loads: a checkpoint, optionally with one expert merged through ExpertManager.
-
-    ``factory`` (``"package.module:function"``) plugs in any other policy without touching
-    the runner: the worker calls ``function(spec)`` once and uses the returned
-    :class:`sim_eval.rollout.ChunkPolicy` (a policy-server client, say; ``options`` carries
-    its settings as ``(key, value)`` pairs, e.g. ``(("url", "ws://host:8000"),)``).
-    """
-
-    checkpoint: str
-    expert: str | None = None
-    backbone_hash: str | None = None
-    factory: str | None = None
-    options: tuple[tuple[str, str], ...] = ()
-
-    @property
-    def key(self) -> tuple[Any, ...]:
-        return (self.checkpoint, self.expert, self.factory, self.options)
-
-
-_WORKER_MODELS: dict[tuple[Any, ...], Any] = {}
-
-
-def _worker_init() -> None:
-    import torch
-
-    torch.set_num_threads(1)
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-
-
-def load_model(spec: ModelSpec) -> Any:
-    """The policy of ``spec``: checkpoint, plus the expert restored-and-merged by the merge engine."""
-    from sim_eval.policy import load_policy
-
-    model = load_policy(spec.checkpoint)
-    if spec.expert is not None:
-        from sim_eval.compat import expert_manager
-
-        expert_manager(model, spec.backbone_hash).activate(Path(spec.expert))
-    return model
-
-
-def _policy(spec: ModelSpec) -> Any:
-    policy = _WORKER_MODELS.get(spec.key)
-    if policy is None:
-        if len(_WORKER_MODELS) >= 4:  # a worker sees a few models per job; keep memory flat
-            _WORKER_MODELS.clear()
-        if spec.factory:
-            from sim_eval.suites import _load_target
-
-            policy = _load_target(spec.factory)(spec)  # type: ignore[call-arg]
-        else:
-            policy = TorchChunkPolicy(load_model(spec))
-        _WORKER_MODELS[spec.key] = policy
-    return policy
-
-
-def run_episodes(suite_name: str, task: str, seeds: Sequence[int], spec: ModelSpec, execute: int) -> list[dict[str, Any]]:
-    """Worker entry point (module-level so spawn can pickle it)."""
-    suite = get_suite(suite_name)
-    results = rollout(suite, task, seeds, _policy(spec), execute=execute)
-    return [r.to_dict() for r in results]
-
-
-def split_batches(tasks: Sequence[str], seeds: Sequence[int], workers: int) -> list[tuple[str, list[int]]]:
-    """Each task's seeds in ``max(1, workers)`` consecutive batches: the unit a worker (or a Ray task) runs.
-
-    The batches are part of the result, not only of the schedule: the episodes of a
-    batch run in lockstep through one batched forward, and a batched forward is not
-    bit-identical to smaller ones, so an episode can end a step earlier or later in
-    another batch. Every runner therefore splits the same way for the same ``workers``.
-    """
-    parts = max(1, workers)
-    size = max(1, -(-len(seeds) // parts))
-    return [(task, [int(s) for s in seeds[i : i + size]]) for task in tasks for i in range(0, len(seeds), size)]
-
-
-def assemble(
-    tasks: Sequence[str], seeds: Sequence[int], parts: Sequence[tuple[str, Sequence[dict[str, Any]]]]
-) -> dict[str, list[EpisodeResult]]:
-    """Batch results back into one list per task, in episode (seed) order; raises unless every seed ran once."""
-    out: dict[str, list[EpisodeResult]] = {t: [] for t in tasks}
-    for task, results in parts:
-        out[task].extend(EpisodeResult(**r) for r in results)
-    order = {int(s): i for i, s in enumerate(seeds)}
-    for task in tasks:
-        got = sorted(r.seed for r in out[task])
-        if got != sorted(int(s) for s in seeds):
-            raise RuntimeError(f"task {task}: ran seeds {got[:5]}..., expected {list(seeds)[:5]}...: incomplete result")
-        out[task].sort(key=lambda r: order[r.seed])
-    return out
-
-
-class PendingRollouts:
-    """Rollouts submitted to a pool; :meth:`result` waits for them (and raises if any batch failed)."""
-
-    def __init__(self, collect: Callable[[], dict[str, list[EpisodeResult]]]) -> None:
-        self._collect = collect
-        self._result: dict[str, list[EpisodeResult]] | None = None
-
-    def result(self) -> dict[str, list[EpisodeResult]]:
-        if self._result is None:
-            self._result = self._collect()
-        return self._result
-
-
-class RolloutPool:
-    """Spawned worker processes (``workers=0``: in this process, for debugging).
-
-    :class:`sim_eval.ray_pool.RayPool` has the same ``submit``/``evaluate``/``close``
-    and runs the same batches as Ray tasks.
-    """
-
-    def __init__(self, workers: int) -> None:
-        self.workers = workers
-        self._pool: ProcessPoolExecutor | None = None
-        if workers > 0:
-            method = "forkserver" if sys.platform.startswith("linux") else "spawn"
-            self._pool = ProcessPoolExecutor(
-                max_workers=workers, mp_context=multiprocessing.get_context(method), initializer=_worker_init
-            )
-
-    def __enter__(self) -> RolloutPool:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
-
-    def submit(
-        self, suite: Suite, tasks: Sequence[str], seeds: Sequence[int], spec: ModelSpec, *, execute: int = 4
-    ) -> PendingRollouts:
-        """Start all ``seeds`` on every task (``workers=0``: they run when the result is asked for)."""
-        batches = split_batches(tasks, seeds, self.workers)
-        pool = self._pool
-        if pool is None:
-            return PendingRollouts(lambda: assemble(tasks, seeds, [
-                (task, run_episodes(suite.name, task, batch, spec, execute)) for task, batch in batches
-            ]))
-        futures: list[tuple[str, Future[list[dict[str, Any]]]]] = [
-            (task, pool.submit(run_episodes, suite.name, task, batch, spec, execute)) for task, batch in batches
-        ]
-        return PendingRollouts(lambda: assemble(tasks, seeds, [(task, fut.result()) for task, fut in futures]))
-
-    def evaluate(
-        self, suite: Suite, tasks: Sequence[str], seeds: Sequence[int], spec: ModelSpec, *, execute: int = 4
-    ) -> dict[str, list[EpisodeResult]]:
-        """All ``seeds`` on every task; raises if any episode batch failed (nothing partial is returned)."""
-        return self.submit(suite, tasks, seeds, spec, execute=execute).result()
-
-
-class EpisodePool(Protocol):
-    """What runs a job's rollouts: :class:`RolloutPool` (processes here) or :class:`sim_eval.ray_pool.RayPool`."""
-
-    def submit(
-        self, suite: Suite, tasks: Sequence[str], seeds: Sequence[int], spec: ModelSpec, *, execute: int = 4
-    ) -> PendingRollouts: ...
-
-    def evaluate(
-        self, suite: Suite, tasks: Sequence[str], seeds: Sequence[int], spec: ModelSpec, *, execute: int = 4
-    ) -> dict[str, list[EpisodeResult]]: ...
-
-    def close(self) -> None: ...
-
 
 def make_pool(
     workers: int, ray: str | None = None, *, ray_retries: int = 3, log: Callable[[str], None] | None = None
@@ -308,136 +119,6 @@ def make_pool(
 
     return RayPool(ray, workers=workers, max_retries=ray_retries, log=log)
 
-
-# ============================================================================ results
-@dataclass
-class TaskResult:
-    task: str
-    episodes: int
-    successes: int
-    seeds: list[int]
-    outcomes: list[bool]
-    steps: list[int]
-
-    @property
-    def success_rate(self) -> float:
-        return self.successes / self.episodes
-
-    @classmethod
-    def from_episodes(cls, task: str, episodes: Sequence[EpisodeResult]) -> TaskResult:
-        return cls(
-            task=task,
-            episodes=len(episodes),
-            successes=sum(e.success for e in episodes),
-            seeds=[e.seed for e in episodes],
-            outcomes=[e.success for e in episodes],
-            steps=[e.steps for e in episodes],
-        )
-
-    def to_dict(self) -> dict[str, Any]:
-        return {**asdict(self), "success_rate": self.success_rate}
-
-
-@dataclass
-class ExpertOutcome:
-    expert_id: int
-    instruction: str
-    task: str | None
-    result: TaskResult | None = None
-    payload: dict[str, Any] | None = None
-    status: str = "pending"  # posted | duplicate | queued | skipped | failed
-    message: str = ""
-    routing: dict[str, Any] = field(default_factory=dict)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "expert_id": self.expert_id, "instruction": self.instruction, "task": self.task,
-            "result": self.result.to_dict() if self.result else None, "status": self.status,
-            "message": self.message, "routing": self.routing, "job_id": (self.payload or {}).get("job_id"),
-        }
-
-
-@dataclass
-class JobReport:
-    config: dict[str, Any]
-    base: dict[str, TaskResult] = field(default_factory=dict)
-    experts: list[ExpertOutcome] = field(default_factory=list)
-    seconds: float = 0.0
-
-    @property
-    def ok(self) -> bool:
-        return all(e.status in ("posted", "duplicate", "queued", "skipped") for e in self.experts)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "config": self.config,
-            "base": {t: r.to_dict() for t, r in self.base.items()},
-            "experts": [e.to_dict() for e in self.experts],
-            "seconds": self.seconds,
-        }
-
-
-def build_payload(
-    *, suite: Suite, task: TaskInfo, result: TaskResult, expert: dict[str, Any], base: TaskResult | None,
-    routing: dict[str, Any], execute: int, backbone: str,
-) -> dict[str, Any]:
-    """The body of ``POST /experts/{id}/evaluations`` (the registry's EvaluationCreate)."""
-    import mujoco
-
-    details: dict[str, Any] = {
-        "mujoco_version": mujoco.__version__,
-        "suite_version": suite.version,
-        "instruction": task.instruction,
-        "expert_sha256": expert["sha256"],
-        "backbone_hash": backbone,
-        "max_steps": task.max_steps,
-        "execute_horizon": execute,
-        "routing": routing,
-        "python": platform.python_version(),
-    }
-    if len(result.outcomes) <= MAX_DETAIL_EPISODES:
-        details["outcomes"] = [int(o) for o in result.outcomes]
-        details["episode_steps"] = result.steps
-    if base is not None:
-        details.update(
-            base_episodes=base.episodes,
-            base_successes=base.successes,
-            base_success_rate=base.success_rate,
-            gain=result.success_rate - base.success_rate,
-        )
-    return {
-        "suite": suite.name,
-        "task": task.name,
-        "episodes": result.episodes,
-        "successes": result.successes,
-        "success_rate": result.success_rate,
-        "seeds": result.seeds,
-        "simulator_version": simulator_version(),
-        "suite_version": suite.version,
-        "details": details,
-        "job_id": job_id(expert["sha256"], suite.name, suite.version, result.seeds),
-    }
-
-
-# ============================================================================ registry glue
-def post_with_retries(client: Any, expert_id: int, payload: dict[str, Any], *, attempts: int, backoff: float) -> dict[str, Any]:
-    """POST; on an unreachable registry try again with exponential backoff, then give up (caller queues it)."""
-    delay = backoff
-    for attempt in range(1, attempts + 1):
-        try:
-            return dict(client.post_evaluation(expert_id, payload))
-        except RegistryUnavailableError:
-            if attempt == attempts:
-                raise
-            time.sleep(delay)
-            delay *= 2
-    raise AssertionError("unreachable")
-
-
-def _client(url: str, token: str | None, *, retries: int | None = None) -> Any:
-    from manager.client import RegistryClient
-
-    return RegistryClient(url, token, retries=retries)
 
 
 def _activate(
@@ -504,7 +185,7 @@ def run_job(config: EvalConfig, *, pool: EpisodePool | None = None) -> JobReport
             fix="Pass the checkpoint the experts were trained on, or its hash (`coral backbone-hash FILE`).",
         )
     backbone = actual
-    client = _client(config.registry, config.token, retries=config.client_retries)
+    client = registry_client(config.registry, config.token, retries=config.client_retries)
     if config.all_experts:
         experts = [dict(e) for e in client.list_experts(backbone_hash=backbone)]
         if not experts:
@@ -568,7 +249,7 @@ def run_job(config: EvalConfig, *, pool: EpisodePool | None = None) -> JobReport
                 suite=suite, task=info, result=outcome.result, expert=expert, base=report.base.get(info.name),
                 routing=outcome.routing, execute=config.execute, backbone=backbone,
             )
-            _deliver(client, config, outbox, outcome, log)
+            deliver(client, config, outbox, outcome, log)
     finally:
         if own_pool:
             pool.close()
@@ -582,36 +263,6 @@ def _failed(outcome: ExpertOutcome, exc: BaseException, log: Callable[[str], Non
     outcome.status, outcome.message = "failed", f"{exc.__class__.__name__}: {exc}"
     log(f"expert {outcome.expert_id}: {exc}")
 
-
-def _deliver(client: Any, config: EvalConfig, outbox: Outbox, outcome: ExpertOutcome, log: Callable[[str], None]) -> None:
-    assert outcome.payload is not None and outcome.result is not None
-    try:
-        post_with_retries(client, outcome.expert_id, outcome.payload, attempts=config.post_attempts, backoff=config.post_backoff)
-    except RegistryUnavailableError as exc:
-        outbox.add(registry=config.registry, expert_id=outcome.expert_id, payload=outcome.payload, error=str(exc).splitlines()[0])
-        outcome.status = "queued"
-        outcome.message = f"registry unreachable; queued in {outbox.path} (post later: coral-eval flush)"
-        log(f"expert {outcome.expert_id}: {outcome.message}")
-        return
-    except CoralError as exc:
-        outcome.status, outcome.message = "failed", str(exc)
-        log(f"expert {outcome.expert_id}: the registry refused the result: {exc}")
-        return
-    outcome.status = "posted"
-    log(f"expert {outcome.expert_id} {outcome.task}: {outcome.result.successes}/{outcome.result.episodes} posted")
-
-
-def flush_outbox(outbox_path: Path | None, *, token: str | None, registry: str | None = None) -> Any:
-    """Post every queued result (``coral-eval flush``)."""
-    clients: dict[str, Any] = {}
-
-    def post(url: str, expert_id: int, payload: dict[str, Any]) -> Any:
-        client = clients.get(url)
-        if client is None:
-            client = clients[url] = _client(url, token)
-        return client.post_evaluation(expert_id, payload)
-
-    return Outbox(outbox_path).flush(post, registry=registry)
 
 
 def evaluate_checkpoint(
@@ -638,5 +289,3 @@ def evaluate_checkpoint(
     return {t: TaskResult.from_episodes(t, r) for t, r in runs.items()}
 
 
-def mean_rate(results: dict[str, TaskResult]) -> float:
-    return float(np.mean([r.success_rate for r in results.values()])) if results else float("nan")

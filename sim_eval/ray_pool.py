@@ -44,11 +44,11 @@ import numpy as np
 
 from manager.errors import ClusterError, ConfigError, CoralError, IntegrityError
 from manager.format import atomic_write, sha256_file
-from sim_eval.jobs import (
+from sim_eval.episodes import (
     ModelSpec,
     PendingRollouts,
-    _worker_init,
     assemble,
+    init_worker,
     run_episodes,
     simulator_version,
     split_batches,
@@ -209,7 +209,7 @@ def run_chunk(
     checkpoint_sha256: str | None, checkpoint: np.ndarray | None, expert_sha256: str | None, expert: np.ndarray | None,
 ) -> dict[str, Any]:
     """One batch in a Ray worker: exactly what a local worker process runs for it (the body of the Ray task)."""
-    _worker_init()
+    init_worker()
     local = ModelSpec(
         _local_file(checkpoint_sha256, checkpoint) if checkpoint_sha256 is not None and checkpoint is not None else spec.checkpoint,
         _local_file(expert_sha256, expert) if expert_sha256 is not None and expert is not None else spec.expert,

@@ -12,8 +12,10 @@ import torch
 from manager.errors import BackboneMismatchError, ConfigError
 from sim_eval.cli import main as coral_eval
 from sim_eval.demonstrations import EVAL_SEED_BASE
-from sim_eval.jobs import EvalConfig, ModelSpec, RolloutPool, evaluate_checkpoint, job_id, run_job
+from sim_eval.episodes import ModelSpec, RolloutPool
+from sim_eval.jobs import EvalConfig, evaluate_checkpoint, run_job
 from sim_eval.outbox import Outbox
+from sim_eval.results import job_id
 from sim_eval.suites import get_suite
 from tests.sim_eval.conftest import Trained, train_tiny_library
 from tests.support.server import LiveRegistry

@@ -33,18 +33,9 @@ import torch
 from manager.errors import ClusterError, ConfigError, FormatError, NotFoundError
 from sim_eval.cli import main as coral_eval
 from sim_eval.demonstrations import EVAL_SEED_BASE
-from sim_eval.jobs import (
-    EvalConfig,
-    ModelSpec,
-    RolloutPool,
-    TaskResult,
-    assemble,
-    load_model,
-    make_pool,
-    run_episodes,
-    run_job,
-    split_batches,
-)
+from sim_eval.episodes import ModelSpec, RolloutPool, assemble, load_model, run_episodes, split_batches
+from sim_eval.jobs import EvalConfig, make_pool, run_job
+from sim_eval.results import TaskResult
 from sim_eval.rollout import TorchChunkPolicy
 from sim_eval.suites import get_suite
 from tests.sim_eval.conftest import Trained, train_tiny_library

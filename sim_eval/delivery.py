@@ -1,0 +1,81 @@
+"""Getting results to the registry: post with retries, else queue in the local outbox.
+
+A result is posted only when all its episodes finished, with a job id derived from what
+was evaluated, so a retried or re-run job records once; an unreachable registry gets
+retries with exponential backoff, then the result waits in the outbox
+(``coral-eval flush`` posts it later).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Protocol
+
+from manager.errors import CoralError, RegistryUnavailableError
+from sim_eval.outbox import Outbox
+from sim_eval.results import ExpertOutcome
+
+
+class PostSettings(Protocol):
+    """Where and how hard to post (an :class:`sim_eval.jobs.EvalConfig` is one)."""
+
+    registry: str
+    post_attempts: int
+    post_backoff: float
+
+
+def post_with_retries(client: Any, expert_id: int, payload: dict[str, Any], *, attempts: int, backoff: float) -> dict[str, Any]:
+    """POST; on an unreachable registry try again with exponential backoff, then give up (caller queues it)."""
+    delay = backoff
+    for attempt in range(1, attempts + 1):
+        try:
+            return dict(client.post_evaluation(expert_id, payload))
+        except RegistryUnavailableError:
+            if attempt == attempts:
+                raise
+            time.sleep(delay)
+            delay *= 2
+    raise AssertionError("unreachable")
+
+
+def registry_client(url: str, token: str | None, *, retries: int | None = None) -> Any:
+    from manager.client import RegistryClient
+
+    return RegistryClient(url, token, retries=retries)
+
+
+
+def deliver(client: Any, config: PostSettings, outbox: Outbox, outcome: ExpertOutcome, log: Callable[[str], None]) -> None:
+    assert outcome.payload is not None and outcome.result is not None
+    try:
+        post_with_retries(client, outcome.expert_id, outcome.payload, attempts=config.post_attempts, backoff=config.post_backoff)
+    except RegistryUnavailableError as exc:
+        outbox.add(registry=config.registry, expert_id=outcome.expert_id, payload=outcome.payload, error=str(exc).splitlines()[0])
+        outcome.status = "queued"
+        outcome.message = f"registry unreachable; queued in {outbox.path} (post later: coral-eval flush)"
+        log(f"expert {outcome.expert_id}: {outcome.message}")
+        return
+    except CoralError as exc:
+        outcome.status, outcome.message = "failed", str(exc)
+        log(f"expert {outcome.expert_id}: the registry refused the result: {exc}")
+        return
+    outcome.status = "posted"
+    log(f"expert {outcome.expert_id} {outcome.task}: {outcome.result.successes}/{outcome.result.episodes} posted")
+
+
+
+def flush_outbox(outbox_path: Path | None, *, token: str | None, registry: str | None = None) -> Any:
+    """Post every queued result (``coral-eval flush``)."""
+    clients: dict[str, Any] = {}
+
+    def post(url: str, expert_id: int, payload: dict[str, Any]) -> Any:
+        client = clients.get(url)
+        if client is None:
+            client = clients[url] = registry_client(url, token)
+        return client.post_evaluation(expert_id, payload)
+
+    return Outbox(outbox_path).flush(post, registry=registry)
+
+
