@@ -10,18 +10,25 @@ The wire protocol (what openpi's ``WebsocketPolicyServer`` speaks)::
     client connects                      server sends  msgpack(metadata dict)
     client sends msgpack(observation)    server sends  msgpack({"actions": [H, A] array, ...})
     ...                                  on a failed request: a *text* frame with the
-                                         error, then close 1011 (internal error)
+                                         error (one line), then close 1011 (internal error)
 
-Observations are dicts with ``prompt`` (the instruction) and arrays: ``state``
-(or openpi's ``observation/state``), optional images. Arrays travel as openpi's
-``msgpack_numpy`` dicts ``{"__ndarray__": True, "data", "dtype", "shape"}``;
-the decoder also takes msgpack ext type :data:`NDARRAY_EXT` (payload =
-msgpack ``[dtype, shape, data]``) and ``msgpack-numpy``'s ``{"nd": True, ...}``.
+Observations are dicts with ``prompt`` (the instruction; ``language_instruction``, the
+reference CORAL server's name, is read too) and arrays: ``state`` (or openpi's
+``observation/state``), optional images. Arrays travel as openpi's ``msgpack_numpy``
+dicts ``{"__ndarray__": True, "data", "dtype", "shape"}``; the decoder also takes
+msgpack ext type :data:`NDARRAY_EXT` (payload = msgpack ``[dtype, shape, data]``) and
+``msgpack-numpy``'s ``{"nd": True, ...}``.
 
-Our server (:class:`CoralPolicy` + :class:`PolicyServer`) routes on ``prompt``:
+Every request is checked before anything runs (:func:`observation_instruction`,
+:func:`observation_state`): a message that does not decode, a field of the wrong type,
+dtype or shape, a non-finite state, is an :class:`ObservationError` naming the field
+and what was expected, sent as the text frame; the connection closes and the server
+goes on serving the others and whoever reconnects.
+
+Our server (:class:`CoralPolicy` + :class:`PolicyServer`) routes on the instruction:
 ``ExpertManager.activate(prompt)`` through a :class:`manager.resolver.RegistryResolver`
-(or a folder of expert files, :class:`LocalLibraryResolver`), merges the expert
-when the prompt changes, and says in every reply which expert acted
+(or a folder of expert files, :class:`LocalLibraryResolver`, with the same router), merges
+the expert when the prompt changes, and says in every reply which expert acted
 (``expert_id``, ``expert_sha256``, ``route_method``, ``route_score``), so an
 evaluation job posts its numbers for the expert that really ran.
 """
@@ -31,9 +38,10 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
+import logging
+import os
 import threading
 import time
-import traceback
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,6 +58,19 @@ from manager.types import Resolution
 PROTOCOL = "openpi-websocket-msgpack/1"
 NDARRAY_EXT = 42  # our ext type code for arrays (decoded; we encode openpi's dict form)
 STATE_KEYS = ("state", "observation/state")
+INSTRUCTION_KEYS = ("prompt", "language_instruction")
+
+
+# ============================================================================ errors
+class ObservationError(CoralError, ValueError):
+    """A request the server cannot act on: not one msgpack map, or a field of the wrong type, dtype, shape or value.
+
+    ``field`` names the observation key at fault (``message`` when the bytes themselves are).
+    """
+
+    code = "invalid_observation"
+    default_fix = ("Send one binary frame per request holding a msgpack map, as openpi_client.msgpack_numpy.packb writes it: "
+                   "'prompt' (str) and 'state' (a float32 numpy array).")
 
 
 # ============================================================================ msgpack + numpy
@@ -66,10 +87,27 @@ def _encode(obj: Any) -> Any:
     raise TypeError(f"cannot msgpack {type(obj).__name__}")
 
 
-def _array(dtype: Any, shape: Sequence[int], data: bytes) -> np.ndarray:
-    dt = np.dtype(dtype.decode() if isinstance(dtype, bytes) else dtype)
-    if dt.kind == "O":
-        raise PolicyServerError("refused an object-dtype array in a message", fix="Send numeric arrays only.")
+@dataclass(frozen=True)
+class _Malformed:
+    """An array layout that does not decode; kept in place so the error can name the key it sits under."""
+
+    why: str
+
+
+def _array(dtype: Any, shape: Any, data: Any) -> np.ndarray | _Malformed:
+    try:
+        dt = np.dtype(dtype.decode() if isinstance(dtype, bytes) else dtype)
+    except (TypeError, ValueError, UnicodeDecodeError):
+        return _Malformed(f"its dtype {dtype!r} is not a numpy dtype")
+    if dt.kind in "OV":  # object arrays cannot come from bytes without pickle; void has no meaning here
+        return _Malformed(f"its dtype {dt.str} (object/void) is refused")
+    if not isinstance(shape, list | tuple) or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape):
+        return _Malformed(f"its shape {shape!r} is not a list of non-negative ints")
+    if not isinstance(data, bytes):
+        return _Malformed(f"its data is {type(data).__name__}, not bytes")
+    need = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+    if len(data) != need:
+        return _Malformed(f"its data holds {len(data)} bytes, but dtype {dt.str} and shape {list(shape)} need {need}")
     return np.frombuffer(data, dtype=dt).reshape([int(s) for s in shape]).copy()
 
 
@@ -80,7 +118,10 @@ def _decode_map(obj: dict[Any, Any]) -> Any:
     if get("__ndarray__"):
         return _array(get("dtype"), get("shape"), get("data"))
     if get("__npgeneric__"):
-        return np.dtype(_str(get("dtype"))).type(get("data"))
+        try:
+            return np.dtype(_str(get("dtype"))).type(get("data"))
+        except (TypeError, ValueError, UnicodeDecodeError):
+            return _Malformed(f"a numpy scalar of dtype {get('dtype')!r} with data {get('data')!r} does not decode")
     if get("nd") is True and get("type") is not None:  # msgpack-numpy's layout
         return _array(get("type"), get("shape"), get("data"))
     return {(_str(k) if isinstance(k, bytes) else k): v for k, v in obj.items()}
@@ -92,7 +133,10 @@ def _str(v: Any) -> str:
 
 def _ext_hook(code: int, data: bytes) -> Any:
     if code == NDARRAY_EXT:
-        dtype, shape, raw = msgpack.unpackb(data, raw=False)
+        try:
+            dtype, shape, raw = msgpack.unpackb(data, raw=False)
+        except (ValueError, TypeError, msgpack.UnpackException):
+            return _Malformed(f"its ext type {NDARRAY_EXT} payload is not msgpack [dtype, shape, data]")
         return _array(dtype, shape, raw)
     return msgpack.ExtType(code, data)
 
@@ -108,13 +152,56 @@ def pack_ext(arr: np.ndarray) -> msgpack.ExtType:
     return msgpack.ExtType(NDARRAY_EXT, msgpack.packb([a.dtype.str, list(a.shape), a.tobytes()], use_bin_type=True))
 
 
-def unpackb(data: bytes) -> Any:
-    """Inverse of :func:`packb`; also decodes ext-type and msgpack-numpy arrays."""
+def _not_msgpack(data: bytes, exc: Exception) -> str:
+    """Why msgpack refused ``data``, in words (several of its exceptions carry no text)."""
+    head = data[:16].hex(" ") + (" ..." if len(data) > 16 else "")
+    if not data:
+        return "the message is empty"
+    if isinstance(exc, msgpack.ExtraData):
+        why = f"{_count(len(exc.extra), 'byte')} {'follows' if len(exc.extra) == 1 else 'follow'} the first msgpack value"
+    elif isinstance(exc, msgpack.FormatError):
+        why = "it holds a byte that starts no msgpack value"
+    elif isinstance(exc, msgpack.StackError):
+        why = "it nests deeper than the decoder allows"
+    elif "incomplete" in str(exc):
+        why = "it ends inside a msgpack value (truncated)"
+    elif isinstance(exc, TypeError):
+        why = f"a map key is itself an array or a map ({exc})"
+    else:
+        why = f"{exc.__class__.__name__}: {exc}" if str(exc) else exc.__class__.__name__
+    return f"the message ({len(data)} bytes: {head}) does not decode as msgpack: {why}"
+
+
+def _first_malformed(obj: Any, path: tuple[Any, ...] = ()) -> tuple[tuple[Any, ...], str] | None:
+    if isinstance(obj, _Malformed):
+        return path, obj.why
+    items: Any = obj.items() if isinstance(obj, dict) else enumerate(obj) if isinstance(obj, list) else ()
+    for key, value in items:
+        found = _first_malformed(value, (*path, key))
+        if found is not None:
+            return found
+    return None
+
+
+def unpackb(data: bytes, *, error: type[CoralError] = PolicyServerError) -> Any:
+    """Inverse of :func:`packb`; also decodes ext-type and msgpack-numpy arrays.
+
+    Raises ``error`` (the server passes :class:`ObservationError`) naming what does not decode:
+    the bytes, or the key of an array whose layout is inconsistent.
+    """
     try:
-        return msgpack.unpackb(data, object_hook=_decode_map, ext_hook=_ext_hook, raw=False, strict_map_key=False)
+        out = msgpack.unpackb(data, object_hook=_decode_map, ext_hook=_ext_hook, raw=False, strict_map_key=False)
     except (ValueError, TypeError, msgpack.UnpackException) as exc:
-        raise PolicyServerError(f"not a msgpack message ({exc.__class__.__name__}: {exc})", field="message",
-                                fix="Send msgpack-encoded dicts (openpi_client.msgpack_numpy.packb).") from exc
+        raise error(_not_msgpack(data, exc), field="message",
+                    fix="Send msgpack-encoded dicts (openpi_client.msgpack_numpy.packb).") from exc
+    bad = _first_malformed(out)
+    if bad is not None:
+        keys, why = bad
+        inner = "".join(f"[{k!r}]" for k in keys[1:])
+        where, field = (f"{keys[0]!r}{inner}", f"{keys[0]}{inner}") if keys else ("the message", "message")
+        raise error(f"{where} is not a valid array: {why}", field=field,
+                    fix="Encode arrays with openpi_client.msgpack_numpy.packb (or sim_eval.policy_server.packb).")
+    return out
 
 
 # ============================================================================ served policies
@@ -127,44 +214,174 @@ class ServedPolicy(Protocol):
 
 
 class LocalLibraryResolver:
-    """A :class:`manager.types.Resolver` over a folder of expert files: exact normalized instruction match.
+    """A :class:`manager.types.Resolver` over a folder of expert files, routed as the registry path routes.
 
-    For a robot (or a LIBERO node) without a registry: the instruction in each
-    file's header names its task; an instruction no file names runs the base model.
+    For a robot (or a LIBERO node) without a registry: the instruction in each file's
+    header names its task, and a request's instruction goes through the same
+    :class:`manager.router.InstructionRouter` a :class:`manager.resolver.RegistryResolver`
+    builds over its catalog (exact after normalization, then embedding with the
+    word-level check). When the router abstains, the base model runs, with the
+    router's reason, as on the registry path.
     """
 
-    def __init__(self, folder: str | Path, *, backbone_hash: str | None = None) -> None:
+    def __init__(self, folder: str | Path, *, backbone_hash: str | None = None, router_options: Mapping[str, Any] | None = None) -> None:
         import hashlib
 
         from manager.format import inspect_expert, parse_header
+        from manager.router import InstructionRouter, RouteResult
 
         self.folder = Path(folder)
         if not self.folder.is_dir():
             raise ConfigError(f"{self.folder} is not a folder of expert files", field="experts_dir")
         self.index: dict[str, tuple[Path, str]] = {}
+        spelled: list[str] = []
         for path in sorted(self.folder.glob("*.safetensors")):
             meta = inspect_expert(parse_header(path)).metadata
             if backbone_hash and meta.backbone_hash and meta.backbone_hash != backbone_hash:
                 continue
             key = normalize_instruction(meta.task_instruction or "")
+            if not key:
+                continue  # no instruction: nothing could route to it
             if key in self.index:
                 raise ConfigError(f"{path.name} and {self.index[key][0].name} both claim {meta.task_instruction!r}",
                                   field="experts_dir", fix="Keep one expert per instruction in the folder.")
             self.index[key] = (path, hashlib.sha256(path.read_bytes()).hexdigest())
+            spelled.append(str(meta.task_instruction))
+        self.router = InstructionRouter.from_instructions(spelled, **dict(router_options or {}))
+        self.last_route: RouteResult | None = None
 
     def resolve(self, instruction: str) -> Resolution:
-        hit = self.index.get(normalize_instruction(instruction))
-        if hit is None:
-            return Resolution(path=None, method="none", instruction=instruction, reason=f"no file in {self.folder} has this instruction")
-        return Resolution(path=hit[0], method="exact", instruction=instruction, score=1.0, sha256=hit[1])
+        t0 = time.perf_counter()
+        route = self.router.route(instruction.strip())
+        self.last_route = route
+        timings = {"route": time.perf_counter() - t0}
+        if route.instruction is None:  # the registry path's abstention, word for word
+            closest = f" (closest: {route.candidate!r})" if route.candidate and route.candidate not in route.reason else ""
+            return Resolution(None, "none", None, route.score, route.runner_up, route.runner_up_score,
+                              reason=f"{route.reason}{closest}", timings=timings)
+        path, sha = self.index[normalize_instruction(route.instruction)]
+        return Resolution(path, route.method, route.instruction, route.score, route.runner_up, route.runner_up_score,
+                          sha256=sha, reason=f"{route.reason}; {path.name} in {self.folder}", timings=timings)
 
 
-def _state(obs: Mapping[str, Any]) -> np.ndarray:
-    for key in STATE_KEYS:
-        if key in obs:
-            return np.asarray(obs[key], dtype=np.float32)
-    raise ConfigError(f"the observation has no state (keys: {sorted(obs)})", field="observation",
-                      fix=f"Send the state vector under one of {list(STATE_KEYS)}.")
+# ============================================================================ observations
+#: Every dtype a state may have: float32, and those float32 holds every value of exactly (numpy's "safe" cast),
+#: so no state is ever rounded or reinterpreted. bool is not a number the policy was trained on.
+STATE_DTYPES = "float32 (float16, int8, uint8, int16 and uint16 are taken too: float32 holds each of their values exactly)"
+
+
+def _what(value: Any) -> str:
+    """What a decoded msgpack value is, in the words an error message uses."""
+    if value is None:
+        return "nil"
+    if isinstance(value, np.ndarray):
+        return f"a {value.dtype} array of shape {list(value.shape)}"
+    if isinstance(value, np.generic):
+        return f"a numpy {value.dtype} scalar"
+    if isinstance(value, bytes):
+        return f"bytes ({_count(len(value), 'byte')})"
+    if isinstance(value, dict):
+        return f"a map of {_count(len(value), 'key')}"
+    if isinstance(value, list):
+        return f"a list of {_count(len(value), 'item')}"
+    names = {bool: "a bool", str: "a str", int: "an int", float: "a float", msgpack.ExtType: "a msgpack ext value"}
+    return names.get(type(value), f"a {type(value).__name__}")
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
+def _keys(obs: Mapping[Any, Any]) -> str:
+    return ", ".join(sorted(repr(k) for k in obs)) or "none"
+
+
+def _short(text: str, limit: int = 80) -> str:
+    return repr(text if len(text) <= limit else text[:limit] + "...")
+
+
+def observation_instruction(obs: Mapping[Any, Any]) -> str:
+    """The instruction of an observation: ``prompt`` (openpi) or ``language_instruction`` (the reference CORAL server).
+
+    Either key may carry it; when both do they must be the same str, since acting on one and
+    ignoring the other could run the wrong expert without anyone noticing.
+    """
+    found: dict[str, str] = {}
+    for key in INSTRUCTION_KEYS:
+        if key not in obs:
+            continue
+        value = obs[key]
+        if not isinstance(value, str):
+            fix = {bytes: f"Send it as a str (msgpack keeps bytes and str apart): {key}.decode('utf-8').",
+                   np.ndarray: "Send a plain str, not a numpy array (str(arr.item()) for a one-element array)."}
+            raise ObservationError(f"{key!r} is {_what(value)}; expected a non-empty str (the task's instruction)", field=key,
+                                   fix=fix.get(type(value), f"Send the task's language instruction as a str under {key!r}."))
+        if not value.strip():
+            raise ObservationError(f"{key!r} is an empty str; expected the task's instruction", field=key,
+                                   fix=f"Send the task's language instruction under {key!r}.")
+        found[key] = value
+    if not found:
+        raise ObservationError(f"the observation has no instruction; expected 'prompt' (a non-empty str) or 'language_instruction' "
+                               f"(keys present: {_keys(obs)})", field="prompt",
+                               fix="Send the task's language instruction as observation['prompt'].")
+    if len(set(found.values())) > 1:
+        raise ObservationError(f"'prompt' ({_short(found['prompt'])}) and 'language_instruction' ({_short(found['language_instruction'])}) "
+                               "disagree; expected one instruction", field="prompt",
+                               fix="Send the instruction under one key, or the same str under both.")
+    return next(iter(found.values()))
+
+
+def _expected_state(dim: int | None) -> str:
+    d = "D" if dim is None else str(dim)
+    return f"a float32 array of shape [{d}] (or [B, {d}] for B observations at once)"
+
+
+def _checked_state(key: str, value: Any, dim: int | None) -> np.ndarray:
+    d = "D" if dim is None else str(dim)
+    if not isinstance(value, np.ndarray):
+        fix = ("Send np.asarray(state, np.float32): a msgpack list carries no dtype, and the server does not guess one."
+               if isinstance(value, list) else "Send the state as a numpy float32 array (openpi_client.msgpack_numpy encodes it).")
+        raise ObservationError(f"{key!r} is {_what(value)}; expected {_expected_state(dim)}", field=key, fix=fix)
+    dt = value.dtype
+    if dt.kind not in "fiu" or not np.can_cast(dt, np.float32, casting="safe"):
+        raise ObservationError(f"{key!r} has dtype {dt}; expected {STATE_DTYPES}", field=key,
+                               fix="Cast it on the client, where you can tell whether that loses anything: state.astype(np.float32).")
+    if value.ndim not in (1, 2) or value.shape[-1] < 1 or (dim is not None and value.shape[-1] != dim) or (value.ndim == 2 and value.shape[0] < 1):
+        raise ObservationError(f"{key!r} has shape {list(value.shape)}; expected [{d}] (or [B, {d}] with B >= 1)", field=key,
+                               fix="Send the state vector the served policy was trained on (state_dim in the server's metadata).")
+    state = value.astype(np.float32)  # exact for every dtype accepted above
+    finite = np.isfinite(state)
+    if not finite.all():
+        bad = np.argwhere(~finite)
+        where = ", ".join(f"{state[tuple(i)]} at {[int(x) for x in i]}" for i in bad[:3]) + (", ..." if len(bad) > 3 else "")
+        raise ObservationError(f"{key!r} holds {_count(len(bad), 'non-finite value')} ({where}); expected finite numbers",
+                               field=key, fix="Check the robot's sensors and the state's preprocessing: the policy never acts on NaN or inf.")
+    return state
+
+
+def observation_state(obs: Mapping[Any, Any], dim: int | None) -> np.ndarray:
+    """The state of an observation as float32, ``[D]`` or ``[B, D]``; refused unless finite and of a lossless dtype.
+
+    ``state`` and openpi's ``observation/state`` are the same field; when both are sent they must be equal.
+    """
+    present = [key for key in STATE_KEYS if key in obs]
+    if not present:
+        raise ObservationError(f"the observation has no state; expected 'state' (or 'observation/state'): {_expected_state(dim)} "
+                               f"(keys present: {_keys(obs)})", field="state", fix="Send the state vector as observation['state'].")
+    states = [_checked_state(key, obs[key], dim) for key in present]
+    if len(states) == 2 and (states[0].shape != states[1].shape or not np.array_equal(states[0], states[1])):
+        raise ObservationError("'state' and 'observation/state' disagree; expected one state", field="state",
+                               fix="Send the state under one key, or the same array under both.")
+    return states[0]
+
+
+def check_observation(obs: Mapping[Any, Any], state_dim: int | None) -> tuple[str, np.ndarray]:
+    """The instruction and the float32 state of an observation, or the :class:`ObservationError` it gets."""
+    prompt = observation_instruction(obs)
+    if os.path.exists(prompt):  # ExpertManager.activate would load a file that a client names
+        raise ObservationError(f"'prompt' ({_short(prompt)}) names a file or folder on the server; expected an instruction",
+                               field="prompt", fix="Send the task's language instruction; the server loads only the experts it routes to.")
+    return prompt, observation_state(obs, state_dim)
 
 
 class CoralPolicy:
@@ -183,10 +400,11 @@ class CoralPolicy:
         self._prompt: str | None = None
         self._route: dict[str, Any] = {"expert_id": None, "expert_sha256": None, "route_method": "none"}
         cfg = getattr(model, "cfg", None)
+        self.state_dim: int | None = getattr(cfg, "state_dim", None)
         self.metadata = {
             "protocol": PROTOCOL, "policy": name, "backbone_hash": backbone_hash, "routing": resolver is not None,
             "action_dim": getattr(cfg, "action_dim", None), "action_horizon": getattr(cfg, "chunk", None),
-            "state_dim": getattr(cfg, "state_dim", None),
+            "state_dim": self.state_dim,
         }
 
     @classmethod
@@ -194,7 +412,11 @@ class CoralPolicy:
         cls, base_model: str | Path, *, registry: str | None = None, token: str | None = None,
         experts_dir: str | Path | None = None, cache_dir: str | Path | None = None,
     ) -> CoralPolicy:
-        """The base checkpoint with a registry resolver (``registry``) or a local library (``experts_dir``)."""
+        """The base checkpoint with a registry resolver (``registry``) or a local library (``experts_dir``).
+
+        Both route with :class:`manager.router.InstructionRouter`; ``cache_dir`` holds downloaded
+        experts and the router's catalog embeddings.
+        """
         from sim_eval.compat import backbone_hash
         from sim_eval.policy import load_policy
 
@@ -202,7 +424,9 @@ class CoralPolicy:
         h = backbone_hash(model)
         resolver: Any = None
         if experts_dir is not None:
-            resolver = LocalLibraryResolver(experts_dir, backbone_hash=h)
+            # Catalog embeddings persist where the registry path keeps them (<cache>/embeddings), so a restart embeds nothing.
+            options = {"cache_dir": Path(cache_dir) / "embeddings"} if cache_dir else {}
+            resolver = LocalLibraryResolver(experts_dir, backbone_hash=h, router_options=options)
         elif registry:
             from manager.cache import ExpertCache
             from manager.client import RegistryClient
@@ -236,22 +460,19 @@ class CoralPolicy:
         self._prompt = prompt
 
     def infer(self, observation: dict[str, Any]) -> dict[str, Any]:
-        prompt = observation.get("prompt")
-        if not isinstance(prompt, str) or not prompt.strip():
-            raise ConfigError("the observation has no 'prompt' (the instruction)", field="prompt",
-                              fix="Send the task's language instruction as observation['prompt'].")
+        # The whole observation is checked before routing, so a refused request never switches the merged expert.
+        prompt, state = check_observation(observation, self.state_dim)
         t0 = time.perf_counter()
         self._activate(prompt)
         t1 = time.perf_counter()
-        state = _state(observation)
-        want = self.metadata.get("state_dim")
-        if want is not None and (state.ndim not in (1, 2) or state.shape[-1] != want):
-            raise ConfigError(f"the state has shape {list(state.shape)}; this policy takes [{want}] (or [B, {want}])", field="state",
-                              fix="Send the state vector the served policy was trained on.")
         batched = state.ndim == 2  # our extension: [B, D] states -> [B, H, A] actions for lockstep rollouts
         with self.manager.inference():
             actions = np.asarray(self.model.act([prompt] * (len(state) if batched else 1), state if batched else state[None]))
         t2 = time.perf_counter()
+        if not np.isfinite(actions).all():  # a robot must never receive NaN or inf, whatever produced them
+            raise PolicyServerError("the policy produced non-finite actions for this observation; none were sent", field="actions",
+                                    fix="The state is finite but far outside what the policy was trained on, or the checkpoint is broken: "
+                                        "check the state's units and the model.")
         return {
             "actions": (actions if batched else actions[0]).astype(np.float32),
             **self._route,
@@ -260,6 +481,40 @@ class CoralPolicy:
 
 
 # ============================================================================ server
+log = logging.getLogger(__name__)
+
+
+def error_frame(exc: BaseException) -> tuple[str, str]:
+    """The text frame and the close reason a failed request gets: one line, never a traceback.
+
+    A :class:`CoralError` says what was wrong and how to fix it; anything else is a bug of the
+    served policy, named by its class and message (the server's log has the traceback).
+    """
+    if isinstance(exc, CoralError):
+        text = f"{exc.__class__.__name__}: {exc.message}" + (f" (how to fix: {exc.fix})" if exc.fix else "")
+        kind = "invalid observation" if isinstance(exc, ObservationError) else "policy error"
+    else:
+        text = f"{exc.__class__.__name__}: {exc} (an internal error of the policy server; its log has the traceback)"
+        kind = "internal error"
+    return " ".join(text.split()), f"{kind}; the message is in the previous frame"
+
+
+def decode_request(message: bytes | str) -> dict[Any, Any]:
+    """One WebSocket message as an observation dict, or the :class:`ObservationError` it gets."""
+    if isinstance(message, str):
+        raise ObservationError("a text frame is not a request; expected a binary frame holding one msgpack map", field="message")
+    obs = unpackb(message, error=ObservationError)
+    if not isinstance(obs, dict):
+        raise ObservationError(f"the message is {_what(obs)}, not a msgpack map; expected a map with 'prompt' (str) and "
+                               "'state' (a float32 array)", field="message")
+    return obs
+
+
+def _peer(ws: Any) -> str:
+    addr = getattr(ws, "remote_address", None)
+    return f"{addr[0]}:{addr[1]}" if isinstance(addr, tuple) and len(addr) >= 2 else "a client"
+
+
 class PolicyServer:
     """Serves a :class:`ServedPolicy` over WebSocket; one inference at a time (the merge is not re-entrant)."""
 
@@ -273,6 +528,7 @@ class PolicyServer:
         self._ready = threading.Event()
         self._thread: threading.Thread | None = None
         self.requests = 0
+        self.errors = 0
 
     async def _handler(self, ws: Any) -> None:
         from websockets.exceptions import ConnectionClosed
@@ -285,24 +541,22 @@ class PolicyServer:
             except ConnectionClosed:
                 return
             try:
-                if isinstance(message, str):
-                    raise ConfigError("text frames are not requests", field="message", fix="Send msgpack bytes.")
-                obs = unpackb(message)
-                if not isinstance(obs, dict):
-                    raise ConfigError(f"a request must be a dict, got {type(obs).__name__}", field="message", fix="Send a msgpack map.")
+                obs = decode_request(message)
                 reply = await loop.run_in_executor(self._executor, self.policy.infer, obs)
                 self.requests += 1
                 await ws.send(packb(reply))
             except ConnectionClosed:
                 return
-            except Exception as exc:  # openpi's convention: the error as text, then close 1011
+            except Exception as exc:  # openpi's convention: the error as a text frame, then close 1011
+                self.errors += 1
+                text, reason = error_frame(exc)
                 if isinstance(exc, CoralError):
-                    text = f"{exc.__class__.__name__}: {exc.message}" + (f" (how to fix: {exc.fix})" if exc.fix else "")
+                    log.warning("refused a request from %s: %s", _peer(ws), text)
                 else:
-                    text = traceback.format_exc()
+                    log.error("failed on a request from %s", _peer(ws), exc_info=exc)
                 with contextlib.suppress(ConnectionClosed):
                     await ws.send(text)
-                    await ws.close(code=1011, reason="policy error"[:120])
+                    await ws.close(code=1011, reason=reason)
                 return
 
     async def serve(self, on_ready: Callable[[int], None] | None = None) -> None:
@@ -539,8 +793,10 @@ def _identity(policy: ServerChunkPolicy) -> dict[str, Any] | None:
 
 def run_server_job(config: ServerEvalConfig) -> Any:
     """Roll out the suite's tasks against a policy server and post each complete result; returns a ``JobReport``."""
-    from sim_eval.jobs import EvalConfig, ExpertOutcome, JobReport, TaskResult, _client, _deliver, build_payload
+    from sim_eval.delivery import deliver, registry_client
+    from sim_eval.jobs import EvalConfig
     from sim_eval.outbox import Outbox
+    from sim_eval.results import ExpertOutcome, JobReport, TaskResult, build_payload
     from sim_eval.rollout import rollout
     from sim_eval.suites import find_task, get_suite
 
@@ -551,7 +807,7 @@ def run_server_job(config: ServerEvalConfig) -> Any:
     suite = get_suite(config.suite)
     client = PolicyClient(config.server, timeout=config.timeout)
     meta = client.connect()
-    registry = _client(config.registry, config.token, retries=config.client_retries)
+    registry = registry_client(config.registry, config.token, retries=config.client_retries)
     plan: list[tuple[dict[str, Any] | None, Any]] = []
     if config.experts:
         for expert_id in config.experts:
@@ -626,7 +882,7 @@ def run_server_job(config: ServerEvalConfig) -> Any:
                 payload["details"]["simulator_version"] = sim_version
             payload["details"]["policy_server"] = {"url": config.server, "protocol": meta.get("protocol"), "policy": meta.get("policy")}
             outcome.payload = payload
-            _deliver(registry, post_cfg, outbox, outcome, log)
+            deliver(registry, post_cfg, outbox, outcome, log)
     finally:
         client.close()
     report.seconds = time.perf_counter() - started
