@@ -10,7 +10,8 @@ The policy is a small ACT (random init, fixed seed, no pretrained backbone weigh
 from the hub). The adapter is PEFT LoRA on the feed-forward and projection ``nn.Linear``
 layers plus one ``modules_to_save`` module (the 1x1 ``Conv2d`` projecting the ResNet
 features), with B set to seeded random values so that it changes the actions. The CORAL
-expert comes from the real CLI (``coral import``, as ``python -m manager.tools import``). The reference is PEFT's own
+expert comes from the real CLI (``coral import``, as ``python -m manager.tools import``), its
+backbone hash from the base checkpoint LeRobot saved. The reference is PEFT's own
 ``merge_and_unload`` on a copy; the pristine policy is snapshotted before anything is
 activated. A second adapter targets ``nn.MultiheadAttention`` (PEFT's
 ``lora.MultiheadAttention``), which ``activate`` refuses; the policy must be unchanged after.
@@ -136,14 +137,15 @@ def make_adapter(policy: Any, out: Path, *, target_modules: Any, modules_to_save
     return peft_model
 
 
-def coral_import(adapter: Path, out: Path, instruction: str) -> str:
+def coral_import(adapter: Path, out: Path, instruction: str, backbone: Path) -> str:
     """The real ``coral import ADAPTER --out FILE --instruction TEXT``, as ``python -m manager.tools``.
 
     That entry point is ``coral import`` without the registry's CLI around it, which needs
     pydantic; this venv holds only the robot side.
     """
     done = subprocess.run([sys.executable, "-m", "manager.tools", "import", str(adapter), "--out", str(out),
-                           "--instruction", instruction], capture_output=True, text=True, timeout=120)
+                           "--instruction", instruction, "--backbone", str(backbone)],
+                          capture_output=True, text=True, timeout=120)
     if done.returncode != 0:
         raise RuntimeError(f"coral import failed ({done.returncode}): {done.stderr.strip()}")
     return done.stdout.strip()
@@ -169,25 +171,30 @@ def differing(policy: Any, pristine: dict[str, torch.Tensor]) -> list[str]:
 
 
 def run(work: Path) -> dict[str, Any]:
-    from manager import ExpertManager
+    from manager import ExpertManager, backbone_hash
     from manager.errors import CoralError
 
     policy = make_policy()
     batch = make_batch()
     pristine = snapshot(policy)
+    # The base checkpoint as LeRobot writes it (config.json + model.safetensors): `coral import --backbone`
+    # hashes that folder, the manager hashes the policy in memory, and activate compares the two.
+    policy.save_pretrained(work / "base")
+    policy_hash = backbone_hash(policy)
     base_chunk, base_action = actions(policy, batch)
 
     peft_model = make_adapter(policy, work / "adapter", target_modules=TARGETS, modules_to_save=SAVED, seed=SEED + 10)
     merged = copy.deepcopy(peft_model).merge_and_unload().eval()
     ref_chunk, ref_action = actions(merged, batch)
     peft_chunk = peft_model.base_model.model.predict_action_chunk(batch)  # PEFT unmerged: LoRA added in forward
-    cli = coral_import(work / "adapter", work / "expert.safetensors", "pick up the cube")
+    cli = coral_import(work / "adapter", work / "expert.safetensors", "pick up the cube", work / "base")
 
-    manager = ExpertManager(policy)
+    manager = ExpertManager(policy, backbone_hash=policy_hash)
     report = manager.activate(work / "expert.safetensors")
     with manager.inference():
         act_chunk, act_action = actions(policy, batch)
     expert = manager.active
+    expert_hash = expert.metadata.backbone_hash if expert else None
     manager.deactivate()
     with manager.inference():
         after_chunk, after_action = actions(policy, batch)
@@ -196,7 +203,7 @@ def run(work: Path) -> dict[str, Any]:
     # An adapter on the attention modules themselves: refused before anything is written.
     make_adapter(policy, work / "mha_adapter", target_modules=["self_attn", "multihead_attn"], modules_to_save=None,
                  seed=SEED + 20)
-    coral_import(work / "mha_adapter", work / "mha.safetensors", "stack the cubes")
+    coral_import(work / "mha_adapter", work / "mha.safetensors", "stack the cubes", work / "base")
     try:
         manager.activate(work / "mha.safetensors")
         mha_error = None
@@ -213,6 +220,8 @@ def run(work: Path) -> dict[str, Any]:
         "targets": sorted(expert.lora) if expert else [],
         "saved_modules": sorted(expert.full) if expert else [],
         "report": repr(report),
+        "backbone_hash": policy_hash,
+        "expert_backbone_hash": expert_hash,
         "policy_class": f"{type(policy).__module__}.{type(policy).__name__}",
         "action_shape": list(act_action.shape),
         "chunk_shape": list(act_chunk.shape),

@@ -62,6 +62,8 @@ def test_coral_import_keeps_every_linear_target_and_the_saved_module(roundtrip: 
     ]
     assert roundtrip["saved_modules"] == ["model.encoder_img_feat_input_proj"]
     assert "9 targets, 1 saved modules" in roundtrip["cli"]
+    # `--backbone` hashed LeRobot's saved checkpoint; the manager hashed the policy in memory: the same digest
+    assert len(roundtrip["backbone_hash"]) == 64 and roundtrip["expert_backbone_hash"] == roundtrip["backbone_hash"]
 
 
 def test_activated_expert_acts_like_peft_merged_policy(roundtrip: dict[str, Any]) -> None:
