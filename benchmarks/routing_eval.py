@@ -1,18 +1,31 @@
 """Routing evaluation: does an instruction reach the right expert, no expert, or a wrong one?
 
-Catalog: the 40 LIBERO task instructions. Queries (``manager/data/routing_eval.json``):
-six hand-written paraphrases per task and 64 instructions for tasks the catalog does not
-hold (44 hard near-misses with the same objects and another goal, 20 unrelated), each
-tagged ``dev`` or ``test``. Thresholds and the lexicon were tuned on ``dev`` only; the
-``test`` rows are the held-out figures.
+Four domains, each a catalog of task instructions with hand-written queries
+(``manager/data/routing_eval*.json``):
+
+* ``libero``: the 40 LIBERO task instructions; paraphrases and out-of-catalog
+  instructions in the splits ``dev``/``test``/``holdout``/``holdout2`` (the lexicon router
+  was built on these), ``dev2`` (near-misses with a modifier the catalog never uses) and
+  ``holdout3`` (written with the other domains, before the router was changed for them);
+* ``tabletop``: coloured blocks pushed/rotated/lifted, a drawer, a sliding door, a light
+  bulb and an LED;
+* ``kitchen``: household chores;
+* ``warehouse``: totes, racks, pallets, shelves, carts and aisles.
+
+Every new domain has a ``dev`` split (tuning is allowed) and a ``holdout`` split (measured
+before any change and at the end, never tuned on). Out-of-catalog rows are near-misses
+(another object, colour, size, direction, number or verb) and unrelated commands.
 
 For a paraphrase the answer is *correct* (its task), *wrong* (another task) or
 *abstain*; for an out-of-catalog instruction any match is *wrong*. A wrong expert is the
-worst outcome, so the table leads with it.
+worst outcome, so the tables lead with it. Compared routers: ours (default options), the
+same embedding without the word check, plain MiniLM cosine >= 0.85 (without and with a
+0.02 margin, no spelling correction) and the reference ``difflib`` router.
 
-    .venv/bin/python benchmarks/routing_eval.py                 # table + benchmarks/results/routing_eval.json
-    .venv/bin/python benchmarks/routing_eval.py --errors        # also list every miss
-    .venv/bin/python benchmarks/routing_eval.py --sweep         # threshold/margin grid on dev
+    .venv/bin/python benchmarks/routing_eval.py                    # every domain; benchmarks/results/routing_eval.json
+    .venv/bin/python benchmarks/routing_eval.py --domain tabletop --split dev --errors
+    .venv/bin/python benchmarks/routing_eval.py --holdout          # only the holdout splits
+    .venv/bin/python benchmarks/routing_eval.py --sweep            # threshold/margin grid on the dev splits
 """
 
 from __future__ import annotations
@@ -33,12 +46,27 @@ sys.path.insert(0, str(ROOT))
 from benchmarks.difflib_router import DifflibRouter  # noqa: E402
 from manager.router import InstructionRouter, RouteResult  # noqa: E402
 
-DATA = ROOT / "manager" / "data" / "routing_eval.json"
+DATA_DIR = ROOT / "manager" / "data"
+DATA = DATA_DIR / "routing_eval.json"
 RESULTS = ROOT / "benchmarks" / "results" / "routing_eval.json"
+
+#: domain -> (data file, its splits in table order, its dev splits, its holdout split)
+DOMAINS: dict[str, tuple[Path, tuple[str, ...], tuple[str, ...], str]] = {
+    "libero": (DATA, ("dev", "test", "holdout", "holdout2", "dev2", "holdout3"), ("dev", "dev2"), "holdout3"),
+    "tabletop": (DATA_DIR / "routing_eval_tabletop.json", ("dev", "holdout"), ("dev",), "holdout"),
+    "kitchen": (DATA_DIR / "routing_eval_kitchen.json", ("dev", "holdout"), ("dev",), "holdout"),
+    "warehouse": (DATA_DIR / "routing_eval_warehouse.json", ("dev", "holdout"), ("dev",), "holdout"),
+}
 
 
 def load_data(path: Path = DATA) -> dict[str, Any]:
     return json.loads(path.read_text())
+
+
+def select(data: dict[str, Any], splits: tuple[str, ...] | list[str] | set[str]) -> dict[str, Any]:
+    """The data set restricted to some splits."""
+    return {**data, "paraphrases": [p for p in data["paraphrases"] if p["split"] in splits],
+            "out_of_catalog": [o for o in data["out_of_catalog"] if o["split"] in splits]}
 
 
 def evaluate(route: Callable[[str], RouteResult], data: dict[str, Any], split: str | None) -> dict[str, Any]:
@@ -68,6 +96,7 @@ def evaluate(route: Callable[[str], RouteResult], data: dict[str, Any], split: s
                         "counts": counts},
         "out_of_catalog": {"n": len(ooc), "wrong": ooc_counts["wrong"] / m, "abstain": ooc_counts["abstain"] / m, "counts": ooc_counts},
         "wrong_expert_rate": (counts["wrong"] + ooc_counts["wrong"]) / max(1, len(para) + len(ooc)),
+        "wrong_experts": counts["wrong"] + ooc_counts["wrong"],
         "misses": misses,
     }
 
@@ -87,74 +116,115 @@ def table(rows: list[tuple[str, str, dict[str, Any]]]) -> str:
     return "\n".join(lines)
 
 
+def summary_table(rows: list[tuple[str, str, str, dict[str, Any]]]) -> str:
+    """One line per (domain, split, router): counts, as the README shows them."""
+    lines = ["| domain | split | router | paraphrases routed right | wrong experts (paraphrases + out-of-catalog) | out-of-catalog abstained |",
+             "|---|---|---|---|---|---|"]
+    for dom, split, name, r in rows:
+        p, o = r["paraphrases"], r["out_of_catalog"]
+        lines.append(f"| {dom} | {split} ({p['n']}+{o['n']}) | {name} | {p['counts']['correct']}/{p['n']} ({100 * p['accuracy']:.0f}%) | "
+                     f"{r['wrong_experts']} ({p['counts']['wrong']} + {o['counts']['wrong']}) of {p['n'] + o['n']} | "
+                     f"{o['counts']['abstain']}/{o['n']} |")
+    return "\n".join(lines)
+
+
+def routers_for(catalog: list[str], threshold: float | None, margin: float | None) -> list[tuple[str, str, Callable[[str], RouteResult]]]:
+    """(short name, long name, route) for every compared router over one catalog."""
+    ours = InstructionRouter.from_instructions(catalog, threshold=threshold, margin=margin, cache_dir=False)
+    plain = InstructionRouter.from_instructions(catalog, threshold=threshold, margin=margin, discriminative=False, cache_dir=False)
+    minilm = InstructionRouter.from_instructions(catalog, threshold=0.85, margin=0.0, discriminative=False, spell_correct=False,
+                                                 cache_dir=False)
+    minilm_m = InstructionRouter.from_instructions(catalog, threshold=0.85, margin=0.02, discriminative=False, spell_correct=False,
+                                                   cache_dir=False)
+    base = DifflibRouter.from_instructions(catalog)
+    return [
+        ("ours", f"ours: InstructionRouter defaults (t={ours.threshold}, m={ours.margin})", ours.route),
+        ("ours, no word check", f"same embedding, no word check (t={plain.threshold}, m={plain.margin})", plain.route),
+        ("MiniLM >= 0.85", "plain MiniLM cosine >= 0.85", minilm.route),
+        ("MiniLM >= 0.85, m 0.02", "plain MiniLM cosine >= 0.85, margin 0.02", minilm_m.route),
+        ("difflib >= 0.8", "difflib reference (exact, ratio >= 0.8, else base)", base.route),
+    ]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--threshold", type=float, default=None, help="cosine threshold (default CORAL_ROUTER_THRESHOLD)")
-    ap.add_argument("--margin", type=float, default=None, help="best-minus-runner-up margin (default CORAL_ROUTER_MARGIN)")
+    ap.add_argument("--domain", choices=[*DOMAINS, "all"], default="all")
+    ap.add_argument("--threshold", type=float, default=None, help="our cosine threshold (default CORAL_ROUTER_THRESHOLD)")
+    ap.add_argument("--margin", type=float, default=None, help="our best-minus-runner-up margin (default CORAL_ROUTER_MARGIN)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (pinned, printed)")
-    ap.add_argument("--errors", action="store_true", help="list every wrong or abstained row")
-    ap.add_argument("--split", choices=["dev", "test", "holdout", "holdout2", "all"], default=None, help="only this split in --errors")
-    ap.add_argument("--sweep", action="store_true", help="grid of threshold x margin on the dev split")
+    ap.add_argument("--errors", action="store_true", help="list every wrong or abstained row of our router")
+    ap.add_argument("--split", default=None, help="only this split (e.g. dev): in --errors, and the only split evaluated")
+    ap.add_argument("--holdout", action="store_true", help="only each domain's holdout split (measured before tuning and at the end)")
+    ap.add_argument("--only-ours", action="store_true", help="evaluate our router only (quick dev iterations)")
+    ap.add_argument("--sweep", action="store_true", help="grid of threshold x margin on the dev splits")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
 
     import torch
 
     torch.set_num_threads(args.threads)
-    data = load_data()
-    catalog = [t["instruction"] for t in data["catalog"]]
-    print(f"torch threads: {torch.get_num_threads()}; catalog {len(catalog)} instructions; "
-          f"{len(data['paraphrases'])} paraphrases, {len(data['out_of_catalog'])} out-of-catalog")
+    domains = list(DOMAINS) if args.domain == "all" else [args.domain]
+    print(f"torch threads: {torch.get_num_threads()}; domains: {', '.join(domains)}")
 
     if args.sweep:
-        for disc in (True, False):
-            print(f"\ndiscriminative={disc} (dev split): threshold margin -> wrong%, paraphrase acc%")
-            for th in (0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85):
+        for dom in domains:
+            path, _, dev, _ = DOMAINS[dom]
+            data = select(load_data(path), dev)
+            catalog = [t["instruction"] for t in data["catalog"]]
+            print(f"\n{dom} dev ({'+'.join(dev)}): threshold margin -> wrong experts, paraphrase acc%")
+            for th in (0.55, 0.6, 0.65, 0.7, 0.75, 0.8):
                 cells = []
-                for mg in (0.0, 0.02, 0.03, 0.05, 0.08):
-                    r = InstructionRouter.from_instructions(catalog, threshold=th, margin=mg, discriminative=disc, cache_dir=False)
-                    res = evaluate(r.route, data, "dev")
-                    cells.append(f"m{mg:.2f}: {100 * res['wrong_expert_rate']:4.1f}/{100 * res['paraphrases']['accuracy']:5.1f}")
+                for mg in (0.0, 0.02, 0.03, 0.05):
+                    r = InstructionRouter.from_instructions(catalog, threshold=th, margin=mg, cache_dir=False)
+                    res = evaluate(r.route, data, None)
+                    cells.append(f"m{mg:.2f}: {res['wrong_experts']:2d}/{100 * res['paraphrases']['accuracy']:5.1f}")
                 print(f"  t{th:.2f}  " + "  ".join(cells))
         return 0
 
-    t0 = time.perf_counter()
-    ours = InstructionRouter.from_instructions(catalog, threshold=args.threshold, margin=args.margin, cache_dir=False)
-    build_s = time.perf_counter() - t0
-    plain = InstructionRouter.from_instructions(catalog, threshold=args.threshold, margin=args.margin, discriminative=False,
-                                                cache_dir=False)
-    base = DifflibRouter.from_instructions(catalog)
-    routers: list[tuple[str, Callable[[str], RouteResult]]] = [
-        (f"embedding + discriminative check (t={ours.threshold}, m={ours.margin})", ours.route),
-        (f"embedding only (t={plain.threshold}, m={plain.margin})", plain.route),
-        ("difflib reference (exact, ratio >= 0.8)", base.route),
-    ]
-    exact_ok = all(ours.route(c).method == "exact" for c in catalog)
-    rows: list[tuple[str, str, dict[str, Any]]] = []
-    for name, route in routers:
-        for split in ("dev", "test", "holdout", "holdout2"):
-            rows.append((name, split, evaluate(route, data, split)))
-        rows.append((name, "all", evaluate(route, data, None)))
-    print(f"catalog built in {build_s:.2f}s (model load + 40 embeddings); every catalog instruction routes exact: {exact_ok}\n")
-    print(table(rows))
+    payload: dict[str, Any] = {"command": "python benchmarks/routing_eval.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+                               "torch_threads": torch.get_num_threads(), "domains": {}}
+    summary: list[tuple[str, str, str, dict[str, Any]]] = []
+    for dom in domains:
+        path, splits, _, holdout = DOMAINS[dom]
+        data = load_data(path)
+        if args.holdout:
+            splits = (holdout,)
+        elif args.split:
+            splits = tuple(s for s in splits if s == args.split)
+        catalog = [t["instruction"] for t in data["catalog"]]
+        t0 = time.perf_counter()
+        routers = routers_for(catalog, args.threshold, args.margin)
+        if args.only_ours:
+            routers = routers[:1]
+        build_s = time.perf_counter() - t0
+        ours_route = routers[0][2]
+        exact_ok = all(ours_route(c).method == "exact" for c in catalog)
+        rows: list[tuple[str, str, dict[str, Any]]] = []
+        for short, name, route in routers:
+            for split in splits:
+                res = evaluate(route, data, split)
+                rows.append((name, split, res))
+                summary.append((dom, split, short, res))
+            if len(splits) > 2:
+                rows.append((name, "all", evaluate(route, select(data, splits), None)))
+        print(f"\n## {dom}: catalog {len(catalog)} instructions, {len(data['paraphrases'])} paraphrases, "
+              f"{len(data['out_of_catalog'])} out-of-catalog; routers built in {build_s:.2f}s; every catalog instruction routes exact: "
+              f"{exact_ok}; holdout split: {holdout}\n")
+        print(table(rows))
+        if args.errors:
+            for name, split, r in rows[: len(splits)]:
+                if args.split and args.split != split:
+                    continue
+                print(f"\n### {dom} {name} [{split}]: {len(r['misses'])} misses")
+                for m in r["misses"]:
+                    score = m["score"] if m["score"] is None else round(m["score"], 3)
+                    print(f"  {m['outcome']:7s} {m['set'][:4]} {m['text']!r}\n          -> {m['got']!r} ({score})\n          {m['reason']}")
+        payload["domains"][dom] = {"data": str(path.relative_to(ROOT)), "holdout_split": holdout, "catalog": len(catalog),
+                                   "results": [{"router": n, "split": s, **r} for n, s, r in rows]}
 
-    if args.errors:
-        for name, split, r in rows:
-            if (args.split or "all") != split:
-                continue
-            print(f"\n## {name} [{split}]: {len(r['misses'])} misses")
-            for m in r["misses"]:
-                print(f"  {m['outcome']:7s} {m['set'][:4]} {m['text']!r}\n          -> {m['got']!r} ({m['score'] if m['score'] is None else round(m['score'], 3)})"
-                      f"\n          {m['reason']}")
-
+    print("\n## summary\n")
+    print(summary_table(summary))
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    payload = {
-        "command": "python benchmarks/routing_eval.py",
-        "torch_threads": torch.get_num_threads(),
-        "threshold": ours.threshold,
-        "margin": ours.margin,
-        "results": [{"router": n, "split": s, **{k: v for k, v in r.items() if k != "misses"}, "misses": r["misses"]} for n, s, r in rows],
-    }
     args.out.write_text(json.dumps(payload, indent=1))
     print(f"\nwrote {args.out.relative_to(ROOT) if args.out.is_relative_to(ROOT) else args.out}")
     return 0
