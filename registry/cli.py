@@ -60,10 +60,10 @@ def _redact(url: str) -> str:
 
 
 def _http_protocol(parser: str) -> Any:
-    """httptools with the head bounded (registry.api.protocol), or h11 where asked or httptools is missing."""
+    """httptools with the head bounded (registry.api.uvicorn_adapter), or h11 where asked or httptools is missing."""
     if parser == "httptools":
         try:
-            from registry.api.protocol import BoundedHttpToolsProtocol
+            from registry.api.uvicorn_adapter import BoundedHttpToolsProtocol
         except ImportError:  # uvicorn without its [standard] extra
             return "h11"
         return BoundedHttpToolsProtocol

@@ -29,6 +29,7 @@ CORAL_HTTP_PARSER           httptools (bounded head) or h11                     
 CORAL_LIST_CACHE_BYTES      GET /experts pages kept per worker and generation     64MiB
 CORAL_THREADS               threads per worker for sync routes and the database   40
 CORAL_DB_POOL_TIMEOUT_SECONDS  wait for a pooled connection before answering 503  30
+CORAL_SQLITE_BUSY_TIMEOUT_SECONDS  wait for a SQLite lock before answering 503      60
 CORAL_LOG_LEVEL             uvicorn log level                                     info
 CORAL_MIGRATE_ON_START      apply pending migrations when the app starts          1
 CORAL_S3_ENDPOINT_URL       S3-compatible endpoint (else ``AWS_ENDPOINT_URL``)    (AWS default)
@@ -79,7 +80,7 @@ class Settings(BaseSettings):
     max_metadata_bytes: int = 64 * 1024
     max_json_bytes: int = 1024 * 1024
     max_http_header_bytes: int = 64 * 1024
-    #: HTTP/1.1 parser of ``coral serve``: httptools (C, bounded by ``registry.api.protocol``) or h11 (pure Python).
+    #: HTTP/1.1 parser of ``coral serve``: httptools (C, bounded by ``registry.api.uvicorn_adapter``) or h11 (pure Python).
     http_parser: Literal["httptools", "h11"] = "httptools"
     require_read_token: bool = False
     storage_budget_bytes: int = 4 * GB
@@ -95,6 +96,8 @@ class Settings(BaseSettings):
     db_max_overflow: int = Field(default=0, ge=0)
     #: How long a request waits for a pooled PostgreSQL connection before it is answered 503.
     db_pool_timeout_seconds: float = Field(default=30.0, gt=0)
+    #: How long a request waits for a SQLite lock another process holds before it is answered 503.
+    sqlite_busy_timeout_seconds: float = Field(default=60.0, gt=0)
     log_level: str = "info"
     #: Apply pending migrations when the app starts (locked; safe with many workers).
     migrate_on_start: bool = True

@@ -103,3 +103,56 @@ def test_nothing_reads_outside_the_repository() -> None:
     from sim_eval.libero import task_list
 
     assert len(task_list()) == 40
+
+
+def _imports(path: Path) -> list[tuple[int, str]]:
+    """(line, module) of every import in a file, at any depth (lazy imports count too)."""
+    found: list[tuple[int, str]] = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            found += [(node.lineno, a.name) for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            found += [(node.lineno, node.module)] + [(node.lineno, f"{node.module}.{a.name}") for a in node.names]
+    return found
+
+
+def test_sim_eval_never_imports_the_registry() -> None:
+    """Evaluation farms talk to the registry over HTTP (manager.client), never through its internals."""
+    offenders = [
+        f"{p.relative_to(REPO)}:{line} {mod}"
+        for p in (REPO / "sim_eval").rglob("*.py")
+        for line, mod in _imports(p)
+        if mod.split(".")[0] == "registry"
+    ]
+    assert not offenders, offenders
+
+
+#: Modules of the HTTP stack that are not its public interface; only the adapter may use them.
+_PRIVATE_HTTP = ("uvicorn.protocols", "uvicorn.lifespan", "uvicorn.loops", "uvicorn.middleware", "h11", "httptools")
+_ADAPTER = REPO / "registry" / "api" / "uvicorn_adapter.py"
+
+
+def test_http_stack_internals_only_in_the_adapter() -> None:
+    """uvicorn's protocols, h11 and httptools are reached through registry/api/uvicorn_adapter.py alone."""
+    offenders = []
+    for path in _python_files():
+        if path in (_ADAPTER, Path(__file__).resolve()):
+            continue
+        for line, mod in _imports(path):
+            if any(mod == p or mod.startswith(p + ".") for p in _PRIVATE_HTTP):
+                offenders.append(f"{path.relative_to(REPO)}:{line} imports {mod}")
+        for node in ast.walk(ast.parse(path.read_text())):
+            # A module path written as a string (a lookup table keyed on it) is the same dependency.
+            if isinstance(node, ast.Constant) and isinstance(node.value, str) and node.value.startswith("uvicorn.protocols"):
+                offenders.append(f"{path.relative_to(REPO)}:{node.lineno} names {node.value}")
+    assert not offenders, offenders
+
+
+def test_adapter_libraries_are_bounded_above() -> None:
+    """What the adapter relies on can change in any release: pyproject allows only the tested ones."""
+    import re
+
+    text = (REPO / "pyproject.toml").read_text()
+    for name in ("uvicorn", "h11"):
+        spec = re.search(rf'"{name}(\[[a-z]+\])?([^"]*)"', text)
+        assert spec and "<" in spec.group(2), f"{name} needs an upper bound in pyproject.toml"

@@ -33,8 +33,10 @@ Why each step:
   the encryption. Nor is anything this module does not recognise: a response
   then streams its file in chunks (``FileRangeResponse``'s fallback).
 
-These are uvicorn internals; ``tests/registry/test_zerocopy.py`` pins them
-(both protocols, ranges, keep-alive reuse, client disconnects, the fallback).
+What it needs of uvicorn's internals (the socket, the disconnect flag, the body accounting)
+comes through :class:`registry.api.uvicorn_adapter.ResponseCycle`;
+``tests/registry/test_zerocopy.py`` pins the behaviour (both protocols, ranges, keep-alive
+reuse, client disconnects, the fallback).
 """
 
 from __future__ import annotations
@@ -47,13 +49,14 @@ import select
 import socket
 import struct
 import time
-from collections.abc import Callable
 from typing import Any, BinaryIO
 
 import anyio
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 from starlette.types import Message, Receive, Scope, Send
+
+from registry.api.uvicorn_adapter import ResponseCycle
 
 log = logging.getLogger("registry.download")
 
@@ -76,60 +79,12 @@ def _threads() -> anyio.CapacityLimiter:
     return _limiter
 
 
-# ---------------------------------------------------------------- the protocols we know
-def _h11_account(cycle: Any, count: int) -> Callable[[], None] | None:
-    """A callable that tells h11 ``count`` body bytes were sent, or None if it cannot."""
-    writer: Any = getattr(getattr(cycle, "conn", None), "_writer", None)
-    if type(writer).__name__ != "ContentLengthWriter" or not isinstance(getattr(writer, "_length", None), int):
-        return None
-    if writer._length < count:
-        return None
-
-    def account() -> None:
-        writer._length -= count
-
-    return account
-
-
-def _httptools_account(cycle: Any, count: int) -> Callable[[], None] | None:
-    if getattr(cycle, "chunked_encoding", None) is not False:
-        return None
-    if not isinstance(getattr(cycle, "expected_content_length", None), int) or cycle.expected_content_length < count:
-        return None
-
-    def account() -> None:
-        cycle.expected_content_length -= count
-
-    return account
-
-
-_PROTOCOLS: dict[str, Callable[[Any, int], Callable[[], None] | None]] = {
-    "uvicorn.protocols.http.h11_impl": _h11_account,
-    "uvicorn.protocols.http.httptools_impl": _httptools_account,
-}
-
-
-def _plain_socket_fd(cycle: Any) -> int | None:
-    transport = getattr(cycle, "transport", None)
-    if transport is None or transport.get_extra_info("sslcontext") is not None:
-        return None
-    if transport.get_extra_info("ssl_object") is not None:
-        return None
-    sock = transport.get_extra_info("socket")
-    try:
-        fd = sock.fileno() if sock is not None else -1
-    except (OSError, ValueError):
-        return None
-    return fd if fd >= 0 else None
-
-
 def offer(scope: Scope, send: Send, *, stall_seconds: float = SEND_STALL_SECONDS) -> tuple[Scope, Send]:
     """``scope`` with the extension and a ``send`` that implements it, when the server is one we know."""
-    cycle = getattr(send, "__self__", None)
-    accounting = _PROTOCOLS.get(type(cycle).__module__) if cycle is not None else None
-    if accounting is None or scope.get("type") != "http" or scope.get("method") != "GET":
+    cycle = ResponseCycle.of(send)
+    if cycle is None or scope.get("type") != "http" or scope.get("method") != "GET":
         return scope, send
-    if _plain_socket_fd(cycle) is None:
+    if cycle.socket_fd() is None:
         return scope, send
     scope = {**scope, "extensions": {**(scope.get("extensions") or {}), EXTENSION: {}}}
 
@@ -137,29 +92,23 @@ def offer(scope: Scope, send: Send, *, stall_seconds: float = SEND_STALL_SECONDS
         if message["type"] != EXTENSION:
             await send(message)
             return
-        await _send_file(cycle, accounting, send, message, stall_seconds)
+        await _send_file(cycle, send, message, stall_seconds)
 
     return scope, zero_copy_send
 
 
 # ---------------------------------------------------------------- the transfer
-async def _send_file(
-    cycle: Any,
-    accounting: Callable[[Any, int], Callable[[], None] | None],
-    send: Send,
-    message: Message,
-    stall_seconds: float,
-) -> None:
+async def _send_file(cycle: ResponseCycle, send: Send, message: Message, stall_seconds: float) -> None:
     file: BinaryIO = message["file"]
     offset = message.get("offset")
     offset = file.tell() if offset is None else int(offset)
     count = message.get("count")
     count = os.fstat(file.fileno()).st_size - offset if count is None else int(count)
     more_body = bool(message.get("more_body", False))
-    if getattr(cycle, "disconnected", False):
+    if cycle.disconnected:
         return
-    account = accounting(cycle, count)
-    fd = _plain_socket_fd(cycle)
+    account = cycle.body_accounting(count)
+    fd = cycle.socket_fd()
     if account is None or fd is None:
         # Not a Content-Length response we can account for: the bytes go through the protocol.
         await _send_chunks(send, file, offset, count, more_body)
@@ -167,7 +116,7 @@ async def _send_file(
     transport = cycle.transport
     deadline = time.monotonic() + stall_seconds
     while transport.get_write_buffer_size():  # the headers (or earlier body bytes) still queued
-        if time.monotonic() > deadline or getattr(cycle, "disconnected", False):
+        if time.monotonic() > deadline or cycle.disconnected:
             _reset(transport, fd)
             return
         await asyncio.sleep(0.001)

@@ -1,5 +1,5 @@
 """``coral serve``'s HTTP parser (``CORAL_HTTP_PARSER``): httptools with the head bounded by
-``registry.api.protocol``, or h11. Both on a real ``coral serve``.
+``registry.api.uvicorn_adapter``, or h11. Both on a real ``coral serve``.
 
 The case that matters: a client that trickles a head and never ends it. uvicorn's own httptools
 protocol appends it to memory without a bound; ours answers 431 once it passes
@@ -114,10 +114,9 @@ def test_uvicorns_plain_httptools_would_buffer_the_endless_head() -> None:
     import asyncio
 
     from uvicorn.config import Config
-    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
     from uvicorn.server import ServerState
 
-    from registry.api.protocol import BoundedHttpToolsProtocol
+    from registry.api.uvicorn_adapter import BoundedHttpToolsProtocol, HttpToolsProtocol
 
     class Transport(asyncio.Transport):
         def __init__(self) -> None:
