@@ -6,7 +6,7 @@
 # replace it. torchvision 0.28.0 (the release for torch 2.13.0) is PyPI's CUDA build: its compiled ops cannot load
 # next to the CPU torch, and tests/manager/lerobot_act_roundtrip.py says how it imports the Python parts ACT uses.
 # Measured here (2 shared cores, torch from the local wheel): cold 2.5 min with pip's cache empty, warm (venv there)
-# 19 s; 1.6 GB.   Usage: bash scripts/setup_lerobot.sh [PYTHON]
+# 19-39 s (load average 1-6); 1.6 GB.   Usage: bash scripts/setup_lerobot.sh [PYTHON]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON="${1:-${PYTHON:-python3}}"
