@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import hashlib
 import threading
-from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from typing import Any
 
+from cachetools import LRUCache
 from sqlalchemy import (
     ColumnElement,
     Engine,
@@ -129,9 +129,9 @@ class OverviewData:
     steps: dict[str, list[Step]]
 
 
-_OVERVIEW: OrderedDict[tuple[str, int, str], OverviewData] = OrderedDict()
-_OVERVIEW_LOCK = threading.Lock()
 _CACHE_KEEP = 8
+_OVERVIEW: LRUCache[tuple[str, int, str], OverviewData] = LRUCache(maxsize=_CACHE_KEEP)
+_OVERVIEW_LOCK = threading.Lock()
 
 
 def _db_key(session: Session) -> str:
@@ -150,17 +150,15 @@ def overview_data(session: Session, *, default_budget_bytes: int, token: str | N
     token = token or change_token(session)
     key = (_db_key(session), default_budget_bytes, token)
     with _OVERVIEW_LOCK:
-        if key in _OVERVIEW:
-            _OVERVIEW.move_to_end(key)
-            return _OVERVIEW[key]
+        cached = _OVERVIEW.get(key)
+    if cached is not None:
+        return cached
     stats = crud.library_stats(session, default_budget_bytes=default_budget_bytes)
     meta = {b.hash: (b.architecture, b.param_count) for b in session.scalars(select(Backbone))}
     steps = {u.hash: upload_steps(session, backbone_hash=u.hash, expert_count=u.expert_count) for u in stats.backbones}
     data = OverviewData(stats=stats, backbone_meta=meta, steps=steps)
     with _OVERVIEW_LOCK:
         _OVERVIEW[key] = data
-        while len(_OVERVIEW) > _CACHE_KEEP:
-            _OVERVIEW.popitem(last=False)
     return data
 
 
@@ -210,7 +208,7 @@ def overview(
 # =========================================================================== what-if
 #: Each task's best expert, per (backbone, change token): dragging the slider asks again and again
 #: of an unchanged catalog, so the 10,000-row read and the grouping happen once per change.
-_BEST: OrderedDict[tuple[str, str, str], list[dict[str, Any]]] = OrderedDict()
+_BEST: LRUCache[tuple[str, str, str], list[dict[str, Any]]] = LRUCache(maxsize=_CACHE_KEEP)
 _BEST_LOCK = threading.Lock()
 
 
@@ -243,15 +241,13 @@ def best_per_task(session: Session, *, backbone_hash: str, token: str | None = N
     """
     key = (_db_key(session), backbone_hash, token or change_token(session))
     with _BEST_LOCK:
-        if key in _BEST:
-            _BEST.move_to_end(key)
-            return _BEST[key]
+        hit = _BEST.get(key)
+    if hit is not None:
+        return hit
     candidates = whatif_candidates(session, backbone_hash=backbone_hash)
     best = [dict(c) for c in budget_rule.select_for_budget(candidates, sum(int(c["size_bytes"]) for c in candidates) + 1)]
     with _BEST_LOCK:
         _BEST[key] = best
-        while len(_BEST) > _CACHE_KEEP:
-            _BEST.popitem(last=False)
     return best
 
 
