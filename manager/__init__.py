@@ -29,7 +29,7 @@ __all__ = [
 
 _LAZY = {
     "Expert": "manager.expert",
-    "load_expert": "manager.expert",
+    "load_expert": "manager.loading",
     "save_expert": "manager.expert",
     "export_peft": "manager.peft",
     "import_peft": "manager.peft",
@@ -43,8 +43,9 @@ _LAZY = {
 if TYPE_CHECKING:  # pragma: no cover
     from manager.cache import ExpertCache
     from manager.client import RegistryClient
-    from manager.expert import Expert, load_expert, save_expert
+    from manager.expert import Expert, save_expert
     from manager.hashing import backbone_hash
+    from manager.loading import load_expert
     from manager.merge import ExpertManager
     from manager.peft import export_peft, import_peft
     from manager.router import InstructionRouter

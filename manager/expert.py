@@ -1,6 +1,6 @@
 """Experts in memory: the decoded form of a CORAL expert file (or a PEFT adapter folder).
 
-:func:`load_expert` validates the file with :mod:`manager.format` first (header, LoRA
+:func:`read_expert_file` validates the file with :mod:`manager.format` first (header, LoRA
 pairing, one rank, NaN/Inf scan) and only then decodes tensors; :func:`save_expert`
 validates the bytes it is about to write the same way, writes atomically and checks the
 file it wrote. Tensor names and header keys come from :mod:`manager.format` only.
@@ -30,7 +30,7 @@ from manager.format import (
     validate_expert_file,
 )
 
-__all__ = ["Expert", "load_expert", "save_expert", "torch_dtype_name"]
+__all__ = ["Expert", "read_expert_file", "save_expert", "torch_dtype_name"]
 
 _TORCH_TO_ST = {
     torch.float64: "F64", torch.float32: "F32", torch.float16: "F16", torch.bfloat16: "BF16",
@@ -138,17 +138,14 @@ def _resolve_metadata(
     return replace(meta, rank=rank, dtype=dtype, modules_to_save=saved, target_modules=tuple(targets))
 
 
-def load_expert(path: str | os.PathLike[str], *, sha256: str | None = None, compute_sha256: bool = False) -> Expert:
-    """Read an expert file (validated first) or a PEFT adapter folder into an :class:`Expert`.
+def read_expert_file(path: str | os.PathLike[str], *, sha256: str | None = None, compute_sha256: bool = False) -> Expert:
+    """Read an expert file in the CORAL format (validated first) into an :class:`Expert`.
 
     ``sha256`` records a digest the caller already verified (the cache does, at download);
     ``compute_sha256`` hashes the file here instead (~30 ms per 26 MB, so not by default).
+    :func:`manager.loading.load_expert` also takes PEFT adapter folders.
     """
     p = Path(path)
-    if p.is_dir():
-        from manager.peft import import_peft
-
-        return import_peft(p)
     spec = validate_expert_file(p, require=("alpha",))
     data = p.read_bytes()  # one read; safetensors decodes from memory (no mmap kept open)
     if compute_sha256:

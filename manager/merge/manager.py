@@ -15,7 +15,8 @@ import torch
 from torch import nn
 
 from manager.errors import ConfigError, NonFiniteError, RoutingError
-from manager.expert import Expert, load_expert
+from manager.expert import Expert
+from manager.loading import load_expert
 from manager.merge.engine import Engine
 from manager.merge.kernel import load_native, native_reason
 from manager.merge.locks import RWLock

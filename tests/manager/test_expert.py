@@ -9,8 +9,9 @@ import pytest
 import torch
 
 from manager.errors import MetadataError, NonFiniteError, RankMismatchError, TensorSpecError, TruncatedFileError
-from manager.expert import Expert, load_expert, save_expert
+from manager.expert import Expert, save_expert
 from manager.format import LORA_A_SUFFIX, ExpertMetadata, parse_header, validate_expert_file
+from manager.loading import load_expert
 from tests.support.factories import fake_backbone_hash, make_expert_file
 
 

@@ -31,8 +31,8 @@ from safetensors.torch import load_file
 from torch import nn
 
 from manager.errors import MetadataError, NotSafetensorsError
-from manager.expert import load_expert
 from manager.format import validate_expert_file
+from manager.loading import load_expert
 from manager.peft import find_library, import_library
 
 REPO = Path(__file__).resolve().parents[2]

@@ -41,8 +41,9 @@ from manager.errors import (
     TargetNotFoundError,
     UnsupportedLayerError,
 )
-from manager.expert import Expert, load_expert, save_expert
+from manager.expert import Expert, save_expert
 from manager.format import ExpertMetadata
+from manager.loading import load_expert
 from manager.merge import ExpertManager, kernel_info
 from manager.peft import import_peft
 from manager.types import Resolution

@@ -14,9 +14,10 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from manager.errors import MetadataError, NotSafetensorsError, UnpairedLoraError, UnsupportedLayerError
-from manager.expert import load_expert, save_expert
+from manager.expert import save_expert
 from manager.format import validate_expert_file
 from manager.hashing import backbone_hash
+from manager.loading import load_expert
 from manager.peft import export_peft, find_library, import_library, import_peft
 from tests.manager.conftest import lora_adapter
 
