@@ -369,10 +369,10 @@ def add_subcommands(sub: Any, local: argparse.ArgumentParser) -> None:
 
 
 def cmd_backup(args: argparse.Namespace) -> int:
-    from registry.cli import _open_db
+    from registry.cli_common import open_db
     from registry.store import open_store
 
-    settings, db = _open_db(args)
+    settings, db = open_db(args.data_dir, args.database_url)
     try:
         summary = backup(db=db, store=open_store(settings), out=args.out)
     finally:

@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from manager.errors import CoralError
+from registry.cli_common import load_settings, open_db, redact
 
 #: Modules that add ``coral`` subcommands when installed (``manager.tools``: import, backbone-hash; ``sim_eval.demo``: demo).
 PLUGINS = ("manager.tools", "sim_eval.demo")
@@ -43,20 +44,7 @@ DEFAULT_REGISTRY_URL = "http://127.0.0.1:8000"
 
 # =========================================================================== server-side commands
 def _settings(args: argparse.Namespace, **extra: Any) -> Any:
-    from registry.settings import Settings
-
-    overrides: dict[str, Any] = {k: v for k, v in extra.items() if v is not None}
-    if getattr(args, "data_dir", None):
-        overrides["data_dir"] = args.data_dir
-    if getattr(args, "database_url", None):
-        overrides["database_url"] = args.database_url
-    return Settings(**overrides)
-
-
-def _redact(url: str) -> str:
-    from sqlalchemy.engine import make_url
-
-    return make_url(url).render_as_string(hide_password=True)
+    return load_settings(getattr(args, "data_dir", None), getattr(args, "database_url", None), **extra)
 
 
 def _http_protocol(parser: str) -> Any:
@@ -80,7 +68,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     os.environ.update(settings.child_env())
     _, revision = migrate.upgrade(settings.database_url)
     print(
-        f"coral: catalog {_redact(settings.database_url)} at revision {revision}; blobs in {settings.storage_url}",
+        f"coral: catalog {redact(settings.database_url)} at revision {revision}; blobs in {settings.storage_url}",
         flush=True,
     )
     # uvicorn's logging setup plus our "registry.*" loggers on the same handler.
@@ -111,7 +99,7 @@ def cmd_db(args: argparse.Namespace) -> int:
     if args.db_command == "upgrade":
         before, after = migrate.upgrade(settings.database_url)
         state = "already at" if before == after else f"upgraded from {before or 'empty'} to"
-        print(f"{_redact(settings.database_url)}: {state} revision {after}")
+        print(f"{redact(settings.database_url)}: {state} revision {after}")
     else:
         current = migrate.current_revision(settings.database_url)
         head = migrate.head_revision()
@@ -120,19 +108,10 @@ def cmd_db(args: argparse.Namespace) -> int:
     return 0
 
 
-def _open_db(args: argparse.Namespace) -> tuple[Any, Any]:
-    from registry import migrate
-    from registry.db import Database
-
-    settings = _settings(args)
-    migrate.upgrade(settings.database_url)
-    return settings, Database(settings)
-
-
 def cmd_token(args: argparse.Namespace) -> int:
     from registry import crud
 
-    _, db = _open_db(args)
+    _, db = open_db(args.data_dir, args.database_url)
     try:
         if args.token_command == "create":
             with db.write() as session:
@@ -161,7 +140,7 @@ def cmd_gc(args: argparse.Namespace) -> int:
     from registry.gc import collect_garbage
     from registry.store import open_store
 
-    settings, db = _open_db(args)
+    settings, db = open_db(args.data_dir, args.database_url)
     try:
         grace = settings.gc_grace_seconds if args.grace_seconds is None else args.grace_seconds
         report = collect_garbage(db=db, store=open_store(settings), grace_seconds=grace, dry_run=args.dry_run)

@@ -250,10 +250,10 @@ def add_subcommand(sub: Any, local: argparse.ArgumentParser) -> None:
 
 
 def cmd_fsck(args: argparse.Namespace) -> int:
-    from registry.cli import _open_db
+    from registry.cli_common import open_db
     from registry.store import open_store
 
-    settings, db = _open_db(args)
+    settings, db = open_db(args.data_dir, args.database_url)
     try:
         _, lines, code = run(db=db, store=open_store(settings), data_dir=settings.data_dir, do_repair=args.repair)
     finally:

@@ -1,0 +1,44 @@
+"""What the ``coral`` commands on the server's machine share: Settings and the catalog opened from their options.
+
+``registry.cli``, ``registry.fsck`` and ``registry.backup`` all import this module and
+none of them imports another's CLI, so there is no import cycle. SQLAlchemy and
+pydantic-settings are imported inside the functions: ``coral --help`` stays light.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from registry.db import Database
+    from registry.settings import Settings
+
+
+def load_settings(data_dir: Path | str | None = None, database_url: str | None = None, **extra: Any) -> Settings:
+    """``Settings`` from the environment, with the options given (None: not given) winning over it."""
+    from registry.settings import Settings
+
+    overrides: dict[str, Any] = {k: v for k, v in extra.items() if v is not None}
+    if data_dir:
+        overrides["data_dir"] = data_dir
+    if database_url:
+        overrides["database_url"] = database_url
+    return Settings(**overrides)
+
+
+def open_db(data_dir: Path | str | None = None, database_url: str | None = None) -> tuple[Settings, Database]:
+    """The settings and the catalog, migrated to the head revision first (commands run on a fresh data dir too)."""
+    from registry import migrate
+    from registry.db import Database
+
+    settings = load_settings(data_dir, database_url)
+    migrate.upgrade(settings.database_url)
+    return settings, Database(settings)
+
+
+def redact(url: str) -> str:
+    """A database URL safe to print: the password hidden."""
+    from sqlalchemy.engine import make_url
+
+    return make_url(url).render_as_string(hide_password=True)
