@@ -14,6 +14,7 @@ from typing import Annotated, Any, Generic, Literal, TypeVar
 
 import pydantic_core
 from pydantic import (
+    AfterValidator,
     BaseModel,
     BeforeValidator,
     ConfigDict,
@@ -25,17 +26,39 @@ from pydantic import (
 )
 
 API_PREFIX = "/api/v1"
-def _lower(value: Any) -> Any:
-    return value.strip().lower() if isinstance(value, str) else value
+#: A sha256 as stored and as it appears in paths: 64 lowercase hex digits.
+SHA256_PATTERN = r"^[0-9a-f]{64}$"
+#: A sha256 as the API accepts it in bodies and filters: either case (stored lowercase).
+SHA256_INPUT_PATTERN = r"^[0-9a-fA-F]{64}$"
 
-
-Sha256 = Annotated[str, BeforeValidator(_lower), StringConstraints(pattern=r"^[0-9a-f]{64}$")]
+# The constraint sits on the type itself (not behind a before-validator, whose input pydantic cannot
+# describe), so the published JSON schema carries the very pattern that is checked.
+Sha256 = Annotated[str, StringConstraints(pattern=SHA256_INPUT_PATTERN), AfterValidator(str.lower)]
 Scope = Literal["read", "write", "admin"]
 #: Names end up in file names (downloads, robot caches): no path separators, no leading dot.
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+=@-]{0,199}$")
 TAG_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.:+/=@-]{0,99}$")
 MAX_TAGS = 32
 MAX_DETAILS_CHARS = 64 * 1024
+#: A backbone's display name: no whitespace at either end, so what is stored is what was sent.
+BACKBONE_NAME_PATTERN = r"^\S(?:[\s\S]*\S)?$"
+#: JSON request bodies: unknown fields refused, and strict types, so a body is accepted exactly when
+#: its published JSON schema says so (lax mode took `false` or `"5"` for an integer).
+BODY_CONFIG = ConfigDict(extra="forbid", strict=True)
+
+
+def _whole_number(value: Any) -> Any:
+    return int(value) if isinstance(value, float) and value.is_integer() else value
+
+
+#: An integer as JSON Schema means it: 3 and 3.0 are both integers, which strict mode alone would
+#: not take. Constraints go before it in ``Annotated`` so that they stay in the published schema.
+WholeNumber = BeforeValidator(_whole_number)
+#: The largest integer every JSON client reads exactly (JavaScript's Number.MAX_SAFE_INTEGER, and a
+#: float's 53-bit mantissa), well within the BIGINT columns that store it: 8 PiB as a byte count.
+JSON_SAFE_INT_MAX = 2**53 - 1
+#: Sizes and counts: the bound is in the schema, so no client sends what the database cannot store.
+Count = Annotated[int, Field(ge=0, le=JSON_SAFE_INT_MAX), WholeNumber]
 T = TypeVar("T")
 
 
@@ -57,20 +80,20 @@ class ErrorPublic(BaseModel):
 
 # --------------------------------------------------------------------------- backbones
 class BackboneCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = BODY_CONFIG
 
     hash: Sha256 = Field(description="manager.backbone_hash of the frozen backbone (64 hex).")
-    name: Annotated[str, StringConstraints(min_length=1, max_length=200, strip_whitespace=True)]
+    name: Annotated[str, StringConstraints(min_length=1, max_length=200, pattern=BACKBONE_NAME_PATTERN)]
     architecture: Annotated[str, StringConstraints(max_length=200)] | None = None
-    param_count: int | None = Field(None, ge=0)
-    size_bytes: int | None = Field(None, ge=0, description="Size of a full checkpoint of the backbone.")
-    budget_bytes: int | None = Field(None, ge=0, description="Storage budget of its expert library; null: the default.")
+    param_count: Count | None = None
+    size_bytes: Count | None = Field(None, description="Size of a full checkpoint of the backbone.")
+    budget_bytes: Count | None = Field(None, description="Storage budget of its expert library; null: the default.")
 
 
 class BackboneBudgetUpdate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = BODY_CONFIG
 
-    budget_bytes: int | None = Field(..., ge=0, description="Bytes; null resets to the registry's default budget.")
+    budget_bytes: Count | None = Field(..., description="Bytes; null resets to the registry's default budget.")
 
 
 class BackbonePublic(BaseModel):
@@ -165,18 +188,28 @@ ExpertSort = Literal[
 
 # --------------------------------------------------------------------------- evaluations
 class EvaluationCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    """One evaluation run of an expert.
+
+    Rules a JSON schema cannot state, checked by the server (422): `successes` is at most
+    `episodes`; `success_rate`, if given, equals `successes / episodes`; `details` stays
+    within the size its description gives, once serialized.
+    """
+
+    model_config = BODY_CONFIG
 
     suite: Annotated[str, StringConstraints(min_length=1, max_length=200)]
     task: Annotated[str, StringConstraints(min_length=1, max_length=2000)]
-    episodes: int = Field(..., ge=1, le=10**9)
-    successes: int = Field(..., ge=0, le=10**9)
-    #: Optional: computed by the server; if given it must equal successes / episodes.
-    success_rate: float | None = Field(None, ge=0, le=1)
-    seeds: list[int] = Field(default_factory=list, max_length=100_000)
+    episodes: Annotated[int, Field(ge=1, le=10**9), WholeNumber]
+    successes: Annotated[int, Field(ge=0, le=10**9), WholeNumber] = Field(description="At most `episodes`.")
+    success_rate: float | None = Field(
+        None, ge=0, le=1, description="Optional, computed by the server; if given it must equal successes / episodes."
+    )
+    seeds: list[Annotated[int, WholeNumber]] = Field(default_factory=list, max_length=100_000)
     simulator_version: Annotated[str, StringConstraints(max_length=100)] | None = None
     suite_version: Annotated[str, StringConstraints(max_length=100)] | None = None
-    details: dict[str, Any] = Field(default_factory=dict)
+    details: dict[str, Any] = Field(
+        default_factory=dict, description=f"Free-form; at most {MAX_DETAILS_CHARS} characters once serialized to JSON."
+    )
     job_id: Annotated[str, StringConstraints(min_length=1, max_length=200, pattern=r"^[\x21-\x7e]+$")] | None = Field(
         None, description="Unique per evaluation run: a retried post with the same job_id returns the first (200)."
     )
@@ -227,7 +260,7 @@ EvaluationList = ListPage[EvaluationPublic]
 
 # --------------------------------------------------------------------------- tokens
 class TokenCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = BODY_CONFIG
 
     name: Annotated[str, StringConstraints(pattern=NAME_RE.pattern)]
     scope: Scope = "read"
