@@ -10,7 +10,7 @@ from sqlalchemy.exc import IntegrityError
 
 from registry import crud
 from registry.api.deps import ReadDep, SessionDep, SessionReleasingRoute, WriteDep, WriteSessionDep
-from registry.api.routes import responses
+from registry.api.routes import JSON_BODY_ERRORS, STORAGE_FULL, CursorQuery, responses
 from registry.schemas import EvaluationCreate, EvaluationList, EvaluationPublic
 
 router = APIRouter(prefix="/experts/{expert_id}/evaluations", tags=["evaluations"], route_class=SessionReleasingRoute)
@@ -23,7 +23,7 @@ ExpertId = Annotated[int, Path(ge=1, le=2**31 - 1)]
     status_code=status.HTTP_201_CREATED,
     responses={
         200: {"model": EvaluationPublic, "description": "This job_id was already recorded: the first record."},
-        **responses(401, 403, 404, 409, 422),
+        **responses(401, 403, 404, 409, *JSON_BODY_ERRORS, STORAGE_FULL),
     },
 )
 def create_evaluation(
@@ -54,7 +54,7 @@ def list_evaluations(
     session: SessionDep,
     _: ReadDep,
     limit: Annotated[int, Query(ge=1, le=crud.MAX_LIMIT)] = crud.DEFAULT_LIMIT,
-    cursor: Annotated[str | None, Query(max_length=2000)] = None,
+    cursor: CursorQuery = None,
 ) -> EvaluationList:
     """Newest first."""
     rows, count, nxt = crud.list_evaluations(session, expert_id=expert_id, limit=limit, cursor=cursor)

@@ -27,13 +27,13 @@ from registry.api.deps import (
     WriteSessionDep,
 )
 from registry.api.multipart import receive_upload
-from registry.api.routes import responses
+from registry.api.routes import STORAGE_FULL, CursorQuery, responses
 from registry.api.zerocopy import FileRangeResponse
 from registry.catalog_cache import SCOPE_KEY, Page, PageCache, etag_matches, list_headers, read_generation
 from registry.db import Database
 from registry.errors import BlobMissingError
 from registry.gc import delete_blob_if_unused
-from registry.schemas import ExpertList, ExpertPublic, ExpertSort, expert_page_json
+from registry.schemas import SHA256_INPUT_PATTERN, ExpertList, ExpertPublic, ExpertSort, expert_page_json
 from registry.uploads import ingest
 
 log = logging.getLogger("registry.upload")
@@ -48,6 +48,8 @@ _UPLOAD_BODY: dict[str, Any] = {
                 "schema": {
                     "type": "object",
                     "required": ["file"],
+                    # Any other part is refused (registry.api.multipart.PARTS).
+                    "additionalProperties": False,
                     "properties": {
                         "file": {"type": "string", "format": "binary", "description": "The expert (.safetensors)."},
                         "metadata": {
@@ -74,7 +76,7 @@ _UPLOAD_BODY: dict[str, Any] = {
     openapi_extra=_UPLOAD_BODY,
     responses={
         200: {"model": ExpertPublic, "description": "The same bytes for the same task and backbone: the existing expert."},
-        **responses(400, 401, 403, 409, 413, 415, 422),
+        **responses(400, 401, 403, 409, 413, 415, 422, STORAGE_FULL),
     },
 )
 async def upload_expert(
@@ -128,7 +130,7 @@ async def list_experts(
     cache: PageCacheDep,
     generations: GenerationDep,
     _: ReadDep,
-    backbone_hash: Annotated[str | None, Query(pattern=r"^[0-9a-fA-F]{64}$")] = None,
+    backbone_hash: Annotated[str | None, Query(pattern=SHA256_INPUT_PATTERN)] = None,
     instruction: Annotated[
         str | None, Query(max_length=4000, description="Exact task, compared after normalization (case, punctuation, spaces).")
     ] = None,
@@ -137,10 +139,10 @@ async def list_experts(
     min_success_rate: Annotated[float | None, Query(ge=0, le=1, description="On the latest evaluation.")] = None,
     include_yanked: bool = False,
     latest: Annotated[bool, Query(description="Only the highest version per (backbone, task).")] = False,
-    sha256: Annotated[str | None, Query(pattern=r"^[0-9a-fA-F]{64}$")] = None,
+    sha256: Annotated[str | None, Query(pattern=SHA256_INPUT_PATTERN)] = None,
     sort: ExpertSort = "-created_at",
     limit: Annotated[int, Query(ge=1, le=crud.MAX_LIMIT)] = crud.DEFAULT_LIMIT,
-    cursor: Annotated[str | None, Query(max_length=2000)] = None,
+    cursor: CursorQuery = None,
 ) -> Response:
     """A page of experts, newest first by default; the ETag changes only when the catalog does.
 
@@ -204,7 +206,7 @@ def get_expert(expert_id: ExpertId, session: SessionDep, _: ReadDep) -> ExpertPu
     return ExpertPublic.model_validate(crud.get_expert(session, expert_id=expert_id))
 
 
-@router.delete("/{expert_id}", response_model=ExpertPublic, responses=responses(401, 403, 404, 422))
+@router.delete("/{expert_id}", response_model=ExpertPublic, responses=responses(401, 403, 404, 422, STORAGE_FULL))
 def delete_expert(
     expert_id: ExpertId,
     session: WriteSessionDep,

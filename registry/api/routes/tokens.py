@@ -13,14 +13,14 @@ from fastapi import APIRouter, Path, status
 
 from registry import crud
 from registry.api.deps import AdminDep, SessionDep, SessionReleasingRoute, WriteSessionDep
-from registry.api.routes import responses
+from registry.api.routes import JSON_BODY_ERRORS, STORAGE_FULL, responses
 from registry.schemas import NAME_RE, TokenCreate, TokenCreated, TokenList, TokenPublic
 
 router = APIRouter(prefix="/tokens", tags=["tokens"], route_class=SessionReleasingRoute)
 TokenName = Annotated[str, Path(pattern=NAME_RE.pattern)]
 
 
-@router.post("", response_model=TokenCreated, status_code=status.HTTP_201_CREATED, responses=responses(401, 403, 409, 422))
+@router.post("", response_model=TokenCreated, status_code=status.HTTP_201_CREATED, responses=responses(401, 403, 409, *JSON_BODY_ERRORS, STORAGE_FULL))
 def create_token(body: TokenCreate, session: WriteSessionDep, _: AdminDep) -> TokenCreated:
     """The secret is in this response only; the registry keeps its sha256."""
     row, secret = crud.create_token(session, name=body.name, scope=body.scope)
@@ -34,7 +34,7 @@ def list_tokens(session: SessionDep, _: AdminDep) -> TokenList:
     return TokenList(data=[TokenPublic.model_validate(r) for r in rows], count=len(rows), next=None)
 
 
-@router.delete("/{name}", response_model=TokenPublic, responses=responses(401, 403, 404, 422))
+@router.delete("/{name}", response_model=TokenPublic, responses=responses(401, 403, 404, 422, STORAGE_FULL))
 def revoke_token(name: TokenName, session: WriteSessionDep, _: AdminDep) -> TokenPublic:
     row = crud.revoke_token(session, name=name)
     session.commit()
