@@ -112,14 +112,12 @@ def _depends_on(dependant: Dependant, call: object) -> bool:
 def read_operations(routes: Sequence[BaseRoute]) -> list[tuple[str, str]]:
     """(OpenAPI path, lowercase method) of every documented operation whose caller is checked by
     ``require_read`` (``ReadDep``): found in the routes' own dependencies, so no list can drift."""
-    return [
-        (route.path_format, method.lower())
-        for route in iter_route_contexts(routes)
-        if isinstance(route.original_route, APIRoute)
-        and route.include_in_schema
-        and _depends_on(route.original_route.dependant, require_read)
-        for method in sorted(route.methods or ())
-    ]
+    found = []
+    for route in iter_route_contexts(routes):
+        path, original = route.path_format, route.original_route
+        if path and isinstance(original, APIRoute) and route.include_in_schema and _depends_on(original.dependant, require_read):
+            found += [(path, method.lower()) for method in sorted(route.methods or ())]
+    return found
 
 
 def allowed_methods(routes: Sequence[BaseRoute], scope: Scope) -> list[str]:
