@@ -20,6 +20,8 @@ CORAL_EMBEDDING_MODEL  sentence-transformers model name or path    all-MiniLM-L6
 CORAL_ROUTER_THRESHOLD cosine threshold of the embedding fallback  0.75
 CORAL_ROUTER_MARGIN    best minus runner-up must exceed this       0.03
 CORAL_NUM_THREADS      torch intra-op threads (0: leave as is)     0
+CORAL_TRUSTED_KEYS     team .pub files, comma-separated: only      none (unsigned ok)
+                       experts they signed are used
 =====================  ==========================================  =====================
 """
 
@@ -106,6 +108,17 @@ def _int(name: str, default: int) -> int:
         raise ConfigError(f"{name}={raw!r} is not an integer", field=name, fix=f"Set {name} to a whole number.") from None
 
 
+def _paths(name: str) -> tuple[Path, ...]:
+    """A comma-separated list of files; each must exist (a robot must not run unverified by a typo)."""
+    raw = os.environ.get(name) or ""
+    paths = tuple(Path(p.strip()).expanduser() for p in raw.split(",") if p.strip())
+    for path in paths:
+        if not path.is_file():
+            raise ConfigError(f"{name} names {path}, which is not a file", field=name,
+                              fix=f"Set {name} to existing .pub files (`coral key export TEAM.key`), comma-separated.")
+    return paths
+
+
 @dataclass(frozen=True)
 class ManagerSettings:
     registry_url: str
@@ -119,6 +132,8 @@ class ManagerSettings:
     router_threshold: float
     router_margin: float
     num_threads: int
+    #: Public key files (``coral key create``/``export``) whose signatures the robot requires; empty: none required.
+    trusted_keys: tuple[Path, ...] = ()
 
 
 def load() -> ManagerSettings:
@@ -148,4 +163,5 @@ def load() -> ManagerSettings:
         router_threshold=_float("CORAL_ROUTER_THRESHOLD", 0.75),
         router_margin=_float("CORAL_ROUTER_MARGIN", 0.03),
         num_threads=_int("CORAL_NUM_THREADS", 0),
+        trusted_keys=_paths("CORAL_TRUSTED_KEYS"),
     )

@@ -41,6 +41,7 @@ to the response status.
     │   ├── CacheBudgetError                     would not fit the byte budget
     │   ├── InsufficientDiskSpaceError           the disk is too full
     │   ├── IntegrityError                       bytes do not hash to their sha256
+    │   │   └── UntrustedExpertError             no valid signature by a trusted team key
     │   └── OfflineError (ConnectionError)       offline and not in the cache
     ├── PolicyServerError (ConnectionError)      a policy server is unreachable, slow or failed
     ├── ClusterError (RuntimeError)              a Ray cluster is unreachable, or its workers failed
@@ -253,6 +254,17 @@ class InsufficientDiskSpaceError(CacheError):
 class IntegrityError(CacheError):
     code = "integrity_error"
     default_fix = "The bytes were corrupted in transit or on disk; fetch again (`coral-pull verify` repairs the cache)."
+
+
+class UntrustedExpertError(IntegrityError):
+    # An IntegrityError: the robot treats an expert it cannot authenticate like bytes that do not hash
+    # right (coral-pull exit 5; nothing is merged, nothing is fetched as usable).
+    code = "untrusted_expert"
+    default_fix = (
+        "The robot trusts only experts a team key approved (CORAL_TRUSTED_KEYS). Promote the expert with "
+        "that key (`coral channel promote ID --channel NAME --key TEAM.key`), or add the signer's .pub file "
+        "to CORAL_TRUSTED_KEYS if that key is one of the team's. Until then the robot runs the base model."
+    )
 
 
 class OfflineError(CacheError, ConnectionError):

@@ -264,3 +264,127 @@ class CatalogState(Base):
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=False)
     generation: Mapped[int] = mapped_column(BigInteger, default=0, server_default="0")
+
+
+# --------------------------------------------------------------------------- release channels (migration 0007)
+class Channel(Base):
+    """A named channel of one task on one backbone (``stable``, ``canary``, ...) and the expert it points at.
+
+    Robots that follow a channel run exactly this expert for the task, whatever is uploaded or evaluated
+    meanwhile; only a promotion, a ``set`` or a rollback moves it, and each move appends a
+    :class:`ChannelEvent`. ``expert_id`` becomes NULL if the expert is purged (the history keeps its id).
+    Every write moves ``channel_state.generation`` (triggers), which watching robots wait on.
+    """
+
+    __tablename__ = "channels"
+    __table_args__ = (
+        UniqueConstraint("backbone_hash", "name", "normalized_instruction"),
+        Index("ix_channels_expert_id", "expert_id"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    backbone_hash: Mapped[str] = mapped_column(ForeignKey("backbones.hash", ondelete="RESTRICT"))
+    name: Mapped[str] = mapped_column(String(64))
+    normalized_instruction: Mapped[str] = mapped_column(String(2000))
+    task_instruction: Mapped[str] = mapped_column(Text)
+    expert_id: Mapped[int | None] = mapped_column(ForeignKey("experts.id", ondelete="SET NULL"))
+    #: The approval this pointer carries to robots (NULL: the move was not signed).
+    signature_id: Mapped[int | None] = mapped_column(ForeignKey("expert_signatures.id", ondelete="SET NULL"))
+    #: How many times this channel moved.
+    revision: Mapped[int] = mapped_column(Integer, default=1)
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow)
+    updated_by: Mapped[str | None] = mapped_column(String(200))
+
+
+class ChannelGate(Base):
+    """What a channel requires of an expert before a promotion may point it there (``registry.channels``).
+
+    One per (backbone, channel name), for every task of that channel. A rule left NULL is not checked.
+    """
+
+    __tablename__ = "channel_gates"
+    __table_args__ = (UniqueConstraint("backbone_hash", "name"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    backbone_hash: Mapped[str] = mapped_column(ForeignKey("backbones.hash", ondelete="RESTRICT"))
+    name: Mapped[str] = mapped_column(String(64))
+    #: The evaluations the rules read: the expert's newest on this suite (NULL: its newest on any suite).
+    suite: Mapped[str | None] = mapped_column(String(200))
+    min_episodes: Mapped[int | None] = mapped_column(Integer)
+    min_success_rate: Mapped[float | None] = mapped_column(Float)
+    #: Success rate minus the base's (the evaluation's ``details``), and the interval must exclude zero.
+    min_gain: Mapped[float | None] = mapped_column(Float)
+    confidence: Mapped[float] = mapped_column(Float, default=0.95)
+    require_signature: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow)
+    updated_by: Mapped[str | None] = mapped_column(String(200))
+
+
+class ExpertSignature(Base):
+    """An approval signed by a team key (``manager.signing``): stored as sent, served with the expert."""
+
+    __tablename__ = "expert_signatures"
+    __table_args__ = (
+        UniqueConstraint("signature"),
+        Index("ix_expert_signatures_expert_id", "expert_id", "id"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    expert_id: Mapped[int] = mapped_column(ForeignKey("experts.id", ondelete="CASCADE"))
+    #: Copies of what the payload says, checked against the expert when it was stored.
+    sha256: Mapped[str] = mapped_column(String(64))
+    channel: Mapped[str] = mapped_column(String(64))
+    signed_at: Mapped[datetime] = mapped_column()
+    key_id: Mapped[str] = mapped_column(String(16))
+    public_key: Mapped[str] = mapped_column(String(64))
+    payload: Mapped[str] = mapped_column(Text)
+    signature: Mapped[str] = mapped_column(String(100))
+    uploader: Mapped[str | None] = mapped_column(String(200))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class ChannelEvent(Base):
+    """The audit log of channel moves: who, when, from which expert to which, why. Append-only.
+
+    The database refuses UPDATE and DELETE on this table (triggers, migration 0007), and it has no
+    foreign keys, so purging an expert or anything else never rewrites the history.
+    """
+
+    __tablename__ = "channel_events"
+    __table_args__ = (
+        Index("ix_channel_events_backbone", "backbone_hash", "id"),
+        Index("ix_channel_events_channel", "backbone_hash", "name", "normalized_instruction", "id"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    backbone_hash: Mapped[str] = mapped_column(String(64))
+    name: Mapped[str] = mapped_column(String(64))
+    normalized_instruction: Mapped[str] = mapped_column(String(2000))
+    task_instruction: Mapped[str] = mapped_column(Text)
+    #: ``set`` (no gate), ``promote`` (gate passed) or ``rollback``.
+    action: Mapped[str] = mapped_column(String(16))
+    from_expert_id: Mapped[int | None] = mapped_column(Integer)
+    from_sha256: Mapped[str | None] = mapped_column(String(64))
+    to_expert_id: Mapped[int | None] = mapped_column(Integer)
+    to_sha256: Mapped[str | None] = mapped_column(String(64))
+    #: The token name that moved it.
+    actor: Mapped[str] = mapped_column(String(200))
+    reason: Mapped[str | None] = mapped_column(Text)
+    #: The gate's verdict at that moment, rule by rule (``registry.channels.GateReport``).
+    gate: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    signature_key_id: Mapped[str | None] = mapped_column(String(16))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class ChannelState(Base):
+    """One row: the channels' generation, moved by triggers on every write to ``channels`` or ``channel_gates``.
+
+    Watching robots wait for it to move (``registry.channel_watch``); like ``catalog_state`` it only grows
+    and is not catalog content.
+    """
+
+    __tablename__ = "channel_state"
+    __table_args__ = ({"info": {"catalog": False}},)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=False)
+    generation: Mapped[int] = mapped_column(BigInteger, default=0, server_default="0")
