@@ -320,3 +320,199 @@ class HealthPublic(BaseModel):
     version: str
     database: str
     storage: str
+
+
+# --------------------------------------------------------------------------- release channels
+#: A channel's name (``stable``, ``canary``, ...): lowercase, as ``manager.signing.CHANNEL_RE`` checks it.
+CHANNEL_NAME_PATTERN = r"^[a-z0-9][a-z0-9._-]{0,63}$"
+ChannelName = Annotated[str, StringConstraints(pattern=CHANNEL_NAME_PATTERN)]
+Reason = Annotated[str, StringConstraints(min_length=1, max_length=2000)]
+
+
+class SignatureIn(BaseModel):
+    """An approval signed by a team key (``manager.signing``): the canonical payload and the Ed25519 signature."""
+
+    model_config = BODY_CONFIG
+
+    public_key: Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9+/]{43}=$")] = Field(
+        description="Base64 of the signer's 32 raw public key bytes.")
+    payload: Annotated[str, StringConstraints(min_length=2, max_length=4000)] = Field(
+        description="The canonical JSON the key signed: backbone_hash, channel, format, sha256, signed_at, task.")
+    signature: Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9+/]{86}==$")] = Field(
+        description="Base64 of the 64-byte Ed25519 signature over the payload's bytes.")
+
+
+class SignaturePublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    expert_id: int
+    sha256: str
+    channel: str
+    signed_at: datetime
+    key_id: str
+    public_key: str
+    payload: str
+    signature: str
+    uploader: str | None
+    created_at: datetime
+
+
+SignatureList = ListPage[SignaturePublic]
+
+
+class ChannelMove(BaseModel):
+    """Point a channel of the expert's task at the expert (``promote``: the gate must pass; ``set``: no gate)."""
+
+    model_config = BODY_CONFIG
+
+    expert_id: Annotated[int, Field(ge=1, le=2**31 - 1), WholeNumber]
+    channel: ChannelName
+    reason: Reason | None = None
+    signature: SignatureIn | None = Field(None, description="The team key's approval of this expert for this channel.")
+
+
+class ChannelCheck(BaseModel):
+    """Would a promotion of this expert to this channel pass the gate? (Nothing is changed.)"""
+
+    model_config = BODY_CONFIG
+
+    expert_id: Annotated[int, Field(ge=1, le=2**31 - 1), WholeNumber]
+    channel: ChannelName
+
+
+class ChannelRollback(BaseModel):
+    """Point a channel back at the expert it ran before its latest promotion that was not rolled back yet."""
+
+    model_config = BODY_CONFIG
+
+    backbone_hash: Sha256
+    task_instruction: Annotated[str, StringConstraints(min_length=1, max_length=4000)]
+    channel: ChannelName
+    reason: Reason | None = None
+    signature: SignatureIn | None = Field(
+        None, description="A fresh approval of the expert rolled back to; without one, the one it was promoted with.")
+
+
+class GatePolicyIn(BaseModel):
+    """What a promotion to this channel requires (a rule left null is not checked)."""
+
+    model_config = BODY_CONFIG
+
+    suite: Annotated[str, StringConstraints(min_length=1, max_length=200)] | None = Field(
+        None, description="The rules read the expert's newest evaluation on this suite (null: on any suite).")
+    min_episodes: Annotated[int, Field(ge=1, le=10**9), WholeNumber] | None = None
+    min_success_rate: Annotated[float, Field(ge=0, le=1)] | None = None
+    min_gain: Annotated[float, Field(ge=-1, le=1)] | None = Field(
+        None, description="Success rate minus the base's (the evaluation's details), and the interval of the "
+                          "difference at `confidence` must lie above zero.")
+    confidence: Annotated[float, Field(ge=0.5, le=0.999)] = 0.95
+    require_signature: bool = Field(False, description="A promotion must carry a valid signed approval.")
+
+
+class GatePublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    backbone_hash: str
+    name: str
+    suite: str | None
+    min_episodes: int | None
+    min_success_rate: float | None
+    min_gain: float | None
+    confidence: float
+    require_signature: bool
+    updated_at: datetime
+    updated_by: str | None
+
+
+class GateRulePublic(BaseModel):
+    rule: str
+    passed: bool
+    detail: str = Field(description="The rule and the numbers it was checked with.")
+
+
+class GateReportPublic(BaseModel):
+    passed: bool
+    backbone_hash: str
+    channel: str
+    expert_id: int
+    evaluation_id: int | None = Field(description="The evaluation the rules read; null if none was needed or found.")
+    rules: list[GateRulePublic]
+    summary: str
+
+
+class ExpertRef(BaseModel):
+    """The parts of an expert a robot needs to fetch and check it; none of them ever changes."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    name: str
+    version: int
+    task_instruction: str
+    normalized_instruction: str
+    backbone_hash: str
+    sha256: str
+    size_bytes: int
+    rank: int
+    alpha: float
+    created_at: datetime
+
+    @computed_field  # type: ignore[prop-decorator]
+    @property
+    def file_url(self) -> str:
+        return f"{API_PREFIX}/experts/{self.id}/file"
+
+
+class ChannelEntryPublic(BaseModel):
+    """One task's pointer in a channel: the expert it runs and the approvals of that expert for this channel."""
+
+    backbone_hash: str
+    channel: str
+    task_instruction: str
+    normalized_instruction: str
+    expert: ExpertRef | None = Field(description="Null if the expert was purged.")
+    signatures: list[SignaturePublic]
+    revision: int = Field(description="How many times this pointer moved.")
+    updated_at: datetime
+    updated_by: str | None
+
+
+ChannelList = ListPage[ChannelEntryPublic]
+
+
+class ChannelStatePublic(BaseModel):
+    """Every task's pointer of one channel on one backbone: what a robot following the channel runs."""
+
+    backbone_hash: str
+    channel: str
+    entries: list[ChannelEntryPublic]
+
+
+class ChannelEventPublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    backbone_hash: str
+    name: str
+    task_instruction: str
+    normalized_instruction: str
+    action: Literal["set", "promote", "rollback"]
+    from_expert_id: int | None
+    from_sha256: str | None
+    to_expert_id: int | None
+    to_sha256: str | None
+    actor: str = Field(description="The name of the token that moved the channel.")
+    reason: str | None
+    gate: dict[str, Any] | None
+    signature_key_id: str | None
+    created_at: datetime
+
+
+ChannelEventList = ListPage[ChannelEventPublic]
+
+
+class ChannelMovePublic(BaseModel):
+    event: ChannelEventPublic
+    entry: ChannelEntryPublic
+    gate: GateReportPublic | None

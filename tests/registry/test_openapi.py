@@ -26,6 +26,10 @@ OPEN_READS = {
     ("get", f"{API}/experts/{{expert_id}}"), ("get", f"{API}/experts/{{expert_id}}/file"),
     ("head", f"{API}/experts/{{expert_id}}/file"), ("get", f"{API}/experts/{{expert_id}}/evaluations"),
     ("get", f"{API}/stats"),
+    # Release channels (registry/api/routes/channels.py).
+    ("get", f"{API}/backbones/{{hash}}/channels"), ("get", f"{API}/backbones/{{hash}}/channels/{{name}}"),
+    ("get", f"{API}/backbones/{{hash}}/channels/{{name}}/gate"), ("get", f"{API}/backbones/{{hash}}/channel-history"),
+    ("get", f"{API}/experts/{{expert_id}}/gate"), ("get", f"{API}/experts/{{expert_id}}/signatures"),
 }
 
 

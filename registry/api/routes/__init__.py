@@ -44,9 +44,9 @@ def responses(*codes: int) -> dict[int | str, dict[str, Any]]:
 
 
 def build_api_router() -> APIRouter:
-    from registry.api.routes import backbones, evaluations, experts, health, stats, tokens
+    from registry.api.routes import backbones, channels, evaluations, experts, health, stats, tokens
 
     router = APIRouter()
-    for module in (health, backbones, experts, evaluations, stats, tokens):
+    for module in (health, backbones, experts, evaluations, stats, tokens, channels):
         router.include_router(module.router)
     return router
