@@ -1,14 +1,14 @@
 """``coral import`` and ``coral backbone-hash``: subcommands the registry CLI picks up.
 
-``registry/cli.py`` calls :func:`register` with its subparsers when this module is
-importable; each command's ``func`` takes the argparse namespace and returns an exit code.
-Neither command needs the registry's server packages; ``--push`` talks HTTP (httpx) to
+Both are click commands, registered under ``coral`` through the ``coral.commands``
+entry-point group (``pyproject.toml``); each returns its exit status. Neither needs the
+registry's server packages, so a robot without them runs them as
+``python -m manager.tools import ...`` (:func:`main`). ``--push`` talks HTTP (httpx) to
 ``POST {registry}/api/v1/experts`` with parts ``file`` and ``metadata`` (JSON).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import re
 import sys
@@ -17,6 +17,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import click
+
+from manager.cli_support import CONTEXT_SETTINGS, Command, Group, examples, run_cli
 from manager.errors import (
     AuthenticationError,
     ConfigError,
@@ -28,48 +31,24 @@ from manager.errors import (
     RegistryUnavailableError,
 )
 
-__all__ = ["cmd_backbone_hash", "cmd_import", "main", "push_expert", "register"]
+__all__ = ["backbone_hash_command", "import_command", "main", "push_expert"]
 
 _HASH_RE = re.compile(r"^[0-9a-fA-F]{64}$")
 
 
-def register(subparsers: Any) -> None:
-    """Add ``import`` and ``backbone-hash`` to an argparse subparsers object."""
-    p = subparsers.add_parser(
-        "import",
-        help="PEFT adapter (or a library of them) -> CORAL expert files; optionally push them",
-        description=(
-            "PATH is a PEFT adapter folder (adapter_config.json + adapter_model.safetensors), a library root "
-            "(<suite>/<task_slug>/lora-<name>-step<N>/, the reference training's --lora-dir; the highest step per "
-            "task is imported, with the instructions of its task_index.json, of --task-index FILE, or else of the "
-            "folder names) or an expert file in the CORAL format (validated, then pushed)."
-        ),
-    )
-    p.add_argument("path", help="adapter folder, library root, or .safetensors expert")
-    p.add_argument("--out", help="output file (one adapter) or folder (default: ./<adapter>.safetensors, ./coral-experts/ for a library)")
-    p.add_argument("--backbone", help="backbone hash (64 hex), or a model file/folder to hash")
-    p.add_argument("--instruction", help="task instruction (one adapter)")
-    p.add_argument("--task-index", metavar="FILE",
-                   help="a library's task index, kept apart from it (the reference's datasets/coral_metas/task_index.json; "
-                        "default: PATH/task_index.json, else the instructions are the folder names)")
-    p.add_argument("--name", help="expert name (one adapter)")
-    p.add_argument("--tag", action="append", default=[], help="tag (repeatable)")
-    p.add_argument("--push", action="store_true", help="upload each expert to the registry")
-    p.add_argument("--registry", help="registry URL (default: CORAL_REGISTRY_URL)")
-    p.add_argument("--token", help="API token with scope write (default: CORAL_TOKEN)")
-    p.set_defaults(func=cmd_import)
-
-    h = subparsers.add_parser("backbone-hash", help="content hash of a model (prints the hex digest on the last line)")
-    h.add_argument("model", help="a .safetensors file, a sharded folder with *.safetensors.index.json, or a model folder")
-    h.set_defaults(func=cmd_backbone_hash)
-
-
-def cmd_backbone_hash(args: argparse.Namespace) -> int:
+@click.command("backbone-hash", cls=Command, epilog=examples(
+    "coral backbone-hash ./my-vla-0.8b/",
+    "coral backbone-hash model.safetensors",
+    "BACKBONE=$(coral backbone-hash ./my-vla-0.8b/ | tail -n1)",
+), help="Content hash of MODEL (a .safetensors file, a sharded folder with *.safetensors.index.json, or a model "
+        "folder); prints the hex digest on the last line.", short_help="Content hash of a model (the hex digest on the last line).")
+@click.argument("model")
+def backbone_hash_command(model: str) -> int:
     from manager.hashing import backbone_hash, model_files
 
-    files = model_files(args.model)
+    files = model_files(model)
     print(f"hashing {len(files)} file(s): {', '.join(f.name for f in files[:4])}{' ...' if len(files) > 4 else ''}", file=sys.stderr)
-    print(backbone_hash(args.model))
+    print(backbone_hash(model))
     return 0
 
 
@@ -88,44 +67,68 @@ def _backbone(value: str | None) -> str | None:
                       fix="Give the hash printed by `coral backbone-hash MODEL`, or the model path itself.")
 
 
-def cmd_import(args: argparse.Namespace) -> int:
+@click.command("import", cls=Command, epilog=examples(
+    'coral import ./adapter --instruction "stack the blocks" --backbone ./base-model --out stack.safetensors',
+    "coral import ./lora-library --task-index coral_metas/task_index.json --backbone $BACKBONE --push --token $TOKEN",
+    "coral import expert.safetensors --push --registry http://registry:8000",
+), help=(
+    "PEFT adapter (or a library of them) -> CORAL expert files; optionally push them.\n\n"
+    "PATH is a PEFT adapter folder (adapter_config.json + adapter_model.safetensors), a library root "
+    "(<suite>/<task_slug>/lora-<name>-step<N>/, the reference training's --lora-dir; the highest step per "
+    "task is imported, with the instructions of its task_index.json, of --task-index FILE, or else of the "
+    "folder names) or an expert file in the CORAL format (validated, then pushed)."
+), short_help="PEFT adapter (or a library of them) -> CORAL expert files; optionally push them.")
+@click.argument("source", metavar="PATH")
+@click.option("--out", help="output file (one adapter) or folder (default: ./<adapter>.safetensors, ./coral-experts/ for a library)")
+@click.option("--backbone", help="backbone hash (64 hex), or a model file/folder to hash")
+@click.option("--instruction", help="task instruction (one adapter)")
+@click.option("--task-index", metavar="FILE",
+              help="a library's task index, kept apart from it (the reference's datasets/coral_metas/task_index.json; "
+                   "default: PATH/task_index.json, else the instructions are the folder names)")
+@click.option("--name", help="expert name (one adapter)")
+@click.option("--tag", multiple=True, help="tag (repeatable)")
+@click.option("--push", is_flag=True, help="upload each expert to the registry")
+@click.option("--registry", help="registry URL (default: CORAL_REGISTRY_URL)")
+@click.option("--token", help="API token with scope write (default: CORAL_TOKEN)")
+def import_command(source: str, out: str | None, backbone: str | None, instruction: str | None, task_index: str | None,
+                   name: str | None, tag: tuple[str, ...], push: bool, registry: str | None, token: str | None) -> int:
     from manager.expert import save_expert
     from manager.format import validate_expert_file
     from manager.peft import CONFIG_NAME, TASK_INDEX, find_checkpoints, import_library, import_peft
 
-    src = Path(args.path)
-    backbone = _backbone(args.backbone)
+    src = Path(source)
+    backbone = _backbone(backbone)
     written: list[tuple[Path, dict[str, Any]]] = []
     adapter = (src / CONFIG_NAME).is_file()
     library = src.is_dir() and ((src / TASK_INDEX).is_file()
-                                or (not adapter and (args.task_index is not None or bool(find_checkpoints(src)))))
-    if args.task_index is not None and not library:
+                                or (not adapter and (task_index is not None or bool(find_checkpoints(src)))))
+    if task_index is not None and not library:
         raise ConfigError(f"--task-index names the instructions of a library; {src} is not a library root", field="task_index",
                           fix="Point PATH at the folder holding <suite>/<task_slug>/lora-<name>-step<N>/, or drop --task-index.")
     if library:
-        if args.instruction or args.name:
+        if instruction or name:
             raise ConfigError("--instruction/--name apply to one adapter; a library's task index names its tasks",
                               field="instruction")
-        out = Path(args.out or "coral-experts")
-        if args.task_index is None and not (src / TASK_INDEX).is_file():
+        out_dir = Path(out or "coral-experts")
+        if task_index is None and not (src / TASK_INDEX).is_file():
             print(f"{src} has no {TASK_INDEX}: the instructions are the folder names with '_' as spaces "
                   f"(pass --task-index FILE for the instructions the library was trained with)", file=sys.stderr)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", UserWarning)
-            done = import_library(src, out, backbone_hash=backbone, tags=args.tag, task_index=args.task_index)
+            done = import_library(src, out_dir, backbone_hash=backbone, tags=list(tag), task_index=task_index)
         for w in caught:
             print(f"coral: warning: {w.message}", file=sys.stderr)
         origin = {"slug": " (instruction from the folder name)", "meta": " (instruction from its meta file)"}
         for task, path in done:
             print(f"{task.expert_name}: {task.checkpoint} -> {path}{origin.get(task.instruction_from, '')}")
             written.append((path, {"task_instruction": task.instruction, "name": task.expert_name,
-                                   "tags": [task.suite, f"step{task.step}", *args.tag]}))
+                                   "tags": [task.suite, f"step{task.step}", *tag]}))
     elif adapter:
-        expert = import_peft(src, task_instruction=args.instruction, backbone_hash=backbone, name=args.name, tags=args.tag)
-        if args.out and args.out.endswith(".safetensors"):
-            out_file = Path(args.out)
+        expert = import_peft(src, task_instruction=instruction, backbone_hash=backbone, name=name, tags=list(tag))
+        if out and out.endswith(".safetensors"):
+            out_file = Path(out)
         else:
-            out_file = Path(args.out or ".") / f"{src.resolve().name}.safetensors"
+            out_file = Path(out or ".") / f"{src.resolve().name}.safetensors"
         path = save_expert(expert, out_file)
         m = expert.metadata
         print(f"{src} -> {path} (rank {m.rank}, alpha {m.alpha:g}, {len(expert.lora)} targets, "
@@ -139,16 +142,16 @@ def cmd_import(args: argparse.Namespace) -> int:
         raise ConfigError(f"{src} is not an adapter folder, a library root or an expert file", field="path",
                           fix=f"Point at a folder with {CONFIG_NAME}, a library root (<suite>/<task_slug>/lora-<name>-step<N>/), "
                               "or a .safetensors expert.")
-    if args.push:
+    if push:
         from manager import constants
 
         settings = constants.load()
-        url = (args.registry or settings.registry_url).rstrip("/")
-        token = args.token or settings.token
+        url = (registry or settings.registry_url).rstrip("/")
+        token = token or settings.token
         for path, meta in written:
             declared = {k: v for k, v in {
-                "task_instruction": args.instruction, "backbone_hash": backbone, "name": args.name,
-                "tags": list(args.tag) or None, **meta,
+                "task_instruction": instruction, "backbone_hash": backbone, "name": name,
+                "tags": list(tag) or None, **meta,
             }.items() if v}
             body = push_expert(path, url, token=token, metadata=declared)
             state = "uploaded" if body.get("_created", True) else "already there"
@@ -195,11 +198,12 @@ def push_expert(path: Path, registry_url: str, *, token: str | None, metadata: d
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m manager.tools import ...``: the two commands without the registry CLI."""
-    parser = argparse.ArgumentParser(prog="coral")
-    register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
+    group = Group("coral", commands=[import_command, backbone_hash_command], context_settings=CONTEXT_SETTINGS,
+                  help="The coral commands of the robot side (the registry's `coral` has them too).",
+                  epilog=examples("python -m manager.tools import ./adapter --instruction \"stack the blocks\" --backbone ./base-model",
+                                  "python -m manager.tools backbone-hash ./my-vla-0.8b/"))
     try:
-        return int(args.func(args))
+        return run_cli(group, argv, prog="coral")
     except (CoralError, FileNotFoundError) as exc:
         print(f"coral: {exc}", file=sys.stderr)
         return 1

@@ -37,7 +37,6 @@ unless ``--force`` (which replaces it).
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import io
 import json
@@ -50,8 +49,12 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
+import click
+
+from manager.cli_support import Command, examples
 from manager.errors import ConflictError, CoralError
 from manager.format import fsync_dir
+from registry.cli_common import local_options, open_db
 
 if TYPE_CHECKING:
     from registry.db import Database
@@ -357,24 +360,19 @@ def restore(*, archive: Path, data_dir: Path, database_url: str | None, force: b
 
 
 # =========================================================================== CLI
-def add_subcommands(sub: Any, local: argparse.ArgumentParser) -> None:
-    """Register ``coral backup`` and ``coral restore``."""
-    p = sub.add_parser("backup", parents=[local], help="write a consistent archive of the catalog and its blobs")
-    p.add_argument("out", type=Path, help="the archive to write (a new .tar file)")
-    p.set_defaults(func=cmd_backup)
-    p = sub.add_parser("restore", parents=[local], help="verify an archive, then restore it into a new data dir")
-    p.add_argument("archive", type=Path)
-    p.add_argument("--force", action="store_true", help="replace a non-empty data dir or database")
-    p.set_defaults(func=cmd_restore)
-
-
-def cmd_backup(args: argparse.Namespace) -> int:
-    from registry.cli_common import open_db
+@click.command("backup", cls=Command, help="Write a consistent archive of the catalog and its blobs to OUT (a new .tar file).",
+               short_help="Write a consistent archive of the catalog and its blobs.", epilog=examples(
+    "coral backup /backups/coral-2024-06-01.tar --data-dir /srv/coral",
+    "coral backup coral.tar --database-url postgresql+psycopg://coral@db/coral",
+))
+@local_options
+@click.argument("out", type=click.Path(path_type=Path))
+def backup_command(data_dir: Path | None, database_url: str | None, out: Path) -> int:
     from registry.store import open_store
 
-    settings, db = open_db(args.data_dir, args.database_url)
+    settings, db = open_db(data_dir, database_url)
     try:
-        summary = backup(db=db, store=open_store(settings), out=args.out)
+        summary = backup(db=db, store=open_store(settings), out=out)
     finally:
         db.dispose()
     rows = ", ".join(f"{n} {t}" for t, n in summary.rows.items())
@@ -382,11 +380,19 @@ def cmd_backup(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_restore(args: argparse.Namespace) -> int:
+@click.command("restore", cls=Command, help="Verify the archive ARCHIVE, then restore it into a new data dir.",
+               short_help="Verify an archive, then restore it into a new data dir.", epilog=examples(
+    "coral restore /backups/coral-2024-06-01.tar --data-dir /srv/coral-new",
+    "coral restore coral.tar --data-dir /srv/coral --force",
+))
+@local_options
+@click.argument("archive", type=click.Path(path_type=Path))
+@click.option("--force", is_flag=True, help="replace a non-empty data dir or database")
+def restore_command(data_dir: Path | None, database_url: str | None, archive: Path, force: bool) -> int:
     from registry.settings import Settings
 
-    data_dir = args.data_dir or Settings().data_dir
-    manifest = restore(archive=args.archive, data_dir=data_dir, database_url=args.database_url, force=args.force)
+    target = data_dir or Settings().data_dir
+    manifest = restore(archive=archive, data_dir=target, database_url=database_url, force=force)
     rows = ", ".join(f"{n} {t}" for t, n in manifest["rows"].items())
-    print(f"restore: {args.archive} -> {data_dir}: verified and restored {rows}; {len(manifest['blobs'])} blob(s)")
+    print(f"restore: {archive} -> {target}: verified and restored {rows}; {len(manifest['blobs'])} blob(s)")
     return 0

@@ -16,37 +16,40 @@ Anywhere (``--registry URL`` / ``CORAL_REGISTRY_URL``, ``--token`` / ``CORAL_TOK
     coral push FILE --instruction TEXT --backbone HASH [--alpha A] [--name N] [--tag T ...]
     coral ls [--instruction TEXT] [--backbone HASH] [-q TEXT] [--tag T] [--json]
 
-Other packages add subcommands: a module listed in :data:`PLUGINS` that exists
-provides ``register(subparsers)``, adding parsers whose ``func(args)`` returns
-the exit code.
+Other packages add subcommands through the ``coral.commands`` entry-point group
+(``pyproject.toml``: ``import = "manager.tools:import_command"``): each entry point
+names a click command, added under the entry point's name. A plugin that fails to
+load is skipped with a warning on stderr, so it never breaks ``coral serve``.
+
+The CLI is click (:mod:`manager.cli_support`); :func:`main` returns the exit status:
+1 on a :class:`~manager.errors.CoralError`, 2 on bad usage or an invalid setting.
 """
 
 from __future__ import annotations
 
-import argparse
 import copy
-import importlib
-import importlib.util
 import json
 import os
 import sys
 from collections.abc import Sequence
+from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any
 
-from manager.errors import CoralError
-from registry.cli_common import load_settings, open_db, redact
+import click
 
-#: Modules that add ``coral`` subcommands when installed (``manager.tools``: import, backbone-hash; ``sim_eval.demo``: demo).
-PLUGINS = ("manager.tools", "sim_eval.demo")
+from manager.cli_support import CONTEXT_SETTINGS, Command, Group, examples, run_cli
+from manager.errors import CoralError
+from registry.backup import backup_command, restore_command
+from registry.cli_common import load_settings, local_options, open_db, redact, remote_options
+from registry.fsck import fsck_command
+
+#: The entry-point group other packages add ``coral`` subcommands through.
+PLUGIN_GROUP = "coral.commands"
 DEFAULT_REGISTRY_URL = "http://127.0.0.1:8000"
 
 
 # =========================================================================== server-side commands
-def _settings(args: argparse.Namespace, **extra: Any) -> Any:
-    return load_settings(getattr(args, "data_dir", None), getattr(args, "database_url", None), **extra)
-
-
 def _http_protocol(parser: str) -> Any:
     """httptools with the head bounded (registry.api.uvicorn_adapter), or h11 where asked or httptools is missing."""
     if parser == "httptools":
@@ -58,12 +61,23 @@ def _http_protocol(parser: str) -> Any:
     return "h11"
 
 
-def cmd_serve(args: argparse.Namespace) -> int:
+@click.command("serve", cls=Command, help="Run the registry (applies migrations first).", epilog=examples(
+    "coral serve --data-dir /srv/coral",
+    "coral serve --host 0.0.0.0 --port 8000 --workers 4 --database-url postgresql+psycopg://coral@db/coral",
+    "CORAL_DATA_DIR=/srv/coral CORAL_PORT=9000 coral serve",
+))
+@local_options
+@click.option("--host", help="CORAL_HOST (default 127.0.0.1)")
+@click.option("--port", type=int, help="CORAL_PORT (default 8000)")
+@click.option("--workers", type=int, help="uvicorn worker processes (CORAL_WORKERS, default 1)")
+@click.option("--log-level", help="CORAL_LOG_LEVEL (default info)")
+def serve_command(data_dir: Path | None, database_url: str | None, host: str | None, port: int | None,
+                  workers: int | None, log_level: str | None) -> int:
     import uvicorn
 
     from registry import migrate
 
-    settings = _settings(args, host=args.host, port=args.port, workers=args.workers, log_level=args.log_level)
+    settings = load_settings(data_dir, database_url, host=host, port=port, workers=workers, log_level=log_level)
     # Worker processes rebuild Settings from the environment: hand them exactly ours.
     os.environ.update(settings.child_env())
     _, revision = migrate.upgrade(settings.database_url)
@@ -92,61 +106,132 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_db(args: argparse.Namespace) -> int:
+@click.group("db", cls=Group, help="Catalog schema migrations.", epilog=examples(
+    "coral db upgrade --data-dir /srv/coral",
+    "coral db current --database-url postgresql+psycopg://coral@db/coral",
+))
+def db_group() -> None:
+    pass
+
+
+@db_group.command("upgrade", help="Apply pending migrations (safe to run concurrently).", epilog=examples(
+    "coral db upgrade --data-dir /srv/coral",
+    "CORAL_DATABASE_URL=postgresql+psycopg://coral@db/coral coral db upgrade",
+))
+@local_options
+def db_upgrade_command(data_dir: Path | None, database_url: str | None) -> int:
     from registry import migrate
 
-    settings = _settings(args)
-    if args.db_command == "upgrade":
-        before, after = migrate.upgrade(settings.database_url)
-        state = "already at" if before == after else f"upgraded from {before or 'empty'} to"
-        print(f"{redact(settings.database_url)}: {state} revision {after}")
-    else:
-        current = migrate.current_revision(settings.database_url)
-        head = migrate.head_revision()
-        note = "(head)" if current == head else f"(head is {head}; run `coral db upgrade`)"
-        print(f"{current or 'empty'} {note}")
+    settings = load_settings(data_dir, database_url)
+    before, after = migrate.upgrade(settings.database_url)
+    state = "already at" if before == after else f"upgraded from {before or 'empty'} to"
+    print(f"{redact(settings.database_url)}: {state} revision {after}")
     return 0
 
 
-def cmd_token(args: argparse.Namespace) -> int:
+@db_group.command("current", help="Print the catalog's revision.", epilog=examples(
+    "coral db current --data-dir /srv/coral",
+))
+@local_options
+def db_current_command(data_dir: Path | None, database_url: str | None) -> int:
+    from registry import migrate
+
+    settings = load_settings(data_dir, database_url)
+    current = migrate.current_revision(settings.database_url)
+    head = migrate.head_revision()
+    note = "(head)" if current == head else f"(head is {head}; run `coral db upgrade`)"
+    print(f"{current or 'empty'} {note}")
+    return 0
+
+
+@click.group("token", cls=Group, help="API tokens (on the server's machine).", epilog=examples(
+    "coral token create --name robot-07 --scope read",
+    "coral token list --data-dir /srv/coral",
+    "coral token revoke robot-07",
+))
+def token_group() -> None:
+    pass
+
+
+@token_group.command("create", help="Create a token; prints it alone on the last line.", epilog=examples(
+    "coral token create --name admin --scope admin --data-dir /srv/coral",
+    "TOKEN=$(coral token create --name trainer --scope write | tail -n1)",
+))
+@local_options
+@click.option("--name", required=True, help="a unique name (revoke it by this name)")
+@click.option("--scope", type=click.Choice(["read", "write", "admin"]), default="read", show_default=True)
+def token_create_command(data_dir: Path | None, database_url: str | None, name: str, scope: str) -> int:
     from registry import crud
 
-    _, db = open_db(args.data_dir, args.database_url)
+    _, db = open_db(data_dir, database_url)
     try:
-        if args.token_command == "create":
-            with db.write() as session:
-                row, secret = crud.create_token(session, name=args.name, scope=args.scope)
-                scopes = row.scopes.replace(" ", ", ")
-            print(f"Created token {args.name!r} with scopes {scopes}. Store it now: it is not shown again.")
-            print(secret)
-        elif args.token_command == "list":
-            with db.read() as session:
-                rows = crud.list_tokens(session)
-                for row in rows:
-                    state = f"revoked {row.revoked_at:%Y-%m-%d %H:%M}" if row.revoked and row.revoked_at else "active"
-                    print(f"{row.name:<32} {row.scopes:<20} {row.created_at:%Y-%m-%d %H:%M}  {state}")
-                if not rows:
-                    print("no tokens; create one with `coral token create --name admin --scope admin`")
-        else:
-            with db.write() as session:
-                crud.revoke_token(session, name=args.name)
-            print(f"Revoked token {args.name!r}.")
+        with db.write() as session:
+            row, secret = crud.create_token(session, name=name, scope=scope)
+            scopes = row.scopes.replace(" ", ", ")
+        print(f"Created token {name!r} with scopes {scopes}. Store it now: it is not shown again.")
+        print(secret)
     finally:
         db.dispose()
     return 0
 
 
-def cmd_gc(args: argparse.Namespace) -> int:
+@token_group.command("list", help="List tokens (never their secrets).", epilog=examples(
+    "coral token list --data-dir /srv/coral",
+))
+@local_options
+def token_list_command(data_dir: Path | None, database_url: str | None) -> int:
+    from registry import crud
+
+    _, db = open_db(data_dir, database_url)
+    try:
+        with db.read() as session:
+            rows = crud.list_tokens(session)
+            for row in rows:
+                state = f"revoked {row.revoked_at:%Y-%m-%d %H:%M}" if row.revoked and row.revoked_at else "active"
+                print(f"{row.name:<32} {row.scopes:<20} {row.created_at:%Y-%m-%d %H:%M}  {state}")
+            if not rows:
+                print("no tokens; create one with `coral token create --name admin --scope admin`")
+    finally:
+        db.dispose()
+    return 0
+
+
+@token_group.command("revoke", help="Revoke a token by name.", epilog=examples(
+    "coral token revoke robot-07 --data-dir /srv/coral",
+))
+@local_options
+@click.argument("name")
+def token_revoke_command(data_dir: Path | None, database_url: str | None, name: str) -> int:
+    from registry import crud
+
+    _, db = open_db(data_dir, database_url)
+    try:
+        with db.write() as session:
+            crud.revoke_token(session, name=name)
+        print(f"Revoked token {name!r}.")
+    finally:
+        db.dispose()
+    return 0
+
+
+@click.command("gc", cls=Command, help="Delete orphan blobs and stale upload temp files.", epilog=examples(
+    "coral gc --dry-run --data-dir /srv/coral",
+    "coral gc --grace-seconds 600",
+))
+@local_options
+@click.option("--dry-run", is_flag=True, help="only list what would be removed")
+@click.option("--grace-seconds", type=float, help="keep files younger than this (CORAL_GC_GRACE_SECONDS, default 3600)")
+def gc_command(data_dir: Path | None, database_url: str | None, dry_run: bool, grace_seconds: float | None) -> int:
     from registry.gc import collect_garbage
     from registry.store import open_store
 
-    settings, db = open_db(args.data_dir, args.database_url)
+    settings, db = open_db(data_dir, database_url)
     try:
-        grace = settings.gc_grace_seconds if args.grace_seconds is None else args.grace_seconds
-        report = collect_garbage(db=db, store=open_store(settings), grace_seconds=grace, dry_run=args.dry_run)
+        grace = settings.gc_grace_seconds if grace_seconds is None else grace_seconds
+        report = collect_garbage(db=db, store=open_store(settings), grace_seconds=grace, dry_run=dry_run)
     finally:
         db.dispose()
-    verb = "would remove" if args.dry_run else "removed"
+    verb = "would remove" if dry_run else "removed"
     for sha in report.orphan_blobs:
         print(f"{verb} orphan blob {sha}")
     for name in report.temp_files:
@@ -163,11 +248,11 @@ def cmd_gc(args: argparse.Namespace) -> int:
 
 
 # =========================================================================== HTTP clients
-def _client(args: argparse.Namespace) -> Any:
+def _client(registry: str | None, token: str | None) -> Any:
     import httpx
 
-    url = (args.registry or os.environ.get("CORAL_REGISTRY_URL") or DEFAULT_REGISTRY_URL).rstrip("/")
-    token = args.token or os.environ.get("CORAL_TOKEN")
+    url = (registry or os.environ.get("CORAL_REGISTRY_URL") or DEFAULT_REGISTRY_URL).rstrip("/")
+    token = token or os.environ.get("CORAL_TOKEN")
     headers = {"Authorization": f"Bearer {token}"} if token else {}
     timeout = httpx.Timeout(30.0, read=600.0, write=600.0)
     return httpx.Client(base_url=url + "/api/v1", headers=headers, timeout=timeout)
@@ -185,33 +270,59 @@ def _check(response: Any) -> Any:
     return response.json()
 
 
-def cmd_backbone_register(args: argparse.Namespace) -> int:
-    body = {
-        "hash": args.hash,
-        "name": args.name,
-        "architecture": args.architecture,
-        "param_count": args.param_count,
-        "size_bytes": args.size_bytes,
-    }
-    with _client(args) as client:
+@click.group("backbone", cls=Group, help="Backbones (client of the API).", epilog=examples(
+    "coral backbone register --hash $(coral backbone-hash ./my-vla | tail -n1) --name my-vla-0.8b --token $TOKEN",
+))
+def backbone_group() -> None:
+    pass
+
+
+@backbone_group.command("register", help="POST /api/v1/backbones (needs scope write).", epilog=examples(
+    "coral backbone register --hash $BACKBONE --name my-vla-0.8b --param-count 800000000 --size-bytes 3200000000",
+    "coral backbone register --hash $(coral backbone-hash ./my-vla | tail -n1) --name my-vla-0.8b "
+    "--registry http://registry:8000 --token $TOKEN",
+))
+@remote_options
+@click.option("--hash", "backbone_hash", required=True, help="64-hex backbone hash (`coral backbone-hash MODEL`)")
+@click.option("--name", required=True)
+@click.option("--architecture")
+@click.option("--param-count", type=int)
+@click.option("--size-bytes", type=int, help="bytes of a full checkpoint")
+def backbone_register_command(registry: str | None, token: str | None, backbone_hash: str, name: str,
+                              architecture: str | None, param_count: int | None, size_bytes: int | None) -> int:
+    body = {"hash": backbone_hash, "name": name, "architecture": architecture, "param_count": param_count, "size_bytes": size_bytes}
+    with _client(registry, token) as client:
         res = client.post("/backbones", json={k: v for k, v in body.items() if v is not None})
         data = _check(res)
     print(f"{'registered' if res.status_code == 201 else 'already registered'}: {data['hash']} {data['name']}")
     return 0
 
 
-def cmd_push(args: argparse.Namespace) -> int:
-    path = Path(args.file)
+@click.command("push", cls=Command, help="Upload an expert file (needs scope write).", epilog=examples(
+    "coral push stack-blocks.safetensors --tag libero --token $TOKEN",
+    'coral push e.safetensors --instruction "put the bowl on the plate" --backbone $BACKBONE --alpha 32 --json',
+))
+@remote_options
+@click.argument("file")
+@click.option("--instruction", help="task instruction (else read from the file header)")
+@click.option("--backbone", help="backbone hash (else read from the file header)")
+@click.option("--alpha", type=float, help="LoRA alpha (else read from the file header)")
+@click.option("--name")
+@click.option("--tag", multiple=True, help="repeatable")
+@click.option("--json", "as_json", is_flag=True, help="print the expert record as JSON")
+def push_command(registry: str | None, token: str | None, file: str, instruction: str | None, backbone: str | None,
+                 alpha: float | None, name: str | None, tag: tuple[str, ...], as_json: bool) -> int:
+    path = Path(file)
     if not path.is_file():
         print(f"coral: {path} is not a file", file=sys.stderr)
         return 1
     metadata: dict[str, Any] = {}
-    for key, value in (("task_instruction", args.instruction), ("backbone_hash", args.backbone), ("alpha", args.alpha), ("name", args.name)):
+    for key, value in (("task_instruction", instruction), ("backbone_hash", backbone), ("alpha", alpha), ("name", name)):
         if value is not None:
             metadata[key] = value
-    if args.tag:
-        metadata["tags"] = list(args.tag)
-    with _client(args) as client, open(path, "rb") as fh:
+    if tag:
+        metadata["tags"] = list(tag)
+    with _client(registry, token) as client, open(path, "rb") as fh:
         # httpx streams the file part from disk in chunks; it is never read whole.
         res = client.post(
             "/experts",
@@ -220,31 +331,42 @@ def cmd_push(args: argparse.Namespace) -> int:
         )
         data = _check(res)
     state = "uploaded" if res.status_code == 201 else "already there"
-    if args.json:
+    if as_json:
         print(json.dumps(data, indent=2))
     else:
         print(f"{state}: expert {data['id']} v{data['version']} {data['name']!r} sha256 {data['sha256']}")
     return 0
 
 
-def _fmt_size(n: int) -> str:
+@click.command("ls", cls=Command, help="List experts.", epilog=examples(
+    "coral ls --backbone $BACKBONE",
+    'coral ls --instruction "put the bowl on the plate" --include-yanked',
+    "coral ls -q bowl --tag libero --sort -success_rate --limit 20 --json",
+))
+@remote_options
+@click.option("--instruction", help="exact task (normalized)")
+@click.option("--backbone", help="backbone hash")
+@click.option("-q", "q", metavar="TEXT", help="substring of instruction or name")
+@click.option("--tag", multiple=True, help="repeatable")
+@click.option("--include-yanked", is_flag=True)
+@click.option("--sort", default="-created_at", show_default=True)
+@click.option("--limit", type=int, default=100, show_default=True)
+@click.option("--json", "as_json", is_flag=True, help="print the API's page as JSON")
+def ls_command(registry: str | None, token: str | None, instruction: str | None, backbone: str | None, q: str | None,
+               tag: tuple[str, ...], include_yanked: bool, sort: str, limit: int, as_json: bool) -> int:
     from manager.constants import format_size
 
-    return format_size(n)
-
-
-def cmd_ls(args: argparse.Namespace) -> int:
-    params: list[tuple[str, Any]] = [("limit", args.limit), ("sort", args.sort)]
-    for key, value in (("instruction", args.instruction), ("backbone_hash", args.backbone), ("q", args.q)):
+    params: list[tuple[str, Any]] = [("limit", limit), ("sort", sort)]
+    for key, value in (("instruction", instruction), ("backbone_hash", backbone), ("q", q)):
         if value:
             params.append((key, value))
-    for tag in args.tag or ():
-        params.append(("tag", tag))
-    if args.include_yanked:
+    for t in tag:
+        params.append(("tag", t))
+    if include_yanked:
         params.append(("include_yanked", "true"))
-    with _client(args) as client:
+    with _client(registry, token) as client:
         data = _check(client.get("/experts", params=params))
-    if args.json:
+    if as_json:
         print(json.dumps(data, indent=2))
         return 0
     print(f"{'id':>6} {'ver':>4} {'rank':>4} {'size':>9} {'success':>7}  {'backbone':<12}  instruction")
@@ -252,7 +374,7 @@ def cmd_ls(args: argparse.Namespace) -> int:
         rate = "-" if e["success_rate"] is None else f"{e['success_rate']:.2f}"
         flag = " (yanked)" if e["yanked"] else ""
         print(
-            f"{e['id']:>6} {e['version']:>4} {e['rank']:>4} {_fmt_size(e['size_bytes']):>9} {rate:>7}  "
+            f"{e['id']:>6} {e['version']:>4} {e['rank']:>4} {format_size(e['size_bytes']):>9} {rate:>7}  "
             f"{e['backbone_hash'][:12]:<12}  {e['task_instruction']}{flag}"
         )
     more = " (more: use --limit)" if data.get("next") else ""
@@ -260,113 +382,58 @@ def cmd_ls(args: argparse.Namespace) -> int:
     return 0
 
 
-# =========================================================================== parser
-def build_parser() -> tuple[argparse.ArgumentParser, Any]:
-    parser = argparse.ArgumentParser(prog="coral", description="CORAL registry: serve, administer, upload and list experts.")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-
-    local = argparse.ArgumentParser(add_help=False)
-    local.add_argument("--data-dir", type=Path, help="holds coral.db and blobs/ (CORAL_DATA_DIR; default ~/.local/share/coral)")
-    local.add_argument("--database-url", help="SQLAlchemy URL, overrides the data dir's SQLite (CORAL_DATABASE_URL)")
-
-    remote = argparse.ArgumentParser(add_help=False)
-    remote.add_argument("--registry", help=f"registry base URL (CORAL_REGISTRY_URL; default {DEFAULT_REGISTRY_URL})")
-    remote.add_argument("--token", help="bearer token (CORAL_TOKEN)")
-    # Accepted so the same test helper can run every command; clients have no local state.
-    remote.add_argument("--data-dir", help=argparse.SUPPRESS)
-
-    p = sub.add_parser("serve", parents=[local], help="run the registry (applies migrations first)")
-    p.add_argument("--host", help="CORAL_HOST (default 127.0.0.1)")
-    p.add_argument("--port", type=int, help="CORAL_PORT (default 8000)")
-    p.add_argument("--workers", type=int, help="uvicorn worker processes (CORAL_WORKERS, default 1)")
-    p.add_argument("--log-level", help="CORAL_LOG_LEVEL (default info)")
-    p.set_defaults(func=cmd_serve)
-
-    p = sub.add_parser("db", help="catalog schema migrations")
-    dbsub = p.add_subparsers(dest="db_command", metavar="ACTION", required=True)
-    dbsub.add_parser("upgrade", parents=[local], help="apply pending migrations (safe to run concurrently)").set_defaults(func=cmd_db)
-    dbsub.add_parser("current", parents=[local], help="print the catalog's revision").set_defaults(func=cmd_db)
-
-    p = sub.add_parser("token", help="API tokens (on the server's machine)")
-    tsub = p.add_subparsers(dest="token_command", metavar="ACTION", required=True)
-    c = tsub.add_parser("create", parents=[local], help="create a token; prints it alone on the last line")
-    c.add_argument("--name", required=True)
-    c.add_argument("--scope", choices=("read", "write", "admin"), default="read")
-    c.set_defaults(func=cmd_token)
-    tsub.add_parser("list", parents=[local], help="list tokens (never their secrets)").set_defaults(func=cmd_token)
-    r = tsub.add_parser("revoke", parents=[local], help="revoke a token by name")
-    r.add_argument("name")
-    r.set_defaults(func=cmd_token)
-
-    p = sub.add_parser("gc", parents=[local], help="delete orphan blobs and stale upload temp files")
-    p.add_argument("--dry-run", action="store_true", help="only list what would be removed")
-    p.add_argument("--grace-seconds", type=float, help="keep files younger than this (CORAL_GC_GRACE_SECONDS, default 3600)")
-    p.set_defaults(func=cmd_gc)
-
-    from registry import backup, fsck
-
-    fsck.add_subcommand(sub, local)
-    backup.add_subcommands(sub, local)
-
-    p = sub.add_parser("backbone", help="backbones (client of the API)")
-    bsub = p.add_subparsers(dest="backbone_command", metavar="ACTION", required=True)
-    b = bsub.add_parser("register", parents=[remote], help="POST /api/v1/backbones (needs scope write)")
-    b.add_argument("--hash", required=True, help="64-hex backbone hash (`coral backbone-hash MODEL`)")
-    b.add_argument("--name", required=True)
-    b.add_argument("--architecture")
-    b.add_argument("--param-count", type=int)
-    b.add_argument("--size-bytes", type=int, help="bytes of a full checkpoint")
-    b.set_defaults(func=cmd_backbone_register)
-
-    p = sub.add_parser("push", parents=[remote], help="upload an expert file (needs scope write)")
-    p.add_argument("file")
-    p.add_argument("--instruction", help="task instruction (else read from the file header)")
-    p.add_argument("--backbone", help="backbone hash (else read from the file header)")
-    p.add_argument("--alpha", type=float, help="LoRA alpha (else read from the file header)")
-    p.add_argument("--name")
-    p.add_argument("--tag", action="append", help="repeatable")
-    p.add_argument("--json", action="store_true", help="print the expert record as JSON")
-    p.set_defaults(func=cmd_push)
-
-    p = sub.add_parser("ls", parents=[remote], help="list experts")
-    p.add_argument("--instruction", help="exact task (normalized)")
-    p.add_argument("--backbone", help="backbone hash")
-    p.add_argument("-q", help="substring of instruction or name")
-    p.add_argument("--tag", action="append")
-    p.add_argument("--include-yanked", action="store_true")
-    p.add_argument("--sort", default="-created_at")
-    p.add_argument("--limit", type=int, default=100)
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd_ls)
-    return parser, sub
+# =========================================================================== the group
+BUILTIN_COMMANDS: tuple[click.Command, ...] = (
+    serve_command, db_group, token_group, gc_command, fsck_command, backup_command, restore_command,
+    backbone_group, push_command, ls_command,
+)
 
 
-def _register_plugins(subparsers: Any) -> None:
-    for name in PLUGINS:
-        try:
-            if importlib.util.find_spec(name) is None:
-                continue
-            module = importlib.import_module(name)
-        except Exception as exc:  # a broken plugin must not break `coral serve`
-            print(f"coral: skipping subcommands of {name}: {exc}", file=sys.stderr)
+def _warn(message: str) -> None:
+    print(f"coral: {message}", file=sys.stderr)
+
+
+def add_plugins(group: click.Group) -> None:
+    """Add the commands of the ``coral.commands`` entry points; one that fails to load is skipped with a warning."""
+    for ep in entry_points(group=PLUGIN_GROUP):
+        if ep.name in group.commands:  # a built-in command (or an earlier distribution's) keeps its name
+            _warn(f"skipping the command {ep.name!r} of {ep.value}: `coral {ep.name}` already exists")
             continue
-        register = getattr(module, "register", None)
-        if callable(register):
-            register(subparsers)
+        try:
+            command = ep.load()
+        except Exception as exc:  # a broken plugin must not break `coral serve`
+            _warn(f"skipping the command {ep.name!r} of {ep.value}: {type(exc).__name__}: {exc}")
+            continue
+        if not isinstance(command, click.Command):
+            _warn(f"skipping the command {ep.name!r} of {ep.value}: it is a {type(command).__name__}, not a click command")
+            continue
+        group.add_command(command, ep.name)
+
+
+def build_cli() -> click.Group:
+    """The ``coral`` group: the built-in commands and the plugins installed now."""
+    group = Group(
+        "coral",
+        help="CORAL registry: serve, administer, upload and list experts.",
+        epilog=examples(
+            "coral serve --data-dir /srv/coral",
+            "TOKEN=$(coral token create --name admin --scope admin | tail -n1)",
+            'coral push bowl.safetensors --instruction "put the bowl on the plate" --backbone $BACKBONE --token $TOKEN',
+            "coral ls --backbone $BACKBONE",
+        ),
+        context_settings=CONTEXT_SETTINGS,
+    )
+    for command in BUILTIN_COMMANDS:
+        group.add_command(command)
+    add_plugins(group)
+    return group
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser, subparsers = build_parser()
-    _register_plugins(subparsers)
-    args = parser.parse_args(argv)
-    func = getattr(args, "func", None)
-    if func is None:
-        parser.print_help()
-        return 2
     from pydantic import ValidationError
 
     try:
-        return int(func(args) or 0)
+        return run_cli(build_cli(), argv, prog="coral")
     except CoralError as exc:
         print(f"coral: {exc}", file=sys.stderr)
         return 1
@@ -374,8 +441,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         problems = "; ".join(f"CORAL_{'_'.join(str(p) for p in e['loc']).upper()}: {e['msg']}" for e in exc.errors())
         print(f"coral: invalid setting: {problems}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        return 130
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""What the ``coral`` commands on the server's machine share: Settings and the catalog opened from their options.
+"""What the ``coral`` commands share: their common options, and Settings and the catalog opened from them.
 
 ``registry.cli``, ``registry.fsck`` and ``registry.backup`` all import this module and
 none of them imports another's CLI, so there is no import cycle. SQLAlchemy and
@@ -7,8 +7,13 @@ pydantic-settings are imported inside the functions: ``coral --help`` stays ligh
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
+
+import click
+
+F = TypeVar("F", bound=Callable[..., Any])
 
 if TYPE_CHECKING:
     from registry.db import Database
@@ -42,3 +47,21 @@ def redact(url: str) -> str:
     from sqlalchemy.engine import make_url
 
     return make_url(url).render_as_string(hide_password=True)
+
+
+# =========================================================================== click options
+def local_options(f: F) -> F:
+    """``--data-dir`` and ``--database-url``: the commands that open the catalog on the server's machine."""
+    f = click.option("--database-url", metavar="URL",
+                     help="SQLAlchemy URL, overrides the data dir's SQLite (CORAL_DATABASE_URL)")(f)
+    return click.option("--data-dir", type=click.Path(path_type=Path), metavar="DIR",
+                        help="holds coral.db and blobs/ (CORAL_DATA_DIR; default ~/.local/share/coral)")(f)
+
+
+def remote_options(f: F) -> F:
+    """``--registry`` and ``--token``: the commands that are clients of the API (they have no local state)."""
+    # --data-dir is accepted and ignored, so one test helper can run every command against a registry's data.
+    f = click.option("--data-dir", hidden=True, expose_value=False)(f)
+    f = click.option("--token", help="bearer token (CORAL_TOKEN)")(f)
+    return click.option("--registry", metavar="URL",
+                        help="registry base URL (CORAL_REGISTRY_URL; default http://127.0.0.1:8000)")(f)

@@ -29,7 +29,6 @@ filesystem); other stores are checked through the store protocol.
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import os
@@ -37,7 +36,12 @@ import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+import click
+
+from manager.cli_support import Command, examples
+from registry.cli_common import local_options, open_db
 
 if TYPE_CHECKING:  # `coral --help` must not import SQLAlchemy
     from registry.db import Database
@@ -242,20 +246,18 @@ def run(*, db: Database, store: BlobStore, data_dir: Path, do_repair: bool) -> t
     return report, lines, code
 
 
-def add_subcommand(sub: Any, local: argparse.ArgumentParser) -> None:
-    """Register ``coral fsck`` (``local`` is the ``--data-dir``/``--database-url`` parent parser)."""
-    p = sub.add_parser("fsck", parents=[local], help="verify every blob against the catalog (sha256 and size)")
-    p.add_argument("--repair", action="store_true", help="quarantine bad blobs into <data dir>/quarantine and yank their experts")
-    p.set_defaults(func=cmd_fsck)
-
-
-def cmd_fsck(args: argparse.Namespace) -> int:
-    from registry.cli_common import open_db
+@click.command("fsck", cls=Command, help="Verify every blob against the catalog (sha256 and size).", epilog=examples(
+    "coral fsck --data-dir /srv/coral",
+    "coral fsck --repair --data-dir /srv/coral",
+))
+@local_options
+@click.option("--repair", is_flag=True, help="quarantine bad blobs into <data dir>/quarantine and yank their experts")
+def fsck_command(data_dir: Path | None, database_url: str | None, repair: bool) -> int:
     from registry.store import open_store
 
-    settings, db = open_db(args.data_dir, args.database_url)
+    settings, db = open_db(data_dir, database_url)
     try:
-        _, lines, code = run(db=db, store=open_store(settings), data_dir=settings.data_dir, do_repair=args.repair)
+        _, lines, code = run(db=db, store=open_store(settings), data_dir=settings.data_dir, do_repair=repair)
     finally:
         db.dispose()
     for line in lines:

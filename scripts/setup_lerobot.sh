@@ -33,5 +33,5 @@ pip_install "$TORCH" "numpy>=1.26" "pillow>=10" "einops>=0.8,<0.9" "draccus==0.1
     "peft==0.18.1" "transformers>=4.57.1,<5"
 # Our robot side, editable (the test runs this checkout), with its own dependencies and none of the extras.
 pip_install --no-deps -e .
-pip_install "$TORCH" "safetensors>=0.4" "httpx>=0.27" "tqdm>=4.66"
+pip_install "$TORCH" "safetensors>=0.4" "httpx>=0.27" "tqdm>=4.66" "click>=8.1"
 HF_HUB_OFFLINE=1 "$VENV/bin/python" tests/manager/lerobot_act_roundtrip.py --versions | sed 's/^/LeRobot ready: /'

@@ -48,6 +48,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import click
+
+from manager.cli_support import Command, examples, run_cli
 from manager.errors import ConfigError, RegistryUnavailableError
 
 
@@ -408,21 +411,19 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(subparsers: Any) -> None:
-    """Add ``coral demo`` (called by ``registry.cli``'s plugin loader)."""
-    p = subparsers.add_parser("demo", help="run the whole CORAL loop on coral-tabletop and print the comparison table")
-    p.add_argument("--data-dir", help="where the registry, demonstrations and checkpoints go (default: a new temp dir)")
-    p.add_argument("--quick", action="store_true", help="a 1-2 minute smoke version (3 tasks, tiny model)")
-    p.add_argument("--workers", type=int, default=None, help="evaluation worker processes (default 2)")
-    p.set_defaults(func=cmd_demo)
+@click.command("demo", cls=Command, short_help="The whole CORAL loop on coral-tabletop, end to end.",
+               help="Run the whole CORAL loop on coral-tabletop and print the comparison table.",
+               epilog=examples("coral demo --quick", "coral demo --data-dir ./demo-run --workers 4"))
+@click.option("--data-dir", help="where the registry, demonstrations and checkpoints go (default: a new temp dir)")
+@click.option("--quick", is_flag=True, help="a 1-2 minute smoke version (3 tasks, tiny model)")
+@click.option("--workers", type=int, default=None, help="evaluation worker processes (default 2)")
+def demo_command(**options: Any) -> int:
+    """``coral demo``: added to ``coral`` by the ``coral.commands`` entry point ``demo``."""
+    return cmd_demo(argparse.Namespace(**options))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m sim_eval.demo")
-    sub = parser.add_subparsers(dest="command", required=True)
-    register(sub)
-    args = parser.parse_args(["demo", *(argv if argv is not None else sys.argv[1:])])
-    return int(args.func(args))
+    return run_cli(demo_command, argv, prog="python -m sim_eval.demo")
 
 
 if __name__ == "__main__":
