@@ -31,6 +31,7 @@ ENTRY_POINT_GROUP = "coral.sim_suites"
 #: name -> "module:factory"; imported lazily.
 BUILTIN_SUITES: dict[str, str] = {
     "coral-tabletop": "sim_eval.tasks.tabletop:make_suite",
+    "coral-doors": "sim_eval.tasks.doors:make_suite",
 }
 
 _REGISTERED: dict[str, Callable[[], Suite]] = {}

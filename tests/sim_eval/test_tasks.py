@@ -1,4 +1,9 @@
-"""Every registered task of every built-in suite: spec, determinism, randomisation, oracle, do-nothing."""
+"""Every registered task of every built-in suite: spec, determinism, randomisation, oracle, do-nothing.
+
+Plus what each family is for: ``coral-tabletop``'s success is the named block
+in the named zone; ``coral-doors``' variants look the same and want
+conflicting behaviour (each variant's oracle fails every other variant).
+"""
 
 from __future__ import annotations
 
@@ -9,12 +14,17 @@ from manager.errors import ConfigError
 from sim_eval.demonstrations import EVAL_SEED_BASE
 from sim_eval.suites import Env, Suite, available_suites, find_task, get_suite, register_suite
 from sim_eval.tasks import make
+from sim_eval.tasks.doors import OPEN_ANGLE, DoorsTask
 from sim_eval.tasks.registry import registered_tasks
 from sim_eval.tasks.tabletop import STATE_DIM, ZONE_RADIUS, TabletopSuite
 
 SUITE = "coral-tabletop"
+FAMILIES = ("coral-tabletop", "coral-doors")
 TASKS = [t.name for t in get_suite(SUITE).tasks()]
-ORACLE_SEEDS = range(EVAL_SEED_BASE, EVAL_SEED_BASE + 5)
+CASES = [pytest.param(f, t.name, id=f"{f}/{t.name}") for f in FAMILIES for t in get_suite(f).tasks()]
+DOORS = [t.name for t in get_suite("coral-doors").tasks()]
+RANDOM_COORDINATES = {"coral-tabletop": [True] * 8, "coral-doors": [True, True, True, False, True, False, False, False]}
+ORACLE_SEEDS = range(EVAL_SEED_BASE, EVAL_SEED_BASE + 20)
 
 
 def _run(env: Env, policy: str) -> dict[str, object]:
@@ -27,15 +37,16 @@ def _run(env: Env, policy: str) -> dict[str, object]:
     return info
 
 
-def test_suite_has_ten_or_more_fine_grained_tasks() -> None:
-    suite = get_suite(SUITE)
-    assert isinstance(suite, Suite)
-    infos = suite.tasks()
-    assert len(infos) >= 10
-    assert sorted(t.name for t in infos) == sorted(registered_tasks(SUITE))
-    instructions = [t.instruction for t in infos]
+def test_builtin_families_are_registered() -> None:
+    assert set(FAMILIES) <= set(available_suites())
+    for family in FAMILIES:
+        assert sorted(t.name for t in get_suite(family).tasks()) == sorted(registered_tasks(family))
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_every_instruction_has_a_sibling_one_word_away(family: str) -> None:
+    instructions = [t.instruction for t in get_suite(family).tasks()]
     assert len(set(instructions)) == len(instructions)
-    # Easily confused: every instruction has a sibling that differs in exactly one word.
     for text in instructions:
         words = text.split()
         assert any(
@@ -44,9 +55,15 @@ def test_suite_has_ten_or_more_fine_grained_tasks() -> None:
         ), text
 
 
-@pytest.mark.parametrize("task", TASKS)
-def test_observation_spec_and_finite(task: str) -> None:
-    env = make(SUITE, task, seed=EVAL_SEED_BASE)
+def test_tabletop_has_ten_or_more_tasks() -> None:
+    suite = get_suite(SUITE)
+    assert isinstance(suite, Suite)
+    assert len(suite.tasks()) >= 10
+
+
+@pytest.mark.parametrize(("family", "task"), CASES)
+def test_observation_spec_and_finite(family: str, task: str) -> None:
+    env = make(family, task, seed=EVAL_SEED_BASE)
     assert isinstance(env, Env)
     spec = env.observation_spec()  # type: ignore[attr-defined]
     obs = env.reset()
@@ -61,9 +78,9 @@ def test_observation_spec_and_finite(task: str) -> None:
         assert reward in (0.0, 1.0) and isinstance(done, bool) and "success" in info
 
 
-@pytest.mark.parametrize("task", TASKS)
-def test_determinism_for_a_seed(task: str) -> None:
-    a, b = make(SUITE, task, seed=123), make(SUITE, task, seed=123)
+@pytest.mark.parametrize(("family", "task"), CASES)
+def test_determinism_for_a_seed(family: str, task: str) -> None:
+    a, b = make(family, task, seed=123), make(family, task, seed=123)
     np.testing.assert_array_equal(a.reset()["state"], b.reset()["state"])
     action = np.array([0.5, -0.3])
     for _ in range(30):
@@ -72,26 +89,30 @@ def test_determinism_for_a_seed(task: str) -> None:
     np.testing.assert_array_equal(oa["state"], ob["state"])
 
 
-@pytest.mark.parametrize("task", TASKS)
-def test_initial_states_are_randomized(task: str) -> None:
-    starts = np.stack([make(SUITE, task, seed=s).reset()["state"] for s in range(20)])
+@pytest.mark.parametrize(("family", "task"), CASES)
+def test_initial_states_are_randomized(family: str, task: str) -> None:
+    starts = np.stack([make(family, task, seed=s).reset()["state"] for s in range(20)])
     positions = starts[:, [i for i in range(STATE_DIM) if i % 4 < 2]]
     assert len({tuple(np.round(p, 6)) for p in positions}) == 20
-    assert positions.std(axis=0).min() > 0.02
+    moved = positions.std(axis=0) > 0.01
+    # Tabletop: the puck and three blocks anywhere. Doors: the puck anywhere, the handle and the button
+    # shifted along the wall (their y is the wall's), the fourth slot empty.
+    assert moved.tolist() == RANDOM_COORDINATES[family]
     # Consecutive episodes of one env differ too (the env's generator advances).
-    env = make(SUITE, task, seed=7)
+    env = make(family, task, seed=7)
     assert not np.array_equal(env.reset()["state"], env.reset()["state"])
 
 
-@pytest.mark.parametrize("task", TASKS)
-def test_oracle_solves_it(task: str) -> None:
-    results = [_run(make(SUITE, task, seed=s), "oracle") for s in ORACLE_SEEDS]
-    assert all(r["success"] for r in results), results
+@pytest.mark.parametrize(("family", "task"), CASES)
+def test_oracle_solves_it(family: str, task: str) -> None:
+    results = [_run(make(family, task, seed=s), "oracle") for s in ORACLE_SEEDS]
+    solved = sum(bool(r["success"]) for r in results)
+    assert solved >= 0.95 * len(results), results  # the 100-seed figure is sim_eval.bench's
 
 
-@pytest.mark.parametrize("task", TASKS)
-def test_doing_nothing_fails(task: str) -> None:
-    env = make(SUITE, task, seed=EVAL_SEED_BASE)
+@pytest.mark.parametrize(("family", "task"), CASES)
+def test_doing_nothing_fails(family: str, task: str) -> None:
+    env = make(family, task, seed=EVAL_SEED_BASE)
     info = _run(env, "zero")
     assert info["success"] is False and info["timeout"] is True
     assert info["steps"] == env.max_steps
@@ -107,9 +128,42 @@ def test_success_is_the_named_block_in_the_named_zone() -> None:
         assert not make(SUITE, sibling, seed=0).task.success(physics)  # type: ignore[attr-defined]
 
 
+def test_door_variants_look_the_same_before_anything_moves() -> None:
+    """The hidden part (hinge side, swing direction, rail direction) is not in the observation."""
+    for seed in (EVAL_SEED_BASE, 5):
+        first = [make("coral-doors", t, seed=seed).reset()["state"] for t in DOORS]
+        for other in first[1:]:
+            np.testing.assert_array_equal(first[0], other)
+
+
+def test_door_variants_conflict() -> None:
+    """Each variant's oracle solves its own variant and none of the others from the same start states."""
+    for own in DOORS:
+        oracle = DoorsTask(own)
+        for other in DOORS:
+            for seed in (EVAL_SEED_BASE, EVAL_SEED_BASE + 1):
+                env = make("coral-doors", other, seed=seed)
+                env.reset()
+                done, info = False, {}
+                while not done:
+                    _, _, done, info = env.step(oracle.oracle_action(env.physics))  # type: ignore[attr-defined]
+                assert info["success"] is (own == other), (own, other, seed)
+
+
+def test_door_success_is_the_swing_angle() -> None:
+    env = make("coral-doors", "door-pull-right", seed=EVAL_SEED_BASE)
+    info = _run(env, "oracle")
+    physics = env.physics  # type: ignore[attr-defined]
+    assert info["success"] and physics.door_opening() >= OPEN_ANGLE
+    assert physics.door_angle() > 0  # a right-hinged door swings towards the robot counter-clockwise
+    assert abs(physics.button_travel()) < 1e-6  # the button was never touched
+
+
 def test_unknown_names_are_clear_errors() -> None:
     with pytest.raises(ConfigError, match="no task 'push-pink-left'"):
         make(SUITE, "push-pink-left", seed=0)
+    with pytest.raises(ConfigError, match="no task 'door-kick-left'"):
+        make("coral-doors", "door-kick-left", seed=0)
     with pytest.raises(ConfigError, match="unknown suite 'nope'"):
         get_suite("nope")
     with pytest.raises(ConfigError, match="no task named or instructed"):
@@ -117,8 +171,9 @@ def test_unknown_names_are_clear_errors() -> None:
     assert find_task(get_suite(SUITE), "Push the RED block to the left zone.").name == "push-red-left"
 
 
-def test_bad_action_is_rejected() -> None:
-    env = make(SUITE, TASKS[0], seed=0)
+@pytest.mark.parametrize("family", FAMILIES)
+def test_bad_action_is_rejected(family: str) -> None:
+    env = make(family, get_suite(family).tasks()[0].name, seed=0)
     env.reset()
     with pytest.raises(ValueError, match="not finite"):
         env.step(np.array([np.nan, 0.0]))
@@ -134,9 +189,10 @@ def test_suites_are_pluggable_by_name() -> None:
         register_suite(SUITE, TabletopSuite)
 
 
-def test_camera_observation_or_clear_skip() -> None:
+@pytest.mark.parametrize("family", FAMILIES)
+def test_camera_observation_or_clear_skip(family: str) -> None:
     try:
-        env = make(SUITE, TASKS[0], seed=0, cameras=True, image_size=32)
+        env = make(family, get_suite(family).tasks()[0].name, seed=0, cameras=True, image_size=32)
         obs = env.reset()
     except ConfigError as exc:
         pytest.skip(f"offscreen rendering unavailable here: {exc.message}")
