@@ -18,20 +18,25 @@ base model); 2 bad usage or settings; 3 not available offline / registry unreach
 4 refused by the registry (token, scope, not found); 5 cache, disk or integrity trouble.
 An error's first stderr line is ``coral-pull: [<code>] <message>``, where ``<code>`` is the
 error's stable machine-readable name (``integrity_error``, ``offline``, ...): scripts match
-on it and the exit status, never on the wording.
+on it and the exit status, never on the wording. Bad usage (an unknown option, a missing
+argument) is ``[usage_error]``, exit 2. The CLI is click (:mod:`manager.cli_support`).
 """
 
 from __future__ import annotations
 
-import argparse
+import functools
 import json
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import click
+
 from manager import constants
+from manager.cli_support import CONTEXT_SETTINGS, Group, examples, run_cli
 from manager.constants import format_size, parse_size
 from manager.errors import (
     AuthenticationError,
@@ -68,22 +73,71 @@ def _err(msg: str) -> None:
 
 
 # --------------------------------------------------------------------------- plumbing
-def _settings_offline(args: argparse.Namespace) -> bool:
-    return bool(args.offline) or constants.load().offline
+@dataclass(frozen=True)
+class Common:
+    """The options every command takes (they override the ``CORAL_*`` settings)."""
+
+    registry: str | None
+    token: str | None
+    cache_dir: Path | None
+    cache_budget: str | None
+    offline: bool
+    quiet: bool
 
 
-def _cache(args: argparse.Namespace) -> Any:
+_COMMON_OPTIONS = (
+    click.option("--registry", metavar="URL", help="registry base URL (CORAL_REGISTRY_URL)"),
+    click.option("--token", help="bearer token (CORAL_TOKEN)"),
+    click.option("--cache-dir", type=click.Path(path_type=Path), metavar="DIR", help="cache folder (CORAL_CACHE_DIR)"),
+    click.option("--cache-budget", metavar="SIZE", help="cache byte budget, e.g. 4GB (CORAL_CACHE_BUDGET)"),
+    click.option("--offline", is_flag=True, help="never touch the network (CORAL_OFFLINE=1)"),
+    click.option("-q", "--quiet", is_flag=True, help="no progress bar"),
+)
+
+
+def common_options(f: Callable[..., int]) -> Callable[..., int]:
+    """Add the common options; the command receives them as one ``common: Common`` argument."""
+
+    @functools.wraps(f)
+    def command(*, registry: str | None, token: str | None, cache_dir: Path | None, cache_budget: str | None,
+                offline: bool, quiet: bool, **kwargs: Any) -> int:
+        return f(common=Common(registry, token, cache_dir, cache_budget, offline, quiet), **kwargs)
+
+    for option in reversed(_COMMON_OPTIONS):
+        command = option(command)
+    return command
+
+
+class SizeType(click.ParamType):
+    """A byte count with units (``2MB``, ``512KiB``), read as :func:`manager.constants.parse_size` reads it."""
+
+    name = "size"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> int:
+        if isinstance(value, int):
+            return value
+        try:
+            return parse_size(str(value), name="size")
+        except ConfigError as exc:
+            self.fail(exc.message, param, ctx)
+
+
+def _settings_offline(common: Common) -> bool:
+    return common.offline or constants.load().offline
+
+
+def _cache(common: Common) -> Any:
     from manager.cache import ExpertCache
 
-    return ExpertCache(args.cache_dir, args.cache_budget)
+    return ExpertCache(common.cache_dir, common.cache_budget)
 
 
-def _client(args: argparse.Namespace) -> Any:
-    if _settings_offline(args):
+def _client(common: Common) -> Any:
+    if _settings_offline(common):
         return None
     from manager.client import RegistryClient
 
-    return RegistryClient(args.registry, args.token)
+    return RegistryClient(common.registry, common.token)
 
 
 def _rate(e: Mapping[str, Any]) -> str:
@@ -104,30 +158,72 @@ def _ago(ts: float) -> str:
 
 
 # --------------------------------------------------------------------------- commands
-def cmd_expert(args: argparse.Namespace) -> int:
+HELP = """Put the right experts on a robot's disk, and keep them there.
+
+Every command works offline from the cache (CORAL_OFFLINE=1 or --offline: no network call at all; an unreachable
+registry also falls back to the cache). Settings: CORAL_REGISTRY_URL, CORAL_TOKEN, CORAL_CACHE_DIR,
+CORAL_CACHE_BUDGET, CORAL_OFFLINE (options override them).
+
+\b
+Exit status:
+  0  done
+  1  no expert matched (the reason is on stderr: the robot runs the base model)
+  2  bad usage or settings
+  3  not available offline / registry unreachable
+  4  refused by the registry (token, scope, not found)
+  5  cache, disk or integrity trouble
+
+An error's first stderr line is `coral-pull: [<code>] <message>`, where <code> is the error's stable
+machine-readable name (integrity_error, offline, ...): scripts match on it and the exit status, never on the wording.
+"""
+
+cli = Group("coral-pull", help=HELP, context_settings=CONTEXT_SETTINGS, epilog=examples(
+    'coral-pull expert "put the bowl on the plate" --backbone $BACKBONE',
+    "coral-pull sync --backbone $BACKBONE --budget 2GB",
+    "coral-pull ls",
+    "coral-pull verify --repair",
+))
+
+
+@cli.command("expert", help="Route an instruction (or id, sha256) to an expert and fetch it; its path alone on the last line.",
+             short_help="Route an instruction (or id, sha256) to an expert and fetch it.", epilog=examples(
+    'coral-pull expert "put the bowl on the plate" --backbone $BACKBONE',
+    'EXPERT=$(coral-pull expert "put the bowl on the plate" --backbone $BACKBONE | tail -n1)',
+    "coral-pull expert 12 --pin",
+    "coral-pull expert 3f9a0c...e1 --offline",
+))
+@click.argument("query")
+@click.option("--backbone", help="backbone hash the robot runs (needed for instructions)")
+@click.option("--pin", is_flag=True, help="never evict this expert")
+@click.option("--threshold", type=float, help="router cosine threshold (CORAL_ROUTER_THRESHOLD)")
+@click.option("--margin", type=float, help="router best-vs-runner-up margin (CORAL_ROUTER_MARGIN)")
+@click.option("--limit-rate", type=SizeType(), help="download at most this many bytes per second, e.g. 2MB")
+@common_options
+def expert_command(common: Common, query: str, backbone: str | None, pin: bool, threshold: float | None,
+                   margin: float | None, limit_rate: int | None) -> int:
     from manager.resolver import RegistryResolver
 
-    cache = _cache(args)
-    client = _client(args)
+    cache = _cache(common)
+    client = _client(common)
     opts: dict[str, Any] = {"lazy": True}  # an exact match or an id never loads the embedding model
-    if args.threshold is not None:
-        opts["threshold"] = args.threshold
-    if args.margin is not None:
-        opts["margin"] = args.margin
+    if threshold is not None:
+        opts["threshold"] = threshold
+    if margin is not None:
+        opts["margin"] = margin
     resolver = RegistryResolver(
-        client, cache, backbone_hash=args.backbone, offline=client is None, router_options=opts, pin=args.pin,
-        progress=None if not args.quiet else False, rate_limit=args.limit_rate,
+        client, cache, backbone_hash=backbone, offline=client is None, router_options=opts, pin=pin,
+        progress=None if not common.quiet else False, rate_limit=limit_rate,
         mark_active=False,  # a CLI process exits at once: marking its pull active would mean nothing
     )
     try:
-        res = resolver.resolve(args.query)
+        res = resolver.resolve(query)
     finally:
         if client is not None:
             client.close()
     if res.path is None:
         runner = f"; runner-up {res.runner_up!r} {res.runner_up_score:.3f}" if res.runner_up and res.runner_up_score is not None else ""
         score = f" (best score {res.score:.3f}{runner})" if res.score is not None else ""
-        _err(f"no expert for {args.query!r}{score}: {res.reason}")
+        _err(f"no expert for {query!r}{score}: {res.reason}")
         return EXIT_NO_MATCH
     if res.method in ("exact", "embedding"):
         runner = ""
@@ -135,39 +231,51 @@ def cmd_expert(args: argparse.Namespace) -> int:
             runner = f"; runner-up {res.runner_up!r} {res.runner_up_score:.3f}"
         print(f"matched: {res.instruction!r} (method {res.method}, score {res.score:.3f}{runner})")
     else:
-        print(f"matched: {res.method} {args.query.strip()} -> {res.instruction!r}")
+        print(f"matched: {res.method} {query.strip()} -> {res.instruction!r}")
     fetch = resolver.last_fetch
     moved = "cache hit, 0 bytes downloaded" if fetch is None or fetch.cache_hit else (
         f"downloaded {format_size(fetch.downloaded_bytes)}" + (f" (resumed at {format_size(fetch.resumed_from)})" if fetch.resumed_from else "")
     )
-    pinned = ", pinned" if args.pin else ""
+    pinned = ", pinned" if pin else ""
     print(f"expert: id {res.expert_id} sha256 {res.sha256} ({moved}{pinned}; {1000 * res.timings.get('total', 0):.0f} ms)")
     print(str(res.path))
     return EXIT_OK
 
 
-def cmd_sync(args: argparse.Namespace) -> int:
+@cli.command("sync", help="Fill a budget with the best expert per task.", epilog=examples(
+    "coral-pull sync --backbone $BACKBONE --budget 2GB",
+    "coral-pull sync --backbone $BACKBONE --dry-run",
+    "coral-pull sync --backbone $BACKBONE --pin --limit-rate 5MB",
+))
+@click.option("--backbone", required=True, help="backbone hash the robot runs")
+@click.option("--budget", "budget_size", metavar="SIZE", help="bytes to fill, e.g. 2GB (default: the cache budget)")
+@click.option("--pin", is_flag=True, help="pin what is synced")
+@click.option("--dry-run", is_flag=True, help="show the selection, fetch nothing")
+@click.option("--limit-rate", type=SizeType(), help="download at most this many bytes per second, e.g. 2MB")
+@common_options
+def sync_command(common: Common, backbone: str, budget_size: str | None, pin: bool, dry_run: bool,
+                 limit_rate: int | None) -> int:
     from manager.cache import select_for_budget
 
-    cache = _cache(args)
-    budget = parse_size(args.budget, name="--budget") if args.budget is not None else cache.budget
+    cache = _cache(common)
+    budget = parse_size(budget_size, name="--budget") if budget_size is not None else cache.budget
     if budget > cache.budget:
         raise ConfigError(
             f"--budget {format_size(budget)} is larger than the cache budget {format_size(cache.budget)}",
             field="--budget", fix="Raise CORAL_CACHE_BUDGET (or --cache-budget), or sync a smaller --budget.",
         )
-    client = _client(args)
+    client = _client(common)
     source = "registry"
     experts: list[dict[str, Any]]
     try:
         if client is None:
             raise RegistryUnavailableError("offline")
-        experts = list(client.list_experts(backbone_hash=args.backbone))
-        cache.save_catalog(args.backbone, experts, registry=client.url)
+        experts = list(client.list_experts(backbone_hash=backbone))
+        cache.save_catalog(backbone, experts, registry=client.url)
     except RegistryUnavailableError:
-        snap = cache.load_catalog(args.backbone)
+        snap = cache.load_catalog(backbone)
         if snap is None:
-            raise OfflineError(f"no registry and no cached catalog for backbone {args.backbone[:12]}…") from None
+            raise OfflineError(f"no registry and no cached catalog for backbone {backbone[:12]}…") from None
         experts, fetched_at, _ = snap
         source = f"cached snapshot of {time.strftime('%Y-%m-%d %H:%M', time.localtime(fetched_at))}"
         if client is not None:
@@ -185,12 +293,12 @@ def cmd_sync(args: argparse.Namespace) -> int:
     moved = 0
     for e in chosen:
         tag = f"{e['id']:>6}  v{e.get('version', '?'):<3} {_rate(e)}  {format_size(int(e['size_bytes'])):>9}  {_short(str(e['task_instruction']), 60)}"
-        if args.dry_run:
+        if dry_run:
             print(f"  {'cached' if cache.has(str(e['sha256'])) else 'would pull':10s} {tag}")
             continue
         try:
-            res = cache.fetch(e, client, pin=args.pin, progress=None if not args.quiet else False,
-                              rate_limit=args.limit_rate, registry=client.url if client is not None else "")
+            res = cache.fetch(e, client, pin=pin, progress=None if not common.quiet else False,
+                              rate_limit=limit_rate, registry=client.url if client is not None else "")
         except OfflineError:
             missing += 1
             print(f"  {'MISSING':10s} {tag}")
@@ -206,12 +314,19 @@ def cmd_sync(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def cmd_ls(args: argparse.Namespace) -> int:
-    cache = _cache(args)
+@cli.command("ls", help="List the cached experts.", epilog=examples(
+    "coral-pull ls",
+    "coral-pull ls --backbone $BACKBONE --json",
+))
+@click.option("--backbone", help="only experts of this backbone")
+@click.option("--json", "as_json", is_flag=True, help="print the cache entries as JSON")
+@common_options
+def ls_command(common: Common, backbone: str | None, as_json: bool) -> int:
+    cache = _cache(common)
     entries = cache.entries()
-    if args.backbone:
-        entries = [b for b in entries if any(e.get("backbone_hash") == args.backbone for e in b.experts)]
-    if args.json:
+    if backbone:
+        entries = [b for b in entries if any(e.get("backbone_hash") == backbone for e in b.experts)]
+    if as_json:
         print(json.dumps([b.to_dict() for b in entries], indent=2, default=str))
         return EXIT_OK
     print(f"{'SHA256':14s} {'IDS':8s} {'SIZE':>9s}  {'LAST USED':10s} {'FLAGS':6s} TASK")
@@ -226,18 +341,31 @@ def cmd_ls(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def cmd_rm(args: argparse.Namespace) -> int:
-    cache = _cache(args)
-    for ref in args.refs:
+@cli.command("rm", help="Remove cached experts by id or sha256.", epilog=examples(
+    "coral-pull rm 12",
+    "coral-pull rm 12 3f9a0c1e --force",
+))
+@click.argument("refs", nargs=-1, required=True, metavar="ID|SHA...")
+@click.option("--force", is_flag=True, help="even if a running process uses it")
+@common_options
+def rm_command(common: Common, refs: tuple[str, ...], force: bool) -> int:
+    cache = _cache(common)
+    for ref in refs:
         sha = cache.resolve_ref(ref)
-        freed = cache.remove(sha, force=args.force)
+        freed = cache.remove(sha, force=force)
         print(f"removed {sha} ({format_size(freed)})")
     return EXIT_OK
 
 
-def cmd_prune(args: argparse.Namespace) -> int:
-    cache = _cache(args)
-    target = parse_size(args.budget, name="--budget") if args.budget is not None else None
+@cli.command("prune", help="Evict least recently used experts down to the budget; drop leftovers.", epilog=examples(
+    "coral-pull prune",
+    "coral-pull prune --budget 1GB",
+))
+@click.option("--budget", metavar="SIZE", help="prune down to this size instead of the cache budget")
+@common_options
+def prune_command(common: Common, budget: str | None) -> int:
+    cache = _cache(common)
+    target = parse_size(budget, name="--budget") if budget is not None else None
     evicted = cache.prune(target)
     for sha in evicted:
         print(f"evicted {sha}")
@@ -246,19 +374,25 @@ def cmd_prune(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def cmd_verify(args: argparse.Namespace) -> int:
-    cache = _cache(args)
+@cli.command("verify", help="Hash every cached blob.", epilog=examples(
+    "coral-pull verify",
+    "coral-pull verify --repair",
+))
+@click.option("--repair", is_flag=True, help="delete bad blobs, fetch them again when online")
+@common_options
+def verify_command(common: Common, repair: bool) -> int:
+    cache = _cache(common)
     known = {e["sha256"]: e for e in cache.experts()}
-    report = cache.verify(repair=args.repair)
+    report = cache.verify(repair=repair)
     for sha in report.corrupt:
         print(f"CORRUPT  {sha}")
     for sha in report.missing:
         print(f"MISSING  {sha}")
     for sha in report.adopted:
-        print(f"ORPHAN   {sha} (intact file without an index row{'; adopted' if args.repair else ''})")
+        print(f"ORPHAN   {sha} (intact file without an index row{'; adopted' if repair else ''})")
     refetched = 0
-    if args.repair and (report.corrupt or report.missing):
-        client = _client(args)
+    if repair and (report.corrupt or report.missing):
+        client = _client(common)
         if client is not None:
             for sha in report.corrupt + report.missing:
                 rec = known.get(sha)
@@ -273,95 +407,52 @@ def cmd_verify(args: argparse.Namespace) -> int:
             client.close()
     bad = len(report.corrupt) + len(report.missing)
     print(f"verified {len(report.ok)} blob(s): {len(report.corrupt)} corrupt, {len(report.missing)} missing"
-          + (f", {len(report.repaired)} removed, {refetched} fetched again" if args.repair else ""))
-    if bad and not args.repair:
+          + (f", {len(report.repaired)} removed, {refetched} fetched again" if repair else ""))
+    if bad and not repair:
         _err("run `coral-pull verify --repair` to delete them (the next pull fetches them again)")
         return EXIT_CACHE
     return EXIT_OK
 
 
-def cmd_pin(args: argparse.Namespace) -> int:
-    cache = _cache(args)
-    sha = cache.resolve_ref(args.ref)
+def _pin(common: Common, ref: str, *, pinned: bool) -> int:
+    cache = _cache(common)
+    sha = cache.resolve_ref(ref)
     if not cache.has(sha):
-        raise NotFoundError(f"{args.ref} is known but its file is not cached", fix="Pull it first: coral-pull expert ID --pin.")
-    (cache.pin if args.command == "pin" else cache.unpin)(sha)
-    print(f"{'pinned' if args.command == 'pin' else 'unpinned'} {sha}")
+        raise NotFoundError(f"{ref} is known but its file is not cached", fix="Pull it first: coral-pull expert ID --pin.")
+    (cache.pin if pinned else cache.unpin)(sha)
+    print(f"{'pinned' if pinned else 'unpinned'} {sha}")
     return EXIT_OK
 
 
-# --------------------------------------------------------------------------- parser
-def _size_arg(value: str) -> int:
-    try:
-        return parse_size(value, name="size")
-    except ConfigError as exc:
-        raise argparse.ArgumentTypeError(exc.message) from None
+@cli.command("pin", help="Pin a cached expert (never evicted).", epilog=examples("coral-pull pin 12", "coral-pull pin 3f9a0c1e"))
+@click.argument("ref", metavar="ID|SHA")
+@common_options
+def pin_command(common: Common, ref: str) -> int:
+    return _pin(common, ref, pinned=True)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--registry", help="registry base URL (CORAL_REGISTRY_URL)")
-    common.add_argument("--token", help="bearer token (CORAL_TOKEN)")
-    common.add_argument("--cache-dir", type=Path, help="cache folder (CORAL_CACHE_DIR)")
-    common.add_argument("--cache-budget", help="cache byte budget, e.g. 4GB (CORAL_CACHE_BUDGET)")
-    common.add_argument("--offline", action="store_true", help="never touch the network (CORAL_OFFLINE=1)")
-    common.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+@cli.command("unpin", help="Unpin a cached expert.", epilog=examples("coral-pull unpin 12"))
+@click.argument("ref", metavar="ID|SHA")
+@common_options
+def unpin_command(common: Common, ref: str) -> int:
+    return _pin(common, ref, pinned=False)
 
-    ap = argparse.ArgumentParser(prog="coral-pull", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = ap.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("expert", parents=[common], help="route an instruction (or id, sha256) to an expert and fetch it")
-    p.add_argument("query", help="a task instruction, an expert id, or a sha256")
-    p.add_argument("--backbone", help="backbone hash the robot runs (needed for instructions)")
-    p.add_argument("--pin", action="store_true", help="never evict this expert")
-    p.add_argument("--threshold", type=float, help="router cosine threshold (CORAL_ROUTER_THRESHOLD)")
-    p.add_argument("--margin", type=float, help="router best-vs-runner-up margin (CORAL_ROUTER_MARGIN)")
-    p.add_argument("--limit-rate", type=_size_arg, help="download at most this many bytes per second, e.g. 2MB")
-    p.set_defaults(func=cmd_expert)
-
-    p = sub.add_parser("sync", parents=[common], help="fill a budget with the best expert per task")
-    p.add_argument("--backbone", required=True)
-    p.add_argument("--budget", help="bytes to fill, e.g. 2GB (default: the cache budget)")
-    p.add_argument("--pin", action="store_true", help="pin what is synced")
-    p.add_argument("--dry-run", action="store_true", help="show the selection, fetch nothing")
-    p.add_argument("--limit-rate", type=_size_arg)
-    p.set_defaults(func=cmd_sync)
-
-    p = sub.add_parser("ls", parents=[common], help="list the cached experts")
-    p.add_argument("--backbone")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd_ls)
-
-    p = sub.add_parser("rm", parents=[common], help="remove cached experts by id or sha256")
-    p.add_argument("refs", nargs="+", metavar="ID|SHA")
-    p.add_argument("--force", action="store_true", help="even if a running process uses it")
-    p.set_defaults(func=cmd_rm)
-
-    p = sub.add_parser("prune", parents=[common], help="evict least recently used experts down to the budget; drop leftovers")
-    p.add_argument("--budget", help="prune down to this size instead of the cache budget")
-    p.set_defaults(func=cmd_prune)
-
-    p = sub.add_parser("verify", parents=[common], help="hash every cached blob")
-    p.add_argument("--repair", action="store_true", help="delete bad blobs, fetch them again when online")
-    p.set_defaults(func=cmd_verify)
-
-    for name in ("pin", "unpin"):
-        p = sub.add_parser(name, parents=[common], help=f"{name} a cached expert")
-        p.add_argument("ref", metavar="ID|SHA")
-        p.set_defaults(func=cmd_pin)
-    return ap
+def _usage_error(exc: click.ClickException) -> None:
+    """Bad usage in the documented error format (``[usage_error]``), then click's usage line and hint."""
+    _err(f"[usage_error] {exc.format_message()}")
+    ctx = getattr(exc, "ctx", None)
+    if ctx is not None:
+        print(f"{ctx.get_usage()}\nTry '{ctx.command_path} --help' for help.", file=sys.stderr)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
     try:
-        return int(args.func(args))
+        return run_cli(cli, argv, prog="coral-pull", report=_usage_error, interrupted=lambda: _err(
+            "interrupted; an unfinished download is kept and resumes on the next pull"))
     except CoralError as exc:
         _err(f"[{exc.code}] {exc}")
         return _exit_code(exc)
-    except KeyboardInterrupt:
-        _err("interrupted; an unfinished download is kept and resumes on the next pull")
-        return 130
 
 
 if __name__ == "__main__":
