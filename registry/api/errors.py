@@ -8,21 +8,31 @@
 * FastAPI's request validation -> 422 ``invalid_request`` naming the first bad field.
 * Starlette HTTP errors (unknown route, wrong method) -> their status with a code.
 * The PostgreSQL pool staying exhausted for its timeout -> 503 ``overloaded`` with ``Retry-After``.
+* Faults of the disk or the database (:mod:`registry.errors`): a full disk -> 507
+  ``insufficient_storage`` (bytes needed and free); an I/O error, an object store that
+  fails, a database that is down, locked or read-only -> 503 with ``Retry-After``. A
+  :class:`~registry.errors.RetryLaterError` carries its ``Retry-After``; an ``OSError``
+  or database error that reaches this far unconverted is classified here
+  (:func:`registry.store.base.storage_fault`, :func:`registry.db.database_fault`).
 * Anything else -> 500 ``internal_error`` without a stack trace (it is logged).
 """
 
 from __future__ import annotations
 
+import errno
 import logging
+import sqlite3
 from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from sqlalchemy.exc import DBAPIError
 from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from manager.errors import CoralError
+from registry.store.base import FULL_ERRNOS, storage_fault
 
 log = logging.getLogger("registry.api")
 
@@ -45,10 +55,33 @@ def error_body(code: str, detail: str, field: str | None = None) -> dict[str, An
     return {"error": code, "detail": detail, "field": field}
 
 
+#: errnos of a failing disk (beyond a full one, FULL_ERRNOS): answered 503, retry.
+_IO_ERRNOS = frozenset({errno.EIO, errno.EROFS})
+
+
 def coral_error_response(exc: CoralError) -> JSONResponse:
     status = exc.http_status
-    headers = {"WWW-Authenticate": 'Bearer realm="coral"'} if status == 401 else None
-    return JSONResponse(exc.to_dict(), status_code=status, headers=headers)
+    headers: dict[str, str] = {}
+    if status == 401:
+        headers["WWW-Authenticate"] = 'Bearer realm="coral"'
+    retry_after = getattr(exc, "retry_after_seconds", None)
+    if retry_after:
+        headers["Retry-After"] = str(int(retry_after))
+    return JSONResponse(exc.to_dict(), status_code=status, headers=headers or None)
+
+
+def _internal_error(request: Request) -> JSONResponse:
+    log.exception("unhandled error on %s %s", request.method, request.url.path)
+    return JSONResponse(
+        error_body("internal_error", "the registry hit an internal error; it has been logged"), status_code=500
+    )
+
+
+def _fault_response(request: Request, fault: CoralError, exc: BaseException) -> JSONResponse:
+    # A fault of the machine, not a bug: one line in the log, no stack trace.
+    log.warning("%s %s: %s (%s: %s)", request.method, request.url.path, fault.code, type(exc).__name__,
+                str(exc).splitlines()[0] if str(exc) else "")
+    return coral_error_response(fault)
 
 
 def _field_of(loc: tuple[Any, ...] | list[Any]) -> str | None:
@@ -58,7 +91,9 @@ def _field_of(loc: tuple[Any, ...] | list[Any]) -> str | None:
 
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(CoralError)
-    async def _coral(_: Request, exc: CoralError) -> JSONResponse:
+    async def _coral(request: Request, exc: CoralError) -> JSONResponse:
+        if exc.http_status >= 500:
+            log.warning("%s %s: %s: %s", request.method, request.url.path, exc.code, exc.message)
         return coral_error_response(exc)
 
     @app.exception_handler(RequestValidationError)
@@ -96,9 +131,20 @@ def install_error_handlers(app: FastAPI) -> None:
             headers={"Retry-After": "1"},
         )
 
+    @app.exception_handler(DBAPIError)
+    @app.exception_handler(sqlite3.Error)
+    async def _database(request: Request, exc: Exception) -> JSONResponse:
+        db = getattr(request.app.state, "db", None)
+        fault = db.fault(exc) if db is not None else None
+        return _internal_error(request) if fault is None else _fault_response(request, fault, exc)
+
+    @app.exception_handler(OSError)
+    async def _os_error(request: Request, exc: OSError) -> JSONResponse:
+        if exc.errno not in FULL_ERRNOS and exc.errno not in _IO_ERRNOS:
+            return _internal_error(request)
+        where = exc.filename or getattr(getattr(request.app.state, "settings", None), "data_dir", "the data dir")
+        return _fault_response(request, storage_fault(exc, action=f"{request.method} {request.url.path}", where=where), exc)
+
     @app.exception_handler(Exception)
     async def _internal(request: Request, exc: Exception) -> JSONResponse:
-        log.exception("unhandled error on %s %s", request.method, request.url.path)
-        return JSONResponse(
-            error_body("internal_error", "the registry hit an internal error; it has been logged"), status_code=500
-        )
+        return _internal_error(request)

@@ -13,18 +13,56 @@ fsck repair (:meth:`BlobStore.gc_guard`, exclusive).
 
 from __future__ import annotations
 
+import errno
+import os
 import re
+import shutil
 from collections.abc import Callable, Collection, Iterator
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
+from registry.errors import StorageFullError, StorageUnavailableError, format_bytes
+
+#: errnos that mean "no room": the disk (or the user's quota, or the filesystem's file size limit) is full.
+FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
+
 _SHA256_RE = re.compile(r"^[0-9a-f]{64}$")
 
 
 def is_sha256(value: str) -> bool:
     return bool(_SHA256_RE.match(value))
+
+
+def free_bytes(path: str | os.PathLike[str]) -> int | None:
+    """Bytes free on the filesystem holding ``path`` (its nearest existing parent), None if unknown."""
+    p = Path(path)
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    try:
+        return shutil.disk_usage(p).free
+    except OSError:
+        return None
+
+
+def storage_fault(exc: OSError, *, action: str, where: str | os.PathLike[str],
+                  needed_bytes: int | None = None) -> StorageFullError | StorageUnavailableError:
+    """The registry's answer to an OSError of the store: 507 for a full disk, 503 (retry) for the rest.
+
+    ``action`` says what was being done (``"storing the upload"``), ``where`` the folder it was done in;
+    ``needed_bytes`` is how much the request needed there, where known.
+    """
+    reason = f"{exc.strerror or exc} ({errno.errorcode.get(exc.errno or 0, 'errno ' + str(exc.errno))})"
+    if exc.errno in FULL_ERRNOS:
+        free = free_bytes(where)
+        need = f"needs {format_bytes(needed_bytes)}" if needed_bytes is not None else "needs more room"
+        has = f"{format_bytes(free)} free" if free is not None else "its free space unknown"
+        return StorageFullError(
+            f"{action} failed: the disk holding {where} is full ({reason}); the request {need}, the disk has {has}.",
+            needed_bytes=needed_bytes, free_bytes=free, where=str(where), field="file",
+        )
+    return StorageUnavailableError(f"{action} failed on {where}: {reason}.", field="file")
 
 
 @dataclass(frozen=True)

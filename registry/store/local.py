@@ -10,10 +10,20 @@ gc`` can tell a live upload (locked) from the leftover of a crashed one (the
 kernel drops the lock with the process). ``<root>/.lock`` orders a backup
 (shared) against gc, purge and fsck repair (exclusive) on this host; uploads
 and gc are ordered through the database (:mod:`registry.intents`).
+
+Faults: every OSError of a write becomes :class:`~registry.errors.StorageFullError`
+(507: the disk is full, with the bytes needed and free) or
+:class:`~registry.errors.StorageUnavailableError` (503, retry: EIO, a read-only
+filesystem). A writer that fails mid-upload deletes its temp file at once (the
+space goes back to the disk) and then takes the rest of the body without
+writing it, raising at :meth:`LocalBlobWriter.finish`: the server has read the
+whole request when it answers, so the client reads the answer instead of a
+connection reset, and the answer can say how many bytes the upload needed.
 """
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import fcntl
 import hashlib
@@ -25,7 +35,7 @@ from pathlib import Path
 from typing import IO
 
 from manager.format import fsync_dir
-from registry.store.base import BlobInfo, BlobWriter, is_sha256
+from registry.store.base import BlobInfo, BlobWriter, is_sha256, storage_fault
 
 INCOMING = ".incoming"
 TEMP_SUFFIX = ".part"
@@ -52,12 +62,16 @@ class LocalBlobWriter:
     def __init__(self, incoming: Path) -> None:
         name = f"upload-{os.getpid()}-{uuid.uuid4().hex}{TEMP_SUFFIX}"
         self._path = incoming / name
-        fd = os.open(self._path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        try:
+            fd = os.open(self._path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        except OSError as exc:
+            raise storage_fault(exc, action="starting the upload", where=incoming.parent) from exc
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         self._fh: IO[bytes] | None = os.fdopen(fd, "wb", buffering=1 << 20)
         self._hash = hashlib.sha256()
         self._size = 0
         self._sha256: str | None = None
+        self._fault: OSError | None = None
 
     @property
     def path(self) -> Path:
@@ -72,15 +86,45 @@ class LocalBlobWriter:
         return self._sha256
 
     def write(self, data: bytes) -> None:
-        assert self._fh is not None, "write after finish/abort"
-        self._fh.write(data)
-        self._hash.update(data)
         self._size += len(data)
+        if self._fault is not None:
+            return  # failed already: take the rest of the body without writing it (module docstring)
+        assert self._fh is not None, "write after finish/abort"
+        try:
+            self._fh.write(data)
+        except OSError as exc:
+            self._fail(exc)
+            return
+        self._hash.update(data)
+
+    def _fail(self, exc: OSError) -> None:
+        """Give the disk its space back now; the error is raised by :meth:`finish`."""
+        self._fault = exc
+        self._discard()
+
+    def _discard(self) -> None:
+        try:
+            os.unlink(self._path)
+        except FileNotFoundError:
+            pass
+        if self._fh is not None:
+            fh, self._fh = self._fh, None
+            # Its buffer cannot be written either: drop it with the descriptor.
+            with contextlib.suppress(OSError):
+                fh.close()
 
     def finish(self) -> str:
-        assert self._fh is not None
-        self._fh.flush()
-        os.fsync(self._fh.fileno())
+        if self._fault is None:
+            assert self._fh is not None
+            try:
+                self._fh.flush()
+                os.fsync(self._fh.fileno())
+            except OSError as exc:
+                self._fail(exc)
+        if self._fault is not None:
+            # Only now is it known how much the upload needed: all of it, as the temp file is gone.
+            raise storage_fault(self._fault, action="storing the upload", where=self._path.parent.parent,
+                                needed_bytes=self._size) from self._fault
         self._sha256 = self._hash.hexdigest()
         return self._sha256
 
@@ -91,11 +135,7 @@ class LocalBlobWriter:
             fh.close()
 
     def abort(self) -> None:
-        try:
-            os.unlink(self._path)
-        except FileNotFoundError:
-            pass
-        self.close()
+        self._discard()
 
 
 class LocalBlobStore:
@@ -137,6 +177,11 @@ class LocalBlobStore:
             os.replace(writer.path, dest)
             fsync_dir(dest.parent)
             return True
+        except OSError as exc:
+            # The caller cannot tell whether the rename happened: it undoes the upload through the
+            # database (registry.uploads), which deletes the blob only if nothing names it.
+            writer.abort()
+            raise storage_fault(exc, action="storing the blob", where=self.root, needed_bytes=writer.size) from exc
         finally:
             writer.close()
 
@@ -149,7 +194,17 @@ class LocalBlobStore:
         return BlobInfo(sha256=sha256, size=st.st_size, mtime=st.st_mtime)
 
     def read(self, sha256: str, start: int = 0, end: int | None = None, *, chunk_size: int = 1 << 20) -> Iterator[bytes]:
-        with open(self.path_for(sha256), "rb", buffering=0) as fh:
+        try:
+            fh = open(self.path_for(sha256), "rb", buffering=0)  # noqa: SIM115 - closed by the generator
+        except FileNotFoundError:
+            raise
+        except OSError as exc:
+            raise storage_fault(exc, action=f"reading blob {sha256}", where=self.root) from exc
+        return self._chunks(fh, sha256, start, end, chunk_size)
+
+    @staticmethod
+    def _chunks(fh: IO[bytes], sha256: str, start: int, end: int | None, chunk_size: int) -> Iterator[bytes]:
+        with fh:
             if end is None:
                 end = os.fstat(fh.fileno()).st_size
             fh.seek(start)
