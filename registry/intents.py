@@ -96,9 +96,9 @@ def lock_blob(session: Session, sha256: str) -> None:
     # SQLite: registry.db begins write sessions with BEGIN IMMEDIATE, which already excludes every other writer.
 
 
-def begin(db: Database, *, ttl_seconds: float) -> str:
-    """U1: record an upload about to stream; returns its id."""
-    intent_id = uuid.uuid4().hex
+def begin(db: Database, *, ttl_seconds: float, intent_id: str | None = None) -> str:
+    """U1: record an upload about to stream; returns its id (``intent_id``, or a new one)."""
+    intent_id = intent_id or uuid.uuid4().hex
     now = _now()
     with db.write() as session:
         session.add(UploadIntent(id=intent_id, sha256=None, host=HOST, pid=os.getpid(), started_at=now,

@@ -8,18 +8,32 @@ the sha256, the blob is made durable and only then is the catalog row committed
 :mod:`registry.intents` keeps ``coral gc`` on any host off the blob meanwhile.
 Any failure before the blob is stored removes the temp file and leaves no row.
 
+A failure after the intent was recorded is undone through the database
+(:class:`Leftovers`): the intent is deleted and, if the upload got as far as
+naming its sha256, the blob too unless a row or another live intent names it
+(under the blob's lock, as gc does). When the failure *is* the database (a
+PostgreSQL restart, a locked or read-only SQLite file), that undo cannot run
+yet: it is kept and retried in the background until the database answers, so
+an upload cut by a database fault leaves no orphan blob and no stale intent
+once the database is back. Only a process that dies before then leaves them
+to ``coral gc`` (the intent expires after ``CORAL_UPLOAD_INTENT_TTL_SECONDS``).
+
 Everything here is blocking (file reads, fsync, database); the API runs it in
 a worker thread.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import re
+import threading
+import uuid
 from dataclasses import dataclass
 from typing import Any
 
 from pydantic import ValidationError
+from sqlalchemy import delete
 from sqlalchemy.exc import IntegrityError
 
 from manager.errors import ConflictError, MetadataError
@@ -28,7 +42,7 @@ from manager.text import normalize_instruction
 from registry import crud, intents
 from registry.db import Database
 from registry.errors import UnknownBackboneError, UploadInterruptedError
-from registry.models import Backbone, Expert
+from registry.models import Backbone, Expert, UploadIntent
 from registry.schemas import MAX_TAGS, NAME_RE, TAG_RE, ExpertUploadMetadata
 from registry.settings import Settings
 from registry.store import BlobStore, BlobWriter
@@ -86,6 +100,113 @@ class IngestResult:
     created: bool
 
 
+@dataclass(frozen=True)
+class _Leftover:
+    intent_id: str
+    #: The blob this upload may have put under its address (it named it in its intent), else None.
+    sha256: str | None
+    db: Database
+    store: BlobStore
+
+
+class Leftovers:
+    """What failed uploads must undo in the database, done now or, while the database fails, later.
+
+    One per process (:data:`LEFTOVERS`); a daemon thread retries with backoff until the queue
+    is empty (see the module docstring).
+    """
+
+    def __init__(self, *, first_delay: float = 0.25, max_delay: float = 5.0) -> None:
+        self._pending: dict[str, _Leftover] = {}
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.first_delay = first_delay
+        self.max_delay = max_delay
+
+    def undo(self, *, db: Database, store: BlobStore, intent_id: str, sha256: str | None, now: bool = True) -> bool:
+        """Delete the intent (and the blob if unused); True if done. ``now=False``: straight to the queue
+        (the database has just failed; waiting for it here would only hold the request)."""
+        item = _Leftover(intent_id, sha256, db, store)
+        if now:
+            try:
+                _undo(item)
+                return True
+            except Exception as exc:
+                log.warning("could not undo upload %s yet (retrying in the background): %s", intent_id,
+                            str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+        with self._lock:
+            self._pending[intent_id] = item
+            if self._thread is None or not self._thread.is_alive():
+                self._thread = threading.Thread(target=self._run, name="coral-upload-undo", daemon=True)
+                self._thread.start()
+        self._wake.set()
+        return False
+
+    def pending(self) -> int:
+        with self._lock:
+            return len(self._pending)
+
+    def _run(self) -> None:
+        delay = self.first_delay
+        while True:
+            self._wake.wait(delay)
+            self._wake.clear()
+            with self._lock:
+                items = list(self._pending.values())
+            if not items:
+                with self._lock:
+                    if not self._pending:
+                        self._thread = None
+                        return
+                continue
+            failed = False
+            for item in items:
+                try:
+                    _undo(item)
+                except Exception:
+                    failed = True
+                    break  # the database still fails; the rest would too
+                with self._lock:
+                    self._pending.pop(item.intent_id, None)
+                log.info("undid failed upload %s%s", item.intent_id, f" (blob {item.sha256})" if item.sha256 else "")
+            delay = min(self.max_delay, delay * 2) if failed else self.first_delay
+
+
+def _undo(item: _Leftover) -> None:
+    """One transaction under the blob's lock (as gc's deleter): drop the intent; drop the blob unless named."""
+    # The store's guard only where a blob may go: a backup on this host then keeps it whole (as purge does).
+    guard = item.store.gc_guard() if item.sha256 is not None else contextlib.nullcontext()
+    with guard, item.db.write() as session:
+        if item.sha256 is not None:
+            intents.lock_blob(session, item.sha256)
+        session.execute(delete(UploadIntent).where(UploadIntent.id == item.intent_id))
+        if item.sha256 is not None and not intents.blob_in_use(session, item.sha256):
+            item.store.delete(item.sha256)
+
+
+#: The process's queue of uploads to undo.
+LEFTOVERS = Leftovers()
+
+
+def begin(db: Database, store: BlobStore, *, ttl_seconds: float) -> str:
+    """U1 (:func:`registry.intents.begin`) with the id chosen first: a commit that failed may still have
+    happened (SQLite after a failed fsync, a PostgreSQL connection lost at COMMIT), so a failure queues
+    the intent's removal too."""
+    intent_id = uuid.uuid4().hex
+    try:
+        return intents.begin(db, ttl_seconds=ttl_seconds, intent_id=intent_id)
+    except BaseException as exc:
+        LEFTOVERS.undo(db=db, store=store, intent_id=intent_id, sha256=None, now=db.fault(exc) is None)
+        raise
+
+
+@dataclass
+class _Progress:
+    #: Set once the intent names the sha256 (U3): from then on the blob may exist under its address.
+    bound_sha256: str | None = None
+
+
 def ingest(
     *,
     db: Database,
@@ -102,12 +223,14 @@ def ingest(
     recorded here if it is None. It is deleted on every way out: with the row, or on failure.
     """
     if intent_id is None:
-        intent_id = intents.begin(db, ttl_seconds=settings.upload_intent_ttl_seconds)
+        intent_id = begin(db, store, ttl_seconds=settings.upload_intent_ttl_seconds)
+    progress = _Progress()
     try:
         return _ingest(db=db, store=store, settings=settings, writer=writer, declared_raw=declared_raw,
-                       uploader=uploader, intent_id=intent_id)
-    except BaseException:
-        intents.drop(db, intent_id)
+                       uploader=uploader, intent_id=intent_id, progress=progress)
+    except BaseException as exc:
+        LEFTOVERS.undo(db=db, store=store, intent_id=intent_id, sha256=progress.bound_sha256,
+                       now=db.fault(exc) is None)
         raise
 
 
@@ -120,6 +243,7 @@ def _ingest(
     declared_raw: dict[str, Any] | None,
     uploader: str | None,
     intent_id: str,
+    progress: _Progress,
 ) -> IngestResult:
     try:
         declared = parse_declared(declared_raw)
@@ -157,17 +281,18 @@ def _ingest(
             duplicate = existing if existing is not None and store.stat(sha) is not None else None
         if duplicate is not None:
             writer.abort()
-            intents.drop(db, intent_id)
+            LEFTOVERS.undo(db=db, store=store, intent_id=intent_id, sha256=None)
             return IngestResult(duplicate, False)
         # U3 then U4 (registry.intents): the intent names the sha256 before the blob has its address.
         intents.bind(db, intent_id, sha, ttl_seconds=settings.upload_intent_ttl_seconds)
+        progress.bound_sha256 = sha
         store.commit(writer)
     except BaseException:
         writer.abort()
         raise
 
     name = meta.name or default_name(normalized)
-    # From here the bytes are durable; a failure below leaves at most an orphan blob for `coral gc`.
+    # From here the bytes are durable; a failure below is undone by ingest (Leftovers).
     for _attempt in range(_INSERT_ATTEMPTS):
         try:
             with db.write() as session:

@@ -12,7 +12,7 @@ from fastapi.responses import JSONResponse, RedirectResponse, StreamingResponse
 from starlette.concurrency import run_in_threadpool
 
 from manager.text import normalize_instruction
-from registry import crud, intents
+from registry import crud
 from registry.api.deps import (
     AdminDep,
     DatabaseDep,
@@ -34,7 +34,8 @@ from registry.db import Database
 from registry.errors import BlobMissingError
 from registry.gc import delete_blob_if_unused
 from registry.schemas import SHA256_INPUT_PATTERN, ExpertList, ExpertPublic, ExpertSort, expert_page_json
-from registry.uploads import ingest
+from registry.uploads import LEFTOVERS, ingest
+from registry.uploads import begin as begin_upload
 
 log = logging.getLogger("registry.upload")
 router = APIRouter(prefix="/experts", tags=["experts"], route_class=SessionReleasingRoute)
@@ -85,13 +86,14 @@ async def upload_expert(
     """Upload an expert file: streamed to disk while hashed, validated without torch, stored once."""
     t0 = time.perf_counter()
     # U1 (registry.intents): the upload is recorded before its first byte; ingest deletes the intent.
-    intent_id = await run_in_threadpool(intents.begin, db, ttl_seconds=settings.upload_intent_ttl_seconds)
+    intent_id = await run_in_threadpool(lambda: begin_upload(db, store, ttl_seconds=settings.upload_intent_ttl_seconds))
     try:
         received = await receive_upload(
             request, store, max_file_bytes=settings.max_upload_bytes, max_metadata_bytes=settings.max_metadata_bytes
         )
     except BaseException:
-        await run_in_threadpool(intents.drop, db, intent_id)
+        # Deleted now, or once the database answers again if it is what failed (registry.uploads.Leftovers).
+        await run_in_threadpool(lambda: LEFTOVERS.undo(db=db, store=store, intent_id=intent_id, sha256=None))
         raise
     t1 = time.perf_counter()
     result = await run_in_threadpool(
