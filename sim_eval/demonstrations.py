@@ -55,11 +55,38 @@ class DemoSet:
         unknown = sorted(set(tasks) - set(self.task_names))
         if unknown:
             raise ConfigError(f"the demonstrations hold no task {unknown}", field="tasks", fix=f"Use some of {self.task_names}.")
-        wanted = np.isin(self.task_ids, [self.task_names.index(t) for t in tasks])
+        return self.where(np.isin(self.task_ids, [self.task_names.index(t) for t in tasks]))
+
+    def where(self, mask: np.ndarray) -> DemoSet:
+        """The samples where ``mask`` is True (same task table)."""
         return DemoSet(
-            self.states[wanted], self.actions[wanted], self.task_ids[wanted], self.episode_ids[wanted],
+            self.states[mask], self.actions[mask], self.task_ids[mask], self.episode_ids[mask],
             self.task_names, self.instructions, self.suite, self.suite_version, dict(self.meta),
         )
+
+    def split_validation(self, fraction: float, *, seed: int = 0) -> tuple[DemoSet, DemoSet]:
+        """``(train, validation)``: of every task, ``fraction`` of its episodes (at least one) held out whole.
+
+        Whole episodes, because neighbouring samples of one episode are near copies: a
+        random sample split would validate on what training has already seen. The choice
+        depends on ``seed`` and the episodes only, so every approach trained with the same
+        seed sees the same training episodes.
+        """
+        if not 0.0 < fraction < 1.0:
+            raise ConfigError(f"the validation fraction must lie in (0, 1), got {fraction}", field="val_fraction")
+        rng = np.random.default_rng([seed, 104729])
+        held: list[int] = []
+        for task_id in np.unique(self.task_ids):
+            episodes = np.unique(self.episode_ids[self.task_ids == task_id])
+            if len(episodes) < 2:
+                raise ConfigError(
+                    f"task {self.task_names[int(task_id)]!r} has {len(episodes)} demonstration episode(s): too few to hold one out",
+                    field="val_fraction", fix="Record at least two episodes per task, or train without validation.",
+                )
+            n_val = min(len(episodes) - 1, max(1, round(fraction * len(episodes))))
+            held.extend(int(e) for e in rng.choice(episodes, size=n_val, replace=False))
+        val = np.isin(self.episode_ids, held)
+        return self.where(~val), self.where(val)
 
     def sample_instructions(self) -> list[str]:
         return [self.instructions[i] for i in self.task_ids]

@@ -14,9 +14,17 @@ from manager.errors import ConfigError, FormatError, TargetNotFoundError
 from manager.format import LORA_A_SUFFIX, LORA_B_SUFFIX, validate_expert_file
 from sim_eval.demonstrations import DemoSet, record_demos
 from sim_eval.lora import inject_lora, write_lora_expert
-from sim_eval.policy import LORA_TARGETS, build_policy, load_policy, save_policy
+from sim_eval.policy import LORA_TARGETS, CoralPolicy, build_policy, load_policy, save_policy
 from sim_eval.suites import get_suite
-from sim_eval.train import behavior_clone, train_base, train_expert
+from sim_eval.train import (
+    behavior_clone,
+    train_base,
+    train_expert,
+    train_independent,
+    train_joint,
+    train_sequential,
+    validation_loss,
+)
 
 torch.set_num_threads(1)
 INSTRUCTIONS = [t.instruction for t in get_suite("coral-tabletop").tasks()]
@@ -149,3 +157,56 @@ def test_merged_expert_equals_the_lora_model_and_restores_exactly(demos: DemoSet
     manager.deactivate()
     for k, v in merged.state_dict().items():
         assert torch.equal(v, pristine[k]), k
+
+
+def test_validation_split_holds_out_whole_episodes_of_every_task(demos: DemoSet) -> None:
+    train, val = demos.split_validation(0.34, seed=3)
+    assert len(train) + len(val) == len(demos)
+    assert not set(train.episode_ids.tolist()) & set(val.episode_ids.tolist())
+    for task in ("push-red-left", "push-blue-right"):
+        tid = demos.task_names.index(task)
+        assert len(set(val.episode_ids[val.task_ids == tid].tolist())) == 1  # 3 episodes: one held out
+        assert len(set(train.episode_ids[train.task_ids == tid].tolist())) == 2
+    again, _ = demos.split_validation(0.34, seed=3)
+    np.testing.assert_array_equal(again.episode_ids, train.episode_ids)
+    with pytest.raises(ConfigError, match="validation fraction"):
+        demos.split_validation(1.0)
+    with pytest.raises(ConfigError, match="too few to hold one out"):
+        demos.where(demos.episode_ids == demos.episode_ids[0]).split_validation(0.5)
+
+
+def _already_perfect(model: CoralPolicy, val: DemoSet) -> DemoSet:
+    """Validation episodes labelled with ``model``'s own chunks: at step 0 the loss is 0, any update is worse."""
+    labelled = val.where(np.ones(len(val), dtype=bool))
+    ids, pad = model.tokenizer.encode(labelled.sample_instructions())
+    with torch.no_grad():
+        labelled.actions = model(ids, pad, torch.from_numpy(labelled.states)).numpy()
+    return labelled
+
+
+def test_an_expert_that_only_gets_worse_is_the_base(demos: DemoSet) -> None:
+    """Validation keeps the best checkpoint, the untouched base (B = 0) included."""
+    base = build_policy(demos.instructions, **TINY)
+    train, val = demos.split_validation(0.34, seed=0)
+    ruined = train_expert(base, train, "push-red-left", steps=20, lr=3e-3, batch_size=16, rank=4, alpha=8, val=_already_perfect(base, val))
+    assert ruined.result.best_step == 0
+    assert ruined.result.val_losses[0][0] == 0 and len(ruined.result.val_losses) == 6
+    assert all(not np.any(v) for k, v in ruined.tensors.items() if k.endswith(LORA_B_SUFFIX))
+    good = train_expert(base, train, "push-red-left", steps=20, lr=3e-3, batch_size=16, rank=4, alpha=8, val=val)
+    assert good.result.best_step > 0
+    assert good.result.best_val_loss is not None and good.result.best_val_loss < good.result.val_losses[0][1]
+
+
+def test_full_fine_tuning_keeps_its_best_checkpoint(demos: DemoSet) -> None:
+    base = build_policy(demos.instructions, **TINY)
+    train, val = demos.split_validation(0.34, seed=0)
+    start = validation_loss(base, val)
+    model, res = train_joint(base, train, steps=30, lr=3e-3, batch_size=16, val=val)
+    assert res.val_losses[0][1] == pytest.approx(start)
+    assert validation_loss(model, val) == pytest.approx(res.best_val_loss)
+    ruined, res = train_independent(base, train, "push-blue-right", steps=10, lr=3e-3, batch_size=16, val=_already_perfect(base, val))
+    assert res.best_step == 0
+    for k, v in ruined.state_dict().items():
+        assert torch.equal(v, base.state_dict()[k]), k
+    _, stages = train_sequential(base, train, ["push-red-left", "push-blue-right"], steps_per_task=10, lr=3e-3, batch_size=16, val=val)
+    assert [len(r.val_losses) for r in stages] == [6, 6]
