@@ -29,6 +29,14 @@ leaves only an incomplete multipart upload that S3 does not list as an object
 Downloads: :meth:`read` streams ``GetObject`` with a ``Range``; with
 ``CORAL_PRESIGN_DOWNLOADS=1`` the API answers 307 to :meth:`presigned_url`.
 
+Faults of the object store (:func:`s3_fault`): botocore first retries on its own
+(standard mode: 5 attempts with backoff, on 5xx, throttling and dropped
+connections); what still fails is answered 503 ``storage_unavailable`` with
+``Retry-After`` (a 5xx, a timeout, a connection reset, a part the store lost so
+``CompleteMultipartUpload`` refuses the upload, which is then aborted), or 507
+``insufficient_storage`` where the store says it is full (MinIO's
+``XMinioStorageFull``). A full local spool disk is the local store's 507.
+
 Uploads against gc, on every host: the database orders them (upload intents,
 :mod:`registry.intents`); gc keeps blobs and multipart uploads whose sha256 a
 live intent names. The spool folder's file lock orders only a backup (shared)
@@ -47,10 +55,10 @@ from contextlib import AbstractContextManager
 from typing import Any
 from urllib.parse import urlparse
 
-from manager.errors import ConfigError
-from registry.errors import UploadInterruptedError
+from manager.errors import ConfigError, CoralError
+from registry.errors import StorageFullError, StorageUnavailableError, UploadInterruptedError
 from registry.settings import Settings
-from registry.store.base import BlobInfo, BlobWriter, is_sha256
+from registry.store.base import BlobInfo, BlobWriter, is_sha256, storage_fault
 from registry.store.local import LocalBlobStore, LocalBlobWriter
 
 log = logging.getLogger("registry.store.s3")
@@ -65,6 +73,44 @@ def _error_code(exc: Exception) -> str:
 
 def _is_not_found(exc: Exception) -> bool:
     return _error_code(exc) in {"404", "NoSuchKey", "NotFound", "NoSuchBucket"}
+
+
+#: S3 error codes worth asking again for (besides any 5xx): throttling, timeouts, a lost part.
+_RETRYABLE_CODES = frozenset({
+    "SlowDown", "RequestTimeout", "RequestTimeTooSkewed", "InternalError", "ServiceUnavailable",
+    "InvalidPart", "InvalidPartOrder", "NoSuchUpload", "OperationAborted",
+})
+_FULL_CODES = frozenset({"XMinioStorageFull", "StorageFull", "QuotaExceeded"})
+
+
+def s3_fault(exc: BaseException, *, action: str, where: str) -> StorageFullError | StorageUnavailableError | None:
+    """The registry's answer to an exception of an S3 call: 507 if the store is full, 503 if it failed
+    in a way that passes (or its operator can fix), None for anything else (a bug: 500)."""
+    from botocore.exceptions import BotoCoreError, ClientError
+
+    if isinstance(exc, ClientError):
+        response: dict[str, Any] = getattr(exc, "response", None) or {}
+        status = int(response.get("ResponseMetadata", {}).get("HTTPStatusCode") or 0)
+        code = _error_code(exc)
+        message = str(response.get("Error", {}).get("Message", "")) or str(exc)
+        said = f"the object store {where} answered {status or '?'} {code}: {message[:300]}"
+        if status == 507 or code in _FULL_CODES:
+            return StorageFullError(f"{action} failed: {said}.", where=where, field="file")
+        if status >= 500 or code in _RETRYABLE_CODES:
+            return StorageUnavailableError(f"{action} failed: {said}.", field="file")
+        if code in {"AccessDenied", "InvalidAccessKeyId", "SignatureDoesNotMatch", "NoSuchBucket", "AllAccessDisabled"}:
+            return StorageUnavailableError(
+                f"{action} failed: {said}.", field="file",
+                fix="The registry's S3 settings are wrong: check the bucket in CORAL_STORAGE_URL and the credentials "
+                    "(CORAL_S3_ACCESS_KEY_ID, AWS_* variables); retry after they are fixed.",
+            )
+        return None
+    if isinstance(exc, BotoCoreError):
+        return StorageUnavailableError(
+            f"{action} failed: the object store {where} could not be reached or stopped answering "
+            f"({type(exc).__name__}: {str(exc)[:300]}).", field="file",
+        )
+    return None
 
 
 def parse_s3_url(url: str) -> tuple[str, str]:
@@ -113,6 +159,10 @@ class S3BlobStore:
         config = Config(
             signature_version="s3v4",
             retries={"max_attempts": 5, "mode": "standard"},
+            # A store that stalls fails the call (then botocore retries it) instead of holding a request for
+            # botocore's default minute; 30 s still covers a 64 MiB part on a slow link.
+            connect_timeout=10,
+            read_timeout=30,
             max_pool_connections=64,
             # MinIO and most S3-compatible servers want path-style URLs; AWS picks its own.
             s3={"addressing_style": "path"} if endpoint else {},
@@ -187,6 +237,15 @@ class S3BlobStore:
                 return False
             self._multipart_upload(writer, key, sha)
             return True
+        except CoralError:
+            raise
+        except OSError as exc:  # the spool file could not be read back
+            raise storage_fault(exc, action="reading the spooled upload", where=self.spool.root) from exc
+        except Exception as exc:
+            fault = s3_fault(exc, action=f"storing blob {sha}", where=self.describe())
+            if fault is None:
+                raise
+            raise fault from exc
         finally:
             writer.abort()  # the spool file is no longer needed either way
 
@@ -269,18 +328,37 @@ class S3BlobStore:
         except Exception as exc:
             if _is_not_found(exc):
                 return None
-            raise
+            fault = s3_fault(exc, action=f"looking up blob {sha256}", where=self.describe())
+            if fault is None:
+                raise
+            raise fault from exc
         return BlobInfo(sha256=sha256, size=int(head["ContentLength"]), mtime=head["LastModified"].timestamp())
 
     def read(self, sha256: str, start: int = 0, end: int | None = None, *, chunk_size: int = 1 << 20) -> Iterator[bytes]:
+        """The object's bytes; ``GetObject`` is sent at once, so a store that fails is answered 503
+        before a download's headers go out (a failure later cuts the body: robots resume)."""
+        if end is not None and end <= start:
+            return iter(())
         kwargs: dict[str, Any] = {"Bucket": self.bucket, "Key": self.key_for(sha256)}
         if start or end is not None:
             kwargs["Range"] = f"bytes={start}-" + ("" if end is None else str(end - 1))
-        if end is not None and end <= start:
-            return
-        body = self.client.get_object(**kwargs)["Body"]
+        try:
+            body = self.client.get_object(**kwargs)["Body"]
+        except Exception as exc:
+            fault = None if _is_not_found(exc) else s3_fault(exc, action=f"reading blob {sha256}", where=self.describe())
+            if fault is None:
+                raise
+            raise fault from exc
+        return self._chunks(body, sha256, chunk_size)
+
+    def _chunks(self, body: Any, sha256: str, chunk_size: int) -> Iterator[bytes]:
         try:
             yield from body.iter_chunks(chunk_size)
+        except Exception as exc:
+            fault = s3_fault(exc, action=f"reading blob {sha256}", where=self.describe())
+            if fault is None:
+                raise
+            raise fault from exc
         finally:
             body.close()
 
@@ -297,7 +375,13 @@ class S3BlobStore:
     def delete(self, sha256: str) -> bool:
         if self.stat(sha256) is None:
             return False
-        self.client.delete_object(Bucket=self.bucket, Key=self.key_for(sha256))
+        try:
+            self.client.delete_object(Bucket=self.bucket, Key=self.key_for(sha256))
+        except Exception as exc:
+            fault = s3_fault(exc, action=f"deleting blob {sha256}", where=self.describe())
+            if fault is None:
+                raise
+            raise fault from exc
         return True
 
     def iter_blobs(self) -> Iterator[BlobInfo]:
