@@ -2,14 +2,17 @@
 
 * Settings from :func:`manager.constants.load` (``CORAL_REGISTRY_URL``, ``CORAL_TOKEN`` or
   the config file, ``CORAL_TIMEOUT``, ``CORAL_RETRIES``); arguments override them.
-* Retries with exponential backoff and full jitter on connection errors, timeouts and
-  5xx, never on 4xx (a 4xx will not get better by asking again). Every request the client
-  retries is idempotent: reads, uploads (the same bytes for the same task return the
-  existing expert) and evaluation posts (keyed by ``job_id``, generated when absent).
+* Retries: one :class:`manager.retry.RetryPolicy` per call (exponential backoff with
+  jitter, the server's ``Retry-After`` honoured) on connection errors, timeouts and 5xx,
+  never on 4xx (a 4xx will not get better by asking again) nor on 507 (the registry's
+  disk is full: asking again only helps once someone freed space). Every request the
+  client retries is idempotent: reads, uploads (the same bytes for the same task return
+  the existing expert) and evaluation posts (keyed by ``job_id``, generated when absent).
 * Error responses (``{"error", "detail", "field"}``) become :mod:`manager.errors`
   classes: 401 AuthenticationError, 403 PermissionDeniedError, 404 NotFoundError,
-  409 ConflictError, anything else RegistryError; a registry that cannot be reached
-  RegistryUnavailableError. Each message names the request and says how to fix it.
+  409 ConflictError, 502/503/504 after the retries and a registry that cannot be reached
+  RegistryUnavailableError, 507 RegistryStorageFullError, anything else RegistryError.
+  Each message names the request and says how to fix it.
 * Downloads (:meth:`RegistryClient.download`): disk space checked first; bytes go to a
   ``.partial`` file keyed by the sha256 (held under an exclusive ``flock``, so it is this
   process's alone while it writes) and resume with ``Range: bytes=N-`` guarded by
@@ -18,6 +21,10 @@
   file is renamed into place, so a corrupt or truncated file is never visible
   (IntegrityError, partial deleted). Redirects (presigned URLs) are followed; the hash
   check does not depend on who served the bytes. A progress bar (tqdm) on a terminal only.
+  A connection cut or stalled mid-body (``CORAL_TIMEOUT``) resumes from the bytes kept; an
+  attempt that moved bytes does not spend the retry budget. A disk that fills up during
+  the download raises InsufficientDiskSpaceError at once: the partial file (a prefix of
+  the right bytes) is kept for the next pull to resume and is never renamed into place.
 * Conditional requests: ``If-None-Match`` on metadata and files (:meth:`revalidate`,
   :meth:`list_experts_conditional`): a 304 moves no body.
 """
@@ -25,10 +32,9 @@
 from __future__ import annotations
 
 import contextlib
-import fcntl
+import errno
 import json
 import os
-import random
 import shutil
 import sys
 import time
@@ -39,11 +45,13 @@ from pathlib import Path
 from typing import IO, Any
 
 import httpx
+from filelock import FileLock
 
 from manager import constants
 from manager.constants import format_size
 from manager.errors import (
     AuthenticationError,
+    CacheError,
     ConflictError,
     CoralError,
     InsufficientDiskSpaceError,
@@ -51,16 +59,22 @@ from manager.errors import (
     NotFoundError,
     PermissionDeniedError,
     RegistryError,
+    RegistryStorageFullError,
     RegistryUnavailableError,
 )
 from manager.format import fsync_dir, sha256_file
+from manager.retry import RetryPolicy, TryAgain, parse_retry_after
 
 API_PREFIX = "/api/v1"
 PAGE_LIMIT = 500
 CHUNK = 1024 * 1024
 #: Free space kept on top of a download (file systems misbehave when completely full).
 DISK_SLACK_BYTES = 16 * 1024 * 1024
-_RETRY_STATUSES = frozenset(range(500, 600))
+#: 5xx worth asking again for: not 501/505 (the server cannot do it at all) nor 507 (its disk is full).
+_RETRY_STATUSES = frozenset(range(500, 600)) - {501, 505, 507}
+#: What the registry (or a proxy in front of it) answers when it cannot serve now.
+_UNAVAILABLE_STATUSES = frozenset({502, 503, 504})
+_DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
 
 
 @dataclass(frozen=True)
@@ -117,6 +131,7 @@ class RegistryClient:
         self.retries = max(0, int(settings.retries if retries is None else retries))
         self.backoff = backoff
         self.max_backoff = max_backoff
+        self.policy = RetryPolicy(retries=self.retries, backoff=backoff, max_backoff=max_backoff)
         headers = {"User-Agent": "coral-pull/0.1 (+manager.client)"}
         if self.token:
             headers["Authorization"] = f"Bearer {self.token}"
@@ -142,12 +157,6 @@ class RegistryClient:
         self.close()
 
     # ------------------------------------------------------------------ transport
-    def _sleep_before_retry(self, attempt: int, response: httpx.Response | None = None) -> None:
-        delay = min(self.max_backoff, self.backoff * (2**attempt))
-        if response is not None and response.headers.get("retry-after", "").isdigit():
-            delay = min(self.max_backoff, float(response.headers["retry-after"]))
-        time.sleep(random.uniform(0.5, 1.0) * delay)  # jitter: robots restarting together do not stampede
-
     def _request(
         self,
         method: str,
@@ -159,30 +168,29 @@ class RegistryClient:
         body_factory: Callable[[], dict[str, Any]] | None = None,
         ok: Sequence[int] = (200, 201),
     ) -> httpx.Response:
-        """One API call with retries; returns a response whose status is in ``ok`` (or 304)."""
-        last_exc: Exception | None = None
-        for attempt in range(self.retries + 1):
+        """One API call under the retry policy; returns a response whose status is in ``ok`` (or 304)."""
+
+        def attempt(n: int) -> httpx.Response:
             extra = body_factory() if body_factory is not None else {}
             closer = extra.pop("_close", None)
             try:
                 self.requests_sent += 1
                 resp = self._http.request(method, path, params=params, json=json_body, headers=headers, **extra)
             except httpx.TransportError as exc:
-                last_exc = exc
-                if attempt < self.retries:
-                    self._sleep_before_retry(attempt)
-                    continue
-                raise self._unavailable(method, path, exc, attempt + 1) from None
+                failure: Exception = exc
+                raise TryAgain(f"{type(exc).__name__}: {exc}",
+                               final=lambda: self._unavailable(method, path, failure, n)) from None
             finally:
                 if closer is not None:
                     closer()
-            if resp.status_code in _RETRY_STATUSES and attempt < self.retries:
-                self._sleep_before_retry(attempt, resp)
-                continue
+            if resp.status_code in _RETRY_STATUSES:
+                raise TryAgain(f"{resp.status_code} from the registry", final=lambda: self._error(method, path, resp),
+                               retry_after=parse_retry_after(resp.headers.get("retry-after")))
             if resp.status_code in ok or resp.status_code == 304:
                 return resp
             raise self._error(method, path, resp)
-        raise self._unavailable(method, path, last_exc, self.retries + 1)  # pragma: no cover
+
+        return self.policy.call(attempt)
 
     def _where(self, path: str) -> str:
         return path if path.startswith(("http://", "https://")) else f"{self.api}{path}"
@@ -211,8 +219,9 @@ class RegistryClient:
             403: PermissionDeniedError,
             404: NotFoundError,
             409: ConflictError,
-        }.get(resp.status_code, RegistryError)
-        if resp.status_code >= 500 and fix is None:
+            507: RegistryStorageFullError,
+        }.get(resp.status_code, RegistryUnavailableError if resp.status_code in _UNAVAILABLE_STATUSES else RegistryError)
+        if resp.status_code >= 500 and fix is None and cls is RegistryError:
             fix = "The registry failed; retry later or ask its operator to check the server log."
         err = cls(message, status_code=resp.status_code, field=fld if isinstance(fld, str) else None, fix=fix)
         err.code = code if code != "http_error" else err.code
@@ -240,6 +249,13 @@ class RegistryClient:
     def get_backbone(self, backbone_hash: str) -> dict[str, Any]:
         return dict(self._json(self._request("GET", f"/backbones/{backbone_hash}")))
 
+    def register_backbone(self, *, hash: str, name: str, architecture: str | None = None, param_count: int | None = None,
+                          size_bytes: int | None = None) -> tuple[dict[str, Any], bool]:
+        """Register a backbone (scope write). Returns its record and True when new (201), False when already there (200)."""
+        body = {"hash": hash, "name": name, "architecture": architecture, "param_count": param_count, "size_bytes": size_bytes}
+        resp = self._request("POST", "/backbones", json_body={k: v for k, v in body.items() if v is not None})
+        return dict(self._json(resp)), resp.status_code == 201
+
     # ------------------------------------------------------------------ experts
     def _paginate(self, path: str, params: Mapping[str, Any]) -> Iterator[dict[str, Any]]:
         query: dict[str, Any] = {k: v for k, v in params.items() if v is not None}
@@ -260,6 +276,10 @@ class RegistryClient:
         ``sha256``, ``sort``.
         """
         return self._paginate("/experts", filters)
+
+    def list_experts_page(self, **filters: Any) -> dict[str, Any]:
+        """One page of ``GET /experts`` as the API answers it (``data``, ``count``, ``next``); filters as in :meth:`list_experts`."""
+        return dict(self._json(self._request("GET", "/experts", params=_params(filters))))
 
     def list_experts_conditional(self, etag: str | None = None, **filters: Any) -> Conditional:
         """All pages, but first ask with ``If-None-Match``: a 304 returns ``not_modified`` and no data.
@@ -325,6 +345,19 @@ class RegistryClient:
         resp = self._request("POST", "/experts", body_factory=body)
         return dict(self._json(resp))
 
+    def upload_expert(self, path: str | os.PathLike[str], metadata: Mapping[str, Any]) -> tuple[dict[str, Any], bool]:
+        """Upload an expert file with the API's ``metadata`` part as given (what it leaves out, the registry reads
+        from the file header). Returns the record and True when new (201), False when the same bytes were there (200)."""
+        p = Path(path)
+        meta_json = json.dumps(dict(metadata))
+
+        def body() -> dict[str, Any]:
+            fh = open(p, "rb")  # noqa: SIM115 - closed by _request after the attempt
+            return {"files": {"file": (p.name, fh, "application/octet-stream")}, "data": {"metadata": meta_json}, "_close": fh.close}
+
+        resp = self._request("POST", "/experts", body_factory=body)
+        return dict(self._json(resp)), resp.status_code == 201
+
     def yank_expert(self, expert_id: int, *, purge: bool = False) -> dict[str, Any]:
         return dict(self._json(self._request("DELETE", f"/experts/{int(expert_id)}", params={"purge": "true"} if purge else None)))
 
@@ -380,10 +413,9 @@ class RegistryClient:
         what = f"expert {expert_id} ({format_size(size)})"
         _check_disk(partial.parent, size - (partial.stat().st_size if partial.exists() else 0), what=what)
         # The lock file stays (empty): unlinking a lock file others may be waiting on lets
-        # two writers in at once.
-        lock_path = partial.with_name(partial.name + ".lock")
-        with open(lock_path, "a+") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)  # one writer per partial; a second process waits here
+        # two writers in at once (filelock's Unix lock leaves it in place).
+        with FileLock(partial.with_name(partial.name + ".lock"), mode=0o644):
+            # One writer per partial; a second process waits here.
             if final.exists() and final.stat().st_size == size and sha256_file(final) == sha:
                 return DownloadResult(final, sha, size, 0, 0, 0)
             have = partial.stat().st_size if partial.exists() else 0
@@ -394,73 +426,95 @@ class RegistryClient:
             resumed_from = have
             downloaded, attempts = self._fetch_into(expert_id, sha, size, partial, progress=progress, rate_limit=rate_limit)
             tv = time.perf_counter()
-            actual = sha256_file(partial)
-            verify_s = time.perf_counter() - tv
-            if actual != sha or partial.stat().st_size != size:
+            try:
+                actual = sha256_file(partial)
+                verify_s = time.perf_counter() - tv
                 got = partial.stat().st_size
-                partial.unlink()
-                raise IntegrityError(
-                    f"expert {expert_id}'s download hashes to {actual} ({got} bytes), not {sha} ({size} bytes); "
-                    "the partial file was deleted",
-                    field="sha256",
-                    fix="Pull again; if it repeats, the registry's copy is damaged: run `coral fsck` on the server.",
-                )
-            with open(partial, "rb") as fh:
-                os.fsync(fh.fileno())
-            os.replace(partial, final)
+                if actual != sha or got != size:
+                    partial.unlink()
+                    raise IntegrityError(
+                        f"expert {expert_id}'s download hashes to {actual} ({got} bytes), not {sha} ({size} bytes); "
+                        "the partial file was deleted",
+                        field="sha256",
+                        fix="Pull again; if it repeats, the registry's copy is damaged: run `coral fsck` on the server.",
+                    )
+                with open(partial, "rb") as fh:
+                    os.fsync(fh.fileno())
+                os.replace(partial, final)
+            except OSError as exc:
+                if isinstance(exc, CoralError):
+                    raise
+                raise _disk_error(exc, what=what, partial=partial, size=size) from exc
             _fsync_dir(final.parent)
         return DownloadResult(final, sha, size, downloaded, resumed_from, attempts, verify_s)
 
     def _fetch_into(self, expert_id: int, sha: str, size: int, partial: Path, *, progress: bool | None,
                     rate_limit: int | None) -> tuple[int, int]:
-        """Append the missing bytes to ``partial``, resuming after errors. Returns (bytes moved, attempts)."""
+        """Append the missing bytes to ``partial`` under the retry policy. Returns (bytes moved, attempts)."""
         path = f"/experts/{expert_id}/file"
+        what = f"expert {expert_id} ({format_size(size)})"
         moved = [0]  # bytes written to disk, updated chunk by chunk (an error mid-body keeps the count)
-        attempts = 0
-        failures = 0
+        attempts = [0]
         bar = _progress_bar(size, partial.stat().st_size if partial.exists() else 0, progress, f"expert {expert_id}")
-        try:
-            while True:
-                have = partial.stat().st_size if partial.exists() else 0
-                if have >= size:
-                    return moved[0], attempts
-                attempts += 1
-                headers = {"Accept-Encoding": "identity"}
-                if have:
-                    # If-Range: resume only if the server still serves these very bytes.
-                    headers.update({"Range": f"bytes={have}-", "If-Range": f'"{sha}"'})
-                try:
-                    self.requests_sent += 1
-                    with self._http.stream("GET", path, headers=headers) as resp:
-                        if resp.status_code in _RETRY_STATUSES:
-                            raise _Retryable(f"{resp.status_code} from the registry")
-                        if resp.status_code == 416:
-                            partial.unlink(missing_ok=True)
-                            continue
-                        if resp.status_code not in (200, 206):
-                            resp.read()
-                            raise self._error("GET", path, resp)
-                        served = resp.headers.get("x-coral-sha256")
-                        if served and served.lower() != sha:
-                            raise IntegrityError(f"the registry serves {served} for expert {expert_id}, the catalog says {sha}",
-                                                 field="sha256", fix="The catalog changed under us: pull again.")
-                        mode = "ab"
-                        if resp.status_code == 200 or not _range_starts_at(resp.headers.get("content-range"), have):
-                            mode = "wb"  # full body (range ignored, If-Range failed, or a redirect target without ranges)
-                            if bar is not None:
-                                bar.reset(total=size)
+
+        def kept() -> int:
+            return partial.stat().st_size if partial.exists() else 0
+
+        def gave_up(reason: str) -> Callable[[], BaseException]:
+            return lambda: RegistryUnavailableError(
+                f"downloading expert {expert_id} from {self.url} failed after {attempts[0]} attempt(s) "
+                f"({reason}); {kept()} of {size} bytes are kept in {partial} and the next pull resumes from there",
+            )
+
+        def attempt(_n: int) -> None:
+            have = kept()
+            if have >= size:
+                return
+            attempts[0] += 1
+            before = moved[0]
+            headers = {"Accept-Encoding": "identity"}
+            if have:
+                # If-Range: resume only if the server still serves these very bytes.
+                headers.update({"Range": f"bytes={have}-", "If-Range": f'"{sha}"'})
+            try:
+                self.requests_sent += 1
+                with self._http.stream("GET", path, headers=headers) as resp:
+                    if resp.status_code in _RETRY_STATUSES:
+                        resp.read()
+                        raise TryAgain(f"{resp.status_code} from the registry", final=gave_up(f"{resp.status_code} from the registry"),
+                                       retry_after=parse_retry_after(resp.headers.get("retry-after")))
+                    if resp.status_code == 416:
+                        partial.unlink(missing_ok=True)
+                        raise TryAgain("416: the partial file is longer than the blob", final=gave_up("416"), progressed=True)
+                    if resp.status_code not in (200, 206):
+                        resp.read()
+                        raise self._error("GET", path, resp)
+                    served = resp.headers.get("x-coral-sha256")
+                    if served and served.lower() != sha:
+                        raise IntegrityError(f"the registry serves {served} for expert {expert_id}, the catalog says {sha}",
+                                             field="sha256", fix="The catalog changed under us: pull again.")
+                    mode = "ab"
+                    if resp.status_code == 200 or not _range_starts_at(resp.headers.get("content-range"), have):
+                        mode = "wb"  # full body (range ignored, If-Range failed, or a redirect target without ranges)
+                        if bar is not None:
+                            bar.reset(total=size)
+                    try:
                         with open(partial, mode) as out:
                             self._copy(resp, out, bar, rate_limit, moved)
                             out.flush()
-                except (httpx.TransportError, _Retryable) as exc:
-                    failures += 1
-                    if failures > self.retries:
-                        raise RegistryUnavailableError(
-                            f"downloading expert {expert_id} from {self.url} failed after {failures} attempt(s) "
-                            f"({type(exc).__name__}: {exc}); {partial.stat().st_size if partial.exists() else 0} of "
-                            f"{size} bytes are kept in {partial} and the next pull resumes from there",
-                        ) from None
-                    self._sleep_before_retry(failures - 1)
+                    except OSError as exc:
+                        # Not retried: the disk will not empty itself. The partial is a prefix of the right
+                        # bytes (written in order), kept for the next pull.
+                        raise _disk_error(exc, what=what, partial=partial, size=size) from exc
+            except httpx.TransportError as exc:
+                raise TryAgain(f"{type(exc).__name__}: {exc}", final=gave_up(f"{type(exc).__name__}: {exc}"),
+                               progressed=moved[0] > before) from None
+            if kept() < size:  # the body ended early without an error: ask for the rest
+                raise TryAgain("short body", final=gave_up("the body ended early"), progressed=moved[0] > before)
+
+        try:
+            self.policy.call(attempt)
+            return moved[0], attempts[0]
         finally:
             if bar is not None:
                 bar.close()
@@ -483,10 +537,6 @@ class RegistryClient:
                     time.sleep(ahead)
 
 
-class _Retryable(Exception):
-    pass
-
-
 def _params(query: Mapping[str, Any]) -> list[tuple[str, str]]:
     out: list[tuple[str, str]] = []
     for key, value in query.items():
@@ -505,6 +555,26 @@ def _range_starts_at(content_range: str | None, start: int) -> bool:
         return int(content_range[6:].split("-", 1)[0]) == start
     except ValueError:
         return False
+
+
+def _disk_error(exc: OSError, *, what: str, partial: Path, size: int) -> CacheError:
+    """A write of the download failed: a full disk (InsufficientDiskSpaceError) or another disk fault."""
+    have = partial.stat().st_size if partial.exists() else 0
+    if exc.errno in _DISK_FULL_ERRNOS:
+        free = shutil.disk_usage(partial.parent).free
+        return InsufficientDiskSpaceError(
+            f"{what}: the disk holding {partial.parent} filled up during the download ({exc.strerror}); "
+            f"{have} of {size} bytes are kept in {partial} (never used until complete and verified), "
+            f"{format_size(free)} free",
+            field="CORAL_CACHE_DIR",
+            fix="Free space on that disk, then pull again: it resumes from the kept bytes "
+                "(`coral-pull prune` evicts unused experts, `coral-pull rm SHA` also drops this partial file).",
+        )
+    return CacheError(
+        f"{what}: writing {partial} failed ({exc.strerror or exc}); {have} of {size} bytes are kept there",
+        field="CORAL_CACHE_DIR",
+        fix="Check the disk (`dmesg`), then pull again; `coral-pull verify --repair` drops anything damaged.",
+    )
 
 
 def _check_disk(directory: Path, need: int, *, what: str) -> None:

@@ -32,7 +32,8 @@ to the response status.
     │   └── ShapeMismatchError                   A/B shapes do not fit the layer
     ├── RoutingError (LookupError)               no expert for an instruction
     ├── RegistryError                            the registry said no
-    │   ├── RegistryUnavailableError (ConnectionError)   could not reach it
+    │   ├── RegistryUnavailableError (ConnectionError)   could not reach it, or 503 after retries
+    │   │   └── RegistryStorageFullError                 507: the registry's disk is full
     │   ├── AuthenticationError (PermissionError)        401: no/invalid token
     │   ├── PermissionDeniedError (PermissionError)      403: token lacks a scope
     │   ├── NotFoundError (LookupError)                  404
@@ -210,6 +211,17 @@ class RegistryUnavailableError(RegistryError, ConnectionError):
     code = "registry_unavailable"
     http_status = 503
     default_fix = "Check CORAL_REGISTRY_URL and the network, or set CORAL_OFFLINE=1 to use the local cache only."
+
+
+class RegistryStorageFullError(RegistryUnavailableError):
+    # A RegistryUnavailableError: what a robot or an evaluation job does with it is the same
+    # (keep the result for later, run from the cache), but clients do not retry it at once.
+    code = "insufficient_storage"
+    http_status = 507
+    default_fix = (
+        "The registry's disk is full and nothing was stored: ask its operator to free space "
+        "(`coral gc`, `coral fsck`, purging old experts), then send the same request again."
+    )
 
 
 class AuthenticationError(RegistryError, PermissionError):
