@@ -40,6 +40,13 @@ Guarantees
   truncation and in-place writes for the price of a ``stat``; silent bit rot is what the
   periodic ``verify`` is for (``verify_on_use="always"`` hashes on every use). A blob
   that fails is deleted and fetched again by the next pull.
+* **A disk that fills up.** A download cut by a full disk keeps its partial file (a
+  prefix of the right bytes, under ``partial/``, never served) for the next pull to
+  resume, releases its budget reservation and adds no index row; an index write that
+  fails for the same reason moves a verified blob back to ``partial/`` rather than
+  leaving a file the index does not know. Either way the error is
+  :class:`~manager.errors.InsufficientDiskSpaceError` (``coral-pull`` exit 5), and
+  the index and the files agree (``coral-pull verify`` is clean).
 * **Offline.** Nothing here touches the network: with ``CORAL_OFFLINE=1`` (or the
   registry unreachable) the resolver serves blobs and the per-backbone catalog snapshot
   (``catalogs`` table) from this cache.
@@ -52,10 +59,10 @@ reuses for its what-if control.
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import os
 import re
+import shutil
 import sqlite3
 import threading
 import time
@@ -65,9 +72,11 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from filelock import FileLock
+
 from manager import constants
 from manager.constants import format_size
-from manager.errors import CacheBudgetError, CacheError, IntegrityError, NotFoundError
+from manager.errors import CacheBudgetError, CacheError, InsufficientDiskSpaceError, IntegrityError, NotFoundError
 from manager.format import fsync_dir, sha256_file
 from manager.text import normalize_instruction
 
@@ -76,6 +85,7 @@ if TYPE_CHECKING:  # pragma: no cover
 
 SHA256_RE = re.compile(r"^[0-9a-f]{64}$")
 _HASH_CHUNK = 4 * 1024 * 1024
+_SQLITE_FULL = 13  # SQLite's primary result code for "database or disk is full"
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS blobs (
@@ -285,6 +295,8 @@ class ExpertCache:
             self._db.execute("PRAGMA journal_mode = WAL")
         self._db.execute("PRAGMA synchronous = NORMAL")
         self._depth = 0
+        #: Reservations this process could not delete (the index could not be written); retried by the next fetch.
+        self._stale_reservations: set[str] = set()
         with self._tx():
             for stmt in _SCHEMA.strip().split(";"):
                 if stmt.strip():
@@ -315,17 +327,40 @@ class ExpertCache:
                 finally:
                     self._depth -= 1
                 return
-            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                self._db.execute("BEGIN IMMEDIATE")
+            except sqlite3.OperationalError as exc:
+                raise self._index_error(exc) from exc
             self._depth = 1
             try:
                 yield self._db
             except BaseException:
-                self._db.execute("ROLLBACK")
+                # SQLite may have rolled back by itself already (a full disk, an I/O error).
+                with contextlib.suppress(sqlite3.Error):
+                    self._db.execute("ROLLBACK")
                 raise
             else:
-                self._db.execute("COMMIT")
+                try:
+                    self._db.execute("COMMIT")
+                except sqlite3.OperationalError as exc:
+                    with contextlib.suppress(sqlite3.Error):
+                        self._db.execute("ROLLBACK")
+                    raise self._index_error(exc) from exc
             finally:
                 self._depth = 0
+
+    def _index_error(self, exc: sqlite3.Error) -> CacheError:
+        code = getattr(exc, "sqlite_errorcode", None)
+        if isinstance(code, int) and code & 0xFF == _SQLITE_FULL:
+            free = _free_bytes(self.root)
+            return InsufficientDiskSpaceError(
+                f"the cache index {self.index_path} could not be written: the disk is full ({exc}; "
+                f"{format_size(free)} free); nothing was changed",
+                field="CORAL_CACHE_DIR",
+            )
+        return CacheError(f"the cache index {self.index_path} could not be written ({exc}); nothing was changed",
+                          field="CORAL_CACHE_DIR",
+                          fix="Another process may hold it locked, or the disk is failing; retry, then `coral-pull verify`.")
 
     def _rows(self, sql: str, params: Sequence[Any] = ()) -> list[sqlite3.Row]:
         with self._lock:
@@ -340,14 +375,9 @@ class ExpertCache:
 
     @contextlib.contextmanager
     def blob_lock(self, sha256: str) -> Iterator[None]:
-        """Exclusive per-blob lock across processes (released by the kernel if we die)."""
-        path = self.locks_dir / f"{_check_sha(sha256)}.lock"
-        with open(path, "a+") as fh:
-            fcntl.flock(fh, fcntl.LOCK_EX)
-            try:
-                yield
-            finally:
-                fcntl.flock(fh, fcntl.LOCK_UN)
+        """Exclusive per-blob lock across processes (an flock: released by the kernel if we die)."""
+        with FileLock(self.locks_dir / f"{_check_sha(sha256)}.lock", mode=0o644):
+            yield
 
     # ------------------------------------------------------------------ metadata
     def record_expert(self, expert: Mapping[str, Any], *, registry: str = "") -> None:
@@ -599,8 +629,17 @@ class ExpertCache:
         return plan
 
     def _release_reservation(self, sha: str) -> None:
-        with self._tx() as db:
-            db.execute("DELETE FROM reservations WHERE sha256 = ? AND pid = ?", (sha, os.getpid()))
+        """Best effort: on a full disk the index may refuse even a delete; the next fetch retries it
+        (a reservation of a live process only counts against the budget, it keeps nothing)."""
+        try:
+            with self._tx() as db:
+                db.execute("DELETE FROM reservations WHERE sha256 = ? AND pid = ?", (sha, os.getpid()))
+                for stale in self._stale_reservations - {sha}:
+                    db.execute("DELETE FROM reservations WHERE sha256 = ? AND pid = ?", (stale, os.getpid()))
+        except CacheError:
+            self._stale_reservations.add(sha)
+        else:
+            self._stale_reservations.clear()
 
     # ------------------------------------------------------------------ fetch
     def fetch(self, expert: Mapping[str, Any], client: RegistryClient | None, *, pin: bool = False,
@@ -632,8 +671,15 @@ class ExpertCache:
             try:
                 result = client.download(expert, self.blob_path(sha).parent, filename=sha,
                                          partial_path=self.partial_path(sha), progress=progress, rate_limit=rate_limit)
-                os.chmod(result.path, 0o444)
-                self._commit_blob(sha, size)
+                try:
+                    os.chmod(result.path, 0o444)
+                    self._commit_blob(sha, size)
+                except (CacheError, OSError):
+                    # No row for it: put the verified bytes back where only a pull looks (module docstring).
+                    with contextlib.suppress(OSError):
+                        os.chmod(result.path, 0o644)
+                        os.replace(result.path, self.partial_path(sha))
+                    raise
             finally:
                 self._release_reservation(sha)
             self.record_expert(expert, registry=registry)
@@ -808,6 +854,13 @@ def _check_sha(sha256: str) -> str:
         raise IntegrityError(f"{sha256!r} is not a sha256 (64 hex digits)", field="sha256",
                              fix="Pass the expert's sha256 as the registry lists it.")
     return sha
+
+
+def _free_bytes(path: Path) -> int:
+    try:
+        return shutil.disk_usage(path).free
+    except OSError:
+        return 0
 
 
 def _fsync_dir(path: Path) -> None:

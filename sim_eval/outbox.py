@@ -5,15 +5,23 @@ Only complete results (all episodes run) ever enter the outbox, and each keeps
 its deterministic ``job_id``, so posting one twice (a flush racing a retry, a
 flush interrupted after the server answered) records it once.
 
-Writers take an exclusive ``flock`` on a side file and rewrite the outbox
-atomically (temp file + rename), so two jobs finishing at once, or a flush
-during a job, never lose or tear an entry.
+Writers take an exclusive lock on a side file (``filelock``, an flock) and rewrite
+the outbox atomically (temp file + rename), so two jobs finishing at once, or a
+flush during a job, never lose or tear an entry.
+
+Exactly once, whatever the network does: a post whose answer was lost (a reset
+after the registry committed it) is sent again by the client's retries or by
+the next flush, and the registry answers the same ``job_id`` with the first
+record. A disk too full to rewrite the outbox leaves the old file whole: adding
+fails with :class:`~manager.errors.InsufficientDiskSpaceError` (the caller still
+holds the result), a flush that cannot drop what it posted keeps those entries,
+and the next flush posts them again, harmlessly.
 """
 
 from __future__ import annotations
 
 import contextlib
-import fcntl
+import errno
 import json
 import os
 import time
@@ -22,7 +30,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from manager.errors import CoralError, RegistryUnavailableError
+from filelock import FileLock
+
+from manager.errors import CacheError, CoralError, InsufficientDiskSpaceError, RegistryUnavailableError
 from manager.format import atomic_write
 
 
@@ -46,12 +56,8 @@ class Outbox:
     @contextlib.contextmanager
     def _locked(self) -> Iterator[None]:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        with open(self.lock_path, "a+") as fh:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
-            try:
-                yield
-            finally:
-                fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+        with FileLock(self.lock_path, mode=0o644):
+            yield
 
     def _read(self) -> list[dict[str, Any]]:
         if not self.path.exists():
@@ -63,7 +69,19 @@ class Outbox:
         return entries
 
     def _write(self, entries: list[dict[str, Any]]) -> None:
-        atomic_write(self.path, "".join(json.dumps(e, sort_keys=True) + "\n" for e in entries).encode())
+        try:
+            atomic_write(self.path, "".join(json.dumps(e, sort_keys=True) + "\n" for e in entries).encode())
+        except OSError as exc:  # atomic_write removed its temp file; the outbox is as it was
+            if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+                raise InsufficientDiskSpaceError(
+                    f"the evaluation outbox {self.path} could not be rewritten: the disk is full ({exc.strerror}); "
+                    "it is unchanged",
+                    field="outbox",
+                    fix="Free space on that disk, then run `coral-eval flush` (entries already posted are "
+                        "recognised by their job_id and recorded once).",
+                ) from exc
+            raise CacheError(f"the evaluation outbox {self.path} could not be rewritten ({exc}); it is unchanged",
+                             field="outbox") from exc
 
     def entries(self) -> list[dict[str, Any]]:
         with self._locked():
