@@ -6,6 +6,7 @@
     coral-pull expert 42 --backbone H                           # by expert id
     coral-pull expert 3f9a…e1                                   # by sha256
     coral-pull sync --backbone H --budget 2GB                   # best expert per task, as many as fit
+    coral-pull sync --backbone H --channel stable [--watch]     # what each task's channel points at; --watch: follow it
     coral-pull ls | rm ID|SHA | prune | verify [--repair] | pin REF | unpin REF
 
 Every command works offline from the cache (``CORAL_OFFLINE=1`` or ``--offline``: no
@@ -15,7 +16,8 @@ network call at all; an unreachable registry also falls back to the cache). Sett
 
 Exit status: 0 done; 1 no expert matched (the reason is on stderr: the robot runs the
 base model); 2 bad usage or settings; 3 not available offline / registry unreachable;
-4 refused by the registry (token, scope, not found); 5 cache, disk or integrity trouble.
+4 refused by the registry (token, scope, not found); 5 cache, disk or integrity trouble (an
+expert without a valid signature by a key of ``CORAL_TRUSTED_KEYS`` included: ``untrusted_expert``).
 An error's first stderr line is ``coral-pull: [<code>] <message>``, where ``<code>`` is the
 error's stable machine-readable name (``integrity_error``, ``offline``, ...): scripts match
 on it and the exit status, never on the wording. Bad usage (an unknown option, a missing
@@ -242,21 +244,28 @@ def expert_command(common: Common, query: str, backbone: str | None, pin: bool, 
     return EXIT_OK
 
 
-@cli.command("sync", help="Fill a budget with the best expert per task.", epilog=examples(
+@cli.command("sync", help="Fill a budget with the best expert per task, or follow a release channel (--channel).", epilog=examples(
     "coral-pull sync --backbone $BACKBONE --budget 2GB",
     "coral-pull sync --backbone $BACKBONE --dry-run",
     "coral-pull sync --backbone $BACKBONE --pin --limit-rate 5MB",
+    "coral-pull sync --backbone $BACKBONE --channel stable --watch",
 ))
 @click.option("--backbone", required=True, help="backbone hash the robot runs")
+@click.option("--channel", metavar="NAME", help="the expert each task's channel NAME points at, instead of the best one "
+              "(with CORAL_TRUSTED_KEYS: only experts a trusted key signed)")
+@click.option("--watch", is_flag=True, help="with --channel: keep running and apply every move (long poll) within seconds")
 @click.option("--budget", "budget_size", metavar="SIZE", help="bytes to fill, e.g. 2GB (default: the cache budget)")
 @click.option("--pin", is_flag=True, help="pin what is synced")
 @click.option("--dry-run", is_flag=True, help="show the selection, fetch nothing")
 @click.option("--limit-rate", type=SizeType(), help="download at most this many bytes per second, e.g. 2MB")
 @common_options
-def sync_command(common: Common, backbone: str, budget_size: str | None, pin: bool, dry_run: bool,
-                 limit_rate: int | None) -> int:
+def sync_command(common: Common, backbone: str, channel: str | None, watch: bool, budget_size: str | None, pin: bool,
+                 dry_run: bool, limit_rate: int | None) -> int:
     from manager.cache import select_for_budget
 
+    if channel is not None or watch:
+        return _sync_channel(common, backbone, channel, watch=watch, pin=pin, limit_rate=limit_rate,
+                             budget_given=budget_size is not None, dry_run=dry_run)
     cache = _cache(common)
     budget = parse_size(budget_size, name="--budget") if budget_size is not None else cache.budget
     if budget > cache.budget:
@@ -312,6 +321,29 @@ def sync_command(common: Common, backbone: str, budget_size: str | None, pin: bo
         _err(f"{missing} selected expert(s) are not in the cache and the registry is not reachable")
         return EXIT_OFFLINE
     return EXIT_OK
+
+
+def _sync_channel(common: Common, backbone: str, channel: str | None, *, watch: bool, pin: bool, limit_rate: int | None,
+                  budget_given: bool, dry_run: bool) -> int:
+    """``sync --channel NAME [--watch]`` (manager.channels.run_sync)."""
+    if channel is None:
+        raise click.UsageError("--watch follows a channel: pass --channel NAME too")
+    if budget_given or dry_run:
+        raise click.UsageError("--budget and --dry-run choose experts by rank; a channel names them: drop them with --channel")
+    from manager.channels import ChannelClient, run_sync
+    from manager.signing import CHANNEL_RE
+
+    if not CHANNEL_RE.match(channel):
+        raise click.BadParameter(f"{channel!r} is not a channel name (lowercase letters, digits, '.', '_', '-')",
+                                 param_hint="--channel")
+    cache = _cache(common)
+    client = None if _settings_offline(common) else ChannelClient(common.registry, common.token)
+    try:
+        return run_sync(client, cache, backbone.lower(), channel, watch=watch, pin=pin,
+                        progress=None if not common.quiet else False, rate_limit=limit_rate, err=_err)
+    finally:
+        if client is not None:
+            client.close()
 
 
 @cli.command("ls", help="List the cached experts.", epilog=examples(

@@ -18,13 +18,26 @@ and the robot's registry client, cache and router, in the paper's order:
    so the cache never evicts the merged expert.
 
 A query that is an expert id (digits) or a sha256 (64 hex) skips routing.
+
+**Following a channel** (``channel="stable"``): the catalog is the channel's state (one expert per
+task, ``manager.channels``), refreshed like the catalog (a conditional GET, or at once while
+:meth:`RegistryResolver.follow` long-polls it in the background) and saved for offline use; step 3
+is then "the expert the channel points at", never a ranking.
+
+**Trusted keys** (``CORAL_TRUSTED_KEYS``, or ``trusted_keys=``): before step 4 touches the network or
+the cache, the expert must carry a valid signature by one of them over its sha256, the backbone,
+its task (and, following a channel, that channel): :func:`manager.signing.check_expert`. The
+signatures come with the channel state, or from ``GET /experts/{id}/signatures`` (saved for offline
+use). Otherwise :class:`~manager.errors.UntrustedExpertError`, raised before any byte is fetched or
+any tensor is touched; ``ExpertManager.activate`` then leaves the base model running.
 """
 
 from __future__ import annotations
 
 import re
+import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from manager import constants
@@ -38,6 +51,7 @@ from manager.errors import (
     RegistryUnavailableError,
 )
 from manager.router import InstructionRouter, RouteResult
+from manager.signing import TrustedKeys, check_expert
 from manager.text import normalize_instruction
 from manager.types import Resolution
 
@@ -51,6 +65,9 @@ class RegistryResolver:
     ``client=None`` (or ``offline=True``, or ``CORAL_OFFLINE=1``) never touches the
     network. ``router`` may be a ready router over the catalog's instructions; by default
     one is built (``router_options`` are passed to it). ``pin`` pins what it fetches.
+    ``channel`` follows that channel instead of ranking experts; ``trusted_keys`` (default: the
+    keys ``CORAL_TRUSTED_KEYS`` names, or none required when it is unset) must have signed every
+    expert it hands out (see the module docstring).
     """
 
     def __init__(
@@ -68,6 +85,8 @@ class RegistryResolver:
         progress: bool | None = False,
         rate_limit: int | None = None,
         mark_active: bool = True,
+        channel: str | None = None,
+        trusted_keys: TrustedKeys | None = None,
     ) -> None:
         settings = constants.load()
         self.offline = settings.offline if offline is None else offline
@@ -92,6 +111,20 @@ class RegistryResolver:
         self._down_until = 0.0
         self.last_fetch: FetchResult | None = None
         self.last_route: RouteResult | None = None
+        self.channel = channel
+        self.trusted = trusted_keys if trusted_keys is not None else TrustedKeys.from_settings()
+        #: Channel mode: normalized task -> the channel's entry (expert and signatures), from the last state read.
+        self._entries: dict[str, Mapping[str, Any]] = {}
+        self._store: Any = None
+        self._channel_client: Any = None
+        self._follower: threading.Thread | None = None
+        self._stop_following = threading.Event()
+        if channel is not None:
+            from manager.signing import CHANNEL_RE
+
+            if not CHANNEL_RE.match(channel):
+                raise ConfigError(f"{channel!r} is not a channel name", field="channel",
+                                  fix="Channel names are lowercase letters, digits, '.', '_' or '-' (e.g. stable).")
 
     @property
     def registry_key(self) -> str:
@@ -113,6 +146,8 @@ class RegistryResolver:
         if fresh and not refresh:
             assert self._catalog is not None
             return self._catalog
+        if self.channel is not None:
+            return self._channel_catalog()
         if self._online():
             assert self.client is not None
             try:
@@ -142,10 +177,99 @@ class RegistryResolver:
         self._catalog_source = f"cached snapshot from {time.strftime('%Y-%m-%d %H:%M', time.localtime(snap[1]))}"
         return self._catalog
 
+    # ------------------------------------------------------------------ channels and signatures
+    def _channels(self) -> tuple[Any, Any]:
+        """(ChannelClient or None, ChannelStore), made on first use."""
+        from manager.channels import ChannelClient, ChannelStore
+
+        if self._store is None:
+            self._store = ChannelStore(self.cache.root)
+        if self._channel_client is None and self.client is not None:
+            self._channel_client = ChannelClient.alongside(self.client)
+        return (self._channel_client if self._online() else None), self._store
+
+    def _channel_catalog(self) -> list[dict[str, Any]]:
+        from manager.channels import fetch_state
+
+        assert self.channel is not None and self.backbone_hash is not None
+        client, store = self._channels()
+        state, _etag, source, _changed = fetch_state(client, store, self.backbone_hash, self.channel)
+        if client is not None and source != "registry":
+            self._mark_down()
+        self._entries = {str(e["normalized_instruction"]): e for e in state.get("entries") or () if e.get("expert")}
+        self._catalog = [dict(e["expert"]) for e in self._entries.values()]
+        self._catalog_at = time.monotonic()
+        self._catalog_source = f"channel {self.channel!r}: " + ("the registry" if source == "registry" else source)
+        return self._catalog
+
+    def follow(self, on_change: Callable[[Any], None] | None = None) -> threading.Thread:
+        """Long-poll the channel in a background thread: each move is fetched (checked, then downloaded) at once
+        and the next :meth:`resolve` uses it; ``on_change(report)`` is called after each (then re-``activate``)."""
+        from manager.channels import ChannelClient, ChannelStore, watch_channel
+
+        if self.channel is None or self.backbone_hash is None or self.client is None:
+            raise ConfigError("following needs a channel, a backbone and a registry client", field="channel",
+                              fix="RegistryResolver(client, cache, backbone_hash=H, channel='stable').follow()")
+        if self._follower is not None and self._follower.is_alive():
+            return self._follower
+        client = ChannelClient.alongside(self.client)
+        store = ChannelStore(self.cache.root)
+
+        def changed(report: Any) -> None:
+            self._catalog_at = 0.0  # the next resolve reads the state the watch just saved
+            if on_change is not None:
+                on_change(report)
+
+        def run() -> None:
+            try:
+                watch_channel(client, self.cache, store, self.backbone_hash or "", self.channel or "", trusted=self.trusted,
+                              on_report=changed, stop=self._stop_following, pin=self.pin)
+            finally:
+                client.close()
+                store.close()
+
+        self._stop_following.clear()
+        self._follower = threading.Thread(target=run, name=f"coral-follow-{self.channel}", daemon=True)
+        self._follower.start()
+        return self._follower
+
+    def stop_following(self) -> None:
+        self._stop_following.set()
+        if self._follower is not None:
+            self._follower.join(timeout=60)
+            self._follower = None
+
+    def _authenticate(self, expert: Mapping[str, Any], task: str | None = None) -> None:
+        """With trusted keys: the expert's approval for ``task`` (default: its own), checked before a byte of it
+        is fetched (module docstring)."""
+        if self.trusted is None:
+            return
+        task = task or normalize_instruction(str(expert.get("task_instruction", "")))
+        entry = self._entries.get(task) if self.channel is not None else None
+        if entry is not None and int(entry["expert"]["id"]) == int(expert["id"]):
+            check_expert(expert, list(entry.get("signatures") or ()), self.trusted, backbone_hash=self.backbone_hash,
+                         channel=self.channel, task=task)
+            return
+        client, store = self._channels()
+        sha = str(expert["sha256"]).lower()
+        signatures = store.signatures(sha)
+        if client is not None:
+            try:
+                signatures = client.expert_signatures(int(expert["id"]))
+            except RegistryUnavailableError:
+                self._mark_down()
+            else:
+                store.save_signatures(sha, signatures)
+        check_expert(expert, signatures, self.trusted, backbone_hash=self.backbone_hash, channel=self.channel, task=task)
+
     def router(self) -> InstructionRouter:
         catalog = [e for e in self.catalog() if not e.get("yanked")]
         if self._fixed_router is not None:
             return self._fixed_router
+        if self.channel is not None:
+            # The channel's tasks are what it routes to (each entry names its task; the expert it points at
+            # must be approved for that very task, see _authenticate).
+            catalog = [{"id": 0, "task_instruction": e["task_instruction"]} for e in self._entries.values()]
         key = tuple(sorted({normalize_instruction(str(e["task_instruction"])) for e in catalog}))
         if self._router is None or key != self._router_key:
             spelled: dict[str, str] = {}
@@ -180,20 +304,25 @@ class RegistryResolver:
                               reason=f"{route.reason}" + (f" (closest: {route.candidate!r})" if route.candidate and route.candidate not in route.reason else ""),
                               timings=timings)
         task = normalize_instruction(route.instruction)
-        candidates = sorted((e for e in catalog if normalize_instruction(str(e["task_instruction"])) == task and not e.get("yanked")),
-                            key=expert_rank_key, reverse=True)
+        if self.channel is not None:
+            # The expert the channel points at for the task is the only candidate: never a ranking.
+            entry = self._entries.get(task)
+            candidates = [dict(entry["expert"])] if entry is not None else []
+        else:
+            candidates = sorted((e for e in catalog if normalize_instruction(str(e["task_instruction"])) == task
+                                 and not e.get("yanked")), key=expert_rank_key, reverse=True)
         if not candidates:  # a custom router routed to an instruction the catalog lacks
             timings["total"] = time.perf_counter() - t_start
             return Resolution(None, "none", route.instruction, route.score, route.runner_up, route.runner_up_score,
                               reason=f"no live expert for {route.instruction!r} on backbone {self.backbone_hash}", timings=timings)
         chosen = candidates[0]
         note = ""
-        if not self._online():
+        if self.channel is None and not self._online():
             cached = [e for e in candidates if self.cache.has(str(e["sha256"]))]
             if cached and cached[0] is not chosen:
                 note = f"; offline: using cached v{cached[0].get('version')} instead of the best v{chosen.get('version')}"
                 chosen = cached[0]
-        fetched = self._fetch(chosen, timings)
+        fetched = self._fetch(chosen, timings, task=task)
         timings["total"] = time.perf_counter() - t_start
         src = "cache" if fetched.cache_hit else f"downloaded {fetched.downloaded_bytes} bytes"
         return Resolution(
@@ -204,7 +333,10 @@ class RegistryResolver:
             timings=timings,
         )
 
-    def _fetch(self, expert: Mapping[str, Any], timings: dict[str, float]) -> FetchResult:
+    def _fetch(self, expert: Mapping[str, Any], timings: dict[str, float], *, task: str | None = None) -> FetchResult:
+        t0 = time.perf_counter()
+        self._authenticate(expert, task)
+        timings["authenticate"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         client = self.client if self._online() else None
         try:
@@ -254,6 +386,13 @@ class RegistryResolver:
         path = self.cache.path_for(sha)
         known = self.cache.experts(sha256=sha)
         if path is not None:
+            if self.trusted is not None:
+                if not known:
+                    from manager.errors import UntrustedExpertError
+
+                    raise UntrustedExpertError(f"sha256 {sha[:12]}… is cached but nothing says which task it is for, "
+                                               "so no approval can be checked", field="sha256")
+                self._authenticate(known[0])
             timings["verify"] = time.perf_counter() - t0
             timings["fetch"] = 0.0
             if known:

@@ -356,15 +356,19 @@ def check_expert(
     *,
     backbone_hash: str | None,
     channel: str | None = None,
+    task: str | None = None,
 ) -> Approval:
     """The trusted approval of ``record`` (an expert as the API returns it) among ``signatures``.
+
+    ``task`` is the task the robot is about to use it for (default: the one the record states): the
+    approval must name that task, so a registry cannot hand one task's approved expert to another.
 
     Raises :class:`~manager.errors.UntrustedExpertError` saying why each signature was not enough.
     Nothing here reads the file: the caller fetches it afterwards and the cache checks its bytes
     against ``record["sha256"]``, the hash this approval covers.
     """
     sha = str(record.get("sha256", "")).lower()
-    task = normalize_instruction(str(record.get("task_instruction", "")))
+    task = normalize_instruction(task if task is not None else str(record.get("task_instruction", "")))
     backbone = (backbone_hash or str(record.get("backbone_hash", ""))).lower()
     what = f"expert {record.get('id')} ({sha[:12]}…, {task!r})" + (f" on channel {channel!r}" if channel else "")
     if not signatures:
