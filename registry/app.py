@@ -39,7 +39,7 @@ from registry.api.errors import error_body, install_error_handlers
 from registry.api.limits import BodyLimitMiddleware, HeaderLimitMiddleware
 from registry.api.routes import COMMON_ERRORS, build_api_router, responses
 from registry.api.routes.health import router as health_router
-from registry.catalog_cache import GenerationReader, PageCache, serve_cached_list
+from registry.catalog_cache import GenerationReader, ListCacheMiddleware, PageCache
 from registry.db import Database
 from registry.schemas import API_PREFIX
 from registry.settings import Settings
@@ -73,16 +73,9 @@ class RegistryApp(FastAPI):
     zero_copy = True
     stall_seconds = zerocopy.SEND_STALL_SECONDS
 
-    fast_lists = False  # set by create_app where reads need no token
-    max_head_bytes = 64 * 1024
     reads_need_token = True  # CORAL_REQUIRE_READ_TOKEN, set by create_app
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if (
-            self.fast_lists and scope["type"] == "http" and scope["method"] == "GET" and scope["path"] == LIST_PATH
-            and await serve_cached_list(scope, send, self.state.page_cache, self.state.generations, self.max_head_bytes)
-        ):
-            return
         # Outermost so that ``send`` is still uvicorn's own (registry.api.zerocopy.offer).
         if self.zero_copy and scope["type"] == "http":
             scope, send = zerocopy.offer(scope, send, stall_seconds=self.stall_seconds)
@@ -189,9 +182,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
     )
     app.zero_copy = settings.zero_copy_downloads
-    # Cached list pages before FastAPI only where the route would check nothing per caller (registry.catalog_cache).
-    app.fast_lists = not settings.require_read_token and not settings.cors_origins
-    app.max_head_bytes = settings.max_http_header_bytes
     app.reads_need_token = settings.require_read_token
     app.stall_seconds = settings.download_stall_seconds
     app.state.settings = settings
@@ -209,7 +199,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # The upload streams its own body and enforces CORAL_MAX_UPLOAD_BYTES itself.
         exempt=lambda scope: scope["method"] == "POST" and scope["path"].rstrip("/") == upload_path,
     )
-    # Added last, so it runs first: an oversized head is refused before anything else reads it.
+    if not settings.require_read_token:
+        # Cached list pages before routing, where the route checks nothing per caller (registry.catalog_cache).
+        app.add_middleware(ListCacheMiddleware, path=LIST_PATH)
+    # Added after the others, so it runs before them: an oversized head is refused before anything reads it.
     app.add_middleware(HeaderLimitMiddleware, max_bytes=settings.max_http_header_bytes)
     if settings.cors_origins:
         app.add_middleware(

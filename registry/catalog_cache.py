@@ -10,9 +10,9 @@ How a lookup runs (``registry.api.routes.experts.list_experts``)::
 
     request ──► generation g, read on the event loop (GenerationReader: SQLite directly,
     │           PostgreSQL on one async connection, batched; None if it cannot say)
-    ├─ the same query string already answered at g, no Authorization header, reads open, no CORS:
-    │     answered before FastAPI (``serve_cached_list``, from ``RegistryApp``): no routing, no
-    │     validation, no dependencies; the string was validated when the route first answered it
+    ├─ the same query string already answered at g, no Authorization header, reads open:
+    │     answered before routing (``ListCacheMiddleware``): no validation, no dependencies;
+    │     the string was validated when the route first answered it
     ├─ PageCache has (g, query) ──► its bytes (and ETag); If-None-Match ──► 304
     └─ else, in a worker thread, one read transaction:
            generation g' (>= g) first ──► rows (SQLAlchemy Core, no ORM objects) ──► count
@@ -52,7 +52,7 @@ GENERATION_SQL = "SELECT generation FROM catalog_state WHERE id = 1"
 READ_TIMEOUT_SECONDS = 2.0
 
 
-#: Where ``serve_cached_list`` leaves the generation it read for a request it could not answer, so the
+#: Where ``ListCacheMiddleware`` leaves the generation it read for a request it could not answer, so the
 #: route does not read it again (read at the request's arrival either way).
 SCOPE_KEY = "coral.catalog_generation"
 
@@ -252,36 +252,67 @@ def list_headers(page: Page, served: str) -> list[tuple[bytes, bytes]]:
     return [(b"etag", page.etag.encode()), (b"cache-control", b"no-cache"), (b"x-coral-cache", served.encode())]
 
 
-async def serve_cached_list(
-    scope: Any, send: Any, cache: PageCache, generations: GenerationReader, max_head_bytes: int
-) -> bool:
-    """Answer a ``GET /experts`` whose exact query string the route answered at the current generation;
-    False (nothing sent) for anything else, which then takes the full route."""
-    if not cache.max_bytes:
-        return False
-    inm = None
-    size = len(scope.get("raw_path") or b"") + len(scope.get("query_string") or b"")
-    for name, value in scope["headers"]:
-        size += len(name) + len(value) + 4
-        if name in (b"authorization", b"origin"):
-            return False  # the token must be checked; CORS headers must be added: the full route does both
-        if name == b"if-none-match":
-            inm = value.decode("latin-1")
-    if size > max_head_bytes:
-        return False  # HeaderLimitMiddleware answers it
-    generation = await generations.current()
-    if generation is None:
-        return False
-    page = cache.page_for_query(generation, scope.get("query_string", b""))
-    if page is None:
-        scope[SCOPE_KEY] = generation
-        return False
-    headers = list_headers(page, "hit-early")
-    if inm is not None and etag_matches(inm, page.etag):
-        await send({"type": "http.response.start", "status": 304, "headers": headers})
-        await send({"type": "http.response.body", "body": b""})
+class ListCacheMiddleware:
+    """Answers a ``GET /experts`` whose exact query string the route already answered at the current
+    generation, from the page cache, before routing: no validation, no thread, no session.
+
+    An ordinary ASGI middleware (``create_app`` adds it inside the head bound and CORS, so neither
+    is repeated here). It may answer only where the route would check nothing per caller, which
+    :data:`ROUTE_DEPENDENCIES` states for every dependency of the route; the test beside this
+    module fails when the route gains one not named there. Anything it does not answer goes on to
+    the route, carrying the generation it read (:data:`SCOPE_KEY`), so that is read once.
+    """
+
+    #: Every dependency of ``GET /experts`` (by name) and why this middleware may answer before it.
+    ROUTE_DEPENDENCIES: dict[str, str] = {
+        "get_db": "app state, the same for every caller",
+        "get_page_cache": "app state",
+        "get_generations": "app state",
+        "get_settings": "app state",
+        "require_read": "installed only where reads need no token (not with CORAL_REQUIRE_READ_TOKEN)",
+        "get_principal": "a request with an Authorization header goes on to the route (a bad token is a 401 there)",
+        "HTTPBearer": "reads the Authorization header: as get_principal",
+    }
+    #: Request headers the route's answer depends on, and what this middleware does with each.
+    HEADERS: dict[bytes, str] = {
+        b"authorization": "passed on to the route",
+        b"if-none-match": "compared with the page's ETag here, as the route does (304)",
+    }
+
+    def __init__(self, app: Any, *, path: str) -> None:
+        self.app = app
+        self.path = path
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] == "http" and scope["method"] == "GET" and scope["path"] == self.path:
+            state = scope["app"].state
+            if await self._answer(scope, send, state.page_cache, state.generations):
+                return
+        await self.app(scope, receive, send)
+
+    @staticmethod
+    async def _answer(scope: Any, send: Any, cache: PageCache, generations: GenerationReader) -> bool:
+        if not cache.max_bytes:
+            return False
+        inm = None
+        for name, value in scope["headers"]:
+            if name == b"authorization":
+                return False
+            if name == b"if-none-match":
+                inm = value.decode("latin-1")
+        generation = await generations.current()
+        if generation is None:
+            return False
+        page = cache.page_for_query(generation, scope.get("query_string", b""))
+        if page is None:
+            scope[SCOPE_KEY] = generation
+            return False
+        headers = list_headers(page, "hit-early")
+        if inm is not None and etag_matches(inm, page.etag):
+            await send({"type": "http.response.start", "status": 304, "headers": headers})
+            await send({"type": "http.response.body", "body": b""})
+            return True
+        headers += [(b"content-type", b"application/json"), (b"content-length", str(len(page.body)).encode())]
+        await send({"type": "http.response.start", "status": 200, "headers": headers})
+        await send({"type": "http.response.body", "body": page.body})
         return True
-    headers += [(b"content-type", b"application/json"), (b"content-length", str(len(page.body)).encode())]
-    await send({"type": "http.response.start", "status": 200, "headers": headers})
-    await send({"type": "http.response.body", "body": page.body})
-    return True

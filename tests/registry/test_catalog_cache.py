@@ -23,7 +23,7 @@ from sqlalchemy import select, text
 
 from manager.format import ExpertMetadata
 from registry import crud, migrate
-from registry.catalog_cache import GenerationReader, Page, PageCache, read_generation
+from registry.catalog_cache import GenerationReader, ListCacheMiddleware, Page, PageCache, read_generation
 from registry.db import Database
 from registry.models import Expert
 from registry.schemas import BackboneCreate, EvaluationCreate, ExpertList, ExpertPublic, expert_page_json
@@ -349,7 +349,7 @@ def test_cache_off_serves_the_same_pages(tmp_path: Path) -> None:
 
 
 def test_early_answers_only_where_nothing_is_checked_per_caller(tmp_path: Path) -> None:
-    """A query string answered once is then answered before FastAPI (``hit-early``), but never when a
+    """A query string answered once is then answered before routing (``hit-early``), but never when a
     token is sent (it must be checked: a bad one is a 401) or reads need a token."""
     with LiveRegistry(tmp_path / "d") as reg:
         admin = reg.headers(reg.token("admin"))
@@ -373,3 +373,41 @@ def test_early_answers_only_where_nothing_is_checked_per_caller(tmp_path: Path) 
             assert httpx.get(f"{strict.api}/experts", params=q, headers=reader, timeout=30).status_code == 200
         r = httpx.get(f"{strict.api}/experts", params=q, timeout=30)
         assert r.status_code == 401, r.text
+
+
+def _dependencies(dependant: Any) -> Iterator[Any]:
+    for sub in dependant.dependencies:
+        yield sub
+        yield from _dependencies(sub)
+
+
+def test_list_cache_middleware_knows_every_check_of_the_route() -> None:
+    """The middleware answers before the route runs, so it must know everything the route checks.
+
+    A dependency or header parameter added to ``GET /experts`` (a per-caller quota, a tenant
+    header...) and not named in ``ListCacheMiddleware`` would be skipped for cached pages: this
+    fails until the middleware says how it honours it.
+    """
+    from fastapi.routing import APIRoute
+
+    from registry.api.routes import experts
+
+    route = next(r for r in experts.router.routes if isinstance(r, APIRoute) and r.name == "list_experts")
+    deps = list(_dependencies(route.dependant))
+    names = {getattr(d.call, "__name__", type(d.call).__name__) for d in deps}
+    assert names == set(ListCacheMiddleware.ROUTE_DEPENDENCIES), (
+        f"GET /experts depends on {sorted(names)}; ListCacheMiddleware.ROUTE_DEPENDENCIES names "
+        f"{sorted(ListCacheMiddleware.ROUTE_DEPENDENCIES)}: say there how the middleware honours each"
+    )
+    headers = {p.alias.lower().encode() for d in [route.dependant, *deps] for p in (*d.header_params, *d.cookie_params)}
+    assert headers <= set(ListCacheMiddleware.HEADERS), headers
+
+
+def test_early_answers_carry_cors_headers(tmp_path: Path) -> None:
+    """CORS runs outside the middleware: a browser dashboard on another origin gets cached pages too."""
+    origin = "http://dashboard.example"
+    with LiveRegistry(tmp_path / "d", env={"CORAL_CORS_ORIGINS": origin}) as reg:
+        q = {"limit": 2}
+        served = [_list(reg, q, Origin=origin) for _ in range(2)]
+        assert [r.headers["x-coral-cache"] for r in served] == ["miss", "hit-early"]
+        assert all(r.headers.get("access-control-allow-origin") == origin for r in served), served[1].headers
