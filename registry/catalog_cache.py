@@ -37,11 +37,11 @@ import hashlib
 import logging
 import sqlite3
 import threading
-from collections import OrderedDict
 from collections.abc import Hashable
 from dataclasses import dataclass
 from typing import Any
 
+from cachetools import LRUCache
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session
 
@@ -50,6 +50,7 @@ log = logging.getLogger("registry.catalog_cache")
 GENERATION_SQL = "SELECT generation FROM catalog_state WHERE id = 1"
 #: A generation read that takes longer than this is given up (the request then reads it in its thread).
 READ_TIMEOUT_SECONDS = 2.0
+PAGE_OVERHEAD = 200
 
 
 #: Where ``ListCacheMiddleware`` leaves the generation it read for a request it could not answer, so the
@@ -82,44 +83,34 @@ class PageCache:
         self.max_bytes = max_bytes
         self._lock = threading.Lock()
         self._generation: int | None = None
-        self._pages: OrderedDict[Hashable, Page] = OrderedDict()
+        self._pages: LRUCache[Hashable, Page] = self._new_pages()
         self._counts: dict[Hashable, int] = {}
         #: raw query string -> page key, for queries the route has validated once (the ASGI fast path).
         self._queries: dict[bytes, Hashable] = {}
-        self._bytes = 0
+
+    def _new_pages(self) -> LRUCache[Hashable, Page]:
+        # Bounded in bytes: a page costs its body plus about 200 bytes of key, entry and ETag.
+        return LRUCache(maxsize=max(self.max_bytes, 1), getsizeof=lambda page: len(page.body) + PAGE_OVERHEAD)
 
     def _at(self, generation: int) -> bool:
         """Move to ``generation`` if it is newer (dropping the older one); False if it is older."""
         if self._generation is None or generation > self._generation:
             self._generation = generation
-            self._pages.clear()
+            self._pages = self._new_pages()
             self._counts.clear()
             self._queries.clear()
-            self._bytes = 0
         return generation == self._generation
 
     def page(self, generation: int, key: Hashable) -> Page | None:
         with self._lock:
-            page = self._pages.get(key) if generation == self._generation else None
-            if page is not None:
-                self._pages.move_to_end(key)
-            return page
+            return self._pages.get(key) if generation == self._generation else None
 
     def put_page(self, generation: int, key: Hashable, page: Page) -> None:
-        size = len(page.body) + 200
-        if size > self.max_bytes:
+        if len(page.body) + PAGE_OVERHEAD > self.max_bytes:
             return
         with self._lock:
-            if not self._at(generation):
-                return
-            old = self._pages.pop(key, None)
-            if old is not None:
-                self._bytes -= len(old.body) + 200
-            self._pages[key] = page
-            self._bytes += size
-            while self._bytes > self.max_bytes and self._pages:
-                _, dropped = self._pages.popitem(last=False)
-                self._bytes -= len(dropped.body) + 200
+            if self._at(generation):
+                self._pages[key] = page  # least recently used pages out first, past max_bytes
 
     def remember_query(self, generation: int, query_string: bytes, key: Hashable) -> None:
         """``query_string`` (as sent) was validated by the route and means ``key``."""
