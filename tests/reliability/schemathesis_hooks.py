@@ -14,6 +14,7 @@ import math
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
+from fnmatch import fnmatchcase
 from typing import Any
 
 import schemathesis
@@ -27,7 +28,7 @@ VALID_REJECTED = "ST202"
 @dataclass(frozen=True)
 class Exclusion:
     code: str
-    operation: str  # "METHOD /path" as schemathesis labels it
+    operation: str  # "METHOD /path" as schemathesis labels it; fnmatch wildcards allowed
     applies: Callable[[Any, Any], bool]  # (case, response) -> whether this failure is the known one
     why: str
 
@@ -40,8 +41,11 @@ def _error(response: Any) -> dict[str, Any]:
     return body if isinstance(body, dict) else {}
 
 
-def _cursor_refused(case: Any, response: Any) -> bool:
-    return response.status_code == 422 and _error(response).get("field") == "cursor"
+def _refused_field(name: str) -> Callable[[Any, Any], bool]:
+    def applies(case: Any, response: Any) -> bool:
+        return response.status_code == 422 and _error(response).get("field") == name
+
+    return applies
 
 
 def _number(value: Any) -> float | None:
@@ -79,19 +83,24 @@ EXCLUSIONS: tuple[Exclusion, ...] = (
         "Cross-field rules (successes <= episodes; success_rate == successes / episodes; the size of `details` "
         "once serialized): JSON Schema compares no field with another. EvaluationCreate's description states them.",
     ),
-    *(
-        Exclusion(
-            VALID_REJECTED, f"GET {API_PREFIX}{path}", _cursor_refused,
-            "An opaque cursor: valid only as the `next` of an earlier page with the same filters; "
-            "no pattern tells a cursor the registry handed out from a made-up one.",
-        )
-        for path in ("/backbones", "/experts", "/experts/{expert_id}/evaluations")
+    Exclusion(
+        VALID_REJECTED, f"GET {API_PREFIX}/*", _refused_field("cursor"),
+        "An opaque cursor (every list): valid only as the `next` of an earlier page with the same filters; "
+        "no pattern tells a cursor the registry handed out from a made-up one.",
+    ),
+    Exclusion(
+        VALID_REJECTED, f"POST {API_PREFIX}/channels/*", _refused_field("signature"),
+        "A signature: valid only if made with a trusted team key over the canonical payload; "
+        "no schema tells a real Ed25519 signature from random bytes of the same shape.",
     ),
 )
 
 
 def excluded(code: str, operation: str, case: Any, response: Any) -> Exclusion | None:
-    return next((e for e in EXCLUSIONS if e.code == code and e.operation == operation and e.applies(case, response)), None)
+    return next(
+        (e for e in EXCLUSIONS if e.code == code and fnmatchcase(operation, e.operation) and e.applies(case, response)),
+        None,
+    )
 
 
 #: Where the dropped failures are written, one JSON line each, for the test to report.
@@ -104,5 +113,5 @@ def filter_failure(context: Any, failure: Any, case: Any, response: Any) -> bool
     exclusion = excluded(failure.code, case.operation.label, case, response)
     if exclusion is not None and (log := os.environ.get(LOG_ENV)):
         with open(log, "a", encoding="utf-8") as fh:
-            fh.write(json.dumps({"code": exclusion.code, "operation": exclusion.operation, "status": response.status_code}) + "\n")
+            fh.write(json.dumps({"code": exclusion.code, "operation": case.operation.label, "status": response.status_code}) + "\n")
     return exclusion is None
