@@ -37,7 +37,8 @@ from registry.api import zerocopy
 from registry.api.deps import require_read
 from registry.api.errors import error_body, install_error_handlers
 from registry.api.limits import BodyLimitMiddleware, HeaderLimitMiddleware
-from registry.api.routes import COMMON_ERRORS, build_api_router, responses
+from registry.api.responses import COMMON_ERRORS, responses
+from registry.api.routes import build_api_router
 from registry.api.routes.health import router as health_router
 from registry.catalog_cache import GenerationReader, ListCacheMiddleware, PageCache
 from registry.db import Database

@@ -156,3 +156,66 @@ def test_adapter_libraries_are_bounded_above() -> None:
     for name in ("uvicorn", "h11"):
         spec = re.search(rf'"{name}(\[[a-z]+\])?([^"]*)"', text)
         assert spec and "<" in spec.group(2), f"{name} needs an upper bound in pyproject.toml"
+
+
+def _module_graph() -> dict[str, set[str]]:
+    """Module -> the project modules it imports, at any depth of the file (lazy imports count too)."""
+    def name_of(path: Path) -> str:
+        parts = list(path.relative_to(REPO).with_suffix("").parts)
+        return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+    modules = {name_of(p): p for pkg in PACKAGES for p in (REPO / pkg).rglob("*.py")}
+
+    def resolve(name: str) -> str | None:
+        while name and name not in modules:
+            name = name.rpartition(".")[0]
+        return name or None
+
+    graph: dict[str, set[str]] = {}
+    for me, path in modules.items():
+        package = me if path.name == "__init__.py" else me.rpartition(".")[0]
+        targets: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                targets |= {t for a in node.names if (t := resolve(a.name))}
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    up = package.split(".")[: len(package.split(".")) - node.level + 1]
+                    base = ".".join(up + ([node.module] if node.module else []))
+                targets |= {t for a in node.names if (t := resolve(f"{base}.{a.name}") or resolve(base))}
+        graph[me] = targets - {me}
+    return graph
+
+
+def test_no_import_cycles() -> None:
+    """Data flows one way between modules: no two import each other, directly or around a loop."""
+    graph = _module_graph()
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    cycles: list[list[str]] = []
+
+    def visit(v: str) -> None:  # Tarjan's strongly connected components
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in graph.get(v, ()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                cycles.append(sorted(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    assert not cycles, f"import cycles: {cycles}"

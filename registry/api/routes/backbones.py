@@ -8,7 +8,7 @@ from fastapi import APIRouter, Path, Query, Response, status
 
 from registry import crud
 from registry.api.deps import AdminDep, ReadDep, SessionDep, SessionReleasingRoute, WriteDep, WriteSessionDep
-from registry.api.routes import JSON_BODY_ERRORS, STORAGE_FULL, CursorQuery, responses
+from registry.api.responses import JSON_BODY_ERRORS, STORAGE_FULL, CursorQuery, responses
 from registry.schemas import SHA256_PATTERN, BackboneBudgetUpdate, BackboneCreate, BackboneList, BackbonePublic
 
 router = APIRouter(prefix="/backbones", tags=["backbones"], route_class=SessionReleasingRoute)

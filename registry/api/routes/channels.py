@@ -29,7 +29,7 @@ from starlette.concurrency import run_in_threadpool
 from manager.signing import Signature
 from registry import crud
 from registry.api.deps import AdminDep, DatabaseDep, ReadDep, SessionDep, SessionReleasingRoute
-from registry.api.routes import JSON_BODY_ERRORS, STORAGE_FULL, CursorQuery, responses
+from registry.api.responses import JSON_BODY_ERRORS, STORAGE_FULL, CursorQuery, responses
 from registry.catalog_cache import etag_matches
 from registry.channel_watch import MAX_WAIT_SECONDS, ChannelWatchHub
 from registry.channels import GatePolicy, GateReport

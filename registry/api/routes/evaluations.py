@@ -10,7 +10,7 @@ from sqlalchemy.exc import IntegrityError
 
 from registry import crud
 from registry.api.deps import ReadDep, SessionDep, SessionReleasingRoute, WriteDep, WriteSessionDep
-from registry.api.routes import JSON_BODY_ERRORS, STORAGE_FULL, CursorQuery, responses
+from registry.api.responses import JSON_BODY_ERRORS, STORAGE_FULL, CursorQuery, responses
 from registry.schemas import EvaluationCreate, EvaluationList, EvaluationPublic
 
 router = APIRouter(prefix="/experts/{expert_id}/evaluations", tags=["evaluations"], route_class=SessionReleasingRoute)

@@ -27,7 +27,7 @@ from registry.api.deps import (
     WriteSessionDep,
 )
 from registry.api.multipart import receive_upload
-from registry.api.routes import STORAGE_FULL, CursorQuery, responses
+from registry.api.responses import STORAGE_FULL, CursorQuery, responses
 from registry.api.zerocopy import FileRangeResponse
 from registry.catalog_cache import SCOPE_KEY, Page, PageCache, etag_matches, list_headers, read_generation
 from registry.db import Database

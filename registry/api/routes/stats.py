@@ -6,7 +6,7 @@ from fastapi import APIRouter
 
 from registry import crud
 from registry.api.deps import ReadDep, SessionDep, SessionReleasingRoute, SettingsDep
-from registry.api.routes import responses
+from registry.api.responses import responses
 from registry.schemas import BackboneStats, StatsPublic
 
 router = APIRouter(tags=["stats"], route_class=SessionReleasingRoute)

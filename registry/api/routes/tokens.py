@@ -13,7 +13,7 @@ from fastapi import APIRouter, Path, status
 
 from registry import crud
 from registry.api.deps import AdminDep, SessionDep, SessionReleasingRoute, WriteSessionDep
-from registry.api.routes import JSON_BODY_ERRORS, STORAGE_FULL, responses
+from registry.api.responses import JSON_BODY_ERRORS, STORAGE_FULL, responses
 from registry.schemas import NAME_RE, TokenCreate, TokenCreated, TokenList, TokenPublic
 
 router = APIRouter(prefix="/tokens", tags=["tokens"], route_class=SessionReleasingRoute)
