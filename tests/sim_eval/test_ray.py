@@ -396,7 +396,7 @@ def test_sim_eval_and_local_runs_never_import_ray(trained: Trained) -> None:
         "import sys, sim_eval, sim_eval.cli, sim_eval.jobs, sim_eval.ray_pool\n"
         "from sim_eval.jobs import evaluate_checkpoint\n"
         f"evaluate_checkpoint({str(trained.base)!r}, tasks=[{TASKS[0]!r}], episodes=1, workers=0)\n"
-        "sim_eval.cli.build_parser()\n"
+        "assert sim_eval.cli.main([\"run\", \"--help\"]) == 0\n"
         "assert 'ray' not in sys.modules, 'ray was imported'\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO, timeout=120)
