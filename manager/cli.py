@@ -261,7 +261,7 @@ def expert_command(common: Common, query: str, backbone: str | None, pin: bool, 
 @common_options
 def sync_command(common: Common, backbone: str, channel: str | None, watch: bool, budget_size: str | None, pin: bool,
                  dry_run: bool, limit_rate: int | None) -> int:
-    from manager.cache import select_for_budget
+    from manager.selection import select_for_budget
 
     if channel is not None or watch:
         return _sync_channel(common, backbone, channel, watch=watch, pin=pin, limit_rate=limit_rate,

@@ -11,7 +11,7 @@ and the robot's registry client, cache and router, in the paper's order:
 2. **Route** the instruction (:class:`manager.router.InstructionRouter`, rebuilt only when
    the catalog's set of instructions changes; catalog embeddings come from the cache).
 3. **Pick** the expert of the matched task: skip yanked ones, best latest evaluation
-   success rate, then the newest (:func:`manager.cache.expert_rank_key`, the rule
+   success rate, then the newest (:func:`manager.selection.expert_rank_key`, the rule
    ``coral-pull sync`` uses). Offline, the best one *in the cache* is used.
 4. **Fetch** it if missing (resumable, sha256-verified download into the cache), check
    the cached blob (size, and sha256 when in doubt), and mark it active for this process
@@ -41,7 +41,7 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from manager import constants
-from manager.cache import ExpertCache, FetchResult, expert_rank_key
+from manager.cache import ExpertCache, FetchResult
 from manager.client import RegistryClient
 from manager.errors import (
     BackboneMismatchError,
@@ -51,6 +51,7 @@ from manager.errors import (
     RegistryUnavailableError,
 )
 from manager.router import InstructionRouter, RouteResult
+from manager.selection import expert_rank_key
 from manager.signing import TrustedKeys, check_expert
 from manager.text import normalize_instruction
 from manager.types import Resolution

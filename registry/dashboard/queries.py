@@ -38,9 +38,9 @@ from sqlalchemy import (
 from sqlalchemy import inspect as sa_inspect
 from sqlalchemy.orm import Session, aliased
 
+from manager.selection import select_for_budget
 from registry import crud
 from registry.catalog_cache import read_generation
-from registry.dashboard import budget as budget_rule
 from registry.dashboard.charts import MAX_POINTS, EvalPoint, Step, bucket_edges, evaluation_chart, library_size_chart
 from registry.dashboard.views import (
     BackboneView,
@@ -245,7 +245,7 @@ def best_per_task(session: Session, *, backbone_hash: str, token: str | None = N
     if hit is not None:
         return hit
     candidates = whatif_candidates(session, backbone_hash=backbone_hash)
-    best = [dict(c) for c in budget_rule.select_for_budget(candidates, sum(int(c["size_bytes"]) for c in candidates) + 1)]
+    best = [dict(c) for c in select_for_budget(candidates, sum(int(c["size_bytes"]) for c in candidates) + 1)]
     with _BEST_LOCK:
         _BEST[key] = best
     return best
@@ -259,7 +259,7 @@ def what_if(session: Session, *, backbone_hash: str, budget_bytes: int, token: s
     """Which experts a robot with ``budget_bytes`` would keep, and the best ones that would not fit."""
     crud.get_backbone(session, hash=backbone_hash)
     everything = best_per_task(session, backbone_hash=backbone_hash, token=token)
-    chosen = budget_rule.select_for_budget(everything, budget_bytes)
+    chosen = select_for_budget(everything, budget_bytes)
     chosen_ids = {int(c["id"]) for c in chosen}
     left_out = [c for c in everything if int(c["id"]) not in chosen_ids]
     shown = [int(c["id"]) for c in (*chosen[:WHATIF_SHOWN], *left_out[:WHATIF_SHOWN])]

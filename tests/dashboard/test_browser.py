@@ -13,7 +13,7 @@ from typing import Any
 import httpx
 import pytest
 
-from registry.dashboard.budget import select_for_budget
+from manager.selection import select_for_budget
 from tests.dashboard.conftest import Seeded, screenshot
 
 pytestmark = pytest.mark.browser

@@ -17,7 +17,7 @@ from typing import Any
 import httpx
 import pytest
 
-from registry.dashboard.budget import select_for_budget
+from manager.selection import select_for_budget
 from tests.dashboard.conftest import DEFAULT_BUDGET, Seeded
 from tests.dashboard.htmlq import Page
 from tests.support.factories import fake_backbone_hash, make_expert_file

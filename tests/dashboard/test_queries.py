@@ -16,8 +16,9 @@ from typing import Any
 import pytest
 from sqlalchemy import insert
 
+from manager.selection import select_for_budget
 from registry import migrate
-from registry.dashboard import budget, queries
+from registry.dashboard import queries
 from registry.dashboard.charts import steps_from_uploads
 from registry.dashboard.views import TableState
 from registry.db import Database
@@ -118,8 +119,8 @@ def test_what_if_candidates_choose_what_the_api_shape_chooses(db: Database) -> N
             for row in session.query(Expert).filter(Expert.backbone_hash == BB, Expert.yanked.is_(False))
         ]
         for budget_bytes in (0, 50_000, 400_000, 2_000_000, 10**9):
-            expected = [e["id"] for e in budget.select_for_budget(api, budget_bytes)]
-            assert [c["id"] for c in budget.select_for_budget(candidates, budget_bytes)] == expected, budget_bytes
+            expected = [e["id"] for e in select_for_budget(api, budget_bytes)]
+            assert [c["id"] for c in select_for_budget(candidates, budget_bytes)] == expected, budget_bytes
             # The page's answer (from the cached per-task bests) is the rule on the full list.
             assert list(queries.what_if(session, backbone_hash=BB, budget_bytes=budget_bytes).selected_ids) == expected
         w = queries.what_if(session, backbone_hash=BB, budget_bytes=400_000)

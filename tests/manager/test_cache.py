@@ -12,9 +12,10 @@ from pathlib import Path
 
 import pytest
 
-from manager.cache import ExpertCache, select_for_budget
+from manager.cache import ExpertCache
 from manager.errors import CacheBudgetError, CacheError, IntegrityError, NotFoundError
 from manager.format import sha256_file
+from manager.selection import select_for_budget
 from tests.support.server import REPO, base_env
 
 
@@ -223,13 +224,3 @@ def test_select_for_budget_rule() -> None:
     # 500 does not fit in 300: it is skipped and smaller ones behind it still go in
     assert [e["id"] for e in select_for_budget(experts, 300)] == [3, 7, 4]
     assert select_for_budget(experts, 0) == []
-
-
-def test_select_for_budget_agrees_with_the_dashboard_reference() -> None:
-    ref = pytest.importorskip("registry.dashboard.budget")
-    experts = [_expert(i, f"task {i % 7}", None if i % 5 == 0 else (i * 37 % 100) / 100, 10 + (i * 13) % 90,
-                       f"2024-01-{1 + i % 28:02d}T00:00:00Z", yanked=i % 11 == 0) for i in range(1, 60)]
-    for budget in (0, 50, 200, 400, 10_000):
-        ours = [e["id"] for e in select_for_budget(experts, budget)]
-        theirs = [e["id"] for e in ref.select_for_budget_reference(experts, budget)]
-        assert ours == theirs

@@ -25,9 +25,10 @@ from typing import Any
 import httpx
 import pytest
 
-from manager.cache import ExpertCache, select_for_budget
+from manager.cache import ExpertCache
 from manager.cli import main
 from manager.client import RegistryClient
+from manager.selection import select_for_budget
 from tests.support.factories import fake_backbone_hash, make_expert_file
 from tests.support.server import REPO, LiveRegistry, base_env
 

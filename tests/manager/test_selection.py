@@ -1,9 +1,6 @@
-"""The what-if control chooses what ``coral-pull sync --budget`` chooses.
-
-The dashboard calls the robot side's ``manager.cache.select_for_budget`` when it
-exists; ``registry.dashboard.budget.select_for_budget_reference`` states the same
-rule on the registry side. These tests pin the rule on hand-made catalogs and,
-once both functions exist, check that they agree on many generated catalogs.
+"""The one selection rule (``manager.selection``): what ``coral-pull sync --budget`` keeps, and so
+what the dashboard's what-if control shows. Pinned on hand-made catalogs, then its invariants on
+many generated ones.
 """
 
 from __future__ import annotations
@@ -15,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from registry.dashboard import budget
+from manager.selection import select_for_budget
 
 T0 = datetime(2026, 1, 1, tzinfo=timezone.utc)
 
@@ -60,23 +57,13 @@ CATALOG = [
         (10_000, [3, 2, 6, 4]),
     ],
 )
-def test_reference_rule(budget_bytes: int, expected: list[int]) -> None:
-    assert ids(budget.select_for_budget_reference(CATALOG, budget_bytes)) == expected
+def test_rule(budget_bytes: int, expected: list[int]) -> None:
+    assert ids(select_for_budget(CATALOG, budget_bytes)) == expected
 
 
 def test_a_big_expert_that_does_not_fit_does_not_stop_smaller_ones() -> None:
     catalog = [expert(1, "a", 100, 0.9), expert(2, "b", 10, 0.5), expert(3, "c", 10, 0.4)]
-    assert ids(budget.select_for_budget_reference(catalog, 25)) == [2, 3]
-
-
-def test_the_dashboard_uses_the_robots_function_when_it_exists() -> None:
-    robot = budget.robot_selector()
-    if robot is None:
-        pytest.skip("manager.cache.select_for_budget is not there yet: the dashboard uses the reference rule")
-    from manager import cache
-
-    assert robot is cache.select_for_budget
-    assert ids(budget.select_for_budget(CATALOG, 120)) == ids(cache.select_for_budget(CATALOG, 120))
+    assert ids(select_for_budget(catalog, 25)) == [2, 3]
 
 
 _TASKS = ["put the bowl on the plate", "turn on the stove", "open the drawer", "put the mug in the microwave", "push the plate"]
@@ -94,16 +81,18 @@ _experts = st.lists(
 
 @settings(max_examples=300, deadline=None)
 @given(rows=_experts, budget_bytes=st.integers(0, 400))
-def test_reference_and_robot_rule_agree(rows: list[tuple[str, int, float | None, int, bool]], budget_bytes: int) -> None:
-    robot = budget.robot_selector()
-    if robot is None:
-        pytest.skip("manager.cache.select_for_budget is not there yet")
+def test_rule_invariants(rows: list[tuple[str, int, float | None, int, bool]], budget_bytes: int) -> None:
     catalog = [
         expert(i + 1, task, size, rate, minutes=minute, yanked=yanked and i % 4 == 0)
         for i, (task, size, rate, minute, yanked) in enumerate(rows)
     ]
-    assert ids(robot(catalog, budget_bytes)) == ids(budget.select_for_budget_reference(catalog, budget_bytes))
-    chosen = budget.select_for_budget_reference(catalog, budget_bytes)
+    chosen = select_for_budget(catalog, budget_bytes)
     assert sum(int(e["size_bytes"]) for e in chosen) <= budget_bytes
     tasks = [e["task_instruction"].lower().strip(".") for e in chosen]
     assert len(tasks) == len(set(tasks)), "at most one expert per task"
+
+
+def test_a_bad_created_at_ranks_as_oldest_instead_of_failing() -> None:
+    """One rule, so the robot and the dashboard cannot differ on a catalog row with a broken date."""
+    catalog = [expert(1, "a", 10, 0.5), {**expert(2, "a", 10, 0.5), "created_at": "not a date"}]
+    assert ids(select_for_budget(catalog, 100)) == [1]
