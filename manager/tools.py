@@ -3,13 +3,13 @@
 Both are click commands, registered under ``coral`` through the ``coral.commands``
 entry-point group (``pyproject.toml``); each returns its exit status. Neither needs the
 registry's server packages, so a robot without them runs them as
-``python -m manager.tools import ...`` (:func:`main`). ``--push`` talks HTTP (httpx) to
-``POST {registry}/api/v1/experts`` with parts ``file`` and ``metadata`` (JSON).
+``python -m manager.tools import ...`` (:func:`main`). ``--push`` uploads through
+:class:`manager.client.RegistryClient` (``POST {registry}/api/v1/experts``, parts ``file``
+and ``metadata``).
 """
 
 from __future__ import annotations
 
-import json
 import re
 import sys
 import warnings
@@ -20,18 +20,9 @@ from typing import Any
 import click
 
 from manager.cli_support import CONTEXT_SETTINGS, Command, Group, examples, run_cli
-from manager.errors import (
-    AuthenticationError,
-    ConfigError,
-    ConflictError,
-    CoralError,
-    NotFoundError,
-    PermissionDeniedError,
-    RegistryError,
-    RegistryUnavailableError,
-)
+from manager.errors import ConfigError, CoralError
 
-__all__ = ["backbone_hash_command", "import_command", "main", "push_expert"]
+__all__ = ["backbone_hash_command", "import_command", "main"]
 
 _HASH_RE = re.compile(r"^[0-9a-fA-F]{64}$")
 
@@ -143,57 +134,21 @@ def import_command(source: str, out: str | None, backbone: str | None, instructi
                           fix=f"Point at a folder with {CONFIG_NAME}, a library root (<suite>/<task_slug>/lora-<name>-step<N>/), "
                               "or a .safetensors expert.")
     if push:
-        from manager import constants
+        from manager.client import RegistryClient
+        from manager.format import parse_header
 
-        settings = constants.load()
-        url = (registry or settings.registry_url).rstrip("/")
-        token = token or settings.token
-        for path, meta in written:
-            declared = {k: v for k, v in {
-                "task_instruction": instruction, "backbone_hash": backbone, "name": name,
-                "tags": list(tag) or None, **meta,
-            }.items() if v}
-            body = push_expert(path, url, token=token, metadata=declared)
-            state = "uploaded" if body.get("_created", True) else "already there"
-            print(f"{state}: {path.name} -> expert {body.get('id')} sha256 {body.get('sha256')}")
+        with RegistryClient(registry, token) as client:
+            for file, meta in written:
+                declared = {k: v for k, v in {
+                    "task_instruction": instruction, "backbone_hash": backbone, "name": name,
+                    "tags": list(tag) or None, **meta,
+                }.items() if v}
+                header = parse_header(file).metadata
+                if "alpha" not in declared and "alpha" in header:
+                    declared["alpha"] = float(header["alpha"])
+                record, created = client.upload_expert(file, declared)
+                print(f"{'uploaded' if created else 'already there'}: {file.name} -> expert {record.get('id')} sha256 {record.get('sha256')}")
     return 0
-
-
-def push_expert(path: Path, registry_url: str, *, token: str | None, metadata: dict[str, Any], timeout: float = 600.0) -> dict[str, Any]:
-    """Upload one expert file; returns the registry's JSON (``_created`` False for a 200 "already there")."""
-    import httpx
-
-    from manager.format import parse_header
-
-    header = parse_header(path).metadata
-    declared = dict(metadata)
-    if "alpha" not in declared and "alpha" in header:
-        declared["alpha"] = float(header["alpha"])
-    headers = {"Authorization": f"Bearer {token}"} if token else {}
-    try:
-        with open(path, "rb") as fh:
-            res = httpx.post(
-                f"{registry_url}/api/v1/experts",
-                data={"metadata": json.dumps(declared)},
-                files={"file": (path.name, fh, "application/octet-stream")},
-                headers=headers,
-                timeout=httpx.Timeout(30.0, read=timeout, write=timeout),
-            )
-    except httpx.HTTPError as exc:
-        raise RegistryUnavailableError(f"could not reach the registry at {registry_url}: {exc}") from None
-    if res.status_code >= 400:
-        try:
-            body = res.json()
-            detail = f"{body.get('error')}: {body.get('detail')}"
-        except ValueError:
-            detail = res.text[:500]
-        cls: type[RegistryError] = {401: AuthenticationError, 403: PermissionDeniedError, 404: NotFoundError,
-                                    409: ConflictError}.get(res.status_code, RegistryError)
-        raise cls(f"uploading {path.name} failed: the registry answered {res.status_code} ({detail})",
-                  status_code=res.status_code, field="file")
-    body = dict(res.json())
-    body["_created"] = res.status_code == 201
-    return body
 
 
 def main(argv: Sequence[str] | None = None) -> int:

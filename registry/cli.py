@@ -46,7 +46,6 @@ from registry.fsck import fsck_command
 
 #: The entry-point group other packages add ``coral`` subcommands through.
 PLUGIN_GROUP = "coral.commands"
-DEFAULT_REGISTRY_URL = "http://127.0.0.1:8000"
 
 
 # =========================================================================== server-side commands
@@ -248,26 +247,8 @@ def gc_command(data_dir: Path | None, database_url: str | None, dry_run: bool, g
 
 
 # =========================================================================== HTTP clients
-def _client(registry: str | None, token: str | None) -> Any:
-    import httpx
-
-    url = (registry or os.environ.get("CORAL_REGISTRY_URL") or DEFAULT_REGISTRY_URL).rstrip("/")
-    token = token or os.environ.get("CORAL_TOKEN")
-    headers = {"Authorization": f"Bearer {token}"} if token else {}
-    timeout = httpx.Timeout(30.0, read=600.0, write=600.0)
-    return httpx.Client(base_url=url + "/api/v1", headers=headers, timeout=timeout)
-
-
-def _check(response: Any) -> Any:
-    if response.status_code >= 400:
-        try:
-            body = response.json()
-            message = f"{body.get('error')}: {body.get('detail')}"
-        except ValueError:
-            message = response.text[:500]
-        print(f"coral: the registry answered {response.status_code}: {message}", file=sys.stderr)
-        raise SystemExit(1)
-    return response.json()
+# Through manager.client.RegistryClient, as everything else that talks to the registry: the same settings
+# (--registry/--token, else CORAL_REGISTRY_URL/CORAL_TOKEN or CORAL_CONFIG), retries and error classes.
 
 
 @click.group("backbone", cls=Group, help="Backbones (client of the API).", epilog=examples(
@@ -290,11 +271,12 @@ def backbone_group() -> None:
 @click.option("--size-bytes", type=int, help="bytes of a full checkpoint")
 def backbone_register_command(registry: str | None, token: str | None, backbone_hash: str, name: str,
                               architecture: str | None, param_count: int | None, size_bytes: int | None) -> int:
-    body = {"hash": backbone_hash, "name": name, "architecture": architecture, "param_count": param_count, "size_bytes": size_bytes}
-    with _client(registry, token) as client:
-        res = client.post("/backbones", json={k: v for k, v in body.items() if v is not None})
-        data = _check(res)
-    print(f"{'registered' if res.status_code == 201 else 'already registered'}: {data['hash']} {data['name']}")
+    from manager.client import RegistryClient
+
+    with RegistryClient(registry, token) as client:
+        data, created = client.register_backbone(hash=backbone_hash, name=name, architecture=architecture,
+                                                 param_count=param_count, size_bytes=size_bytes)
+    print(f"{'registered' if created else 'already registered'}: {data['hash']} {data['name']}")
     return 0
 
 
@@ -322,15 +304,11 @@ def push_command(registry: str | None, token: str | None, file: str, instruction
             metadata[key] = value
     if tag:
         metadata["tags"] = list(tag)
-    with _client(registry, token) as client, open(path, "rb") as fh:
-        # httpx streams the file part from disk in chunks; it is never read whole.
-        res = client.post(
-            "/experts",
-            data={"metadata": json.dumps(metadata)},
-            files={"file": (path.name, fh, "application/octet-stream")},
-        )
-        data = _check(res)
-    state = "uploaded" if res.status_code == 201 else "already there"
+    from manager.client import RegistryClient
+
+    with RegistryClient(registry, token) as client:
+        data, created = client.upload_expert(path, metadata)  # streamed from disk, never read whole
+    state = "uploaded" if created else "already there"
     if as_json:
         print(json.dumps(data, indent=2))
     else:
@@ -354,18 +332,12 @@ def push_command(registry: str | None, token: str | None, file: str, instruction
 @click.option("--json", "as_json", is_flag=True, help="print the API's page as JSON")
 def ls_command(registry: str | None, token: str | None, instruction: str | None, backbone: str | None, q: str | None,
                tag: tuple[str, ...], include_yanked: bool, sort: str, limit: int, as_json: bool) -> int:
+    from manager.client import RegistryClient
     from manager.constants import format_size
 
-    params: list[tuple[str, Any]] = [("limit", limit), ("sort", sort)]
-    for key, value in (("instruction", instruction), ("backbone_hash", backbone), ("q", q)):
-        if value:
-            params.append((key, value))
-    for t in tag:
-        params.append(("tag", t))
-    if include_yanked:
-        params.append(("include_yanked", "true"))
-    with _client(registry, token) as client:
-        data = _check(client.get("/experts", params=params))
+    with RegistryClient(registry, token) as client:
+        data = client.list_experts_page(limit=limit, sort=sort, instruction=instruction or None, backbone_hash=backbone or None,
+                                        q=q or None, tag=list(tag) or None, include_yanked=include_yanked or None)
     if as_json:
         print(json.dumps(data, indent=2))
         return 0
