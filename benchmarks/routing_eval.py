@@ -155,6 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--errors", action="store_true", help="list every wrong or abstained row of our router")
     ap.add_argument("--split", default=None, help="only this split (e.g. dev): in --errors, and the only split evaluated")
     ap.add_argument("--holdout", action="store_true", help="only each domain's holdout split (measured before tuning and at the end)")
+    ap.add_argument("--dev", action="store_true", help="only each domain's dev splits (the ones tuning may look at)")
     ap.add_argument("--only-ours", action="store_true", help="evaluate our router only (quick dev iterations)")
     ap.add_argument("--sweep", action="store_true", help="grid of threshold x margin on the dev splits")
     ap.add_argument("--out", type=Path, default=RESULTS)
@@ -185,9 +186,11 @@ def main(argv: list[str] | None = None) -> int:
                                "torch_threads": torch.get_num_threads(), "domains": {}}
     summary: list[tuple[str, str, str, dict[str, Any]]] = []
     for dom in domains:
-        path, splits, _, holdout = DOMAINS[dom]
+        path, splits, dev_splits, holdout = DOMAINS[dom]
         data = load_data(path)
-        if args.holdout:
+        if args.dev:
+            splits = dev_splits
+        elif args.holdout:
             splits = (holdout,)
         elif args.split:
             splits = tuple(s for s in splits if s == args.split)

@@ -17,7 +17,7 @@ CORAL_OFFLINE          1: never touch the network                  0
 CORAL_TIMEOUT          seconds per HTTP request                    30
 CORAL_RETRIES          retries on connection errors and 5xx        4
 CORAL_EMBEDDING_MODEL  sentence-transformers model name or path    all-MiniLM-L6-v2 (packaged)
-CORAL_ROUTER_THRESHOLD cosine threshold of the embedding fallback  0.75
+CORAL_ROUTER_THRESHOLD cosine threshold of the embedding fallback  0.6
 CORAL_ROUTER_MARGIN    best minus runner-up must exceed this       0.03
 CORAL_NUM_THREADS      torch intra-op threads (0: leave as is)     0
 CORAL_TRUSTED_KEYS     team .pub files, comma-separated: only      none (unsigned ok)
@@ -160,7 +160,7 @@ def load() -> ManagerSettings:
         timeout=_float("CORAL_TIMEOUT", 30.0),
         retries=_int("CORAL_RETRIES", 4),
         embedding_model=os.environ.get("CORAL_EMBEDDING_MODEL") or None,
-        router_threshold=_float("CORAL_ROUTER_THRESHOLD", 0.75),
+        router_threshold=_float("CORAL_ROUTER_THRESHOLD", 0.6),
         router_margin=_float("CORAL_ROUTER_MARGIN", 0.03),
         num_threads=_int("CORAL_NUM_THREADS", 0),
         trusted_keys=_paths("CORAL_TRUSTED_KEYS"),

@@ -6,6 +6,7 @@ import math
 import re
 from collections import Counter
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 from manager.router.lexicon import Lexicon
 
@@ -15,6 +16,28 @@ _CLAUSE_JOINS = frozenset({"and", "then"})
 _SOURCE_WORDS = frozenset({"off", "out"})
 _PLACE_WORDS = frozenset({"on", "in", "into", "onto", "inside", "to", "at", "next", "beside", "near", "from", "under",
                           "behind", "over", "off", "out", "right", "left", "front"})
+
+
+@dataclass
+class QueryView:
+    """The query's words, computed once per route: units, goal clauses, particles said."""
+
+    bag: Counter[str]
+    clauses: list[Counter[str]]
+    particles: frozenset[str] = frozenset()
+    sequence: list[str] = field(default_factory=list)
+
+
+@dataclass
+class Alignment:
+    """The query's words in a candidate's terms, and the query words that fit none of its words."""
+
+    bag: Counter[str]
+    clauses: list[Counter[str]]
+    conflicts: list[str] = field(default_factory=list)
+    matched: list[tuple[str, str, str]] = field(default_factory=list)  # (query word, candidate word, how)
+    unsaid: list[str] = field(default_factory=list)  # candidate attributes the query must name and does not
+    swapped: bool = False  # the candidate's words, bound to other places
 
 
 def _stem(word: str) -> str:
@@ -105,7 +128,7 @@ class Analyzer:
             parts[-1].append(tok)
         return [b for b in (self.bag(" ".join(p)) for p in parts) if b]
 
-    def query_view(self, clause_normalized: str) -> tuple[Counter[str], list[Counter[str]]]:
+    def query_view(self, clause_normalized: str) -> QueryView:
         """The query's bag and clauses. "off"/"out" in a clause that another clause follows
         name where to pick from ("take the bowl off the stove and put it on the plate"), not
         a goal, so only a final "off"/"out" ("take both pots off the stove") counts."""
@@ -116,7 +139,11 @@ class Analyzer:
                 c = Counter({w: n for w, n in c.items() if w not in _SOURCE_WORDS})
                 clauses[k] = c
             bag.update(c)
-        return bag, [c for c in clauses if c]
+        return QueryView(bag, [c for c in clauses if c])
+
+    def align(self, view: QueryView, cbag: Counter[str], index: int, score: float = 1.0) -> Alignment:
+        """The lexicon's words are already canonical: the query is compared as it is."""
+        return Alignment(view.bag, view.clauses, self.contradictions(view.bag, cbag))
 
     @staticmethod
     def unsupported_clauses(qbag: Counter[str], c_clauses: list[Counter[str]], cbag: Counter[str]) -> list[Counter[str]]:

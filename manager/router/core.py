@@ -19,36 +19,41 @@ none: the base model is a safe answer, a *wrong* expert is the worst one. So:
 
 The discriminative check
 ------------------------
-Sentence embeddings blur exactly the words that tell LIBERO tasks apart: "pick up the
-black bowl next to the plate and place it on the plate" and "... next to the ramekin
-..." are 0.95 apart in cosine, and so is the out-of-catalog "... and place it on the
-stove". Cosine alone cannot separate "a paraphrase of A" from "a different task that
-shares A's words". The router therefore also compares *content words* (stop words and
-the neutral verbs put/place/pick up removed, light stemming, a small domain lexicon of
-synonyms and phrases, and typo correction against the catalog's vocabulary by one or two
-edits). For each candidate among the top ``top_k`` by cosine it checks:
+Sentence embeddings blur exactly the words that tell tasks apart: "pick up the black
+bowl next to the plate and place it on the plate" and "... next to the ramekin ..." are
+0.95 apart in cosine, and so is the out-of-catalog "... and place it on the stove";
+"push the red block to the left" is 0.74 from both "push the red cube ..." (the same
+task) and "push the red ball ..." (another). Cosine only retrieves candidates; the words
+decide. For each candidate among the top ``top_k`` within ``window`` of the best cosine:
 
-* **no contradiction**: every query word that is in the catalog's vocabulary (or is a
-  polarity/spatial word such as "off", "out", "left", "behind") must appear in the
-  candidate. "...on the stove" contradicts "...on the plate".
-* **coverage**: at least ``min_coverage`` of the candidate's content words (counted with
-  multiplicity) appear in the query. "pick up the book and place it on the shelf" covers
-  one word of four of the caddy task.
-* **discrimination**: against every other plausible candidate (one that passes the two
-  checks above and is within ``window`` of the best cosine), the query supports at least
-  one of the words that candidate lacks. "beside the plate ... on the plate" supports
-  "plate" twice, which "next to the ramekin ... on the plate" cannot explain.
+* **alignment** (:mod:`manager.router.alignment`): every content word of the query must
+  match one of the candidate's (same word after inflection, misspelt, a compound written
+  as one or two words, or a WordNet synonym/hypernym/hyponym the catalog does not
+  contrast). A query word that matches nothing is a contradiction: an object, colour,
+  size, direction or verb the candidate lacks, also when the catalog never uses it
+  ("pick up the *red* bowl" is not "put the bowl on the plate"). Function words and
+  prepositions are general English (:mod:`manager.router.english`); nothing is written
+  per domain.
+* **coverage**: at least ``min_coverage`` of the candidate's content words (weighted by
+  rarity in the catalog; prepositions and numbers lightly) are named.
+* **binding**: goal clauses keep their objects and places ("the white mug on the right
+  plate and the yellow and white mug on the left plate" is the catalog's task with the
+  plates swapped; "the large box in the small box" its objects swapped), and every goal
+  clause of the candidate is named by a word other than its verb.
+* **discrimination**: against every other plausible candidate, the query supports at
+  least one of the words that candidate lacks.
 
 Surviving candidates are then subject to the cosine threshold and margin as usual (the
 margin is measured between survivors: a competitor ruled out by its words cannot make
-the answer ambiguous). ``benchmarks/routing_eval.py`` measures the router with and
-without this check, against the reference ``difflib`` router (``benchmarks/difflib_router.py``).
+the answer ambiguous). ``benchmarks/routing_eval.py`` measures the router on four
+domains, with and without this check, against plain MiniLM cosine and the reference
+``difflib`` router (``benchmarks/difflib_router.py``).
 
-Why a lexicon and not word embeddings: MiniLM's similarity of single words does not
-separate synonyms from antonyms (measured: put/place 0.39, top/bottom 0.69, stove/oven
-0.68, open/close 0.60), so "supported by embedding similarity" would accept exactly the
-near-misses the check exists to catch. The lexicon is small, domain-specific, and
-replaceable (``lexicon=`` option).
+Why WordNet and not word embeddings: measured on 100 word pairs from the four domains,
+neither MiniLM nor all-mpnet-base-v2 separates synonyms from co-hyponyms (mean cosine
+0.54 vs 0.49 and 0.54 vs 0.53: cube/block 0.31, green/red 0.70, one/two 0.78), and
+mpnet's query embedding costs about 20 times MiniLM's. ``lexicon=Lexicon()`` restores the
+word lists written for LIBERO (:mod:`manager.router.lexicon`; tuned with threshold 0.75).
 """
 
 from __future__ import annotations
@@ -64,7 +69,8 @@ import numpy as np
 
 from manager import constants
 from manager.errors import ConfigError
-from manager.router.analyzer import CLAUSE_PUNCT, Analyzer
+from manager.router.alignment import AlignmentAnalyzer
+from manager.router.analyzer import CLAUSE_PUNCT, Alignment, Analyzer
 from manager.router.embeddings import EmbeddingStore
 from manager.router.encoder import Encoder, get_encoder
 from manager.router.lexicon import Lexicon
@@ -81,7 +87,9 @@ class InstructionRouter:
     - ``threshold`` / ``margin``: cosine threshold and best-minus-runner-up margin
       (defaults ``CORAL_ROUTER_THRESHOLD`` / ``CORAL_ROUTER_MARGIN``).
     - ``discriminative``: the word-level check described in the module docstring
-      (default on); ``min_coverage``, ``window``, ``top_k`` and ``lexicon`` tune it.
+      (default on); ``min_coverage``, ``window``, ``top_k`` tune it; ``lexicon`` replaces
+      the general check with word lists (``Lexicon()``: LIBERO's); ``wordnet_senses``
+      limits WordNet to each word's first senses (0: all).
     - ``embedding``: ``False`` gives an exact-only router that never loads a model;
       ``lazy=True`` loads it at the first query that is not an exact match.
     - ``model`` (name or folder, default ``CORAL_EMBEDDING_MODEL`` or packaged MiniLM)
@@ -110,6 +118,7 @@ class InstructionRouter:
         encoder: Encoder | None = None,
         cache_dir: str | os.PathLike[str] | bool | None = None,
         lexicon: Lexicon | None = None,
+        wordnet_senses: int = 0,
     ) -> None:
         settings = constants.load()
         self.threshold = float(settings.router_threshold if threshold is None else threshold)
@@ -122,8 +131,10 @@ class InstructionRouter:
         self.min_coverage = float(min_coverage)
         self.window = float(window)
         self.top_k = max(2, int(top_k))
-        self.lexicon = lexicon or Lexicon()
-        self._analyzer = Analyzer(self.lexicon)
+        # The default word check knows general English and WordNet, nothing of one domain;
+        # a Lexicon (e.g. ``Lexicon()``, written for LIBERO) replaces it with word lists.
+        self.lexicon = lexicon
+        self._analyzer: Analyzer | AlignmentAnalyzer = Analyzer(lexicon) if lexicon is not None else AlignmentAnalyzer(senses=wordnet_senses)
 
         # Catalog: first spelling of each normalized instruction wins (duplicates are
         # several experts for one task, which the resolver sorts out).
@@ -138,9 +149,10 @@ class InstructionRouter:
             self.instructions.append(inst)
             self._normalized.append(norm)
         self.spell_correct = spell_correct
-        self._bags = [self._analyzer.bag(n) for n in self._normalized]
-        self._clauses = [self._analyzer.clauses(n) for n in self._normalized]
-        self._analyzer.set_catalog(self._normalized, self._bags)
+        # The catalog's words are analysed with the embeddings (the first non-exact query
+        # of a lazy router): exact routing never loads WordNet either.
+        self._bags: list[Counter[str]] = []
+        self._clauses: list[list[Counter[str]]] = []
 
         self.encoder: Encoder | None = None
         self.matrix: np.ndarray | None = None
@@ -166,6 +178,7 @@ class InstructionRouter:
             return True
         if not self._embedding or not self.instructions:
             return False
+        self._ensure_words()
         if self.encoder is None:
             self.encoder = get_encoder(self._model)
         self.matrix = self._catalog_matrix(self._cache_dir)
@@ -176,6 +189,12 @@ class InstructionRouter:
         except ImportError:  # pragma: no cover - a custom encoder without torch
             self._tmatrix = None
         return True
+
+    def _ensure_words(self) -> None:
+        if (self.discriminative or self.spell_correct) and len(self._bags) != len(self._normalized):
+            self._bags = [self._analyzer.bag(n) for n in self._normalized]
+            self._clauses = [self._analyzer.clauses(n) for n in self._normalized]
+            self._analyzer.set_catalog(self._normalized, self._bags)
 
     def _scores(self, q: np.ndarray) -> np.ndarray:
         assert self.matrix is not None
@@ -284,28 +303,37 @@ class InstructionRouter:
 
     def explain(self, text: str) -> dict[str, Any]:
         """The word-level view of a query (bags, clauses, corrections), for debugging routes."""
+        self._ensure_words()
         norm = normalize_instruction(text)
         fixed, fixes = self._analyzer.correct(norm)
         clause_in, _ = self._analyzer.correct(normalize_instruction(CLAUSE_PUNCT.sub(" then ", text)))
-        bag, clauses = self._analyzer.query_view(clause_in)
-        return {"normalized": norm, "corrected": fixed, "fixes": fixes, "bag": dict(bag), "clauses": [dict(c) for c in clauses]}
+        view = self._analyzer.query_view(clause_in)
+        return {"normalized": norm, "corrected": fixed, "fixes": fixes, "bag": dict(view.bag), "clauses": [dict(c) for c in view.clauses]}
 
-    def _check(self, i: int, qbag: Counter[str], qclauses: list[Counter[str]]) -> str | None:
+    def _check(self, i: int, al: Alignment) -> str | None:
         """Why candidate ``i`` cannot be what the query asks for, or None."""
         an = self._analyzer
         cand = self.instructions[i]
-        conflict = an.contradictions(qbag, self._bags[i])
-        if conflict:
-            return f"the query says {', '.join(repr(w) for w in conflict)}, which {cand!r} does not"
+        if al.conflicts:
+            return f"the query says {', '.join(repr(w) for w in al.conflicts)}, which {cand!r} does not"
+        if al.unsaid:
+            return (f"the query does not say {', '.join(repr(w) for w in al.unsaid)}, which {cand!r} uses to tell "
+                    f"its object apart from another task's")
+        if al.swapped:
+            return f"the query puts {cand!r}'s objects in each other's places"
+        qbag = al.bag
         cov = an.coverage(qbag, self._bags[i])
         if cov < self.min_coverage:
             missing = sorted(w for w, n in self._bags[i].items() if qbag[w] < n)
             return (f"the query names only {cov:.0%} of {cand!r} (weighted by rarity; below {self.min_coverage:.0%}; "
                     f"missing {', '.join(repr(w) for w in missing)})")
-        wrong = an.misbound(qclauses, self._clauses[i], qbag, self._bags[i])
+        wrong = Analyzer.misbound(al.clauses, self._clauses[i], qbag, self._bags[i])
         if wrong:
             return f"the query pairs {', '.join(repr(w) for w in wrong)} with other objects or places than {cand!r} does"
-        silent = an.unsupported_clauses(qbag, self._clauses[i], self._bags[i])
+        if isinstance(an, AlignmentAnalyzer):
+            silent = an.unsupported_clauses(i, qbag, self._bags[i])
+        else:
+            silent = Analyzer.unsupported_clauses(qbag, self._clauses[i], self._bags[i])
         if silent:
             words = ", ".join(" ".join(sorted(c)) for c in silent)
             return f"the query says nothing of the goal {words!r} of {cand!r}"
@@ -313,15 +341,17 @@ class InstructionRouter:
 
     def _route_discriminative(self, norm: str, clause_in: str, order: list[int], scores: np.ndarray, note: str) -> RouteResult:
         an = self._analyzer
-        qbag, qclauses = an.query_view(clause_in)
+        view = an.query_view(clause_in)
         best_s = float(scores[order[0]])
         verdicts: dict[int, str] = {}
+        aligned: dict[int, Alignment] = {}
         plausible: list[int] = []
         for i in order:
             s = float(scores[i])
             if s < self.threshold or s < best_s - self.window:
                 break
-            why = self._check(i, qbag, qclauses)
+            aligned[i] = al = an.align(view, self._bags[i], i, s)
+            why = self._check(i, al)
             if why is None:
                 plausible.append(i)
             else:
@@ -331,6 +361,7 @@ class InstructionRouter:
         survivors: list[int] = []
         for i in plausible:
             rival = None
+            qbag = aligned[i].bag
             for j in plausible:
                 if j == i:
                     continue
@@ -366,6 +397,9 @@ class InstructionRouter:
             runner = next((i for i in order if i != win), None)
         runner_s = float(scores[runner]) if runner is not None else None
         why = f"embedding match, cosine {win_s:.3f}; the words agree"
+        pairs = [f"{u!r}={v!r} ({how})" for u, v, how in aligned[win].matched]
+        if pairs:
+            why += " (" + ", ".join(pairs) + ")"
         if win != first:
             why += f" (higher cosine {self.instructions[first]!r} {best_s:.3f} ruled out: {verdicts.get(first, '')})"
         return self._match(norm, win, win_s, runner, runner_s, why + note)

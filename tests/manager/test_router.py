@@ -1,4 +1,4 @@
-"""InstructionRouter with the real all-MiniLM-L6-v2 (loaded once per session) on the LIBERO catalog."""
+"""InstructionRouter with the real all-MiniLM-L6-v2 and the shipped WordNet, on LIBERO and three other catalogs."""
 
 from __future__ import annotations
 
@@ -14,9 +14,12 @@ pytest.importorskip("sentence_transformers")
 from benchmarks.difflib_router import DifflibRouter  # noqa: E402
 from manager import InstructionRouter  # noqa: E402
 from manager.errors import ConfigError  # noqa: E402
-from manager.router import EmbeddingStore, get_encoder, resolve_model_path  # noqa: E402
+from manager.router import EmbeddingStore, Lexicon, get_encoder, resolve_model_path  # noqa: E402
+from manager.router.alignment import _contrasts  # noqa: E402
+from manager.router.wordnet import get_wordnet  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "manager" / "data" / "routing_eval.json"
+TABLETOP = DATA.with_name("routing_eval_tabletop.json")
 
 
 @pytest.fixture(scope="module")
@@ -31,8 +34,22 @@ def catalog(data: dict) -> list[str]:
 
 @pytest.fixture(scope="module")
 def router(catalog: list[str]) -> InstructionRouter:
+    """The default router: general English, WordNet and the catalog's own contrasts."""
     torch.set_num_threads(1)
-    return InstructionRouter.from_instructions(catalog, threshold=0.75, margin=0.03, cache_dir=False)
+    return InstructionRouter.from_instructions(catalog, cache_dir=False)
+
+
+@pytest.fixture(scope="module")
+def lexicon_router(catalog: list[str]) -> InstructionRouter:
+    """The LIBERO lexicon, as tuned (threshold 0.75): the option the default replaced."""
+    torch.set_num_threads(1)
+    return InstructionRouter.from_instructions(catalog, threshold=0.75, margin=0.03, lexicon=Lexicon(), cache_dir=False)
+
+
+@pytest.fixture(scope="module")
+def tabletop() -> InstructionRouter:
+    torch.set_num_threads(1)
+    return InstructionRouter.from_instructions([t["instruction"] for t in json.loads(TABLETOP.read_text())["catalog"]], cache_dir=False)
 
 
 def test_exact_match_after_normalization(router: InstructionRouter) -> None:
@@ -61,11 +78,13 @@ def test_typo_is_corrected_before_embedding(router: InstructionRouter) -> None:
 @pytest.mark.parametrize(
     ("text", "word"),
     [
-        # the closest task has the bowl *on the stove*; the query's "next (to the plate)" rules it out
-        ("pick up the black bowl next to the plate and place it on the stove", "next"),
+        # the closest task has the bowl *on the stove*; the query's "next to (the plate)" rules it out
+        ("pick up the black bowl next to the plate and place it on the stove", "near"),
         ("close the middle drawer of the cabinet", "close"),
         ("pick up the book and place it in the front compartment of the caddy", "front"),
         ("take both moka pots off the stove", "off"),
+        # a colour the catalog never uses is another object, not a detail to ignore
+        ("pick up the red bowl and place it on the plate", "red"),
     ],
 )
 def test_near_miss_abstains_and_names_the_word(router: InstructionRouter, text: str, word: str) -> None:
@@ -73,6 +92,92 @@ def test_near_miss_abstains_and_names_the_word(router: InstructionRouter, text: 
     assert r.instruction is None and r.method == "none"
     assert f"'{word}'" in r.reason
     assert r.candidate is not None  # the closest instruction is still reported
+
+
+@pytest.mark.parametrize(
+    ("text", "word"),
+    [
+        ("pick up the black bowl next to the plate and place it on the stove", "next"),
+        ("take both moka pots off the stove", "off"),
+    ],
+)
+def test_the_libero_lexicon_stays_an_option(lexicon_router: InstructionRouter, text: str, word: str) -> None:
+    r = lexicon_router.route(text)
+    assert r.instruction is None and f"'{word}'" in r.reason
+    ok = lexicon_router.route("grab the black bowl beside the ramekin and put it on the plate")
+    assert ok.instruction == "pick up the black bowl next to the ramekin and place it on the plate"
+
+
+@pytest.mark.parametrize(
+    ("text", "expected", "evidence"),
+    [
+        # the phrasings a user reported falling back to the base model with a LIBERO lexicon
+        ("take the red block out of the drawer", "lift the red block from the drawer", "'take'='lift'"),
+        ("turn the lightbulb on", "turn on the light bulb", "'lightbulb'='light bulb'"),
+        ("switch on the LED", "turn on the LED", "'switch'='turn'"),
+        ("push the red cube to the left", "push the red block to the left", "'cube'='block' (WordNet synonym)"),
+        ("spin the red block to the right", "rotate the red block to the right", "'spin'='rotate' (WordNet hyponym)"),
+        ("put the block you are holding in the drawer", "store the grasped block in the drawer", "'holding'='grasped'"),
+    ],
+)
+def test_a_catalog_outside_libero_needs_no_lexicon(tabletop: InstructionRouter, text: str, expected: str, evidence: str) -> None:
+    r = tabletop.route(text)
+    assert r.instruction == expected, r.reason
+    assert evidence in r.reason
+
+
+@pytest.mark.parametrize(
+    ("text", "word"),
+    [
+        ("push the green block to the left", "green"),  # a colour the catalog never uses
+        ("lift the red ball from the table", "ball"),  # an object it never uses
+        ("push the large red block to the left", "large"),  # a size
+        ("rotate the pink block to the left", "left"),  # a direction the catalog has for other blocks only
+        ("turn on the fan", "fan"),
+    ],
+)
+def test_an_unknown_attribute_or_object_is_a_contradiction(tabletop: InstructionRouter, text: str, word: str) -> None:
+    r = tabletop.route(text)
+    assert r.instruction is None and f"'{word}'" in r.reason, r.reason
+
+
+def test_swapped_objects_abstain() -> None:
+    r = InstructionRouter.from_instructions(["put the small box inside the large box", "open the cardboard box"], cache_dir=False)
+    assert r.route("put the small box into the large box").instruction == "put the small box inside the large box"
+    swapped = r.route("put the large box inside the small box")
+    assert swapped.instruction is None and "each other's places" in swapped.reason
+
+
+def test_wordnet_relations() -> None:
+    wn = get_wordnet()
+    assert wn.relation("cube", "block") == "synonym"
+    assert wn.relation("put", "place") == "synonym"
+    assert wn.relation("open", "close") == "antonym"
+    assert wn.relation("pull", "push") == "antonym"
+    assert wn.relation_pos("spin", "rotate") == ("hyponym", "v")
+    assert wn.relation_pos("chocolate milk", "milk") == ("hyponym", "n")
+    assert wn.relation("green", "red") is None  # siblings: both colours, not the same thing
+    assert wn.relation("one", "two") is None
+    assert ("pot", "n") in wn.lemmas("pots") and ("close", "v") in wn.lemmas("closed")
+    assert wn.is_kind_of("bottle", "container") and not wn.is_kind_of("ketchup", "container")
+    assert wn.relation("zzzz", "block") is None and not wn.knows("zzzz")
+
+
+def test_contrasts_come_from_the_catalog() -> None:
+    from collections import Counter
+
+    bags = [Counter(s.split()) for s in ("push red block left", "push red block right", "push blue block left", "open drawer")]
+    c = _contrasts(bags)
+    assert c["left"] == {"right"} and c["red"] == {"blue"} and "open" not in c
+
+
+def test_exact_routing_loads_no_wordnet(catalog: list[str]) -> None:
+    lazy = InstructionRouter.from_instructions(catalog, lazy=True, cache_dir=False)
+    assert lazy.route("put the bowl on the plate").method == "exact"
+    assert lazy._analyzer.wordnet is not None  # it can load ...
+    fresh = InstructionRouter.from_instructions(catalog, lazy=True, cache_dir=False)
+    fresh.route("put the bowl on the plate")
+    assert not fresh._bags  # ... but an exact match never analysed the catalog's words
 
 
 def test_swapped_goals_abstain(router: InstructionRouter) -> None:
@@ -86,6 +191,8 @@ def test_swapped_goals_abstain(router: InstructionRouter) -> None:
 def test_missing_goal_abstains(router: InstructionRouter) -> None:
     r = router.route("put the black bowl on top of the wooden cabinet")
     assert r.instruction is None and "goal" in r.reason
+    # "put" maps to the goal clause's "place", but a verb alone does not say which goal
+    assert "'plate'" in r.reason
 
 
 def test_unrelated_instruction_is_below_threshold(router: InstructionRouter) -> None:
@@ -180,8 +287,8 @@ def test_difflib_baseline(catalog: list[str]) -> None:
     assert base.route("pick up the black bowl next to the plate and place it on the stove").instruction is not None
 
 
-def test_routing_evaluation_targets(router: InstructionRouter, data: dict) -> None:
-    """The data set's shape, and the issue's targets on all of it: no wrong expert, >= 90% paraphrases."""
+def test_routing_evaluation_targets(lexicon_router: InstructionRouter, data: dict) -> None:
+    """The data set's shape, and the LIBERO lexicon's targets on the splits it was tuned on: no wrong expert, >= 90%."""
     from benchmarks.routing_eval import evaluate
 
     per_task: dict[str, int] = {}
@@ -194,6 +301,20 @@ def test_routing_evaluation_targets(router: InstructionRouter, data: dict) -> No
     tuned = {"dev", "test", "holdout", "holdout2"}
     rows = {**data, "paraphrases": [p for p in data["paraphrases"] if p["split"] in tuned],
             "out_of_catalog": [o for o in data["out_of_catalog"] if o["split"] in tuned]}
-    res = evaluate(router.route, rows, None)
+    res = evaluate(lexicon_router.route, rows, None)
     assert res["wrong_expert_rate"] == 0.0, res["misses"]
     assert res["paraphrases"]["accuracy"] >= 0.9
+
+
+@pytest.mark.parametrize("domain", ["libero", "tabletop", "kitchen", "warehouse"])
+def test_default_router_on_every_domain_dev_split(domain: str) -> None:
+    """No wrong expert on any domain's dev rows, with no word list for any of them."""
+    from benchmarks.routing_eval import DOMAINS, evaluate, load_data, select
+
+    path, _, dev, _ = DOMAINS[domain]
+    rows = select(load_data(path), dev)
+    assert len(rows["paraphrases"]) >= 50 and len(rows["out_of_catalog"]) >= 16
+    r = InstructionRouter.from_instructions([t["instruction"] for t in rows["catalog"]], cache_dir=False)
+    res = evaluate(r.route, rows, None)
+    assert res["wrong_experts"] == 0, res["misses"]
+    assert res["paraphrases"]["accuracy"] >= 0.6

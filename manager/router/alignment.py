@@ -1,0 +1,520 @@
+"""The default word check: align the query's content words with a candidate's, for any task list.
+
+No word list is written per domain. What the check knows:
+
+* **Closed-class English** (:mod:`manager.router.english`): function words are dropped,
+  prepositions folded to the relation they name ("into" is "in", "out of" is "off"),
+  number words and digits made one, "leftwards" read as "left".
+* **The catalog itself**: its vocabulary (a query word the catalog uses names *that*
+  catalog thing), rarity weights, and its *contrasts*: two catalog instructions that
+  differ in one word (red/blue in "push the red block ...", on/off in "turn on/off the
+  LED") say those words are different tasks, whatever a dictionary says of them.
+* **WordNet** (:mod:`manager.router.wordnet`): whether two words name the same thing
+  (a shared synset, or one directly a kind of the other: cube/block, lightbulb/light bulb,
+  raise/lift, fridge/refrigerator), or are antonyms (open/close).
+* **Spelling**: an unknown word one edit from exactly one catalog word is that word.
+
+Each content word of the query is matched with one of the candidate's: the same word
+(after inflection), the same word misspelt, a compound written in one or two words, or a
+WordNet synonym/hypernym/hyponym. A query word that matches nothing is a contradiction:
+the query names an object, attribute, place or action the candidate lacks ("the *large*
+red block", "the red *ball*", "the *green* block"), also when the catalog never uses that
+word. A query word the catalog uses elsewhere may only match a candidate word through a
+WordNet synonym that the catalog does not contrast with it. A hypernym that fits two
+contrasting catalog words ("the light" for "the light bulb" and "the LED") matches
+neither. The candidate's own words must be named (``min_coverage``, weighted by rarity).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Callable, Iterable, Sequence
+
+from manager.router import english
+from manager.router.analyzer import Alignment, QueryView, _osa_distance
+from manager.router.wordnet import WordNet, get_wordnet
+
+_RELATIONS = frozenset(english.RELATION_WORDS.values())
+_NUMBERS = frozenset(english.NUMBER_WORDS.values())
+_PLACE = _RELATIONS | {"front", "left", "right"}
+_JOIN = "\t"  # one query word standing for several candidate words ("lightbulb": "light", "bulb")
+
+
+class AlignmentAnalyzer:
+    """Word units of instructions and the query/candidate alignment (see the module docstring).
+
+    ``senses`` > 0 limits WordNet to each word's first senses; ``unseen_verbs`` lets an
+    unseen verb stand for the candidate's verb where the catalog never contrasts that verb
+    and nothing else differs (see :meth:`align`).
+    """
+
+    #: Relation and number units weigh this much of their rarity in coverage: "wrap the
+    #: pallet with plastic film" for "... in plastic film" says everything that matters.
+    LIGHT = 0.3
+
+    def __init__(self, *, wordnet: Callable[[], WordNet] | None = get_wordnet, senses: int = 0,
+                 unseen_verbs: bool = True, verb_cosine: float = 0.85) -> None:
+        self._wordnet_loader = wordnet
+        self._wn: WordNet | None = None
+        self.senses = senses
+        self.unseen_verbs = unseen_verbs
+        self.verb_cosine = verb_cosine
+        self.vocab: frozenset[str] = frozenset()
+        self.surface: frozenset[str] = frozenset()
+        self.idf: dict[str, float] = {}
+        self.contrasts: dict[str, frozenset[str]] = {}
+        self._unspaced: dict[str, str] = {}
+        self._particles: list[frozenset[str]] = []
+        self._sequences: list[list[str]] = []
+        self._postings: dict[str, list[int]] = {}
+        self._bags: list[Counter[str]] = []
+        self._clause_keys: list[list[Counter[str]]] = []
+        self._typo_cache: dict[str, str | None] = {}
+
+    # ------------------------------------------------------------------ words
+    @property
+    def wordnet(self) -> WordNet | None:
+        if self._wn is None and self._wordnet_loader is not None:
+            self._wn = self._wordnet_loader()
+        return self._wn
+
+    def _raw(self, normalized: str) -> list[str]:
+        toks = english.fold_phrases(normalized).split()
+        # "give the block a push": the noun after the article is the action, the verb is light.
+        if len(toks) > 2 and toks[0] in english.LIGHT_VERBS and any(t in ("a", "an") for t in toks[2:]):
+            toks = toks[1:]
+        return toks
+
+    @staticmethod
+    def _unit(tok: str) -> str | None:
+        if tok in english.FUNCTION_WORDS:
+            return None
+        if tok in english.RELATION_WORDS:
+            return english.RELATION_WORDS[tok]
+        tok = english.NUMBER_WORDS.get(tok, tok)
+        return english.direction(tok)
+
+    def tokens(self, normalized: str) -> list[str]:
+        return self._units(self._raw(normalized))
+
+    def _units(self, raw: list[str]) -> list[str]:
+        joined = self._join_raw(raw)
+        units: list[str] = []
+        for tok in joined:
+            u = tok if " " in tok else self._unit(tok)
+            if u is not None:
+                units.append(u)
+        return self._glue(units)
+
+    def _join_raw(self, toks: list[str]) -> list[str]:
+        """Adjacent words WordNet knows as one lemma become one unit ("light bulb", "trash can",
+        "pick up"), before function words are dropped ("can" is one in "could you")."""
+        wn = self.wordnet
+        if wn is None:
+            return toks
+        out: list[str] = []
+        i = 0
+        while i < len(toks):
+            a = toks[i]
+            if i + 1 < len(toks):
+                b = toks[i + 1]
+                if not (a in english.FUNCTION_WORDS or a in english.RELATION_WORDS or b in english.RELATION_WORDS
+                        or a.isdigit() or b.isdigit() or b in ("a", "an", "the")):
+                    spaced = f"{a} {b}"
+                    lemma = spaced if spaced in self.vocab else next((x for x, _ in wn.lemmas(spaced) if " " in x), None)
+                    if lemma is not None:
+                        out.append(lemma)
+                        i += 2
+                        continue
+            out.append(a)
+            i += 1
+        return out
+
+    def _glue(self, units: list[str]) -> list[str]:
+        """Two words the catalog writes as one ("window sill" for "windowsill"); plurals folded."""
+        out: list[str] = []
+        i = 0
+        while i < len(units):
+            a = units[i]
+            if i + 1 < len(units) and a not in _RELATIONS and units[i + 1] not in _RELATIONS:
+                glued = self._unspaced.get(a + units[i + 1])
+                if glued is not None:
+                    out.append(glued)
+                    i += 2
+                    continue
+            out.append(a if a in _RELATIONS or " " in a else _plural(a))
+            i += 1
+        return out
+
+    def bag(self, normalized: str) -> Counter[str]:
+        return Counter(self.tokens(normalized))
+
+    def clauses(self, normalized: str) -> list[Counter[str]]:
+        """Goal clauses: split at "and"/"then" once the clause has named a place."""
+        parts: list[list[str]] = [[]]
+        for tok in self._raw(normalized):
+            if tok in english.CLAUSE_JOINS and parts[-1] and any(self._unit(t) in _PLACE for t in parts[-1]):
+                parts.append([])
+                continue
+            parts[-1].append(tok)
+        return [b for b in (Counter(self._units(p)) for p in parts) if b]
+
+    @staticmethod
+    def particles(normalized: str) -> frozenset[str]:
+        return frozenset(t for t in normalized.split() if t in english.PARTICLES)
+
+    def query_view(self, clause_normalized: str) -> QueryView:
+        clauses = self.clauses(clause_normalized)
+        bag: Counter[str] = Counter()
+        for k, c in enumerate(clauses):
+            if k < len(clauses) - 1:
+                c = Counter({w: n for w, n in c.items() if w not in english.SOURCE_RELATIONS})
+                clauses[k] = c
+            bag.update(c)
+        return QueryView(bag, [c for c in clauses if c], self.particles(clause_normalized),
+                         self.tokens(clause_normalized.replace(" then ", " ")))
+
+    # ------------------------------------------------------------------ catalog
+    def set_catalog(self, normalized: Sequence[str], bags: Sequence[Counter[str]]) -> None:
+        vocab: set[str] = set()
+        df: Counter[str] = Counter()
+        for b in bags:
+            vocab.update(b)
+            df.update(set(b))
+        self.vocab = frozenset(vocab)
+        self.surface = frozenset(t for n in normalized for t in n.split())
+        self._unspaced = {w.replace(" ", ""): w for w in vocab}
+        self._postings = {}
+        for i, b in enumerate(bags):
+            for w in b:
+                self._postings.setdefault(w, []).append(i)
+        self._bags = list(bags)
+        n = max(1, len(bags))
+        self.idf = {w: math.log((n + 1) / (c + 0.5)) for w, c in df.items()}
+        self.contrasts = _contrasts(bags)
+        self._particles = [self.particles(x) for x in normalized]
+        self._sequences = [self.tokens(x) for x in normalized]
+        self._clause_keys = [self._keys(x) for x in normalized]
+        self._typo_cache.clear()
+
+    def _keys(self, normalized: str) -> list[Counter[str]]:
+        """Per goal clause, the words that say which goal it is: not its verb (a query's "put"
+        says nothing of *which* "place it on the plate") and not its relations, unless the
+        clause has nothing else ("and close it")."""
+        out: list[Counter[str]] = []
+        parts: list[list[str]] = [[]]
+        for tok in self._raw(normalized):
+            if tok in english.CLAUSE_JOINS and parts[-1] and any(self._unit(t) in _PLACE for t in parts[-1]):
+                parts.append([])
+                continue
+            parts[-1].append(tok)
+        for p in parts:
+            units = self._units(p)
+            keys = [u for u in units[1:] if u not in _RELATIONS]
+            if units:
+                out.append(Counter(keys or units))
+        return out
+
+    def unsupported_clauses(self, index: int, qbag: Counter[str], cbag: Counter[str]) -> list[Counter[str]]:
+        """Candidate goal clauses the query names no key word of (beyond what other clauses
+        explain): "put the black bowl on top of the wooden cabinet" names the source clause
+        of "pick up the black bowl on the wooden cabinet and place it on the plate", not its goal."""
+        clauses = self._clause_keys[index] if index < len(self._clause_keys) else []
+        if len(clauses) < 2:
+            return []
+        return [cc for cc in clauses if not any(qbag[w] > cbag[w] - k for w, k in cc.items())]
+
+    def weight(self, w: str) -> float:
+        base = self.idf.get(w, 1.0)
+        return base * self.LIGHT if w in _RELATIONS or w in _NUMBERS else base
+
+    # ------------------------------------------------------------------ spelling
+    def _known(self, tok: str) -> bool:
+        if tok in english.FUNCTION_WORDS or tok in english.RELATION_WORDS or tok in english.NUMBER_WORDS or tok in self.surface:
+            return True
+        if english.direction(tok) != tok or tok.isdigit():
+            return True
+        wn = self.wordnet
+        return wn is not None and wn.knows(tok)
+
+    def _correct_word(self, word: str) -> str | None:
+        if word in self._typo_cache:
+            return self._typo_cache[word]
+        result: str | None = None
+        if len(word) >= 3 and not word.isdigit():
+            limit = 1 if len(word) < 8 else 2
+            pool = self.surface if len(word) >= 4 else english.FUNCTION_WORDS
+            near = {v for v in pool if abs(len(v) - len(word)) <= limit and _osa_distance(word, v, limit) <= limit}
+            if len(near) == 1:
+                result = next(iter(near))
+        if len(self._typo_cache) > 10_000:
+            self._typo_cache.clear()
+        self._typo_cache[word] = result
+        return result
+
+    def correct(self, normalized: str) -> tuple[str, list[tuple[str, str]]]:
+        out, fixes = [], []
+        for tok in normalized.split():
+            if not self._known(tok):
+                fixed = self._correct_word(tok)
+                if fixed is not None:
+                    fixes.append((tok, fixed))
+                    tok = fixed
+            out.append(tok)
+        return " ".join(out), fixes
+
+    # ------------------------------------------------------------------ alignment
+    def _same(self, u: str, v: str, cbag: Counter[str] | None = None) -> str | None:
+        """How query unit ``u`` can be candidate unit ``v``, or None."""
+        if u == v:
+            return "same word"
+        if u.replace(" ", "") == v.replace(" ", ""):
+            return "compound"
+        if u in _RELATIONS or v in _RELATIONS or v in self.contrasts.get(u, ()):  # the catalog tells them apart
+            return None
+        wn = self.wordnet
+        catalog_word = u in self.vocab
+        if wn is not None:
+            lu = {lemma for lemma, _ in wn.lemmas(u)}
+            if lu and lu & {lemma for lemma, _ in wn.lemmas(v)}:
+                return "inflection"
+        if not catalog_word and min(len(u), len(v)) >= 4 and " " not in u + v and _osa_distance(u, v, 1) <= 1:
+            return "spelling"
+        if wn is None:
+            return None
+        rel, pos = wn.relation_pos(u, v, senses=self.senses)
+        if rel == "synonym":
+            return "WordNet synonym"
+        if rel not in ("hyponym", "hypernym"):
+            return None
+        if catalog_word and not (pos == "v" and cbag is not None and self._apart(u, cbag)):
+            return None
+        # A verb's hyponym is a manner of doing it ("nudge" is a way to push); a noun's is
+        # another thing ("chocolate milk" is not the catalog's milk), its hypernym the same
+        # thing named loosely ("refrigerator" for "fridge"), unless it fits a rival too.
+        if pos != "v" and rel == "hyponym":
+            return None
+        rivals = [w for w in self.contrasts.get(v, ()) if wn.relation(u, w, senses=self.senses) not in (None, "antonym")]
+        return None if rivals else f"WordNet {rel}"
+
+    def _apart(self, u: str, cbag: Counter[str]) -> bool:
+        """Whether the catalog uses ``u`` only in tasks that share no object, place or
+        attribute with the candidate: then "turn" (as in "turn on the light bulb") may be
+        the candidate's "rotate", while "wipe" ("wipe the kitchen counter") may not be the
+        "sweep" of "sweep the kitchen floor"."""
+        words = {w for w in cbag if w not in _RELATIONS and w not in _NUMBERS}
+        return all(not (words & set(self._bags[i])) for i in self._postings.get(u, ()))
+
+    def _same_phrasal(self, u: str, v: str, qp: Iterable[str], cp: Iterable[str]) -> str | None:
+        """ "switch ... on" for "turn on", "pick ... up" for "lift": the verbs with their particles."""
+        wn = self.wordnet
+        if wn is None or u in _RELATIONS or v in _RELATIONS:
+            return None
+        qforms = [u] + [f"{u} {p}" for p in qp if " " not in u]
+        cforms = [v] + [f"{v} {p}" for p in cp if " " not in v]
+        for a in qforms:
+            for b in cforms:
+                if (a, b) == (u, v) or not (wn.knows(a) and wn.knows(b)):
+                    continue
+                rel, pos = wn.relation_pos(a, b, senses=self.senses)
+                if rel == "synonym" or (rel in ("hyponym", "hypernym") and pos == "v" and u not in self.vocab):
+                    return f"WordNet {rel} ({a!r}/{b!r})"
+        return None
+
+    def align(self, view: QueryView, cbag: Counter[str], index: int, score: float = 1.0) -> Alignment:
+        """The query in candidate ``index``'s words (see the module docstring)."""
+        q_left = view.bag - cbag
+        c_left = cbag - view.bag
+        mapping: dict[str, str] = {}
+        matched: list[tuple[str, str, str]] = []
+        conflicts: list[str] = []
+        cparts = self._particles[index] if index < len(self._particles) else frozenset()
+        # Rarest query words first: they decide the task, so they pick their partner first.
+        for u in sorted(q_left, key=lambda w: (-self.idf.get(w, 10.0), w)):
+            partner = how = None
+            for v in sorted(c_left, key=lambda w: (-self.idf.get(w, 10.0), w)):
+                if c_left[v] > 0:
+                    how = self._same(u, v, cbag) or self._same_phrasal(u, v, view.particles, cparts)
+                    if how is not None:
+                        partner = v
+                        break
+            if partner is None:
+                glued = self._glued(u, c_left)
+                if glued:
+                    for v in glued:
+                        c_left[v] -= 1
+                    mapping[u] = _JOIN.join(glued)
+                    matched.append((u, " + ".join(glued), "compound"))
+                elif " " in u:
+                    conflicts.extend(self._split(u, cbag, c_left, mapping, matched))
+                else:
+                    conflicts.append(u)
+                continue
+            take = min(q_left[u], c_left[partner])
+            c_left[partner] -= take
+            mapping[u] = partner
+            matched.append((u, partner, how or ""))
+            if q_left[u] > take:
+                conflicts.append(u)
+        c_rest = {w for w, n in c_left.items() if n > 0}
+        seq = self._sequences[index] if index < len(self._sequences) else []
+        conflicts = self._forgive(conflicts, c_rest, view, seq, mapping, matched, score)
+        # A candidate attribute the query leaves out, while naming another of the same
+        # object's: "the white mug" for "the yellow and white mug" may be the other mug.
+        said = {mapping.get(w, w) for w in view.bag}
+        unsaid = [v for v in sorted(c_rest - said) if self._attribute(v)]
+        if not any(self._attribute(w) for w in said & set(cbag)):
+            unsaid = []
+        bag = _rewrite(view.bag, mapping)
+        clauses = [_rewrite(c, mapping) for c in view.clauses]
+        if not conflicts and self._swapped([mapping.get(w, w).split(_JOIN)[0] for w in view.sequence], seq):
+            return Alignment(bag, clauses, [], matched, swapped=True)
+        return Alignment(bag, clauses, sorted(set(conflicts)), matched, unsaid=unsaid)
+
+    def _forgive(self, conflicts: list[str], c_rest: set[str], view: QueryView, seq: list[str],
+                 mapping: dict[str, str], matched: list[tuple[str, str, str]], score: float) -> list[str]:
+        """Query words that do not change the task although they match no candidate word.
+
+        * A relation the candidate has no other relation in place of ("sweep the floor *in*
+          the kitchen" for "sweep the kitchen floor").
+        * A manner verb before the candidate's own verb ("*pull* the drawer open", "*shrink*
+          wrap the pallet"): the query's first word, a verb, when the candidate's first word
+          is named later in the query.
+        * With ``unseen_verbs``: a verb the catalog never uses (or uses only in tasks that
+          share nothing with the candidate) standing for the candidate's verb where the
+          catalog never contrasts that verb with another, when that verb is
+          all that differs and the sentences are close (``verb_cosine``): "grab the book and
+          place it ..." for "pick up the book and place it ...". Not an antonym ("pull" for
+          "push").
+        """
+        wn = self.wordnet
+        out: list[str] = []
+        cand_relations = {w for w in c_rest if w in _RELATIONS}
+        first = view.sequence[0] if view.sequence else None
+        for u in conflicts:
+            if u in _RELATIONS and not cand_relations:
+                continue
+            if (wn is not None and u == first and seq and wn.is_verb(u) and seq[0] not in c_rest
+                    and seq[0] in view.sequence[1:] + [mapping.get(w, w) for w in view.sequence[1:]]):
+                matched.append((u, "", "manner verb"))
+                continue
+            out.append(u)
+        cbag = Counter(seq)
+        if (self.unseen_verbs and wn is not None and len(out) == 1 and out[0] == first
+                and (out[0] not in self.vocab or self._apart(out[0], cbag))
+                and score >= self.verb_cosine and seq and c_rest - _RELATIONS == {seq[0]} and not self.contrasts.get(seq[0])
+                and wn.is_verb(out[0]) and (wn.is_verb(seq[0]) or " " in seq[0])
+                and wn.relation(out[0], seq[0], senses=self.senses) != "antonym"):
+            mapping[out[0]] = seq[0]
+            matched.append((out[0], seq[0], f"unseen verb for a verb the catalog never contrasts, cosine {score:.3f}"))
+            return []
+        return out
+
+    def _attribute(self, v: str) -> bool:
+        """An adjective the catalog uses to tell some tasks apart (in under half of them)."""
+        wn = self.wordnet
+        if wn is None or " " in v or v in _RELATIONS or v in _NUMBERS:
+            return False
+        if not any(pos == "a" for _, pos in wn.lemmas(v)):
+            return False
+        df = len(self._postings.get(v, ()))
+        return 0 < df < len(self._bags) / 2
+
+    @staticmethod
+    def _swapped(query: list[str], cand: list[str]) -> bool:
+        """The same words on the other side of the relation: "put the large box in the small
+        box" for "put the small box in the large box"."""
+        def sides(seq: list[str]) -> tuple[Counter[str], Counter[str]] | None:
+            k = next((i for i, w in enumerate(seq) if w in _RELATIONS), None)
+            return None if k is None or k == 0 else (Counter(seq[:k]), Counter(seq[k + 1:]))
+
+        q, c = sides(query), sides(cand)
+        if q is None or c is None:
+            return False
+        (qh, qt), (ch, ct) = q, c
+        return bool((qh & (ct - ch)) and (qt & (ch - ct)))
+
+    def _split(self, u: str, cbag: Counter[str], c_left: Counter[str], mapping: dict[str, str],
+               matched: list[tuple[str, str, str]]) -> list[str]:
+        """A compound the candidate does not name as a whole, word by word: "sliding door" is
+        "slide" + "door"; "ketchup bottle" is "ketchup" in its packaging (a WordNet kind of
+        container after a word the candidate names); "coffee mug" leaves "coffee" unmatched."""
+        wn = self.wordnet
+        parts = u.split()
+        left: list[str] = []
+        hit: list[str] = []
+        for k, part in enumerate(parts):
+            part = _plural(part)
+            v = next((w for w in sorted(c_left) if c_left[w] > 0 and self._same(part, w, cbag)), None)
+            if v is None:  # a word the query also says elsewhere ("move the sliding door": "slide")
+                v = next((w for w in sorted(cbag) if self._same(part, w, cbag)), None)
+            if v is not None:
+                if c_left[v] > 0:
+                    c_left[v] -= 1
+                hit.append(v)
+                continue
+            if k > 0 and hit and wn is not None and wn.is_kind_of(part, "container"):
+                matched.append((part, "", "packaging"))
+                continue
+            left.append(part)
+        if hit:
+            mapping[u] = _JOIN.join(hit)
+            matched.append((u, " + ".join(hit), "compound, word by word"))
+        return left if hit else [u]
+
+    @staticmethod
+    def _glued(u: str, c_left: Counter[str]) -> list[str]:
+        for a in c_left:
+            if c_left[a] > 0 and u.startswith(a) and u != a:
+                rest = u[len(a):]
+                if c_left.get(rest, 0) > 0:
+                    return [a, rest]
+        return []
+
+    def coverage(self, query: Counter[str], cand: Counter[str]) -> float:
+        total = sum(self.weight(w) * k for w, k in cand.items())
+        if total <= 0:
+            return 1.0
+        return sum(self.weight(w) * min(query[w], k) for w, k in cand.items()) / total
+
+
+def _plural(word: str) -> str:
+    """Plural endings only ("pots" -> "pot", "boxes" -> "box"); WordNet's inflections do the rest."""
+    if len(word) > 4 and word.endswith("ies"):
+        return word[:-3] + "y"
+    if len(word) > 4 and word.endswith(("ches", "shes", "xes", "sses")):
+        return word[:-2]
+    if len(word) > 3 and word.endswith("s") and not word.endswith(("ss", "us", "is")):
+        return word[:-1]
+    return word
+
+
+def _rewrite(bag: Counter[str], mapping: dict[str, str]) -> Counter[str]:
+    out: Counter[str] = Counter()
+    for w, n in bag.items():
+        for v in mapping.get(w, w).split(_JOIN):
+            out[v] += n
+    return out
+
+
+def _contrasts(bags: Sequence[Counter[str]]) -> dict[str, frozenset[str]]:
+    """Word pairs the catalog tells apart: two instructions whose words differ in exactly one.
+
+    One pass per (instruction, word): instructions that agree once one word is left out
+    differ in that slot, so hashing "the bag minus one word" finds every such pair in
+    O(words) instead of comparing all pairs of instructions.
+    """
+    slots: dict[tuple[tuple[str, int], ...], set[str]] = {}
+    for bag in bags:
+        for w in bag:
+            rest = bag.copy()
+            rest[w] -= 1
+            key = tuple(sorted((k, n) for k, n in rest.items() if n > 0))
+            slots.setdefault(key, set()).add(w)
+    out: dict[str, set[str]] = {}
+    for words in slots.values():
+        if len(words) > 1:
+            for w in words:
+                out.setdefault(w, set()).update(words - {w})
+    return {w: frozenset(s) for w, s in out.items()}

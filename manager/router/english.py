@@ -1,0 +1,83 @@
+"""Closed-class English: the words that never name a task's object, attribute or action.
+
+General English grammar, the same for every robot's task list (nothing here names an
+object or an action of one domain): articles, pronouns, auxiliaries, politeness, particles,
+the prepositions grouped by the relation they express, number words, and the direction
+phrases ("to the right hand side", "leftwards"). Everything else in an instruction is a
+content word, which the word check must find in the matched catalog instruction.
+"""
+
+from __future__ import annotations
+
+import re
+
+#: Never content: determiners, pronouns, auxiliaries, conjunctions, politeness, fillers,
+#: particles and the prepositions that only link ("to the left", "fill it with water").
+FUNCTION_WORDS = frozenset(
+    """a an the this that these those it its itself them they their there here
+    i me my mine we us our you your yours he him his she her one's
+    is are am be been being was were do does did done have has had having
+    will would can could shall should may might must let lets let's
+    please kindly thanks thank pls plz ok okay hey yo now just then also too again already
+    go ahead try sure quickly slowly carefully gently softly properly nicely
+    and or but so as well
+    some any all every each other another more much very really quite
+    up down over away around along about across through throughout toward towards to at of for with
+    what which who whom whose where when how
+    s re ll ve d m t""".split()  # noqa: SIM905
+)
+
+#: Prepositions and particles that carry a relation, folded to one token per relation
+#: ("into" is "in", "off"/"out"/"from" name a source). Multi-word forms first.
+RELATIONS: tuple[tuple[str, str], ...] = (
+    ("on the top of", "on"), ("according to", "by"), ("on top of", "on"), ("in front of", "front"), ("out of", "off"), ("off of", "off"), ("next to", "near"),
+    ("close to", "near"), ("adjacent to", "near"), ("in between", "between"), ("on to", "on"), ("in to", "in"),
+)
+RELATION_WORDS: dict[str, str] = {
+    "on": "on", "onto": "on", "upon": "on", "atop": "on",
+    "in": "in", "into": "in", "inside": "in", "within": "in",
+    "off": "off", "out": "off", "from": "off",
+    "near": "near", "beside": "near", "by": "near", "alongside": "near", "nearby": "near",
+    "under": "under", "underneath": "under", "beneath": "under", "below": "under",
+    "behind": "behind", "between": "between", "above": "above", "outside": "outside",
+}
+
+#: Relations that name where a clause's object comes *from* ("take the bowl off the stove
+#: and put it on the plate"): in a clause another clause follows, they are not a goal.
+SOURCE_RELATIONS = frozenset({"off"})
+
+#: Direction adverbs and their "-ward(s)" forms: "leftwards" is "left".
+_DIRECTION_SUFFIX = re.compile(r"^(left|right|for|back|up|down|in|out|on)wards?$")
+_DIRECTION_PHRASE = re.compile(r"\b(left|right)(?: hand)?(?: side)?\b")
+
+NUMBER_WORDS: dict[str, str] = {
+    "0": "zero", "1": "one", "2": "two", "3": "three", "4": "four", "5": "five", "6": "six", "7": "seven", "8": "eight",
+    "9": "nine", "10": "ten", "11": "eleven", "12": "twelve", "first": "one", "second": "two", "third": "three",
+    "both": "two",
+}
+
+#: "give the block a push", "take a look at": a light verb whose noun is the action.
+LIGHT_VERBS = frozenset({"give", "make", "do", "take", "have"})
+
+#: Particles a phrasal verb may carry ("switch the kettle on", "pick the block up").
+PARTICLES = ("on", "off", "up", "out", "down", "away", "in", "over", "back")
+
+#: Tokens that end a goal clause when the clause already named a place.
+CLAUSE_JOINS = frozenset({"and", "then"})
+
+
+def direction(token: str) -> str:
+    """ "leftwards" -> "left", "forwards" -> "forward", anything else unchanged."""
+    m = _DIRECTION_SUFFIX.match(token)
+    if m is None:
+        return token
+    base = m.group(1)
+    return "forward" if base == "for" else ("backward" if base == "back" else base)
+
+
+def fold_phrases(normalized: str) -> str:
+    """Multi-word relations and direction phrases to one token ("to the right hand side" -> "to the right")."""
+    text = f" {_DIRECTION_PHRASE.sub(lambda m: m.group(1), normalized)} "
+    for phrase, repl in RELATIONS:
+        text = text.replace(f" {phrase} ", f" {repl} ")
+    return text.strip()
