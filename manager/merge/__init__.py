@@ -13,15 +13,20 @@ are swapped in by pointer and the originals put back the same way.
 Guarantees
 ----------
 * **Validated before touched.** ``activate`` checks all of an expert first: backbone hash
-  (when both sides know one), every target exists and is an ``nn.Linear`` or transformers'
-  ``Conv1D`` (whose weight is ``[in, out]``: the delta is added transposed), the factor
+  (when both sides know one), every target exists and is an ``nn.Linear``, transformers'
+  ``Conv1D`` (whose weight is ``[in, out]``: the delta is added transposed) or an
+  ``nn.MultiheadAttention`` (as PEFT adapts it: the pair at the module's path goes to its
+  packed ``in_proj_weight``, ``<path>.out_proj`` is a Linear target of its own), the factor
   shapes fit the layer, one rank, finite values, saved modules exist with the right shapes,
   no target inside a saved module. Any failure raises a :mod:`manager.errors` class and
   the model is bit-identical to before the call. An expert that matches no module is an
-  error, not a silent base model.
-* **Non-finite results are refused too.** The kernel flags NaN/Inf produced by the cast
-  (a float16 overflow, say); the switch is then rolled back (targets re-merged from the
-  pristine copies for the previous expert, or restored) and :class:`NonFiniteError` raised.
+  error, not a silent base model. ``import_peft`` (and ``coral import``) run the checks that
+  need no model, so an adapter refused for its own content is refused before a file is written.
+* **Non-finite results are refused too.** Where a bound on ``|W0| + |scale B A|`` does not
+  prove every result finite (a float16 overflow, say, or a weight holding Inf), each engine
+  checks every result after the cast; a non-finite one rolls the switch back (targets
+  re-merged from the pristine copies for the previous expert, or restored) and raises
+  :class:`NonFiniteError`.
 * **Thread safety.** Wrap forward passes in ``with manager.inference():`` (a shared lock;
   many threads may run inference at once). ``activate``/``deactivate`` load and validate
   outside the lock and take it exclusively only to write tensors, so a forward pass never
@@ -40,16 +45,16 @@ Guarantees
 
 Kernel
 ------
-On x86-64 CPUs with AVX-512 a small C kernel (``kernel/coral_merge.c``, compiled once per machine
-with ``cc -O3 -march=native`` into ``$CORAL_CACHE_DIR/kernels``) fuses restore and merge
-per row block: a block of ``B @ A`` is computed in float32 (AMX bf16 tiles when both
-factors are exactly bf16 and the CPU has AMX: their products are exact in float32; AVX-512
-FMA otherwise), added to the pristine block and cast once while the block is in L1, then
-stored with streaming stores for large switches, so memory traffic is that of one read of
-``W0`` and one write of ``W``. Rows are split over ``num_threads`` threads (default:
-``torch.get_num_threads()``). Elsewhere (CUDA, other CPUs, no compiler, ``kernel="torch"``)
-the same formula runs blocked in torch: ``addmm`` on a float32 copy of a block of ``W0``,
-one cast into ``W``.
+A small C library (``kernel/coral_merge.c``) fuses restore and merge per tile of rows: a block
+of ``B @ A`` is computed in float32 in registers, added to the pristine block and cast once,
+so memory traffic is that of one read of ``W0`` and one write of ``W``. It is built once per
+user for the machine's architecture, without ``-march``, into a private folder (see
+:mod:`manager.merge.kernel`), and picks its path at run time: AVX-512 (AMX tiles for
+bf16-exact factors where the CPU has them), AVX2+FMA on every other x86-64 CPU since 2013,
+NEON on aarch64. ``CORAL_MERGE_ISA`` or ``ExpertManager(isa=...)`` forces one. Rows are split
+over ``num_threads`` threads (default: ``torch.get_num_threads()``). Elsewhere (CUDA, no
+compiler, ``kernel="torch"``) the torch path computes the same formula: one ``addmm`` per
+target where the weight is float32, float32 scratch blocks and one cast otherwise.
 
 Layout: :mod:`~manager.merge.plan` (validation), :mod:`~manager.merge.engine` (the native and
 torch engines), :mod:`~manager.merge.kernel` (the C source and its loader),

@@ -14,14 +14,14 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from manager.errors import ConfigError, IntegrityError, NonFiniteError, RoutingError
+from manager.errors import ConfigError, NonFiniteError, RoutingError
 from manager.expert import Expert
 from manager.loading import load_expert
 from manager.merge.engine import Engine
 from manager.merge.kernel import load_native, native_reason
 from manager.merge.locks import RWLock
 from manager.merge.lru import ByteLRU
-from manager.merge.plan import Plan, Target, validate
+from manager.merge.plan import Plan, Target, layer_of, validate
 from manager.types import Resolution, Resolver
 
 __all__ = ["DEFAULT_CACHE_BYTES", "ActivationReport", "ExpertManager", "PreparedExpert"]
@@ -54,7 +54,7 @@ class ActivationReport:
     score: float | None = None
     runner_up: str | None = None
     reason: str = ""
-    kernel: str = ""  # "amx", "avx512", "torch", "swap" (prepared), "" (nothing merged)
+    kernel: str = ""  # "amx", "avx512", "avx2", "neon", "torch" (or "<isa>+torch"), "swap" (prepared), "restore", ""
     targets: int = 0
     saved_modules: int = 0
     bytes_written: int = 0
@@ -67,6 +67,11 @@ class ActivationReport:
         return self.expert is None
 
 
+def _weight(module: nn.Module | None) -> torch.Tensor | None:
+    layer = layer_of(module) if module is not None else None
+    return layer[1] if layer else None
+
+
 class ExpertManager:
     """Switch ``model`` between experts: ``activate(expert | path | instruction)``, ``deactivate()``.
 
@@ -75,7 +80,8 @@ class ExpertManager:
     ``cache_bytes``: bound of the LRU of decoded experts and device-ready factors.
     ``num_threads``: threads of the CPU kernel (default ``torch.get_num_threads()`` at each
     switch). ``kernel``: ``"auto"`` (native where possible), ``"native"`` (required) or
-    ``"torch"``.
+    ``"torch"``. ``isa``: the native path (``"amx"``, ``"avx512"``, ``"avx2"``, ``"neon"``;
+    default ``$CORAL_MERGE_ISA``, else the best this CPU has); naming one it lacks raises.
     """
 
     def __init__(
@@ -87,6 +93,7 @@ class ExpertManager:
         cache_bytes: int = DEFAULT_CACHE_BYTES,
         num_threads: int | None = None,
         kernel: str = "auto",
+        isa: str | None = None,
     ) -> None:
         if kernel not in ("auto", "native", "torch"):
             raise ConfigError(f"kernel={kernel!r} is not one of 'auto', 'native', 'torch'", field="kernel")
@@ -95,7 +102,7 @@ class ExpertManager:
         self.resolver = resolver
         self.num_threads = num_threads
         self._kernel_choice = kernel
-        native = load_native() if kernel != "torch" else None
+        native = load_native(isa) if kernel != "torch" else None
         if kernel == "native" and native is None:
             raise ConfigError(f"the native merge kernel is not available here: {native_reason()}",
                               field="kernel", fix="Use kernel='auto' (falls back to torch) or install a C compiler.")
@@ -103,6 +110,7 @@ class ExpertManager:
         self._rw = RWLock()
         self._switch = threading.RLock()  # one switch (or prepare's pristine copies) at a time
         self._pristine: dict[str, torch.Tensor] = {}  # target path -> W0 (never written after creation)
+        self._pristine_absmax: dict[str, float] = {}  # target path -> max |W0| (NaN where W0 has NaN)
         self._saved_originals: dict[tuple[str, str], torch.Tensor] = {}
         self._active_plan: Plan | None = None
         self._prepared: dict[int, PreparedExpert] = {}
@@ -146,13 +154,7 @@ class ExpertManager:
                 path, method = Path(text), "path"
             elif self.resolver is not None:
                 t = time.perf_counter()
-                try:
-                    resolution = self.resolver.resolve(text)
-                except IntegrityError:
-                    # The task's expert was refused (no trusted signature, or bytes that do not match it)
-                    # before any of its tensors was read: the base model runs, not the previous task's expert.
-                    self.deactivate()
-                    raise
+                resolution = self.resolver.resolve(text)
                 timings["resolve"] = time.perf_counter() - t
                 for step, seconds in resolution.timings.items():
                     timings[f"resolve.{step}"] = seconds
@@ -259,7 +261,7 @@ class ExpertManager:
         """Validate all of ``expert`` against the model and build its device-ready factors (cached)."""
         key = ("plan", id(expert))
         plan: Plan | None = self._cache.get(key)
-        if plan is not None and plan.expert is expert and all(t.param is getattr(self._module(t.path), "weight", None) for t in plan.targets):
+        if plan is not None and plan.expert is expert and all(t.param is _weight(self._module(t.path)) for t in plan.targets):
             return plan
         plan = validate(expert, model=self.model, module_of=self._module, backbone_hash=self.backbone_hash,
                         factors=self._engine.factors)
@@ -274,9 +276,17 @@ class ExpertManager:
             self._pristine[target.path] = w0
         return w0
 
+    def _absmax(self, target: Target) -> float:
+        value = self._pristine_absmax.get(target.path)
+        if value is None:
+            lo, hi = torch.aminmax(self._pristine_of(target))  # one read, no temporary; NaN propagates
+            value = float(torch.maximum(hi.abs(), lo.abs()).double())
+            self._pristine_absmax[target.path] = value
+        return value
+
     def _merge_into(self, outs: list[tuple[Target, torch.Tensor]], scale: float) -> tuple[str, list[str]]:
         """``out = cast(W0 + scale * L @ R)`` for each (target, out); returns (kernel, non-finite targets)."""
-        return self._engine.merge_into([(t, out, self._pristine_of(t)) for t, out in outs], scale)
+        return self._engine.merge_into([(t, out, self._pristine_of(t), self._absmax(t)) for t, out in outs], scale)
 
     def _switch_to(self, plan: Plan | None) -> tuple[str, int]:
         """Restore the old expert's tensors and merge the new one's, under the write lock."""

@@ -1,14 +1,20 @@
 """Validation of an expert against a model, before any tensor is touched, and the plan it yields.
 
-:func:`validate` checks all of an expert first (backbone hash, every target exists and is an
-``nn.Linear`` or transformers' ``Conv1D``, factor shapes, one rank, finite values, saved
-modules and their shapes, no target inside a saved module) and raises a
-:mod:`manager.errors` class on the first problem; a :class:`Plan` holds what a switch needs.
+:func:`validate` checks all of an expert first (backbone hash; every target exists and is an
+``nn.Linear``, transformers' ``Conv1D`` or an ``nn.MultiheadAttention``; factor shapes, one
+rank, finite values; saved modules and their shapes; no target inside a saved module) and
+raises a :mod:`manager.errors` class on the first problem; a :class:`Plan` holds what a
+switch needs. :func:`check_mergeable` is the part that needs no model: ``import_peft`` runs
+it too, so an adapter that ``activate`` would refuse for its own content is refused on import.
+
+``nn.MultiheadAttention`` is adapted as PEFT's ``lora.MultiheadAttention`` does: the LoRA pair
+at the module's own path applies to its packed ``in_proj_weight`` (``[3E, E]``: q, k, v), and
+``<path>.out_proj`` (an ``nn.Linear``) is a target of its own.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import torch
@@ -25,28 +31,42 @@ from manager.errors import (
 )
 from manager.expert import Expert
 
-__all__ = ["Plan", "Saved", "Target", "amx_rank", "bf16_exact", "is_conv1d", "missing_target_error", "validate", "vnni"]
+__all__ = [
+    "Plan", "Saved", "Target", "amx_rank", "bf16_exact", "check_mergeable", "is_conv1d", "layer_of", "missing_target_error",
+    "unsupported_layer_error", "validate", "vnni",
+]
 
-#: ``factors(path, module, conv1d, a, b, shared) -> Target``: the engine lays the factors out for its kernel.
-Factors = Callable[[str, nn.Module, bool, torch.Tensor, torch.Tensor, bool], "Target"]
+SUPPORTED = "CORAL merges nn.Linear, transformers' Conv1D and nn.MultiheadAttention (its packed in_proj_weight)"
+
+#: ``factors(path, kind, weight, a, b, shared, scale) -> Target``: the engine lays the factors out for its kernel.
+Factors = Callable[[str, str, nn.Parameter, torch.Tensor, torch.Tensor, bool, float], "Target"]
 
 
 @dataclass(eq=False)
 class Target:
-    """One LoRA target, validated, with its factors in the layout the kernel wants.
+    """One LoRA target, validated, with its factors in the layout the engine wants.
 
     The weight (as stored, ``[M, N]``) becomes ``W0 + scale * L @ R``: ``L = B``, ``R = A``
-    for ``nn.Linear``; ``L = A^T``, ``R = B^T`` for ``Conv1D`` (weight ``[in, out]``).
+    for ``nn.Linear`` and a MultiheadAttention's ``in_proj_weight``; ``L = A^T``, ``R = B^T``
+    for ``Conv1D`` (weight ``[in, out]``). ``layout`` says how the engine stored them:
+    ``"rows"`` (fp32 ``L [M, r]``, ``R [r, N]``: the AVX-512 kernel), ``"panels"`` (``L`` already
+    times the scale, ``R`` in panels of 16 columns: AVX2/NEON), ``"vnni"`` (bf16, AMX) or
+    ``"torch"`` (the torch path, on the weight's device).
     """
 
     path: str
     param: nn.Parameter
-    conv1d: bool
+    kind: str  # "linear", "conv1d" or "mha" (the in_proj_weight of an nn.MultiheadAttention)
     L: torch.Tensor
     R: torch.Tensor
-    amx: bool  # L, R are bf16 (R in VNNI pairs) for the AMX path
+    layout: str
     rank: int  # the (padded) inner size the kernel sees
     shared: bool  # the weight's storage is shared with another parameter (no pointer swaps)
+    delta_bound: float  # >= max |scale * (L @ R)|: with max |W0| it proves that no result overflows
+
+    @property
+    def amx(self) -> bool:
+        return self.layout == "vnni"
 
     @property
     def nbytes(self) -> int:
@@ -86,6 +106,49 @@ class Plan:
 def is_conv1d(module: nn.Module) -> bool:
     # transformers.pytorch_utils.Conv1D, recognized without importing transformers (slow to import).
     return type(module).__name__ == "Conv1D" and hasattr(module, "nf") and isinstance(getattr(module, "weight", None), torch.Tensor)
+
+
+def layer_of(module: nn.Module) -> tuple[str, torch.Tensor | None] | None:
+    """(kind, the weight a LoRA pair at this module adapts) for the layers CORAL merges, else None."""
+    if isinstance(module, nn.MultiheadAttention):
+        return "mha", module.in_proj_weight  # None where q, k, v have their own sizes (kdim/vdim)
+    if is_conv1d(module):
+        weight = module.weight
+        return "conv1d", weight if isinstance(weight, torch.Tensor) else None
+    if isinstance(module, nn.Linear):
+        return "linear", module.weight
+    return None
+
+
+def unsupported_layer_error(path: str, what: str, fix: str | None = None) -> UnsupportedLayerError:
+    return UnsupportedLayerError(f"LoRA target {path!r} {what}; {SUPPORTED}", field=path, fix=fix)
+
+
+def check_mergeable(label: str, lora: Mapping[str, tuple[torch.Tensor, torch.Tensor]],
+                    full: Mapping[str, Mapping[str, torch.Tensor]]) -> None:
+    """The checks of :func:`validate` that need no model (``import_peft`` runs them before it writes anything)."""
+    for path in sorted(lora):
+        a, b = lora[path]
+        if a.dim() != 2 or b.dim() != 2:
+            raise unsupported_layer_error(
+                path, f"of {label!r} has factors A {list(a.shape)} and B {list(b.shape)}, not 2-D matrices: it adapts a "
+                "convolution (PEFT's lora.Conv1d/Conv2d/Conv3d)",
+                fix="Leave convolutions out of target_modules (or list them in modules_to_save) and train again.")
+        if not (a.is_floating_point() and b.is_floating_point()):
+            raise ExpertValidationError(f"LoRA target {path!r}: factors must be floating point", field=path)
+        if not (bool(torch.isfinite(a).all()) and bool(torch.isfinite(b).all())):
+            raise NonFiniteError(f"LoRA target {path!r}: A or B holds NaN or Inf", field=path)
+    ranks = {a.shape[0] for a, _ in lora.values()}
+    if len(ranks) > 1:
+        raise RankMismatchError(f"expert {label!r}: ranks {sorted(ranks)} disagree (one rank per expert)", field="rank")
+    saved_paths = sorted(full)
+    for path in lora:
+        inside = [s for s in saved_paths if path == s or path.startswith(s + ".")]
+        if inside:
+            raise ExpertValidationError(
+                f"expert {label!r}: LoRA target {path!r} lies inside saved module {inside[0]!r}", field=path,
+                fix="A module is either adapted by LoRA or saved whole, not both.",
+            )
 
 
 def bf16_exact(t: torch.Tensor) -> bool:
@@ -131,14 +194,8 @@ def validate(expert: Expert, *, model: nn.Module, module_of: Callable[[str], nn.
     ranks = {a.shape[0] for a, _ in expert.lora.values()}
     if len(ranks) != 1 or (meta.rank is not None and ranks != {meta.rank}):
         raise RankMismatchError(f"expert {label!r}: ranks {sorted(ranks)} disagree with its rank {meta.rank}", field="rank")
+    check_mergeable(label, expert.lora, expert.full)
     saved_paths = sorted(expert.full)
-    for path in expert.lora:
-        inside = [s for s in saved_paths if path == s or path.startswith(s + ".")]
-        if inside:
-            raise ExpertValidationError(
-                f"expert {label!r}: LoRA target {path!r} lies inside saved module {inside[0]!r}", field=path,
-                fix="A module is either adapted by LoRA or saved whole, not both.",
-            )
     if not any(module_of(path) is not None for path in expert.lora):
         example = sorted(expert.lora)[0]
         raise TargetNotFoundError(
@@ -158,33 +215,34 @@ def validate(expert: Expert, *, model: nn.Module, module_of: Callable[[str], nn.
         module = module_of(path)
         if module is None:
             raise missing_target_error(model, path, "LoRA target")
-        conv1d = is_conv1d(module)
-        if not (isinstance(module, nn.Linear) or conv1d):
-            raise UnsupportedLayerError(
-                f"LoRA target {path!r} is a {type(module).__module__}.{type(module).__name__}, not an nn.Linear or Conv1D",
-                field=path,
+        layer = layer_of(module)
+        if layer is None:
+            raise unsupported_layer_error(
+                path, f"is a {type(module).__module__}.{type(module).__name__}",
                 fix=("The model already carries PEFT layers: pass the base model (or merge_and_unload() first)."
                      if hasattr(module, "base_layer") else None),
             )
-        weight = module.weight
-        if not isinstance(weight, torch.Tensor) or weight.dim() != 2 or not weight.is_floating_point():
+        kind, weight = layer
+        if kind == "mha" and weight is None:
+            raise unsupported_layer_error(
+                path, "is an nn.MultiheadAttention whose query, key and value have their own sizes (kdim/vdim), so it "
+                "has no packed in_proj_weight (PEFT adapts only the packed form)")
+        if not isinstance(weight, nn.Parameter) or weight.dim() != 2 or not weight.is_floating_point():
             raise UnsupportedLayerError(f"LoRA target {path!r} has a weight of dtype {getattr(weight, 'dtype', None)}; "
                                         "merging needs a floating-point 2-D weight", field=path)
-        out_f, in_f = (weight.shape[1], weight.shape[0]) if conv1d else (weight.shape[0], weight.shape[1])
-        if a.dim() != 2 or b.dim() != 2 or tuple(a.shape) != (a.shape[0], in_f) or tuple(b.shape) != (out_f, a.shape[0]):
+        out_f, in_f = (weight.shape[1], weight.shape[0]) if kind == "conv1d" else (weight.shape[0], weight.shape[1])
+        if tuple(a.shape) != (a.shape[0], in_f) or tuple(b.shape) != (out_f, a.shape[0]):
+            what = "an nn.MultiheadAttention's in_proj_weight (q, k, v stacked) with" if kind == "mha" else "a layer with"
             raise ShapeMismatchError(
-                f"LoRA target {path!r}: A {list(a.shape)} and B {list(b.shape)} do not fit a layer with "
+                f"LoRA target {path!r}: A {list(a.shape)} and B {list(b.shape)} do not fit {what} "
                 f"in_features={in_f}, out_features={out_f} (expected A [r, {in_f}], B [{out_f}, r])",
                 field=path,
                 fix="The expert was trained on another architecture or size: check its backbone hash.",
             )
-        if not (a.is_floating_point() and b.is_floating_point()):
-            raise ExpertValidationError(f"LoRA target {path!r}: factors must be floating point", field=path)
-        if not (bool(torch.isfinite(a).all()) and bool(torch.isfinite(b).all())):
-            raise NonFiniteError(f"LoRA target {path!r}: A or B holds NaN or Inf", field=path)
         if device is None:
             device = weight.device
-        targets.append(factors(path, module, conv1d, a, b, storages.get(weight.untyped_storage().data_ptr(), 0) > 1))
+        shared = storages.get(weight.untyped_storage().data_ptr(), 0) > 1
+        targets.append(factors(path, kind, weight, a, b, shared, float(expert.scale)))
     saved: list[Saved] = []
     for module_path in saved_paths:
         module = module_of(module_path)

@@ -55,8 +55,10 @@ def _one_thread() -> None:
     torch.set_num_threads(1)  # the shared 2-core machine stalls default thread pools; the kernel splits by this
 
 
-NATIVE = kernel_info()["native"]
-KERNELS = ["auto", "torch"]
+INFO = kernel_info()
+NATIVE = INFO["native"]
+NATIVE_ISAS = INFO["available"]  # every native path this CPU runs (an AVX-512 CPU runs avx2 too)
+PATHS = ["torch", *NATIVE_ISAS]
 ATTN = [f"encoder.layer.{i}.attention.{m}" for i in range(6) for m in ("self.query", "self.key", "self.value", "output.dense")]
 
 
@@ -95,11 +97,22 @@ def exact_parts(w0: torch.Tensor, a: torch.Tensor, b: torch.Tensor, s: float) ->
 
 
 # ============================================================================ correctness vs PEFT
-@pytest.mark.parametrize("kernel", KERNELS)
+def manager_on(model: nn.Module, path: str, **kwargs: object) -> ExpertManager:
+    """An ExpertManager on one merge path: "torch", or a native ISA forced (CORAL_MERGE_ISA does the same)."""
+    if path == "torch":
+        return ExpertManager(model, kernel="torch", **kwargs)  # type: ignore[arg-type]
+    return ExpertManager(model, kernel="native", isa=path, **kwargs)  # type: ignore[arg-type]
+
+
+def expected_kernel(path: str, bf16_factors: bool) -> str:
+    return "avx512" if path == "amx" and not bf16_factors else path
+
+
+@pytest.mark.parametrize("path", PATHS)
 @pytest.mark.parametrize("bf16_factors", [False, True], ids=["fp32-factors", "bf16-exact-factors"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
 def test_merge_matches_peft_merge_and_unload(
-    dtype: torch.dtype, bf16_factors: bool, kernel: str, minilm_model: Callable[..., nn.Module], minilm_adapter: Callable[..., Path]
+    dtype: torch.dtype, bf16_factors: bool, path: str, minilm_model: Callable[..., nn.Module], minilm_adapter: Callable[..., Path]
 ) -> None:
     from peft import PeftModel
 
@@ -110,13 +123,10 @@ def test_merge_matches_peft_merge_and_unload(
     truth32 = PeftModel.from_pretrained(minilm_model(torch.float32), str(adapter)).merge_and_unload()
 
     expert = import_peft(adapter)
-    manager = ExpertManager(base, kernel=kernel)
+    manager = manager_on(base, path)
     report = manager.activate(expert)
     assert report.targets == len(ATTN) and manager.active is expert
-    if kernel == "torch":
-        assert report.kernel == "torch"
-    elif NATIVE:
-        assert report.kernel == ("amx" if bf16_factors and kernel_info()["amx"] else "avx512")
+    assert report.kernel == expected_kernel(path, bf16_factors)
 
     eps32, r, s = torch.finfo(torch.float32).eps, expert.rank, expert.scale
     ours, theirs = base.state_dict(), peft_merged.state_dict()
@@ -144,18 +154,18 @@ def test_merge_matches_peft_merge_and_unload(
 
 
 # ============================================================================ exact restore
-@pytest.mark.parametrize(
-    ("dtype", "kernel", "bf16_factors", "switches"),
-    [
-        (torch.float32, "auto", False, 1000),
-        (torch.bfloat16, "auto", True, 1000),
-        (torch.bfloat16, "auto", False, 1000),
-        (torch.float16, "auto", False, 1000),
-        # the portable path restores with the same copy; 200 switches keep the test within its time budget
-        (torch.bfloat16, "torch", False, 200),
-    ],
-    ids=["fp32", "bf16-amx", "bf16-fma", "fp16", "bf16-torch"],
-)
+SWITCH_CASES = [
+    (torch.float32, "auto", False, 1000),
+    (torch.bfloat16, "auto", True, 1000),  # bf16-exact factors: AMX tiles where the CPU has them
+    (torch.bfloat16, "auto", False, 1000),
+    (torch.float16, "auto", False, 1000),
+    # the torch path restores with the same copy; 200 switches keep the test within its time budget
+    (torch.bfloat16, "torch", False, 200),
+] + [(torch.bfloat16, isa, False, 200) for isa in NATIVE_ISAS[1:]]  # the paths "auto" does not pick here (avx2 on AVX-512)
+
+
+@pytest.mark.parametrize(("dtype", "kernel", "bf16_factors", "switches"), SWITCH_CASES,
+                         ids=["fp32", "bf16-exact-factors", "bf16", "fp16", "bf16-torch"] + [f"bf16-{i}" for i in NATIVE_ISAS[1:]])
 def test_thousand_switches_restore_bit_exact(
     dtype: torch.dtype, kernel: str, bf16_factors: bool, switches: int, minilm_model: Callable[..., nn.Module], synthetic_expert: Callable[..., Expert]
 ) -> None:
@@ -165,7 +175,7 @@ def test_thousand_switches_restore_bit_exact(
     # two layers' attention (8 targets, 1.2M weights): overlapping, not equal, target sets
     one = synthetic_expert(model, ATTN[:8], r=8, seed=1, dtype=factor)
     two = synthetic_expert(model, ATTN[2:8] + ATTN[12:14], r=8, seed=2, dtype=factor)
-    manager = ExpertManager(model, kernel=kernel)
+    manager = ExpertManager(model) if kernel == "auto" else manager_on(model, kernel)
     manager.activate(one)
     first_one = snapshot(model)
     for _ in range(switches // 2):
@@ -178,11 +188,11 @@ def test_thousand_switches_restore_bit_exact(
     assert manager.pristine_bytes == sum(pristine[f"{p}.weight"].numel() * pristine[f"{p}.weight"].element_size() for p in touched)
 
 
-@pytest.mark.skipif(not NATIVE, reason="the native kernel is not available on this machine")
+@pytest.mark.parametrize("isa", NATIVE_ISAS or [pytest.param("none", marks=pytest.mark.skip(reason=f"no native path: {INFO['detail']}"))])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["fp32", "bf16", "fp16"])
 @pytest.mark.parametrize("r", [1, 3, 16, 40], ids=lambda r: f"r{r}")
-@pytest.mark.parametrize("bf16_factors", [False, True], ids=["fma", "amx"])
-def test_native_kernel_agrees_with_torch_on_odd_shapes(dtype: torch.dtype, r: int, bf16_factors: bool) -> None:
+@pytest.mark.parametrize("bf16_factors", [False, True], ids=["fp32-factors", "bf16-factors"])
+def test_native_kernel_agrees_with_torch_on_odd_shapes(isa: str, dtype: torch.dtype, r: int, bf16_factors: bool) -> None:
     """Row/column tails, ranks that AMX pads (odd) or chunks (> 32), Conv1D orientation."""
     from transformers.pytorch_utils import Conv1D
 
@@ -192,7 +202,7 @@ def test_native_kernel_agrees_with_torch_on_odd_shapes(dtype: torch.dtype, r: in
     expert = synthetic_expert_of(model, targets, r, torch.bfloat16 if bf16_factors else torch.float32)
     native, reference = model, copy.deepcopy(model)
     pristine = snapshot(model)
-    ExpertManager(native, kernel="native").activate(expert)
+    manager_on(native, isa).activate(expert)
     ExpertManager(reference, kernel="torch").activate(expert)
     eps32 = torch.finfo(torch.float32).eps
     for name in ("0.weight", "1.weight", "2.weight", "3.weight"):
@@ -204,7 +214,7 @@ def test_native_kernel_agrees_with_torch_on_odd_shapes(dtype: torch.dtype, r: in
         if name == "3.weight":  # Conv1D: weight [in, out], delta transposed
             d, mag = d.t(), mag.t()
         x = w0 + d
-        # both round the same float32 computation once: within an ulp of x (plus dot-product error) of each other
+        # each is within half an ulp of x plus its float32 error (up to r + 2 roundings): within twice that of each other
         bound = ulp(x, dtype) + (r + 2) * eps32 * (w0.abs() + mag)
         assert ((got - want).abs() <= bound).all(), name
         assert ((got - x).abs() <= ulp(x, dtype) / 2 + (r + 1) * eps32 * (w0.abs() + mag)).all(), name
@@ -539,13 +549,32 @@ def test_activate_inside_inference_refuses_instead_of_deadlocking(minilm_model: 
         manager.activate(synthetic_expert(model, ATTN[:1]))
 
 
+# ============================================================================ CUDA (runs only where a GPU is)
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
-def test_cuda_merge_and_restore(minilm_model: Callable[..., nn.Module], synthetic_expert: Callable[..., Expert]) -> None:
-    model = minilm_model(torch.bfloat16).cuda()
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["fp32", "bf16", "fp16"])
+def test_cuda_merge_one_cast_and_exact_restore(dtype: torch.dtype, minilm_model: Callable[..., nn.Module],
+                                               synthetic_expert: Callable[..., Expert]) -> None:
+    model = minilm_model(dtype).cuda()
     pristine = snapshot(model)
+    one, two = synthetic_expert(model, ATTN, seed=1), synthetic_expert(model, ATTN, seed=2)
     manager = ExpertManager(model)
+    report = manager.activate(one)
+    assert report.kernel == "torch"
+    eps32 = torch.finfo(torch.float32).eps
+    for path in ATTN:  # the product in float32 (TF32 off or not), one cast: half an ulp plus float32 error
+        a, b = one.lora[path]
+        x, _, mag = exact_parts(pristine[f"{path}.weight"].cpu(), a, b, one.scale)
+        got = model.state_dict()[f"{path}.weight"].double().cpu()
+        bound = ulp(x, dtype) / 2 + (a.shape[0] + 2) * eps32 * (pristine[f"{path}.weight"].double().abs().cpu() + mag)
+        assert ((got - x).abs() <= bound).all(), path
+    bad = synthetic_expert(model, ATTN[:2], seed=3)
+    bad.lora[ATTN[0]][0][0, 0] = float("nan")
+    before = snapshot(model)
+    with pytest.raises(NonFiniteError):
+        manager.activate(bad)  # validated before any tensor is touched
+    assert_bit_identical(model, before)
     for _ in range(10):
-        manager.activate(synthetic_expert(model, ATTN, seed=1))
-        manager.activate(synthetic_expert(model, ATTN, seed=2))
+        manager.activate(two)
+        manager.activate(one)
     manager.deactivate()
     assert_bit_identical(model, pristine)

@@ -1,17 +1,33 @@
 /* CORAL fused restore-and-merge kernel: W[i, :] = cast(W0[i, :] + scale * (L[i, :] @ R)).
- * Built at first use by manager.merge.kernel with the machine's compiler (-O3 -march=native). */
+ *
+ * manager.merge.kernel builds this file for the machine's architecture only (no -march): each
+ * SIMD path is compiled with its own target attribute and chosen at run time from CPUID
+ * (x86-64) or the architecture (aarch64), so one library runs on every CPU of its architecture:
+ *
+ *   ISA_AVX2    x86-64 AVX2 + FMA + F16C (Haswell, Zen 1-3 and later)
+ *   ISA_AVX512  x86-64 AVX-512 F/BW/VL/DQ (Skylake-SP, Zen 4 and later)
+ *   ISA_BF16    with AVX512-BF16: one-instruction bf16 rounding on the AVX-512 paths
+ *   ISA_AMX     AMX-TILE + AMX-BF16: bf16-exact factors on tiles (Sapphire Rapids and later)
+ *   ISA_NEON    aarch64 Advanced SIMD (every ARMv8-A CPU)
+ *
+ * Every path computes B @ A in float32 and rounds once into the weight's dtype (to nearest
+ * even, as torch does). The AVX2 and NEON paths share one operation order and so give the same
+ * bits: d = 0; d = fma(L'[i, k], R[k, j], d) for k = 0 .. r-1; W = cast(d + W0),
+ * where the caller folds the scale into L' = scale * L (the job's scale is not read there) and
+ * packs R in panels of 16 columns, R'[p][k][0..15] = R[k, 16p .. 16p+15], zero padded (AVX2 with
+ * bf16 weights: the even columns of the panel first, then the odd ones). The AVX-512 and AMX
+ * paths take R as [r, n] (AMX: bf16 VNNI pairs) and L unscaled: W = cast(fma(sum_k L R, scale, W0)).
+ *
+ * F_CHECK asks the AVX2 and NEON paths to flag non-finite results (|x| at or above the dtype's
+ * overflow threshold before the cast, or NaN); the caller leaves it off when a bound proves that
+ * no result can overflow (the AVX-512 paths always check: a mask test costs them nothing).
+ * F_NT asks for streaming stores (switches too large for the cache). Each call runs with the
+ * default floating-point environment (round to nearest, no flush-to-zero), whatever the caller
+ * set (torch.set_flush_denormal), and restores the caller's afterwards.
+ */
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
-#if defined(__x86_64__) && defined(__AVX512F__) && defined(__AVX512BW__) && defined(__AVX512VL__)
-#define CORAL_AVX512 1
-#include <immintrin.h>
-#if defined(__AMX_TILE__) && defined(__AMX_BF16__) && defined(__linux__)
-#define CORAL_AMX 1
-#include <unistd.h>
-#include <sys/syscall.h>
-#endif
-#endif
 
 typedef struct {
   void* w; const void* w0; const void* l; const void* R;
@@ -19,17 +35,178 @@ typedef struct {
   float scale; int32_t dtype; int32_t flags; int32_t nonfinite;
 } coral_job;
 
-enum { F_AMX = 1, F_NT = 2 };
+enum { F_AMX = 1, F_NT = 2, F_CHECK = 4 };
+enum { ISA_AVX2 = 1, ISA_AVX512 = 2, ISA_BF16 = 4, ISA_AMX = 8, ISA_NEON = 16 };
+#define PANEL 16
 
-int coral_abi(void) { return 1; }
+int coral_abi(void) { return 2; }
+int coral_panel(void) { return PANEL; }
 
-#ifndef CORAL_AVX512
-int coral_caps(void) { return 0; }
-int coral_amx_init(void) { return -1; }
-int coral_merge(coral_job* jobs, int64_t njobs) { (void)jobs; (void)njobs; return -2; }
+/* |x| >= limit (before the cast) becomes Inf: fp32 Inf itself; bf16 0x7F7F8000 (rounds up to
+ * Inf); fp16 65520 (half-way between 65504 and 65536, rounds to the even Inf). */
+static inline float limit_of(int dt) {
+  const uint32_t u = dt == 0 ? 0x7F800000u : dt == 1 ? 0x7F7F8000u : 0x477FF000u;
+  float f; memcpy(&f, &u, 4); return f;
+}
+
+/* The panel paths run tiles of a few rows x 16 columns; the last columns run the same tile on a
+ * zero-padded scratch copy (R' is zero there, so those results are 0 and never flagged), so
+ * every element sees the same operations wherever it lies, whatever the split into jobs. */
+
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+/* ============================================================================ x86-64 */
+#include <cpuid.h>
+#include <immintrin.h>
+#if defined(__linux__)
+#include <unistd.h>
+#include <sys/syscall.h>
+#endif
+
+static uint64_t xgetbv0(void) { uint32_t a, d; __asm__ volatile("xgetbv" : "=a"(a), "=d"(d) : "c"(0)); return ((uint64_t)d << 32) | a; }
+
+int coral_isas(void) {
+  unsigned a, b, c, d;
+  if (!__get_cpuid(1, &a, &b, &c, &d)) return 0;
+  const int fma = (c >> 12) & 1, osxsave = (c >> 27) & 1, avx = (c >> 28) & 1, f16c = (c >> 29) & 1;
+  if (!osxsave || !avx || __get_cpuid_max(0, 0) < 7) return 0;
+  const uint64_t xcr0 = xgetbv0();
+  if ((xcr0 & 6) != 6) return 0; /* the OS saves SSE and AVX state */
+  __cpuid_count(7, 0, a, b, c, d);
+  const unsigned leaves = a;
+  const int avx2 = (b >> 5) & 1, f = (b >> 16) & 1, dq = (b >> 17) & 1, bw = (b >> 30) & 1, vl = (b >> 31) & 1;
+  const int amx_bf16 = (d >> 22) & 1, amx_tile = (d >> 24) & 1;
+  int isas = 0;
+  if (avx2 && fma && f16c) isas |= ISA_AVX2;
+  if ((isas & ISA_AVX2) && f && dq && bw && vl && (xcr0 & 0xE0) == 0xE0) { /* the OS saves opmask and ZMM state */
+    isas |= ISA_AVX512;
+    if (leaves >= 1) { __cpuid_count(7, 1, a, b, c, d); if ((a >> 5) & 1) isas |= ISA_BF16; }
+#if defined(__linux__)
+    if (amx_tile && amx_bf16 && ((xcr0 >> 17) & 3) == 3) isas |= ISA_AMX;
+#endif
+  }
+  return isas;
+}
+
+/* ---------------------------------------------------------------- AVX2 panel path
+ * Tiles of up to 6 rows x 16 columns: 12 accumulators, 2 loads of R' and 6 broadcasts of L' per
+ * k. For bf16 weights R' holds each panel's even columns in its first 8 lanes and the odd ones
+ * in the last 8, so that a row of 16 bf16 values loads as one 32-byte word (the even values
+ * are its low halves) and stores as one blend. */
+#define A2 static inline __attribute__((always_inline, target("avx2,fma,f16c")))
+#define A2_ROWS 6
+
+A2 __m256 a2_ld(const char* p, int dt) { /* 8 values, fp32 or fp16 */
+  if (dt == 0) return _mm256_loadu_ps((const float*)p);
+  return _mm256_cvtph_ps(_mm_loadu_si128((const __m128i*)p));
+}
+/* f rounded to bf16 (to nearest even, torch's integer rule) in the high half of each lane */
+A2 __m256i a2_bf16(__m256 f) {
+  const __m256i u = _mm256_castps_si256(f);
+  const __m256i lsb = _mm256_and_si256(_mm256_srli_epi32(u, 16), _mm256_set1_epi32(1));
+  return _mm256_add_epi32(_mm256_add_epi32(u, _mm256_set1_epi32(0x7FFF)), lsb);
+}
+A2 __m256 a2_bad(__m256 bad, __m256 f, __m256 lim) { /* |f| >= lim or NaN */
+  const __m256 mag = _mm256_and_ps(f, _mm256_castsi256_ps(_mm256_set1_epi32(0x7FFFFFFF)));
+  return _mm256_or_ps(bad, _mm256_cmp_ps(mag, lim, _CMP_NLT_UQ));
+}
+
+/* rows x 16: w/w0 point at the tile's first element, ws/w0s are row strides in bytes, l at L' row 0 */
+A2 void a2_tile(const int rows, char* w, int64_t ws, const char* w0, int64_t w0s, const float* l, const int64_t r,
+                const float* rp, int dt, int nt, int chk, __m256 lim, __m256* bad) {
+  __m256 c0[A2_ROWS], c1[A2_ROWS];
+  for (int a = 0; a < rows; a++) { c0[a] = _mm256_setzero_ps(); c1[a] = _mm256_setzero_ps(); }
+  for (int64_t k = 0; k < r; k++) {
+    const __m256 r0 = _mm256_loadu_ps(rp + k * PANEL), r1 = _mm256_loadu_ps(rp + k * PANEL + 8);
+    for (int a = 0; a < rows; a++) {
+      const __m256 b = _mm256_broadcast_ss(l + a * r + k);
+      c0[a] = _mm256_fmadd_ps(b, r0, c0[a]);
+      c1[a] = _mm256_fmadd_ps(b, r1, c1[a]);
+    }
+  }
+  if (dt == 1) {
+    for (int a = 0; a < rows; a++) { /* even columns are the low halves of the 32-bit words, odd ones the high halves */
+      const __m256i v = _mm256_loadu_si256((const __m256i*)(w0 + a * w0s));
+      c0[a] = _mm256_add_ps(c0[a], _mm256_castsi256_ps(_mm256_slli_epi32(v, 16)));
+      c1[a] = _mm256_add_ps(c1[a], _mm256_castsi256_ps(_mm256_and_si256(v, _mm256_set1_epi32((int)0xFFFF0000u))));
+    }
+  } else {
+    const int64_t es = dt == 0 ? 4 : 2;
+    for (int a = 0; a < rows; a++) {
+      c0[a] = _mm256_add_ps(c0[a], a2_ld(w0 + a * w0s, dt));
+      c1[a] = _mm256_add_ps(c1[a], a2_ld(w0 + a * w0s + 8 * es, dt));
+    }
+  }
+  if (chk) for (int a = 0; a < rows; a++) { *bad = a2_bad(*bad, c0[a], lim); *bad = a2_bad(*bad, c1[a], lim); }
+  for (int a = 0; a < rows; a++) {
+    char* p = w + a * ws;
+    if (dt == 0) {
+      if (nt) { _mm256_stream_ps((float*)p, c0[a]); _mm256_stream_ps((float*)p + 8, c1[a]); }
+      else { _mm256_storeu_ps((float*)p, c0[a]); _mm256_storeu_ps((float*)p + 8, c1[a]); }
+      continue;
+    }
+    __m256i h;
+    if (dt == 1) h = _mm256_blend_epi16(_mm256_srli_epi32(a2_bf16(c0[a]), 16), a2_bf16(c1[a]), 0xAA);
+    else h = _mm256_set_m128i(_mm256_cvtps_ph(c1[a], _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC),
+                              _mm256_cvtps_ph(c0[a], _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
+    if (nt) _mm256_stream_si256((__m256i*)p, h); else _mm256_storeu_si256((__m256i*)p, h);
+  }
+}
+
+/* `rows` rows from row i on, every column */
+A2 void a2_block(const coral_job* J, const int rows, int64_t i, const int64_t r, int nt, int chk, __m256 lim, __m256* bad) {
+  const int dt = J->dtype;
+  const int64_t es = dt == 0 ? 4 : 2, n = J->n, rb = n * es, full = n / PANEL;
+  char* w = (char*)J->w + i * rb;
+  const char* w0 = (const char*)J->w0 + i * rb;
+  const float* l = (const float*)J->l + i * r;
+  const float* R = (const float*)J->R;
+  for (int64_t p = 0; p < full; p++)
+    a2_tile(rows, w + p * PANEL * es, rb, w0 + p * PANEL * es, rb, l, r, R + p * r * PANEL, dt, nt, chk, lim, bad);
+  if (full * PANEL < n) {
+    const size_t tail = (size_t)((n - full * PANEL) * es);
+    char in[A2_ROWS][PANEL * 4] __attribute__((aligned(32))), out[A2_ROWS][PANEL * 4] __attribute__((aligned(32)));
+    memset(in, 0, sizeof in);
+    for (int a = 0; a < rows; a++) memcpy(in[a], w0 + a * rb + full * PANEL * es, tail);
+    a2_tile(rows, out[0], PANEL * 4, in[0], PANEL * 4, l, r, R + full * r * PANEL, dt, 0, chk, lim, bad);
+    for (int a = 0; a < rows; a++) memcpy(w + a * rb + full * PANEL * es, out[a], tail);
+  }
+}
+
+A2 int a2_rank(const coral_job* J, const int64_t r) {
+  const int64_t es = J->dtype == 0 ? 4 : 2;
+  /* streaming stores need 32-byte aligned rows */
+  const int nt = (J->flags & F_NT) && ((uintptr_t)J->w % 32) == 0 && ((J->n * es) % 32) == 0;
+  const int chk = (J->flags & F_CHECK) != 0;
+  const __m256 lim = _mm256_set1_ps(limit_of(J->dtype));
+  __m256 bad = _mm256_setzero_ps();
+  int64_t i = J->m0;
+  for (; i + 6 <= J->m1; i += 6) a2_block(J, 6, i, r, nt, chk, lim, &bad);
+  if (i + 4 <= J->m1) { a2_block(J, 4, i, r, nt, chk, lim, &bad); i += 4; }
+  if (i + 2 <= J->m1) { a2_block(J, 2, i, r, nt, chk, lim, &bad); i += 2; }
+  if (i < J->m1) a2_block(J, 1, i, r, nt, chk, lim, &bad);
+  return _mm256_movemask_ps(bad) != 0;
+}
+
+/* the common ranks get a loop of known length; any other rank runs the general loop */
+__attribute__((target("avx2,fma,f16c"))) static int merge_avx2(const coral_job* J) {
+  switch (J->r) {
+    case 8: return a2_rank(J, 8);
+    case 16: return a2_rank(J, 16);
+    case 32: return a2_rank(J, 32);
+    case 64: return a2_rank(J, 64);
+    default: return a2_rank(J, J->r);
+  }
+}
+
+/* ---------------------------------------------------------------- AVX-512 paths */
+#if defined(__clang__)
+#pragma clang attribute push(__attribute__((target("avx512f,avx512bw,avx512vl,avx512dq,avx2,fma,f16c"))), apply_to = function)
 #else
+#pragma GCC push_options
+#pragma GCC target("avx512f,avx512bw,avx512vl,avx512dq,avx2,fma,f16c")
+#endif
 
-/* ---------------------------------------------------------------- conversions (exactly torch's rounding) */
+/* ------------------------------------------ conversions (exactly torch's rounding) */
 static inline float ld1(const void* p, int64_t i, int dt) {
   if (dt == 0) return ((const float*)p)[i];
   if (dt == 1) { uint32_t u = (uint32_t)((const uint16_t*)p)[i] << 16; float f; memcpy(&f, &u, 4); return f; }
@@ -47,20 +224,21 @@ static inline __m512 ldv(const void* p, int dt) {
   if (dt == 1) return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm256_loadu_si256((const __m256i*)p)), 16));
   return _mm512_cvtph_ps(_mm256_loadu_si256((const __m256i*)p));
 }
-/* stores 16 values, returns a mask of the lanes that are NaN or Inf after the cast */
-static inline __mmask16 stv(void* p, __m512 f, int dt, int nt) {
+/* stores 16 values, returns a mask of the lanes that are NaN or Inf after the cast; `fast` (a
+ * constant: the caller is compiled twice) rounds bf16 with AVX512-BF16's one instruction */
+static inline __attribute__((always_inline)) __mmask16 stv(void* p, __m512 f, int dt, int nt, const int fast) {
   if (dt == 0) { if (nt) _mm512_stream_ps((float*)p, f); else _mm512_storeu_ps(p, f); return _mm512_fpclass_ps_mask(f, 0x99); }
   __m256i h;
   if (dt == 1) {
-#ifdef __AVX512BF16__
-    /* one instruction rounds to nearest even; it flushes denormals and quiets NaN unlike torch,
-     * so those (rare) lanes are redone with torch's integer rounding below */
-    h = (__m256i)_mm512_cvtneps_pbh(f);
-    const __mmask16 odd = _mm512_fpclass_ps_mask(f, 0x20 | 0x01 | 0x80);
-#else
+    __mmask16 odd = 0xFFFF;
     h = _mm256_setzero_si256();
-    const __mmask16 odd = 0xFFFF;
-#endif
+    if (fast) {
+      /* vcvtneps2bf16 rounds to nearest even; it flushes denormals and quiets NaN unlike torch,
+       * so those (rare) lanes are redone with torch's integer rounding below. Written as asm so
+       * that the library builds without -mavx512bf16; it only runs where CPUID reports BF16. */
+      __asm__ volatile("vcvtneps2bf16 %1, %0" : "=v"(h) : "v"(f));
+      odd = _mm512_fpclass_ps_mask(f, 0x20 | 0x01 | 0x80);
+    }
     if (__builtin_expect(odd != 0, 0)) {
       __m512i u = _mm512_castps_si512(f);
       __m512i rnd = _mm512_srli_epi32(_mm512_add_epi32(_mm512_add_epi32(u, _mm512_set1_epi32(0x7FFF)),
@@ -76,9 +254,9 @@ static inline __mmask16 stv(void* p, __m512 f, int dt, int nt) {
   return _mm256_cmpeq_epi16_mask(_mm256_and_si256(h, _mm256_set1_epi16(0x7C00)), _mm256_set1_epi16(0x7C00));
 }
 
-/* ---------------------------------------------------------------- FMA path: L fp32 [M, r], R fp32 [r, n] */
+/* ------------------------------------------ FMA path: L fp32 [M, r], R fp32 [r, n] */
 #define RB 4
-static int merge_fma(coral_job* J) {
+static inline __attribute__((always_inline)) int merge_fma512(coral_job* J, const int fast) {
   const int dt = J->dtype; const int64_t es = dt == 0 ? 4 : 2, n = J->n, r = J->r;
   const float* L = (const float*)J->l; const float* R = (const float*)J->R;
   const float s = J->scale; const __m512 sv = _mm512_set1_ps(s);
@@ -107,7 +285,7 @@ static int merge_fma(coral_job* J) {
       }
       for (int a = 0; a < rows; a++) for (int v = 0; v < 4; v++) {
         const int64_t off = (a * n + j0 + 16 * v) * es;
-        m |= stv(w + off, _mm512_fmadd_ps(c[a][v], sv, ldv(w0 + off, dt)), dt, nt);
+        m |= stv(w + off, _mm512_fmadd_ps(c[a][v], sv, ldv(w0 + off, dt)), dt, nt, fast);
       }
     }
     for (int a = 0; a < rows; a++) for (int64_t j = j0; j < n; j++) {
@@ -121,7 +299,23 @@ static int merge_fma(coral_job* J) {
   return bad;
 }
 
-#ifdef CORAL_AMX
+static int merge_avx512(coral_job* J) { return merge_fma512(J, 0); }
+static int merge_avx512_bf16(coral_job* J) { return merge_fma512(J, 1); }
+
+#if defined(__clang__)
+#pragma clang attribute pop
+#else
+#pragma GCC pop_options
+#endif
+
+#if defined(__linux__)
+/* ---------------------------------------------------------------- AMX */
+#if defined(__clang__)
+#pragma clang attribute push(__attribute__((target("amx-tile,amx-bf16,avx512f,avx512bw,avx512vl,avx512dq,avx2,fma,f16c"))), apply_to = function)
+#else
+#pragma GCC push_options
+#pragma GCC target("amx-tile,amx-bf16,avx512f,avx512bw,avx512vl,avx512dq,avx2,fma,f16c")
+#endif
 /* ---------------------------------------------------------------- AMX path: L bf16 [M, kp], R bf16 VNNI [kp/2, n, 2]
  * Products of bf16 values are exact in fp32 and TDPBF16PS accumulates in fp32, so this is the
  * fp32 product of the (bf16-exact) factors; denormal products are flushed to zero. */
@@ -149,7 +343,7 @@ static inline float bf_at(const uint16_t* L, int64_t i) { uint32_t u = (uint32_t
  * streams are too many for the hardware prefetcher alone). */
 #define CW 64
 #define PFD 512
-static int merge_amx(coral_job* J) {
+static inline __attribute__((always_inline)) int merge_amx(coral_job* J, const int fast) {
   const int dt = J->dtype; const int64_t es = dt == 0 ? 4 : 2, n = J->n, kp = J->r;
   const uint16_t* L = (const uint16_t*)J->l; const uint16_t* R = (const uint16_t*)J->R;
   float C[16 * CW] __attribute__((aligned(64)));
@@ -186,7 +380,7 @@ static int merge_amx(coral_job* J) {
           if (off < n * es) _mm_prefetch(w0r + PFD + q, _MM_HINT_T0);
           else if (i + a + 16 < J->m1) _mm_prefetch((const char*)J->w0 + (i + a + 16) * n * es + (off - n * es), _MM_HINT_T0);
         }
-        for (int v = 0; v < CW / 16; v++) m |= stv(wr + 16 * v * es, _mm512_fmadd_ps(_mm512_load_ps(C + a * CW + 16 * v), sv, ldv(w0r + 16 * v * es, dt)), dt, nt);
+        for (int v = 0; v < CW / 16; v++) m |= stv(wr + 16 * v * es, _mm512_fmadd_ps(_mm512_load_ps(C + a * CW + 16 * v), sv, ldv(w0r + 16 * v * es, dt)), dt, nt, fast);
       }
       bad |= m != 0;
     }
@@ -200,46 +394,170 @@ static int merge_amx(coral_job* J) {
   }
   return bad;
 }
-#endif
+static int merge_amx_plain(coral_job* J) { return merge_amx(J, 0); }
+static int merge_amx_bf16(coral_job* J) { return merge_amx(J, 1); }
+static void amx_release(void) { _tile_release(); }
 
-int coral_caps(void) {
-#ifdef CORAL_AMX
-  return 1 | 2;
+#if defined(__clang__)
+#pragma clang attribute pop
 #else
-  return 1;
+#pragma GCC pop_options
 #endif
-}
-#ifndef CORAL_AMX
+#else
 int coral_amx_init(void) { return -1; }
-#endif
+#endif /* __linux__ */
 
-int coral_merge(coral_job* jobs, int64_t njobs) {
-  int any_nt = 0;
-#ifdef CORAL_AMX
-  int used_amx = 0;
-#endif
-  for (int64_t t = 0; t < njobs; t++) {
-    coral_job* J = &jobs[t];
-    if (J->dtype < 0 || J->dtype > 2 || J->n <= 0 || J->r <= 0 || J->m0 < 0 || J->m1 < J->m0) return -1;
-    int rc;
-    if (J->flags & F_AMX) {
-#ifdef CORAL_AMX
-      if (!amx_ok || (J->r % 2) != 0 || (J->r > 32 && (J->r % 32) != 0)) return -1;
-      rc = merge_amx(J); used_amx = 1;
+static int run_job(coral_job* J, int isa, int* used_amx) {
+  if (isa == ISA_AVX2) return merge_avx2(J);
+  if (J->flags & F_AMX) {
+#if defined(__linux__)
+    if (!(isa & ISA_AMX) || !amx_ok || (J->r % 2) != 0 || (J->r > 32 && (J->r % 32) != 0)) return -1;
+    *used_amx = 1;
+    return (isa & ISA_BF16) ? merge_amx_bf16(J) : merge_amx_plain(J);
 #else
-      return -1;
+    (void)used_amx;
+    return -1;
 #endif
-    } else {
-      rc = merge_fma(J);
-    }
-    if (rc < 0) return rc;
-    J->nonfinite = rc;
+  }
+  return (isa & ISA_BF16) ? merge_avx512_bf16(J) : merge_avx512(J);
+}
+
+static int isa_ok(int isa) {
+  static int have = -1;
+  if (have < 0) have = coral_isas();
+  const int known = isa == ISA_AVX2 || (isa & ~(ISA_BF16 | ISA_AMX)) == ISA_AVX512;
+  return known && (isa & ~have) == 0;
+}
+
+int coral_merge(coral_job* jobs, int64_t njobs, int isa) {
+  if (!isa_ok(isa)) return -4;
+  for (int64_t t = 0; t < njobs; t++) {
+    const coral_job* J = &jobs[t];
+    if (J->dtype < 0 || J->dtype > 2 || J->n <= 0 || J->r <= 0 || J->m0 < 0 || J->m1 < J->m0) return -1;
+  }
+  const unsigned csr = _mm_getcsr();
+  _mm_setcsr(0x1F80); /* all exceptions masked, round to nearest, no flush-to-zero or denormals-are-zero */
+  int any_nt = 0, used_amx = 0, rc = 0;
+  for (int64_t t = 0; t < njobs && rc >= 0; t++) {
+    coral_job* J = &jobs[t];
+    rc = run_job(J, isa, &used_amx);
+    if (rc >= 0) J->nonfinite = rc;
     any_nt |= (J->flags & F_NT) != 0;
   }
-  if (any_nt) _mm_sfence();  /* make streaming stores visible before the caller signals other threads */
-#ifdef CORAL_AMX
-  if (used_amx) _tile_release();
+  if (any_nt) _mm_sfence(); /* streaming stores visible before the caller signals other threads */
+#if defined(__linux__)
+  if (used_amx) amx_release();
 #endif
+  _mm_setcsr(csr);
+  return rc < 0 ? rc : 0;
+}
+
+#elif defined(__aarch64__)
+/* ============================================================================ aarch64 */
+#include <arm_neon.h>
+
+/* Tiles of up to 4 rows x 16 columns (16 accumulators of the 32 registers). */
+#define N_ROWS 4
+
+int coral_isas(void) { return ISA_NEON; } /* Advanced SIMD is part of every ARMv8-A Linux system */
+int coral_amx_init(void) { return -1; }
+
+static inline float32x4_t n_ld(const char* p, int dt) {
+  if (dt == 0) return vld1q_f32((const float*)p);
+  if (dt == 1) return vreinterpretq_f32_u32(vshll_n_u16(vld1_u16((const uint16_t*)p), 16));
+  return vcvt_f32_f16(vreinterpret_f16_u16(vld1_u16((const uint16_t*)p)));
+}
+static inline void n_st(char* p, float32x4_t f, int dt) {
+  if (dt == 0) { vst1q_f32((float*)p, f); return; }
+  if (dt == 1) { /* to nearest even, by torch's integer rule */
+    const uint32x4_t u = vreinterpretq_u32_f32(f);
+    const uint32x4_t lsb = vandq_u32(vshrq_n_u32(u, 16), vdupq_n_u32(1));
+    vst1_u16((uint16_t*)p, vshrn_n_u32(vaddq_u32(vaddq_u32(u, vdupq_n_u32(0x7FFF)), lsb), 16));
+    return;
+  }
+  vst1_u16((uint16_t*)p, vreinterpret_u16_f16(vcvt_f16_f32(f))); /* FPCR is round-to-nearest-even here */
+}
+static inline uint32x4_t n_bad(uint32x4_t bad, float32x4_t f, float32x4_t lim) { /* |f| >= lim or NaN */
+  return vorrq_u32(bad, vmvnq_u32(vcaltq_f32(f, lim)));
+}
+
+static inline __attribute__((always_inline)) void n_tile(const int rows, char* w, int64_t ws, const char* w0, int64_t w0s,
+                                                         const float* l, const int64_t r, const float* rp, int dt, int64_t es,
+                                                         int chk, float32x4_t lim, uint32x4_t* bad) {
+  float32x4_t c[N_ROWS][4];
+  for (int a = 0; a < rows; a++) for (int v = 0; v < 4; v++) c[a][v] = vdupq_n_f32(0.f);
+  for (int64_t k = 0; k < r; k++) {
+    const float32x4_t r0 = vld1q_f32(rp + k * PANEL), r1 = vld1q_f32(rp + k * PANEL + 4);
+    const float32x4_t r2 = vld1q_f32(rp + k * PANEL + 8), r3 = vld1q_f32(rp + k * PANEL + 12);
+    for (int a = 0; a < rows; a++) {
+      const float32x4_t b = vdupq_n_f32(l[a * r + k]);
+      c[a][0] = vfmaq_f32(c[a][0], b, r0); c[a][1] = vfmaq_f32(c[a][1], b, r1);
+      c[a][2] = vfmaq_f32(c[a][2], b, r2); c[a][3] = vfmaq_f32(c[a][3], b, r3);
+    }
+  }
+  for (int a = 0; a < rows; a++) for (int v = 0; v < 4; v++) c[a][v] = vaddq_f32(c[a][v], n_ld(w0 + a * w0s + 4 * v * es, dt));
+  if (chk) for (int a = 0; a < rows; a++) for (int v = 0; v < 4; v++) *bad = n_bad(*bad, c[a][v], lim);
+  for (int a = 0; a < rows; a++) for (int v = 0; v < 4; v++) n_st(w + a * ws + 4 * v * es, c[a][v], dt);
+}
+
+static inline __attribute__((always_inline)) void n_block(const coral_job* J, const int rows, int64_t i, const int64_t r,
+                                                          int chk, float32x4_t lim, uint32x4_t* bad) {
+  const int dt = J->dtype;
+  const int64_t es = dt == 0 ? 4 : 2, n = J->n, rb = n * es, full = n / PANEL;
+  char* w = (char*)J->w + i * rb;
+  const char* w0 = (const char*)J->w0 + i * rb;
+  const float* l = (const float*)J->l + i * r;
+  const float* R = (const float*)J->R;
+  for (int64_t p = 0; p < full; p++)
+    n_tile(rows, w + p * PANEL * es, rb, w0 + p * PANEL * es, rb, l, r, R + p * r * PANEL, dt, es, chk, lim, bad);
+  if (full * PANEL < n) {
+    const size_t tail = (size_t)((n - full * PANEL) * es);
+    char in[N_ROWS][PANEL * 4] __attribute__((aligned(16))), out[N_ROWS][PANEL * 4] __attribute__((aligned(16)));
+    memset(in, 0, sizeof in);
+    for (int a = 0; a < rows; a++) memcpy(in[a], w0 + a * rb + full * PANEL * es, tail);
+    n_tile(rows, out[0], PANEL * 4, in[0], PANEL * 4, l, r, R + full * r * PANEL, dt, es, chk, lim, bad);
+    for (int a = 0; a < rows; a++) memcpy(w + a * rb + full * PANEL * es, out[a], tail);
+  }
+}
+
+static inline __attribute__((always_inline)) int n_rank(const coral_job* J, const int64_t r) {
+  const int chk = (J->flags & F_CHECK) != 0;
+  const float32x4_t lim = vdupq_n_f32(limit_of(J->dtype));
+  uint32x4_t bad = vdupq_n_u32(0);
+  int64_t i = J->m0;
+  for (; i + 4 <= J->m1; i += 4) n_block(J, 4, i, r, chk, lim, &bad);
+  if (i + 2 <= J->m1) { n_block(J, 2, i, r, chk, lim, &bad); i += 2; }
+  if (i < J->m1) n_block(J, 1, i, r, chk, lim, &bad);
+  return vmaxvq_u32(bad) != 0;
+}
+
+static int merge_neon(const coral_job* J) {
+  switch (J->r) {
+    case 8: return n_rank(J, 8);
+    case 16: return n_rank(J, 16);
+    case 32: return n_rank(J, 32);
+    case 64: return n_rank(J, 64);
+    default: return n_rank(J, J->r);
+  }
+}
+
+int coral_merge(coral_job* jobs, int64_t njobs, int isa) {
+  if (isa != ISA_NEON) return -4;
+  for (int64_t t = 0; t < njobs; t++) {
+    const coral_job* J = &jobs[t];
+    if (J->dtype < 0 || J->dtype > 2 || J->n <= 0 || J->r <= 0 || J->m0 < 0 || J->m1 < J->m0 || (J->flags & F_AMX)) return -1;
+  }
+  uint64_t fpcr;
+  __asm__ volatile("mrs %0, fpcr" : "=r"(fpcr));
+  __asm__ volatile("msr fpcr, %0" : : "r"((uint64_t)0)); /* round to nearest even, no flush-to-zero */
+  for (int64_t t = 0; t < njobs; t++) jobs[t].nonfinite = merge_neon(&jobs[t]);
+  __asm__ volatile("msr fpcr, %0" : : "r"(fpcr));
   return 0;
 }
+
+#else
+/* ============================================================================ elsewhere: the torch path runs */
+int coral_isas(void) { return 0; }
+int coral_amx_init(void) { return -1; }
+int coral_merge(coral_job* jobs, int64_t njobs, int isa) { (void)jobs; (void)njobs; (void)isa; return -4; }
 #endif
