@@ -51,7 +51,7 @@ from typing import Any
 import click
 
 from manager.cli_support import Command, examples, run_cli
-from manager.errors import ConfigError, RegistryUnavailableError
+from manager.errors import ConfigError, CoralError, RegistryUnavailableError
 
 
 @dataclass(frozen=True)
@@ -423,7 +423,11 @@ def demo_command(**options: Any) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run_cli(demo_command, argv, prog="python -m sim_eval.demo")
+    try:
+        return run_cli(demo_command, argv, prog="python -m sim_eval.demo")
+    except CoralError as exc:
+        print(f"coral demo: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":
