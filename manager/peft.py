@@ -174,7 +174,8 @@ def import_peft(
                                         field=key)
         factor = next((i for i, p in enumerate(parts) if p in (_A, _B)), None)
         if factor is not None:
-            module = ".".join(parts[:factor])
+            # PEFT's lora.MultiheadAttention wraps its out_proj: "<mha>.base_layer.out_proj" is "<mha>.out_proj"
+            module = ".".join(p for p in parts[:factor] if p != "base_layer")
             tail = parts[factor + 1:]
             if tail and tail[0] not in ("weight",):  # ...lora_A.<adapter>.weight (in-memory form)
                 tail = tail[1:]
@@ -200,6 +201,9 @@ def import_peft(
     dtypes = {t.dtype for t in (*a_t.values(), *b_t.values())}
     common = dtypes.pop() if len(dtypes) == 1 else torch.float32
     lora = {m: (a_t[m].to(common).contiguous(), b_t[m].to(common).contiguous()) for m in sorted(a_t)}
+    from manager.merge.plan import check_mergeable
+
+    check_mergeable(str(d), lora, full)  # what activate would refuse in the adapter itself, refused here
     targets_cfg = cfg.get("target_modules")
     leafs = sorted({m.rsplit(".", 1)[-1] for m in lora})
     if isinstance(targets_cfg, list) and all(isinstance(t, str) for t in targets_cfg):

@@ -549,6 +549,153 @@ def test_activate_inside_inference_refuses_instead_of_deadlocking(minilm_model: 
         manager.activate(synthetic_expert(model, ATTN[:1]))
 
 
+# ============================================================================ nn.MultiheadAttention (ACT-style policies)
+class ActStyle(nn.Module):
+    """An ACT-like transformer: encoder self-attention, decoder self- and cross-attention, feed-forward, a head."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        layer = nn.TransformerEncoderLayer(32, 4, 64, dropout=0.0, batch_first=True)
+        self.encoder = nn.TransformerEncoder(layer, 2, enable_nested_tensor=False)
+        self.decoder = nn.TransformerDecoderLayer(32, 4, 64, dropout=0.0, batch_first=True)
+        self.action_head = nn.Linear(32, 6)
+
+    def forward(self, obs: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
+        return self.action_head(self.decoder(queries, self.encoder(obs)))
+
+
+MHA_TARGETS = ["self_attn", "multihead_attn", "linear1", "action_head"]
+
+
+def mha_adapter(model: nn.Module, out: Path, seed: int = 0) -> Path:
+    """A PEFT LoRA adapter on the attention modules themselves (PEFT's lora.MultiheadAttention), B non-zero."""
+    from peft import LoraConfig, get_peft_model
+
+    peft_model = get_peft_model(copy.deepcopy(model), LoraConfig(r=4, lora_alpha=8, target_modules=MHA_TARGETS))
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, p in peft_model.named_parameters():
+            if ".lora_A." in name or ".lora_B." in name:
+                p.copy_(torch.randn(p.shape, generator=gen) * (0.05 if ".lora_B." in name else 0.1))
+    peft_model.save_pretrained(str(out))
+    return out
+
+
+def act_inputs() -> tuple[torch.Tensor, torch.Tensor]:
+    gen = torch.Generator().manual_seed(1)
+    return torch.randn(2, 10, 32, generator=gen), torch.randn(2, 5, 32, generator=gen)
+
+
+@pytest.mark.parametrize("path", PATHS)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
+def test_multihead_attention_targets_match_peft(dtype: torch.dtype, path: str, tmp_path: Path) -> None:
+    from peft import PeftModel
+
+    torch.manual_seed(0)
+    model = ActStyle().eval().to(dtype)
+    base = copy.deepcopy(model)
+    adapter = mha_adapter(model, tmp_path / "adapter")
+    expert = import_peft(adapter)
+    # PEFT saves the out_proj pair of a MultiheadAttention under "<mha>.base_layer.out_proj": the module is "<mha>.out_proj"
+    assert "decoder.multihead_attn" in expert.lora and "decoder.multihead_attn.out_proj" in expert.lora
+    assert "encoder.layers.0.self_attn.out_proj" in expert.lora and not any("base_layer" in k for k in expert.lora)
+    theirs = PeftModel.from_pretrained(copy.deepcopy(base), str(adapter)).merge_and_unload().eval()
+    truth32 = PeftModel.from_pretrained(copy.deepcopy(base).float(), str(adapter)).merge_and_unload().eval()
+    pristine = snapshot(model)
+    manager = manager_on(model, path)
+    report = manager.activate(expert)
+    # 2 encoder layers x (self_attn, its out_proj, linear1) + the decoder's self_attn, multihead_attn, their out_projs, linear1 + head
+    assert report.targets == len(expert.lora) == 2 * 3 + 5 + 1
+    assert report.kernel == path
+    eps32, s = torch.finfo(torch.float32).eps, expert.scale
+    ours, peft_state = snapshot(model), theirs.state_dict()
+    for target, (a, b) in expert.lora.items():
+        name = f"{target}.in_proj_weight" if target.endswith("attn") else f"{target}.weight"
+        x, d, mag = exact_parts(pristine[name], a, b, s)
+        w0 = pristine[name].double().abs()
+        merge_bound = ulp(x, dtype) + ulp(d, dtype) + (a.shape[0] + 2) * eps32 * (w0 + mag)  # see the module docstring
+        assert ((ours[name].double() - peft_state[name].double()).abs() <= merge_bound).all(), name
+    obs, queries = (t.to(dtype) for t in act_inputs())
+    with torch.no_grad():
+        with manager.inference():
+            y_ours = model(obs, queries).float()
+        y_peft, y_truth = theirs(obs, queries).float(), truth32(obs.float(), queries.float())
+    if dtype == torch.float32:
+        torch.testing.assert_close(y_ours, y_peft, atol=1e-5, rtol=1e-5)  # weights agree to float32 rounding
+    else:
+        assert (y_ours - y_peft).abs().max() <= (y_peft - y_truth).abs().max()  # within the dtype's own error
+    manager.deactivate()
+    assert_bit_identical(model, pristine)
+    manager.prepare(expert)  # prepared switching swaps in_proj_weight pointers like any weight
+    assert manager.activate(expert).kernel == "swap"
+    assert_bit_identical(model, ours)  # the same bits as the merge
+    manager.deactivate()
+    assert_bit_identical(model, pristine)
+
+
+def test_multihead_attention_through_coral_import(tmp_path: Path) -> None:
+    """``coral import`` of an adapter on nn.MultiheadAttention writes an expert that activates."""
+    import subprocess
+    import sys
+
+    model = ActStyle().eval()
+    adapter = mha_adapter(model, tmp_path / "adapter", seed=4)
+    out = tmp_path / "mha.safetensors"
+    done = subprocess.run([sys.executable, "-m", "manager.tools", "import", str(adapter), "--out", str(out),
+                           "--instruction", "stack the cubes"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    pristine = snapshot(model)
+    manager = ExpertManager(model)
+    report = manager.activate(out)
+    assert report.targets == 12 and not bit_identical_model(model, pristine)
+    manager.deactivate()
+    assert_bit_identical(model, pristine)
+
+
+def bit_identical_model(model: nn.Module, snap: dict[str, torch.Tensor]) -> bool:
+    return all(torch.equal(v, snap[k]) for k, v in model.state_dict().items())
+
+
+def test_multihead_attention_with_kdim_is_refused_before_anything_is_written() -> None:
+    model = nn.Module()
+    model.attn = nn.MultiheadAttention(16, 2, kdim=8, vdim=8)  # separate q/k/v weights: no in_proj_weight
+    before = snapshot(model)
+    expert = Expert(metadata=ExpertMetadata(alpha=4.0), lora={"attn": (torch.randn(2, 16), torch.randn(48, 2))})
+    with pytest.raises(UnsupportedLayerError, match="kdim/vdim"):
+        ExpertManager(model).activate(expert)
+    assert_bit_identical(model, before)
+
+
+def conv_adapter(out: Path) -> Path:
+    """A PEFT LoRA adapter on a Conv2d (PEFT's lora.Conv2d): factors with 4-D weights."""
+    from peft import LoraConfig, get_peft_model
+
+    model = nn.Sequential(nn.Conv2d(3, 8, 3), nn.Flatten(), nn.Linear(8 * 6 * 6, 4))
+    peft_model = get_peft_model(model, LoraConfig(r=2, lora_alpha=4, target_modules=["0", "2"]))
+    peft_model.save_pretrained(str(out))
+    return out
+
+
+def test_import_refuses_what_activate_would_refuse(tmp_path: Path) -> None:
+    """A convolution's adapter: import_peft and ``coral import`` refuse it with the same error, and write nothing."""
+    import subprocess
+    import sys
+
+    adapter = conv_adapter(tmp_path / "conv")
+    with pytest.raises(UnsupportedLayerError, match=r"CORAL merges nn\.Linear") as info:
+        import_peft(adapter)
+    assert "convolution" in info.value.message and info.value.fix
+    out = tmp_path / "conv.safetensors"
+    done = subprocess.run([sys.executable, "-m", "manager.tools", "import", str(adapter), "--out", str(out),
+                           "--instruction", "push the button"], capture_output=True, text=True, timeout=300)
+    assert done.returncode != 0 and "CORAL merges nn.Linear" in done.stderr
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["conv"]
+    # activate refuses a 2-D pair on the same Conv2d with the same class and wording
+    model = nn.Sequential(nn.Conv2d(3, 8, 3))
+    with pytest.raises(UnsupportedLayerError, match=r"CORAL merges nn\.Linear"):
+        ExpertManager(model).activate(Expert(metadata=ExpertMetadata(alpha=4.0), lora={"0": (torch.randn(2, 27), torch.randn(8, 2))}))
+
+
 # ============================================================================ CUDA (runs only where a GPU is)
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["fp32", "bf16", "fp16"])
