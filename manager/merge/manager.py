@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from manager.errors import ConfigError, NonFiniteError, RoutingError
+from manager.errors import ConfigError, IntegrityError, NonFiniteError, RoutingError
 from manager.expert import Expert
 from manager.loading import load_expert
 from manager.merge.engine import Engine
@@ -154,7 +154,13 @@ class ExpertManager:
                 path, method = Path(text), "path"
             elif self.resolver is not None:
                 t = time.perf_counter()
-                resolution = self.resolver.resolve(text)
+                try:
+                    resolution = self.resolver.resolve(text)
+                except IntegrityError:
+                    # The task's expert was refused (no trusted signature, or bytes that do not match it)
+                    # before any of its tensors was read: the base model runs, not the previous task's expert.
+                    self.deactivate()
+                    raise
                 timings["resolve"] = time.perf_counter() - t
                 for step, seconds in resolution.timings.items():
                     timings[f"resolve.{step}"] = seconds
