@@ -17,10 +17,16 @@ freed in between) and each pinned thread count it measures, in one process:
   PeftModel holding both adapters; also its drift from the pristine weights;
 * ``prepared``: the critical-path time of ``activate`` after ``prepare(..., background=True)``.
 
-    .venv/bin/python benchmarks/switch_bench.py                   # full size, 1 thread
+The switch is measured on every merge path this CPU runs, in the same process (``--paths``;
+default: each native ISA, best first, and the torch path), so that a forced AVX2 row stands
+beside the native AVX-512/AMX one on such a CPU. The header and the table name the CPU (model,
+SIMD flags) and each row its path.
+
+    .venv/bin/python benchmarks/switch_bench.py --threads 1       # full size, 1 thread, every path
     .venv/bin/python benchmarks/switch_bench.py --threads 1 2     # both counts
+    .venv/bin/python benchmarks/switch_bench.py --paths avx2      # one path (CORAL_MERGE_ISA does the same)
     .venv/bin/python benchmarks/switch_bench.py --quick           # small model, smoke test
-    .venv/bin/python benchmarks/switch_bench.py --device cuda     # model on the GPU (bf16 switch time)
+    .venv/bin/python benchmarks/switch_bench.py --device cuda --dtypes bfloat16   # model on the GPU: the bf16 switch time
 
 Prints a table and writes ``benchmarks/results/switch.json``.
 """
@@ -31,7 +37,6 @@ import argparse
 import gc
 import json
 import os
-import platform
 import statistics
 import sys
 import tempfile
@@ -52,6 +57,7 @@ from torch import nn  # noqa: E402
 from manager.expert import Expert, save_expert  # noqa: E402
 from manager.format import LORA_A_SUFFIX, LORA_B_SUFFIX, ExpertMetadata  # noqa: E402
 from manager.merge import ExpertManager, kernel_info  # noqa: E402
+from manager.merge.kernel import cpu_description  # noqa: E402
 from manager.peft import export_peft  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results" / "switch.json"
@@ -128,6 +134,13 @@ def sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
+def timed_cpu(fn: Callable[[], Any]) -> tuple[float, float]:
+    """(wall, CPU time of this thread) of one call: on a shared machine the second is what one thread really spent."""
+    c, t = time.thread_time(), time.perf_counter()
+    fn()
+    return time.perf_counter() - t, time.thread_time() - c
+
+
 def timed(fn: Callable[[], Any], device: str) -> float:
     sync(device)
     t = time.perf_counter()
@@ -157,11 +170,17 @@ class Setup:
         return [modules[p].weight for p in self.targets]  # type: ignore[misc]
 
 
-def measure_ours(su: Setup, reps: int) -> tuple[dict[str, Any], list[torch.Tensor]]:
+def manager_for(model: nn.Module, path: str) -> ExpertManager:
+    if path == "torch":
+        return ExpertManager(model, kernel="torch")
+    return ExpertManager(model, kernel="native", isa=path)
+
+
+def measure_ours(su: Setup, reps: int, path: str) -> tuple[dict[str, Any], list[torch.Tensor]]:
     """Switches interleaved with the copy floor; then prepared switches. Returns the row and the base weights."""
     dev = su.device
     weights = su.weights()
-    mgr = ExpertManager(su.model)
+    mgr = manager_for(su.model, path)
     mgr.activate(su.e1)
     mgr.activate(su.e2)  # pristine copies and device factors exist now: the steady state
     kernel = mgr.activate(su.e1).kernel
@@ -172,19 +191,27 @@ def measure_ours(su: Setup, reps: int) -> tuple[dict[str, Any], list[torch.Tenso
             w.data.copy_(w0)
 
     pairs: list[tuple[float, float]] = []
+    cpu_pairs: list[tuple[float, float]] = []  # thread CPU time: meaningful with one thread on the CPU only
     nxt = su.e2
     for _ in range(reps):
-        f = timed(floor, dev)
-        s = timed(partial(mgr.activate, nxt), dev)
+        if dev == "cpu":
+            (f, fc), (s, sc) = timed_cpu(floor), timed_cpu(partial(mgr.activate, nxt))
+            cpu_pairs.append((fc, sc))
+        else:
+            f, s = timed(floor, dev), timed(partial(mgr.activate, nxt), dev)
         pairs.append((f, s))
         nxt = su.e1 if nxt is su.e2 else su.e2
     row: dict[str, Any] = {
+        "path": path,
         "kernel": kernel,
         "copy_floor_s": med([f for f, _ in pairs]),
         "switch_s": med([s for _, s in pairs]),
         "switch_over_floor": med([s / f for f, s in pairs]),
         "pairs_ms": [[round(f * 1e3, 2), round(s * 1e3, 2)] for f, s in pairs],
     }
+    if cpu_pairs and torch.get_num_threads() == 1:
+        row.update({"copy_floor_cpu_s": med([f for f, _ in cpu_pairs]), "switch_cpu_s": med([s for _, s in cpu_pairs]),
+                    "switch_over_floor_cpu": med([s / f for f, s in cpu_pairs])})
     crit, prep = [], []
     for _ in range(max(3, reps // 3)):
         target = su.e2 if mgr.active is su.e1 else su.e1
@@ -284,23 +311,26 @@ def run_dtype(dtype: torch.dtype, threads: list[int], args: argparse.Namespace, 
                            "expert_bytes": su.files[0].stat().st_size, "by_threads": {}}
     for n in threads:
         torch.set_num_threads(n)
-        row: dict[str, Any] = {"threads": n}
-        ours, base = measure_ours(su, args.reps)
-        row.update(ours)
-        gc.collect()
-        row.update(measure_baselines(su, args.slow_reps))
-        row.update(measure_peft_cycle(su, base, args.slow_reps))
+        paths: dict[str, dict[str, Any]] = {}
+        base: list[torch.Tensor] = []
+        for path in args.paths:
+            paths[path], base = measure_ours(su, args.reps, path)
+            gc.collect()
+        baselines = measure_baselines(su, args.slow_reps)
+        baselines.update(measure_peft_cycle(su, base, args.slow_reps))
         del base
         gc.collect()
-        s = row["switch_s"]
-        row["ratios"] = {
-            "switch/copy_floor": row["switch_over_floor"],
-            "naive/switch": row["naive_s"] / s,
-            "reference/switch": row["reference_s"] / s,
-            "peft_cycle/switch": row["peft_cycle_s"] / s,
-        }
-        out["by_threads"][str(n)] = row
-        print_row(name, row)
+        for row in paths.values():
+            row.update({"threads": n, **baselines})
+            s = row["switch_s"]
+            row["ratios"] = {
+                "switch/copy_floor": row["switch_over_floor"],
+                "naive/switch": row["naive_s"] / s,
+                "reference/switch": row["reference_s"] / s,
+                "peft_cycle/switch": row["peft_cycle_s"] / s,
+            }
+            print_row(name, row)
+        out["by_threads"][str(n)] = {"threads": n, "paths": paths}
     del su
     gc.collect()
     return out
@@ -309,9 +339,12 @@ def run_dtype(dtype: torch.dtype, threads: list[int], args: argparse.Namespace, 
 def print_row(name: str, row: dict[str, Any]) -> None:
     r = row["ratios"]
     ms = 1e3
-    print(f"{name:9s} threads={row['threads']}  kernel={row['kernel']}", flush=True)
+    print(f"{name:9s} threads={row['threads']}  path={row['path']} (kernel={row['kernel']})", flush=True)
     print(f"  switch {row['switch_s'] * ms:8.1f} ms | copy floor {row['copy_floor_s'] * ms:8.1f} ms -> {r['switch/copy_floor']:.2f}x floor"
           f" (target <= 1.3x)")
+    if "switch_cpu_s" in row:
+        print(f"    thread CPU time: switch {row['switch_cpu_s'] * ms:8.1f} ms | copy floor {row['copy_floor_cpu_s'] * ms:8.1f} ms"
+              f" -> {row['switch_over_floor_cpu']:.2f}x floor")
     print(f"  naive  {row['naive_s'] * ms:8.1f} ms -> {r['naive/switch']:.1f}x slower than switch (target >= 4x)")
     print(f"  reference (restore + PeftModel.from_pretrained + merge_and_unload) {row['reference_s'] * ms:8.1f} ms"
           f" -> {r['reference/switch']:.1f}x (target >= 7x)")
@@ -322,19 +355,32 @@ def print_row(name: str, row: dict[str, Any]) -> None:
           f" {row['prepare_background_s'] * ms:.0f} ms", flush=True)
 
 
-def table(results: list[dict[str, Any]]) -> str:
-    head = ("| dtype | threads | kernel | switch ms | copy floor ms | switch/floor | naive ms | naive/switch |"
-            " reference ms | reference/switch | PEFT cycle ms | PEFT/switch | prepared critical path ms |")
-    lines = [head, "|" + "|".join("---" for _ in range(13)) + "|"]
+def cpu_line() -> str:
+    cpu = cpu_description()
+    return f"{cpu['model']} ({cpu['machine']}; {' '.join(cpu['flags']) or 'no SIMD flags listed'})"
+
+
+def cpu_ratio(row: dict[str, Any]) -> str:
+    if "switch_cpu_s" not in row:
+        return "—"
+    return f"{row['switch_over_floor_cpu']:.2f}x ({row['switch_cpu_s'] * 1e3:.1f} / {row['copy_floor_cpu_s'] * 1e3:.1f} ms)"
+
+
+def table(results: list[dict[str, Any]], device: str) -> str:
+    where = torch.cuda.get_device_name() if device.startswith("cuda") else cpu_line()
+    head = ("| dtype | threads | path | switch ms | copy floor ms | switch/floor | switch/floor (CPU time) | naive ms |"
+            " naive/switch | reference ms | reference/switch | PEFT cycle ms | PEFT/switch | prepared critical path ms |")
+    lines = [f"{where}:", "", head, "|" + "|".join("---" for _ in range(14)) + "|"]
     for res in results:
-        for row in res["by_threads"].values():
-            r = row["ratios"]
-            lines.append(
-                f"| {res['dtype']} | {row['threads']} | {row['kernel']} | {row['switch_s'] * 1e3:.1f} | {row['copy_floor_s'] * 1e3:.1f} |"
-                f" {r['switch/copy_floor']:.2f}x | {row['naive_s'] * 1e3:.0f} | {r['naive/switch']:.1f}x |"
-                f" {row['reference_s'] * 1e3:.0f} | {r['reference/switch']:.1f}x | {row['peft_cycle_s'] * 1e3:.0f} |"
-                f" {r['peft_cycle/switch']:.1f}x | {row['prepared_critical_path_s'] * 1e3:.2f} |"
-            )
+        for by in res["by_threads"].values():
+            for row in by["paths"].values():
+                r = row["ratios"]
+                lines.append(
+                    f"| {res['dtype']} | {row['threads']} | {row['kernel']} | {row['switch_s'] * 1e3:.1f} | {row['copy_floor_s'] * 1e3:.1f} |"
+                    f" {r['switch/copy_floor']:.2f}x | {cpu_ratio(row)} | {row['naive_s'] * 1e3:.0f} | {r['naive/switch']:.1f}x |"
+                    f" {row['reference_s'] * 1e3:.0f} | {r['reference/switch']:.1f}x | {row['peft_cycle_s'] * 1e3:.0f} |"
+                    f" {r['peft_cycle/switch']:.1f}x | {row['prepared_critical_path_s'] * 1e3:.2f} |"
+                )
     return "\n".join(lines)
 
 
@@ -346,12 +392,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reps", type=int, default=15, help="switches (and paired floor copies) per setting")
     ap.add_argument("--slow-reps", type=int, default=3, help="iterations of the naive/reference baselines (seconds each)")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--paths", nargs="+", default=None,
+                    help="merge paths to time: amx, avx512, avx2, neon, torch (default: every native one this CPU runs, "
+                         "then torch; on CUDA: torch)")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
     torch.set_flush_denormal(True)  # random weights have no denormals; this only guards the torch baselines
     info = kernel_info()
-    print(f"torch {torch.__version__}, {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs; "
-          f"threads pinned to {args.threads}; device {args.device}; native kernel: {info['detail'] or 'none'}")
+    if args.paths is None:
+        args.paths = ["torch"] if args.device.startswith("cuda") else [*info["available"], "torch"]
+    print(f"torch {torch.__version__}, {os.cpu_count()} CPUs; threads pinned to {args.threads}; device {args.device}")
+    print(f"CPU: {cpu_line()}")
+    print(f"merge paths: {', '.join(args.paths)} (native: {info['detail'] or 'none'}; this CPU runs {info['available'] or 'none'})")
     if args.device.startswith("cuda"):
         print(f"GPU: {torch.cuda.get_device_name()}")
     results = []
@@ -359,10 +411,16 @@ def main(argv: list[str] | None = None) -> int:
         for dt in args.dtypes:
             results.append(run_dtype(getattr(torch, dt), args.threads, args, Path(tmp)))
             gc.collect()
-    print("\n" + table(results))
+    print("\n" + table(results, args.device))
+    if args.device.startswith("cuda"):
+        for res in results:
+            for by in res["by_threads"].values():
+                for row in by["paths"].values():
+                    print(f"CUDA {res['dtype']} switch ({row['kernel']}): {row['switch_s'] * 1e3:.2f} ms, copy floor "
+                          f"{row['copy_floor_s'] * 1e3:.2f} ms ({row['switch_over_floor']:.2f}x)")
     payload = {
         "command": "benchmarks/switch_bench.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-        "quick": args.quick, "device": args.device, "torch": torch.__version__, "cpus": os.cpu_count(),
+        "quick": args.quick, "device": args.device, "torch": torch.__version__, "cpus": os.cpu_count(), "paths": args.paths,
         "kernel": info, "results": results, "generated_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
     out = args.out
