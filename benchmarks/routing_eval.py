@@ -13,7 +13,9 @@ Four domains, each a catalog of task instructions with hand-written queries
 * ``warehouse``: totes, racks, pallets, shelves, carts and aisles.
 
 Every new domain has a ``dev`` split (tuning is allowed) and a ``holdout`` split (measured
-before any change and at the end, never tuned on). Out-of-catalog rows are near-misses
+before any change and at the end, never tuned on). A second holdout (``holdout2``; libero
+``holdout4``) was written after that final measurement and before the fixes the first
+holdout's misses suggested, and is measured before and after them (``--holdout2``). Out-of-catalog rows are near-misses
 (another object, colour, size, direction, number or verb) and unrelated commands.
 
 For a paraphrase the answer is *correct* (its task), *wrong* (another task) or
@@ -52,11 +54,14 @@ RESULTS = ROOT / "benchmarks" / "results" / "routing_eval.json"
 
 #: domain -> (data file, its splits in table order, its dev splits, its holdout split)
 DOMAINS: dict[str, tuple[Path, tuple[str, ...], tuple[str, ...], str]] = {
-    "libero": (DATA, ("dev", "test", "holdout", "holdout2", "dev2", "holdout3"), ("dev", "dev2"), "holdout3"),
-    "tabletop": (DATA_DIR / "routing_eval_tabletop.json", ("dev", "holdout"), ("dev",), "holdout"),
-    "kitchen": (DATA_DIR / "routing_eval_kitchen.json", ("dev", "holdout"), ("dev",), "holdout"),
-    "warehouse": (DATA_DIR / "routing_eval_warehouse.json", ("dev", "holdout"), ("dev",), "holdout"),
+    "libero": (DATA, ("dev", "test", "holdout", "holdout2", "dev2", "holdout3", "holdout4"), ("dev", "dev2"), "holdout3"),
+    "tabletop": (DATA_DIR / "routing_eval_tabletop.json", ("dev", "holdout", "holdout2"), ("dev",), "holdout"),
+    "kitchen": (DATA_DIR / "routing_eval_kitchen.json", ("dev", "holdout", "holdout2"), ("dev",), "holdout"),
+    "warehouse": (DATA_DIR / "routing_eval_warehouse.json", ("dev", "holdout", "holdout2"), ("dev",), "holdout"),
 }
+#: The second holdout of each domain: written after the first holdout's final measurement,
+#: before the fixes its misses suggested (the first holdout is no longer held out after them).
+SECOND_HOLDOUT = {"libero": "holdout4", "tabletop": "holdout2", "kitchen": "holdout2", "warehouse": "holdout2"}
 
 
 def load_data(path: Path = DATA) -> dict[str, Any]:
@@ -155,6 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--errors", action="store_true", help="list every wrong or abstained row of our router")
     ap.add_argument("--split", default=None, help="only this split (e.g. dev): in --errors, and the only split evaluated")
     ap.add_argument("--holdout", action="store_true", help="only each domain's holdout split (measured before tuning and at the end)")
+    ap.add_argument("--holdout2", action="store_true", help="only each domain's second holdout split")
     ap.add_argument("--dev", action="store_true", help="only each domain's dev splits (the ones tuning may look at)")
     ap.add_argument("--only-ours", action="store_true", help="evaluate our router only (quick dev iterations)")
     ap.add_argument("--sweep", action="store_true", help="grid of threshold x margin on the dev splits")
@@ -190,6 +196,8 @@ def main(argv: list[str] | None = None) -> int:
         data = load_data(path)
         if args.dev:
             splits = dev_splits
+        elif args.holdout2:
+            splits = (SECOND_HOLDOUT[dom],)
         elif args.holdout:
             splits = (holdout,)
         elif args.split:
