@@ -277,10 +277,12 @@ class ExpertCache:
             self._depth = 1
             try:
                 yield self._db
-            except BaseException:
+            except BaseException as exc:
                 # SQLite may have rolled back by itself already (a full disk, an I/O error).
                 with contextlib.suppress(sqlite3.Error):
                     self._db.execute("ROLLBACK")
+                if isinstance(exc, sqlite3.OperationalError):
+                    raise self._index_error(exc) from exc
                 raise
             else:
                 try:

@@ -78,3 +78,46 @@ def seeded(tmp_path: Path) -> Iterator[Seeded]:
         yield Seeded(live, admin, writer, register_backbone(live, admin))
     finally:
         live.stop()
+
+
+# --------------------------------------------------------------------------- the fault suite (test_faults_*.py)
+
+
+def _fault_stack_or_skip(backend: str) -> Iterator[Any]:
+    import shutil
+    import tempfile
+
+    from tests.reliability import fault_scenarios, faultkit
+
+    if not faultkit.can_mount_tmpfs():
+        pytest.skip("the fault suite mounts tmpfs filesystems: run it as root where `mount -t tmpfs` works")
+    if not faultkit.fiu_available():
+        pytest.skip("the fault suite needs libfiu: apt-get install fiu-utils libfiu-dev")
+    if backend == fault_scenarios.POSTGRESQL_S3:
+        pytest.importorskip("moto.server")
+        if not faultkit.pg_cluster_available():
+            pytest.skip("the PostgreSQL faults need PostgreSQL's server binaries (/usr/lib/postgresql/*/bin) and runuser")
+    workdir = Path(tempfile.mkdtemp(prefix=f"coral-faults-{backend}-"))
+    try:
+        with fault_scenarios.backend_stack(workdir, backend) as st:
+            yield st
+    finally:
+        shutil.rmtree(workdir, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def sqlite_faults() -> Iterator[Any]:
+    """One registry on SQLite + a local folder (tmpfs, under fiu-run) shared by the fault suite."""
+    yield from _fault_stack_or_skip("sqlite-local")
+
+
+@pytest.fixture(scope="session")
+def pg_s3_faults() -> Iterator[Any]:
+    """One registry on a throwaway PostgreSQL cluster + moto's S3 behind a fault proxy, shared by the fault suite."""
+    yield from _fault_stack_or_skip("postgresql-s3")
+
+
+@pytest.fixture(params=["sqlite-local", "postgresql-s3"])
+def fault_stack(request: pytest.FixtureRequest) -> Any:
+    """Each backend's shared fault stack in turn."""
+    return request.getfixturevalue("sqlite_faults" if request.param == "sqlite-local" else "pg_s3_faults")
