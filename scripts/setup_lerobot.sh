@@ -31,7 +31,7 @@ pip_install "$TORCH" "numpy>=1.26" "pillow>=10" "einops>=0.8,<0.9" "draccus==0.1
     "huggingface-hub>=0.34.2,<0.36" "accelerate>=1.10,<2" "datasets>=4,<5" "diffusers>=0.27.2,<0.36" \
     "av>=15,<16" "imageio>=2.34,<3" "deepdiff>=7.0.1,<9" "pyserial>=3.5,<4" "packaging>=24.2,<26" \
     "peft==0.18.1" "transformers>=4.57.1,<5"
-# Our robot side, editable (the test runs this checkout), with its own dependencies and none of the extras.
-pip_install --no-deps -e .
-pip_install "$TORCH" "safetensors>=0.4" "httpx>=0.27" "tqdm>=4.66" "click>=8.1"
+# Our robot side, editable (the test runs this checkout), with its base dependencies (pyproject.toml's, so this
+# list never drifts from them) and none of the extras.
+pip_install "$TORCH" -e .
 HF_HUB_OFFLINE=1 "$VENV/bin/python" tests/manager/lerobot_act_roundtrip.py --versions | sed 's/^/LeRobot ready: /'
