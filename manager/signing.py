@@ -106,7 +106,7 @@ class PublicKey:
 
         try:
             Ed25519PublicKey.from_public_bytes(self.raw).verify(signature, data)
-        except InvalidSignature:
+        except (InvalidSignature, ValueError):  # ValueError: 32 bytes that are no key at all
             return False
         return True
 

@@ -76,7 +76,9 @@ class ChannelWatchHub:
         self._changed = asyncio.Event()
         self._poke = asyncio.Event()
         self._states: dict[Key, StatePage] = {}
-        self._computing: dict[Key, asyncio.Future[StatePage]] = {}
+        self._computing: dict[Key, asyncio.Task[StatePage]] = {}
+        self._generation_waiters: list[asyncio.Future[int | None]] = []
+        self._reading = False
         self._poller: asyncio.Task[None] | None = None
         self.waiting = 0
         self.wakeups = 0
@@ -89,34 +91,59 @@ class ChannelWatchHub:
                 return known
             return StatePage.of(generation, self._build(session, *key))
 
-    async def state(self, key: Key, *, fresh: bool = True) -> StatePage:
-        """The state at (at least) the newest generation: ``fresh`` reads it from the database now; otherwise
-        the generation this hub last saw is trusted (it is polled while anyone waits)."""
-        known = self._states.get(key)
-        if not fresh and known is not None and self.generation is not None and known.generation >= self.generation:
-            return known
-        pending = self._computing.get(key)
-        if pending is not None and not fresh:
-            return await asyncio.shield(pending)
-        fut: asyncio.Future[StatePage] = asyncio.get_running_loop().create_future()
-        self._computing[key] = fut
+    async def _computed(self, key: Key) -> StatePage:
         try:
-            page = await run_in_threadpool(self._compute, key, known)
-        except BaseException as exc:
-            if not fut.done():
-                fut.set_exception(exc)
-                fut.exception()  # retrieved: waiters that share it re-raise it; nobody else must log it
-            raise
+            page = await run_in_threadpool(self._compute, key, self._states.get(key))
         finally:
-            if self._computing.get(key) is fut:
-                del self._computing[key]
+            self._computing.pop(key, None)
         current = self._states.get(key)
         if current is None or page.generation >= current.generation:
             self._states[key] = page
         self._seen(page.generation)
-        if not fut.done():
-            fut.set_result(page)
         return page
+
+    async def state(self, key: Key, *, fresh: bool = True) -> StatePage:
+        """The state at least as new as the generation now (``fresh``: read from the database after this call
+        began; else the generation this hub last saw, which it polls while anyone waits).
+
+        However many requests ask at once, the generation is read once per batch and each (backbone, channel)
+        state is computed once per generation: a fleet re-polling after a move costs a few queries, not one each.
+        """
+        floor = await self.fresh_generation() if fresh else self.generation
+        while True:
+            known = self._states.get(key)
+            if known is not None and floor is not None and known.generation >= floor:
+                return known
+            pending = self._computing.get(key)
+            if pending is None:
+                pending = asyncio.get_running_loop().create_task(self._computed(key))
+                self._computing[key] = pending
+            page = await asyncio.shield(pending)
+            if floor is None or page.generation >= floor:
+                return page
+
+    async def fresh_generation(self) -> int | None:
+        """The generation read by a query that starts after this call (batched: callers that arrive while a read
+        is in flight share the next one)."""
+        fut: asyncio.Future[int | None] = asyncio.get_running_loop().create_future()
+        self._generation_waiters.append(fut)
+        if not self._reading:
+            self._reading = True  # before the task runs: the next caller must not start a second one
+            asyncio.get_running_loop().create_task(self._read_batches())
+        return await fut
+
+    async def _read_batches(self) -> None:
+        try:
+            while self._generation_waiters:
+                batch, self._generation_waiters = self._generation_waiters, []
+                generation = await run_in_threadpool(self._read)
+                if generation is not None:
+                    self._seen(generation)
+                for fut in batch:
+                    if not fut.done():
+                        fut.set_result(generation)
+        finally:
+            self._reading = False
 
     def _seen(self, generation: int) -> None:
         if self.generation is None or generation > self.generation:
@@ -160,9 +187,7 @@ class ChannelWatchHub:
 
     async def refresh(self) -> None:
         """Read the generation now (after a local write), waking the waiters if it moved."""
-        generation = await run_in_threadpool(self._read)
-        if generation is not None:
-            self._seen(generation)
+        await self.fresh_generation()
 
     def _read(self) -> int | None:
         try:
