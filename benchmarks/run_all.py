@@ -50,6 +50,7 @@ BENCHES: tuple[Bench, ...] = (
     Bench("load", "load.py", (), ("--clients", "20", "--seconds", "3", "--backends", "sqlite", "--out", "{out}")),
     Bench("download_vs_nginx", "download_vs_nginx.py", (), ("--seconds", "1", "--rounds", "1", "--clients", "1", "--out", "{out}")),
     Bench("dashboard_render", "dashboard_render.py", (), ("--experts", "300", "--repeat", "5", "--loads", "1", "--output", "{out}")),
+    Bench("fleet_watch", "fleet_watch.py", (), ("--clients", "50", "--moves", "2", "--hold", "1", "--out", "{out}")),
     Bench("libero_steps", "libero_steps.py", (), ("--steps", "20", "--no-episodes", "--out", "{out}"), needs=".venv-libero/bin/python"),
 )
 
