@@ -109,7 +109,8 @@ class AlignmentAnalyzer:
 
     def _join_raw(self, toks: list[str]) -> list[str]:
         """Adjacent words WordNet knows as one lemma become one unit ("light bulb", "trash can",
-        "pick up"), before function words are dropped ("can" is one in "could you")."""
+        "pick up"), before function words are dropped ("can" is one in "could you"); "a bottle
+        of wine" is the "wine bottle" where that is one lemma or a catalog word."""
         wn = self.wordnet
         if wn is None:
             return toks
@@ -117,12 +118,22 @@ class AlignmentAnalyzer:
         i = 0
         while i < len(toks):
             a = toks[i]
+            if i + 2 < len(toks) and toks[i + 1] == "of" and a not in english.FUNCTION_WORDS:
+                k = i + 2
+                while k < len(toks) and toks[k] in english.DETERMINERS:
+                    k += 1
+                if k < len(toks):
+                    flipped = self._lemma(f"{toks[k]} {_plural(a)}")
+                    if flipped is not None:
+                        out.append(flipped)
+                        i = k + 1
+                        continue
             if i + 1 < len(toks):
                 b = toks[i + 1]
+                b_ok = b not in english.FUNCTION_WORDS or b in english.PARTICLES or b == "can"
                 if not (a in english.FUNCTION_WORDS or a in english.RELATION_WORDS or b in english.RELATION_WORDS
-                        or a.isdigit() or b.isdigit() or b in ("a", "an", "the")):
-                    spaced = f"{a} {b}"
-                    lemma = spaced if spaced in self.vocab else next((x for x, _ in wn.lemmas(spaced) if " " in x), None)
+                        or a.isdigit() or b.isdigit() or not b_ok):
+                    lemma = self._lemma(f"{a} {b}")
                     if lemma is not None:
                         out.append(lemma)
                         i += 2
@@ -130,6 +141,12 @@ class AlignmentAnalyzer:
             out.append(a)
             i += 1
         return out
+
+    def _lemma(self, spaced: str) -> str | None:
+        if spaced in self.vocab:
+            return spaced
+        wn = self.wordnet
+        return None if wn is None else next((x for x, _ in wn.lemmas(spaced) if " " in x), None)
 
     def _glue(self, units: list[str]) -> list[str]:
         """Two words the catalog writes as one ("window sill" for "windowsill"); plurals folded."""
@@ -143,9 +160,20 @@ class AlignmentAnalyzer:
                     out.append(glued)
                     i += 2
                     continue
-            out.append(a if a in _RELATIONS or " " in a else _plural(a))
+            out.append(a if a in _RELATIONS or " " in a else self._singular(a))
             i += 1
         return out
+
+    def _singular(self, word: str) -> str:
+        """ "blocks" -> "block", "boxes" -> "box"; a word WordNet knows keeps its form unless
+        it is a noun plural ("glasses" stays, being a noun of its own; "goes" is no plural)."""
+        wn = self.wordnet
+        if wn is None or not wn.knows(word):
+            return _plural(word)
+        readings = wn.lemmas(word)
+        if any(lemma == word and pos == "n" for lemma, pos in readings):
+            return word
+        return next((lemma for lemma, pos in readings if pos == "n" and lemma != word), word)
 
     def bag(self, normalized: str) -> Counter[str]:
         return Counter(self.tokens(normalized))
@@ -166,14 +194,31 @@ class AlignmentAnalyzer:
 
     def query_view(self, clause_normalized: str) -> QueryView:
         clauses = self.clauses(clause_normalized)
+        particle = self._verb_particles(clause_normalized)
         bag: Counter[str] = Counter()
         for k, c in enumerate(clauses):
-            if k < len(clauses) - 1:
+            if k < len(clauses) - 1 and k not in particle:
                 c = Counter({w: n for w, n in c.items() if w not in english.SOURCE_RELATIONS})
                 clauses[k] = c
             bag.update(c)
         return QueryView(bag, [c for c in clauses if c], self.particles(clause_normalized),
-                         self.tokens(clause_normalized.replace(" then ", " ")))
+                         self.tokens(clause_normalized.replace(" then ", " ")), self._raw(clause_normalized))
+
+    def _verb_particles(self, normalized: str) -> set[int]:
+        """Clauses whose "off"/"out" follows the verb ("turn off the stove and ..."): a polarity,
+        not the place an object comes from ("take the bowl off the stove and ...")."""
+        out: set[int] = set()
+        clauses: list[list[str]] = [[]]
+        for tok in self._raw(normalized):  # split as :meth:`clauses` does
+            if tok in english.CLAUSE_JOINS and clauses[-1] and any(self._unit(t) in _PLACE for t in clauses[-1]):
+                clauses.append([])
+            else:
+                clauses[-1].append(tok)
+        for k, toks in enumerate(clauses):
+            content = [i for i, t in enumerate(toks) if t not in english.FUNCTION_WORDS]
+            if content and content[0] + 1 < len(toks) and toks[content[0] + 1] in ("off", "out"):
+                out.add(k)
+        return out
 
     # ------------------------------------------------------------------ catalog
     def set_catalog(self, normalized: Sequence[str], bags: Sequence[Counter[str]]) -> None:
@@ -265,7 +310,7 @@ class AlignmentAnalyzer:
         return " ".join(out), fixes
 
     # ------------------------------------------------------------------ alignment
-    def _same(self, u: str, v: str, cbag: Counter[str] | None = None) -> str | None:
+    def _same(self, u: str, v: str, cbag: Counter[str] | None = None, verb: str | None = None) -> str | None:
         """How query unit ``u`` can be candidate unit ``v``, or None."""
         if u == v:
             return "same word"
@@ -288,12 +333,15 @@ class AlignmentAnalyzer:
             return "WordNet synonym"
         if rel not in ("hyponym", "hypernym"):
             return None
+        if verb is not None and v != verb:  # an imperative's verb comes first; elsewhere a verb sense is a pun
+            pos = "n" if pos == "v" else pos
         if catalog_word and not (pos == "v" and cbag is not None and self._apart(u, cbag)):
             return None
         # A verb's hyponym is a manner of doing it ("nudge" is a way to push); a noun's is
         # another thing ("chocolate milk" is not the catalog's milk), its hypernym the same
-        # thing named loosely ("refrigerator" for "fridge"), unless it fits a rival too.
-        if pos != "v" and rel == "hyponym":
+        # thing named loosely ("refrigerator" for "fridge") when that holds in the words'
+        # first senses ("hook" is a hypernym of a rare sense of "rack") and fits no rival.
+        if pos != "v" and (rel == "hyponym" or wn.relation(u, v, senses=max(self.senses, 0) or 2) != "hypernym"):
             return None
         rivals = [w for w in self.contrasts.get(v, ()) if wn.relation(u, w, senses=self.senses) not in (None, "antonym")]
         return None if rivals else f"WordNet {rel}"
@@ -330,35 +378,43 @@ class AlignmentAnalyzer:
         matched: list[tuple[str, str, str]] = []
         conflicts: list[str] = []
         cparts = self._particles[index] if index < len(self._particles) else frozenset()
-        # Rarest query words first: they decide the task, so they pick their partner first.
-        for u in sorted(q_left, key=lambda w: (-self.idf.get(w, 10.0), w)):
-            partner = how = None
-            for v in sorted(c_left, key=lambda w: (-self.idf.get(w, 10.0), w)):
-                if c_left[v] > 0:
-                    how = self._same(u, v, cbag) or self._same_phrasal(u, v, view.particles, cparts)
-                    if how is not None:
-                        partner = v
-                        break
-            if partner is None:
-                glued = self._glued(u, c_left)
-                if glued:
-                    for v in glued:
-                        c_left[v] -= 1
-                    mapping[u] = _JOIN.join(glued)
-                    matched.append((u, " + ".join(glued), "compound"))
-                elif " " in u:
-                    conflicts.extend(self._split(u, cbag, c_left, mapping, matched))
-                else:
-                    conflicts.append(u)
+        seq = self._sequences[index] if index < len(self._sequences) else []
+        verb = seq[0] if seq else None
+        # Every possible pair with how good its evidence is; the best pairs are taken first,
+        # so "take ... and put it" gives "put" (a synonym) the candidate's "place", not "take".
+        pairs: list[tuple[int, float, str, str, str]] = []
+        for u in q_left:
+            for v in c_left:
+                how = self._same(u, v, cbag, verb) or self._same_phrasal(u, v, view.particles, cparts)
+                if how is not None:
+                    pairs.append((_rank(how), -self.idf.get(u, 10.0), u, v, how))
+        left_q = Counter(q_left)
+        for _, _, u, v, how in sorted(pairs):
+            if left_q[u] <= 0 or c_left[v] <= 0:
                 continue
-            take = min(q_left[u], c_left[partner])
-            c_left[partner] -= take
-            mapping[u] = partner
-            matched.append((u, partner, how or ""))
-            if q_left[u] > take:
+            take = min(left_q[u], c_left[v])
+            left_q[u] -= take
+            c_left[v] -= take
+            mapping[u] = v
+            matched.append((u, v, how))
+        for u in sorted(w for w, n in left_q.items() if n > 0):
+            glued = self._glued(u, c_left)
+            if u in cbag:  # said again ("... then close the microwave" for "... and close it")
+                matched.append((u, u, "said again"))
+            elif glued:
+                for v in glued:
+                    c_left[v] -= 1
+                mapping[u] = _JOIN.join(glued)
+                matched.append((u, " + ".join(glued), "compound"))
+            elif " " in u:
+                conflicts.extend(self._split(u, cbag, c_left, mapping, matched))
+            elif self._packaging(u, view.sequence, mapping, cbag, c_left):
+                matched.append((u, "", "packaging"))
+            elif self._participle(u, view):
+                matched.append((u, "", "describes where the object is"))
+            else:
                 conflicts.append(u)
         c_rest = {w for w, n in c_left.items() if n > 0}
-        seq = self._sequences[index] if index < len(self._sequences) else []
         conflicts = self._forgive(conflicts, c_rest, view, seq, mapping, matched, score)
         # A candidate attribute the query leaves out, while naming another of the same
         # object's: "the white mug" for "the yellow and white mug" may be the other mug.
@@ -395,8 +451,8 @@ class AlignmentAnalyzer:
         for u in conflicts:
             if u in _RELATIONS and not cand_relations:
                 continue
-            if (wn is not None and u == first and seq and wn.is_verb(u) and seq[0] not in c_rest
-                    and seq[0] in view.sequence[1:] + [mapping.get(w, w) for w in view.sequence[1:]]):
+            if (wn is not None and u == first and seq and len(view.clauses) == 1 and wn.is_verb(u) and seq[0] not in c_rest
+                    and self._resultative(seq[0], view, mapping)):
                 matched.append((u, "", "manner verb"))
                 continue
             out.append(u)
@@ -410,6 +466,17 @@ class AlignmentAnalyzer:
             matched.append((out[0], seq[0], f"unseen verb for a verb the catalog never contrasts, cosine {score:.3f}"))
             return []
         return out
+
+    def _resultative(self, verb: str, view: QueryView, mapping: dict[str, str]) -> bool:
+        """Whether the query names the candidate's verb after its own first word, other than as
+        a modifier ("pull the drawer *open*", "cut *open* the box"; not "separate the *stacked* blocks")."""
+        later = [w for w in view.sequence[1:] if mapping.get(w, w).split(_JOIN)[0] == verb]
+        if not later:
+            return False
+        for k, tok in enumerate(view.raw):
+            if k and (tok == later[0] or self._singular(tok) == later[0]):
+                return view.raw[k - 1] not in english.DETERMINERS
+        return True
 
     def _attribute(self, v: str) -> bool:
         """An adjective the catalog uses to tell some tasks apart (in under half of them)."""
@@ -445,7 +512,9 @@ class AlignmentAnalyzer:
         left: list[str] = []
         hit: list[str] = []
         for k, part in enumerate(parts):
-            part = _plural(part)
+            if part in english.FUNCTION_WORDS:  # "stack up", "wash up": the particle says nothing
+                continue
+            part = self._singular(part)
             v = next((w for w in sorted(c_left) if c_left[w] > 0 and self._same(part, w, cbag)), None)
             if v is None:  # a word the query also says elsewhere ("move the sliding door": "slide")
                 v = next((w for w in sorted(cbag) if self._same(part, w, cbag)), None)
@@ -462,6 +531,29 @@ class AlignmentAnalyzer:
             mapping[u] = _JOIN.join(hit)
             matched.append((u, " + ".join(hit), "compound, word by word"))
         return left if hit else [u]
+
+    def _packaging(self, u: str, sequence: list[str], mapping: dict[str, str], cbag: Counter[str], c_left: Counter[str]) -> bool:
+        """ "the milk carton" is the milk: a kind of container right after an object the candidate
+        names, where the candidate has no object left that it could stand for ("the crates" for
+        "the boxes" is another object)."""
+        wn = self.wordnet
+        if wn is None or u not in sequence or sequence.index(u) <= 1:
+            return False
+        if any(n > 0 and w not in _RELATIONS and w not in _NUMBERS for w, n in c_left.items()):
+            return False
+        before = sequence[sequence.index(u) - 1]
+        return mapping.get(before, before).split(_JOIN)[0] in cbag and wn.is_kind_of(u, "container")
+
+    def _participle(self, u: str, view: QueryView) -> bool:
+        """ "the black bowl *sitting* next to the plate": a verb's -ing form between an object
+        and a relation describes where the object is, not an action."""
+        wn = self.wordnet
+        if wn is None or not u.endswith("ing") or not wn.is_verb(u):
+            return False
+        raw = view.raw
+        k = next((i for i, t in enumerate(raw) if t == u), None)
+        return (k is not None and 0 < k < len(raw) - 1 and raw[k - 1] not in english.FUNCTION_WORDS
+                and self._unit(raw[k + 1]) in _RELATIONS)
 
     @staticmethod
     def _glued(u: str, c_left: Counter[str]) -> list[str]:
@@ -488,6 +580,14 @@ def _plural(word: str) -> str:
     if len(word) > 3 and word.endswith("s") and not word.endswith(("ss", "us", "is")):
         return word[:-1]
     return word
+
+
+_RANKS = ("same word", "inflection", "compound", "spelling", "WordNet synonym", "WordNet hypernym", "WordNet hyponym")
+
+
+def _rank(how: str) -> int:
+    """How strong a match's evidence is (lower is stronger); phrasal forms come last."""
+    return _RANKS.index(how) if how in _RANKS else len(_RANKS)
 
 
 def _rewrite(bag: Counter[str], mapping: dict[str, str]) -> Counter[str]:

@@ -26,6 +26,7 @@ class QueryView:
     clauses: list[Counter[str]]
     particles: frozenset[str] = frozenset()
     sequence: list[str] = field(default_factory=list)
+    raw: list[str] = field(default_factory=list)
 
 
 @dataclass

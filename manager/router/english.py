@@ -19,7 +19,7 @@ FUNCTION_WORDS = frozenset(
     is are am be been being was were do does did done have has had having
     will would can could shall should may might must let lets let's
     please kindly thanks thank pls plz ok okay hey yo now just then also too again already
-    go ahead try sure quickly slowly carefully gently softly properly nicely
+    go goes going ahead try sure quickly slowly carefully gently softly properly nicely
     and or but so as well
     some any all every each other another more much very really quite
     up down over away around along about across through throughout toward towards to at of for with
@@ -58,6 +58,9 @@ NUMBER_WORDS: dict[str, str] = {
 
 #: "give the block a push", "take a look at": a light verb whose noun is the action.
 LIGHT_VERBS = frozenset({"give", "make", "do", "take", "have"})
+
+#: Words that only point at a noun ("the stacked blocks": "stacked" describes, it is no verb).
+DETERMINERS = frozenset({"the", "a", "an", "this", "that", "these", "those", "my", "your", "its", "their"})
 
 #: Particles a phrasal verb may carry ("switch the kettle on", "pick the block up").
 PARTICLES = ("on", "off", "up", "out", "down", "away", "in", "over", "back")

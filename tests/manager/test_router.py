@@ -141,6 +141,40 @@ def test_an_unknown_attribute_or_object_is_a_contradiction(tabletop: Instruction
     assert r.instruction is None and f"'{word}'" in r.reason, r.reason
 
 
+KITCHEN = ["put the milk in the fridge", "take the milk out of the fridge", "hang the towel on the rack", "turn on the stove",
+           "turn off the stove", "put the mug in the dishwasher", "stack the boxes on the pallet", "stack the blocks"]
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("place the milk carton in the fridge", "put the milk in the fridge"),  # the carton is the milk's packaging
+        ("switch the stove off", "turn off the stove"),
+        ("separate the stacked blocks", None),  # "stacked" describes the blocks; it does not name the task's verb
+        ("hang the towel on the hook", None),  # a hook is not a rack (only a rare sense of "rack" is a hook)
+        ("stack the crates on the pallet", None),  # crates are not the boxes, though both are containers
+        ("take the milk out of the dishwasher", None),
+    ],
+)
+def test_words_that_do_and_do_not_change_the_task(text: str, expected: str | None) -> None:
+    r = InstructionRouter.from_instructions(KITCHEN, cache_dir=False).route(text)
+    assert r.instruction == expected, r.reason
+
+
+def test_off_after_the_verb_is_a_polarity_not_a_source(catalog: list[str], router: InstructionRouter) -> None:
+    r = router.route("turn off the stove and put the moka pot on it")
+    assert r.instruction is None and "'off'" in r.reason
+    ok = router.route("take the bowl off the stove and put it on the plate")
+    assert ok.instruction != "turn on the stove and put the moka pot on it"
+
+
+def test_the_better_evidence_wins_the_word(router: InstructionRouter) -> None:
+    """ "take ... and put it": "put" is a synonym of the candidate's "place", "take" only a hypernym."""
+    r = router.route("take the butter and put it in the basket")
+    assert r.instruction == "pick up the butter and place it in the basket", r.reason
+    assert "'put'='place' (WordNet synonym)" in r.reason
+
+
 def test_swapped_objects_abstain() -> None:
     r = InstructionRouter.from_instructions(["put the small box inside the large box", "open the cardboard box"], cache_dir=False)
     assert r.route("put the small box into the large box").instruction == "put the small box inside the large box"
