@@ -48,6 +48,7 @@ _SQLITE_BUSY, _SQLITE_LOCKED, _SQLITE_READONLY, _SQLITE_IOERR, _SQLITE_FULL, _SQ
 # PostgreSQL SQLSTATEs that mean "the server cannot take this now", not "the request is wrong".
 _PG_UNAVAILABLE_STATES = ("08", "57P", "53300", "25006", "55P03", "40001", "40P01")
 _PG_DISK_FULL = "53100"
+_SQLITE_PAGE_BYTES = 4096  # SQLite's default page size, which the registry keeps
 
 
 def sqlite_path(url: str) -> Path | None:
@@ -75,10 +76,12 @@ def database_fault(exc: BaseException, *, sqlite_file: Path | None = None) -> Co
             from registry.store.base import free_bytes
 
             free = free_bytes(sqlite_file) if sqlite_file is not None else None
-            has = f"{format_bytes(free)} free" if free is not None else "no room"
+            has = f"{format_bytes(free)} free" if free is not None else "its free space unknown"
+            # A write needs at least one more page in the WAL; how many more, SQLite does not say.
             return StorageFullError(
-                f"{what} could not grow: its disk is full ({detail}; {has}).",
-                free_bytes=free, where=str(sqlite_file or ""), field=None,
+                f"{what} could not grow: its disk is full ({detail}); the request needs at least "
+                f"{format_bytes(_SQLITE_PAGE_BYTES)} more for the database's log; the disk has {has} now.",
+                needed_bytes=_SQLITE_PAGE_BYTES, free_bytes=free, where=str(sqlite_file or ""), field=None,
             )
         if primary in (_SQLITE_BUSY, _SQLITE_LOCKED):
             return DatabaseUnavailableError(
