@@ -140,6 +140,11 @@ class Engine:
         if flags:  # one device sync for all tensors (a sync per tensor costs milliseconds on a GPU)
             finite_all = torch.stack([f for _, f in flags]).cpu().tolist()
             bad += [path for (path, _), ok in zip(flags, finite_all, strict=True) if not ok]
+        else:
+            # Still one sync per switch on a GPU: the weights are complete when the write lock is
+            # released (or a prepared buffer is handed over), whatever stream a reader uses.
+            for device in {out.device for _, out, _, _ in outs if out.device.type == "cuda"}:
+                torch.cuda.synchronize(device)
         used_torch = len(native_jobs) < len(outs)
         if native_jobs:
             bad += self.run_native(native_jobs, scale)
