@@ -40,9 +40,10 @@ from manager.errors import CoralError
 
 
 class GateFailedError(CoralError, ValueError):
-    # 422: the request is well-formed; the expert does not meet what the channel asks of it.
+    # 409: the request is right; the state it meets (the expert's evaluations, the channel's gate) does not
+    # allow it yet. More evaluations, or another gate, and the same request succeeds.
     code = "gate_failed"
-    http_status = 422
+    http_status = 409
     default_fix = (
         "Evaluate the expert until it meets the channel's gate (`coral channel gate --backbone H --channel NAME` "
         "shows it), promote it to a channel without that gate (e.g. canary), or, as an admin decision recorded "

@@ -372,6 +372,17 @@ class ChannelMove(BaseModel):
     signature: SignatureIn | None = Field(None, description="The team key's approval of this expert for this channel.")
 
 
+class ChannelSet(BaseModel):
+    """Point a channel at the expert without its gate: an admin's decision, so the history needs the reason."""
+
+    model_config = BODY_CONFIG
+
+    expert_id: Annotated[int, Field(ge=1, le=2**31 - 1), WholeNumber]
+    channel: ChannelName
+    reason: Reason
+    signature: SignatureIn | None = Field(None, description="The team key's approval of this expert for this channel.")
+
+
 class ChannelCheck(BaseModel):
     """Would a promotion of this expert to this channel pass the gate? (Nothing is changed.)"""
 

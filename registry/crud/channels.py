@@ -295,8 +295,8 @@ def rollback(session: Session, *, backbone_hash: str, task: str, name: str, acto
         stored = earlier[-1] if earlier else None
     gate = get_gate(session, backbone_hash=backbone_hash, name=name)
     if gate is not None and gate.require_signature and stored is None:
-        raise RequestError(f"channel {name!r} requires a signed approval and expert {target.id} has none for it",
-                           field="signature", fix="Roll back with --key TEAM.key to sign it now.")
+        raise ConflictError(f"channel {name!r} requires a signed approval and expert {target.id} has none for it",
+                            field="signature", fix="Roll back with --key TEAM.key to sign it now.", status_code=409)
     return _move(session, action="rollback", expert=target, name=name, actor=actor, reason=reason, signature=stored, gate=None)
 
 

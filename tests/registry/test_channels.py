@@ -85,7 +85,7 @@ def test_the_gate_refuses_an_expert_that_does_not_beat_the_base_and_accepts_one_
     assert r.json()["event"]["action"] == "set" and r.json()["gate"]["passed"] is False  # recorded, not enforced
 
     r = reg.post("/channels/promote", json={"expert_id": close["id"], "channel": "stable"}, headers=reg.admin)
-    assert r.status_code == 422, r.text
+    assert r.status_code == 409, r.text  # the request is right; the expert's evaluations do not allow it (yet)
     err = error_of(r)
     assert err["error"] == "gate_failed" and err["field"] == "expert_id"
     # It says which rule and with what numbers.
@@ -94,7 +94,7 @@ def test_the_gate_refuses_an_expert_that_does_not_beat_the_base_and_accepts_one_
     assert _points_at(reg, bb, "stable") == first["id"]
 
     r = reg.post("/channels/promote", json={"expert_id": short["id"], "channel": "stable"}, headers=reg.admin)
-    assert r.status_code == 422 and "10 episodes (needs >= 40)" in error_of(r)["detail"]
+    assert r.status_code == 409 and "10 episodes (needs >= 40)" in error_of(r)["detail"]
 
     dry = reg.get(f"/experts/{better['id']}/gate", params={"channel": "stable"}).json()
     assert dry["passed"] is True and {x["rule"] for x in dry["rules"]} >= {"min_episodes", "min_gain", "same_backbone"}
@@ -124,13 +124,16 @@ def test_gate_rules_on_backbone_suite_and_liveness(reg: Reg) -> None:
              yanked["id"]: "the expert is yanked", no_base["id"]: "carries no base numbers"}
     for expert_id, says in cases.items():
         r = reg.post("/channels/promote", json={"expert_id": expert_id, "channel": "stable"}, headers=reg.admin)
-        assert r.status_code == 422, r.text
+        assert r.status_code == 409 and error_of(r)["error"] == "gate_failed", r.text
         assert says in error_of(r)["detail"], (says, r.text)
     # A channel without a gate takes any live expert; a yanked one never.
     ok = reg.post("/channels/promote", json={"expert_id": no_base["id"], "channel": "canary"}, headers=reg.admin)
     assert ok.status_code == 200 and ok.json()["gate"]["rules"] == []
     r = reg.post("/channels/set", json={"expert_id": yanked["id"], "channel": "canary", "reason": "x"}, headers=reg.admin)
     assert r.status_code == 409 and error_of(r)["field"] == "expert_id"
+    # `set` bypasses the gate, so its schema requires the reason for the history.
+    r = reg.post("/channels/set", json={"expert_id": no_base["id"], "channel": "stable"}, headers=reg.admin)
+    assert r.status_code == 422 and error_of(r)["field"] == "reason"
 
 
 def test_moves_need_an_admin_token_and_reads_are_open(reg: Reg) -> None:
@@ -248,7 +251,7 @@ def test_signed_promotions_store_and_serve_the_approval(reg: Reg, tmp_path: Path
     r = reg.http.put(f"{reg.api}/backbones/{bb}/channels/stable/gate", json={"require_signature": True}, headers=reg.admin)
     assert r.status_code == 200
     r = reg.post("/channels/promote", json={"expert_id": a["id"], "channel": "stable"}, headers=reg.admin)
-    assert r.status_code == 422 and "signature" in error_of(r)["detail"]
+    assert r.status_code == 409 and error_of(r)["error"] == "gate_failed" and "signature" in error_of(r)["detail"]
     bad = [
         ({**signed(a, "stable"), "payload": signed(b, "stable")["payload"]}, "does not verify"),
         (signed(b, "stable"), "approves something else"),

@@ -45,6 +45,7 @@ from registry.schemas import (
     ChannelMove,
     ChannelMovePublic,
     ChannelRollback,
+    ChannelSet,
     ChannelStatePublic,
     ExpertRef,
     GatePolicyIn,
@@ -244,7 +245,7 @@ _MOVE_RESPONSES = responses(401, 403, 404, 409, *JSON_BODY_ERRORS, STORAGE_FULL)
 
 @router.post("/channels/promote", response_model=ChannelMovePublic, responses=_MOVE_RESPONSES)
 async def promote(body: ChannelMove, request: Request, db: DatabaseDep, principal: AdminDep) -> ChannelMovePublic:
-    """Point the channel of the expert's task at it, if it passes the channel's gate (else 422 ``gate_failed``
+    """Point the channel of the expert's task at it, if it passes the channel's gate (else 409 ``gate_failed``
     naming each failed rule and its numbers). Recorded in the history with the gate's verdict."""
     sig = _signature(body.signature)
 
@@ -257,14 +258,9 @@ async def promote(body: ChannelMove, request: Request, db: DatabaseDep, principa
 
 
 @router.post("/channels/set", response_model=ChannelMovePublic, responses=_MOVE_RESPONSES)
-async def set_channel(body: ChannelMove, request: Request, db: DatabaseDep, principal: AdminDep) -> ChannelMovePublic:
+async def set_channel(body: ChannelSet, request: Request, db: DatabaseDep, principal: AdminDep) -> ChannelMovePublic:
     """Point the channel at the expert without checking the gate (an admin's decision; a ``reason`` is required).
     The gate's verdict is still recorded in the history, so what was bypassed stays visible."""
-    if not body.reason:
-        from registry.errors import RequestError
-
-        raise RequestError("`set` bypasses the channel's gate and needs a reason for the history", field="reason",
-                           fix="Pass --reason TEXT (or use `coral channel promote`, which checks the gate).")
     sig = _signature(body.signature)
 
     def work(session: Session) -> ChannelMovePublic:
