@@ -283,6 +283,15 @@ def _catalog_rows(db: Database) -> int:
         return sum(int(session.scalar(select(func.count()).select_from(m)) or 0) for m in (Expert, Backbone, ApiToken))
 
 
+def _channel_history_rows(db: Database) -> int:
+    from sqlalchemy import func, select
+
+    from registry.models import ChannelEvent
+
+    with db.read() as session:
+        return int(session.scalar(select(func.count()).select_from(ChannelEvent)) or 0)
+
+
 def restore(*, archive: Path, data_dir: Path, database_url: str | None, force: bool) -> dict[str, Any]:
     """Verify ``archive`` whole, then store its blobs, then insert its rows (one transaction)."""
     from sqlalchemy import delete, insert, text
@@ -310,6 +319,14 @@ def restore(*, archive: Path, data_dir: Path, database_url: str | None, force: b
                 f"the database {settings.database_url.split('@')[-1]} already holds a catalog",
                 field="--database-url",
                 fix="Restore into an empty database, or pass --force to replace it.",
+            )
+        if force and _channel_history_rows(db):
+            # The database refuses to delete it (migration 0007): say so before anything is written.
+            raise ConflictError(
+                f"the database {settings.database_url.split('@')[-1]} holds a history of channel moves, which is "
+                "append-only: --force cannot replace it",
+                field="--force",
+                fix="Restore into a new data dir or an empty database (the archive carries its own channel history).",
             )
         head = migrate.head_revision()
         if catalog.get("revision") != head:

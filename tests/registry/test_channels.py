@@ -6,6 +6,8 @@ tests never see these channels and these tests never depend on what else the cat
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import threading
 import time
 import uuid
@@ -21,6 +23,7 @@ from manager.signing import approval_payload, create_key, load_signing_key
 from registry.db import make_engine
 from tests.registry.conftest import Reg, error_of
 from tests.support.factories import fake_backbone_hash, make_expert_file
+from tests.support.server import REPO, base_env
 
 TASK = "open the top drawer of the cabinet"
 
@@ -276,3 +279,30 @@ def test_signed_promotions_store_and_serve_the_approval(reg: Reg, tmp_path: Path
     assert r.status_code == 200, r.text
     r = reg.post("/channels/rollback", json={"backbone_hash": bb, "task_instruction": TASK, "channel": "stable"}, headers=reg.admin)
     assert r.status_code == 200 and r.json()["entry"]["signatures"][0]["signature"] == sig["signature"]
+
+
+def test_the_history_survives_backup_and_restore_and_force_cannot_erase_it(reg: Reg, tmp_path: Path) -> None:
+    bb = _backbone(reg)
+    a, b = _expert(reg, bb), _expert(reg, bb)
+    for body in ({"expert_id": a["id"], "channel": "stable"}, {"expert_id": b["id"], "channel": "stable"}):
+        assert reg.post("/channels/promote", json=body, headers=reg.admin).status_code == 200
+    archive = tmp_path / "coral.tar"
+    reg.live.cli("backup", str(archive))
+    restored = tmp_path / "restored"
+    env_url = {"CORAL_DATABASE_URL": ""}  # the restore goes to the new data dir's SQLite, whatever the server uses
+    res = subprocess.run([sys.executable, "-m", "registry.cli", "restore", str(archive), "--data-dir", str(restored)],
+                         env=base_env(**env_url), capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    engine = make_engine(f"sqlite:///{restored / 'coral.db'}")
+    try:
+        with engine.connect() as conn:
+            rows = conn.execute(text("SELECT action, to_expert_id FROM channel_events WHERE backbone_hash = :bb ORDER BY id"),
+                                {"bb": bb}).all()
+            pointer = conn.execute(text("SELECT expert_id FROM channels WHERE backbone_hash = :bb"), {"bb": bb}).scalar()
+    finally:
+        engine.dispose()
+    assert [tuple(r) for r in rows] == [("promote", a["id"]), ("promote", b["id"])] and pointer == b["id"]
+    again = subprocess.run([sys.executable, "-m", "registry.cli", "restore", str(archive), "--data-dir", str(restored), "--force"],
+                           env=base_env(**env_url), capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert again.returncode == 1 and "append-only: --force cannot replace it" in again.stderr, again.stderr
+    assert "Traceback" not in again.stderr
