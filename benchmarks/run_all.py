@@ -51,6 +51,8 @@ BENCHES: tuple[Bench, ...] = (
     Bench("download_vs_nginx", "download_vs_nginx.py", (), ("--seconds", "1", "--rounds", "1", "--clients", "1", "--out", "{out}")),
     Bench("dashboard_render", "dashboard_render.py", (), ("--experts", "300", "--repeat", "5", "--loads", "1", "--output", "{out}")),
     Bench("fleet_watch", "fleet_watch.py", (), ("--clients", "50", "--moves", "2", "--hold", "1", "--out", "{out}")),
+    # Root, libfiu (fiu-utils) and PostgreSQL's server binaries; it says what is missing and exits 2 without them.
+    Bench("faults", "faults.py", (), ("--rounds", "2", "--out", "{out}"), needs="/usr/bin/fiu-run"),
     Bench("libero_steps", "libero_steps.py", (), ("--steps", "20", "--no-episodes", "--out", "{out}"), needs=".venv-libero/bin/python"),
 )
 
