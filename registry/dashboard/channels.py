@@ -200,9 +200,12 @@ async def promote_from_dashboard(
     task: Annotated[str, Form(max_length=4000)] = "",
 ) -> Response:
     """The promote button: an admin's promotion, gate checked, unsigned (see the module docstring)."""
+    # The cookie is SameSite=Strict already; a post another site made is refused outright as well. (The pages
+    # send no referrer, so a browser's own same-origin form says Origin: null; Sec-Fetch-Site still tells.)
     origin = request.headers.get("origin")
-    if origin is not None and origin.rstrip("/") != str(request.base_url).rstrip("/"):
-        # The cookie is SameSite=Strict already; a foreign Origin is refused outright as well.
+    site = request.headers.get("sec-fetch-site")
+    foreign_origin = origin not in (None, "null") and origin.rstrip("/") != str(request.base_url).rstrip("/")
+    if foreign_origin or site not in (None, "same-origin", "none"):
         return JSONResponse({"error": "forbidden", "detail": "cross-origin form posts are refused", "field": None}, 403)
     principal = await run_in_threadpool(_principal, request, db)
     if principal is None or not principal.has("admin"):

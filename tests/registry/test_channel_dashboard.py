@@ -86,6 +86,9 @@ def test_only_a_signed_in_admin_gets_the_promote_button_and_it_moves_the_channel
         foreign = browser.post(f"{reg.live.url}/dashboard/channels/promote", headers={"Origin": "https://evil.example"},
                                data={"expert_id": str(strong), "channel": "stable", "backbone": bb})
         assert foreign.status_code == 403
+        cross = browser.post(f"{reg.live.url}/dashboard/channels/promote", headers={"Sec-Fetch-Site": "cross-site", "Origin": "null"},
+                             data={"expert_id": str(strong), "channel": "stable", "backbone": bb})
+        assert cross.status_code == 403
         r = browser.post(f"{reg.live.url}/dashboard/channels/promote",
                          data={"expert_id": str(strong), "channel": "stable", "backbone": bb, "reason": "from the dashboard"})
         assert r.status_code == 303 and "moved=" in r.headers["location"]
