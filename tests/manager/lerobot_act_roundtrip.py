@@ -14,7 +14,8 @@ expert comes from the real CLI (``coral import``, as ``python -m manager.tools i
 backbone hash from the base checkpoint LeRobot saved. The reference is PEFT's own
 ``merge_and_unload`` on a copy; the pristine policy is snapshotted before anything is
 activated. A second adapter targets ``nn.MultiheadAttention`` (PEFT's
-``lora.MultiheadAttention``), which ``activate`` refuses; the policy must be unchanged after.
+``lora.MultiheadAttention``): activated, it must act like PEFT's merged policy, and the policy
+must be bit-identical to the pristine one after ``deactivate``.
 """
 
 from __future__ import annotations
@@ -137,6 +138,33 @@ def make_adapter(policy: Any, out: Path, *, target_modules: Any, modules_to_save
     return peft_model
 
 
+def merged_as_peft_means_it(peft_model: Any, pristine: dict[str, torch.Tensor]) -> tuple[Any, bool]:
+    """PEFT's ``merge_and_unload`` of a copy, with each MultiheadAttention's out_proj at W + s·B·A.
+
+    PEFT 0.18.1's ``lora.MultiheadAttention.merge`` adds the out_proj delta itself and then calls
+    ``out_proj.merge()``, which adds it again (its unmerged forward merges the same way, so both
+    show W + 2·s·B·A; PEFT 0.22 adds it once). The reference is the adapter's own arithmetic, with
+    PEFT's own ``get_delta_weight``: where PEFT doubled it, one delta is taken off. Returns the model
+    and whether PEFT had doubled it.
+    """
+    from peft.tuners.lora.layer import MultiheadAttention as LoraMHA
+
+    deltas = {name.removeprefix("base_model.model."): m.base_layer.out_proj.get_delta_weight("default").detach().clone()
+              for name, m in peft_model.named_modules() if isinstance(m, LoraMHA)}
+    merged = copy.deepcopy(peft_model).merge_and_unload().eval()
+    doubled = False
+    with torch.no_grad():
+        for path, delta in deltas.items():
+            weight = merged.get_submodule(path).out_proj.weight
+            applied = weight - pristine[f"{path}.out_proj.weight"]
+            if torch.allclose(applied, 2 * delta, atol=1e-6):
+                weight -= delta
+                doubled = True
+            else:
+                assert torch.allclose(applied, delta, atol=1e-6), f"PEFT merged {path}.out_proj neither once nor twice"
+    return merged, doubled
+
+
 def coral_import(adapter: Path, out: Path, instruction: str, backbone: Path) -> str:
     """The real ``coral import ADAPTER --out FILE --instruction TEXT``, as ``python -m manager.tools``.
 
@@ -200,15 +228,23 @@ def run(work: Path) -> dict[str, Any]:
         after_chunk, after_action = actions(policy, batch)
     changed_after = differing(policy, pristine)
 
-    # An adapter on the attention modules themselves: refused before anything is written.
-    make_adapter(policy, work / "mha_adapter", target_modules=["self_attn", "multihead_attn"], modules_to_save=None,
-                 seed=SEED + 20)
+    # An adapter on the attention modules themselves (PEFT's lora.MultiheadAttention: the packed q/k/v
+    # in_proj_weight and out_proj): merged like PEFT merges it, restored bit-exactly after.
+    mha_model = make_adapter(policy, work / "mha_adapter", target_modules=["self_attn", "multihead_attn"],
+                             modules_to_save=None, seed=SEED + 20)
+    mha_merged, peft_doubles = merged_as_peft_means_it(mha_model, pristine)
+    mha_ref_chunk, _ = actions(mha_merged, batch)
     coral_import(work / "mha_adapter", work / "mha.safetensors", "stack the cubes", work / "base")
     try:
         manager.activate(work / "mha.safetensors")
         mha_error = None
+        with manager.inference():
+            mha_chunk, _ = actions(policy, batch)
+        mha_gap: float | None = float((mha_chunk - mha_ref_chunk).abs().max())
+        mha_effect: float | None = float((mha_ref_chunk - base_chunk).abs().max())
+        manager.deactivate()
     except CoralError as exc:
-        mha_error = {"class": type(exc).__name__, "message": str(exc)}
+        mha_error, mha_gap, mha_effect = {"class": type(exc).__name__, "message": str(exc)}, None, None
     changed_after_mha = differing(policy, pristine)
 
     def gap(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -235,6 +271,9 @@ def run(work: Path) -> dict[str, Any]:
         "after_deactivate_action_equal": bool(torch.equal(after_action, base_action)),
         "state_tensors": len(pristine),
         "mha_error": mha_error,
+        "peft_doubles_mha_out_proj": peft_doubles,
+        "mha_effect": mha_effect,
+        "mha_vs_peft_merged": mha_gap,
         "after_mha_changed": changed_after_mha,
     }
 

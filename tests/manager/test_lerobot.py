@@ -80,8 +80,10 @@ def test_deactivate_restores_every_tensor_bit_exactly(roundtrip: dict[str, Any])
     assert roundtrip["after_deactivate_chunk_equal"] and roundtrip["after_deactivate_action_equal"]
 
 
-def test_multihead_attention_targets_are_refused_and_nothing_is_written(roundtrip: dict[str, Any]) -> None:
-    err = roundtrip["mha_error"]
-    assert err is not None and err["class"] == "UnsupportedLayerError"
-    assert "MultiheadAttention" in err["message"] and "How to fix" in err["message"]
+def test_multihead_attention_targets_act_like_peft_and_restore_bit_exactly(roundtrip: dict[str, Any]) -> None:
+    assert roundtrip["mha_error"] is None, roundtrip["mha_error"]
+    assert roundtrip["mha_effect"] > EFFECT_MIN, f"the attention adapter barely changes the actions ({roundtrip['mha_effect']:.3g})"
+    # Against W + s·B·A on every packed q/k/v and out_proj, as PEFT computes each delta (its 0.18.1 merge
+    # adds out_proj's twice; the reference takes one off and says so).
+    assert roundtrip["mha_vs_peft_merged"] <= ATOL, roundtrip["mha_vs_peft_merged"]
     assert roundtrip["after_mha_changed"] == []
