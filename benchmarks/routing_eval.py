@@ -21,7 +21,8 @@ holdout's misses suggested, and is measured before and after them (``--holdout2`
 For a paraphrase the answer is *correct* (its task), *wrong* (another task) or
 *abstain*; for an out-of-catalog instruction any match is *wrong*. A wrong expert is the
 worst outcome, so the tables lead with it. Compared routers: ours (default options), the
-same embedding without the word check, plain MiniLM cosine >= 0.85 (without and with a
+LIBERO lexicon it replaced (``lexicon=Lexicon()``, threshold 0.75), the same embedding
+without the word check, plain MiniLM cosine >= 0.85 (without and with a
 0.02 margin, no spelling correction) and the reference ``difflib`` router.
 
     .venv/bin/python benchmarks/routing_eval.py                    # every domain; benchmarks/results/routing_eval.json
@@ -46,7 +47,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.difflib_router import DifflibRouter  # noqa: E402
-from manager.router import InstructionRouter, RouteResult  # noqa: E402
+from manager.router import InstructionRouter, Lexicon, RouteResult  # noqa: E402
 
 DATA_DIR = ROOT / "manager" / "data"
 DATA = DATA_DIR / "routing_eval.json"
@@ -141,9 +142,11 @@ def routers_for(catalog: list[str], threshold: float | None, margin: float | Non
                                                  cache_dir=False)
     minilm_m = InstructionRouter.from_instructions(catalog, threshold=0.85, margin=0.02, discriminative=False, spell_correct=False,
                                                    cache_dir=False)
+    lexicon = InstructionRouter.from_instructions(catalog, threshold=0.75, margin=0.03, lexicon=Lexicon(), cache_dir=False)
     base = DifflibRouter.from_instructions(catalog)
     return [
         ("ours", f"ours: InstructionRouter defaults (t={ours.threshold}, m={ours.margin})", ours.route),
+        ("LIBERO lexicon", "the LIBERO lexicon option (lexicon=Lexicon(), t=0.75, m=0.03): the router before", lexicon.route),
         ("ours, no word check", f"same embedding, no word check (t={plain.threshold}, m={plain.margin})", plain.route),
         ("MiniLM >= 0.85", "plain MiniLM cosine >= 0.85", minilm.route),
         ("MiniLM >= 0.85, m 0.02", "plain MiniLM cosine >= 0.85, margin 0.02", minilm_m.route),

@@ -3,11 +3,14 @@
 ``InstructionRouter.from_instructions(catalog).route(text)`` is the whole interface; see
 :mod:`manager.router.core` for how it decides. The modules:
 
-- :mod:`~manager.router.core`: :class:`InstructionRouter` (exact, embedding, discriminative check);
+- :mod:`~manager.router.core`: :class:`InstructionRouter` (exact, embedding, word check);
+- :mod:`~manager.router.alignment`: the default word check (query/candidate word alignment);
+- :mod:`~manager.router.english`: closed-class English (function words, prepositions, numbers);
+- :mod:`~manager.router.wordnet`: WordNet 3.0 relations (synonyms, hypernyms, antonyms), shipped;
 - :mod:`~manager.router.encoder`: sentence encoders (packaged all-MiniLM-L6-v2, offline);
 - :mod:`~manager.router.embeddings`: :class:`EmbeddingStore`, catalog embeddings on disk;
-- :mod:`~manager.router.lexicon`: the word lists of the discriminative check (:class:`Lexicon`);
-- :mod:`~manager.router.analyzer`: bags of content words, goal clauses, spelling correction;
+- :mod:`~manager.router.lexicon`: LIBERO's word lists, the optional check (:class:`Lexicon`);
+- :mod:`~manager.router.analyzer`: the lexicon check's bags, goal clauses, spelling correction;
 - :mod:`~manager.router.result`: :class:`RouteResult`.
 """
 

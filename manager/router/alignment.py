@@ -71,6 +71,7 @@ class AlignmentAnalyzer:
         self._bags: list[Counter[str]] = []
         self._clause_keys: list[list[Counter[str]]] = []
         self._typo_cache: dict[str, str | None] = {}
+        self._unit_cache: dict[tuple[tuple[str, ...], int], tuple[str, ...]] = {}
 
     # ------------------------------------------------------------------ words
     @property
@@ -99,6 +100,19 @@ class AlignmentAnalyzer:
         return self._units(self._raw(normalized))
 
     def _units(self, raw: list[str]) -> list[str]:
+        # A catalog is analysed several ways (bag, clauses, sequence, clause keys) and robots
+        # repeat instructions: the same words give the same units, so they are computed once.
+        key = (tuple(raw), len(self.vocab))
+        hit = self._unit_cache.get(key)
+        if hit is not None:
+            return list(hit)
+        units = self._compute_units(raw)
+        if len(self._unit_cache) > 100_000:
+            self._unit_cache.clear()
+        self._unit_cache[key] = tuple(units)
+        return units
+
+    def _compute_units(self, raw: list[str]) -> list[str]:
         joined = self._join_raw(raw)
         units: list[str] = []
         for tok in joined:

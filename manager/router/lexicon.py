@@ -1,6 +1,8 @@
 """The lexicon of the discriminative check: stop words, phrases, synonyms, packaging and polarity words.
 
-Written for LIBERO's vocabulary; replaceable per deployment (``InstructionRouter(lexicon=...)``).
+Written for LIBERO's vocabulary. Not the default (that needs no word list: see
+:mod:`manager.router.alignment`); ``InstructionRouter(lexicon=Lexicon(), threshold=0.75)`` is
+the router as tuned on LIBERO, and a team may pass its own lists.
 """
 
 from __future__ import annotations
