@@ -1,14 +1,16 @@
-"""An LRU bounded by bytes, for decoded experts and their device-ready factors.
+"""Decoded experts and their device-ready factors, least recently used out first, bounded in bytes.
 
-(``cachetools`` has no byte-bounded LRU with an explicit size per entry and is not a
-dependency; this is 40 lines.)
+``cachetools.LRUCache`` (the project's one LRU) with each entry's size given by the caller
+(a tensor's bytes are known where it is made, not cheaply from the object) and a lock, since
+``prepare(background=True)`` fills it from another thread.
 """
 
 from __future__ import annotations
 
 import threading
-from collections import OrderedDict
 from typing import Any
+
+from cachetools import LRUCache
 
 __all__ = ["ByteLRU"]
 
@@ -18,35 +20,27 @@ class ByteLRU:
 
     def __init__(self, capacity: int) -> None:
         self.capacity = capacity
-        self._items: OrderedDict[Any, tuple[Any, int]] = OrderedDict()
-        self.nbytes = 0
+        self._items: LRUCache[Any, tuple[Any, int]] = LRUCache(maxsize=capacity, getsizeof=lambda item: item[1])
         self._lock = threading.Lock()
+
+    @property
+    def nbytes(self) -> int:
+        return int(self._items.currsize)
 
     def get(self, key: Any) -> Any:
         with self._lock:
             item = self._items.get(key)
-            if item is None:
-                return None
-            self._items.move_to_end(key)
-            return item[0]
+        return None if item is None else item[0]
 
     def put(self, key: Any, value: Any, nbytes: int) -> None:
         with self._lock:
-            old = self._items.pop(key, None)
-            if old is not None:
-                self.nbytes -= old[1]
-            if nbytes > self.capacity:
-                return
-            self._items[key] = (value, nbytes)
-            self.nbytes += nbytes
-            while self.nbytes > self.capacity:
-                _, (_, n) = self._items.popitem(last=False)
-                self.nbytes -= n
+            self._items.pop(key, None)
+            if nbytes <= self.capacity:
+                self._items[key] = (value, nbytes)
 
     def clear(self) -> None:
         with self._lock:
             self._items.clear()
-            self.nbytes = 0
 
     def __len__(self) -> int:
         return len(self._items)
