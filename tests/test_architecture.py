@@ -219,3 +219,30 @@ def test_no_import_cycles() -> None:
         if v not in index:
             visit(v)
     assert not cycles, f"import cycles: {cycles}"
+
+
+def _layout_rows() -> dict[str, str]:
+    """The README's Layout table: room (its first cell) -> the rest of its row."""
+    text = (REPO / "README.md").read_text()
+    section = text.split("\n## Layout\n", 1)[1].split("\n## ", 1)[0]
+    rows = {}
+    for line in section.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) >= 2 and cells[0].startswith("`") and cells[0].endswith("/`"):
+            rows[cells[0].strip("`")] = " ".join(cells[1:])
+    return rows
+
+
+def test_readme_layout_matches_the_tree() -> None:
+    """One row per room (every package folder), and each row names every module its room holds."""
+    rows = _layout_rows()
+    rooms = {str(p.parent.relative_to(REPO)) + "/" for pkg in PACKAGES for p in (REPO / pkg).rglob("__init__.py")}
+    assert rooms <= set(rows), f"rooms missing from the README's Layout table: {sorted(rooms - set(rows))}"
+    stale = [r for r in rows if not (REPO / r).is_dir()]
+    assert not stale, f"the Layout table names folders that do not exist: {stale}"
+    missing = []
+    for room in sorted(rooms):
+        for module in sorted((REPO / room).glob("*.py")):
+            if module.name != "__init__.py" and f"`{module.name}`" not in rows[room]:
+                missing.append(f"{room}{module.name}")
+    assert not missing, f"modules the Layout table does not name in their room's row: {missing}"
