@@ -203,10 +203,12 @@ class RegistryResolver:
         self._catalog_source = f"channel {self.channel!r}: " + ("the registry" if source == "registry" else source)
         return self._catalog
 
-    def follow(self, on_change: Callable[[Any], None] | None = None) -> threading.Thread:
+    def follow(self, on_change: Callable[[Any], None] | None = None, *, wait: float | None = None) -> threading.Thread:
         """Long-poll the channel in a background thread: each move is fetched (checked, then downloaded) at once
-        and the next :meth:`resolve` uses it; ``on_change(report)`` is called after each (then re-``activate``)."""
-        from manager.channels import ChannelClient, ChannelStore, watch_channel
+        and the next :meth:`resolve` uses it; ``on_change(report)`` is called after each (then re-``activate``).
+        ``wait``: seconds each poll is held (default ``manager.channels.WATCH_WAIT_SECONDS``); the thread stops
+        within that long of :meth:`stop_following`."""
+        from manager.channels import WATCH_WAIT_SECONDS, ChannelClient, ChannelStore, watch_channel
 
         if self.channel is None or self.backbone_hash is None or self.client is None:
             raise ConfigError("following needs a channel, a backbone and a registry client", field="channel",
@@ -224,7 +226,8 @@ class RegistryResolver:
         def run() -> None:
             try:
                 watch_channel(client, self.cache, store, self.backbone_hash or "", self.channel or "", trusted=self.trusted,
-                              on_report=changed, stop=self._stop_following, pin=self.pin)
+                              on_report=changed, stop=self._stop_following, pin=self.pin,
+                              wait=WATCH_WAIT_SECONDS if wait is None else wait)
             finally:
                 client.close()
                 store.close()
@@ -234,10 +237,11 @@ class RegistryResolver:
         self._follower.start()
         return self._follower
 
-    def stop_following(self) -> None:
+    def stop_following(self, timeout: float | None = 60.0) -> None:
+        """Stop the background watch; waits up to ``timeout`` for the poll in flight to end (a daemon thread)."""
         self._stop_following.set()
         if self._follower is not None:
-            self._follower.join(timeout=60)
+            self._follower.join(timeout=timeout)
             self._follower = None
 
     def _authenticate(self, expert: Mapping[str, Any], task: str | None = None) -> None:

@@ -255,3 +255,36 @@ def test_a_rollback_reaches_a_watching_coral_pull_within_5_seconds(reg: Reg, wat
     assert at - t0 < 5.0, f"the rollback reached the watcher after {at - t0:.2f}s"
     assert "cached" in line  # a's file was kept from the first sync: nothing to download
     assert os.path.isdir(tmp_path / "watch-cache")
+
+
+def test_a_following_resolver_switches_the_model_after_a_move(reg: Reg, tmp_path: Path) -> None:
+    """ExpertManager on a resolver that follows the channel: a promotion and a rollback each reach it in seconds."""
+    bb = fake_backbone_hash(f"follow-{uuid.uuid4().hex}")
+    assert reg.post("/backbones", json={"hash": bb, "name": "follow"}, headers=reg.admin).status_code == 201
+    task = "close the left cabinet door"
+    team = create_key("team", tmp_path / "keys")
+    key = load_signing_key(team.private_path)
+    admin_token = reg.admin["Authorization"].split()[1]
+    with ChannelClient(reg.live.url, admin_token) as admin:
+        a, b = (admin.push_expert(make_expert_file(tmp_path / f"{n}.safetensors", instruction=task, backbone_hash=bb, seed=30 + n),
+                                  task_instruction=task, backbone_hash=bb, alpha=8.0) for n in (1, 2))
+        admin.promote(a["id"], "stable", key=key)
+        moves: queue.Queue[Any] = queue.Queue()
+        with RegistryClient(reg.live.url) as client:
+            resolver = RegistryResolver(client, ExpertCache(tmp_path / "cache"), backbone_hash=bb, channel="stable",
+                                        trusted_keys=TrustedKeys.from_paths([team.public_path]))
+            em = merge.ExpertManager(_model(), bb, resolver=resolver)
+            assert em.activate(task).sha256 == a["sha256"]
+            resolver.follow(on_change=moves.put, wait=2)  # short polls: stop_following returns within 2 s
+            try:
+                moves.get(timeout=30)  # the first sync
+                for target, move in ((b, lambda: admin.promote(b["id"], "stable", key=key)),
+                                     (a, lambda: admin.rollback(bb, task, "stable"))):
+                    t0 = time.monotonic()
+                    move()
+                    report = moves.get(timeout=10)
+                    assert time.monotonic() - t0 < 5.0
+                    assert [o.status for o in report.outcomes] in (["pulled"], ["cached"])
+                    assert em.activate(task).sha256 == target["sha256"]
+            finally:
+                resolver.stop_following()
