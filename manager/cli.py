@@ -193,16 +193,18 @@ cli = Group("coral-pull", help=HELP, context_settings=CONTEXT_SETTINGS, epilog=e
     'EXPERT=$(coral-pull expert "put the bowl on the plate" --backbone $BACKBONE | tail -n1)',
     "coral-pull expert 12 --pin",
     "coral-pull expert 3f9a0c...e1 --offline",
+    'coral-pull expert "put the bowl on the plate" --backbone $BACKBONE --channel stable',
 ))
 @click.argument("query")
 @click.option("--backbone", help="backbone hash the robot runs (needed for instructions)")
+@click.option("--channel", metavar="NAME", help="the expert this channel points at for the task, instead of the best one")
 @click.option("--pin", is_flag=True, help="never evict this expert")
 @click.option("--threshold", type=float, help="router cosine threshold (CORAL_ROUTER_THRESHOLD)")
 @click.option("--margin", type=float, help="router best-vs-runner-up margin (CORAL_ROUTER_MARGIN)")
 @click.option("--limit-rate", type=SizeType(), help="download at most this many bytes per second, e.g. 2MB")
 @common_options
-def expert_command(common: Common, query: str, backbone: str | None, pin: bool, threshold: float | None,
-                   margin: float | None, limit_rate: int | None) -> int:
+def expert_command(common: Common, query: str, backbone: str | None, channel: str | None, pin: bool,
+                   threshold: float | None, margin: float | None, limit_rate: int | None) -> int:
     from manager.resolver import RegistryResolver
 
     cache = _cache(common)
@@ -216,6 +218,7 @@ def expert_command(common: Common, query: str, backbone: str | None, pin: bool, 
         client, cache, backbone_hash=backbone, offline=client is None, router_options=opts, pin=pin,
         progress=None if not common.quiet else False, rate_limit=limit_rate,
         mark_active=False,  # a CLI process exits at once: marking its pull active would mean nothing
+        channel=channel,
     )
     try:
         res = resolver.resolve(query)

@@ -184,6 +184,11 @@ def test_coral_pull_sync_channel_exits_5_and_caches_only_what_is_signed(reg: Reg
     # Offline, the last synced state: the same verdicts, no network.
     off = _pull("sync", "--backbone", bb, "--channel", "stable", "--offline", env=env)
     assert off.returncode == 5 and "cached state of" in off.stdout, off.stdout + off.stderr
+    # One expert by instruction, as a robot's launcher asks for it: the path alone on the last line, or exit 5.
+    got = _pull("expert", TASKS["good"], "--backbone", bb, "--channel", "stable", env=env)
+    assert got.returncode == 0 and Path(got.stdout.strip().splitlines()[-1]).name == experts["good"]["sha256"], got.stderr
+    refused = _pull("expert", TASKS["unsigned"], "--backbone", bb, "--channel", "stable", env=env)
+    assert refused.returncode == 5 and refused.stderr.startswith("coral-pull: [untrusted_expert]"), refused.stderr
     # Without trusted keys nothing is required: the unsigned and the rogue ones are used (the tampered bytes never).
     env.pop("CORAL_TRUSTED_KEYS")
     res = _pull("sync", "--backbone", bb, "--channel", "stable", env=env)
