@@ -1,28 +1,30 @@
-"""``coral demo``: the whole CORAL loop on this machine, end to end, in one command.
+"""``coral demo``: the whole CORAL loop on this machine, end to end, in one command, on two task families.
 
 1. start a registry on the embedded default (``coral serve``: SQLite + a local
    blob folder in the data dir) and make an admin token;
-2. record oracle demonstrations of every ``coral-tabletop`` task;
-3. pre-train the base policy on all of them, register it as a backbone;
-4. train one LoRA expert per task (rank 16, alpha 32, q/k/v/o of the encoder
-   and the action head), push each to the registry; meanwhile, in two more
-   processes, the paper's baselines: one full model fine-tuned on all tasks
-   jointly (as many steps as all experts together), and one fine-tuned on the
-   tasks one after the other;
-5. run the evaluation job (``coral-eval run --all``: route, merge, roll out in
-   worker processes, post to the registry) while the baselines finish, then
-   evaluate the baselines locally on the same seeds;
-6. print per task the success of the base, joint, sequential (the final model
-   on every task, i.e. earlier tasks after the later ones, and each stage on
-   its own task right after training it) and the CORAL experts, and the
-   storage each approach needs.
+2. pre-train the base policy on oracle demonstrations of ``coral-tabletop``
+   (its tokenizer knows the words of ``coral-doors`` too, but it never sees a
+   door), register it as a backbone;
+3. record fine-tuning demonstrations of both families (for the tabletop a fresh
+   set, not the pre-training one, so its validation episodes are new to the base);
+4. for each family and each of three training seeds, the paper's comparison
+   (:mod:`sim_eval.comparison`): independent, joint and sequential full
+   fine-tuning and one LoRA expert per task, all with the same training
+   episodes, gradient steps per task and best-by-validation checkpoints, in
+   worker processes;
+5. push the first seed's experts of both families to the registry and run the
+   evaluation job on them (``coral-eval run``: route, merge, roll out, post);
+   evaluate everything else locally on the same episode seeds per training seed;
+6. print per family the success of every approach per task and on the mean with
+   95% Wilson intervals, the per-seed means, the storage of each approach, and
+   which of the paper's claims the numbers hold and which they do not
+   (``--results FILE`` writes all of it as JSON).
 
-Everything is seeded and runs one torch thread per process, so a rerun prints
-the same table (measured: every full run printed the same table, whether the
-baselines trained in series or in parallel).
+Everything is seeded and runs one torch thread per process, so a rerun on the
+same machine prints the same tables.
 
-``--quick`` shrinks everything (3 tasks, a small model, few steps and
-episodes) into a smoke run of a minute or two, used by the tests.
+``--quick`` shrinks everything (two tasks per family, two seeds, a small model,
+few steps and episodes) into a smoke run of a minute or two, used by the tests.
 
 This module is imported by ``coral``'s plugin loader on every ``coral``
 command, so it imports nothing heavy at module level.
@@ -34,7 +36,7 @@ import argparse
 import json
 import multiprocessing
 import os
-import shutil
+import platform
 import signal
 import socket
 import subprocess
@@ -44,7 +46,7 @@ import time
 import uuid
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -52,33 +54,61 @@ import click
 
 from manager.cli_support import Command, examples, run_cli
 from manager.errors import ConfigError, CoralError, RegistryUnavailableError
+from sim_eval.comparison import FineTuneSettings
+
+
+@dataclass(frozen=True)
+class Family:
+    """One task family of the demo and how it is fine-tuned."""
+
+    suite: str
+    #: Seed of the fine-tuning demonstrations (the tabletop base was pre-trained on seed 0's).
+    demo_seed: int
+    #: Whether the family's variants want conflicting behaviour under the same observations.
+    conflicting: bool
+    settings: FineTuneSettings
+
+
+#: Settings from the measured sweep (``python -m sim_eval.sweep``; docs/sim_eval.md, "Choosing the settings"):
+#: per family, the experts' learning rate, steps per task, rank and targets with the best validation
+#: success, and the full fine-tuning learning rate with the best at those steps. Every approach of a
+#: family trains the same steps per task.
+FAMILIES: dict[str, Family] = {
+    "coral-tabletop": Family("coral-tabletop", demo_seed=1, conflicting=False, settings=FineTuneSettings(
+        steps_per_task=50, expert_lr=2e-3, full_lr=5e-4, rank=16, alpha=32.0, targets=("q_proj", "k_proj", "v_proj", "o_proj"),
+    )),
+    "coral-doors": Family("coral-doors", demo_seed=0, conflicting=True, settings=FineTuneSettings(
+        steps_per_task=200, expert_lr=4e-3, full_lr=5e-4, rank=16, alpha=32.0,
+        targets=("q_proj", "k_proj", "v_proj", "o_proj", "fc1", "fc2"),
+    )),
+}
 
 
 @dataclass(frozen=True)
 class DemoConfig:
     """Sizes of one demo run. The defaults are the full demo; :meth:`quick` is the smoke test."""
 
-    tasks: tuple[str, ...] = ()  # empty: every task of the suite
-    episodes_per_task: int = 30
-    d_model: int = 128
+    families: tuple[str, ...] = ("coral-tabletop", "coral-doors")
+    tasks_per_family: int = 0  # 0: every task of each family
+    episodes_per_task: int = 30  # demonstrations, pre-training and fine-tuning alike
+    d_model: int = 64
     base_steps: int = 1500
     base_batch_size: int = 64
-    expert_steps: int = 150
-    joint_steps: int | None = None  # None: n_tasks * expert_steps (the experts' total compute)
-    sequential_steps: int = 100
-    batch_size: int = 32  # experts, joint and sequential fine-tuning
-    eval_episodes: int = 20
+    seeds: tuple[int, ...] = (0, 1, 2)
+    eval_episodes: int = 40  # per task and training seed
     workers: int = 2
-    parallel_training: bool = True  # baselines in a second process while the experts train
-    suite: str = "coral-tabletop"
+    settings: dict[str, FineTuneSettings] = field(default_factory=lambda: {f.suite: f.settings for f in FAMILIES.values()})
 
     @classmethod
     def quick(cls) -> DemoConfig:
+        small = FineTuneSettings(steps_per_task=15, batch_size=16)
         return cls(
-            tasks=("push-red-left", "push-red-right", "push-blue-left"),
-            episodes_per_task=6, d_model=32, base_steps=60, base_batch_size=16, expert_steps=30, sequential_steps=20,
-            batch_size=16, eval_episodes=4, workers=2,
+            tasks_per_family=2, episodes_per_task=5, d_model=32, base_steps=60, base_batch_size=16, seeds=(0, 1),
+            eval_episodes=4, settings={f: small for f in FAMILIES},
         )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "settings": {k: v.to_dict() for k, v in self.settings.items()}}
 
 
 class _Timer:
@@ -164,39 +194,6 @@ class LocalRegistry:
         self.proc = None
 
 
-def train_joint_baseline(base_path: str, demos_path: str, out: str, steps: int, batch_size: int) -> str:
-    """Joint fine-tuning from the saved base (a process entry point); returns the checkpoint path."""
-    import torch
-
-    from sim_eval.demonstrations import DemoSet
-    from sim_eval.policy import load_policy, save_policy
-    from sim_eval.train import train_joint
-
-    torch.set_num_threads(1)
-    joint, _ = train_joint(load_policy(base_path), DemoSet.load(demos_path), steps=steps, batch_size=batch_size)
-    return str(save_policy(joint, out))
-
-
-def train_sequential_baseline(
-    base_path: str, demos_path: str, out_dir: str, tasks: list[str], steps_per_task: int, batch_size: int
-) -> dict[str, str]:
-    """Sequential fine-tuning from the saved base (a process entry point); returns each stage's checkpoint."""
-    import torch
-
-    from sim_eval.demonstrations import DemoSet
-    from sim_eval.policy import load_policy, save_policy
-    from sim_eval.train import train_sequential
-
-    torch.set_num_threads(1)
-    stages: dict[str, str] = {}
-
-    def on_stage(i: int, task: str, model: Any) -> None:
-        stages[task] = str(save_policy(model, Path(out_dir) / f"stage{i:02d}-{task}.safetensors"))
-
-    train_sequential(load_policy(base_path), DemoSet.load(demos_path), tasks, steps_per_task=steps_per_task, batch_size=batch_size, on_stage=on_stage)
-    return stages
-
-
 def _register_backbone(client: Any, url: str, token: str, *, backbone_hash: str, name: str, param_count: int, size_bytes: int) -> None:
     body = {"hash": backbone_hash, "name": name, "architecture": "sim_eval.policy.CoralPolicy", "param_count": param_count, "size_bytes": size_bytes}
     register = getattr(client, "register_backbone", None) or getattr(client, "create_backbone", None)
@@ -213,45 +210,73 @@ def _register_backbone(client: Any, url: str, token: str, *, backbone_hash: str,
         raise ConfigError(f"POST /backbones answered {r.status_code}: {r.text[:300]}", field="backbone")
 
 
-def _fmt_rate(x: float | None) -> str:
-    return "   -  " if x is None else f"{100 * x:5.1f}%"
+def pretrain_base(
+    work: Path, *, d_model: int, steps: int, episodes_per_task: int, batch_size: int, log: Callable[[str], None] = print,
+) -> tuple[Path, Any]:
+    """Record the tabletop's pre-training demonstrations and pre-train the base; returns its path and model.
+
+    The tokenizer's vocabulary covers every family's instructions: the base knows the
+    words of a door task, as a VLA's language model would, but has never acted on them.
+    """
+    from sim_eval.demonstrations import record_demos
+    from sim_eval.policy import save_policy
+    from sim_eval.suites import get_suite
+    from sim_eval.train import train_base
+
+    demos = record_demos("coral-tabletop", episodes_per_task=episodes_per_task, seed=0)
+    demos.save(work / "pretrain-coral-tabletop.npz")
+    words = [t.instruction for f in FAMILIES for t in get_suite(f).tasks()]
+    base, res = train_base(demos, steps=steps, batch_size=batch_size, d_model=d_model, vocabulary=words)
+    log(f"  base: {len(demos)} samples, loss {res.first_loss:.3f} -> {res.last_loss:.3f} in {res.seconds:.0f}s")
+    return save_policy(base, work / "base.safetensors"), base
 
 
-def _fmt_bytes(n: int) -> str:
-    from manager.constants import format_size
-
-    return format_size(n)
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def run_demo(
     data_dir: Path | None = None, *, config: DemoConfig | None = None, out: Callable[[str], None] = print,
+    results: Path | None = None,
 ) -> dict[str, Any]:
-    """Run the whole loop; returns the summary (also written to ``<data_dir>/demo-results.json``)."""
+    """Run the whole loop; returns the summary (also written to ``<data_dir>/demo-results.json`` and ``results``)."""
     import torch
 
     from manager.client import RegistryClient
+    from manager.format import atomic_write
+    from sim_eval.comparison import (
+        APPROACHES,
+        TRAINED,
+        FamilyResult,
+        episode_seeds,
+        evaluation_plan,
+        format_family,
+        train_approach,
+    )
     from sim_eval.compat import backbone_hash
     from sim_eval.demonstrations import EVAL_SEED_BASE, record_demos
-    from sim_eval.episodes import RolloutPool
-    from sim_eval.jobs import EvalConfig, evaluate_checkpoint, run_job
-    from sim_eval.lora import write_lora_expert
-    from sim_eval.policy import count_parameters, save_policy
-    from sim_eval.results import mean_rate
+    from sim_eval.jobs import EvalConfig, RolloutPool, run_job
+    from sim_eval.policy import count_parameters
+    from sim_eval.stats import Rate
     from sim_eval.suites import get_suite
-    from sim_eval.train import train_base, train_expert
 
     cfg = config or DemoConfig()
     torch.set_num_threads(1)
     root = Path(data_dir) if data_dir else Path(tempfile.mkdtemp(prefix="coral-demo-"))
     root.mkdir(parents=True, exist_ok=True)
     work = root / "sim"
-    for sub in ("experts", "sequential"):
-        shutil.rmtree(work / sub, ignore_errors=True)
-        (work / sub).mkdir(parents=True, exist_ok=True)
+    work.mkdir(parents=True, exist_ok=True)
     timer = _Timer(out)
-    suite = get_suite(cfg.suite)
-    tasks = list(cfg.tasks) or [t.name for t in suite.tasks()]
-    out(f"coral demo: {len(tasks)} tasks of {suite.name} {suite.version}, data in {root}")
+    suites = {f: get_suite(f) for f in cfg.families}
+    tasks = {f: [t.name for t in s.tasks()][: cfg.tasks_per_family or None] for f, s in suites.items()}
+    out(f"coral demo: {', '.join(f'{len(tasks[f])} tasks of {f}' for f in cfg.families)}, training seeds "
+        f"{list(cfg.seeds)}, {cfg.eval_episodes} episodes per task and seed; data in {root}")
 
     registry = LocalRegistry(root / "registry").start()
     try:
@@ -259,145 +284,118 @@ def run_demo(
         client = RegistryClient(registry.url, token=token)
         timer.step(f"registry up at {registry.url}")
 
-        demos = record_demos(cfg.suite, tasks=tasks, episodes_per_task=cfg.episodes_per_task, seed=0)
-        demos.save(work / "demos.npz")
-        timer.step(f"{len(demos)} demonstration samples recorded ({cfg.episodes_per_task} episodes x {len(tasks)} tasks)")
-
-        base, res = train_base(demos, steps=cfg.base_steps, batch_size=cfg.base_batch_size, d_model=cfg.d_model)
-        base_path = save_policy(base, work / "base.safetensors")
+        base_path, base = pretrain_base(
+            work, d_model=cfg.d_model, steps=cfg.base_steps, episodes_per_task=cfg.episodes_per_task,
+            batch_size=cfg.base_batch_size, log=out,
+        )
         h = backbone_hash(base)
-        _register_backbone(client, registry.url, token, backbone_hash=h, name=f"{cfg.suite}-base", param_count=count_parameters(base), size_bytes=base_path.stat().st_size)
-        timer.step(f"base pre-trained ({count_parameters(base)} params, loss {res.first_loss:.3f} -> {res.last_loss:.3f}), backbone {h[:12]}")
+        _register_backbone(client, registry.url, token, backbone_hash=h, name="coral-demo-base", param_count=count_parameters(base), size_bytes=base_path.stat().st_size)
+        timer.step(f"base pre-trained on coral-tabletop ({count_parameters(base)} params), backbone {h[:12]}")
 
-        # The two baselines train in two more processes while the experts train and are evaluated here.
-        joint_steps = cfg.joint_steps or cfg.expert_steps * len(tasks)
-        joint_args = (str(base_path), str(work / "demos.npz"), str(work / "joint.safetensors"), joint_steps, cfg.batch_size)
-        seq_args = (str(base_path), str(work / "demos.npz"), str(work / "sequential"), tasks, cfg.sequential_steps, cfg.batch_size)
-        trainer = ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) if cfg.parallel_training else None
-        joint_future = trainer.submit(train_joint_baseline, *joint_args) if trainer is not None else None
-        seq_future = trainer.submit(train_sequential_baseline, *seq_args) if trainer is not None else None
-        pool = RolloutPool(cfg.workers)
-        try:
-            expert_files: dict[str, Path] = {}
-            expert_ids: dict[str, int] = {}
-            for task in tasks:
-                ex = train_expert(base, demos, task, steps=cfg.expert_steps, batch_size=cfg.batch_size)
-                path = write_lora_expert(
-                    work / "experts" / f"{task}.safetensors", ex.tensors, task_instruction=ex.instruction, backbone_hash=h,
-                    rank=ex.rank, alpha=ex.alpha, targets=ex.targets, name=task, tags=(cfg.suite, "demo"),
+        demo_paths: dict[str, Path] = {}
+        for f in cfg.families:
+            d = record_demos(f, tasks=tasks[f], episodes_per_task=cfg.episodes_per_task, seed=FAMILIES[f].demo_seed)
+            demo_paths[f] = d.save(work / f"finetune-{f}.npz")
+        timer.step("fine-tuning demonstrations recorded (" + ", ".join(
+            f"{f}: {cfg.episodes_per_task} episodes x {len(tasks[f])} tasks" for f in cfg.families) + ")")
+
+        # Longest runs first, so the last one to finish is short.
+        jobs = [(f, a, s) for a in ("sequential", "joint", "independent", "coral") for f in cfg.families for s in cfg.seeds]
+        trained: dict[str, dict[str, dict[int, dict[str, Any]]]] = {f: {a: {} for a in TRAINED} for f in cfg.families}
+        with ProcessPoolExecutor(max(1, cfg.workers), mp_context=multiprocessing.get_context("spawn")) as trainer:
+            futures = {
+                (f, a, s): trainer.submit(
+                    train_approach, a, f, str(base_path), str(demo_paths[f]), str(work / f), tasks[f],
+                    cfg.settings[f].to_dict(), s, h,
                 )
-                record = client.push_expert(path, task_instruction=ex.instruction, backbone_hash=h, alpha=ex.alpha, name=task, tags=(cfg.suite, "demo"))
-                expert_files[task] = path
-                expert_ids[task] = int(record["id"])
-            timer.step(f"{len(tasks)} LoRA experts trained and pushed")
-
-            job = run_job(EvalConfig(
-                suite=cfg.suite, backbone=h, base_model=base_path, all_experts=True, episodes=cfg.eval_episodes,
-                workers=cfg.workers, registry=registry.url, token=token, seed=EVAL_SEED_BASE,
-                results=root / "eval-job.json", outbox=root / "eval-outbox.jsonl", cache_dir=work / "cache", log=out,
-            ), pool=pool)
-            if not job.ok:
-                raise RuntimeError(f"the evaluation job failed: {[e.message for e in job.experts if e.status == 'failed']}")
-            timer.step(f"evaluation job: base + {len(job.experts)} experts x {cfg.eval_episodes} episodes, posted to the registry")
-
-            joint_path = Path(joint_future.result() if joint_future is not None else train_joint_baseline(*joint_args))
-            stage_names = seq_future.result() if seq_future is not None else train_sequential_baseline(*seq_args)
-            stage_paths = {t: Path(p) for t, p in stage_names.items()}
-            seq_path = stage_paths[tasks[-1]]
-            timer.step(
-                f"baselines trained{' (in parallel)' if trainer is not None else ''}: joint ({joint_steps} steps on all tasks), "
-                f"sequential ({cfg.sequential_steps} steps per task, {len(tasks)} stages)"
-            )
-
-            common = {"suite": cfg.suite, "tasks": tasks, "episodes": cfg.eval_episodes, "seed": EVAL_SEED_BASE, "pool": pool}
-            joint_res = evaluate_checkpoint(joint_path, **common)  # type: ignore[arg-type]
-            seq_res = evaluate_checkpoint(seq_path, **common)  # type: ignore[arg-type]
-            seq_own = {
-                t: evaluate_checkpoint(stage_paths[t], **{**common, "tasks": [t]})[t]  # type: ignore[arg-type]
-                for t in tasks
+                for f, a, s in jobs
             }
-            timer.step("baselines evaluated on the same seeds")
+            for (f, a, s), fut in futures.items():
+                trained[f][a][s] = fut.result()
+        timer.step(f"{len(jobs)} fine-tuning runs ({len(cfg.families)} families x {len(TRAINED)} approaches x "
+                   f"{len(cfg.seeds)} seeds), {max(1, cfg.workers)} processes")
+
+        first = cfg.seeds[0]
+        pool = RolloutPool(cfg.workers)
+        outcomes: dict[str, dict[str, dict[int, dict[str, Rate]]]] = {f: {a: {} for a in APPROACHES} for f in cfg.families}
+        jobs_posted: dict[str, Any] = {}
+        try:
+            # The first seed's experts go to the registry and are evaluated by the evaluation job, the robot's path.
+            expert_ids: dict[str, dict[str, int]] = {}
+            for f in cfg.families:
+                expert_ids[f] = {}
+                for t in tasks[f]:
+                    path = trained[f]["coral"][first]["files"][t]
+                    instruction = suites[f].tasks()[[x.name for x in suites[f].tasks()].index(t)].instruction
+                    record = client.push_expert(path, task_instruction=instruction, backbone_hash=h,
+                                                alpha=cfg.settings[f].alpha, name=t, tags=(f, "demo"))
+                    expert_ids[f][t] = int(record["id"])
+            timer.step(f"{sum(len(v) for v in expert_ids.values())} experts of seed {first} pushed")
+            for f in cfg.families:
+                job = run_job(EvalConfig(
+                    suite=f, backbone=h, base_model=base_path, experts=list(expert_ids[f].values()),
+                    episodes=cfg.eval_episodes, workers=cfg.workers, registry=registry.url, token=token,
+                    seed=episode_seeds(first, cfg.eval_episodes)[0], results=root / f"eval-job-{f}.json",
+                    outbox=root / "eval-outbox.jsonl", cache_dir=work / "cache", log=lambda _m: None,
+                ), pool=pool)
+                if not job.ok:
+                    raise RuntimeError(f"the evaluation job failed: {[e.message for e in job.experts if e.status == 'failed']}")
+                outcomes[f]["base"][first] = {t: Rate(r.successes, r.episodes) for t, r in job.base.items()}
+                outcomes[f]["coral"][first] = {e.task: Rate(e.result.successes, e.result.episodes)
+                                              for e in job.experts if e.task and e.result}
+                jobs_posted[f] = {e.task: {"expert_id": e.expert_id, "status": e.status} for e in job.experts}
+            timer.step(f"evaluation jobs: base + seed-{first} experts x {cfg.eval_episodes} episodes, posted to the registry")
+
+            pending = []
+            for f in cfg.families:
+                for a in APPROACHES:
+                    for s in cfg.seeds:
+                        if a in ("base", "coral") and s == first:
+                            continue
+                        seeds = episode_seeds(s, cfg.eval_episodes)
+                        for ts, spec in evaluation_plan(a, trained[f].get(a, {}).get(s), tasks[f], str(base_path), h):
+                            pending.append((f, a, s, pool.submit(suites[f], ts, seeds, spec)))
+            for f, a, s, runs in pending:
+                for t, eps in runs.result().items():
+                    outcomes[f][a].setdefault(s, {})[t] = Rate(sum(e.success for e in eps), len(eps))
+            timer.step(f"{len(pending)} local evaluations on the same episode seeds per training seed")
         finally:
             pool.close()
-            if trainer is not None:
-                trainer.shutdown(wait=True, cancel_futures=True)
 
-        posted = {e.task: e for e in job.experts}
-        rows: list[dict[str, Any]] = []
-        for t in tasks:
-            e = posted.get(t)
-            rows.append({
-                "task": t,
-                "base": job.base[t].success_rate,
-                "joint": joint_res[t].success_rate,
-                "sequential_final": seq_res[t].success_rate,
-                "sequential_own_stage": seq_own[t].success_rate,
-                "coral": e.result.success_rate if e and e.result else None,
-                "expert_id": expert_ids[t],
-                "status": e.status if e else "missing",
-            })
-        base_bytes = base_path.stat().st_size
-        expert_bytes = sum(p.stat().st_size for p in expert_files.values())
-        storage = {
-            "base": base_bytes,
-            "coral": base_bytes + expert_bytes,
-            "coral_experts_only": expert_bytes,
-            "joint": joint_path.stat().st_size,
-            "sequential_all_stages": sum(p.stat().st_size for p in stage_paths.values()),
-            "sequential_final": seq_path.stat().st_size,
+        families: dict[str, FamilyResult] = {}
+        for f in cfg.families:
+            base_bytes = base_path.stat().st_size
+            size = {a: int(sum(trained[f][a][s]["storage_bytes"] for s in cfg.seeds) / len(cfg.seeds)) for a in TRAINED}
+            families[f] = FamilyResult(
+                suite=f, version=suites[f].version, tasks=tasks[f], seeds=list(cfg.seeds), episodes_per_seed=cfg.eval_episodes,
+                outcomes=outcomes[f],
+                storage_bytes={"base": base_bytes, "independent": size["independent"], "joint": size["joint"],
+                               "sequential": size["sequential"], "coral": base_bytes + size["coral"]},
+                storage_what={"base": "one checkpoint", "independent": f"{len(tasks[f])} full checkpoints",
+                              "joint": "one full checkpoint", "sequential": "the final full checkpoint",
+                              "coral": f"base + {len(tasks[f])} experts"},
+                training={a: trained[f][a] for a in TRAINED}, conflicting=FAMILIES[f].conflicting,
+            )
+        load = list(os.getloadavg())
+        summary: dict[str, Any] = {
+            "config": cfg.to_dict(), "families": {f: r.to_dict() for f, r in families.items()},
+            "backbone_hash": h, "registry": registry.url, "data_dir": str(root), "posted": jobs_posted,
+            "timings_s": timer.marks, "wall_s": timer.total, "cpu": _cpu_model(), "cpus": os.cpu_count(),
+            "load_average_end": load, "eval_seed_base": EVAL_SEED_BASE,
         }
-        means = {
-            "base": mean_rate(job.base),
-            "joint": mean_rate(joint_res),
-            "sequential_final": mean_rate(seq_res),
-            "sequential_own_stage": mean_rate(seq_own),
-            "coral": sum(float(r["coral"] or 0.0) for r in rows) / len(rows),
-        }
-        summary = {
-            "config": asdict(cfg), "tasks": tasks, "rows": rows, "mean": means, "storage_bytes": storage,
-            "timings_s": timer.marks, "wall_s": timer.total, "backbone_hash": h, "registry": registry.url,
-            "data_dir": str(root), "episodes": cfg.eval_episodes, "load_average_end": list(os.getloadavg()),
-            "cpus": os.cpu_count(),
-        }
-        (root / "demo-results.json").write_text(json.dumps(summary, indent=2))
-        for line in format_table(summary):
-            out(line)
+        text = json.dumps(summary, indent=2).encode()
+        atomic_write(root / "demo-results.json", text)
+        if results is not None:
+            atomic_write(results, text)
+        for f in cfg.families:
+            for line in format_family(families[f]):
+                out(line)
+        out("")
+        out(f"wall time {summary['wall_s']:.0f}s on {summary['cpus']} CPUs ({summary['cpu']}), load average at the end "
+            f"{', '.join(f'{x:.1f}' for x in load)} (1, 5, 15 min)")
         return summary
     finally:
         registry.stop()
-
-
-def format_table(summary: dict[str, Any]) -> list[str]:
-    """The demo's table (also what docs/sim_eval.md shows)."""
-    n = summary["episodes"]
-    lines = [
-        "",
-        f"Success over {n} seeded episodes per task (same seeds for every approach)",
-        f"{'task':<20} {'base':>7} {'joint':>7} {'seq.final':>9} {'seq.own':>8} {'CORAL':>7}",
-    ]
-    for r in summary["rows"]:
-        lines.append(
-            f"{r['task']:<20} {_fmt_rate(r['base']):>7} {_fmt_rate(r['joint']):>7} {_fmt_rate(r['sequential_final']):>9} "
-            f"{_fmt_rate(r['sequential_own_stage']):>8} {_fmt_rate(r['coral']):>7}"
-        )
-    m = summary["mean"]
-    lines.append(
-        f"{'mean':<20} {_fmt_rate(m['base']):>7} {_fmt_rate(m['joint']):>7} {_fmt_rate(m['sequential_final']):>9} "
-        f"{_fmt_rate(m['sequential_own_stage']):>8} {_fmt_rate(m['coral']):>7}"
-    )
-    s = summary["storage_bytes"]
-    k = len(summary["rows"])
-    lines += [
-        "",
-        "Storage",
-        f"  CORAL: base + {k} experts      {_fmt_bytes(s['coral']):>10}  (experts alone {_fmt_bytes(s['coral_experts_only'])})",
-        f"  joint: one full checkpoint    {_fmt_bytes(s['joint']):>10}",
-        f"  sequential: {k} full checkpoints {_fmt_bytes(s['sequential_all_stages']):>8}  (final model only {_fmt_bytes(s['sequential_final'])}, which forgets)",
-        "",
-        f"wall time {summary['wall_s']:.0f}s on {summary.get('cpus')} CPUs, load average at the end "
-        f"{', '.join(f'{x:.1f}' for x in summary.get('load_average_end', []))} (1, 5, 15 min)",
-    ]
-    return lines
 
 
 # ============================================================================ CLI
@@ -406,17 +404,25 @@ def cmd_demo(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     cfg = DemoConfig.quick() if args.quick else DemoConfig()
     if args.workers is not None:
-        cfg = DemoConfig(**{**asdict(cfg), "workers": args.workers, "tasks": tuple(cfg.tasks)})
-    run_demo(Path(args.data_dir) if args.data_dir else None, config=cfg)
+        if args.workers < 1:
+            raise ConfigError(f"--workers must be >= 1, got {args.workers}", field="workers")
+        cfg = DemoConfig(**{**asdict(cfg), "workers": args.workers, "settings": cfg.settings,
+                            "families": cfg.families, "seeds": cfg.seeds})
+    results = Path(args.results) if args.results else None
+    if results is not None and not results.parent.is_dir():
+        raise ConfigError(f"--results {results}: the folder {results.parent} does not exist", field="results",
+                          fix="Create the folder first, or name a file in an existing one.")
+    run_demo(Path(args.data_dir) if args.data_dir else None, config=cfg, results=results)
     return 0
 
 
-@click.command("demo", cls=Command, short_help="The whole CORAL loop on coral-tabletop, end to end.",
-               help="Run the whole CORAL loop on coral-tabletop and print the comparison table.",
-               epilog=examples("coral demo --quick", "coral demo --data-dir ./demo-run --workers 4"))
+@click.command("demo", cls=Command, short_help="The whole CORAL loop on coral-tabletop and coral-doors, end to end.",
+               help="Run the whole CORAL loop on coral-tabletop and coral-doors and print the comparison tables.",
+               epilog=examples("coral demo --quick", "coral demo --data-dir ./demo-run --workers 4 --results demo.json"))
 @click.option("--data-dir", help="where the registry, demonstrations and checkpoints go (default: a new temp dir)")
-@click.option("--quick", is_flag=True, help="a 1-2 minute smoke version (3 tasks, tiny model)")
-@click.option("--workers", type=int, default=None, help="evaluation worker processes (default 2)")
+@click.option("--quick", is_flag=True, help="a 1-2 minute smoke version (2 tasks per family, 2 seeds, tiny model)")
+@click.option("--workers", type=int, default=None, help="training and evaluation processes (default 2)")
+@click.option("--results", metavar="FILE", help="also write the tables (per task, means, intervals, claims) as JSON here")
 def demo_command(**options: Any) -> int:
     """``coral demo``: added to ``coral`` by the ``coral.commands`` entry point ``demo``."""
     return cmd_demo(argparse.Namespace(**options))
