@@ -176,9 +176,10 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> Trained:
     return tiny_library(tmp_path_factory)
 
 
-#: A paraphrase the router sends to TASKS[0]'s expert (its words agree; "left" rules out the right-zone task)
-#: and an instruction no expert covers (the router abstains: the base model runs).
-PARAPHRASE = "shove the red block to the left area"
+#: A paraphrase the router sends to TASKS[0]'s expert (its words agree: "shove" is a way to push; "left" rules
+#: out the right-zone task; an "area" would not be the catalog's "zone") and an instruction no expert covers
+#: (the router abstains: the base model runs).
+PARAPHRASE = "shove the red block into the left zone"
 UNKNOWN = "stack the blue block on the green one"
 #: The experts' instructions (sim_eval.suites: coral-tabletop), so the table below needs no trained model.
 INSTRUCTION = "push the red block to the left zone"
