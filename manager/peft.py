@@ -37,7 +37,6 @@ reference server derives then; the reference cuts slugs (``re.sub("[^a-z0-9]+", 
 from __future__ import annotations
 
 import json
-import math
 import os
 import re
 import warnings
@@ -518,8 +517,3 @@ def import_library(
         for task in find_library(root, task_index=task_index)
     ]
     return [(task, save_expert(expert, out / task.suite / f"{task.slug}.safetensors")) for task, expert in experts]
-
-
-def scale_of(r: int, alpha: float, rslora: bool) -> float:
-    """PEFT's scaling: ``alpha / r``, or ``alpha / sqrt(r)`` with rsLoRA."""
-    return alpha / (math.sqrt(r) if rslora else r)

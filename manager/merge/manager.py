@@ -101,7 +101,6 @@ class ExpertManager:
         self.backbone_hash = backbone_hash.strip().lower() if backbone_hash else None
         self.resolver = resolver
         self.num_threads = num_threads
-        self._kernel_choice = kernel
         native = load_native(isa) if kernel != "torch" else None
         if kernel == "native" and native is None:
             raise ConfigError(f"the native merge kernel is not available here: {native_reason()}",

@@ -98,10 +98,6 @@ class Plan:
         n = sum(t.L.numel() * t.L.element_size() + t.R.numel() * t.R.element_size() for t in self.targets)
         return n + sum(s.value.numel() * s.value.element_size() for s in self.saved)
 
-    @property
-    def touched_bytes(self) -> int:
-        return sum(t.nbytes for t in self.targets)
-
 
 def is_conv1d(module: nn.Module) -> bool:
     # transformers.pytorch_utils.Conv1D, recognized without importing transformers (slow to import).

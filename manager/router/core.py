@@ -157,7 +157,6 @@ class InstructionRouter:
         self.encoder: Encoder | None = None
         self.matrix: np.ndarray | None = None
         self._tmatrix: Any = None
-        self.embed_seconds = 0.0
         self.embedded_count = 0  # how many catalog rows this router had to embed (0 when cached)
         self._embedding = embedding
         self._model = model
@@ -222,7 +221,6 @@ class InstructionRouter:
 
     def _catalog_matrix(self, cache_dir: Path | None) -> np.ndarray:
         assert self.encoder is not None
-        t0 = time.perf_counter()
         store = EmbeddingStore(cache_dir, self.encoder.key)
         known = store.get_many(self._normalized)
         todo = [n for n in self._normalized if n not in known]
@@ -233,7 +231,6 @@ class InstructionRouter:
             known.update(fresh)
         self.embedded_count = len(todo)
         matrix = np.stack([known[n] for n in self._normalized]).astype(np.float32)
-        self.embed_seconds = time.perf_counter() - t0
         return np.ascontiguousarray(matrix)
 
     # ------------------------------------------------------------------ routing
