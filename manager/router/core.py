@@ -60,12 +60,13 @@ from __future__ import annotations
 
 import os
 import time
-from collections import Counter, OrderedDict
+from collections import Counter
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from cachetools import LRUCache
 
 from manager import constants
 from manager.errors import ConfigError
@@ -162,8 +163,8 @@ class InstructionRouter:
         self._model = model
         # Robots repeat instructions (every activation of the same task): remember the last
         # few query embeddings so a repeat costs a dict lookup, not a forward pass.
-        self._query_cache: OrderedDict[str, np.ndarray] = OrderedDict()
         self._query_cache_size = max(0, int(query_cache_size))
+        self._query_cache: LRUCache[str, np.ndarray] = LRUCache(maxsize=self._query_cache_size)
         self._cache_dir = self._resolve_cache_dir(cache_dir, settings)
         if encoder is not None:
             self.encoder = encoder
@@ -289,13 +290,10 @@ class InstructionRouter:
         assert self.encoder is not None
         vec = self._query_cache.get(text)
         if vec is not None:
-            self._query_cache.move_to_end(text)
             return vec
         vec = self.encoder.encode([text])[0]
         if self._query_cache_size:
             self._query_cache[text] = vec
-            if len(self._query_cache) > self._query_cache_size:
-                self._query_cache.popitem(last=False)
         return vec
 
     def explain(self, text: str) -> dict[str, Any]:

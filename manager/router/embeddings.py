@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import hashlib
 import os
 import threading
@@ -11,6 +10,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
+from filelock import FileLock
 
 
 class EmbeddingStore:
@@ -79,8 +79,7 @@ class EmbeddingStore:
             return
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
-            with open(self.directory / f"{self.model_key}.lock", "a+") as lock:
-                fcntl.flock(lock, fcntl.LOCK_EX)
+            with FileLock(self.directory / f"{self.model_key}.lock", mode=0o644):
                 merged = self._read_disk()
                 merged.update({self.text_key(t): v for t, v in vectors.items()})
                 keys = np.array([k.encode() for k in merged], dtype="S64")
