@@ -32,7 +32,7 @@ from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
 
 from manager.router import english
-from manager.router.analyzer import Alignment, QueryView, _osa_distance
+from manager.router.analyzer import Alignment, QueryView, _osa_distance, nearest_spelling
 from manager.router.wordnet import WordNet, get_wordnet
 
 _RELATIONS = frozenset(english.RELATION_WORDS.values())
@@ -302,11 +302,8 @@ class AlignmentAnalyzer:
             return self._typo_cache[word]
         result: str | None = None
         if len(word) >= 3 and not word.isdigit():
-            limit = 1 if len(word) < 8 else 2
-            pool = self.surface if len(word) >= 4 else english.FUNCTION_WORDS
-            near = {v for v in pool if abs(len(v) - len(word)) <= limit and _osa_distance(word, v, limit) <= limit}
-            if len(near) == 1:
-                result = next(iter(near))
+            # Short words are corrected only to function words: "teh" is "the", not a three-letter noun.
+            result = nearest_spelling(word, self.surface if len(word) >= 4 else english.FUNCTION_WORDS)
         if len(self._typo_cache) > 10_000:
             self._typo_cache.clear()
         self._typo_cache[word] = result

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import re
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
 from manager.router.lexicon import Lexicon
@@ -71,6 +71,13 @@ def _osa_distance(a: str, b: str, limit: int) -> int:
             return limit + 1
         prev2, prev = prev, cur
     return prev[-1]
+
+
+def nearest_spelling(word: str, pool: Iterable[str]) -> str | None:
+    """The one word of ``pool`` within typing distance of ``word`` (1 edit under 8 letters, else 2), or None."""
+    limit = 1 if len(word) < 8 else 2
+    near = {v for v in pool if abs(len(v) - len(word)) <= limit and _osa_distance(word, v, limit) <= limit}
+    return next(iter(near)) if len(near) == 1 else None
 
 
 class Analyzer:
@@ -177,12 +184,7 @@ class Analyzer:
     def _correct_word(self, word: str) -> str | None:
         if word in self._typo_cache:
             return self._typo_cache[word]
-        result: str | None = None
-        if len(word) >= 4 and not word.isdigit():
-            limit = 1 if len(word) < 8 else 2
-            near = {v for v in self.surface if abs(len(v) - len(word)) <= limit and _osa_distance(word, v, limit) <= limit}
-            if len(near) == 1:
-                result = next(iter(near))
+        result = nearest_spelling(word, self.surface) if len(word) >= 4 and not word.isdigit() else None
         if len(self._typo_cache) > 10_000:
             self._typo_cache.clear()
         self._typo_cache[word] = result
