@@ -71,7 +71,7 @@ def _db_url(reg: Reg) -> str:
 
 
 @pytest.fixture
-def fleet(reg: Reg, tmp_path: Path) -> dict[str, Any]:
+def fleet(reg: Reg, tmp_path: Path) -> Iterator[dict[str, Any]]:
     """A backbone whose channel ``stable`` holds one expert per case of ``TASKS``, moved as each case says."""
     bb = fake_backbone_hash(f"fleet-{uuid.uuid4().hex}")
     assert reg.post("/backbones", json={"hash": bb, "name": "fleet"}, headers=reg.admin).status_code == 201
@@ -88,11 +88,18 @@ def fleet(reg: Reg, tmp_path: Path) -> dict[str, Any]:
     # The bucket is compromised: the tampered expert's bytes change, its catalog row and signature do not.
     sha = experts["tampered"]["sha256"]
     blob = reg.blob_root / sha[:2] / sha[2:4] / sha
+    mode = blob.stat().st_mode
+    original = blob.read_bytes()
     blob.chmod(0o644)
-    data = bytearray(blob.read_bytes())
+    data = bytearray(original)
     data[-1] ^= 0x01
     blob.write_bytes(bytes(data))
-    return {"backbone": bb, "experts": experts, "team": team, "rogue": rogue, "files": tmp_path}
+    try:
+        yield {"backbone": bb, "experts": experts, "team": team, "rogue": rogue, "files": tmp_path}
+    finally:
+        # The server is shared by the whole session: later tests (fsck, backup) must find its store intact.
+        blob.write_bytes(original)
+        blob.chmod(mode)
 
 
 def test_a_robot_refuses_unsigned_untrusted_and_tampered_experts_before_touching_the_model(
