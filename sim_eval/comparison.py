@@ -122,7 +122,6 @@ def train_approach(
     common = {"batch_size": s.batch_size, "seed": seed, "val": val, "val_every": s.val_every}
     if approach == "coral":
         for task in tasks:
-            torch.manual_seed(seed)  # the LoRA A initialisation
             ex = train_expert(
                 base, train, task, steps=s.steps_per_task, lr=s.expert_lr, rank=s.rank, alpha=s.alpha,
                 targets=s.targets, **common,  # type: ignore[arg-type]

@@ -70,15 +70,15 @@ class Family:
 
 
 #: Settings from the measured sweep (``python -m sim_eval.sweep``; docs/sim_eval.md, "Choosing the settings"):
-#: per family, the experts' learning rate, steps per task, rank and targets with the best validation
-#: success, and the full fine-tuning learning rate with the best at those steps. Every approach of a
+#: per family, the cheapest expert setting (steps, then size) within noise of the best validation
+#: success, and likewise the full fine-tuning learning rate at those steps. Every approach of a
 #: family trains the same steps per task.
 FAMILIES: dict[str, Family] = {
     "coral-tabletop": Family("coral-tabletop", demo_seed=1, conflicting=False, settings=FineTuneSettings(
-        steps_per_task=50, expert_lr=2e-3, full_lr=5e-4, rank=16, alpha=32.0, targets=("q_proj", "k_proj", "v_proj", "o_proj"),
+        steps_per_task=50, expert_lr=2e-3, full_lr=5e-4, rank=4, alpha=8.0, targets=("q_proj", "k_proj", "v_proj", "o_proj"),
     )),
     "coral-doors": Family("coral-doors", demo_seed=0, conflicting=True, settings=FineTuneSettings(
-        steps_per_task=200, expert_lr=4e-3, full_lr=5e-4, rank=16, alpha=32.0,
+        steps_per_task=200, expert_lr=4e-3, full_lr=5e-4, rank=4, alpha=8.0,
         targets=("q_proj", "k_proj", "v_proj", "o_proj", "fc1", "fc2"),
     )),
 }

@@ -1,11 +1,14 @@
 """The measured sweep behind the fine-tuning settings of ``coral demo`` (``python -m sim_eval.sweep``).
 
-For a few tasks of each family it trains, from the demo's base, with every
-candidate setting and scores each run by rollouts on *validation* episode
-seeds (from :data:`VALIDATION_SEED_BASE`, never used for demonstrations or for
-the evaluation that ``coral demo`` reports), so the settings are not chosen on
-the numbers they are later judged by. Three stages, each from the previous
-one's winner:
+For tasks of each family it trains, from the demo's base, with every candidate
+setting and each of the demo's three training seeds (a seed changes the
+validation split, the batch order and the LoRA initialisation, and at a
+marginal setting the initialisation alone can decide whether an expert works),
+and scores each run by rollouts on *validation* episode seeds (from
+:data:`VALIDATION_SEED_BASE`, never used for demonstrations or for the
+evaluation that ``coral demo`` reports), so the settings are not chosen on the
+numbers they are later judged by. Three stages, each from the previous one's
+winner:
 
 A. experts (LoRA rank 16 on the attention q/k/v/o): learning rate x steps per task;
 B. experts at A's learning rate and steps: rank x targets (attention; attention + MLP);
@@ -16,10 +19,16 @@ tasks, the doors are new to it, and what suits one need not suit the other.
 
 Every run holds out a fifth of its task's demonstration episodes and keeps the
 best checkpoint by validation loss (step 0, the base itself, included), as the
-demo does. The winner of a stage is the setting with the highest mean validation
-success over the sweep's tasks; ties (within one episode in a hundred) go to
-the lower mean validation loss. The result (every run, each stage's table and
-the winners) is written as JSON; ``docs/sim_eval.md`` shows the tables.
+demo does. A stage's winner is the cheapest setting that is not worse beyond
+noise than the best one (a one-standard-error rule, here with the 95% Wilson
+interval): every setting whose validation success reaches the lower end of the
+best setting's interval is a candidate; of those the one with the fewest steps
+per task wins, then the fewest trained numbers (the expert's size), then the
+lower mean validation loss. Cheapest, because three seeds of the whole
+comparison on both families must fit in ``coral demo``'s 15 minutes on two
+cores, and a smaller expert is the point of CORAL. The result (every run, each
+stage's table and the winners) is written as JSON; ``docs/sim_eval.md`` shows
+the tables.
 """
 
 from __future__ import annotations
@@ -40,9 +49,21 @@ VALIDATION_SEED_BASE = 20_000_000
 ATTENTION = ("q_proj", "k_proj", "v_proj", "o_proj")
 ATTENTION_MLP = ("q_proj", "k_proj", "v_proj", "o_proj", "fc1", "fc2")
 
+#: Stage A's grid per family: learning rates and steps per task. The doors need 100 steps or more
+#: (50 reached 58-80% in a first sweep), the tabletop's base already does its tasks, and the demo's
+#: budget cannot afford 200 steps on twelve tasks.
+GRID: dict[str, tuple[tuple[float, ...], tuple[int, ...]]] = {
+    "coral-tabletop": ((1e-3, 2e-3, 4e-3), (50, 100)),
+    "coral-doors": ((2e-3, 4e-3), (100, 200)),
+}
+
+#: The tabletop's tasks are one skill with different goals, two of them stand for the rest; the
+#: door variants differ in kind, and a setting that suits one can fail another, so all six are swept.
 SWEEP_TASKS = {
     "coral-tabletop": ("push-red-left", "push-green-back"),
-    "coral-doors": ("door-push-left", "door-pull-right"),
+    "coral-doors": (
+        "door-push-left", "door-push-right", "door-pull-left", "door-pull-right", "button-slide-left", "button-slide-right",
+    ),
 }
 
 
@@ -58,6 +79,7 @@ class Run:
     steps: int
     rank: int = 16
     targets: tuple[str, ...] = ATTENTION
+    seed: int = 0
 
     @property
     def setting(self) -> tuple[Any, ...]:
@@ -65,6 +87,12 @@ class Run:
 
 
 _CACHE: dict[str, Any] = {}
+
+
+def validation_seeds(training_seed: int, episodes: int) -> list[int]:
+    """The validation episodes of one training seed's runs (a block per seed, like the evaluation's)."""
+    first = VALIDATION_SEED_BASE + 100_000 * training_seed
+    return [first + i for i in range(episodes)]
 
 
 def _load(data_dir: str) -> dict[str, Any]:
@@ -90,18 +118,20 @@ def run_one(data_dir: str, run: Run, episodes: int, batch_size: int) -> dict[str
 
     cache = _load(data_dir)
     base = cache["base"]
-    train, val = cache["demos"][run.suite].split_validation(0.2, seed=0)
+    train, val = cache["demos"][run.suite].split_validation(0.2, seed=run.seed)
     start = time.perf_counter()
     if run.kind == "expert":
         ex = train_expert(
             base, train, run.task, steps=run.steps, lr=run.lr, rank=run.rank, alpha=2.0 * run.rank, batch_size=batch_size,
-            targets=run.targets, val=val,
+            targets=run.targets, val=val, seed=run.seed,
         )
         model, result = lora_policy(base, ex.tensors, rank=ex.rank, alpha=ex.alpha, targets=ex.targets), ex.result
     else:
-        model, result = train_independent(base, train, run.task, steps=run.steps, lr=run.lr, batch_size=batch_size, val=val)
+        model, result = train_independent(
+            base, train, run.task, steps=run.steps, lr=run.lr, batch_size=batch_size, val=val, seed=run.seed,
+        )
     seconds = time.perf_counter() - start
-    seeds = [VALIDATION_SEED_BASE + i for i in range(episodes)]
+    seeds = validation_seeds(run.seed, episodes)
     outcomes = rollout(get_suite(run.suite), run.task, seeds, TorchChunkPolicy(model))
     return {
         **asdict(run), "targets": list(run.targets), "successes": sum(o.success for o in outcomes), "episodes": episodes,
@@ -110,17 +140,19 @@ def run_one(data_dir: str, run: Run, episodes: int, batch_size: int) -> dict[str
     }
 
 
-def base_rates(data_dir: str, suite: str, task: str, episodes: int) -> dict[str, Any]:
+def base_rates(data_dir: str, suite: str, task: str, episodes: int, training_seeds: Sequence[int]) -> dict[str, Any]:
     from sim_eval.rollout import TorchChunkPolicy, rollout
     from sim_eval.suites import get_suite
 
     base = _load(data_dir)["base"]
-    seeds = [VALIDATION_SEED_BASE + i for i in range(episodes)]
-    outcomes = rollout(get_suite(suite), task, seeds, TorchChunkPolicy(base))
-    return {"suite": suite, "task": task, "successes": sum(o.success for o in outcomes), "episodes": episodes}
+    successes = 0
+    for s in training_seeds:
+        outcomes = rollout(get_suite(suite), task, validation_seeds(s, episodes), TorchChunkPolicy(base))
+        successes += sum(o.success for o in outcomes)
+    return {"suite": suite, "task": task, "successes": successes, "episodes": episodes * len(training_seeds)}
 
 
-def summarize(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+def summarize(rows: Sequence[dict[str, Any]], base: Any) -> list[dict[str, Any]]:
     """One line per setting: mean validation success and loss over the sweep's tasks, per family too."""
     by: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
     for r in rows:
@@ -129,7 +161,9 @@ def summarize(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     for (kind, lr, steps, rank, targets), rs in by.items():
         line: dict[str, Any] = {
             "kind": kind, "lr": lr, "steps": steps, "rank": rank, "targets": list(targets),
+            "successes": sum(r["successes"] for r in rs), "episodes": sum(r["episodes"] for r in rs),
             "success": sum(r["successes"] for r in rs) / sum(r["episodes"] for r in rs),
+            "trained": trained_numbers(base, kind, rank, targets),
             "val_loss": sum(r["best_val_loss"] for r in rs) / len(rs),
             "kept_base": sum(r["best_step"] == 0 for r in rs),
         }
@@ -141,10 +175,29 @@ def summarize(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+def trained_numbers(base: Any, kind: str, rank: int, targets: Sequence[str]) -> int:
+    """How many numbers a run trains (and an expert stores): the LoRA pairs, or the whole model."""
+    from torch import nn
+
+    from manager.format import target_matches
+
+    if kind == "full":
+        return sum(p.numel() for p in base.parameters())
+    return sum(
+        rank * (m.in_features + m.out_features)
+        for name, m in base.named_modules()
+        if isinstance(m, nn.Linear) and any(target_matches(name, t) for t in targets)
+    )
+
+
 def winner(lines: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    best = max(line["success"] for line in lines)
-    close = [line for line in lines if line["success"] >= best - 0.01]
-    return min(close, key=lambda line: (line["val_loss"], line["steps"]))
+    """The cheapest setting not worse beyond noise than the best (see the module docstring)."""
+    from sim_eval.stats import wilson
+
+    best = max(lines, key=lambda line: line["success"])
+    floor, _ = wilson(best["successes"], best["episodes"])
+    candidates = [line for line in lines if line["success"] >= floor]
+    return min(candidates, key=lambda line: (line["steps"], line["trained"], line["val_loss"]))
 
 
 def prepare(data_dir: Path, *, d_model: int, base_steps: int, episodes_per_task: int, log: Any = print) -> None:
@@ -173,10 +226,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=40, help="validation rollouts per run")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--batch-size", type=int, default=32)
-    parser.add_argument("--lrs", type=float, nargs="+", default=[1e-3, 2e-3, 4e-3])
-    parser.add_argument("--steps", type=int, nargs="+", default=[50, 100, 200])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds of every setting")
     parser.add_argument("--ranks", type=int, nargs="+", default=[4, 16])
-    parser.add_argument("--full-lrs", type=float, nargs="+", default=[5e-4, 1e-3, 2e-3])
+    parser.add_argument("--full-lrs", type=float, nargs="+", default=[5e-4, 1e-3])
     args = parser.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from sim_eval.demo import DemoConfig
@@ -191,10 +243,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         for line in done_path.read_text().splitlines():
             row = json.loads(line)
             done[row["key"]] = row
+    from sim_eval.policy import load_policy
+
+    base_model = load_policy(data_dir / "base.safetensors")
     pool = ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn"))
 
     def key(run: Run) -> str:
-        return json.dumps([run.kind, run.suite, run.task, run.lr, run.steps, run.rank, list(run.targets), args.episodes, args.batch_size])
+        return json.dumps([run.kind, run.suite, run.task, run.lr, run.steps, run.rank, list(run.targets), run.seed,
+                           args.episodes, args.batch_size])
 
     def stage(runs: list[Run]) -> list[dict[str, Any]]:
         todo = [r for r in runs if key(r) not in done]
@@ -205,7 +261,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             with open(done_path, "a") as fh:
                 fh.write(json.dumps(row) + "\n")
         got = [{**done[key(r)], "stage": r.stage} for r in runs]
-        lines = summarize(got)
+        lines = summarize(got, base_model)
         for line in sorted(lines, key=lambda x: -x["success"]):
             print(json.dumps(line), flush=True)
         return lines
@@ -213,18 +269,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     stages: dict[str, dict[str, list[dict[str, Any]]]] = {}
     winners: dict[str, dict[str, dict[str, Any]]] = {}
     try:
-        base_rows = [pool.submit(base_rates, str(data_dir), s, t, args.episodes) for s, ts in SWEEP_TASKS.items() for t in ts]
+        base_rows = [pool.submit(base_rates, str(data_dir), s, t, args.episodes, args.seeds) for s, ts in SWEEP_TASKS.items() for t in ts]
         bases = [f.result() for f in base_rows]
         for suite, tasks in SWEEP_TASKS.items():
             print(f"== {suite}", flush=True)
-            a = stage([Run("A", "expert", suite, t, lr, steps) for lr in args.lrs for steps in args.steps for t in tasks])
+            lrs, steps_grid = GRID[suite]
+            a = stage([
+                Run("A", "expert", suite, t, lr, steps, seed=s)
+                for lr in lrs for steps in steps_grid for t in tasks for s in args.seeds
+            ])
             wa = winner(a)
             b = stage([
-                Run("B", "expert", suite, t, wa["lr"], wa["steps"], rank, targets)
-                for rank in args.ranks for targets in (ATTENTION, ATTENTION_MLP) for t in tasks
+                Run("B", "expert", suite, t, wa["lr"], wa["steps"], rank, targets, seed=s)
+                for rank in args.ranks for targets in (ATTENTION, ATTENTION_MLP) for t in tasks for s in args.seeds
             ])
             wb = winner(b)
-            c = stage([Run("C", "full", suite, t, lr, wa["steps"]) for lr in args.full_lrs for t in tasks])
+            c = stage([Run("C", "full", suite, t, lr, wa["steps"], seed=s) for lr in args.full_lrs for t in tasks for s in args.seeds])
             wc = winner(c)
             stages[suite] = {"A": a, "B": b, "C": c}
             winners[suite] = {"A": wa, "B": wb, "C": wc}
@@ -232,7 +292,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         pool.shutdown(wait=True, cancel_futures=True)
     result = {
         "tasks": {s: list(t) for s, t in SWEEP_TASKS.items()}, "episodes_per_run": args.episodes,
-        "validation_seeds": [VALIDATION_SEED_BASE, VALIDATION_SEED_BASE + args.episodes - 1],
+        "training_seeds": args.seeds,
+        "validation_seeds": {str(s): [validation_seeds(s, args.episodes)[0], validation_seeds(s, args.episodes)[-1]] for s in args.seeds},
         "batch_size": args.batch_size, "base": bases, "stages": stages, "winners": winners,
         "runs": list(done.values()), "wall_s": round(time.perf_counter() - started, 1),
         "load_average_end": list(os.getloadavg()), "cpus": os.cpu_count(),
