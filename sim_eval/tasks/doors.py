@@ -203,8 +203,6 @@ class DoorsPhysics(Physics):
         self._vx, self._vy = self.joint_dof_adr("pusher_x"), self.joint_dof_adr("pusher_y")
         self._hinge_q, self._hinge_v = self.joint_qpos_adr("hinge"), self.joint_dof_adr("hinge")
         self._rail_q, self._rail_v = self.joint_qpos_adr("rail"), self.joint_dof_adr("rail")
-        self._hinge_dof = self._hinge_v
-        self._rail_dof = self._rail_v
 
     # ------------------------------------------------------------------ episode set-up
     def set_shift(self, dx: float) -> None:
@@ -215,12 +213,12 @@ class DoorsPhysics(Physics):
         return float(self.model.body_pos[self._frame][0])
 
     def set_door_dynamics(self, friction: float, damping: float) -> None:
-        self.model.dof_frictionloss[self._hinge_dof] = friction
-        self.model.dof_damping[self._hinge_dof] = damping
+        self.model.dof_frictionloss[self._hinge_v] = friction
+        self.model.dof_damping[self._hinge_v] = damping
 
     def set_button_dynamics(self, friction: float, damping: float) -> None:
-        self.model.dof_frictionloss[self._rail_dof] = friction
-        self.model.dof_damping[self._rail_dof] = damping
+        self.model.dof_frictionloss[self._rail_v] = friction
+        self.model.dof_damping[self._rail_v] = damping
 
     def set_pusher(self, xy: np.ndarray) -> None:
         self.data.qpos[self._px], self.data.qpos[self._py] = float(xy[0]), float(xy[1])
@@ -343,6 +341,8 @@ def oracle_door(physics: DoorsPhysics, mech: Mechanism) -> np.ndarray:
     free-edge side and push the handle towards the hinge, following it as the
     door swings towards the robot.
     """
+    # The hinge the task names, not the one in the physics: run on a sibling's door, the oracle
+    # acts as a policy that trusts the wrong word would (the conflict test relies on it).
     m = mech.mirror
     hinge = np.array([physics.shift + DOOR_X - m * DOOR_HALF_GAP, WALL_Y])
     rel = physics.pusher() - hinge
