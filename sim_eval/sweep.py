@@ -38,6 +38,7 @@ import json
 import multiprocessing
 import os
 import sys
+import tempfile
 import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -220,8 +221,9 @@ def prepare(data_dir: Path, *, d_model: int, base_steps: int, episodes_per_task:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sim_eval.sweep", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--data-dir", default="sweep-data", help="base, demonstrations and finished runs (made if missing; "
-                                                                 "a rerun skips the runs already in runs.jsonl)")
+    parser.add_argument("--data-dir", default=str(Path(tempfile.gettempdir()) / "coral-sweep"),
+                        help="base, demonstrations and finished runs (made if missing; a rerun skips the runs already in "
+                             "runs.jsonl)")
     parser.add_argument("--out", default="benchmarks/results/expert_sweep.json")
     parser.add_argument("--episodes", type=int, default=40, help="validation rollouts per run")
     parser.add_argument("--workers", type=int, default=2)
