@@ -29,6 +29,7 @@ without the word check, plain MiniLM cosine >= 0.85 (without and with a
     .venv/bin/python benchmarks/routing_eval.py --domain tabletop --split dev --errors
     .venv/bin/python benchmarks/routing_eval.py --holdout          # only the holdout splits
     .venv/bin/python benchmarks/routing_eval.py --sweep            # threshold/margin grid on the dev splits
+    .venv/bin/python benchmarks/routing_eval.py --sealed           # only the sealed split (run once, at the end)
 """
 
 from __future__ import annotations
@@ -65,8 +66,17 @@ DOMAINS: dict[str, tuple[Path, tuple[str, ...], tuple[str, ...], str]] = {
 SECOND_HOLDOUT = {"libero": "holdout4", "tabletop": "holdout2", "kitchen": "holdout2", "warehouse": "holdout2"}
 
 
-def load_data(path: Path = DATA) -> dict[str, Any]:
-    return json.loads(path.read_text())
+#: Rows written after every other measurement, evaluated once (``--sealed``) and never tuned
+#: on: every other use of the data files leaves them out at load time.
+SEALED = "sealed"
+
+
+def load_data(path: Path = DATA, *, sealed: bool = False) -> dict[str, Any]:
+    """A domain's catalog and rows: without ``sealed``, none of the sealed split's rows."""
+    data = json.loads(path.read_text())
+    keep = (lambda r: r["split"] == SEALED) if sealed else (lambda r: r["split"] != SEALED)
+    return {**data, "paraphrases": [p for p in data["paraphrases"] if keep(p)],
+            "out_of_catalog": [o for o in data["out_of_catalog"] if keep(o)]}
 
 
 def select(data: dict[str, Any], splits: tuple[str, ...] | list[str] | set[str]) -> dict[str, Any]:
@@ -165,10 +175,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--holdout", action="store_true", help="only each domain's holdout split (measured before tuning and at the end)")
     ap.add_argument("--holdout2", action="store_true", help="only each domain's second holdout split")
     ap.add_argument("--dev", action="store_true", help="only each domain's dev splits (the ones tuning may look at)")
+    ap.add_argument("--sealed", action="store_true",
+                    help=f"only each domain's {SEALED!r} split (written last, run once at the end; no other option reads it)")
     ap.add_argument("--only-ours", action="store_true", help="evaluate our router only (quick dev iterations)")
     ap.add_argument("--sweep", action="store_true", help="grid of threshold x margin on the dev splits")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
+    if args.sealed and args.out == RESULTS:  # the other splits' results stay where they are
+        args.out = RESULTS.with_name("routing_eval_sealed.json")
 
     import torch
 
@@ -185,8 +199,8 @@ def main(argv: list[str] | None = None) -> int:
             for th in (0.55, 0.6, 0.65, 0.7, 0.75, 0.8):
                 cells = []
                 for mg in (0.0, 0.02, 0.03, 0.05):
-                    r = InstructionRouter.from_instructions(catalog, threshold=th, margin=mg, cache_dir=False)
-                    res = evaluate(r.route, data, None)
+                    swept = InstructionRouter.from_instructions(catalog, threshold=th, margin=mg, cache_dir=False)
+                    res = evaluate(swept.route, data, None)
                     cells.append(f"m{mg:.2f}: {res['wrong_experts']:2d}/{100 * res['paraphrases']['accuracy']:5.1f}")
                 print(f"  t{th:.2f}  " + "  ".join(cells))
         return 0
@@ -196,8 +210,10 @@ def main(argv: list[str] | None = None) -> int:
     summary: list[tuple[str, str, str, dict[str, Any]]] = []
     for dom in domains:
         path, splits, dev_splits, holdout = DOMAINS[dom]
-        data = load_data(path)
-        if args.dev:
+        data = load_data(path, sealed=args.sealed)
+        if args.sealed:
+            splits = (SEALED,)
+        elif args.dev:
             splits = dev_splits
         elif args.holdout2:
             splits = (SECOND_HOLDOUT[dom],)
