@@ -76,7 +76,7 @@ from filelock import FileLock
 from manager import constants
 from manager.constants import format_size
 from manager.errors import CacheBudgetError, CacheError, InsufficientDiskSpaceError, IntegrityError, NotFoundError
-from manager.format import fsync_dir, sha256_file
+from manager.fs import fsync_dir, sha256_file
 from manager.text import normalize_instruction
 
 if TYPE_CHECKING:  # pragma: no cover

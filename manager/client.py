@@ -62,7 +62,7 @@ from manager.errors import (
     RegistryStorageFullError,
     RegistryUnavailableError,
 )
-from manager.format import fsync_dir, sha256_file
+from manager.fs import fsync_dir, sha256_file
 from manager.retry import RetryPolicy, TryAgain, parse_retry_after
 
 API_PREFIX = "/api/v1"

@@ -22,13 +22,13 @@ from manager.format import (
     LORA_B_SUFFIX,
     ExpertMetadata,
     RawTensor,
-    atomic_write,
     inspect_expert,
     leaf_targets,
     parse_header,
     serialize,
     validate_expert_file,
 )
+from manager.fs import atomic_write
 
 __all__ = ["Expert", "read_expert_file", "save_expert", "torch_dtype_name"]
 

@@ -45,14 +45,12 @@ The delta merged into a target's weight is ``scale * B @ A`` with
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import math
 import os
 import re
 import struct
-import tempfile
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -74,6 +72,7 @@ from manager.errors import (
     TruncatedFileError,
     UnpairedLoraError,
 )
+from manager.fs import atomic_write
 
 FORMAT_NAME = "coral-expert"
 LORA_A_SUFFIX = ".lora_A"
@@ -698,51 +697,6 @@ def serialize(tensors: Mapping[str, np.ndarray | RawTensor], metadata: Mapping[s
     raw = json.dumps(header, separators=(",", ":")).encode()
     raw += b" " * (-len(raw) % 8)
     return struct.pack("<Q", len(raw)) + raw + b"".join(chunks)
-
-
-def sha256_file(path: str | os.PathLike[str], *, chunk_bytes: int = 4 * 1024 * 1024) -> str:
-    """Hex sha256 of a file, read in bounded chunks: the address of an expert everywhere."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while chunk := fh.read(chunk_bytes):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def fsync_dir(path: str | os.PathLike[str]) -> None:
-    """fsync a directory so a rename or a new entry in it survives a power cut (raises on failure)."""
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def atomic_write(path: str | os.PathLike[str], data: bytes | Iterable[bytes]) -> Path:
-    """Write to a per-process temp file in the target folder, fsync, rename."""
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=f".{os.getpid()}.tmp", dir=target.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            for chunk in [data] if isinstance(data, (bytes, bytearray)) else data:
-                fh.write(chunk)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, target)
-    except BaseException:
-        with _suppress_oserror():
-            os.unlink(tmp)
-        raise
-    return target
-
-
-class _suppress_oserror:
-    def __enter__(self) -> None:
-        return None
-
-    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> bool:
-        return exc_type is not None and issubclass(exc_type, OSError)
 
 
 def write_expert_file(

@@ -49,7 +49,8 @@ import torch
 
 from manager.errors import MetadataError, NotSafetensorsError, TensorSpecError, UnpairedLoraError, UnsupportedLayerError
 from manager.expert import Expert, save_expert
-from manager.format import LORA_A_SUFFIX, LORA_B_SUFFIX, ExpertMetadata, atomic_write, target_matches
+from manager.format import LORA_A_SUFFIX, LORA_B_SUFFIX, ExpertMetadata, target_matches
+from manager.fs import atomic_write
 
 __all__ = [
     "LibraryTask", "export_peft", "find_checkpoints", "find_library", "import_library", "import_peft",

@@ -53,7 +53,7 @@ import click
 
 from manager.cli_support import Command, examples
 from manager.errors import ConflictError, CoralError
-from manager.format import fsync_dir
+from manager.fs import fsync_dir
 from registry.cli_common import local_options, open_db
 
 if TYPE_CHECKING:

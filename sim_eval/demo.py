@@ -249,7 +249,7 @@ def run_demo(
     import torch
 
     from manager.client import RegistryClient
-    from manager.format import atomic_write
+    from manager.fs import atomic_write
     from sim_eval.comparison import (
         APPROACHES,
         TRAINED,

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from manager.errors import ConfigError, FormatError
-from manager.format import atomic_write
+from manager.fs import atomic_write
 from sim_eval.suites import Suite, get_suite
 
 EVAL_SEED_BASE = 10_000_000

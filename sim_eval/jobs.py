@@ -43,7 +43,7 @@ from pathlib import Path
 from typing import Any
 
 from manager.errors import BackboneMismatchError, ConfigError, CoralError
-from manager.format import atomic_write
+from manager.fs import atomic_write
 from sim_eval.delivery import deliver, registry_client
 from sim_eval.demonstrations import EVAL_SEED_BASE
 from sim_eval.episodes import EpisodePool, ModelSpec, PendingRollouts, RolloutPool, simulator_version

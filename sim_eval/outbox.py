@@ -33,7 +33,7 @@ from typing import Any
 from filelock import FileLock
 
 from manager.errors import CacheError, CoralError, InsufficientDiskSpaceError, RegistryUnavailableError
-from manager.format import atomic_write
+from manager.fs import atomic_write
 
 
 def default_outbox() -> Path:

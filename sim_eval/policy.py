@@ -265,7 +265,7 @@ def save_policy(model: CoralPolicy, path: str | os.PathLike[str]) -> Path:
     """Write the model as safetensors (config in the header), atomically."""
     from safetensors.torch import save
 
-    from manager.format import atomic_write
+    from manager.fs import atomic_write
 
     state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
     data = save(state, metadata={CONFIG_KEY: model.cfg.to_json(), "format": "coral-policy"})

@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 
 from manager.errors import ClusterError, ConfigError, CoralError, IntegrityError
-from manager.format import atomic_write, sha256_file
+from manager.fs import atomic_write, sha256_file
 from sim_eval.episodes import (
     ModelSpec,
     PendingRollouts,

@@ -34,7 +34,7 @@ from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
 from typing import IO
 
-from manager.format import fsync_dir
+from manager.fs import fsync_dir
 from registry.store.base import BlobInfo, BlobWriter, is_sha256, storage_fault
 
 INCOMING = ".incoming"

@@ -14,7 +14,7 @@ import pytest
 
 from manager.cache import ExpertCache
 from manager.errors import CacheBudgetError, CacheError, IntegrityError, NotFoundError
-from manager.format import sha256_file
+from manager.fs import sha256_file
 from manager.selection import select_for_budget
 from tests.support.server import REPO, base_env
 
