@@ -296,57 +296,82 @@ class ExpertManager:
     def _switch_to(self, plan: Plan | None) -> tuple[str, int]:
         """Restore the old expert's tensors and merge the new one's, under the write lock."""
         old = self._active_plan
-        prepared = self._prepared.pop(id(plan.expert), None) if plan else None
-        if prepared is not None and plan is not None:
-            if prepared.plan.expert is plan.expert and all(p.param is q.param for p, q in zip(prepared.plan.targets, plan.targets, strict=True)):
-                plan = prepared.plan
-            else:
-                prepared = None
-        new_paths = {t.path for t in plan.targets} if plan else set()
+        plan, prepared = self._take_prepared(plan)
         with torch.no_grad():
             if plan is not None:
                 for t in plan.targets:  # every merged target already has one: new copies come from base weights
                     self._pristine_of(t)
             with self._rw.write():
-                written = 0
-                kernel = ""
-                if old is not None:
-                    for t in old.targets:
-                        if t.path not in new_paths:
-                            t.param.data.copy_(self._pristine[t.path])
-                            written += t.nbytes
-                    for s in old.saved:
-                        self._set(s.owner, s.attr, self._saved_originals.pop((s.module_path, s.name)))
-                    kernel = "restore"
+                written = self._restore(old, keep={t.path for t in plan.targets} if plan else set())
+                kernel = "restore" if old is not None else ""
                 if plan is None:
                     self._active_plan = None
                     return kernel, written
                 swapped: list[tuple[Target, torch.Tensor]] = []
                 if prepared is not None:
-                    for t in plan.targets:
-                        if not t.shared:
-                            swapped.append((t, t.param.data))
-                            t.param.data = prepared.weights[t.path]
+                    swapped = self._swap_in(plan, prepared)
                     kernel = "swap"
                 done = {id(t) for t, _ in swapped}
                 rest = [t for t in plan.targets if id(t) not in done]
                 if rest:
-                    kernel, bad = self._merge_into([(t, t.param.data) for t in rest], plan.scale)
+                    kernel = self._merge_or_roll_back(plan, old, rest, swapped)
                     written += sum(t.nbytes for t in rest)
-                    if bad:
-                        self._rollback(plan, old, swapped)
-                        raise NonFiniteError(
-                            f"merging expert {plan.expert.label!r} gives NaN or Inf in {bad[:5]} (a {rest[0].param.dtype} overflow?)",
-                            field=bad[0],
-                            fix="The expert's deltas are too large for this dtype: check its scale (alpha/r) and training.",
-                        )
                 for _, previous in swapped:  # the replaced buffers serve the next prepare
                     self._pool.setdefault((tuple(previous.shape), previous.dtype, previous.device), []).append(previous)
-                for s in plan.saved:
-                    self._saved_originals[(s.module_path, s.name)] = self._get(s.owner, s.attr)
-                    self._set(s.owner, s.attr, s.value)
+                self._put_saved(plan)
                 self._active_plan = plan
                 return kernel, written
+
+    def _take_prepared(self, plan: Plan | None) -> tuple[Plan | None, PreparedExpert | None]:
+        """(the plan to apply, the expert's prepared weights if they still fit the model); each is used once."""
+        prepared = self._prepared.pop(id(plan.expert), None) if plan else None
+        if prepared is None or plan is None:
+            return plan, None
+        if prepared.plan.expert is plan.expert and all(p.param is q.param for p, q in zip(prepared.plan.targets, plan.targets, strict=True)):
+            return prepared.plan, prepared
+        return plan, None
+
+    def _restore(self, old: Plan | None, *, keep: set[str]) -> int:
+        """Put W0 back into the old expert's targets outside ``keep``, and the originals into its saved modules; returns bytes written."""
+        if old is None:
+            return 0
+        written = 0
+        for t in old.targets:
+            if t.path not in keep:
+                t.param.data.copy_(self._pristine[t.path])
+                written += t.nbytes
+        for s in old.saved:
+            self._set(s.owner, s.attr, self._saved_originals.pop((s.module_path, s.name)))
+        return written
+
+    @staticmethod
+    def _swap_in(plan: Plan, prepared: PreparedExpert) -> list[tuple[Target, torch.Tensor]]:
+        """Point each unshared target at its prepared weight; returns (target, the buffer it held) for each one."""
+        swapped: list[tuple[Target, torch.Tensor]] = []
+        for t in plan.targets:
+            if not t.shared:
+                swapped.append((t, t.param.data))
+                t.param.data = prepared.weights[t.path]
+        return swapped
+
+    def _merge_or_roll_back(self, plan: Plan, old: Plan | None, rest: list[Target],
+                            swapped: list[tuple[Target, torch.Tensor]]) -> str:
+        """Merge ``rest`` in place; where a result is not finite, the model goes back to ``old`` and this raises."""
+        kernel, bad = self._merge_into([(t, t.param.data) for t in rest], plan.scale)
+        if bad:
+            self._rollback(plan, old, swapped)
+            raise NonFiniteError(
+                f"merging expert {plan.expert.label!r} gives NaN or Inf in {bad[:5]} (a {rest[0].param.dtype} overflow?)",
+                field=bad[0],
+                fix="The expert's deltas are too large for this dtype: check its scale (alpha/r) and training.",
+            )
+        return kernel
+
+    def _put_saved(self, plan: Plan) -> None:
+        """Set the plan's saved-module values, keeping the tensors they replace to restore later."""
+        for s in plan.saved:
+            self._saved_originals[(s.module_path, s.name)] = self._get(s.owner, s.attr)
+            self._set(s.owner, s.attr, s.value)
 
     def _rollback(self, plan: Plan, old: Plan | None, swapped: list[tuple[Target, torch.Tensor]]) -> None:
         """Undo a failed merge (still under the write lock): the model returns to the old expert, bit for bit."""
@@ -360,9 +385,7 @@ class ExpertManager:
             # Every old target (restored above or overwritten by the failed merge) gets the old delta again;
             # the kernel is deterministic, so these are the bits the model held before the call.
             self._merge_into([(t, t.param.data) for t in old.targets], old.scale)
-            for s in old.saved:
-                self._saved_originals[(s.module_path, s.name)] = self._get(s.owner, s.attr)
-                self._set(s.owner, s.attr, s.value)
+            self._put_saved(old)
         self._active_plan = old
 
     @staticmethod

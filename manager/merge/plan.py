@@ -175,6 +175,25 @@ def missing_target_error(model: nn.Module, path: str, what: str) -> TargetNotFou
 def validate(expert: Expert, *, model: nn.Module, module_of: Callable[[str], nn.Module | None], backbone_hash: str | None,
              factors: Factors) -> Plan:
     """Validate all of ``expert`` against ``model`` and build its plan; raises before anything is written."""
+    _check_expert(expert, backbone_hash)
+    _check_matches_model(expert, model, module_of)
+    storages = _storage_users(model)
+    device: torch.device | None = None
+    targets: list[Target] = []
+    for path in sorted(expert.lora):
+        a, b = expert.lora[path]
+        kind, weight = _target_weight(path, a, b, model, module_of)
+        if device is None:
+            device = weight.device
+        shared = storages.get(weight.untyped_storage().data_ptr(), 0) > 1
+        targets.append(factors(path, kind, weight, a, b, shared, float(expert.scale)))
+    saved = [s for module_path in sorted(expert.full) for s in _saved_values(expert, module_path, model, module_of)]
+    assert device is not None
+    return Plan(expert=expert, device=device, targets=targets, saved=saved, scale=float(expert.scale))
+
+
+def _check_expert(expert: Expert, backbone_hash: str | None) -> None:
+    """What needs no model beyond its backbone hash: the backbone, LoRA present, alpha, one rank, mergeable factors."""
     meta = expert.metadata
     label = expert.label
     if backbone_hash and meta.backbone_hash and meta.backbone_hash != backbone_hash:
@@ -191,80 +210,88 @@ def validate(expert: Expert, *, model: nn.Module, module_of: Callable[[str], nn.
     if len(ranks) != 1 or (meta.rank is not None and ranks != {meta.rank}):
         raise RankMismatchError(f"expert {label!r}: ranks {sorted(ranks)} disagree with its rank {meta.rank}", field="rank")
     check_mergeable(label, expert.lora, expert.full)
-    saved_paths = sorted(expert.full)
+
+
+def _check_matches_model(expert: Expert, model: nn.Module, module_of: Callable[[str], nn.Module | None]) -> None:
+    # Said once for the whole expert: listing every missing target of another architecture would help nobody.
     if not any(module_of(path) is not None for path in expert.lora):
         example = sorted(expert.lora)[0]
         raise TargetNotFoundError(
-            f"expert {label!r} matches no module of this {type(model).__name__}: none of its "
+            f"expert {expert.label!r} matches no module of this {type(model).__name__}: none of its "
             f"{len(expert.lora)} targets exist (e.g. {example!r})",
             field="lora",
             fix="The expert was trained on another architecture; check its backbone hash and target module paths.",
         )
+
+
+def _storage_users(model: nn.Module) -> dict[int, int]:
+    """Storage pointer -> how many of the model's parameters live in it (tied weights share one)."""
     storages: dict[int, int] = {}
     for p in model.parameters():
         ptr = p.untyped_storage().data_ptr()
         storages[ptr] = storages.get(ptr, 0) + 1
-    device: torch.device | None = None
-    targets: list[Target] = []
-    for path in sorted(expert.lora):
-        a, b = expert.lora[path]
-        module = module_of(path)
-        if module is None:
-            raise missing_target_error(model, path, "LoRA target")
-        layer = layer_of(module)
-        if layer is None:
-            raise unsupported_layer_error(
-                path, f"is a {type(module).__module__}.{type(module).__name__}",
-                fix=("The model already carries PEFT layers: pass the base model (or merge_and_unload() first)."
-                     if hasattr(module, "base_layer") else None),
-            )
-        kind, weight = layer
-        if kind == "mha" and weight is None:
-            raise unsupported_layer_error(
-                path, "is an nn.MultiheadAttention whose query, key and value have their own sizes (kdim/vdim), so it "
-                "has no packed in_proj_weight (PEFT adapts only the packed form)")
-        if not isinstance(weight, nn.Parameter) or weight.dim() != 2 or not weight.is_floating_point():
-            raise UnsupportedLayerError(f"LoRA target {path!r} has a weight of dtype {getattr(weight, 'dtype', None)}; "
-                                        "merging needs a floating-point 2-D weight", field=path)
-        out_f, in_f = (weight.shape[1], weight.shape[0]) if kind == "conv1d" else (weight.shape[0], weight.shape[1])
-        if tuple(a.shape) != (a.shape[0], in_f) or tuple(b.shape) != (out_f, a.shape[0]):
-            what = "an nn.MultiheadAttention's in_proj_weight (q, k, v stacked) with" if kind == "mha" else "a layer with"
-            raise ShapeMismatchError(
-                f"LoRA target {path!r}: A {list(a.shape)} and B {list(b.shape)} do not fit {what} "
-                f"in_features={in_f}, out_features={out_f} (expected A [r, {in_f}], B [{out_f}, r])",
-                field=path,
-                fix="The expert was trained on another architecture or size: check its backbone hash.",
-            )
-        if device is None:
-            device = weight.device
-        shared = storages.get(weight.untyped_storage().data_ptr(), 0) > 1
-        targets.append(factors(path, kind, weight, a, b, shared, float(expert.scale)))
-    saved: list[Saved] = []
-    for module_path in saved_paths:
-        module = module_of(module_path)
-        if module is None:
-            raise missing_target_error(model, module_path, "saved module")
-        state: dict[str, torch.Tensor] = dict(module.named_parameters(recurse=True))
-        state.update(dict(module.named_buffers(recurse=True)))
-        for name, value in sorted(expert.full[module_path].items()):
-            current = state.get(name)
-            if current is None:
-                raise TargetNotFoundError(
-                    f"saved module {module_path!r} has no parameter {name!r} (it has {sorted(state)[:8]})",
-                    field=f"{module_path}.{name}",
-                )
-            if tuple(current.shape) != tuple(value.shape):
-                raise ShapeMismatchError(
-                    f"saved module {module_path!r}: {name!r} is {list(value.shape)} in the expert but {list(current.shape)} in the model",
-                    field=f"{module_path}.{name}",
-                )
-            if value.is_floating_point() and not bool(torch.isfinite(value).all()):
-                raise NonFiniteError(f"saved module {module_path!r}: {name!r} holds NaN or Inf", field=f"{module_path}.{name}")
-            owner_path, _, attr = f"{module_path}.{name}".rpartition(".")
-            owner = module_of(owner_path)
-            assert owner is not None
-            cast = value.detach().to(device=current.device, dtype=current.dtype).contiguous()
-            saved.append(Saved(module_path=module_path, name=name, owner=owner, attr=attr, value=cast))
-    assert device is not None
-    return Plan(expert=expert, device=device, targets=targets, saved=saved, scale=float(expert.scale))
+    return storages
 
+
+def _target_weight(path: str, a: torch.Tensor, b: torch.Tensor, model: nn.Module,
+                   module_of: Callable[[str], nn.Module | None]) -> tuple[str, nn.Parameter]:
+    """(kind, the weight the LoRA pair at ``path`` adapts), once the module and the factors' shapes fit."""
+    module = module_of(path)
+    if module is None:
+        raise missing_target_error(model, path, "LoRA target")
+    layer = layer_of(module)
+    if layer is None:
+        raise unsupported_layer_error(
+            path, f"is a {type(module).__module__}.{type(module).__name__}",
+            fix=("The model already carries PEFT layers: pass the base model (or merge_and_unload() first)."
+                 if hasattr(module, "base_layer") else None),
+        )
+    kind, weight = layer
+    if kind == "mha" and weight is None:
+        raise unsupported_layer_error(
+            path, "is an nn.MultiheadAttention whose query, key and value have their own sizes (kdim/vdim), so it "
+            "has no packed in_proj_weight (PEFT adapts only the packed form)")
+    if not isinstance(weight, nn.Parameter) or weight.dim() != 2 or not weight.is_floating_point():
+        raise UnsupportedLayerError(f"LoRA target {path!r} has a weight of dtype {getattr(weight, 'dtype', None)}; "
+                                    "merging needs a floating-point 2-D weight", field=path)
+    out_f, in_f = (weight.shape[1], weight.shape[0]) if kind == "conv1d" else (weight.shape[0], weight.shape[1])
+    if tuple(a.shape) != (a.shape[0], in_f) or tuple(b.shape) != (out_f, a.shape[0]):
+        what = "an nn.MultiheadAttention's in_proj_weight (q, k, v stacked) with" if kind == "mha" else "a layer with"
+        raise ShapeMismatchError(
+            f"LoRA target {path!r}: A {list(a.shape)} and B {list(b.shape)} do not fit {what} "
+            f"in_features={in_f}, out_features={out_f} (expected A [r, {in_f}], B [{out_f}, r])",
+            field=path,
+            fix="The expert was trained on another architecture or size: check its backbone hash.",
+        )
+    return kind, weight
+
+
+def _saved_values(expert: Expert, module_path: str, model: nn.Module,
+                  module_of: Callable[[str], nn.Module | None]) -> list[Saved]:
+    """The expert's tensors of one saved module, checked against the model's and cast to their dtype/device."""
+    module = module_of(module_path)
+    if module is None:
+        raise missing_target_error(model, module_path, "saved module")
+    state: dict[str, torch.Tensor] = dict(module.named_parameters(recurse=True))
+    state.update(dict(module.named_buffers(recurse=True)))
+    saved: list[Saved] = []
+    for name, value in sorted(expert.full[module_path].items()):
+        current = state.get(name)
+        if current is None:
+            raise TargetNotFoundError(
+                f"saved module {module_path!r} has no parameter {name!r} (it has {sorted(state)[:8]})",
+                field=f"{module_path}.{name}",
+            )
+        if tuple(current.shape) != tuple(value.shape):
+            raise ShapeMismatchError(
+                f"saved module {module_path!r}: {name!r} is {list(value.shape)} in the expert but {list(current.shape)} in the model",
+                field=f"{module_path}.{name}",
+            )
+        if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            raise NonFiniteError(f"saved module {module_path!r}: {name!r} holds NaN or Inf", field=f"{module_path}.{name}")
+        owner_path, _, attr = f"{module_path}.{name}".rpartition(".")
+        owner = module_of(owner_path)
+        assert owner is not None
+        cast = value.detach().to(device=current.device, dtype=current.dtype).contiguous()
+        saved.append(Saved(module_path=module_path, name=name, owner=owner, attr=attr, value=cast))
+    return saved
