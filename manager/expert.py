@@ -17,18 +17,15 @@ import torch
 
 from manager.errors import MetadataError, RankMismatchError, TensorSpecError
 from manager.format import (
-    DTYPE_NAMES,
     LORA_A_SUFFIX,
     LORA_B_SUFFIX,
     ExpertMetadata,
-    RawTensor,
     inspect_expert,
     leaf_targets,
-    parse_header,
-    serialize,
     validate_expert_file,
 )
 from manager.fs import atomic_write
+from manager.safetensors_file import DTYPE_NAMES, RawTensor, parse_header, serialize
 
 __all__ = ["Expert", "read_expert_file", "save_expert", "torch_dtype_name"]
 
