@@ -24,8 +24,20 @@ ERROR_DESCRIPTIONS: dict[int, str] = {
     415: "The upload is not multipart/form-data.",
     422: "The request is well-formed but refused: `field` names the input at fault.",
     431: "The request head is over CORAL_MAX_HTTP_HEADER_BYTES.",
-    503: "Overloaded, or the database or the blob store failed for now: retry after `Retry-After`.",
-    507: "The disk under the database or the blob store is full: nothing was stored; retry once space is freed.",
+    503: (
+        "A fault that passes; nothing was changed, so the same request succeeds after `Retry-After` seconds. "
+        "`error` names the cause: `overloaded` (every database connection stayed busy for "
+        "CORAL_DB_POOL_TIMEOUT_SECONDS); `database_unavailable` (PostgreSQL does not answer, SQLite stayed locked "
+        "past CORAL_SQLITE_BUSY_TIMEOUT_SECONDS, or the database is read-only or hit an I/O error); "
+        "`storage_unavailable` (the blob store's disk hit an I/O error or is read-only, or S3 answered 5xx, "
+        "timed out or could not be reached); uploads also `upload_interrupted` (the stored bytes were removed "
+        "before the catalog row was committed)."
+    ),
+    507: (
+        "`insufficient_storage`: the disk under the database, the blob store or the upload spool is full, or the "
+        "S3 store says it is; nothing was stored (`detail` gives the bytes needed and free where known). Free "
+        "space, then send the same request again."
+    ),
 }
 #: Statuses any operation may answer, whatever it does: the head bound is checked before routing,
 #: and any database work can meet an exhausted connection pool.

@@ -75,6 +75,24 @@ def test_error_statuses_carry_the_error_body(live_registry: LiveRegistry) -> Non
                 assert schema == {"$ref": "#/components/schemas/ErrorPublic"}, (method, path, code)
 
 
+def _subclasses(cls: type) -> set[type]:
+    return {c for sub in cls.__subclasses__() for c in {sub, *_subclasses(sub)}}
+
+
+def test_503_and_507_name_every_cause_the_server_answers_them_for(live_registry: LiveRegistry) -> None:
+    # Each RetryLaterError is answered 503 with its code (registry.api.errors), as is an exhausted pool
+    # (`overloaded`); a full disk or store is 507. The upload meets all of them.
+    from registry.errors import RetryLaterError, StorageFullError
+
+    upload = _spec(live_registry)["paths"][f"{API}/experts"]["post"]["responses"]
+    assert {"503", "507"} <= set(upload)
+    causes = {c.code for c in _subclasses(RetryLaterError)} | {"overloaded"}
+    assert {"database_unavailable", "storage_unavailable", "upload_interrupted"} <= causes
+    missing = [code for code in sorted(causes) if f"`{code}`" not in upload["503"]["description"]]
+    assert missing == []
+    assert f"`{StorageFullError.code}`" in upload["507"]["description"]
+
+
 def test_reads_declare_the_token_optional_where_it_is(live_registry: LiveRegistry) -> None:
     # OpenAPI: an empty requirement {} among the alternatives means "no credentials" is fine too.
     ops = _operations(_spec(live_registry))
