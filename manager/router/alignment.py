@@ -32,17 +32,16 @@ from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
 
 from manager.router import english
-from manager.router.analyzer import Alignment, QueryView, _osa_distance, nearest_spelling
+from manager.router.analyzer import Alignment, QueryView, _osa_distance
+from manager.router.units import NUMBERS, PLACE, RELATIONS, WordUnits
 from manager.router.wordnet import WordNet, get_wordnet
 
-_RELATIONS = frozenset(english.RELATION_WORDS.values())
-_NUMBERS = frozenset(english.NUMBER_WORDS.values())
-_PLACE = _RELATIONS | {"front", "left", "right"}
 _JOIN = "\t"  # one query word standing for several candidate words ("lightbulb": "light", "bulb")
 
 
-class AlignmentAnalyzer:
-    """Word units of instructions and the query/candidate alignment (see the module docstring).
+class AlignmentAnalyzer(WordUnits):
+    """The catalog's statistics and the query/candidate alignment (see the module docstring);
+    the word units themselves come from :class:`~manager.router.units.WordUnits`.
 
     ``senses`` > 0 limits WordNet to each word's first senses; ``unseen_verbs`` lets an
     unseen verb stand for the candidate's verb where the catalog never contrasts that verb
@@ -55,184 +54,17 @@ class AlignmentAnalyzer:
 
     def __init__(self, *, wordnet: Callable[[], WordNet] | None = get_wordnet, senses: int = 0,
                  unseen_verbs: bool = True, verb_cosine: float = 0.85) -> None:
-        self._wordnet_loader = wordnet
-        self._wn: WordNet | None = None
+        super().__init__(wordnet=wordnet)
         self.senses = senses
         self.unseen_verbs = unseen_verbs
         self.verb_cosine = verb_cosine
-        self.vocab: frozenset[str] = frozenset()
-        self.surface: frozenset[str] = frozenset()
         self.idf: dict[str, float] = {}
         self.contrasts: dict[str, frozenset[str]] = {}
-        self._unspaced: dict[str, str] = {}
         self._particles: list[frozenset[str]] = []
         self._sequences: list[list[str]] = []
         self._postings: dict[str, list[int]] = {}
         self._bags: list[Counter[str]] = []
         self._clause_keys: list[list[Counter[str]]] = []
-        self._typo_cache: dict[str, str | None] = {}
-        self._unit_cache: dict[tuple[tuple[str, ...], int], tuple[str, ...]] = {}
-
-    # ------------------------------------------------------------------ words
-    @property
-    def wordnet(self) -> WordNet | None:
-        if self._wn is None and self._wordnet_loader is not None:
-            self._wn = self._wordnet_loader()
-        return self._wn
-
-    def _raw(self, normalized: str) -> list[str]:
-        toks = english.fold_phrases(normalized).split()
-        # "give the block a push": the noun after the article is the action, the verb is light.
-        if len(toks) > 2 and toks[0] in english.LIGHT_VERBS and any(t in ("a", "an") for t in toks[2:]):
-            toks = toks[1:]
-        return toks
-
-    @staticmethod
-    def _unit(tok: str) -> str | None:
-        if tok in english.FUNCTION_WORDS:
-            return None
-        if tok in english.RELATION_WORDS:
-            return english.RELATION_WORDS[tok]
-        tok = english.NUMBER_WORDS.get(tok, tok)
-        return english.direction(tok)
-
-    def tokens(self, normalized: str) -> list[str]:
-        return self._units(self._raw(normalized))
-
-    def _units(self, raw: list[str]) -> list[str]:
-        # A catalog is analysed several ways (bag, clauses, sequence, clause keys) and robots
-        # repeat instructions: the same words give the same units, so they are computed once.
-        key = (tuple(raw), len(self.vocab))
-        hit = self._unit_cache.get(key)
-        if hit is not None:
-            return list(hit)
-        units = self._compute_units(raw)
-        if len(self._unit_cache) > 100_000:
-            self._unit_cache.clear()
-        self._unit_cache[key] = tuple(units)
-        return units
-
-    def _compute_units(self, raw: list[str]) -> list[str]:
-        joined = self._join_raw(raw)
-        units: list[str] = []
-        for tok in joined:
-            u = tok if " " in tok else self._unit(tok)
-            if u is not None:
-                units.append(u)
-        return self._glue(units)
-
-    def _join_raw(self, toks: list[str]) -> list[str]:
-        """Adjacent words WordNet knows as one lemma become one unit ("light bulb", "trash can",
-        "pick up"), before function words are dropped ("can" is one in "could you"); "a bottle
-        of wine" is the "wine bottle" where that is one lemma or a catalog word."""
-        wn = self.wordnet
-        if wn is None:
-            return toks
-        out: list[str] = []
-        i = 0
-        while i < len(toks):
-            a = toks[i]
-            if i + 2 < len(toks) and toks[i + 1] == "of" and a not in english.FUNCTION_WORDS:
-                k = i + 2
-                while k < len(toks) and toks[k] in english.DETERMINERS:
-                    k += 1
-                if k < len(toks):
-                    flipped = self._lemma(f"{toks[k]} {_plural(a)}")
-                    if flipped is not None:
-                        out.append(flipped)
-                        i = k + 1
-                        continue
-            if i + 1 < len(toks):
-                b = toks[i + 1]
-                b_ok = b not in english.FUNCTION_WORDS or b in english.PARTICLES or b == "can"
-                if not (a in english.FUNCTION_WORDS or a in english.RELATION_WORDS or b in english.RELATION_WORDS
-                        or a.isdigit() or b.isdigit() or not b_ok):
-                    lemma = self._lemma(f"{a} {b}")
-                    if lemma is not None:
-                        out.append(lemma)
-                        i += 2
-                        continue
-            out.append(a)
-            i += 1
-        return out
-
-    def _lemma(self, spaced: str) -> str | None:
-        if spaced in self.vocab:
-            return spaced
-        wn = self.wordnet
-        return None if wn is None else next((x for x, _ in wn.lemmas(spaced) if " " in x), None)
-
-    def _glue(self, units: list[str]) -> list[str]:
-        """Two words the catalog writes as one ("window sill" for "windowsill"); plurals folded."""
-        out: list[str] = []
-        i = 0
-        while i < len(units):
-            a = units[i]
-            if i + 1 < len(units) and a not in _RELATIONS and units[i + 1] not in _RELATIONS:
-                glued = self._unspaced.get(a + units[i + 1])
-                if glued is not None:
-                    out.append(glued)
-                    i += 2
-                    continue
-            out.append(a if a in _RELATIONS or " " in a else self._singular(a))
-            i += 1
-        return out
-
-    def _singular(self, word: str) -> str:
-        """ "blocks" -> "block", "boxes" -> "box"; a word WordNet knows keeps its form unless
-        it is a noun plural ("glasses" stays, being a noun of its own; "goes" is no plural)."""
-        wn = self.wordnet
-        if wn is None or not wn.knows(word):
-            return _plural(word)
-        readings = wn.lemmas(word)
-        if any(lemma == word and pos == "n" for lemma, pos in readings):
-            return word
-        return next((lemma for lemma, pos in readings if pos == "n" and lemma != word), word)
-
-    def bag(self, normalized: str) -> Counter[str]:
-        return Counter(self.tokens(normalized))
-
-    def clauses(self, normalized: str) -> list[Counter[str]]:
-        """Goal clauses: split at "and"/"then" once the clause has named a place."""
-        parts: list[list[str]] = [[]]
-        for tok in self._raw(normalized):
-            if tok in english.CLAUSE_JOINS and parts[-1] and any(self._unit(t) in _PLACE for t in parts[-1]):
-                parts.append([])
-                continue
-            parts[-1].append(tok)
-        return [b for b in (Counter(self._units(p)) for p in parts) if b]
-
-    @staticmethod
-    def particles(normalized: str) -> frozenset[str]:
-        return frozenset(t for t in normalized.split() if t in english.PARTICLES)
-
-    def query_view(self, clause_normalized: str) -> QueryView:
-        clauses = self.clauses(clause_normalized)
-        particle = self._verb_particles(clause_normalized)
-        bag: Counter[str] = Counter()
-        for k, c in enumerate(clauses):
-            if k < len(clauses) - 1 and k not in particle:
-                c = Counter({w: n for w, n in c.items() if w not in english.SOURCE_RELATIONS})
-                clauses[k] = c
-            bag.update(c)
-        return QueryView(bag, [c for c in clauses if c], self.particles(clause_normalized),
-                         self.tokens(clause_normalized.replace(" then ", " ")), self._raw(clause_normalized))
-
-    def _verb_particles(self, normalized: str) -> set[int]:
-        """Clauses whose "off"/"out" follows the verb ("turn off the stove and ..."): a polarity,
-        not the place an object comes from ("take the bowl off the stove and ...")."""
-        out: set[int] = set()
-        clauses: list[list[str]] = [[]]
-        for tok in self._raw(normalized):  # split as :meth:`clauses` does
-            if tok in english.CLAUSE_JOINS and clauses[-1] and any(self._unit(t) in _PLACE for t in clauses[-1]):
-                clauses.append([])
-            else:
-                clauses[-1].append(tok)
-        for k, toks in enumerate(clauses):
-            content = [i for i, t in enumerate(toks) if t not in english.FUNCTION_WORDS]
-            if content and content[0] + 1 < len(toks) and toks[content[0] + 1] in ("off", "out"):
-                out.add(k)
-        return out
 
     # ------------------------------------------------------------------ catalog
     def set_catalog(self, normalized: Sequence[str], bags: Sequence[Counter[str]]) -> None:
@@ -264,13 +96,13 @@ class AlignmentAnalyzer:
         out: list[Counter[str]] = []
         parts: list[list[str]] = [[]]
         for tok in self._raw(normalized):
-            if tok in english.CLAUSE_JOINS and parts[-1] and any(self._unit(t) in _PLACE for t in parts[-1]):
+            if tok in english.CLAUSE_JOINS and parts[-1] and any(self._unit(t) in PLACE for t in parts[-1]):
                 parts.append([])
                 continue
             parts[-1].append(tok)
         for p in parts:
             units = self._units(p)
-            keys = [u for u in units[1:] if u not in _RELATIONS]
+            keys = [u for u in units[1:] if u not in RELATIONS]
             if units:
                 out.append(Counter(keys or units))
         return out
@@ -286,39 +118,7 @@ class AlignmentAnalyzer:
 
     def weight(self, w: str) -> float:
         base = self.idf.get(w, 1.0)
-        return base * self.LIGHT if w in _RELATIONS or w in _NUMBERS else base
-
-    # ------------------------------------------------------------------ spelling
-    def _known(self, tok: str) -> bool:
-        if tok in english.FUNCTION_WORDS or tok in english.RELATION_WORDS or tok in english.NUMBER_WORDS or tok in self.surface:
-            return True
-        if english.direction(tok) != tok or tok.isdigit():
-            return True
-        wn = self.wordnet
-        return wn is not None and wn.knows(tok)
-
-    def _correct_word(self, word: str) -> str | None:
-        if word in self._typo_cache:
-            return self._typo_cache[word]
-        result: str | None = None
-        if len(word) >= 3 and not word.isdigit():
-            # Short words are corrected only to function words: "teh" is "the", not a three-letter noun.
-            result = nearest_spelling(word, self.surface if len(word) >= 4 else english.FUNCTION_WORDS)
-        if len(self._typo_cache) > 10_000:
-            self._typo_cache.clear()
-        self._typo_cache[word] = result
-        return result
-
-    def correct(self, normalized: str) -> tuple[str, list[tuple[str, str]]]:
-        out, fixes = [], []
-        for tok in normalized.split():
-            if not self._known(tok):
-                fixed = self._correct_word(tok)
-                if fixed is not None:
-                    fixes.append((tok, fixed))
-                    tok = fixed
-            out.append(tok)
-        return " ".join(out), fixes
+        return base * self.LIGHT if w in RELATIONS or w in NUMBERS else base
 
     # ------------------------------------------------------------------ alignment
     def _same(self, u: str, v: str, cbag: Counter[str] | None = None, verb: str | None = None) -> str | None:
@@ -327,7 +127,7 @@ class AlignmentAnalyzer:
             return "same word"
         if u.replace(" ", "") == v.replace(" ", ""):
             return "compound"
-        if u in _RELATIONS or v in _RELATIONS or v in self.contrasts.get(u, ()):  # the catalog tells them apart
+        if u in RELATIONS or v in RELATIONS or v in self.contrasts.get(u, ()):  # the catalog tells them apart
             return None
         wn = self.wordnet
         catalog_word = u in self.vocab
@@ -362,13 +162,13 @@ class AlignmentAnalyzer:
         attribute with the candidate: then "turn" (as in "turn on the light bulb") may be
         the candidate's "rotate", while "wipe" ("wipe the kitchen counter") may not be the
         "sweep" of "sweep the kitchen floor"."""
-        words = {w for w in cbag if w not in _RELATIONS and w not in _NUMBERS}
+        words = {w for w in cbag if w not in RELATIONS and w not in NUMBERS}
         return all(not (words & set(self._bags[i])) for i in self._postings.get(u, ()))
 
     def _same_phrasal(self, u: str, v: str, qp: Iterable[str], cp: Iterable[str]) -> str | None:
         """ "switch ... on" for "turn on", "pick ... up" for "lift": the verbs with their particles."""
         wn = self.wordnet
-        if wn is None or u in _RELATIONS or v in _RELATIONS:
+        if wn is None or u in RELATIONS or v in RELATIONS:
             return None
         qforms = [u] + [f"{u} {p}" for p in qp if " " not in u]
         cforms = [v] + [f"{v} {p}" for p in cp if " " not in v]
@@ -457,10 +257,10 @@ class AlignmentAnalyzer:
         """
         wn = self.wordnet
         out: list[str] = []
-        cand_relations = {w for w in c_rest if w in _RELATIONS}
+        cand_relations = {w for w in c_rest if w in RELATIONS}
         first = view.sequence[0] if view.sequence else None
         for u in conflicts:
-            if u in _RELATIONS and not cand_relations:
+            if u in RELATIONS and not cand_relations:
                 continue
             if (wn is not None and u == first and seq and len(view.clauses) == 1 and wn.is_verb(u) and seq[0] not in c_rest
                     and self._resultative(seq[0], view, mapping)):
@@ -470,7 +270,7 @@ class AlignmentAnalyzer:
         cbag = Counter(seq)
         if (self.unseen_verbs and wn is not None and len(out) == 1 and out[0] == first
                 and (out[0] not in self.vocab or self._apart(out[0], cbag))
-                and score >= self.verb_cosine and seq and c_rest - _RELATIONS == {seq[0]} and not self.contrasts.get(seq[0])
+                and score >= self.verb_cosine and seq and c_rest - RELATIONS == {seq[0]} and not self.contrasts.get(seq[0])
                 and wn.is_verb(out[0]) and (wn.is_verb(seq[0]) or " " in seq[0])
                 and wn.relation(out[0], seq[0], senses=self.senses) != "antonym"):
             mapping[out[0]] = seq[0]
@@ -492,7 +292,7 @@ class AlignmentAnalyzer:
     def _attribute(self, v: str) -> bool:
         """An adjective the catalog uses to tell some tasks apart (in under half of them)."""
         wn = self.wordnet
-        if wn is None or " " in v or v in _RELATIONS or v in _NUMBERS:
+        if wn is None or " " in v or v in RELATIONS or v in NUMBERS:
             return False
         if not any(pos == "a" for _, pos in wn.lemmas(v)):
             return False
@@ -504,7 +304,7 @@ class AlignmentAnalyzer:
         """The same words on the other side of the relation: "put the large box in the small
         box" for "put the small box in the large box"."""
         def sides(seq: list[str]) -> tuple[Counter[str], Counter[str]] | None:
-            k = next((i for i, w in enumerate(seq) if w in _RELATIONS), None)
+            k = next((i for i, w in enumerate(seq) if w in RELATIONS), None)
             return None if k is None or k == 0 else (Counter(seq[:k]), Counter(seq[k + 1:]))
 
         q, c = sides(query), sides(cand)
@@ -550,7 +350,7 @@ class AlignmentAnalyzer:
         wn = self.wordnet
         if wn is None or u not in sequence or sequence.index(u) <= 1:
             return False
-        if any(n > 0 and w not in _RELATIONS and w not in _NUMBERS for w, n in c_left.items()):
+        if any(n > 0 and w not in RELATIONS and w not in NUMBERS for w, n in c_left.items()):
             return False
         before = sequence[sequence.index(u) - 1]
         return mapping.get(before, before).split(_JOIN)[0] in cbag and wn.is_kind_of(u, "container")
@@ -564,7 +364,7 @@ class AlignmentAnalyzer:
         raw = view.raw
         k = next((i for i, t in enumerate(raw) if t == u), None)
         return (k is not None and 0 < k < len(raw) - 1 and raw[k - 1] not in english.FUNCTION_WORDS
-                and self._unit(raw[k + 1]) in _RELATIONS)
+                and self._unit(raw[k + 1]) in RELATIONS)
 
     @staticmethod
     def _glued(u: str, c_left: Counter[str]) -> list[str]:
@@ -580,17 +380,6 @@ class AlignmentAnalyzer:
         if total <= 0:
             return 1.0
         return sum(self.weight(w) * min(query[w], k) for w, k in cand.items()) / total
-
-
-def _plural(word: str) -> str:
-    """Plural endings only ("pots" -> "pot", "boxes" -> "box"); WordNet's inflections do the rest."""
-    if len(word) > 4 and word.endswith("ies"):
-        return word[:-3] + "y"
-    if len(word) > 4 and word.endswith(("ches", "shes", "xes", "sses")):
-        return word[:-2]
-    if len(word) > 3 and word.endswith("s") and not word.endswith(("ss", "us", "is")):
-        return word[:-1]
-    return word
 
 
 _RANKS = ("same word", "inflection", "compound", "spelling", "WordNet synonym", "WordNet hypernym", "WordNet hyponym")

@@ -1,0 +1,243 @@
+"""Word units of instructions: what the word check compares, before any alignment.
+
+An instruction becomes a sequence of *units*: content words after closed-class English is
+dropped (:mod:`manager.router.english`), prepositions folded to their relation, number
+words and digits made one, plurals folded, and multi-word lemmas joined ("light bulb",
+"pick up", "trash can" where WordNet or the catalog knows them as one). Also the spelling
+corrector: an unknown word one edit from exactly one catalog word is that word.
+
+The units depend on the catalog (its vocabulary joins compounds it writes in one word),
+so :class:`WordUnits` holds the catalog's vocabulary and surface forms;
+:class:`~manager.router.alignment.AlignmentAnalyzer` adds the catalog's statistics and the
+alignment of a query with a candidate.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Callable
+
+from manager.router import english
+from manager.router.analyzer import QueryView, nearest_spelling
+from manager.router.wordnet import WordNet, get_wordnet
+
+RELATIONS = frozenset(english.RELATION_WORDS.values())
+NUMBERS = frozenset(english.NUMBER_WORDS.values())
+PLACE = RELATIONS | {"front", "left", "right"}
+
+
+class WordUnits:
+    """Tokenisation into units and spelling correction, knowing the catalog's words."""
+
+    def __init__(self, *, wordnet: Callable[[], WordNet] | None = get_wordnet) -> None:
+        self._wordnet_loader = wordnet
+        self._wn: WordNet | None = None
+        self.vocab: frozenset[str] = frozenset()
+        self.surface: frozenset[str] = frozenset()
+        self._unspaced: dict[str, str] = {}
+        self._typo_cache: dict[str, str | None] = {}
+        self._unit_cache: dict[tuple[tuple[str, ...], int], tuple[str, ...]] = {}
+
+    # ------------------------------------------------------------------ words
+    @property
+    def wordnet(self) -> WordNet | None:
+        if self._wn is None and self._wordnet_loader is not None:
+            self._wn = self._wordnet_loader()
+        return self._wn
+
+    def _raw(self, normalized: str) -> list[str]:
+        toks = english.fold_phrases(normalized).split()
+        # "give the block a push": the noun after the article is the action, the verb is light.
+        if len(toks) > 2 and toks[0] in english.LIGHT_VERBS and any(t in ("a", "an") for t in toks[2:]):
+            toks = toks[1:]
+        return toks
+
+    @staticmethod
+    def _unit(tok: str) -> str | None:
+        if tok in english.FUNCTION_WORDS:
+            return None
+        if tok in english.RELATION_WORDS:
+            return english.RELATION_WORDS[tok]
+        tok = english.NUMBER_WORDS.get(tok, tok)
+        return english.direction(tok)
+
+    def tokens(self, normalized: str) -> list[str]:
+        return self._units(self._raw(normalized))
+
+    def _units(self, raw: list[str]) -> list[str]:
+        # A catalog is analysed several ways (bag, clauses, sequence, clause keys) and robots
+        # repeat instructions: the same words give the same units, so they are computed once.
+        key = (tuple(raw), len(self.vocab))
+        hit = self._unit_cache.get(key)
+        if hit is not None:
+            return list(hit)
+        units = self._compute_units(raw)
+        if len(self._unit_cache) > 100_000:
+            self._unit_cache.clear()
+        self._unit_cache[key] = tuple(units)
+        return units
+
+    def _compute_units(self, raw: list[str]) -> list[str]:
+        joined = self._join_raw(raw)
+        units: list[str] = []
+        for tok in joined:
+            u = tok if " " in tok else self._unit(tok)
+            if u is not None:
+                units.append(u)
+        return self._glue(units)
+
+    def _join_raw(self, toks: list[str]) -> list[str]:
+        """Adjacent words WordNet knows as one lemma become one unit ("light bulb", "trash can",
+        "pick up"), before function words are dropped ("can" is one in "could you"); "a bottle
+        of wine" is the "wine bottle" where that is one lemma or a catalog word."""
+        wn = self.wordnet
+        if wn is None:
+            return toks
+        out: list[str] = []
+        i = 0
+        while i < len(toks):
+            a = toks[i]
+            if i + 2 < len(toks) and toks[i + 1] == "of" and a not in english.FUNCTION_WORDS:
+                k = i + 2
+                while k < len(toks) and toks[k] in english.DETERMINERS:
+                    k += 1
+                if k < len(toks):
+                    flipped = self._lemma(f"{toks[k]} {_plural(a)}")
+                    if flipped is not None:
+                        out.append(flipped)
+                        i = k + 1
+                        continue
+            if i + 1 < len(toks):
+                b = toks[i + 1]
+                b_ok = b not in english.FUNCTION_WORDS or b in english.PARTICLES or b == "can"
+                if not (a in english.FUNCTION_WORDS or a in english.RELATION_WORDS or b in english.RELATION_WORDS
+                        or a.isdigit() or b.isdigit() or not b_ok):
+                    lemma = self._lemma(f"{a} {b}")
+                    if lemma is not None:
+                        out.append(lemma)
+                        i += 2
+                        continue
+            out.append(a)
+            i += 1
+        return out
+
+    def _lemma(self, spaced: str) -> str | None:
+        if spaced in self.vocab:
+            return spaced
+        wn = self.wordnet
+        return None if wn is None else next((x for x, _ in wn.lemmas(spaced) if " " in x), None)
+
+    def _glue(self, units: list[str]) -> list[str]:
+        """Two words the catalog writes as one ("window sill" for "windowsill"); plurals folded."""
+        out: list[str] = []
+        i = 0
+        while i < len(units):
+            a = units[i]
+            if i + 1 < len(units) and a not in RELATIONS and units[i + 1] not in RELATIONS:
+                glued = self._unspaced.get(a + units[i + 1])
+                if glued is not None:
+                    out.append(glued)
+                    i += 2
+                    continue
+            out.append(a if a in RELATIONS or " " in a else self._singular(a))
+            i += 1
+        return out
+
+    def _singular(self, word: str) -> str:
+        """ "blocks" -> "block", "boxes" -> "box"; a word WordNet knows keeps its form unless
+        it is a noun plural ("glasses" stays, being a noun of its own; "goes" is no plural)."""
+        wn = self.wordnet
+        if wn is None or not wn.knows(word):
+            return _plural(word)
+        readings = wn.lemmas(word)
+        if any(lemma == word and pos == "n" for lemma, pos in readings):
+            return word
+        return next((lemma for lemma, pos in readings if pos == "n" and lemma != word), word)
+
+    def bag(self, normalized: str) -> Counter[str]:
+        return Counter(self.tokens(normalized))
+
+    def clauses(self, normalized: str) -> list[Counter[str]]:
+        """Goal clauses: split at "and"/"then" once the clause has named a place."""
+        parts: list[list[str]] = [[]]
+        for tok in self._raw(normalized):
+            if tok in english.CLAUSE_JOINS and parts[-1] and any(self._unit(t) in PLACE for t in parts[-1]):
+                parts.append([])
+                continue
+            parts[-1].append(tok)
+        return [b for b in (Counter(self._units(p)) for p in parts) if b]
+
+    @staticmethod
+    def particles(normalized: str) -> frozenset[str]:
+        return frozenset(t for t in normalized.split() if t in english.PARTICLES)
+
+    def query_view(self, clause_normalized: str) -> QueryView:
+        clauses = self.clauses(clause_normalized)
+        particle = self._verb_particles(clause_normalized)
+        bag: Counter[str] = Counter()
+        for k, c in enumerate(clauses):
+            if k < len(clauses) - 1 and k not in particle:
+                c = Counter({w: n for w, n in c.items() if w not in english.SOURCE_RELATIONS})
+                clauses[k] = c
+            bag.update(c)
+        return QueryView(bag, [c for c in clauses if c], self.particles(clause_normalized),
+                         self.tokens(clause_normalized.replace(" then ", " ")), self._raw(clause_normalized))
+
+    def _verb_particles(self, normalized: str) -> set[int]:
+        """Clauses whose "off"/"out" follows the verb ("turn off the stove and ..."): a polarity,
+        not the place an object comes from ("take the bowl off the stove and ...")."""
+        out: set[int] = set()
+        clauses: list[list[str]] = [[]]
+        for tok in self._raw(normalized):  # split as :meth:`clauses` does
+            if tok in english.CLAUSE_JOINS and clauses[-1] and any(self._unit(t) in PLACE for t in clauses[-1]):
+                clauses.append([])
+            else:
+                clauses[-1].append(tok)
+        for k, toks in enumerate(clauses):
+            content = [i for i, t in enumerate(toks) if t not in english.FUNCTION_WORDS]
+            if content and content[0] + 1 < len(toks) and toks[content[0] + 1] in ("off", "out"):
+                out.add(k)
+        return out
+
+    # ------------------------------------------------------------------ spelling
+    def _known(self, tok: str) -> bool:
+        if tok in english.FUNCTION_WORDS or tok in english.RELATION_WORDS or tok in english.NUMBER_WORDS or tok in self.surface:
+            return True
+        if english.direction(tok) != tok or tok.isdigit():
+            return True
+        wn = self.wordnet
+        return wn is not None and wn.knows(tok)
+
+    def _correct_word(self, word: str) -> str | None:
+        if word in self._typo_cache:
+            return self._typo_cache[word]
+        result: str | None = None
+        if len(word) >= 3 and not word.isdigit():
+            # Short words are corrected only to function words: "teh" is "the", not a three-letter noun.
+            result = nearest_spelling(word, self.surface if len(word) >= 4 else english.FUNCTION_WORDS)
+        if len(self._typo_cache) > 10_000:
+            self._typo_cache.clear()
+        self._typo_cache[word] = result
+        return result
+
+    def correct(self, normalized: str) -> tuple[str, list[tuple[str, str]]]:
+        out, fixes = [], []
+        for tok in normalized.split():
+            if not self._known(tok):
+                fixed = self._correct_word(tok)
+                if fixed is not None:
+                    fixes.append((tok, fixed))
+                    tok = fixed
+            out.append(tok)
+        return " ".join(out), fixes
+
+
+def _plural(word: str) -> str:
+    """Plural endings only ("pots" -> "pot", "boxes" -> "box"); WordNet's inflections do the rest."""
+    if len(word) > 4 and word.endswith("ies"):
+        return word[:-3] + "y"
+    if len(word) > 4 and word.endswith(("ches", "shes", "xes", "sses")):
+        return word[:-2]
+    if len(word) > 3 and word.endswith("s") and not word.endswith(("ss", "us", "is")):
+        return word[:-1]
+    return word
