@@ -28,7 +28,7 @@ from registry.auth import Principal, authenticate
 from registry.channel_watch import read_generation as read_channel_generation
 from registry.channels import GateReport
 from registry.crud import channels as channel_crud
-from registry.dashboard import queries
+from registry.dashboard import experts_table, freshness
 from registry.dashboard.routes import TOKEN_COOKIE, _common, _login_needed, _page
 from registry.db import Database
 from registry.models import Backbone, ChannelEvent, ChannelGate, Expert, ExpertSignature
@@ -99,11 +99,11 @@ def _principal(request: Request, db: Database) -> Principal | None:
 
 def change_token(session: Session) -> str:
     """Moves with the catalog (new experts, evaluations) and with the channels (moves, gates)."""
-    return f"{queries.change_token(session)}-c{read_channel_generation(session)}"
+    return f"{freshness.change_token(session)}-c{read_channel_generation(session)}"
 
 
 def release_page(session: Session, *, backbone_hash: str, task: str | None, registry: str) -> ReleasePage:
-    backbones = queries.backbone_choices(session)
+    backbones = experts_table.backbone_choices(session)
     backbone = next((b for b in backbones if b.hash == backbone_hash), None)
     if backbone is None and backbones and not backbone_hash:
         backbone = backbones[0]

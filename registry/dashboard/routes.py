@@ -21,7 +21,7 @@ from sqlalchemy.orm import Session
 from manager.errors import CoralError, NotFoundError
 from registry.api.deps import DatabaseDep, SessionDep, SessionReleasingRoute, SettingsDep, StoreDep
 from registry.auth import authenticate
-from registry.dashboard import queries
+from registry.dashboard import expert_detail, experts_table, freshness, overview
 from registry.dashboard.assets import assets
 from registry.dashboard.render import render
 from registry.dashboard.views import PAGE_SIZES, TableState, parse_budget
@@ -69,7 +69,7 @@ def _page(template: str, *, status: int = 200, **context: Any) -> HTMLResponse:
 def _common(request: Request, session: Session, page: str, started: float, token: str | None = None) -> dict[str, Any]:
     return {
         "page": page,
-        "change_token": token or queries.change_token(session),
+        "change_token": token or freshness.change_token(session),
         "changes_url": "/dashboard/changes",
         "poll_ms": poll_ms(request),
         "base_url": str(request.base_url),
@@ -152,8 +152,8 @@ def overview_page(
         return denied
     started = time.perf_counter()
     # One token for the whole page: the data below is the catalog as of (or after) it.
-    token = queries.change_token(session)
-    ov = queries.overview(
+    token = freshness.change_token(session)
+    ov = overview.overview(
         session,
         default_budget_bytes=settings.storage_budget_bytes,
         whatif=(whatif_backbone, whatif) if whatif_backbone and whatif else None,
@@ -169,15 +169,15 @@ def experts_page(request: Request, session: SessionDep, db: DatabaseDep, setting
         return denied
     started = time.perf_counter()
     state = TableState.from_query(dict(request.query_params))
-    table = queries.experts_page(session, state=state)
+    table = experts_table.experts_page(session, state=state)
     if table.total and state.page > table.pages:
         # Past the end (the catalog shrank, or a hand-edited URL): show the last page instead.
         state = TableState.from_query({**dict(request.query_params), "page": str(table.pages)})
-        table = queries.experts_page(session, state=state)
+        table = experts_table.experts_page(session, state=state)
     return _page(
         "experts.html",
         table=table,
-        backbones=queries.backbone_choices(session),
+        backbones=experts_table.backbone_choices(session),
         page_sizes=PAGE_SIZES,
         sort_labels=SORT_LABELS,
         **_common(request, session, "experts", started),
@@ -191,7 +191,7 @@ def expert_page(expert_id: str, request: Request, session: SessionDep, db: Datab
         return denied
     started = time.perf_counter()
     try:
-        detail = queries.expert_detail(session, expert_id=int(expert_id))
+        detail = expert_detail.expert_detail(session, expert_id=int(expert_id))
     except (ValueError, NotFoundError):
         return _page(
             "error.html",
@@ -209,7 +209,7 @@ def expert_page(expert_id: str, request: Request, session: SessionDep, db: Datab
         evals=detail.evaluations,
         latest=detail.latest,
         base=detail.base_success_rate,
-        chart=queries.evaluation_history_chart(detail),
+        chart=expert_detail.evaluation_history_chart(detail),
         siblings=detail.siblings,
         pull_exact=f"coral-pull expert {x.sha256} --backbone {x.backbone_hash} --registry {registry}",
         pull_route=f"coral-pull expert {_shell_quote(x.task_instruction)} --backbone {x.backbone_hash} --registry {registry}",
@@ -243,7 +243,7 @@ def changes(request: Request, session: SessionDep, db: DatabaseDep, settings: Se
     """``{"token": ...}``: moves when experts, evaluations or budgets change. Polled by the pages."""
     if _login_needed(request, db, settings) is not None:
         return JSONResponse({"error": "unauthorized", "detail": "log in to the dashboard first", "field": None}, 401)
-    return JSONResponse({"token": queries.change_token(session)}, headers={"Cache-Control": "no-store"})
+    return JSONResponse({"token": freshness.change_token(session)}, headers={"Cache-Control": "no-store"})
 
 
 @router.get("/dashboard/what-if")
@@ -262,7 +262,7 @@ def what_if(
     want_json = format == "json" or "application/json" in request.headers.get("accept", "")
     try:
         budget_bytes = parse_budget(budget)
-        w = queries.what_if(session, backbone_hash=backbone.strip().lower(), budget_bytes=budget_bytes)
+        w = overview.what_if(session, backbone_hash=backbone.strip().lower(), budget_bytes=budget_bytes)
     except CoralError as exc:
         if want_json:
             return JSONResponse(exc.to_dict(), status_code=exc.http_status if exc.http_status < 500 else 422)

@@ -1,6 +1,6 @@
 """What the templates see: small typed view models and the experts table's URL state.
 
-Queries (``queries.py``) fill these; templates only format them. Keeping the
+Queries (``overview.py``, ``experts_table.py``, ``expert_detail.py``) fill these; templates only format them. Keeping the
 arithmetic here (share used, how many more experts fit, the full-checkpoint
 comparison) means the page and its tests compute each figure one way.
 """

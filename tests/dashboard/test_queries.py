@@ -18,7 +18,7 @@ from sqlalchemy import insert
 
 from manager.selection import select_for_budget
 from registry import migrate
-from registry.dashboard import queries
+from registry.dashboard import base_success, experts_table, freshness, overview
 from registry.dashboard.charts import steps_from_uploads
 from registry.dashboard.views import TableState
 from registry.db import Database
@@ -104,7 +104,7 @@ def test_sql_time_buckets_are_the_python_buckets(db: Database, max_points: int) 
     live = _live(db, BB)
     expected = steps_from_uploads([(e["created_at"], e["size_bytes"]) for e in live], max_points)
     with db.read() as session:
-        got = queries.upload_steps(session, backbone_hash=BB, expert_count=len(live), max_points=max_points)
+        got = overview.upload_steps(session, backbone_hash=BB, expert_count=len(live), max_points=max_points)
     assert [(s.uploads, s.added) for s in got] == [(s.uploads, s.added) for s in expected]
     for g, e in zip(got, expected, strict=True):
         assert abs((g.end - e.end).total_seconds()) < 0.002
@@ -113,7 +113,7 @@ def test_sql_time_buckets_are_the_python_buckets(db: Database, max_points: int) 
 
 def test_what_if_candidates_choose_what_the_api_shape_chooses(db: Database) -> None:
     with db.read() as session:
-        candidates = queries.whatif_candidates(session, backbone_hash=BB)
+        candidates = overview.whatif_candidates(session, backbone_hash=BB)
         api = [
             ExpertPublic.model_validate(row).model_dump(mode="json")
             for row in session.query(Expert).filter(Expert.backbone_hash == BB, Expert.yanked.is_(False))
@@ -122,8 +122,8 @@ def test_what_if_candidates_choose_what_the_api_shape_chooses(db: Database) -> N
             expected = [e["id"] for e in select_for_budget(api, budget_bytes)]
             assert [c["id"] for c in select_for_budget(candidates, budget_bytes)] == expected, budget_bytes
             # The page's answer (from the cached per-task bests) is the rule on the full list.
-            assert list(queries.what_if(session, backbone_hash=BB, budget_bytes=budget_bytes).selected_ids) == expected
-        w = queries.what_if(session, backbone_hash=BB, budget_bytes=400_000)
+            assert list(overview.what_if(session, backbone_hash=BB, budget_bytes=budget_bytes).selected_ids) == expected
+        w = overview.what_if(session, backbone_hash=BB, budget_bytes=400_000)
     assert w.bytes_used <= 400_000 and w.tasks_fit == len(w.selected_ids)
     assert w.tasks_total == len({e["normalized_instruction"] for e in _live(db, BB)})
     assert {r.instruction for r in w.selected} <= {e["task_instruction"] for e in _live(db, BB)}, "shown as given, not normalized"
@@ -131,7 +131,7 @@ def test_what_if_candidates_choose_what_the_api_shape_chooses(db: Database) -> N
 
 def _latest_base(db: Database, expert_id: int) -> float | None:
     evs = [ev for ev in db.evaluations if ev["expert_id"] == expert_id]  # type: ignore[attr-defined]
-    return queries.base_success_of(evs[-1]["details"]) if evs else None
+    return base_success.base_success_of(evs[-1]["details"]) if evs else None
 
 
 @pytest.mark.parametrize("sort", ["base", "gain", "success", "size", "instruction", "created", "rank", "version", "backbone"])
@@ -139,8 +139,8 @@ def _latest_base(db: Database, expert_id: int) -> float | None:
 def test_table_sorts_every_column_in_the_database(db: Database, sort: str, order: str) -> None:
     state = TableState.from_query({"sort": sort, "order": order, "per_page": "200", "include_yanked": "1"})
     with db.read() as session:
-        first = queries.experts_page(session, state=state)
-        second = queries.experts_page(session, state=TableState.from_query({**state.query(), "page": "2"}))
+        first = experts_table.experts_page(session, state=state)
+        second = experts_table.experts_page(session, state=TableState.from_query({**state.query(), "page": "2"}))
     rows = [*first.rows, *second.rows]
     assert first.total == N and len(rows) == N
     assert len({r.id for r in rows}) == N, "pages neither overlap nor skip"
@@ -165,23 +165,23 @@ def test_table_sorts_every_column_in_the_database(db: Database, sort: str, order
 
 def test_filters_and_change_token(db: Database) -> None:
     with db.read() as session:
-        page = queries.experts_page(session, state=TableState.from_query({"q": "OBJECT 7", "per_page": "200"}))
+        page = experts_table.experts_page(session, state=TableState.from_query({"q": "OBJECT 7", "per_page": "200"}))
         assert page.rows and all("object 7" in r.task_instruction.lower() for r in page.rows)
-        strong = queries.experts_page(session, state=TableState.from_query({"min_success": "80", "per_page": "200"}))
+        strong = experts_table.experts_page(session, state=TableState.from_query({"min_success": "80", "per_page": "200"}))
         assert all(r.success_rate is not None and r.success_rate >= 0.8 for r in strong.rows)
-        token = queries.change_token(session)
-        assert token == queries.change_token(session)
+        token = freshness.change_token(session)
+        assert token == freshness.change_token(session)
     with db.write() as session:
         session.get(Backbone, BB).budget_bytes = 123  # type: ignore[union-attr]
     with db.read() as session:
-        assert queries.change_token(session) != token
+        assert freshness.change_token(session) != token
 
 
 def test_overview_reads_the_stats_functions(db: Database, tmp_path: Path) -> None:
     from registry import crud
 
     with db.read() as session:
-        ov = queries.overview(session, default_budget_bytes=10**6)
+        ov = overview.overview(session, default_budget_bytes=10**6)
         stats = crud.library_stats(session, default_budget_bytes=10**6)
     assert ov.stats == stats
     (card,) = [b for b in ov.backbones if b.hash == BB]
