@@ -159,6 +159,12 @@ def _activate(
 
 
 # ============================================================================ the job
+_FAILURES = (CoralError, RuntimeError, BrokenProcessPool)
+
+#: (outcome, expert record, task, its rollouts in flight) of an expert whose rollouts were submitted.
+_Submitted = tuple[ExpertOutcome, dict[str, Any], TaskInfo, PendingRollouts]
+
+
 def run_job(config: EvalConfig, *, pool: EpisodePool | None = None) -> JobReport:
     """Evaluate experts (and the base) and post each complete result; see the module docstring.
 
@@ -167,13 +173,59 @@ def run_job(config: EvalConfig, *, pool: EpisodePool | None = None) -> JobReport
     ``config.ray``. Each expert's rollouts are submitted right after it is activated, then the
     results are collected, checked and posted in expert order, here on the driver.
     """
-    from sim_eval.compat import backbone_hash
-    from sim_eval.policy import load_policy
-
     config.validate()
     log = config.log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     started = time.perf_counter()
     suite = get_suite(config.suite)
+    base_path, base_model, backbone = _load_base(config)
+    client = registry_client(config.registry, config.token, retries=config.client_retries)
+    experts = _experts(config, client, backbone, log)
+    seeds = config.seeds()
+    report = JobReport(config={
+        "suite": suite.name, "suite_version": suite.version, "backbone": backbone, "episodes": config.episodes,
+        "workers": config.workers, "seeds": seeds, "registry": config.registry, "execute": config.execute,
+        "simulator_version": simulator_version(),
+    })
+    outbox = Outbox(config.outbox)
+    cache_dir = Path(config.cache_dir) if config.cache_dir else None  # None: the robot's cache (CORAL_CACHE_DIR)
+    plan = _task_plan(config, suite, experts, log)
+    tasks = sorted({t.name for _, t in plan if t is not None})
+    own_pool = pool is None
+    pool = pool or make_pool(config.workers, config.ray, ray_retries=config.ray_retries, log=log)
+    try:
+        base_runs: PendingRollouts | None = None
+        if tasks:
+            log(f"base model on {len(tasks)} task(s) x {config.episodes} episodes ...")
+            base_runs = pool.submit(suite, tasks, seeds, ModelSpec(str(base_path)), execute=config.execute)
+        submitted: list[_Submitted] = []
+        for expert, info in plan:
+            outcome = ExpertOutcome(expert_id=int(expert["id"]), instruction=expert["task_instruction"], task=info.name if info else None)
+            report.experts.append(outcome)
+            if info is None:
+                outcome.status, outcome.message = "skipped", f"no task of {suite.name} has this instruction"
+                continue
+            runs = _submit_expert(config, pool, suite, outcome, expert, info, (base_path, base_model, backbone), client,
+                                  cache_dir, log)
+            if runs is not None:
+                submitted.append((outcome, expert, info, runs))
+        if base_runs is not None:
+            report.base = {t: TaskResult.from_episodes(t, r) for t, r in base_runs.result().items()}
+        for item in submitted:
+            _collect_and_post(config, suite, item, report, backbone, client, outbox, log)
+    finally:
+        if own_pool:
+            pool.close()
+    report.seconds = time.perf_counter() - started
+    if config.results:
+        atomic_write(config.results, json.dumps(report.to_dict(), indent=2).encode())
+    return report
+
+
+def _load_base(config: EvalConfig) -> tuple[Path, Any, str]:
+    """(its path, the loaded base model, its backbone hash), refused if ``--backbone`` names another."""
+    from sim_eval.compat import backbone_hash
+    from sim_eval.policy import load_policy
+
     assert config.base_model is not None
     base_path = Path(config.base_model)
     base_model = load_policy(base_path)
@@ -184,23 +236,22 @@ def run_job(config: EvalConfig, *, pool: EpisodePool | None = None) -> JobReport
             field="backbone",
             fix="Pass the checkpoint the experts were trained on, or its hash (`coral backbone-hash FILE`).",
         )
-    backbone = actual
-    client = registry_client(config.registry, config.token, retries=config.client_retries)
-    if config.all_experts:
-        experts = [dict(e) for e in client.list_experts(backbone_hash=backbone)]
-        if not experts:
-            log(f"the registry at {config.registry} holds no expert for backbone {backbone[:12]}")
-    else:
-        experts = [dict(client.get_expert(i)) for i in config.experts or []]
-    seeds = config.seeds()
-    report = JobReport(config={
-        "suite": suite.name, "suite_version": suite.version, "backbone": backbone, "episodes": config.episodes,
-        "workers": config.workers, "seeds": seeds, "registry": config.registry, "execute": config.execute,
-        "simulator_version": simulator_version(),
-    })
-    outbox = Outbox(config.outbox)
-    cache_dir = Path(config.cache_dir) if config.cache_dir else None  # None: the robot's cache (CORAL_CACHE_DIR)
+    return base_path, base_model, actual
 
+
+def _experts(config: EvalConfig, client: Any, backbone: str, log: Callable[[str], None]) -> list[dict[str, Any]]:
+    """The registry records of ``--expert`` IDs, or with ``--all`` of every expert of the backbone."""
+    if not config.all_experts:
+        return [dict(client.get_expert(i)) for i in config.experts or []]
+    experts = [dict(e) for e in client.list_experts(backbone_hash=backbone)]
+    if not experts:
+        log(f"the registry at {config.registry} holds no expert for backbone {backbone[:12]}")
+    return experts
+
+
+def _task_plan(config: EvalConfig, suite: Any, experts: list[dict[str, Any]],
+               log: Callable[[str], None]) -> list[tuple[dict[str, Any], TaskInfo | None]]:
+    """Each expert with the suite task of its instruction; with ``--all``, None (skipped) where the suite has none."""
     plan: list[tuple[dict[str, Any], TaskInfo | None]] = []
     for expert in experts:
         try:
@@ -210,53 +261,41 @@ def run_job(config: EvalConfig, *, pool: EpisodePool | None = None) -> JobReport
                 raise
             plan.append((expert, None))
             log(f"expert {expert['id']}: skipped, {exc.message}")
-    tasks = sorted({t.name for _, t in plan if t is not None})
-    own_pool = pool is None
-    pool = pool or make_pool(config.workers, config.ray, ray_retries=config.ray_retries, log=log)
-    failures = (CoralError, RuntimeError, BrokenProcessPool)
+    return plan
+
+
+def _submit_expert(config: EvalConfig, pool: EpisodePool, suite: Any, outcome: ExpertOutcome, expert: dict[str, Any],
+                   info: TaskInfo, base: tuple[Path, Any, str], client: Any, cache_dir: Path | None,
+                   log: Callable[[str], None]) -> PendingRollouts | None:
+    """Activate the expert (routing recorded in ``outcome``) and submit its rollouts; None: it failed (``outcome`` says why)."""
+    base_path, base_model, backbone = base
     try:
-        base_runs: PendingRollouts | None = None
-        if tasks:
-            log(f"base model on {len(tasks)} task(s) x {config.episodes} episodes ...")
-            base_runs = pool.submit(suite, tasks, seeds, ModelSpec(str(base_path)), execute=config.execute)
-        submitted: list[tuple[ExpertOutcome, dict[str, Any], TaskInfo, PendingRollouts]] = []
-        for expert, info in plan:
-            outcome = ExpertOutcome(expert_id=int(expert["id"]), instruction=expert["task_instruction"], task=info.name if info else None)
-            report.experts.append(outcome)
-            if info is None:
-                outcome.status, outcome.message = "skipped", f"no task of {suite.name} has this instruction"
-                continue
-            try:
-                path, outcome.routing = _activate(client, base_model, backbone, expert, cache_dir, route=config.route)
-                log(f"expert {expert['id']}: rolling out {config.episodes} episodes of {info.name} ({outcome.routing.get('method')})")
-                runs = pool.submit(suite, [info.name], seeds, ModelSpec(str(base_path), str(path), backbone), execute=config.execute)
-            except failures as exc:  # this expert fails; nothing partial is posted
-                _failed(outcome, exc, log)
-                continue
-            submitted.append((outcome, expert, info, runs))
-        if base_runs is not None:
-            report.base = {t: TaskResult.from_episodes(t, r) for t, r in base_runs.result().items()}
-        for outcome, expert, info, runs in submitted:
-            try:
-                outcome.result = TaskResult.from_episodes(info.name, runs.result()[info.name])
-            except failures as exc:
-                _failed(outcome, exc, log)
-                continue
-            if outcome.result.episodes != config.episodes:  # never post a partial result
-                outcome.status, outcome.message = "failed", "incomplete rollouts"
-                continue
-            outcome.payload = build_payload(
-                suite=suite, task=info, result=outcome.result, expert=expert, base=report.base.get(info.name),
-                routing=outcome.routing, execute=config.execute, backbone=backbone,
-            )
-            deliver(client, config, outbox, outcome, log)
-    finally:
-        if own_pool:
-            pool.close()
-    report.seconds = time.perf_counter() - started
-    if config.results:
-        atomic_write(config.results, json.dumps(report.to_dict(), indent=2).encode())
-    return report
+        path, outcome.routing = _activate(client, base_model, backbone, expert, cache_dir, route=config.route)
+        log(f"expert {expert['id']}: rolling out {config.episodes} episodes of {info.name} ({outcome.routing.get('method')})")
+        return pool.submit(suite, [info.name], config.seeds(), ModelSpec(str(base_path), str(path), backbone),
+                           execute=config.execute)
+    except _FAILURES as exc:  # this expert fails; nothing partial is posted
+        _failed(outcome, exc, log)
+        return None
+
+
+def _collect_and_post(config: EvalConfig, suite: Any, item: _Submitted, report: JobReport, backbone: str, client: Any,
+                      outbox: Outbox, log: Callable[[str], None]) -> None:
+    """Wait for one expert's rollouts and post its result, only if every episode finished."""
+    outcome, expert, info, runs = item
+    try:
+        outcome.result = TaskResult.from_episodes(info.name, runs.result()[info.name])
+    except _FAILURES as exc:
+        _failed(outcome, exc, log)
+        return
+    if outcome.result.episodes != config.episodes:  # never post a partial result
+        outcome.status, outcome.message = "failed", "incomplete rollouts"
+        return
+    outcome.payload = build_payload(
+        suite=suite, task=info, result=outcome.result, expert=expert, base=report.base.get(info.name),
+        routing=outcome.routing, execute=config.execute, backbone=backbone,
+    )
+    deliver(client, config, outbox, outcome, log)
 
 
 def _failed(outcome: ExpertOutcome, exc: BaseException, log: Callable[[str], None]) -> None:
