@@ -50,7 +50,7 @@ import json
 import math
 import os
 import re
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -58,13 +58,7 @@ from typing import Any
 import numpy as np
 
 from manager.constants import FORMAT_VERSION
-from manager.errors import (
-    FileTooLargeError,
-    MetadataError,
-    RankMismatchError,
-    TensorSpecError,
-    UnpairedLoraError,
-)
+from manager.errors import FileTooLargeError, MetadataError, RankMismatchError, TensorSpecError, UnpairedLoraError
 from manager.fs import atomic_write
 
 # The container's names that callers of the format use (its API); the rest stay in manager.safetensors_file.
@@ -161,62 +155,9 @@ class ExpertMetadata:
         """Parse header metadata (all strings) or an upload's metadata JSON (typed values)."""
         kw: dict[str, Any] = {}
         try:
-            if data.get("format_version") not in (None, ""):
-                version = int(data["format_version"])
-                if version > FORMAT_VERSION or version < 1:
-                    raise MetadataError(
-                        f"{source}: format_version {version} is not supported (this reader knows 1..{FORMAT_VERSION})",
-                        field="format_version",
-                        fix="Upgrade the coral package on this machine.",
-                    )
-                kw["format_version"] = version
-            if data.get("task_instruction") not in (None, ""):
-                text = data["task_instruction"]
-                if not isinstance(text, str) or not text.strip() or len(text) > MAX_INSTRUCTION_CHARS:
-                    raise MetadataError(
-                        f"{source}: task_instruction must be non-empty text of at most {MAX_INSTRUCTION_CHARS} characters",
-                        field="task_instruction",
-                    )
-                kw["task_instruction"] = text.strip()
-            if data.get("backbone_hash") not in (None, ""):
-                h = str(data["backbone_hash"]).strip().lower()
-                if not _HASH_RE.match(h):
-                    raise MetadataError(
-                        f"{source}: backbone_hash {data['backbone_hash']!r} is not 64 hex digits",
-                        field="backbone_hash",
-                        fix="Compute it with `coral backbone-hash MODEL`.",
-                    )
-                kw["backbone_hash"] = h
-            if data.get("rank") not in (None, ""):
-                rank = data["rank"]
-                if isinstance(rank, bool) or not _is_number(rank) or int(float(rank)) != float(rank) or float(rank) <= 0:
-                    raise MetadataError(f"{source}: rank must be a positive whole number, got {rank!r}", field="rank")
-                kw["rank"] = int(float(rank))
-            if data.get("alpha") not in (None, ""):
-                alpha = float(data["alpha"])
-                if not math.isfinite(alpha) or alpha <= 0:
-                    raise MetadataError(f"{source}: alpha must be a positive number, got {data['alpha']!r}", field="alpha")
-                kw["alpha"] = alpha
-            if data.get("scaling") not in (None, ""):
-                if data["scaling"] not in SCALING_RULES:
-                    raise MetadataError(
-                        f"{source}: scaling {data['scaling']!r} is not one of {SCALING_RULES}", field="scaling"
-                    )
-                kw["scaling"] = data["scaling"]
-            if data.get("target_modules") not in (None, ""):
-                kw["target_modules"] = tuple(sorted(set(_json_list(data["target_modules"], "target_modules"))))
-            if data.get("modules_to_save") not in (None, ""):
-                kw["modules_to_save"] = tuple(sorted(set(_json_list(data["modules_to_save"], "modules_to_save"))))
-            if data.get("dtype") not in (None, ""):
-                dtype = str(data["dtype"])
-                dtype = DTYPE_NAMES.get(dtype, dtype)
-                if dtype not in _NAME_TO_DTYPE:
-                    raise MetadataError(f"{source}: dtype {data['dtype']!r} is not a float dtype", field="dtype")
-                kw["dtype"] = dtype
-            if data.get("name") not in (None, ""):
-                kw["name"] = str(data["name"])
-            if data.get("tags") not in (None, ""):
-                kw["tags"] = tuple(_json_list(data["tags"], "tags"))
+            for key, parse in _FIELD_PARSERS.items():
+                if data.get(key) not in (None, ""):
+                    kw[key] = parse(data[key], source)
         except MetadataError:
             raise
         except (TypeError, ValueError) as exc:
@@ -253,6 +194,80 @@ def _is_number(value: Any) -> bool:
     except (TypeError, ValueError):
         return False
     return True
+
+
+# One parser per metadata key: (the given value, where it came from) -> the field's value.
+# A TypeError or ValueError from one becomes a MetadataError naming the malformed key.
+def _parse_format_version(value: Any, source: str) -> int:
+    version = int(value)
+    if version > FORMAT_VERSION or version < 1:
+        raise MetadataError(
+            f"{source}: format_version {version} is not supported (this reader knows 1..{FORMAT_VERSION})",
+            field="format_version",
+            fix="Upgrade the coral package on this machine.",
+        )
+    return version
+
+
+def _parse_task_instruction(value: Any, source: str) -> str:
+    if not isinstance(value, str) or not value.strip() or len(value) > MAX_INSTRUCTION_CHARS:
+        raise MetadataError(
+            f"{source}: task_instruction must be non-empty text of at most {MAX_INSTRUCTION_CHARS} characters",
+            field="task_instruction",
+        )
+    return value.strip()
+
+
+def _parse_backbone_hash(value: Any, source: str) -> str:
+    h = str(value).strip().lower()
+    if not _HASH_RE.match(h):
+        raise MetadataError(
+            f"{source}: backbone_hash {value!r} is not 64 hex digits",
+            field="backbone_hash",
+            fix="Compute it with `coral backbone-hash MODEL`.",
+        )
+    return h
+
+
+def _parse_rank(value: Any, source: str) -> int:
+    if isinstance(value, bool) or not _is_number(value) or int(float(value)) != float(value) or float(value) <= 0:
+        raise MetadataError(f"{source}: rank must be a positive whole number, got {value!r}", field="rank")
+    return int(float(value))
+
+
+def _parse_alpha(value: Any, source: str) -> float:
+    alpha = float(value)
+    if not math.isfinite(alpha) or alpha <= 0:
+        raise MetadataError(f"{source}: alpha must be a positive number, got {value!r}", field="alpha")
+    return alpha
+
+
+def _parse_scaling(value: Any, source: str) -> str:
+    if value not in SCALING_RULES:
+        raise MetadataError(f"{source}: scaling {value!r} is not one of {SCALING_RULES}", field="scaling")
+    return value
+
+
+def _parse_dtype(value: Any, source: str) -> str:
+    dtype = DTYPE_NAMES.get(str(value), str(value))
+    if dtype not in _NAME_TO_DTYPE:
+        raise MetadataError(f"{source}: dtype {value!r} is not a float dtype", field="dtype")
+    return dtype
+
+
+_FIELD_PARSERS: dict[str, Callable[[Any, str], Any]] = {  # in the order the keys are checked
+    "format_version": _parse_format_version,
+    "task_instruction": _parse_task_instruction,
+    "backbone_hash": _parse_backbone_hash,
+    "rank": _parse_rank,
+    "alpha": _parse_alpha,
+    "scaling": _parse_scaling,
+    "target_modules": lambda value, _: tuple(sorted(set(_json_list(value, "target_modules")))),
+    "modules_to_save": lambda value, _: tuple(sorted(set(_json_list(value, "modules_to_save")))),
+    "dtype": _parse_dtype,
+    "name": lambda value, _: str(value),
+    "tags": lambda value, _: tuple(_json_list(value, "tags")),
+}
 
 
 # ============================================================================ expert layout
@@ -311,29 +326,56 @@ def inspect_expert(
     require: Iterable[str] = ("task_instruction", "backbone_hash", "alpha"),
 ) -> ExpertSpec:
     """Check an expert's tensors and metadata against each other (no tensor data read)."""
+    meta = _header_and_declared(header, declared)
+    a_tensors, b_tensors, others = _split_lora_names(header.tensors)
+    pairs = _pair_up(a_tensors, b_tensors)
+    rank = _one_rank(pairs, meta)
+    file_dtype = _one_lora_dtype(pairs, meta)
+    targets = _resolve_targets(pairs, meta)
+    full = _saved_modules(others, meta.modules_to_save)
+    meta = replace(meta, rank=rank, target_modules=tuple(targets), dtype=file_dtype)
+    for key in require:
+        if getattr(meta, key) is None:
+            raise MetadataError(
+                f"{key} is missing: give it in the upload's metadata or the file header",
+                field=key,
+            )
+    return ExpertSpec(metadata=meta, lora=pairs, full=full, header=header)
+
+
+def _header_and_declared(header: SafetensorsHeader, declared: ExpertMetadata | Mapping[str, Any] | None) -> ExpertMetadata:
+    """The file header's metadata, merged with what was declared beside the file (they must agree)."""
     file_meta = ExpertMetadata.from_mapping(header.metadata, source="file header")
     if header.metadata.get("format") not in (None, "", FORMAT_NAME, "pt"):
         raise MetadataError(
             f"file header says format {header.metadata['format']!r}, expected {FORMAT_NAME!r}", field="format"
         )
     if declared is None:
-        meta = file_meta
-    else:
-        if not isinstance(declared, ExpertMetadata):
-            declared = ExpertMetadata.from_mapping(declared, source="metadata")
-        meta = file_meta.merged_with(declared)
+        return file_meta
+    if not isinstance(declared, ExpertMetadata):
+        declared = ExpertMetadata.from_mapping(declared, source="metadata")
+    return file_meta.merged_with(declared)
 
+
+def _split_lora_names(
+    tensors: Mapping[str, TensorInfo],
+) -> tuple[dict[str, TensorInfo], dict[str, TensorInfo], dict[str, TensorInfo]]:
+    """(A factors by module, B factors by module, every other tensor by name)."""
     a_tensors: dict[str, TensorInfo] = {}
     b_tensors: dict[str, TensorInfo] = {}
     others: dict[str, TensorInfo] = {}
-    for name, info in header.tensors.items():
+    for name, info in tensors.items():
         if name.endswith(LORA_A_SUFFIX):
             a_tensors[name[: -len(LORA_A_SUFFIX)]] = info
         elif name.endswith(LORA_B_SUFFIX):
             b_tensors[name[: -len(LORA_B_SUFFIX)]] = info
         else:
             others[name] = info
+    return a_tensors, b_tensors, others
 
+
+def _pair_up(a_tensors: Mapping[str, TensorInfo], b_tensors: Mapping[str, TensorInfo]) -> dict[str, LoraPair]:
+    """One LoRA pair per module (in module order), each 2-D float factors of one rank."""
     for module in sorted(set(a_tensors) ^ set(b_tensors)):
         have, missing = ("lora_A", "lora_B") if module in a_tensors else ("lora_B", "lora_A")
         raise UnpairedLoraError(f"module {module!r} has {have} but no {missing}", field=f"{module}.{missing}")
@@ -343,10 +385,7 @@ def inspect_expert(
             field="file",
             fix="An expert needs at least one LoRA target; check the tensor names of the export.",
         )
-
     pairs: dict[str, LoraPair] = {}
-    ranks: dict[int, str] = {}
-    dtypes: dict[str, str] = {}
     for module in sorted(a_tensors):
         a, b = a_tensors[module], b_tensors[module]
         if len(a.shape) != 2 or len(b.shape) != 2:
@@ -362,60 +401,67 @@ def inspect_expert(
         for info in (a, b):
             if DTYPES[info.dtype][2] != "float":
                 raise TensorSpecError(f"tensor {info.name!r}: LoRA weights must be floats, not {info.dtype}", field=info.name)
-            dtypes.setdefault(info.dtype, info.name)
-        ranks.setdefault(a.shape[0], module)
         pairs[module] = LoraPair(module=module, a=a, b=b)
+    return pairs
+
+
+def _one_rank(pairs: Mapping[str, LoraPair], meta: ExpertMetadata) -> int:
+    ranks: dict[int, str] = {}  # rank -> the first module with it
+    for module, pair in pairs.items():
+        ranks.setdefault(pair.rank, module)
     if len(ranks) > 1:
         detail = ", ".join(f"{m!r} has rank {r}" for r, m in sorted(ranks.items()))
         raise RankMismatchError(f"the expert mixes ranks: {detail}", field="rank")
     rank = next(iter(ranks))
     if meta.rank is not None and meta.rank != rank:
         raise RankMismatchError(f"metadata says rank {meta.rank} but the LoRA tensors have rank {rank}", field="rank")
+    return rank
+
+
+def _one_lora_dtype(pairs: Mapping[str, LoraPair], meta: ExpertMetadata) -> str:
+    """The metadata name of the one dtype all LoRA factors share."""
+    dtypes = list(dict.fromkeys(info.dtype for pair in pairs.values() for info in (pair.a, pair.b)))
     if len(dtypes) > 1:
         raise TensorSpecError(f"LoRA tensors mix dtypes {sorted(dtypes)}", field="dtype", fix="Save all LoRA weights in one dtype.")
-    file_dtype = DTYPE_NAMES[next(iter(dtypes))]
+    file_dtype = DTYPE_NAMES[dtypes[0]]
     if meta.dtype is not None and meta.dtype != file_dtype:
         raise MetadataError(f"metadata says dtype {meta.dtype!r} but the LoRA tensors are {file_dtype}", field="dtype")
+    return file_dtype
 
-    if meta.target_modules is not None:
-        for module in pairs:
-            if not any(target_matches(module, t) for t in meta.target_modules):
-                raise MetadataError(
-                    f"LoRA module {module!r} matches none of target_modules {list(meta.target_modules)}",
-                    field="target_modules",
-                )
-        for t in meta.target_modules:
-            if not any(target_matches(m, t) for m in pairs):
-                raise MetadataError(f"target {t!r} in target_modules has no LoRA pair in the file", field="target_modules")
-        targets = meta.target_modules
-    else:
-        targets = leaf_targets(pairs)
 
+def _resolve_targets(pairs: Mapping[str, LoraPair], meta: ExpertMetadata) -> tuple[str, ...]:
+    """The declared target_modules, which must match the LoRA modules both ways; else the modules' leaf names."""
+    if meta.target_modules is None:
+        return leaf_targets(pairs)
+    for module in pairs:
+        if not any(target_matches(module, t) for t in meta.target_modules):
+            raise MetadataError(
+                f"LoRA module {module!r} matches none of target_modules {list(meta.target_modules)}",
+                field="target_modules",
+            )
+    for t in meta.target_modules:
+        if not any(target_matches(m, t) for m in pairs):
+            raise MetadataError(f"target {t!r} in target_modules has no LoRA pair in the file", field="target_modules")
+    return meta.target_modules
+
+
+def _saved_modules(others: Mapping[str, TensorInfo], modules_to_save: tuple[str, ...]) -> dict[str, dict[str, TensorInfo]]:
+    """Every non-LoRA tensor, by the modules_to_save entry that owns it (the longest prefix); each entry must own one."""
     full: dict[str, dict[str, TensorInfo]] = {}
-    saved = sorted(meta.modules_to_save, key=len, reverse=True)
+    saved = sorted(modules_to_save, key=len, reverse=True)
     for name, info in sorted(others.items()):
         owner = next((m for m in saved if name.startswith(m + ".")), None)
         if owner is None:
             raise MetadataError(
-                f"tensor {name!r} is neither a LoRA weight nor a parameter of a module in modules_to_save {list(meta.modules_to_save)}",
+                f"tensor {name!r} is neither a LoRA weight nor a parameter of a module in modules_to_save {list(modules_to_save)}",
                 field="modules_to_save",
                 fix="Name the module in the metadata's modules_to_save, or drop the tensor.",
             )
-        if DTYPES[info.dtype][2] == "float":
-            dtypes.setdefault(info.dtype, name)
         full.setdefault(owner, {})[name[len(owner) + 1 :]] = info
-    for module in meta.modules_to_save:
+    for module in modules_to_save:
         if module not in full:
             raise MetadataError(f"modules_to_save names {module!r} but the file holds none of its parameters", field="modules_to_save")
-
-    meta = replace(meta, rank=rank, target_modules=tuple(targets), dtype=file_dtype)
-    for key in require:
-        if getattr(meta, key) is None:
-            raise MetadataError(
-                f"{key} is missing: give it in the upload's metadata or the file header",
-                field=key,
-            )
-    return ExpertSpec(metadata=meta, lora=pairs, full=full, header=header)
+    return full
 
 
 def validate_expert_file(
