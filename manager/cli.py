@@ -247,7 +247,8 @@ def expert_command(common: Common, query: str, backbone: str | None, channel: st
     return EXIT_OK
 
 
-@cli.command("sync", help="Fill a budget with the best expert per task, or follow a release channel (--channel).", epilog=examples(
+@cli.command("sync", help="Fill a budget with the best expert per task, or follow a release channel (--channel); "
+             "with CORAL_TRUSTED_KEYS, only experts a trusted key signed.", epilog=examples(
     "coral-pull sync --backbone $BACKBONE --budget 2GB",
     "coral-pull sync --backbone $BACKBONE --dry-run",
     "coral-pull sync --backbone $BACKBONE --pin --limit-rate 5MB",
@@ -270,41 +271,24 @@ def sync_command(common: Common, backbone: str, channel: str | None, watch: bool
         return _sync_channel(common, backbone, channel, watch=watch, pin=pin, limit_rate=limit_rate,
                              budget_given=budget_size is not None, dry_run=dry_run)
     cache = _cache(common)
-    budget = parse_size(budget_size, name="--budget") if budget_size is not None else cache.budget
-    if budget > cache.budget:
-        raise ConfigError(
-            f"--budget {format_size(budget)} is larger than the cache budget {format_size(cache.budget)}",
-            field="--budget", fix="Raise CORAL_CACHE_BUDGET (or --cache-budget), or sync a smaller --budget.",
-        )
-    client = _client(common)
-    source = "registry"
-    experts: list[dict[str, Any]]
-    try:
-        if client is None:
-            raise RegistryUnavailableError("offline")
-        experts = list(client.list_experts(backbone_hash=backbone))
-        cache.save_catalog(backbone, experts, registry=client.url)
-    except RegistryUnavailableError:
-        snap = cache.load_catalog(backbone)
-        if snap is None:
-            raise OfflineError(f"no registry and no cached catalog for backbone {backbone[:12]}…") from None
-        experts, fetched_at, _ = snap
-        source = f"cached snapshot of {time.strftime('%Y-%m-%d %H:%M', time.localtime(fetched_at))}"
-        if client is not None:
-            client.close()
-        client = None
+    budget = _sync_budget(cache, budget_size)
+    client, experts, source = _sync_catalog(cache, _client(common), backbone)
     chosen = select_for_budget(experts, budget)
     tasks = len({e["normalized_instruction"] if "normalized_instruction" in e else e["task_instruction"] for e in experts if not e.get("yanked")})
     total = sum(int(e["size_bytes"]) for e in chosen)
     print(f"sync: {len(chosen)} of {tasks} tasks fit {format_size(budget)} ({format_size(total)}; catalog: {source})")
+    refused = _untrusted(chosen, client, cache, backbone)
     # Touch what is already here first, so fetching the rest evicts other experts, not these.
     for e in chosen:
-        if cache.has(str(e["sha256"])):
+        if int(e["id"]) not in refused and cache.has(str(e["sha256"])):
             cache.touch(str(e["sha256"]))
     missing = 0
     moved = 0
     for e in chosen:
         tag = f"{e['id']:>6}  v{e.get('version', '?'):<3} {_rate(e)}  {format_size(int(e['size_bytes'])):>9}  {_short(str(e['task_instruction']), 60)}"
+        if int(e["id"]) in refused:
+            print(f"  {'REFUSED':10s} {tag}")
+            continue
         if dry_run:
             print(f"  {'cached' if cache.has(str(e['sha256'])) else 'would pull':10s} {tag}")
             continue
@@ -320,10 +304,82 @@ def sync_command(common: Common, backbone: str, channel: str | None, watch: bool
     if client is not None:
         client.close()
     print(f"downloaded {format_size(moved)}; cache holds {format_size(cache.usage().used_bytes)} of {format_size(cache.budget)}")
+    for exc in refused.values():
+        _err(f"[{exc.code}] {exc.message}")
+    if refused:
+        return EXIT_CACHE
     if missing:
         _err(f"{missing} selected expert(s) are not in the cache and the registry is not reachable")
         return EXIT_OFFLINE
     return EXIT_OK
+
+
+def _sync_budget(cache: Any, budget_size: str | None) -> int:
+    budget = parse_size(budget_size, name="--budget") if budget_size is not None else int(cache.budget)
+    if budget > cache.budget:
+        raise ConfigError(
+            f"--budget {format_size(budget)} is larger than the cache budget {format_size(cache.budget)}",
+            field="--budget", fix="Raise CORAL_CACHE_BUDGET (or --cache-budget), or sync a smaller --budget.",
+        )
+    return budget
+
+
+def _sync_catalog(cache: Any, client: Any, backbone: str) -> tuple[Any, list[dict[str, Any]], str]:
+    """(the client, None where the registry is not reachable; the backbone's experts; where they came from)."""
+    try:
+        if client is None:
+            raise RegistryUnavailableError("offline")
+        experts = list(client.list_experts(backbone_hash=backbone))
+        cache.save_catalog(backbone, experts, registry=client.url)
+        return client, experts, "registry"
+    except RegistryUnavailableError:
+        snap = cache.load_catalog(backbone)
+        if snap is None:
+            raise OfflineError(f"no registry and no cached catalog for backbone {backbone[:12]}…") from None
+        experts, fetched_at, _ = snap
+        if client is not None:
+            client.close()
+        return None, experts, f"cached snapshot of {time.strftime('%Y-%m-%d %H:%M', time.localtime(fetched_at))}"
+
+
+def _untrusted(chosen: Sequence[Mapping[str, Any]], client: Any, cache: Any, backbone: str) -> dict[int, CoralError]:
+    """With ``CORAL_TRUSTED_KEYS``: expert id -> why no trusted key approved it, checked before a byte is fetched.
+
+    As a channel pull does: the signatures come from the registry (kept for offline use), else from
+    those an earlier pull kept; without trusted keys nothing is required.
+    """
+    from manager.signing import TrustedKeys, check_expert
+
+    trusted = TrustedKeys.from_settings()
+    if trusted is None or not chosen:
+        return {}
+    from manager.channels import ChannelClient, ChannelStore
+    from manager.errors import UntrustedExpertError
+
+    store = ChannelStore(cache.root)
+    signer = ChannelClient.alongside(client) if client is not None else None
+    refused: dict[int, CoralError] = {}
+    try:
+        for e in chosen:
+            sha = str(e["sha256"]).lower()
+            signatures = store.signatures(sha)
+            if signer is not None:
+                try:
+                    signatures = signer.expert_signatures(int(e["id"]))
+                except RegistryUnavailableError:
+                    signer.close()
+                    signer = None  # the kept signatures decide, as offline
+                else:
+                    store.save_signatures(sha, signatures)
+            try:
+                check_expert(e, signatures, trusted, backbone_hash=backbone)
+            except UntrustedExpertError as exc:
+                refused[int(e["id"])] = exc
+    finally:
+        if signer is not None:
+            signer.close()
+        store.close()
+    return refused
 
 
 def _sync_channel(common: Common, backbone: str, channel: str | None, *, watch: bool, pin: bool, limit_rate: int | None,

@@ -203,6 +203,40 @@ def test_coral_pull_sync_channel_exits_5_and_caches_only_what_is_signed(reg: Reg
     assert cache.has(experts["unsigned"]["sha256"]) and cache.has(experts["rogue"]["sha256"])
 
 
+def test_coral_pull_sync_budget_with_trusted_keys_fetches_only_what_is_signed(reg: Reg, tmp_path: Path) -> None:
+    """Ranking by budget, not following a channel: an expert no trusted key signed is refused before a byte of
+    it is fetched (exit 5, ``[untrusted_expert]``), online and offline; without trusted keys all are pulled."""
+    bb = fake_backbone_hash(f"budget-{uuid.uuid4().hex}")
+    assert reg.post("/backbones", json={"hash": bb, "name": "budget"}, headers=reg.admin).status_code == 201
+    team, rogue = create_key("team", tmp_path / "keys"), create_key("rogue", tmp_path / "keys")
+    experts: dict[str, dict[str, Any]] = {}
+    with ChannelClient(reg.live.url, reg.admin["Authorization"].split()[1]) as client:
+        for i, case in enumerate(("good", "unsigned", "rogue")):
+            path = make_expert_file(tmp_path / f"{case}.safetensors", instruction=TASKS[case], backbone_hash=bb, seed=200 + i)
+            experts[case] = client.push_expert(path, task_instruction=TASKS[case], backbone_hash=bb, alpha=8.0)
+        client.promote(experts["good"]["id"], "stable", key=load_signing_key(team.private_path))
+        client.promote(experts["rogue"]["id"], "stable", key=load_signing_key(rogue.private_path))
+    env = base_env(CORAL_CACHE_DIR=str(tmp_path / "robot"), CORAL_REGISTRY_URL=reg.live.url,
+                   CORAL_TRUSTED_KEYS=str(team.public_path))
+    cache = ExpertCache(tmp_path / "robot")
+    res = _pull("sync", "--backbone", bb, "--budget", "100MB", env=env)
+    assert res.returncode == 5, res.stdout + res.stderr
+    assert res.stderr.count("[untrusted_expert]") == 2 and "carries no signature" in res.stderr, res.stderr
+    assert f"key {rogue.key_id}, which this robot does not trust" in res.stderr
+    assert res.stdout.count("REFUSED") == 2 and "downloaded" in res.stdout
+    assert cache.has(experts["good"]["sha256"])
+    assert not cache.has(experts["unsigned"]["sha256"]) and not cache.has(experts["rogue"]["sha256"])
+    # Offline: the catalog and the signatures kept by the pull above give the same verdicts.
+    off = _pull("sync", "--backbone", bb, "--budget", "100MB", "--offline", env=env)
+    assert off.returncode == 5 and off.stderr.count("[untrusted_expert]") == 2, off.stdout + off.stderr
+    assert "cached snapshot" in off.stdout
+    # Without trusted keys nothing is required: all three are pulled.
+    env.pop("CORAL_TRUSTED_KEYS")
+    res = _pull("sync", "--backbone", bb, "--budget", "100MB", env=env)
+    assert res.returncode == 0 and "REFUSED" not in res.stdout, res.stdout + res.stderr
+    assert all(cache.has(e["sha256"]) for e in experts.values())
+
+
 @pytest.fixture
 def watcher(reg: Reg, tmp_path: Path) -> Iterator[Any]:
     procs: list[subprocess.Popen[str]] = []
