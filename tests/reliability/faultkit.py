@@ -39,9 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import httpx
-
-from tests.support.server import CORAL, REPO, LiveRegistry, free_port
+from tests.support.server import LiveRegistry, free_port
 
 # --------------------------------------------------------------------------- capabilities
 
@@ -145,23 +143,8 @@ class FaultyRegistry(LiveRegistry):
         folder.mkdir(parents=True, exist_ok=True)
         self.log_path = folder / f"server-{self.port}.log"
 
-    def start(self, timeout: float = 60.0) -> FaultyRegistry:
-        self.data_dir.mkdir(parents=True, exist_ok=True)
-        cmd = [*self.prefix, *CORAL, "serve", "--host", "127.0.0.1", "--port", str(self.port), "--data-dir", str(self.data_dir)]
-        with open(self.log_path, "ab") as log:
-            self.proc = subprocess.Popen(cmd, env=self.env(), stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"coral serve exited with {self.proc.returncode}:\n{self.log()}")
-            try:
-                if httpx.get(f"{self.url}/healthz", timeout=1.0).status_code == 200:
-                    return self
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.1)
-        self.kill()
-        raise RuntimeError(f"coral serve did not answer /healthz within {timeout}s:\n{self.log()}")
+    def command(self) -> list[str]:
+        return [*self.prefix, *super().command()]
 
 
 class FiuRegistry(FaultyRegistry):

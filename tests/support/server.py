@@ -15,6 +15,7 @@ import time
 import uuid
 from pathlib import Path
 from types import TracebackType
+from typing import Self
 
 import httpx
 
@@ -114,13 +115,17 @@ class LiveRegistry:
             extra["CORAL_DATABASE_URL"] = self.database_url
         return base_env(**extra)
 
-    def start(self, timeout: float = 60.0) -> LiveRegistry:
-        self.data_dir.mkdir(parents=True, exist_ok=True)
+    def command(self) -> list[str]:
+        """The ``coral serve`` command line (subclasses put a wrapper in front of it)."""
         cmd = [*CORAL, "serve", "--host", "127.0.0.1", "--port", str(self.port), "--data-dir", str(self.data_dir)]
         if self.workers != 1:
             cmd += ["--workers", str(self.workers)]
+        return cmd
+
+    def start(self, timeout: float = 60.0) -> Self:
+        self.data_dir.mkdir(parents=True, exist_ok=True)
         with open(self.log_path, "ab") as log:
-            self.proc = subprocess.Popen(cmd, env=self.env(), stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
+            self.proc = subprocess.Popen(self.command(), env=self.env(), stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
@@ -151,7 +156,7 @@ class LiveRegistry:
             self.proc.wait(10)
         self.proc = None
 
-    def restart(self) -> LiveRegistry:
+    def restart(self) -> Self:
         self.stop()
         return self.start()
 
@@ -161,7 +166,7 @@ class LiveRegistry:
         except OSError:
             return ""
 
-    def __enter__(self) -> LiveRegistry:
+    def __enter__(self) -> Self:
         return self.start()
 
     def __exit__(self, t: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None) -> None:
