@@ -85,7 +85,9 @@ def import_command(source: str, out: str | None, backbone: str | None, instructi
                    name: str | None, tag: tuple[str, ...], push: bool, registry: str | None, token: str | None) -> int:
     from manager.expert import save_expert
     from manager.format import validate_expert_file
-    from manager.peft import CONFIG_NAME, TASK_INDEX, find_checkpoints, import_library, import_peft
+    from manager.library import find_checkpoints, import_library
+    from manager.peft import CONFIG_NAME, import_peft
+    from manager.task_index import TASK_INDEX
 
     src = Path(source)
     backbone = _backbone(backbone)

@@ -32,8 +32,8 @@ from torch import nn
 
 from manager.errors import MetadataError, NotSafetensorsError
 from manager.format import validate_expert_file
+from manager.library import find_library, import_library
 from manager.loading import load_expert
-from manager.peft import find_library, import_library
 
 REPO = Path(__file__).resolve().parents[2]
 BACKBONE = "d" * 64

@@ -17,8 +17,9 @@ from manager.errors import MetadataError, NotSafetensorsError, UnpairedLoraError
 from manager.expert import save_expert
 from manager.format import validate_expert_file
 from manager.hashing import backbone_hash
+from manager.library import find_library, import_library
 from manager.loading import load_expert
-from manager.peft import export_peft, find_library, import_library, import_peft
+from manager.peft import export_peft, import_peft
 from tests.manager.conftest import lora_adapter
 
 
