@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Collection, Iterable, Sequence
 
 from manager.router import english
 from manager.router.analyzer import Alignment, QueryView, _osa_distance
@@ -65,6 +65,7 @@ class AlignmentAnalyzer(WordUnits):
         self._postings: dict[str, list[int]] = {}
         self._bags: list[Counter[str]] = []
         self._clause_keys: list[list[Counter[str]]] = []
+        self._verbs: list[list[str]] = []
 
     # ------------------------------------------------------------------ catalog
     def set_catalog(self, normalized: Sequence[str], bags: Sequence[Counter[str]]) -> None:
@@ -87,6 +88,7 @@ class AlignmentAnalyzer(WordUnits):
         self._particles = [self.particles(x) for x in normalized]
         self._sequences = [self.tokens(x) for x in normalized]
         self._clause_keys = [self._keys(x) for x in normalized]
+        self._verbs = [self.verb_slots(self._raw(x)) for x in normalized]
         self._typo_cache.clear()
 
     def _keys(self, normalized: str) -> list[Counter[str]]:
@@ -107,6 +109,18 @@ class AlignmentAnalyzer(WordUnits):
                 out.append(Counter(keys or units))
         return out
 
+    def verb_slots(self, raw: list[str]) -> list[str]:
+        """The units in a verb's place, in order: the imperative's first word and the first
+        word after each "and"/"then" that is no article or pronoun ("pick up the bowl and
+        *place* it"; not "the alphabet soup and *the* tomato sauce")."""
+        out: list[str] = []
+        for k, tok in enumerate(raw):
+            if (k == 0 or raw[k - 1] in english.CLAUSE_JOINS) and tok not in english.FUNCTION_WORDS and tok not in english.RELATION_WORDS:
+                units = self._units(raw[k:k + 2])
+                if units:
+                    out.append(units[0])
+        return out
+
     def unsupported_clauses(self, index: int, qbag: Counter[str], cbag: Counter[str]) -> list[Counter[str]]:
         """Candidate goal clauses the query names no key word of (beyond what other clauses
         explain): "put the black bowl on top of the wooden cabinet" names the source clause
@@ -121,8 +135,8 @@ class AlignmentAnalyzer(WordUnits):
         return base * self.LIGHT if w in RELATIONS or w in NUMBERS else base
 
     # ------------------------------------------------------------------ alignment
-    def _same(self, u: str, v: str, cbag: Counter[str] | None = None, verb: str | None = None) -> str | None:
-        """How query unit ``u`` can be candidate unit ``v``, or None."""
+    def _same(self, u: str, v: str, cbag: Counter[str] | None = None, verbs: Collection[str] | None = None) -> str | None:
+        """How query unit ``u`` can be candidate unit ``v`` (``verbs``: the candidate's verb slots), or None."""
         if u == v:
             return "same word"
         if u.replace(" ", "") == v.replace(" ", ""):
@@ -140,12 +154,16 @@ class AlignmentAnalyzer(WordUnits):
         if wn is None:
             return None
         rel, pos = wn.relation_pos(u, v, senses=self.senses)
+        # A verb sense where the candidate has no verb is a pun ("box" and "package" are
+        # the same only as verbs): an imperative's verbs stand where :meth:`verb_slots` finds them.
+        if verbs is not None and v not in verbs:
+            pos = "n" if pos == "v" else pos
+            if rel == "synonym" and wn.relation_pos(u, v, senses=self.senses)[1] == "v" and not self._noun_synonyms(u, v):
+                return None
         if rel == "synonym":
             return "WordNet synonym"
         if rel not in ("hyponym", "hypernym"):
             return None
-        if verb is not None and v != verb:  # an imperative's verb comes first; elsewhere a verb sense is a pun
-            pos = "n" if pos == "v" else pos
         if catalog_word and not (pos == "v" and cbag is not None and self._apart(u, cbag)):
             return None
         # A verb's hyponym is a manner of doing it ("nudge" is a way to push); a noun's is
@@ -156,6 +174,13 @@ class AlignmentAnalyzer(WordUnits):
             return None
         rivals = [w for w in self.contrasts.get(v, ()) if wn.relation(u, w, senses=self.senses) not in (None, "antonym")]
         return None if rivals else f"WordNet {rel}"
+
+    def _noun_synonyms(self, u: str, v: str) -> bool:
+        wn = self.wordnet
+        if wn is None:
+            return False
+        su = {x for x in wn.synsets(u, self.senses) if wn.pos_of(x) != "v"}
+        return bool(su & wn.synsets(v, self.senses))
 
     def _apart(self, u: str, cbag: Counter[str]) -> bool:
         """Whether the catalog uses ``u`` only in tasks that share no object, place or
@@ -190,13 +215,13 @@ class AlignmentAnalyzer(WordUnits):
         conflicts: list[str] = []
         cparts = self._particles[index] if index < len(self._particles) else frozenset()
         seq = self._sequences[index] if index < len(self._sequences) else []
-        verb = seq[0] if seq else None
+        verbs = self._verbs[index] if index < len(self._verbs) else seq[:1]
         # Every possible pair with how good its evidence is; the best pairs are taken first,
         # so "take ... and put it" gives "put" (a synonym) the candidate's "place", not "take".
         pairs: list[tuple[int, float, str, str, str]] = []
         for u in q_left:
             for v in c_left:
-                how = self._same(u, v, cbag, verb) or self._same_phrasal(u, v, view.particles, cparts)
+                how = self._same(u, v, cbag, verbs) or self._same_phrasal(u, v, view.particles, cparts)
                 if how is not None:
                     pairs.append((_rank(how), -self.idf.get(u, 10.0), u, v, how))
         left_q = Counter(q_left)
@@ -226,7 +251,7 @@ class AlignmentAnalyzer(WordUnits):
             else:
                 conflicts.append(u)
         c_rest = {w for w, n in c_left.items() if n > 0}
-        conflicts = self._forgive(conflicts, c_rest, view, seq, mapping, matched, score)
+        conflicts = self._forgive(conflicts, c_rest, view, seq, verbs, mapping, matched, score)
         # A candidate attribute the query leaves out, while naming another of the same
         # object's: "the white mug" for "the yellow and white mug" may be the other mug.
         said = {mapping.get(w, w) for w in view.bag}
@@ -239,7 +264,7 @@ class AlignmentAnalyzer(WordUnits):
             return Alignment(bag, clauses, [], matched, swapped=True)
         return Alignment(bag, clauses, sorted(set(conflicts)), matched, unsaid=unsaid)
 
-    def _forgive(self, conflicts: list[str], c_rest: set[str], view: QueryView, seq: list[str],
+    def _forgive(self, conflicts: list[str], c_rest: set[str], view: QueryView, seq: list[str], cverbs: list[str],
                  mapping: dict[str, str], matched: list[tuple[str, str, str]], score: float) -> list[str]:
         """Query words that do not change the task although they match no candidate word.
 
@@ -248,12 +273,13 @@ class AlignmentAnalyzer(WordUnits):
         * A manner verb before the candidate's own verb ("*pull* the drawer open", "*shrink*
           wrap the pallet"): the query's first word, a verb, when the candidate's first word
           is named later in the query.
-        * With ``unseen_verbs``: a verb the catalog never uses (or uses only in tasks that
-          share nothing with the candidate) standing for the candidate's verb where the
-          catalog never contrasts that verb with another, when that verb is
-          all that differs and the sentences are close (``verb_cosine``): "grab the book and
-          place it ..." for "pick up the book and place it ...". Not an antonym ("pull" for
-          "push").
+        * With ``unseen_verbs``: verbs the catalog never uses (or uses only in tasks that
+          share nothing with the candidate) standing, in a verb's place and in order, for the
+          candidate's verbs where the catalog never contrasts those with another, when those
+          verbs are all that differs (numbers aside) and the sentences are close
+          (``verb_cosine``): "grab the book and place it ..." for "pick up the book and place
+          it ...", "pick up the butter and drop it in the basket" for "... and place it in
+          the basket". Not an antonym ("pull" for "push").
         """
         wn = self.wordnet
         out: list[str] = []
@@ -267,16 +293,33 @@ class AlignmentAnalyzer(WordUnits):
                 matched.append((u, "", "manner verb"))
                 continue
             out.append(u)
-        cbag = Counter(seq)
-        if (self.unseen_verbs and wn is not None and len(out) == 1 and out[0] == first
-                and (out[0] not in self.vocab or self._apart(out[0], cbag))
-                and score >= self.verb_cosine and seq and c_rest - RELATIONS == {seq[0]} and not self.contrasts.get(seq[0])
-                and wn.is_verb(out[0]) and (wn.is_verb(seq[0]) or " " in seq[0])
-                and wn.relation(out[0], seq[0], senses=self.senses) != "antonym"):
-            mapping[out[0]] = seq[0]
-            matched.append((out[0], seq[0], f"unseen verb for a verb the catalog never contrasts, cosine {score:.3f}"))
-            return []
+        if self.unseen_verbs and wn is not None and out and score >= self.verb_cosine:
+            pairs = self._unseen_verbs(out, c_rest, view, cverbs, Counter(seq))
+            if pairs:
+                for u, v in pairs:
+                    mapping[u] = v
+                    matched.append((u, v, f"unseen verb for a verb the catalog never contrasts, cosine {score:.3f}"))
+                return []
         return out
+
+    def _unseen_verbs(self, out: list[str], c_rest: set[str], view: QueryView, cverbs: list[str],
+                      cbag: Counter[str]) -> list[tuple[str, str]]:
+        """The query's unmatched verbs paired in order with the candidate's unmatched verbs
+        (see :meth:`_forgive`), or [] when any of them does not qualify."""
+        wn = self.wordnet
+        qverbs = self.verb_slots(view.raw)
+        if wn is None or not set(out) <= set(qverbs):
+            return []
+        todo = sorted(set(out), key=qverbs.index)
+        open_c = [v for v in dict.fromkeys(cverbs) if v in c_rest]
+        if len(todo) != len(open_c) or c_rest - RELATIONS - NUMBERS != set(open_c):
+            return []
+        pairs = list(zip(todo, open_c, strict=True))
+        for u, v in pairs:
+            if ((u in self.vocab and not self._apart(u, cbag)) or self.contrasts.get(v) or not wn.is_verb(u)
+                    or not (wn.is_verb(v) or " " in v) or wn.relation(u, v, senses=self.senses) == "antonym"):
+                return []
+        return pairs
 
     def _resultative(self, verb: str, view: QueryView, mapping: dict[str, str]) -> bool:
         """Whether the query names the candidate's verb after its own first word, other than as
