@@ -95,7 +95,7 @@ def run_server_job(config: ServerEvalConfig) -> Any:
     if config.results:
         import json
 
-        from manager.format import atomic_write
+        from manager.fs import atomic_write
 
         atomic_write(config.results, json.dumps(report.to_dict(), indent=2, default=str).encode())
     return report
