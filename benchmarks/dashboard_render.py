@@ -50,8 +50,13 @@ from tests.support.server import LiveRegistry  # noqa: E402
 RESULTS = REPO / "benchmarks" / "results" / "dashboard_render.json"
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [
-    "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
-    "--disable-sync", "--no-first-run", "--disable-quic",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--disable-quic",
 ]
 LIBERO = libero_task_list()
 SCENES = ("", " in the kitchen", " in the living room", " on the left table", " on the right table")
@@ -73,10 +78,24 @@ def seed(data_dir: Path, n_experts: int, rng: random.Random) -> dict[str, Any]:
     store = LocalBlobStore(settings.storage_url)
     now = datetime.now(timezone.utc)
     backbones = [
-        {"hash": hashlib.sha256(b"openvla-0.8b").hexdigest(), "name": "coral-vla-0.8b", "architecture": "PaliGemma+ActionHead",
-         "param_count": 800_000_000, "size_bytes": 3_200_000_000, "budget_bytes": 200 * 10**9, "created_at": now - timedelta(days=200)},
-        {"hash": hashlib.sha256(b"tiny-vla-0.1b").hexdigest(), "name": "tiny-vla-0.1b", "architecture": "SmolVLM+ActionHead",
-         "param_count": 100_000_000, "size_bytes": 400_000_000, "budget_bytes": None, "created_at": now - timedelta(days=200)},
+        {
+            "hash": hashlib.sha256(b"openvla-0.8b").hexdigest(),
+            "name": "coral-vla-0.8b",
+            "architecture": "PaliGemma+ActionHead",
+            "param_count": 800_000_000,
+            "size_bytes": 3_200_000_000,
+            "budget_bytes": 200 * 10**9,
+            "created_at": now - timedelta(days=200),
+        },
+        {
+            "hash": hashlib.sha256(b"tiny-vla-0.1b").hexdigest(),
+            "name": "tiny-vla-0.1b",
+            "architecture": "SmolVLM+ActionHead",
+            "param_count": 100_000_000,
+            "size_bytes": 400_000_000,
+            "budget_bytes": None,
+            "created_at": now - timedelta(days=200),
+        },
     ]
     # Tasks: LIBERO instructions in several scenes; each task gets several versions over time.
     tasks = [t["instruction"] + s for s in SCENES for t in LIBERO]
@@ -97,24 +116,51 @@ def seed(data_dir: Path, n_experts: int, rng: random.Random) -> dict[str, Any]:
         path.write_bytes(body)
         created = start + timedelta(seconds=180 * 86400 * i / n_experts)
         rate = None if rng.random() < 0.1 else rng.randint(10, 50) / 50
-        experts.append({
-            "id": i + 1, "name": f"expert-{i + 1}", "task_instruction": task, "normalized_instruction": key[1],
-            "backbone_hash": bb["hash"], "rank": 16, "alpha": 32.0, "scaling": "standard",
-            "target_modules": ["q_proj", "v_proj"], "modules_to_save": [], "dtype": "bfloat16",
-            "size_bytes": rng.randint(20_000_000, 32_000_000), "sha256": sha, "format_version": 1,
-            "version": versions[key], "tags": [], "uploader": "bench", "created_at": created,
-            "yanked": rng.random() < 0.02, "yanked_at": None, "success_rate": rate,
-        })
+        experts.append(
+            {
+                "id": i + 1,
+                "name": f"expert-{i + 1}",
+                "task_instruction": task,
+                "normalized_instruction": key[1],
+                "backbone_hash": bb["hash"],
+                "rank": 16,
+                "alpha": 32.0,
+                "scaling": "standard",
+                "target_modules": ["q_proj", "v_proj"],
+                "modules_to_save": [],
+                "dtype": "bfloat16",
+                "size_bytes": rng.randint(20_000_000, 32_000_000),
+                "sha256": sha,
+                "format_version": 1,
+                "version": versions[key],
+                "tags": [],
+                "uploader": "bench",
+                "created_at": created,
+                "yanked": rng.random() < 0.02,
+                "yanked_at": None,
+                "success_rate": rate,
+            }
+        )
         if rate is not None:
             base = rng.randint(0, 20) / 50
             for k in range(rng.randint(1, 3)):
-                evaluations.append({
-                    "expert_id": i + 1, "suite": "libero", "task": task, "episodes": 50,
-                    "successes": int(rate * 50) if k == 0 else rng.randint(0, 50), "success_rate": rate if k == 0 else 0.5,
-                    "seeds": [0, 1, 2], "simulator_version": "mujoco-3.1", "suite_version": "1.0",
-                    "details": {"base_success_rate": base}, "job_id": f"bench-{i}-{k}", "uploader": "bench",
-                    "created_at": created + timedelta(hours=1 + k),
-                })
+                evaluations.append(
+                    {
+                        "expert_id": i + 1,
+                        "suite": "libero",
+                        "task": task,
+                        "episodes": 50,
+                        "successes": int(rate * 50) if k == 0 else rng.randint(0, 50),
+                        "success_rate": rate if k == 0 else 0.5,
+                        "seeds": [0, 1, 2],
+                        "simulator_version": "mujoco-3.1",
+                        "suite_version": "1.0",
+                        "details": {"base_success_rate": base},
+                        "job_id": f"bench-{i}-{k}",
+                        "uploader": "bench",
+                        "created_at": created + timedelta(hours=1 + k),
+                    }
+                )
     for ev in evaluations:
         ev["success_rate"] = ev["successes"] / ev["episodes"]
     # The latest evaluation (the last one written per expert) is the expert's success rate.
@@ -160,7 +206,12 @@ def time_http(client: httpx.Client, url: str, repeat: int, before: Callable[[], 
         times.append((time.perf_counter() - t) * 1000)
         r.raise_for_status()
         size = len(r.content)
-    return {"median_ms": round(statistics.median(times), 2), "p99_ms": round(percentile(times, 99), 2), "bytes": size, "n": repeat}
+    return {
+        "median_ms": round(statistics.median(times), 2),
+        "p99_ms": round(percentile(times, 99), 2),
+        "bytes": size,
+        "n": repeat,
+    }
 
 
 def time_fcp(base: str, paths: dict[str, str], loads: int) -> dict[str, Any]:
@@ -218,8 +269,10 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="coral-dash-bench-") as tmp:
         data = Path(tmp) / "data"
         seeded = seed(data, args.experts, rng)
-        print(f"seeded {seeded['experts']:,} experts, {seeded['evaluations']:,} evaluations, {seeded['tasks']:,} tasks "
-              f"in {seeded['seed_seconds']} s ({seeded['method']})")
+        print(
+            f"seeded {seeded['experts']:,} experts, {seeded['evaluations']:,} evaluations, {seeded['tasks']:,} tasks "
+            f"in {seeded['seed_seconds']} s ({seeded['method']})"
+        )
         with LiveRegistry(data, env={"CORAL_DASHBOARD_POLL_MS": "600000"}) as reg:
             with httpx.Client(base_url=reg.url, timeout=60) as client:
                 some = client.get("/api/v1/experts", params={"limit": 1}).json()["data"][0]["id"]
@@ -247,7 +300,13 @@ def main() -> int:
                 def change() -> None:
                     r = client.post(
                         f"/api/v1/experts/{some}/evaluations",
-                        json={"suite": "libero", "task": "t", "episodes": 50, "successes": 25, "job_id": f"bench-cold-{next(posted)}"},
+                        json={
+                            "suite": "libero",
+                            "task": "t",
+                            "episodes": 50,
+                            "successes": 25,
+                            "job_id": f"bench-cold-{next(posted)}",
+                        },
                         headers=admin,
                     )
                     r.raise_for_status()
@@ -267,7 +326,9 @@ def main() -> int:
     print(f"{'page':<32} {'median ms':>10} {'p99 ms':>10} {'x floor':>8} {'body kB':>9}")
     for key, r in http.items():
         r["ratio_to_floor"] = round(r["median_ms"] / floor, 1) if floor else None
-        print(f"{pages[key][0]:<32} {r['median_ms']:>10.1f} {r['p99_ms']:>10.1f} {r['ratio_to_floor']:>8} {r['bytes'] / 1000:>9.1f}")
+        print(
+            f"{pages[key][0]:<32} {r['median_ms']:>10.1f} {r['p99_ms']:>10.1f} {r['ratio_to_floor']:>8} {r['bytes'] / 1000:>9.1f}"
+        )
     print(
         f"overview / api stats (same numbers as JSON): {http['overview']['ratio_to_api_stats']}x, "
         f"after each change {http['overview_after_change']['ratio_to_api_stats']}x"

@@ -40,18 +40,45 @@ class DifflibRouter:
         norm = normalize_instruction(text)
         idx = self._exact.get(norm)
         if idx is not None:
-            return RouteResult(self.instructions[idx], 1.0, "exact", reason="exact match", query=norm, elapsed_s=time.perf_counter() - t0)
+            return RouteResult(
+                self.instructions[idx],
+                1.0,
+                "exact",
+                reason="exact match",
+                query=norm,
+                elapsed_s=time.perf_counter() - t0,
+            )
         scored = sorted(((_ratio(norm, n), i) for i, n in enumerate(self._normalized)), reverse=True)[:2]
         if not scored:
-            return RouteResult(None, None, "none", reason="empty catalog", query=norm, elapsed_s=time.perf_counter() - t0)
+            return RouteResult(
+                None, None, "none", reason="empty catalog", query=norm, elapsed_s=time.perf_counter() - t0
+            )
         (s1, i1) = scored[0]
         runner, rs = (self.instructions[scored[1][1]], scored[1][0]) if len(scored) > 1 else (None, None)
         best = self.instructions[i1]
         if s1 >= self.cutoff:
-            return RouteResult(best, s1, "difflib", runner, rs, f"difflib ratio {s1:.3f} >= {self.cutoff}", norm,
-                               time.perf_counter() - t0, candidate=best)
-        return RouteResult(None, s1, "none", runner, rs, f"difflib ratio {s1:.3f} < {self.cutoff}", norm,
-                           time.perf_counter() - t0, candidate=best)
+            return RouteResult(
+                best,
+                s1,
+                "difflib",
+                runner,
+                rs,
+                f"difflib ratio {s1:.3f} >= {self.cutoff}",
+                norm,
+                time.perf_counter() - t0,
+                candidate=best,
+            )
+        return RouteResult(
+            None,
+            s1,
+            "none",
+            runner,
+            rs,
+            f"difflib ratio {s1:.3f} < {self.cutoff}",
+            norm,
+            time.perf_counter() - t0,
+            candidate=best,
+        )
 
 
 @lru_cache(maxsize=65536)

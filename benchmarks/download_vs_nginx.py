@@ -106,8 +106,9 @@ def make_expert(path: Path, backbone: str) -> None:
             m = f"model.layers.{layer}.self_attn.{proj}"
             tensors[f"{m}.lora_A"] = (rng.standard_normal((r, d)) * 0.01).astype(np.float32)
             tensors[f"{m}.lora_B"] = (rng.standard_normal((d, r)) * 0.01).astype(np.float32)
-    meta = ExpertMetadata(task_instruction="pick up the black bowl and place it on the plate", backbone_hash=backbone,
-                          rank=r, alpha=32.0)
+    meta = ExpertMetadata(
+        task_instruction="pick up the black bowl and place it on the plate", backbone_hash=backbone, rank=r, alpha=32.0
+    )
     write_expert_file(path, tensors, meta)
 
 
@@ -150,8 +151,10 @@ def measure(port: int, path: str, size: int, clients: int, seconds: float) -> di
     per = [clients // procs_n + (1 if i < clients % procs_n else 0) for i in range(procs_n)]
     q: Any = mp.get_context("fork").Queue()
     start_at = time.time() + 0.5
-    procs = [mp.get_context("fork").Process(target=_client_proc, args=(port, path, size, n, seconds, start_at, q))
-             for n in per]
+    procs = [
+        mp.get_context("fork").Process(target=_client_proc, args=(port, path, size, n, seconds, start_at, q))
+        for n in per
+    ]
     for p in procs:
         p.start()
     results = [q.get(timeout=seconds + 300) for _ in procs]
@@ -173,7 +176,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=3, help="alternating rounds per server and concurrency")
     ap.add_argument("--clients", default="1,32")
     ap.add_argument("--tag", default="", help="label stored in the JSON (e.g. before/after a change)")
-    ap.add_argument("--out", type=Path, help="where to write the JSON (default benchmarks/results/download_vs_nginx[_TAG].json)")
+    ap.add_argument(
+        "--out", type=Path, help="where to write the JSON (default benchmarks/results/download_vs_nginx[_TAG].json)"
+    )
     args = ap.parse_args(argv)
     nginx = find_nginx()
     tmp = Path(tempfile.mkdtemp(prefix="coral-dl-bench-"))
@@ -196,8 +201,11 @@ def main(argv: list[str] | None = None) -> int:
             reg_path = f"/api/v1/experts/{rec['id']}/file"
 
             # The same data dir served by a second registry that hands the bytes to nginx (X-Accel-Redirect).
-            accel = LiveRegistry(tmp / "reg", env={"CORAL_LOG_LEVEL": "warning", "CORAL_ACCEL_REDIRECT_PREFIX": "/_coral_blobs/"},
-                                 workers=args.workers)
+            accel = LiveRegistry(
+                tmp / "reg",
+                env={"CORAL_LOG_LEVEL": "warning", "CORAL_ACCEL_REDIRECT_PREFIX": "/_coral_blobs/"},
+                workers=args.workers,
+            )
             accel.start()
             accel_port = free_port()
             nport = free_port()
@@ -206,16 +214,31 @@ def main(argv: list[str] | None = None) -> int:
             user = "user root;" if os.geteuid() == 0 else ""
             # The shipped X-Accel location (keeps the sha256 ETag), pointed at this blob folder.
             accel_location = tmp / "accel-location.conf"
-            accel_location.write_text((REPO / "deploy" / "nginx-accel-location.conf").read_text()
-                                      .replace("/var/lib/coral/blobs/", f"{reg.data_dir / 'blobs'}/"))
-            conf.write_text(NGINX_CONF.format(user=user, workers=args.workers, accel_reg_port=accel.port, accel_port=accel_port,
-                                              tmp=tmp, port=nport, root=reg.data_dir / "blobs", accel_location=accel_location))
+            accel_location.write_text(
+                (REPO / "deploy" / "nginx-accel-location.conf")
+                .read_text()
+                .replace("/var/lib/coral/blobs/", f"{reg.data_dir / 'blobs'}/")
+            )
+            conf.write_text(
+                NGINX_CONF.format(
+                    user=user,
+                    workers=args.workers,
+                    accel_reg_port=accel.port,
+                    accel_port=accel_port,
+                    tmp=tmp,
+                    port=nport,
+                    root=reg.data_dir / "blobs",
+                    accel_location=accel_location,
+                )
+            )
             # The same blobs streamed through Python in chunks (CORAL_ZERO_COPY_DOWNLOADS=0): the path before sendfile.
-            chunked = LiveRegistry(tmp / "reg", env={"CORAL_LOG_LEVEL": "warning", "CORAL_ZERO_COPY_DOWNLOADS": "0"},
-                                   workers=args.workers)
+            chunked = LiveRegistry(
+                tmp / "reg", env={"CORAL_LOG_LEVEL": "warning", "CORAL_ZERO_COPY_DOWNLOADS": "0"}, workers=args.workers
+            )
             chunked.start()
-            nginx_proc = subprocess.Popen([nginx, "-c", str(conf), "-p", str(tmp)], stdout=subprocess.DEVNULL,
-                                          stderr=subprocess.DEVNULL)
+            nginx_proc = subprocess.Popen(
+                [nginx, "-c", str(conf), "-p", str(tmp)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+            )
             ngx_path = f"/{sha[:2]}/{sha[2:4]}/{sha}"
             for _ in range(100):
                 try:
@@ -226,12 +249,20 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 raise SystemExit(f"nginx did not start: {(tmp / 'nginx-error.log').read_text(errors='replace')}")
 
-            print(f"file {size / 1e6:.1f} MB; registry workers={args.workers}, nginx worker_processes={args.workers}; "
-                  f"{args.rounds} alternating rounds of {args.seconds:.0f} s; cpus={os.cpu_count()}; "
-                  f"load {os.getloadavg()[0]:.1f}", flush=True)
+            print(
+                f"file {size / 1e6:.1f} MB; registry workers={args.workers}, nginx worker_processes={args.workers}; "
+                f"{args.rounds} alternating rounds of {args.seconds:.0f} s; cpus={os.cpu_count()}; "
+                f"load {os.getloadavg()[0]:.1f}",
+                flush=True,
+            )
             rows = []
             for clients in [int(c) for c in args.clients.split(",")]:
-                runs: dict[str, list[dict[str, Any]]] = {"registry": [], "nginx": [], "registry_accel": [], "registry_chunked": []}
+                runs: dict[str, list[dict[str, Any]]] = {
+                    "registry": [],
+                    "nginx": [],
+                    "registry_accel": [],
+                    "registry_chunked": [],
+                }
                 for _ in range(args.rounds):
                     runs["nginx"].append(measure(nport, ngx_path, size, clients, args.seconds))
                     runs["registry"].append(measure(reg.port, reg_path, size, clients, args.seconds))
@@ -242,15 +273,28 @@ def main(argv: list[str] | None = None) -> int:
                 ratio = med["registry"] / med["nginx"] if med["nginx"] else 0.0
                 accel_ratio = med["registry_accel"] / med["nginx"] if med["nginx"] else 0.0
                 chunked_ratio = med["registry_chunked"] / med["nginx"] if med["nginx"] else 0.0
-                rows.append({"clients": clients, "registry_mb_s_median": med["registry"], "nginx_mb_s_median": med["nginx"],
-                             "ratio_median": round(ratio, 3), "registry_accel_mb_s_median": med["registry_accel"],
-                             "accel_ratio_median": round(accel_ratio, 3), "registry_chunked_mb_s_median": med["registry_chunked"],
-                             "chunked_ratio_median": round(chunked_ratio, 3), "registry_best": best["registry"], "nginx_best": best["nginx"],
-                             "runs": runs})
-                print(f"{clients:>3} clients: registry {med['registry']:8.1f} MB/s  nginx {med['nginx']:8.1f} MB/s  "
-                      f"ratio {ratio:.2f} {'OK' if ratio >= TARGET else 'below target'} | registry+nginx X-Accel-Redirect "
-                      f"{med['registry_accel']:8.1f} MB/s ratio {accel_ratio:.2f} | chunked (no sendfile) "
-                      f"{med['registry_chunked']:8.1f} MB/s ratio {chunked_ratio:.2f} (target {TARGET:.2f})", flush=True)
+                rows.append(
+                    {
+                        "clients": clients,
+                        "registry_mb_s_median": med["registry"],
+                        "nginx_mb_s_median": med["nginx"],
+                        "ratio_median": round(ratio, 3),
+                        "registry_accel_mb_s_median": med["registry_accel"],
+                        "accel_ratio_median": round(accel_ratio, 3),
+                        "registry_chunked_mb_s_median": med["registry_chunked"],
+                        "chunked_ratio_median": round(chunked_ratio, 3),
+                        "registry_best": best["registry"],
+                        "nginx_best": best["nginx"],
+                        "runs": runs,
+                    }
+                )
+                print(
+                    f"{clients:>3} clients: registry {med['registry']:8.1f} MB/s  nginx {med['nginx']:8.1f} MB/s  "
+                    f"ratio {ratio:.2f} {'OK' if ratio >= TARGET else 'below target'} | registry+nginx X-Accel-Redirect "
+                    f"{med['registry_accel']:8.1f} MB/s ratio {accel_ratio:.2f} | chunked (no sendfile) "
+                    f"{med['registry_chunked']:8.1f} MB/s ratio {chunked_ratio:.2f} (target {TARGET:.2f})",
+                    flush=True,
+                )
         finally:
             reg.stop()
             if "accel" in locals():
@@ -265,10 +309,20 @@ def main(argv: list[str] | None = None) -> int:
             except subprocess.TimeoutExpired:
                 nginx_proc.kill()
         shutil.rmtree(tmp, ignore_errors=True)
-    result = {"benchmark": "download_vs_nginx", "tag": args.tag, "file_bytes": size, "workers": args.workers,
-              "seconds_per_round": args.seconds, "rounds": args.rounds, "target_ratio": TARGET, "rows": rows,
-              "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "load_1m": os.getloadavg()[0]}}
-    out = args.out or REPO / "benchmarks" / "results" / ("download_vs_nginx" + (f"_{args.tag}" if args.tag else "") + ".json")
+    result = {
+        "benchmark": "download_vs_nginx",
+        "tag": args.tag,
+        "file_bytes": size,
+        "workers": args.workers,
+        "seconds_per_round": args.seconds,
+        "rounds": args.rounds,
+        "target_ratio": TARGET,
+        "rows": rows,
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "load_1m": os.getloadavg()[0]},
+    }
+    out = args.out or REPO / "benchmarks" / "results" / (
+        "download_vs_nginx" + (f"_{args.tag}" if args.tag else "") + ".json"
+    )
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {out}")

@@ -57,8 +57,10 @@ def _fmt_recover(r: dict[str, Any]) -> str:
 
 
 def table(rows: list[dict[str, Any]]) -> str:
-    head = ("| fault | backend | rounds | requests | answers seen | acknowledged writes | lost | orphaned | "
-            "corrupt served | undocumented | recover s (median / p95 / max) |")
+    head = (
+        "| fault | backend | rounds | requests | answers seen | acknowledged writes | lost | orphaned | "
+        "corrupt served | undocumented | recover s (median / p95 / max) |"
+    )
     lines = [head, "|" + "---|" * 11]
     for r in rows:
         lines.append(
@@ -117,15 +119,20 @@ def main(argv: list[str] | None = None) -> int:
                     row = tally.to_dict()
                     row["what"] = fault.what
                     rows.append(row)
-                    print(f"  {fault.name:16} {row['rounds']} rounds in {row['seconds']:.0f}s: lost {row['lost']}, "
-                          f"orphaned {row['orphaned']}, corrupt {row['corrupt_served']}, undocumented "
-                          f"{row['undocumented']}; {_fmt_statuses(row['statuses'])}", flush=True)
+                    print(
+                        f"  {fault.name:16} {row['rounds']} rounds in {row['seconds']:.0f}s: lost {row['lost']}, "
+                        f"orphaned {row['orphaned']}, corrupt {row['corrupt_served']}, undocumented "
+                        f"{row['undocumented']}; {_fmt_statuses(row['statuses'])}",
+                        flush=True,
+                    )
                     _write(args, rows, started, partial=True)
         finally:
             shutil.rmtree(workdir, ignore_errors=True)
     print()
     print(table(rows))
-    met = all(r["lost"] == 0 and r["orphaned"] == 0 and r["corrupt_served"] == 0 and r["undocumented"] == 0 for r in rows)
+    met = all(
+        r["lost"] == 0 and r["orphaned"] == 0 and r["corrupt_served"] == 0 and r["undocumented"] == 0 for r in rows
+    )
     print(f"\ntargets (0 lost, 0 orphaned, 0 corrupt served, 0 undocumented): {'met' if met else 'NOT met'}")
     _write(args, rows, started, partial=False)
     print(f"results: {args.out}")
@@ -133,7 +140,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _write(args: argparse.Namespace, rows: list[dict[str, Any]], started: float, *, partial: bool) -> None:
-    met = all(r["lost"] == 0 and r["orphaned"] == 0 and r["corrupt_served"] == 0 and r["undocumented"] == 0 for r in rows)
+    met = all(
+        r["lost"] == 0 and r["orphaned"] == 0 and r["corrupt_served"] == 0 and r["undocumented"] == 0 for r in rows
+    )
     doc = {
         "benchmark": "faults",
         "command": "benchmarks/faults.py " + " ".join(sys.argv[1:]),

@@ -162,7 +162,7 @@ async def bench(args: argparse.Namespace, live: LiveRegistry, work: Path) -> dic
         tasks: list[asyncio.Task[None]] = []
         t_connect = time.monotonic()
         for i in range(0, len(watchers), 100):  # connect in waves, as a fleet booting would
-            tasks += [asyncio.create_task(w.run(stop)) for w in watchers[i:i + 100]]
+            tasks += [asyncio.create_task(w.run(stop)) for w in watchers[i : i + 100]]
             await asyncio.sleep(0.05)
         await asyncio.wait_for(asyncio.gather(*(w.waiting.wait() for w in watchers)), args.phase_timeout)
         connect_seconds = time.monotonic() - t_connect
@@ -185,10 +185,14 @@ async def bench(args: argparse.Namespace, live: LiveRegistry, work: Path) -> dic
             cpu_before = sampler.cpu()
             t_move = time.monotonic()
             if m % 2 == 0:
-                r = await http.post("/channels/promote", json={"expert_id": target, "channel": "stable", "reason": f"move {m}"})
+                r = await http.post(
+                    "/channels/promote", json={"expert_id": target, "channel": "stable", "reason": f"move {m}"}
+                )
             else:
-                r = await http.post("/channels/rollback", json={"backbone_hash": bb, "task_instruction": TASK, "channel": "stable",
-                                                               "reason": f"move {m}"})
+                r = await http.post(
+                    "/channels/rollback",
+                    json={"backbone_hash": bb, "task_instruction": TASK, "channel": "stable", "reason": f"move {m}"},
+                )
             assert r.status_code == 200, r.text
             acked = time.monotonic() - t_move
             deadline = t_move + args.move_timeout
@@ -198,19 +202,29 @@ async def bench(args: argparse.Namespace, live: LiveRegistry, work: Path) -> dic
             # Let the fleet settle before the next move (moves are minutes apart in a real fleet): every watcher
             # has sent its next poll, and the server has had time to park them all.
             polled = {id(w): w.polls for w in watchers}
-            while time.monotonic() < deadline + args.move_timeout and any(w.polls == polled[id(w)] for w in watchers if not w.error):
+            while time.monotonic() < deadline + args.move_timeout and any(
+                w.polls == polled[id(w)] for w in watchers if not w.error
+            ):
                 await asyncio.sleep(0.05)
             await asyncio.sleep(args.settle)
-            per_move.append({
-                "action": "promote" if m % 2 == 0 else "rollback", "reached": len(got), "of": len(watchers),
-                "admin_post_seconds": round(acked, 4), "p50_seconds": round(pct(got, 0.5), 4),
-                "max_seconds": round(max(got), 4) if got else None,
-                "server_cpu_seconds": round(sampler.cpu() - cpu_before, 3),
-            })
+            per_move.append(
+                {
+                    "action": "promote" if m % 2 == 0 else "rollback",
+                    "reached": len(got),
+                    "of": len(watchers),
+                    "admin_post_seconds": round(acked, 4),
+                    "p50_seconds": round(pct(got, 0.5), 4),
+                    "max_seconds": round(max(got), 4) if got else None,
+                    "server_cpu_seconds": round(sampler.cpu() - cpu_before, 3),
+                }
+            )
             deliveries += got
-            print(f"  move {m + 1}/{args.moves} ({per_move[-1]['action']}): reached {len(got)}/{len(watchers)}, "
-                  f"p50 {pct(got, 0.5) * 1000:.0f} ms, max {max(got) * 1000 if got else float('nan'):.0f} ms, "
-                  f"server CPU {per_move[-1]['server_cpu_seconds']:.2f} s", flush=True)
+            print(
+                f"  move {m + 1}/{args.moves} ({per_move[-1]['action']}): reached {len(got)}/{len(watchers)}, "
+                f"p50 {pct(got, 0.5) * 1000:.0f} ms, max {max(got) * 1000 if got else float('nan'):.0f} ms, "
+                f"server CPU {per_move[-1]['server_cpu_seconds']:.2f} s",
+                flush=True,
+            )
         rss_after = sampler.rss()
         stop.set()
         for t in tasks:
@@ -232,9 +246,11 @@ async def bench(args: argparse.Namespace, live: LiveRegistry, work: Path) -> dic
         "server_cpu_while_holding_percent": round(100 * hold_cpu, 2),
         "polls_during_hold": hold_polls,
         "delivery_seconds": {
-            "p50": round(pct(deliveries, 0.5), 4), "p99": round(pct(deliveries, 0.99), 4),
+            "p50": round(pct(deliveries, 0.5), 4),
+            "p99": round(pct(deliveries, 0.99), 4),
             "max": round(max(deliveries), 4) if deliveries else None,
-            "mean": round(statistics.fmean(deliveries), 4) if deliveries else None, "count": len(deliveries),
+            "mean": round(statistics.fmean(deliveries), 4) if deliveries else None,
+            "count": len(deliveries),
         },
         "per_move": per_move,
         "reached_all": reached_all,
@@ -246,13 +262,26 @@ async def bench(args: argparse.Namespace, live: LiveRegistry, work: Path) -> dic
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--clients", type=int, default=1000, help="watching robots (default 1000)")
-    ap.add_argument("--moves", type=int, default=6, help="channel moves, promotions and rollbacks alternating (default 6)")
-    ap.add_argument("--hold", type=float, default=30.0, help="seconds of holding the watchers with nothing moving; longer than --wait, so every poll expires and is renewed once (default 30)")
-    ap.add_argument("--wait", type=float, default=25.0, help="seconds each long poll asks the server to hold (default 25)")
-    ap.add_argument("--settle", type=float, default=3.0, help="seconds between a move's re-polls and the next move (default 3)")
+    ap.add_argument(
+        "--moves", type=int, default=6, help="channel moves, promotions and rollbacks alternating (default 6)"
+    )
+    ap.add_argument(
+        "--hold",
+        type=float,
+        default=30.0,
+        help="seconds of holding the watchers with nothing moving; longer than --wait, so every poll expires and is renewed once (default 30)",
+    )
+    ap.add_argument(
+        "--wait", type=float, default=25.0, help="seconds each long poll asks the server to hold (default 25)"
+    )
+    ap.add_argument(
+        "--settle", type=float, default=3.0, help="seconds between a move's re-polls and the next move (default 3)"
+    )
     ap.add_argument("--backend", choices=("sqlite", "postgresql"), default="sqlite")
     ap.add_argument("--move-timeout", type=float, default=30.0, help="a move must reach every watcher within this")
-    ap.add_argument("--phase-timeout", type=float, default=120.0, help="connecting every watcher must finish within this")
+    ap.add_argument(
+        "--phase-timeout", type=float, default=120.0, help="connecting every watcher must finish within this"
+    )
     ap.add_argument("--timeout", type=float, default=600.0, help="the whole run (default 600 s)")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "fleet_watch.json")
     args = ap.parse_args(argv)
@@ -269,24 +298,36 @@ def main(argv: list[str] | None = None) -> int:
             database_url = pg.__enter__()
         try:
             with LiveRegistry(work / "data", database_url=database_url, env={"CORAL_LOG_LEVEL": "warning"}) as live:
-                print(f"fleet_watch: {args.clients} watchers, {args.moves} moves, backend {args.backend}, "
-                      f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs", flush=True)
+                print(
+                    f"fleet_watch: {args.clients} watchers, {args.moves} moves, backend {args.backend}, "
+                    f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs",
+                    flush=True,
+                )
                 t0 = time.monotonic()
                 result = asyncio.run(asyncio.wait_for(bench(args, live, work), args.timeout))
         finally:
             if pg is not None:
                 pg.__exit__(None, None, None)
-    result.update({
-        "backend": args.backend, "seconds": round(time.monotonic() - t0, 1), "load_average_1m_end": round(os.getloadavg()[0], 2),
-        "cpus": os.cpu_count(), "python": platform.python_version(),
-        "note": "watchers and server share the machine; the watchers' own time to read their answers is inside the delivery times",
-    })
+    result.update(
+        {
+            "backend": args.backend,
+            "seconds": round(time.monotonic() - t0, 1),
+            "load_average_1m_end": round(os.getloadavg()[0], 2),
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+            "note": "watchers and server share the machine; the watchers' own time to read their answers is inside the delivery times",
+        }
+    )
     d = result["delivery_seconds"]
-    print(f"server RSS {result['server_rss_idle_mb']} MB idle -> {result['server_rss_holding_mb']} MB holding "
-          f"{args.clients} ({result['rss_per_watcher_kb']} kB each); CPU while holding {result['server_cpu_while_holding_percent']}% "
-          f"({result['polls_during_hold']} polls in {args.hold:g} s)")
-    print(f"a move reached every watcher: p50 {d['p50'] * 1000:.0f} ms, p99 {d['p99'] * 1000:.0f} ms, max {d['max'] * 1000:.0f} ms "
-          f"over {d['count']} deliveries; errors: {result['error_count']}")
+    print(
+        f"server RSS {result['server_rss_idle_mb']} MB idle -> {result['server_rss_holding_mb']} MB holding "
+        f"{args.clients} ({result['rss_per_watcher_kb']} kB each); CPU while holding {result['server_cpu_while_holding_percent']}% "
+        f"({result['polls_during_hold']} polls in {args.hold:g} s)"
+    )
+    print(
+        f"a move reached every watcher: p50 {d['p50'] * 1000:.0f} ms, p99 {d['p99'] * 1000:.0f} ms, max {d['max'] * 1000:.0f} ms "
+        f"over {d['count']} deliveries; errors: {result['error_count']}"
+    )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {args.out}")

@@ -72,7 +72,13 @@ def bench_episodes(suites: list[str]) -> dict[str, dict[str, float]]:
                 n += 1
             run = time.perf_counter() - t
             env.close()
-            out[name] = {"max_steps": MAX_STEPS[name], "steps": n, "build_reset_s": build, "episode_s": run, "total_s": build + run}
+            out[name] = {
+                "max_steps": MAX_STEPS[name],
+                "steps": n,
+                "build_reset_s": build,
+                "episode_s": run,
+                "total_s": build + run,
+            }
             print(f"{name}: {n} steps in {run:.1f}s (+{build:.1f}s build/reset)", flush=True)
         finally:
             suite.close()
@@ -90,16 +96,28 @@ def bench_protocol(n: int = 300) -> dict[str, float]:
     for _ in range(n):
         model.act(["pick up the bowl"], state[None])
     local = (time.perf_counter() - t) / n
-    with PolicyServer(CoralPolicy(model, backbone_hash=backbone_hash(model)), port=0) as server, PolicyClient(server.url) as client:
-        obs = {"prompt": "pick up the bowl", "observation/state": state, "observation/image": np.zeros((224, 224, 3), np.uint8),
-               "observation/wrist_image": np.zeros((224, 224, 3), np.uint8)}
+    with (
+        PolicyServer(CoralPolicy(model, backbone_hash=backbone_hash(model)), port=0) as server,
+        PolicyClient(server.url) as client,
+    ):
+        obs = {
+            "prompt": "pick up the bowl",
+            "observation/state": state,
+            "observation/image": np.zeros((224, 224, 3), np.uint8),
+            "observation/wrist_image": np.zeros((224, 224, 3), np.uint8),
+        }
         client.infer(obs)
         t = time.perf_counter()
         for _ in range(n):
             client.infer(obs)
         remote = (time.perf_counter() - t) / n
-    return {"in_process_ms": local * 1e3, "server_round_trip_ms": remote * 1e3, "overhead_ms": (remote - local) * 1e3,
-            "ratio": remote / local, "request_bytes_approx": 2 * 224 * 224 * 3}
+    return {
+        "in_process_ms": local * 1e3,
+        "server_round_trip_ms": remote * 1e3,
+        "overhead_ms": (remote - local) * 1e3,
+        "ratio": remote / local,
+        "request_bytes_approx": 2 * 224 * 224 * 3,
+    }
 
 
 def main() -> None:

@@ -72,7 +72,9 @@ def pct(values: list[float], q: float) -> float:
 
 
 class Run:
-    def __init__(self, api: str, writer: dict[str, str], backbone: str, seeded: list[dict[str, Any]], rng: random.Random) -> None:
+    def __init__(
+        self, api: str, writer: dict[str, str], backbone: str, seeded: list[dict[str, Any]], rng: random.Random
+    ) -> None:
         self.api = api
         self.writer = writer
         self.backbone = backbone
@@ -93,11 +95,16 @@ class Run:
             elif op == "list":
                 choice = self.rng.randrange(4)
                 if choice == 0:
-                    r = await http.get(f"{self.api}/experts", params={"instruction": expert["task_instruction"], "backbone_hash": self.backbone})
+                    r = await http.get(
+                        f"{self.api}/experts",
+                        params={"instruction": expert["task_instruction"], "backbone_hash": self.backbone},
+                    )
                 elif choice == 1:
                     r = await http.get(f"{self.api}/experts", params={"tag": "load", "limit": 50})
                 elif choice == 2:
-                    r = await http.get(f"{self.api}/experts", params={"sort": "-success_rate", "limit": 20, "latest": "true"})
+                    r = await http.get(
+                        f"{self.api}/experts", params={"sort": "-success_rate", "limit": 20, "latest": "true"}
+                    )
                 else:
                     r = await http.get(f"{self.api}/experts/{expert['id']}")
                 ok = r.status_code == 200
@@ -105,15 +112,24 @@ class Run:
                 instruction = f"load test task {uuid.uuid4().hex}"
                 data = expert_bytes(instruction, self.backbone, self.rng.randrange(1 << 30))
                 meta = {"tags": ["load"]}
-                r = await http.post(f"{self.api}/experts", headers=self.writer, data={"metadata": json.dumps(meta)},
-                                    files={"file": ("x.safetensors", data, "application/octet-stream")})
+                r = await http.post(
+                    f"{self.api}/experts",
+                    headers=self.writer,
+                    data={"metadata": json.dumps(meta)},
+                    files={"file": ("x.safetensors", data, "application/octet-stream")},
+                )
                 ok = r.status_code == 201 and r.json()["sha256"] == hashlib.sha256(data).hexdigest()
                 if ok:
                     self.uploads.append((int(r.json()["id"]), r.json()["sha256"]))
             else:
                 episodes = 20
-                body = {"suite": "load", "task": expert["task_instruction"], "episodes": episodes,
-                        "successes": self.rng.randrange(episodes + 1), "job_id": uuid.uuid4().hex}
+                body = {
+                    "suite": "load",
+                    "task": expert["task_instruction"],
+                    "episodes": episodes,
+                    "successes": self.rng.randrange(episodes + 1),
+                    "job_id": uuid.uuid4().hex,
+                }
                 r = await http.post(f"{self.api}/experts/{expert['id']}/evaluations", headers=self.writer, json=body)
                 ok = r.status_code == 201
                 if ok:
@@ -130,7 +146,15 @@ class Run:
             await self.one(http, self.rng.choices(ops, weights)[0])
 
 
-async def drive(api: str, writer: dict[str, str], backbone: str, seeded: list[dict[str, Any]], clients: int, seconds: float, seed: int) -> Run:
+async def drive(
+    api: str,
+    writer: dict[str, str],
+    backbone: str,
+    seeded: list[dict[str, Any]],
+    clients: int,
+    seconds: float,
+    seed: int,
+) -> Run:
     run = Run(api, writer, backbone, seeded, random.Random(seed))
     # Idle connections expire before uvicorn's 5 s keep-alive does: a request sent on a connection the
     # server is closing at that instant fails with "Server disconnected" (seen once at 200 clients).
@@ -180,19 +204,27 @@ def verify_writes(api: str, run: Run) -> list[str]:
     return lost
 
 
-def bench_backend(backend: str, database_url: str | None, work: Path, clients: int, seconds: float, seed: int) -> dict[str, Any]:
+def bench_backend(
+    backend: str, database_url: str | None, work: Path, clients: int, seconds: float, seed: int
+) -> dict[str, Any]:
     env = {"CORAL_LOG_LEVEL": "warning", "CORAL_DB_POOL_SIZE": "20", "CORAL_DB_MAX_OVERFLOW": "40"}
     with LiveRegistry(work / backend, database_url=database_url, env=env) as reg, httpx.Client(timeout=60) as http:
         admin = reg.headers(reg.token("admin", name="admin"))
         writer = reg.headers(reg.token("write", name="writer"))
         backbone = fake_backbone_hash(f"load-{backend}")
-        assert http.post(f"{reg.api}/backbones", json={"hash": backbone, "name": "load"}, headers=admin).status_code == 201
+        assert (
+            http.post(f"{reg.api}/backbones", json={"hash": backbone, "name": "load"}, headers=admin).status_code == 201
+        )
         seeded = []
         for i in range(SEED_EXPERTS):
             instruction = f"seeded load task {i}"
             data = expert_bytes(instruction, backbone, i, d=512, rank=16)  # ~130 KB, a small LoRA
-            r = http.post(f"{reg.api}/experts", headers=writer, data={"metadata": json.dumps({"tags": ["load"]})},
-                          files={"file": ("s.safetensors", data, "application/octet-stream")})
+            r = http.post(
+                f"{reg.api}/experts",
+                headers=writer,
+                data={"metadata": json.dumps({"tags": ["load"]})},
+                files={"file": ("s.safetensors", data, "application/octet-stream")},
+            )
             assert r.status_code == 201, r.text
             seeded.append(r.json())
         t0 = time.perf_counter()
@@ -241,7 +273,11 @@ def main(argv: list[str] | None = None) -> int:
     seconds = max(1.0, min(args.seconds, 600.0))
     results = []
     with contextlib.ExitStack() as stack:
-        tmp = str(args.work_dir) if args.work_dir else stack.enter_context(tempfile.TemporaryDirectory(prefix="coral-load-"))
+        tmp = (
+            str(args.work_dir)
+            if args.work_dir
+            else stack.enter_context(tempfile.TemporaryDirectory(prefix="coral-load-"))
+        )
         for backend in [b.strip() for b in args.backends.split(",") if b.strip()]:
             if backend == "postgresql":
                 if not postgres_available():
@@ -252,9 +288,11 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 res = bench_backend(backend, None, Path(tmp), clients, seconds, args.seed)
             results.append(res)
-            print(f"\n{backend}: {res['clients']} clients, {res['seconds']}s, {res['requests']} requests "
-                  f"({res['requests_per_s']}/s), {res['errors']} errors, {res['acknowledged_uploads']} uploads and "
-                  f"{res['acknowledged_evaluations']} evaluations acknowledged, {res['lost_writes']} lost, fsck exit {res['fsck_exit']}")
+            print(
+                f"\n{backend}: {res['clients']} clients, {res['seconds']}s, {res['requests']} requests "
+                f"({res['requests_per_s']}/s), {res['errors']} errors, {res['acknowledged_uploads']} uploads and "
+                f"{res['acknowledged_evaluations']} evaluations acknowledged, {res['lost_writes']} lost, fsck exit {res['fsck_exit']}"
+            )
             print(f"  {'op':<8}{'count':>8}{'per s':>9}{'p50 ms':>9}{'p99 ms':>9}{'errors':>8}")
             for op, o in res["ops"].items():
                 print(f"  {op:<8}{o['count']:>8}{o['per_s']:>9}{o['p50_ms']!s:>9}{o['p99_ms']!s:>9}{o['errors']:>8}")

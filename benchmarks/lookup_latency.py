@@ -78,10 +78,23 @@ def seed_catalog(settings: Settings, n_experts: int, backbone: str) -> list[str]
         path.write_bytes(data)  # seed data: no fsync needed
         rows.append(
             Expert(
-                name=f"expert-{i}", task_instruction=task, normalized_instruction=normalize_instruction(task),
-                backbone_hash=backbone, rank=2, alpha=4.0, scaling="standard", target_modules=["q_proj"],
-                modules_to_save=[], dtype="float32", size_bytes=len(data), sha256=sha, format_version=1,
-                version=version, tags=["libero"], uploader="bench", yanked=False,
+                name=f"expert-{i}",
+                task_instruction=task,
+                normalized_instruction=normalize_instruction(task),
+                backbone_hash=backbone,
+                rank=2,
+                alpha=4.0,
+                scaling="standard",
+                target_modules=["q_proj"],
+                modules_to_save=[],
+                dtype="float32",
+                size_bytes=len(data),
+                sha256=sha,
+                format_version=1,
+                version=version,
+                tags=["libero"],
+                uploader="bench",
+                yanked=False,
             )
         )
     db = Database(settings)
@@ -129,7 +142,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--experts", type=int, default=10_000)
     ap.add_argument("--requests", type=int, default=2000)
     ap.add_argument("--database-url", help="default: SQLite in a temp data dir")
-    ap.add_argument("--out", type=Path, help="where to write the JSON (default benchmarks/results/lookup_latency[_BACKEND].json)")
+    ap.add_argument(
+        "--out", type=Path, help="where to write the JSON (default benchmarks/results/lookup_latency[_BACKEND].json)"
+    )
     args = ap.parse_args(argv)
     work = Path(tempfile.mkdtemp(prefix="coral-lookup-bench-"))
     backbone = fake_backbone_hash("lookup-bench")
@@ -139,20 +154,30 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         tasks = seed_catalog(settings, args.experts, backbone)
         seed_s = time.perf_counter() - t0
-        print(f"seeded {args.experts} experts ({len(tasks)} tasks x {VERSIONS} versions) via the ORM in {seed_s:.1f}s", flush=True)
-        with LiveRegistry(work / "data", database_url=args.database_url, env={"CORAL_LOG_LEVEL": "warning"}) as reg, httpx.Client(timeout=30) as http:
+        print(
+            f"seeded {args.experts} experts ({len(tasks)} tasks x {VERSIONS} versions) via the ORM in {seed_s:.1f}s",
+            flush=True,
+        )
+        with (
+            LiveRegistry(work / "data", database_url=args.database_url, env={"CORAL_LOG_LEVEL": "warning"}) as reg,
+            httpx.Client(timeout=30) as http,
+        ):
             total = http.get(f"{reg.api}/experts", params={"limit": 1}).json()["count"]
             assert total == args.experts, total
 
             def check_all(params: dict[str, Any], body: dict[str, Any]) -> None:
                 want = normalize_instruction(params["instruction"])
-                assert body["count"] == VERSIONS and all(e["normalized_instruction"] == want for e in body["data"]), body
+                assert body["count"] == VERSIONS and all(e["normalized_instruction"] == want for e in body["data"]), (
+                    body
+                )
 
             def check_latest(params: dict[str, Any], body: dict[str, Any]) -> None:
                 assert body["count"] == 1 and body["data"][0]["version"] == VERSIONS, body
 
             def queries(n: int, **extra: Any) -> list[dict[str, Any]]:
-                return [{"instruction": messy(rng.choice(tasks), rng), "backbone_hash": backbone, **extra} for _ in range(n)]
+                return [
+                    {"instruction": messy(rng.choice(tasks), rng), "backbone_hash": backbone, **extra} for _ in range(n)
+                ]
 
             health = f"{reg.url}/healthz"
             experts = f"{reg.api}/experts"
@@ -190,7 +215,9 @@ def main(argv: list[str] | None = None) -> int:
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
         "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
-    print(f"\n{args.requests} requests per row (rows interleaved), one keep-alive client, {backend}, {args.experts} experts\n")
+    print(
+        f"\n{args.requests} requests per row (rows interleaved), one keep-alive client, {backend}, {args.experts} experts\n"
+    )
     print(f"{'request':<52} {'median':>8} {'p90':>8} {'p99':>8}   (ms)")
     for label, key in (
         ("GET /healthz (baseline)", "baseline_healthz"),

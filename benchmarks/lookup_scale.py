@@ -99,31 +99,59 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=10.0, help="duration of each phase (bounded to 600)")
     ap.add_argument("--backends", default="sqlite,postgresql")
     ap.add_argument("--workers", type=int, default=2, help="uvicorn workers of `coral serve`")
-    ap.add_argument("--paced-fraction", default="0.5",
-                    help="paced runs offer this share of the closed-loop rps (comma-separated for several, e.g. 0.5,0.25)")
-    ap.add_argument("--repeats", type=int, default=1,
-                    help="run each phase this many times (a shared machine): the worst p99 among runs with under 10%% "
-                         "of the CPU used by other processes is reported; all are recorded")
-    ap.add_argument("--cache-dir", type=Path, default=Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "coral-bench",
-                    help="where the seeded catalog is kept between runs")
+    ap.add_argument(
+        "--paced-fraction",
+        default="0.5",
+        help="paced runs offer this share of the closed-loop rps (comma-separated for several, e.g. 0.5,0.25)",
+    )
+    ap.add_argument(
+        "--repeats",
+        type=int,
+        default=1,
+        help="run each phase this many times (a shared machine): the worst p99 among runs with under 10%% "
+        "of the CPU used by other processes is reported; all are recorded",
+    )
+    ap.add_argument(
+        "--cache-dir",
+        type=Path,
+        default=Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "coral-bench",
+        help="where the seeded catalog is kept between runs",
+    )
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--explain", action="store_true", help="record query plans and in-process crud time per kind")
     ap.add_argument("--explain-only", action="store_true", help="the query plans only, no server and no load")
     ap.add_argument("--quick", action="store_true", help="smoke size: --experts 2000 --seconds 2")
     ap.add_argument("--work-dir", type=Path, help="keep data dirs and server logs here (default: a temp dir, removed)")
     ap.add_argument("--out", type=Path)
-    ap.add_argument("--writes-per-second", type=float, default=0.0,
-                    help="also run each kind closed-loop while evaluations are posted at this rate (each one empties "
-                         "the page caches)")
-    ap.add_argument("--prime", action="store_true",
-                    help="before each kind's phases, --prime-seconds of its own traffic, unmeasured (the steady state of a read-mostly "
-                         "catalog: queries seen before at this generation; the cache still holds only what fits)")
+    ap.add_argument(
+        "--writes-per-second",
+        type=float,
+        default=0.0,
+        help="also run each kind closed-loop while evaluations are posted at this rate (each one empties "
+        "the page caches)",
+    )
+    ap.add_argument(
+        "--prime",
+        action="store_true",
+        help="before each kind's phases, --prime-seconds of its own traffic, unmeasured (the steady state of a read-mostly "
+        "catalog: queries seen before at this generation; the cache still holds only what fits)",
+    )
     ap.add_argument("--prime-seconds", type=float, default=PRIME_SECONDS, help="length of each --prime phase")
-    ap.add_argument("--server-env", action="append", default=[], metavar="CORAL_X=V",
-                    help="environment of the measured `coral serve` (repeat for several)")
-    ap.add_argument("--baseline-env", action="append", default=[], metavar="CORAL_X=V",
-                    help="also measure, first and in the same run, a `coral serve` with these variables (e.g. "
-                         "CORAL_HTTP_PARSER=h11), and print the ratios against it")
+    ap.add_argument(
+        "--server-env",
+        action="append",
+        default=[],
+        metavar="CORAL_X=V",
+        help="environment of the measured `coral serve` (repeat for several)",
+    )
+    ap.add_argument(
+        "--baseline-env",
+        action="append",
+        default=[],
+        metavar="CORAL_X=V",
+        help="also measure, first and in the same run, a `coral serve` with these variables (e.g. "
+        "CORAL_HTTP_PARSER=h11), and print the ratios against it",
+    )
     args = ap.parse_args(argv)
 
     def env_pairs(items: list[str], flag: str) -> dict[str, str]:
@@ -163,8 +191,11 @@ def main(argv: list[str] | None = None) -> int:
     catalog, seed_s = cached_catalog(args.cache_dir, args.experts, args.seed)
     contents = catalog_contents(catalog)
     how = f"seeded in {seed_s:.0f}s" if seed_s else "cached"
-    print(f"catalog: {catalog} ({how}): {contents['experts']} experts, "
-          f"{contents['tasks']} tasks, {contents['evaluations']} evaluations, {contents['yanked']} yanked", flush=True)
+    print(
+        f"catalog: {catalog} ({how}): {contents['experts']} experts, "
+        f"{contents['tasks']} tasks, {contents['evaluations']} evaluations, {contents['yanked']} yanked",
+        flush=True,
+    )
     load0 = os.getloadavg()
     results = []
     with contextlib.ExitStack() as stack:
@@ -173,23 +204,35 @@ def main(argv: list[str] | None = None) -> int:
             if backend == "postgresql" and not postgres_available():
                 print("postgresql: skipped, the local server is not reachable")
                 continue
-            print(f"\n{backend}: {args.experts} experts, coral serve --workers {args.workers}, {args.clients} clients in "
-                  f"{args.client_procs} processes, {args.seconds:g}s per phase", flush=True)
+            print(
+                f"\n{backend}: {args.experts} experts, coral serve --workers {args.workers}, {args.clients} clients in "
+                f"{args.client_procs} processes, {args.seconds:g}s per phase",
+                flush=True,
+            )
             print(f"  {'kind':<9}{'mode':<18}{'rps':>8}{'p50 ms':>9}{'p95 ms':>9}{'p99 ms':>9}{'errors':>7}")
             if args.baseline_env_map:
                 print(f"  baseline: {' '.join(f'{k}={v}' for k, v in args.baseline_env_map.items())}", flush=True)
                 results.append(bench_backend(backend, catalog, work, args, args.baseline_env_map, "baseline"))
-                print("  measured: " + (" ".join(f"{k}={v}" for k, v in args.server_env_map.items()) or "defaults"), flush=True)
+                print(
+                    "  measured: " + (" ".join(f"{k}={v}" for k, v in args.server_env_map.items()) or "defaults"),
+                    flush=True,
+                )
             results.append(bench_backend(backend, catalog, work, args, args.server_env_map))
     doc = result_doc(args, argv if argv is not None else sys.argv[1:], contents, seed_s, load0, results)
     if args.explain_only:
         return 0
-    modes = ["closed", *(paced_mode(f) for f in args.fractions), *(["closed_writes"] if args.writes_per_second > 0 else [])]
+    modes = [
+        "closed",
+        *(paced_mode(f) for f in args.fractions),
+        *(["closed_writes"] if args.writes_per_second > 0 else []),
+    ]
     print_summary(results, modes)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_text(json.dumps(doc, indent=2) + "\n")
     print(f"\nwrote {out_path}")
-    bad = any(ph.get("errors_in_all_repeats", ph["errors"]) for r in results for k in KINDS for ph in r["phases"][k].values())
+    bad = any(
+        ph.get("errors_in_all_repeats", ph["errors"]) for r in results for k in KINDS for ph in r["phases"][k].values()
+    )
     return 1 if bad else 0
 
 

@@ -41,25 +41,53 @@ class Bench:
 
 
 BENCHES: tuple[Bench, ...] = (
-    Bench("switch", "switch_bench.py", ("--threads", "1"), ("--quick", "--reps", "3", "--slow-reps", "1", "--out", "{out}")),
-    Bench("router_latency", "router_latency.py", (), ("--sizes", "100", "1000", "--rounds", "1", "--queries", "20", "--out", "{out}")),
+    Bench(
+        "switch",
+        "switch_bench.py",
+        ("--threads", "1"),
+        ("--quick", "--reps", "3", "--slow-reps", "1", "--out", "{out}"),
+    ),
+    Bench(
+        "router_latency",
+        "router_latency.py",
+        (),
+        ("--sizes", "100", "1000", "--rounds", "1", "--queries", "20", "--out", "{out}"),
+    ),
     Bench("routing_eval", "routing_eval.py", (), ("--out", "{out}")),
     Bench("upload_memory", "upload_memory.py", (), ("--size-mb", "64", "--out", "{out}")),
     Bench("lookup_latency", "lookup_latency.py", (), ("--experts", "500", "--requests", "200", "--out", "{out}")),
     Bench("lookup_scale", "lookup_scale.py", ("--prime",), ("--quick", "--backends", "sqlite", "--out", "{out}")),
     Bench("load", "load.py", (), ("--clients", "20", "--seconds", "3", "--backends", "sqlite", "--out", "{out}")),
-    Bench("download_vs_nginx", "download_vs_nginx.py", (), ("--seconds", "1", "--rounds", "1", "--clients", "1", "--out", "{out}")),
-    Bench("dashboard_render", "dashboard_render.py", (), ("--experts", "300", "--repeat", "5", "--loads", "1", "--output", "{out}")),
+    Bench(
+        "download_vs_nginx",
+        "download_vs_nginx.py",
+        (),
+        ("--seconds", "1", "--rounds", "1", "--clients", "1", "--out", "{out}"),
+    ),
+    Bench(
+        "dashboard_render",
+        "dashboard_render.py",
+        (),
+        ("--experts", "300", "--repeat", "5", "--loads", "1", "--output", "{out}"),
+    ),
     Bench("fleet_watch", "fleet_watch.py", (), ("--clients", "50", "--moves", "2", "--hold", "1", "--out", "{out}")),
     # Root, libfiu (fiu-utils) and PostgreSQL's server binaries; it says what is missing and exits 2 without them.
     Bench("faults", "faults.py", (), ("--rounds", "2", "--out", "{out}"), needs="/usr/bin/fiu-run"),
-    Bench("libero_steps", "libero_steps.py", (), ("--steps", "20", "--no-episodes", "--out", "{out}"), needs=".venv-libero/bin/python"),
+    Bench(
+        "libero_steps",
+        "libero_steps.py",
+        (),
+        ("--steps", "20", "--no-episodes", "--out", "{out}"),
+        needs=".venv-libero/bin/python",
+    ),
 )
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="smoke sizes; outputs to a temp folder, not benchmarks/results")
+    ap.add_argument(
+        "--quick", action="store_true", help="smoke sizes; outputs to a temp folder, not benchmarks/results"
+    )
     ap.add_argument("--only", nargs="+", metavar="NAME", help="run only these (see --list)")
     ap.add_argument("--list", action="store_true", help="print the benchmarks' names and exit")
     args = ap.parse_args(argv)
@@ -81,7 +109,9 @@ def main(argv: list[str] | None = None) -> int:
         cmd = [sys.executable, str(REPO / "benchmarks" / b.script), *extra]
         print(f"\n=== {b.name}: {' '.join(cmd[1:])}", flush=True)
         t0 = time.monotonic()
-        rc = subprocess.run(cmd, cwd=REPO, env={**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}).returncode
+        rc = subprocess.run(
+            cmd, cwd=REPO, env={**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+        ).returncode
         outcomes.append((b.name, "finished" if rc == 0 else f"failed (exit {rc})", time.monotonic() - t0))
     print("\nbenchmark            outcome                         seconds")
     for name, outcome, secs in outcomes:

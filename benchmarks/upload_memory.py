@@ -79,7 +79,11 @@ def write_big_expert(path: Path, size_bytes: int, backbone: str) -> int:
         modules_to_save=("action_head",),
     ).to_header()
     # Laid out in name order, like manager.format.serialize.
-    tensors = {"action_head.weight": (numel * 4, [numel]), "model.layers.0.q_proj.lora_A": (a.nbytes, list(a.shape)), "model.layers.0.q_proj.lora_B": (b.nbytes, list(b.shape))}
+    tensors = {
+        "action_head.weight": (numel * 4, [numel]),
+        "model.layers.0.q_proj.lora_A": (a.nbytes, list(a.shape)),
+        "model.layers.0.q_proj.lora_B": (b.nbytes, list(b.shape)),
+    }
     header: dict[str, Any] = {"__metadata__": meta}
     offset = 0
     for name in sorted(tensors):
@@ -149,7 +153,9 @@ def moto_s3() -> Iterator[tuple[str, psutil.Process]]:
         port = int(sock.getsockname()[1])
     exe = Path(sys.executable).with_name("moto_server")
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "moto.server"]
-    proc = subprocess.Popen([*cmd, "-H", "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [*cmd, "-H", "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     endpoint = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + 60
@@ -172,9 +178,15 @@ def moto_s3() -> Iterator[tuple[str, psutil.Process]]:
 
 def measure(work: Path, name: str, big: Path, actual: int, backbone: str, env: dict[str, str]) -> dict[str, Any]:
     """One registry, warmed up, then the big upload with the server's RSS sampled; returns the figures."""
-    with LiveRegistry(work / f"data-{name}", env=env) as reg, httpx.Client(timeout=httpx.Timeout(60, read=1800, write=1800)) as http:
+    with (
+        LiveRegistry(work / f"data-{name}", env=env) as reg,
+        httpx.Client(timeout=httpx.Timeout(60, read=1800, write=1800)) as http,
+    ):
         admin = reg.headers(reg.token("admin"))
-        assert http.post(f"{reg.api}/backbones", json={"hash": backbone, "name": "bench"}, headers=admin).status_code == 201
+        assert (
+            http.post(f"{reg.api}/backbones", json={"hash": backbone, "name": "bench"}, headers=admin).status_code
+            == 201
+        )
         small = make_expert_file(work / "small.safetensors", backbone_hash=backbone, instruction="warm up the server")
         for _ in range(3):
             with open(small, "rb") as fh:
@@ -189,7 +201,9 @@ def measure(work: Path, name: str, big: Path, actual: int, backbone: str, env: d
         t0 = time.perf_counter()
         with open(big, "rb") as fh:
             # httpx reads the file part from disk in chunks while sending.
-            r = http.post(f"{reg.api}/experts", files={"file": ("big.safetensors", fh, "application/octet-stream")}, headers=admin)
+            r = http.post(
+                f"{reg.api}/experts", files={"file": ("big.safetensors", fh, "application/octet-stream")}, headers=admin
+            )
         elapsed = time.perf_counter() - t0
         sampler.stop()
         assert r.status_code == 201, r.text
@@ -224,8 +238,14 @@ def s3_baseline(endpoint: str, big: Path, part_bytes: int) -> float:
     import boto3
     from botocore.config import Config
 
-    client = boto3.client("s3", endpoint_url=endpoint, region_name="us-east-1", aws_access_key_id="bench",
-                          aws_secret_access_key="bench", config=Config(s3={"addressing_style": "path"}))
+    client = boto3.client(
+        "s3",
+        endpoint_url=endpoint,
+        region_name="us-east-1",
+        aws_access_key_id="bench",
+        aws_secret_access_key="bench",
+        config=Config(s3={"addressing_style": "path"}),
+    )
     bucket = "coral-bench-baseline"
     client.create_bucket(Bucket=bucket)
     t0 = time.perf_counter()
@@ -234,7 +254,9 @@ def s3_baseline(endpoint: str, big: Path, part_bytes: int) -> float:
     with open(big, "rb", buffering=0) as fh:
         while data := fh.read(part_bytes):
             h.update(data)
-            etag = client.upload_part(Bucket=bucket, Key="big", UploadId=upload_id, PartNumber=len(parts) + 1, Body=data)["ETag"]
+            etag = client.upload_part(
+                Bucket=bucket, Key="big", UploadId=upload_id, PartNumber=len(parts) + 1, Body=data
+            )["ETag"]
             parts.append({"PartNumber": len(parts) + 1, "ETag": etag})
     client.complete_multipart_upload(Bucket=bucket, Key="big", UploadId=upload_id, MultipartUpload={"Parts": parts})
     elapsed = time.perf_counter() - t0
@@ -245,9 +267,16 @@ def s3_baseline(endpoint: str, big: Path, part_bytes: int) -> float:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size-mb", type=int, default=1024, help="expert size in MiB (default 1024)")
-    ap.add_argument("--storage-url", help="also measure a registry on this s3://bucket/prefix (moto's S3 server on loopback)")
-    ap.add_argument("--s3-part-mb", type=int, nargs="+", default=[16],
-                    help="CORAL_S3_PART_BYTES for the S3 run, in MiB (default 16, min 5); several values: one S3 run each")
+    ap.add_argument(
+        "--storage-url", help="also measure a registry on this s3://bucket/prefix (moto's S3 server on loopback)"
+    )
+    ap.add_argument(
+        "--s3-part-mb",
+        type=int,
+        nargs="+",
+        default=[16],
+        help="CORAL_S3_PART_BYTES for the S3 run, in MiB (default 16, min 5); several values: one S3 run each",
+    )
     ap.add_argument("--keep", action="store_true", help="keep the temp dir")
     ap.add_argument("--out", type=Path, help="where to write the JSON (default benchmarks/results/upload_memory.json)")
     args = ap.parse_args(argv)
@@ -318,17 +347,32 @@ def main(argv: list[str] | None = None) -> int:
     rows = [
         ("", *runs.keys()),
         row("file size", lambda r: f"{r['file_bytes'] / 1e6:,.0f} MB"),
-        row("server RSS before / peak / after", lambda r: f"{r['server_rss_before_mb']:.0f} / {r['server_rss_peak_mb']:.0f} / {r['server_rss_after_mb']:.0f} MB"),
-        row("peak RSS growth (target < 100 MB)", lambda r: f"{r['peak_growth_mb']:.1f} MB {'OK' if r['passes'] else 'OVER'}"),
+        row(
+            "server RSS before / peak / after",
+            lambda r: (
+                f"{r['server_rss_before_mb']:.0f} / {r['server_rss_peak_mb']:.0f} / {r['server_rss_after_mb']:.0f} MB"
+            ),
+        ),
+        row(
+            "peak RSS growth (target < 100 MB)",
+            lambda r: f"{r['peak_growth_mb']:.1f} MB {'OK' if r['passes'] else 'OVER'}",
+        ),
         row("upload time (client)", lambda r: f"{r['upload_seconds']:.2f} s"),
         row("  server: streamed to disk", lambda r: f"{r.get('server_streamed_seconds', float('nan')):.2f} s"),
-        row("  server: validated and stored", lambda r: f"{r.get('server_validated_and_stored_seconds', float('nan')):.2f} s"),
+        row(
+            "  server: validated and stored",
+            lambda r: f"{r.get('server_validated_and_stored_seconds', float('nan')):.2f} s",
+        ),
         row("upload throughput", lambda r: f"{r['upload_mb_per_s']:.1f} MB/s"),
         row("upload / local baseline", lambda r: f"{r['upload_vs_baseline']:.2f}"),
     ]
     if s3_runs:
         rows += [
-            row("S3 baseline: read+sha256+multipart to moto", lambda r: f"{r['baseline_read_hash_multipart_to_moto_mb_per_s']:.1f} MB/s", True),
+            row(
+                "S3 baseline: read+sha256+multipart to moto",
+                lambda r: f"{r['baseline_read_hash_multipart_to_moto_mb_per_s']:.1f} MB/s",
+                True,
+            ),
             row("upload / S3 baseline", lambda r: f"{r['upload_vs_s3_baseline']:.2f}", True),
             row("parts in the object's ETag", lambda r: str(r["multipart_parts"]), True),
             row("moto_server RSS (not the registry's)", lambda r: f"{r['moto_rss_mb']:.0f} MB", True),
@@ -350,7 +394,9 @@ def _check_object(endpoint: str, storage_url: str, sha: str, size: int) -> dict[
 
     bucket, prefix = parse_s3_url(storage_url)
     key = f"{prefix}/{sha[:2]}/{sha[2:4]}/{sha}" if prefix else f"{sha[:2]}/{sha[2:4]}/{sha}"
-    client = boto3.client("s3", endpoint_url=endpoint, region_name="us-east-1", aws_access_key_id="bench", aws_secret_access_key="bench")
+    client = boto3.client(
+        "s3", endpoint_url=endpoint, region_name="us-east-1", aws_access_key_id="bench", aws_secret_access_key="bench"
+    )
     head = client.head_object(Bucket=bucket, Key=key)
     assert int(head["ContentLength"]) == size, head
     etag = str(head["ETag"]).strip('"')

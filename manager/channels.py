@@ -78,11 +78,19 @@ class ChannelClient(RegistryClient):
         """A channel client for the same registry, token and limits as ``client`` (its own connections)."""
         if isinstance(client, ChannelClient):
             return client
-        return cls(client.url, client.token, timeout=client.timeout, retries=client.retries,
-                   backoff=client.backoff, max_backoff=client.max_backoff)
+        return cls(
+            client.url,
+            client.token,
+            timeout=client.timeout,
+            retries=client.retries,
+            backoff=client.backoff,
+            max_backoff=client.max_backoff,
+        )
 
     # ------------------------------------------------------------------ reads
-    def channel_state(self, backbone_hash: str, channel: str, *, etag: str | None = None, wait: float = 0) -> Conditional:
+    def channel_state(
+        self, backbone_hash: str, channel: str, *, etag: str | None = None, wait: float = 0
+    ) -> Conditional:
         """One channel's state over all tasks; with ``etag`` and ``wait`` > 0, a long poll (304: unchanged)."""
         path = f"/backbones/{backbone_hash}/channels/{channel}"
         headers = {"If-None-Match": etag} if etag else None
@@ -93,8 +101,12 @@ class ChannelClient(RegistryClient):
             # never stacks the client's retries on top of a minute-long poll.
             try:
                 self.requests_sent += 1
-                resp = self._http.get(path, params={"wait": f"{wait:g}"}, headers=headers,
-                                      timeout=httpx.Timeout(self.timeout + wait, connect=min(self.timeout, 10.0)))
+                resp = self._http.get(
+                    path,
+                    params={"wait": f"{wait:g}"},
+                    headers=headers,
+                    timeout=httpx.Timeout(self.timeout + wait, connect=min(self.timeout, 10.0)),
+                )
             except httpx.TransportError as exc:
                 raise self._unavailable("GET", path, exc, 1) from None
             if resp.status_code not in (200, 304):
@@ -103,11 +115,15 @@ class ChannelClient(RegistryClient):
             return Conditional(True, None, resp.headers.get("etag") or etag)
         return Conditional(False, dict(self._json(resp)), resp.headers.get("etag"))
 
-    def list_channels(self, backbone_hash: str, *, channel: str | None = None, task: str | None = None) -> list[dict[str, Any]]:
+    def list_channels(
+        self, backbone_hash: str, *, channel: str | None = None, task: str | None = None
+    ) -> list[dict[str, Any]]:
         params = {k: v for k, v in {"channel": channel, "task": task}.items() if v is not None}
         return list(self._json(self._request("GET", f"/backbones/{backbone_hash}/channels", params=params))["data"])
 
-    def history(self, backbone_hash: str, *, channel: str | None = None, task: str | None = None) -> Iterator[dict[str, Any]]:
+    def history(
+        self, backbone_hash: str, *, channel: str | None = None, task: str | None = None
+    ) -> Iterator[dict[str, Any]]:
         return self._paginate(f"/backbones/{backbone_hash}/channel-history", {"channel": channel, "task": task})
 
     def get_gate(self, backbone_hash: str, channel: str) -> dict[str, Any] | None:
@@ -119,8 +135,11 @@ class ChannelClient(RegistryClient):
             raise
 
     def set_gate(self, backbone_hash: str, channel: str, policy: Mapping[str, Any]) -> dict[str, Any]:
-        return dict(self._json(self._request("PUT", f"/backbones/{backbone_hash}/channels/{channel}/gate",
-                                             json_body=dict(policy))))
+        return dict(
+            self._json(
+                self._request("PUT", f"/backbones/{backbone_hash}/channels/{channel}/gate", json_body=dict(policy))
+            )
+        )
 
     def check_gate(self, expert_id: int, channel: str) -> dict[str, Any]:
         return dict(self._json(self._request("GET", f"/experts/{int(expert_id)}/gate", params={"channel": channel})))
@@ -141,8 +160,15 @@ class ChannelClient(RegistryClient):
             raise self._error("POST", path, resp)
         return dict(self._json(resp))
 
-    def promote(self, expert_id: int, channel: str, *, reason: str | None = None, key: SigningKey | None = None,
-                check: bool = True) -> dict[str, Any]:
+    def promote(
+        self,
+        expert_id: int,
+        channel: str,
+        *,
+        reason: str | None = None,
+        key: SigningKey | None = None,
+        check: bool = True,
+    ) -> dict[str, Any]:
         """``promote`` (gate checked) or, with ``check=False``, ``set``; signed with ``key`` when given."""
         body: dict[str, Any] = {"expert_id": int(expert_id), "channel": channel}
         if reason:
@@ -151,8 +177,9 @@ class ChannelClient(RegistryClient):
             body["signature"] = _signature_body(sign_expert(key, self.get_expert(expert_id), channel))
         return self._move("promote" if check else "set", body)
 
-    def rollback(self, backbone_hash: str, task: str, channel: str, *, reason: str | None = None,
-                 key: SigningKey | None = None) -> dict[str, Any]:
+    def rollback(
+        self, backbone_hash: str, task: str, channel: str, *, reason: str | None = None, key: SigningKey | None = None
+    ) -> dict[str, Any]:
         body: dict[str, Any] = {"backbone_hash": backbone_hash, "task_instruction": task, "channel": channel}
         if reason:
             body["reason"] = reason
@@ -175,7 +202,9 @@ class ChannelClient(RegistryClient):
         if len(stack) < 2 or stack[-2] is None:
             from manager.errors import ConflictError
 
-            raise ConflictError(f"channel {channel!r} of {task!r} has no earlier expert to roll back to", field="channel")
+            raise ConflictError(
+                f"channel {channel!r} of {task!r} has no earlier expert to roll back to", field="channel"
+            )
         return int(stack[-2])  # type: ignore[arg-type]
 
 
@@ -186,8 +215,12 @@ def _signature_body(sig: Signature) -> dict[str, str]:
 
 def sign_expert(key: SigningKey, expert: Mapping[str, Any], channel: str) -> Signature:
     """The team key's approval of ``expert`` (an API record) for ``channel``, signed now."""
-    payload = approval_payload(sha256=str(expert["sha256"]), backbone_hash=str(expert["backbone_hash"]),
-                               task=str(expert.get("normalized_instruction") or expert["task_instruction"]), channel=channel)
+    payload = approval_payload(
+        sha256=str(expert["sha256"]),
+        backbone_hash=str(expert["backbone_hash"]),
+        task=str(expert.get("normalized_instruction") or expert["task_instruction"]),
+        channel=channel,
+    )
     return key.sign(payload)
 
 
@@ -225,7 +258,9 @@ class ChannelStore:
                 (registry, state["backbone_hash"], state["channel"], etag, json.dumps(dict(state)), time.time()),
             )
 
-    def load_state(self, backbone_hash: str, channel: str, *, registry: str | None = None) -> tuple[dict[str, Any], str | None, float] | None:
+    def load_state(
+        self, backbone_hash: str, channel: str, *, registry: str | None = None
+    ) -> tuple[dict[str, Any], str | None, float] | None:
         """``(state, etag, synced_at)`` last saved (from ``registry``, else from any), or None."""
         sql = "SELECT state, etag, synced_at FROM channel_states WHERE backbone_hash = ? AND channel = ?"
         params: list[Any] = [backbone_hash, channel]
@@ -247,7 +282,9 @@ class ChannelStore:
 
     def signatures(self, sha256: str) -> list[dict[str, Any]]:
         with self._lock:
-            rows = self._db.execute("SELECT record FROM signatures WHERE sha256 = ? ORDER BY rowid", (sha256,)).fetchall()
+            rows = self._db.execute(
+                "SELECT record FROM signatures WHERE sha256 = ? ORDER BY rowid", (sha256,)
+            ).fetchall()
         return [json.loads(r[0]) for r in rows]
 
 
@@ -285,12 +322,25 @@ def verify_entry(entry: Mapping[str, Any], trusted: TrustedKeys | None, *, backb
     expert = entry.get("expert")
     if trusted is None or expert is None:
         return
-    check_expert(expert, list(entry.get("signatures") or ()), trusted, backbone_hash=backbone_hash, channel=channel,
-                 task=str(entry["normalized_instruction"]))
+    check_expert(
+        expert,
+        list(entry.get("signatures") or ()),
+        trusted,
+        backbone_hash=backbone_hash,
+        channel=channel,
+        task=str(entry["normalized_instruction"]),
+    )
 
 
-def fetch_state(client: ChannelClient | None, store: ChannelStore, backbone_hash: str, channel: str, *,
-                wait: float = 0, etag: str | None = None) -> tuple[dict[str, Any], str | None, str, bool]:
+def fetch_state(
+    client: ChannelClient | None,
+    store: ChannelStore,
+    backbone_hash: str,
+    channel: str,
+    *,
+    wait: float = 0,
+    etag: str | None = None,
+) -> tuple[dict[str, Any], str | None, str, bool]:
     """``(state, etag, source, changed)``: from the registry (conditional on the stored ETag), else the stored state."""
     registry = client.url if client is not None else None
     stored = store.load_state(backbone_hash, channel, registry=registry)
@@ -314,14 +364,25 @@ def fetch_state(client: ChannelClient | None, store: ChannelStore, backbone_hash
         stored = store.load_state(backbone_hash, channel)
     if stored is None:
         why = "offline" if client is None else "the registry is unreachable"
-        raise OfflineError(f"{why} and no state of channel {channel!r} for backbone {backbone_hash[:12]}… was synced before",
-                           field="channel", fix="Run `coral-pull sync --backbone H --channel NAME` once while online.")
+        raise OfflineError(
+            f"{why} and no state of channel {channel!r} for backbone {backbone_hash[:12]}… was synced before",
+            field="channel",
+            fix="Run `coral-pull sync --backbone H --channel NAME` once while online.",
+        )
     when = time.strftime("%Y-%m-%d %H:%M", time.localtime(stored[2]))
     return stored[0], stored[1], f"cached state of {when}", False
 
 
-def apply_state(state: Mapping[str, Any], cache: ExpertCache, client: RegistryClient | None, *, trusted: TrustedKeys | None,
-                pin: bool = False, progress: bool | None = False, rate_limit: int | None = None) -> list[EntryOutcome]:
+def apply_state(
+    state: Mapping[str, Any],
+    cache: ExpertCache,
+    client: RegistryClient | None,
+    *,
+    trusted: TrustedKeys | None,
+    pin: bool = False,
+    progress: bool | None = False,
+    rate_limit: int | None = None,
+) -> list[EntryOutcome]:
     """Check and fetch every task's expert of ``state``: signatures first, bytes after (module docstring)."""
     backbone, channel = str(state["backbone_hash"]), str(state["channel"])
     outcomes: list[EntryOutcome] = []
@@ -333,23 +394,46 @@ def apply_state(state: Mapping[str, Any], cache: ExpertCache, client: RegistryCl
             continue
         try:
             verify_entry(entry, trusted, backbone_hash=backbone, channel=channel)
-            fetched = cache.fetch(expert, client, pin=pin, progress=progress, rate_limit=rate_limit,
-                                  registry=client.url if client is not None else "")
+            fetched = cache.fetch(
+                expert,
+                client,
+                pin=pin,
+                progress=progress,
+                rate_limit=rate_limit,
+                registry=client.url if client is not None else "",
+            )
         except (UntrustedExpertError, IntegrityError) as exc:
             outcomes.append(EntryOutcome(task, dict(expert), "refused", exc.message, exc))
             continue
         except OfflineError as exc:
             outcomes.append(EntryOutcome(task, dict(expert), "missing", exc.message, exc))
             continue
-        outcomes.append(EntryOutcome(task, dict(expert), "cached" if fetched.cache_hit else "pulled",
-                                     downloaded_bytes=fetched.downloaded_bytes))
+        outcomes.append(
+            EntryOutcome(
+                task,
+                dict(expert),
+                "cached" if fetched.cache_hit else "pulled",
+                downloaded_bytes=fetched.downloaded_bytes,
+            )
+        )
     return outcomes
 
 
-def sync_channel(client: ChannelClient | None, cache: ExpertCache, store: ChannelStore, backbone_hash: str, channel: str, *,
-                 trusted: TrustedKeys | None, pin: bool = False, progress: bool | None = False,
-                 rate_limit: int | None = None, wait: float = 0, etag: str | None = None,
-                 apply_unchanged: bool = True) -> tuple[SyncReport, str | None]:
+def sync_channel(
+    client: ChannelClient | None,
+    cache: ExpertCache,
+    store: ChannelStore,
+    backbone_hash: str,
+    channel: str,
+    *,
+    trusted: TrustedKeys | None,
+    pin: bool = False,
+    progress: bool | None = False,
+    rate_limit: int | None = None,
+    wait: float = 0,
+    etag: str | None = None,
+    apply_unchanged: bool = True,
+) -> tuple[SyncReport, str | None]:
     """Fetch the channel's state (a long poll with ``wait``), then check and fetch its experts; returns the new ETag.
 
     ``apply_unchanged=False`` skips the second step when the state did not change (a watch's idle polls).
@@ -358,15 +442,28 @@ def sync_channel(client: ChannelClient | None, cache: ExpertCache, store: Channe
     report = SyncReport(backbone_hash, channel, source, changed)
     if changed or apply_unchanged:
         online = client if source == "registry" else None
-        report.outcomes = apply_state(state, cache, online, trusted=trusted, pin=pin, progress=progress, rate_limit=rate_limit)
+        report.outcomes = apply_state(
+            state, cache, online, trusted=trusted, pin=pin, progress=progress, rate_limit=rate_limit
+        )
         report.downloaded_bytes = sum(o.downloaded_bytes for o in report.outcomes)
     return report, new_etag
 
 
-def watch_channel(client: ChannelClient, cache: ExpertCache, store: ChannelStore, backbone_hash: str, channel: str, *,
-                  trusted: TrustedKeys | None, on_report: Callable[[SyncReport], None], stop: threading.Event | None = None,
-                  wait: float = WATCH_WAIT_SECONDS, pin: bool = False, on_error: Callable[[CoralError], None] | None = None,
-                  max_backoff: float = 10.0) -> None:
+def watch_channel(
+    client: ChannelClient,
+    cache: ExpertCache,
+    store: ChannelStore,
+    backbone_hash: str,
+    channel: str,
+    *,
+    trusted: TrustedKeys | None,
+    on_report: Callable[[SyncReport], None],
+    stop: threading.Event | None = None,
+    wait: float = WATCH_WAIT_SECONDS,
+    pin: bool = False,
+    on_error: Callable[[CoralError], None] | None = None,
+    max_backoff: float = 10.0,
+) -> None:
     """Long-poll the channel until ``stop`` is set, calling ``on_report`` after the first sync and after each move."""
     stop = stop or threading.Event()
     etag: str | None = None
@@ -374,8 +471,18 @@ def watch_channel(client: ChannelClient, cache: ExpertCache, store: ChannelStore
     first = True
     while not stop.is_set():
         try:
-            report, etag = sync_channel(client, cache, store, backbone_hash, channel, trusted=trusted, pin=pin,
-                                        wait=0 if first else wait, etag=etag, apply_unchanged=first)
+            report, etag = sync_channel(
+                client,
+                cache,
+                store,
+                backbone_hash,
+                channel,
+                trusted=trusted,
+                pin=pin,
+                wait=0 if first else wait,
+                etag=etag,
+                apply_unchanged=first,
+            )
         except (RegistryUnavailableError, OfflineError) as exc:
             if on_error is not None:
                 on_error(exc)
@@ -418,7 +525,9 @@ EXIT_OK, EXIT_OFFLINE, EXIT_CACHE = 0, 3, 5
 def print_report(report: SyncReport, *, out: Callable[[str], None] = print) -> None:
     """``coral-pull sync --channel``'s lines: one per task, then the trust summary."""
     where = "the registry" if report.source == "registry" else report.source
-    out(f"channel {report.channel!r} on backbone {report.backbone_hash[:12]}… ({where}): {len(report.outcomes)} task(s)")
+    out(
+        f"channel {report.channel!r} on backbone {report.backbone_hash[:12]}… ({where}): {len(report.outcomes)} task(s)"
+    )
     for o in report.outcomes:
         x = o.expert or {}
         ident = f"expert {x.get('id')} v{x.get('version', '?')} {str(x.get('sha256', ''))[:12]}…" if x else "no expert"
@@ -428,9 +537,18 @@ def print_report(report: SyncReport, *, out: Callable[[str], None] = print) -> N
         out(line)
 
 
-def run_sync(client: ChannelClient | None, cache: ExpertCache, backbone_hash: str, channel: str, *, watch: bool,
-             pin: bool = False, progress: bool | None = False, rate_limit: int | None = None,
-             err: Callable[[str], None] | None = None) -> int:
+def run_sync(
+    client: ChannelClient | None,
+    cache: ExpertCache,
+    backbone_hash: str,
+    channel: str,
+    *,
+    watch: bool,
+    pin: bool = False,
+    progress: bool | None = False,
+    rate_limit: int | None = None,
+    err: Callable[[str], None] | None = None,
+) -> int:
     """``coral-pull sync --backbone H --channel NAME [--watch]``; returns the exit status.
 
     Without ``--watch``: 0 when every task's expert is checked and cached, 5 when one was refused
@@ -450,26 +568,51 @@ def run_sync(client: ChannelClient | None, cache: ExpertCache, backbone_hash: st
     try:
         if watch:
             if client is None:
-                raise OfflineError("--watch needs the registry", field="--watch",
-                                   fix="Drop --offline / CORAL_OFFLINE=1, or sync once without --watch.")
+                raise OfflineError(
+                    "--watch needs the registry",
+                    field="--watch",
+                    fix="Drop --offline / CORAL_OFFLINE=1, or sync once without --watch.",
+                )
 
             def reported(report: SyncReport) -> None:
                 print_report(report, out=say)
                 for o in report.refused:
-                    warn(f"[{o.error.code if o.error else 'untrusted_expert'}] {o.detail.splitlines()[0]}: the base model runs for {o.task!r}")
+                    warn(
+                        f"[{o.error.code if o.error else 'untrusted_expert'}] {o.detail.splitlines()[0]}: the base model runs for {o.task!r}"
+                    )
 
             def failed(exc: CoralError) -> None:
                 warn(f"[{exc.code}] {exc.message} (retrying; the last synced state stays in use)")
 
-            watch_channel(client, cache, store, backbone_hash, channel, trusted=trusted, on_report=reported, pin=pin,
-                          on_error=failed)
+            watch_channel(
+                client,
+                cache,
+                store,
+                backbone_hash,
+                channel,
+                trusted=trusted,
+                on_report=reported,
+                pin=pin,
+                on_error=failed,
+            )
             return EXIT_OK
-        report, _ = sync_channel(client, cache, store, backbone_hash, channel, trusted=trusted, pin=pin,
-                                 progress=progress, rate_limit=rate_limit)
+        report, _ = sync_channel(
+            client,
+            cache,
+            store,
+            backbone_hash,
+            channel,
+            trusted=trusted,
+            pin=pin,
+            progress=progress,
+            rate_limit=rate_limit,
+        )
         print_report(report, out=say)
         if trusted is not None:
-            say(f"signatures: {len(trusted)} trusted key(s) ({', '.join(trusted.key_ids)}); "
-                f"{len(report.refused)} expert(s) refused")
+            say(
+                f"signatures: {len(trusted)} trusted key(s) ({', '.join(trusted.key_ids)}); "
+                f"{len(report.refused)} expert(s) refused"
+            )
         for o in report.refused:
             code = o.error.code if o.error else "untrusted_expert"
             warn(f"[{code}] {o.detail}")

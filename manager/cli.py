@@ -101,8 +101,16 @@ def common_options(f: Callable[..., int]) -> Callable[..., int]:
     """Add the common options; the command receives them as one ``common: Common`` argument."""
 
     @functools.wraps(f)
-    def command(*, registry: str | None, token: str | None, cache_dir: Path | None, cache_budget: str | None,
-                offline: bool, quiet: bool, **kwargs: Any) -> int:
+    def command(
+        *,
+        registry: str | None,
+        token: str | None,
+        cache_dir: Path | None,
+        cache_budget: str | None,
+        offline: bool,
+        quiet: bool,
+        **kwargs: Any,
+    ) -> int:
         return f(common=Common(registry, token, cache_dir, cache_budget, offline, quiet), **kwargs)
 
     for option in reversed(_COMMON_OPTIONS):
@@ -179,32 +187,51 @@ An error's first stderr line is `coral-pull: [<code>] <message>`, where <code> i
 machine-readable name (integrity_error, offline, ...): scripts match on it and the exit status, never on the wording.
 """
 
-cli = Group("coral-pull", help=HELP, context_settings=CONTEXT_SETTINGS, epilog=examples(
-    'coral-pull expert "put the bowl on the plate" --backbone $BACKBONE',
-    "coral-pull sync --backbone $BACKBONE --budget 2GB",
-    "coral-pull ls",
-    "coral-pull verify --repair",
-))
+cli = Group(
+    "coral-pull",
+    help=HELP,
+    context_settings=CONTEXT_SETTINGS,
+    epilog=examples(
+        'coral-pull expert "put the bowl on the plate" --backbone $BACKBONE',
+        "coral-pull sync --backbone $BACKBONE --budget 2GB",
+        "coral-pull ls",
+        "coral-pull verify --repair",
+    ),
+)
 
 
-@cli.command("expert", help="Route an instruction (or id, sha256) to an expert and fetch it; its path alone on the last line.",
-             short_help="Route an instruction (or id, sha256) to an expert and fetch it.", epilog=examples(
-    'coral-pull expert "put the bowl on the plate" --backbone $BACKBONE',
-    'EXPERT=$(coral-pull expert "put the bowl on the plate" --backbone $BACKBONE | tail -n1)',
-    "coral-pull expert 12 --pin",
-    "coral-pull expert 3f9a0c...e1 --offline",
-    'coral-pull expert "put the bowl on the plate" --backbone $BACKBONE --channel stable',
-))
+@cli.command(
+    "expert",
+    help="Route an instruction (or id, sha256) to an expert and fetch it; its path alone on the last line.",
+    short_help="Route an instruction (or id, sha256) to an expert and fetch it.",
+    epilog=examples(
+        'coral-pull expert "put the bowl on the plate" --backbone $BACKBONE',
+        'EXPERT=$(coral-pull expert "put the bowl on the plate" --backbone $BACKBONE | tail -n1)',
+        "coral-pull expert 12 --pin",
+        "coral-pull expert 3f9a0c...e1 --offline",
+        'coral-pull expert "put the bowl on the plate" --backbone $BACKBONE --channel stable',
+    ),
+)
 @click.argument("query")
 @click.option("--backbone", help="backbone hash the robot runs (needed for instructions)")
-@click.option("--channel", metavar="NAME", help="the expert this channel points at for the task, instead of the best one")
+@click.option(
+    "--channel", metavar="NAME", help="the expert this channel points at for the task, instead of the best one"
+)
 @click.option("--pin", is_flag=True, help="never evict this expert")
 @click.option("--threshold", type=float, help="router cosine threshold (CORAL_ROUTER_THRESHOLD)")
 @click.option("--margin", type=float, help="router best-vs-runner-up margin (CORAL_ROUTER_MARGIN)")
 @click.option("--limit-rate", type=SizeType(), help="download at most this many bytes per second, e.g. 2MB")
 @common_options
-def expert_command(common: Common, query: str, backbone: str | None, channel: str | None, pin: bool,
-                   threshold: float | None, margin: float | None, limit_rate: int | None) -> int:
+def expert_command(
+    common: Common,
+    query: str,
+    backbone: str | None,
+    channel: str | None,
+    pin: bool,
+    threshold: float | None,
+    margin: float | None,
+    limit_rate: int | None,
+) -> int:
     from manager.resolver import RegistryResolver
 
     cache = _cache(common)
@@ -215,8 +242,14 @@ def expert_command(common: Common, query: str, backbone: str | None, channel: st
     if margin is not None:
         opts["margin"] = margin
     resolver = RegistryResolver(
-        client, cache, backbone_hash=backbone, offline=client is None, router_options=opts, pin=pin,
-        progress=None if not common.quiet else False, rate_limit=limit_rate,
+        client,
+        cache,
+        backbone_hash=backbone,
+        offline=client is None,
+        router_options=opts,
+        pin=pin,
+        progress=None if not common.quiet else False,
+        rate_limit=limit_rate,
         mark_active=False,  # a CLI process exits at once: marking its pull active would mean nothing
         channel=channel,
     )
@@ -226,7 +259,11 @@ def expert_command(common: Common, query: str, backbone: str | None, channel: st
         if client is not None:
             client.close()
     if res.path is None:
-        runner = f"; runner-up {res.runner_up!r} {res.runner_up_score:.3f}" if res.runner_up and res.runner_up_score is not None else ""
+        runner = (
+            f"; runner-up {res.runner_up!r} {res.runner_up_score:.3f}"
+            if res.runner_up and res.runner_up_score is not None
+            else ""
+        )
         score = f" (best score {res.score:.3f}{runner})" if res.score is not None else ""
         _err(f"no expert for {query!r}{score}: {res.reason}")
         return EXIT_NO_MATCH
@@ -238,43 +275,82 @@ def expert_command(common: Common, query: str, backbone: str | None, channel: st
     else:
         print(f"matched: {res.method} {query.strip()} -> {res.instruction!r}")
     fetch = resolver.last_fetch
-    moved = "cache hit, 0 bytes downloaded" if fetch is None or fetch.cache_hit else (
-        f"downloaded {format_size(fetch.downloaded_bytes)}" + (f" (resumed at {format_size(fetch.resumed_from)})" if fetch.resumed_from else "")
+    moved = (
+        "cache hit, 0 bytes downloaded"
+        if fetch is None or fetch.cache_hit
+        else (
+            f"downloaded {format_size(fetch.downloaded_bytes)}"
+            + (f" (resumed at {format_size(fetch.resumed_from)})" if fetch.resumed_from else "")
+        )
     )
     pinned = ", pinned" if pin else ""
-    print(f"expert: id {res.expert_id} sha256 {res.sha256} ({moved}{pinned}; {1000 * res.timings.get('total', 0):.0f} ms)")
+    print(
+        f"expert: id {res.expert_id} sha256 {res.sha256} ({moved}{pinned}; {1000 * res.timings.get('total', 0):.0f} ms)"
+    )
     print(str(res.path))
     return EXIT_OK
 
 
-@cli.command("sync", help="Fill a budget with the best expert per task, or follow a release channel (--channel); "
-             "with CORAL_TRUSTED_KEYS, only experts a trusted key signed.", epilog=examples(
-    "coral-pull sync --backbone $BACKBONE --budget 2GB",
-    "coral-pull sync --backbone $BACKBONE --dry-run",
-    "coral-pull sync --backbone $BACKBONE --pin --limit-rate 5MB",
-    "coral-pull sync --backbone $BACKBONE --channel stable --watch",
-))
+@cli.command(
+    "sync",
+    help="Fill a budget with the best expert per task, or follow a release channel (--channel); "
+    "with CORAL_TRUSTED_KEYS, only experts a trusted key signed.",
+    epilog=examples(
+        "coral-pull sync --backbone $BACKBONE --budget 2GB",
+        "coral-pull sync --backbone $BACKBONE --dry-run",
+        "coral-pull sync --backbone $BACKBONE --pin --limit-rate 5MB",
+        "coral-pull sync --backbone $BACKBONE --channel stable --watch",
+    ),
+)
 @click.option("--backbone", required=True, help="backbone hash the robot runs")
-@click.option("--channel", metavar="NAME", help="the expert each task's channel NAME points at, instead of the best one "
-              "(with CORAL_TRUSTED_KEYS: only experts a trusted key signed)")
-@click.option("--watch", is_flag=True, help="with --channel: keep running and apply every move (long poll) within seconds")
+@click.option(
+    "--channel",
+    metavar="NAME",
+    help="the expert each task's channel NAME points at, instead of the best one "
+    "(with CORAL_TRUSTED_KEYS: only experts a trusted key signed)",
+)
+@click.option(
+    "--watch", is_flag=True, help="with --channel: keep running and apply every move (long poll) within seconds"
+)
 @click.option("--budget", "budget_size", metavar="SIZE", help="bytes to fill, e.g. 2GB (default: the cache budget)")
 @click.option("--pin", is_flag=True, help="pin what is synced")
 @click.option("--dry-run", is_flag=True, help="show the selection, fetch nothing")
 @click.option("--limit-rate", type=SizeType(), help="download at most this many bytes per second, e.g. 2MB")
 @common_options
-def sync_command(common: Common, backbone: str, channel: str | None, watch: bool, budget_size: str | None, pin: bool,
-                 dry_run: bool, limit_rate: int | None) -> int:
+def sync_command(
+    common: Common,
+    backbone: str,
+    channel: str | None,
+    watch: bool,
+    budget_size: str | None,
+    pin: bool,
+    dry_run: bool,
+    limit_rate: int | None,
+) -> int:
     from manager.selection import select_for_budget
 
     if channel is not None or watch:
-        return _sync_channel(common, backbone, channel, watch=watch, pin=pin, limit_rate=limit_rate,
-                             budget_given=budget_size is not None, dry_run=dry_run)
+        return _sync_channel(
+            common,
+            backbone,
+            channel,
+            watch=watch,
+            pin=pin,
+            limit_rate=limit_rate,
+            budget_given=budget_size is not None,
+            dry_run=dry_run,
+        )
     cache = _cache(common)
     budget = _sync_budget(cache, budget_size)
     client, experts, source = _sync_catalog(cache, _client(common), backbone)
     chosen = select_for_budget(experts, budget)
-    tasks = len({e["normalized_instruction"] if "normalized_instruction" in e else e["task_instruction"] for e in experts if not e.get("yanked")})
+    tasks = len(
+        {
+            e["normalized_instruction"] if "normalized_instruction" in e else e["task_instruction"]
+            for e in experts
+            if not e.get("yanked")
+        }
+    )
     total = sum(int(e["size_bytes"]) for e in chosen)
     print(f"sync: {len(chosen)} of {tasks} tasks fit {format_size(budget)} ({format_size(total)}; catalog: {source})")
     refused = _untrusted(chosen, client, cache, backbone)
@@ -293,8 +369,14 @@ def sync_command(common: Common, backbone: str, channel: str | None, watch: bool
             print(f"  {'cached' if cache.has(str(e['sha256'])) else 'would pull':10s} {tag}")
             continue
         try:
-            res = cache.fetch(e, client, pin=pin, progress=None if not common.quiet else False,
-                              rate_limit=limit_rate, registry=client.url if client is not None else "")
+            res = cache.fetch(
+                e,
+                client,
+                pin=pin,
+                progress=None if not common.quiet else False,
+                rate_limit=limit_rate,
+                registry=client.url if client is not None else "",
+            )
         except OfflineError:
             missing += 1
             print(f"  {'MISSING':10s} {tag}")
@@ -303,7 +385,9 @@ def sync_command(common: Common, backbone: str, channel: str | None, watch: bool
         print(f"  {'cached' if res.cache_hit else 'pulled':10s} {tag}")
     if client is not None:
         client.close()
-    print(f"downloaded {format_size(moved)}; cache holds {format_size(cache.usage().used_bytes)} of {format_size(cache.budget)}")
+    print(
+        f"downloaded {format_size(moved)}; cache holds {format_size(cache.usage().used_bytes)} of {format_size(cache.budget)}"
+    )
     for exc in refused.values():
         _err(f"[{exc.code}] {exc.message}")
     if refused:
@@ -319,7 +403,8 @@ def _sync_budget(cache: Any, budget_size: str | None) -> int:
     if budget > cache.budget:
         raise ConfigError(
             f"--budget {format_size(budget)} is larger than the cache budget {format_size(cache.budget)}",
-            field="--budget", fix="Raise CORAL_CACHE_BUDGET (or --cache-budget), or sync a smaller --budget.",
+            field="--budget",
+            fix="Raise CORAL_CACHE_BUDGET (or --cache-budget), or sync a smaller --budget.",
         )
     return budget
 
@@ -382,33 +467,58 @@ def _untrusted(chosen: Sequence[Mapping[str, Any]], client: Any, cache: Any, bac
     return refused
 
 
-def _sync_channel(common: Common, backbone: str, channel: str | None, *, watch: bool, pin: bool, limit_rate: int | None,
-                  budget_given: bool, dry_run: bool) -> int:
+def _sync_channel(
+    common: Common,
+    backbone: str,
+    channel: str | None,
+    *,
+    watch: bool,
+    pin: bool,
+    limit_rate: int | None,
+    budget_given: bool,
+    dry_run: bool,
+) -> int:
     """``sync --channel NAME [--watch]`` (manager.channels.run_sync)."""
     if channel is None:
         raise click.UsageError("--watch follows a channel: pass --channel NAME too")
     if budget_given or dry_run:
-        raise click.UsageError("--budget and --dry-run choose experts by rank; a channel names them: drop them with --channel")
+        raise click.UsageError(
+            "--budget and --dry-run choose experts by rank; a channel names them: drop them with --channel"
+        )
     from manager.channels import ChannelClient, run_sync
     from manager.signing import CHANNEL_RE
 
     if not CHANNEL_RE.match(channel):
-        raise click.BadParameter(f"{channel!r} is not a channel name (lowercase letters, digits, '.', '_', '-')",
-                                 param_hint="--channel")
+        raise click.BadParameter(
+            f"{channel!r} is not a channel name (lowercase letters, digits, '.', '_', '-')", param_hint="--channel"
+        )
     cache = _cache(common)
     client = None if _settings_offline(common) else ChannelClient(common.registry, common.token)
     try:
-        return run_sync(client, cache, backbone.lower(), channel, watch=watch, pin=pin,
-                        progress=None if not common.quiet else False, rate_limit=limit_rate, err=_err)
+        return run_sync(
+            client,
+            cache,
+            backbone.lower(),
+            channel,
+            watch=watch,
+            pin=pin,
+            progress=None if not common.quiet else False,
+            rate_limit=limit_rate,
+            err=_err,
+        )
     finally:
         if client is not None:
             client.close()
 
 
-@cli.command("ls", help="List the cached experts.", epilog=examples(
-    "coral-pull ls",
-    "coral-pull ls --backbone $BACKBONE --json",
-))
+@cli.command(
+    "ls",
+    help="List the cached experts.",
+    epilog=examples(
+        "coral-pull ls",
+        "coral-pull ls --backbone $BACKBONE --json",
+    ),
+)
 @click.option("--backbone", help="only experts of this backbone")
 @click.option("--json", "as_json", is_flag=True, help="print the cache entries as JSON")
 @common_options
@@ -423,19 +533,29 @@ def ls_command(common: Common, backbone: str | None, as_json: bool) -> int:
     print(f"{'SHA256':14s} {'IDS':8s} {'SIZE':>9s}  {'LAST USED':10s} {'FLAGS':6s} TASK")
     for b in entries:
         ids = ",".join(str(e["id"]) for e in b.experts) or "-"
-        task = str(b.experts[0].get("task_instruction", "")) if b.experts else "(unknown: run coral-pull verify --repair)"
+        task = (
+            str(b.experts[0].get("task_instruction", "")) if b.experts else "(unknown: run coral-pull verify --repair)"
+        )
         flags = ("P" if b.pinned else "") + ("A" if b.active else "")
-        print(f"{b.sha256[:12]}… {ids:8s} {format_size(b.size):>9s}  {_ago(b.last_used):10s} {flags or '-':6s} {_short(task, 70)}")
+        print(
+            f"{b.sha256[:12]}… {ids:8s} {format_size(b.size):>9s}  {_ago(b.last_used):10s} {flags or '-':6s} {_short(task, 70)}"
+        )
     u = cache.usage()
-    print(f"{u.blob_count} blob(s), {format_size(u.used_bytes)} of {format_size(u.budget_bytes)} "
-          f"({format_size(u.pinned_bytes)} pinned, {format_size(u.active_bytes)} in use); cache {cache.root}")
+    print(
+        f"{u.blob_count} blob(s), {format_size(u.used_bytes)} of {format_size(u.budget_bytes)} "
+        f"({format_size(u.pinned_bytes)} pinned, {format_size(u.active_bytes)} in use); cache {cache.root}"
+    )
     return EXIT_OK
 
 
-@cli.command("rm", help="Remove cached experts by id or sha256.", epilog=examples(
-    "coral-pull rm 12",
-    "coral-pull rm 12 3f9a0c1e --force",
-))
+@cli.command(
+    "rm",
+    help="Remove cached experts by id or sha256.",
+    epilog=examples(
+        "coral-pull rm 12",
+        "coral-pull rm 12 3f9a0c1e --force",
+    ),
+)
 @click.argument("refs", nargs=-1, required=True, metavar="ID|SHA...")
 @click.option("--force", is_flag=True, help="even if a running process uses it")
 @common_options
@@ -448,10 +568,14 @@ def rm_command(common: Common, refs: tuple[str, ...], force: bool) -> int:
     return EXIT_OK
 
 
-@cli.command("prune", help="Evict least recently used experts down to the budget; drop leftovers.", epilog=examples(
-    "coral-pull prune",
-    "coral-pull prune --budget 1GB",
-))
+@cli.command(
+    "prune",
+    help="Evict least recently used experts down to the budget; drop leftovers.",
+    epilog=examples(
+        "coral-pull prune",
+        "coral-pull prune --budget 1GB",
+    ),
+)
 @click.option("--budget", metavar="SIZE", help="prune down to this size instead of the cache budget")
 @common_options
 def prune_command(common: Common, budget: str | None) -> int:
@@ -465,10 +589,14 @@ def prune_command(common: Common, budget: str | None) -> int:
     return EXIT_OK
 
 
-@cli.command("verify", help="Hash every cached blob.", epilog=examples(
-    "coral-pull verify",
-    "coral-pull verify --repair",
-))
+@cli.command(
+    "verify",
+    help="Hash every cached blob.",
+    epilog=examples(
+        "coral-pull verify",
+        "coral-pull verify --repair",
+    ),
+)
 @click.option("--repair", is_flag=True, help="delete bad blobs, fetch them again when online")
 @common_options
 def verify_command(common: Common, repair: bool) -> int:
@@ -497,8 +625,10 @@ def verify_command(common: Common, repair: bool) -> int:
                     _err(f"could not refetch {sha[:12]}…: {exc.message}")
             client.close()
     bad = len(report.corrupt) + len(report.missing)
-    print(f"verified {len(report.ok)} blob(s): {len(report.corrupt)} corrupt, {len(report.missing)} missing"
-          + (f", {len(report.repaired)} removed, {refetched} fetched again" if repair else ""))
+    print(
+        f"verified {len(report.ok)} blob(s): {len(report.corrupt)} corrupt, {len(report.missing)} missing"
+        + (f", {len(report.repaired)} removed, {refetched} fetched again" if repair else "")
+    )
     if bad and not repair:
         _err("run `coral-pull verify --repair` to delete them (the next pull fetches them again)")
         return EXIT_CACHE
@@ -509,13 +639,17 @@ def _pin(common: Common, ref: str, *, pinned: bool) -> int:
     cache = _cache(common)
     sha = cache.resolve_ref(ref)
     if not cache.has(sha):
-        raise NotFoundError(f"{ref} is known but its file is not cached", fix="Pull it first: coral-pull expert ID --pin.")
+        raise NotFoundError(
+            f"{ref} is known but its file is not cached", fix="Pull it first: coral-pull expert ID --pin."
+        )
     (cache.pin if pinned else cache.unpin)(sha)
     print(f"{'pinned' if pinned else 'unpinned'} {sha}")
     return EXIT_OK
 
 
-@cli.command("pin", help="Pin a cached expert (never evicted).", epilog=examples("coral-pull pin 12", "coral-pull pin 3f9a0c1e"))
+@cli.command(
+    "pin", help="Pin a cached expert (never evicted).", epilog=examples("coral-pull pin 12", "coral-pull pin 3f9a0c1e")
+)
 @click.argument("ref", metavar="ID|SHA")
 @common_options
 def pin_command(common: Common, ref: str) -> int:
@@ -539,8 +673,13 @@ def _usage_error(exc: click.ClickException) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     try:
-        return run_cli(cli, argv, prog="coral-pull", report=_usage_error, interrupted=lambda: _err(
-            "interrupted; an unfinished download is kept and resumes on the next pull"))
+        return run_cli(
+            cli,
+            argv,
+            prog="coral-pull",
+            report=_usage_error,
+            interrupted=lambda: _err("interrupted; an unfinished download is kept and resumes on the next pull"),
+        )
     except CoralError as exc:
         _err(f"[{exc.code}] {exc}")
         return _exit_code(exc)

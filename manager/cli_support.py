@@ -76,9 +76,14 @@ def multi_value_option(*decls: str, **attrs: Any) -> Callable[[F], F]:
     return click.option(*decls, cls=MultiValueOption, multiple=True, **attrs)
 
 
-def run_cli(command: click.Command, argv: Sequence[str] | None, *, prog: str,
-            report: Callable[[click.ClickException], None] | None = None,
-            interrupted: Callable[[], None] | None = None) -> int:
+def run_cli(
+    command: click.Command,
+    argv: Sequence[str] | None,
+    *,
+    prog: str,
+    report: Callable[[click.ClickException], None] | None = None,
+    interrupted: Callable[[], None] | None = None,
+) -> int:
     """Run ``command`` on ``argv`` (None: ``sys.argv[1:]``) and return its exit status; see the module docstring.
 
     ``report`` writes a usage error instead of click's own message; ``interrupted`` runs on Ctrl-C.
@@ -117,5 +122,14 @@ def iter_commands(group: click.Group, ctx: click.Context | None = None) -> Itera
             yield [name], cmd
 
 
-__all__ = ["CONTEXT_SETTINGS", "Command", "Group", "MultiValueOption", "examples", "iter_commands", "multi_value_option",
-           "run_cli", "spread_values"]
+__all__ = [
+    "CONTEXT_SETTINGS",
+    "Command",
+    "Group",
+    "MultiValueOption",
+    "examples",
+    "iter_commands",
+    "multi_value_option",
+    "run_cli",
+    "spread_values",
+]

@@ -42,11 +42,26 @@ _SIZE_RE = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*([kmgtp]?i?b?)?\s*$", re.IGNORECAS
 _UNITS = {
     "": 1,
     "b": 1,
-    "k": 10**3, "kb": 10**3, "kib": 2**10, "ki": 2**10,
-    "m": 10**6, "mb": 10**6, "mib": 2**20, "mi": 2**20,
-    "g": 10**9, "gb": 10**9, "gib": 2**30, "gi": 2**30,
-    "t": 10**12, "tb": 10**12, "tib": 2**40, "ti": 2**40,
-    "p": 10**15, "pb": 10**15, "pib": 2**50, "pi": 2**50,
+    "k": 10**3,
+    "kb": 10**3,
+    "kib": 2**10,
+    "ki": 2**10,
+    "m": 10**6,
+    "mb": 10**6,
+    "mib": 2**20,
+    "mi": 2**20,
+    "g": 10**9,
+    "gb": 10**9,
+    "gib": 2**30,
+    "gi": 2**30,
+    "t": 10**12,
+    "tb": 10**12,
+    "tib": 2**40,
+    "ti": 2**40,
+    "p": 10**15,
+    "pb": 10**15,
+    "pib": 2**50,
+    "pi": 2**50,
 }
 
 
@@ -105,7 +120,9 @@ def _int(name: str, default: int) -> int:
     try:
         return int(raw)
     except ValueError:
-        raise ConfigError(f"{name}={raw!r} is not an integer", field=name, fix=f"Set {name} to a whole number.") from None
+        raise ConfigError(
+            f"{name}={raw!r} is not an integer", field=name, fix=f"Set {name} to a whole number."
+        ) from None
 
 
 def _paths(name: str) -> tuple[Path, ...]:
@@ -114,8 +131,11 @@ def _paths(name: str) -> tuple[Path, ...]:
     paths = tuple(Path(p.strip()).expanduser() for p in raw.split(",") if p.strip())
     for path in paths:
         if not path.is_file():
-            raise ConfigError(f"{name} names {path}, which is not a file", field=name,
-                              fix=f"Set {name} to existing .pub files (`coral key export TEAM.key`), comma-separated.")
+            raise ConfigError(
+                f"{name} names {path}, which is not a file",
+                field=name,
+                fix=f"Set {name} to existing .pub files (`coral key export TEAM.key`), comma-separated.",
+            )
     return paths
 
 
@@ -152,7 +172,9 @@ def load() -> ManagerSettings:
         if isinstance(loaded, dict):
             file_cfg = {k: str(v) for k, v in loaded.items()}
     return ManagerSettings(
-        registry_url=(os.environ.get("CORAL_REGISTRY_URL") or file_cfg.get("registry_url") or "http://127.0.0.1:8000").rstrip("/"),
+        registry_url=(
+            os.environ.get("CORAL_REGISTRY_URL") or file_cfg.get("registry_url") or "http://127.0.0.1:8000"
+        ).rstrip("/"),
         token=os.environ.get("CORAL_TOKEN") or file_cfg.get("token") or None,
         cache_dir=Path(os.environ.get("CORAL_CACHE_DIR") or Path.home() / ".cache" / "coral").expanduser(),
         cache_budget=parse_size(os.environ.get("CORAL_CACHE_BUDGET") or "4GB", name="CORAL_CACHE_BUDGET"),

@@ -169,7 +169,9 @@ class FileTooLargeError(FormatError):
 class ExpertValidationError(CoralError, ValueError):
     code = "expert_incompatible"
     http_status = 422
-    default_fix = "Use an expert trained on this backbone (check `coral backbone-hash` against the expert's backbone_hash)."
+    default_fix = (
+        "Use an expert trained on this backbone (check `coral backbone-hash` against the expert's backbone_hash)."
+    )
 
 
 class BackboneMismatchError(ExpertValidationError):
@@ -227,7 +229,9 @@ class RegistryStorageFullError(RegistryUnavailableError):
 class AuthenticationError(RegistryError, PermissionError):
     code = "unauthorized"
     http_status = 401
-    default_fix = "Pass a token with `Authorization: Bearer <token>` (CORAL_TOKEN); create one with `coral token create`."
+    default_fix = (
+        "Pass a token with `Authorization: Bearer <token>` (CORAL_TOKEN); create one with `coral token create`."
+    )
 
 
 class PermissionDeniedError(RegistryError, PermissionError):
@@ -288,14 +292,18 @@ class OfflineError(CacheError, ConnectionError):
 class PolicyServerError(CoralError, ConnectionError):
     code = "policy_server_error"
     http_status = 502
-    default_fix = "Check that the policy server runs at that ws:// address (`coral-eval serve-policy`) and answers in time."
+    default_fix = (
+        "Check that the policy server runs at that ws:// address (`coral-eval serve-policy`) and answers in time."
+    )
 
 
 # --------------------------------------------------------------------------- evaluation cluster
 class ClusterError(CoralError, RuntimeError):
     code = "cluster_error"
     http_status = 502
-    default_fix = "Check the cluster (`ray status` on a node) and the address given to --ray; a rerun gives the same result."
+    default_fix = (
+        "Check the cluster (`ray status` on a node) and the address given to --ray; a rerun gives the same result."
+    )
 
 
 # --------------------------------------------------------------------------- config

@@ -30,13 +30,22 @@ from manager.safetensors_file import DTYPE_NAMES, RawTensor, parse_header, seria
 __all__ = ["Expert", "read_expert_file", "save_expert", "torch_dtype_name"]
 
 _TORCH_TO_ST = {
-    torch.float64: "F64", torch.float32: "F32", torch.float16: "F16", torch.bfloat16: "BF16",
-    torch.float8_e4m3fn: "F8_E4M3", torch.float8_e5m2: "F8_E5M2",
+    torch.float64: "F64",
+    torch.float32: "F32",
+    torch.float16: "F16",
+    torch.bfloat16: "BF16",
+    torch.float8_e4m3fn: "F8_E4M3",
+    torch.float8_e5m2: "F8_E5M2",
 }
 
 
 _INT_TO_ST = {
-    torch.int64: "I64", torch.int32: "I32", torch.int16: "I16", torch.int8: "I8", torch.uint8: "U8", torch.bool: "BOOL",
+    torch.int64: "I64",
+    torch.int32: "I32",
+    torch.int16: "I16",
+    torch.int8: "I8",
+    torch.uint8: "U8",
+    torch.bool: "BOOL",
 }
 
 
@@ -106,15 +115,22 @@ def _resolve_metadata(
 ) -> ExpertMetadata:
     """Fill rank/targets/dtype/modules_to_save from the tensors; refuse what contradicts them."""
     if not lora:
-        raise TensorSpecError("an expert needs at least one LoRA pair", field="lora",
-                              fix="Give each target module its (A [r, in], B [out, r]) pair.")
+        raise TensorSpecError(
+            "an expert needs at least one LoRA pair",
+            field="lora",
+            fix="Give each target module its (A [r, in], B [out, r]) pair.",
+        )
     ranks = {a.shape[0] for a, _ in lora.values()}
     for module, (a, b) in lora.items():
         if a.dim() != 2 or b.dim() != 2:
-            raise TensorSpecError(f"module {module!r}: A {list(a.shape)} and B {list(b.shape)} must both be 2-D", field=module)
+            raise TensorSpecError(
+                f"module {module!r}: A {list(a.shape)} and B {list(b.shape)} must both be 2-D", field=module
+            )
         if a.shape[0] != b.shape[1] or a.shape[0] == 0:
-            raise RankMismatchError(f"module {module!r}: A {list(a.shape)} has rank {a.shape[0]} but B {list(b.shape)} has {b.shape[1]}",
-                                    field=module)
+            raise RankMismatchError(
+                f"module {module!r}: A {list(a.shape)} has rank {a.shape[0]} but B {list(b.shape)} has {b.shape[1]}",
+                field=module,
+            )
     if len(ranks) > 1:
         raise RankMismatchError(f"the expert mixes ranks {sorted(ranks)}", field="rank")
     rank = ranks.pop()
@@ -122,20 +138,27 @@ def _resolve_metadata(
         raise RankMismatchError(f"metadata says rank {meta.rank} but the LoRA tensors have rank {rank}", field="rank")
     dtypes = {t.dtype for pair in lora.values() for t in pair}
     if len(dtypes) > 1:
-        raise TensorSpecError(f"LoRA tensors mix dtypes {sorted(map(str, dtypes))}", field="dtype",
-                              fix="Cast all A and B tensors to one dtype.")
+        raise TensorSpecError(
+            f"LoRA tensors mix dtypes {sorted(map(str, dtypes))}",
+            field="dtype",
+            fix="Cast all A and B tensors to one dtype.",
+        )
     dtype = torch_dtype_name(dtypes.pop())
     if meta.dtype is not None and meta.dtype != dtype:
         raise MetadataError(f"metadata says dtype {meta.dtype!r} but the LoRA tensors are {dtype}", field="dtype")
     saved = tuple(sorted(full))
     if meta.modules_to_save and tuple(sorted(meta.modules_to_save)) != saved:
-        raise MetadataError(f"metadata lists modules_to_save {list(meta.modules_to_save)} but the expert holds {list(saved)}",
-                            field="modules_to_save")
+        raise MetadataError(
+            f"metadata lists modules_to_save {list(meta.modules_to_save)} but the expert holds {list(saved)}",
+            field="modules_to_save",
+        )
     targets = meta.target_modules if meta.target_modules is not None else leaf_targets(lora)
     return replace(meta, rank=rank, dtype=dtype, modules_to_save=saved, target_modules=tuple(targets))
 
 
-def read_expert_file(path: str | os.PathLike[str], *, sha256: str | None = None, compute_sha256: bool = False) -> Expert:
+def read_expert_file(
+    path: str | os.PathLike[str], *, sha256: str | None = None, compute_sha256: bool = False
+) -> Expert:
     """Read an expert file in the CORAL format (validated first) into an :class:`Expert`.
 
     ``sha256`` records a digest the caller already verified (the cache does, at download);

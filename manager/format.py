@@ -75,9 +75,25 @@ from manager.safetensors_file import (
 )
 
 __all__ = [
-    "DEFAULT_MAX_HEADER_BYTES", "FORMAT_NAME", "LORA_A_SUFFIX", "LORA_B_SUFFIX", "MAX_INSTRUCTION_CHARS", "SCALING_RULES",
-    "ExpertMetadata", "ExpertSpec", "LoraPair", "RawTensor", "SafetensorsHeader", "TensorInfo", "check_finite",
-    "inspect_expert", "leaf_targets", "parse_header", "serialize", "target_matches", "validate_expert_file",
+    "DEFAULT_MAX_HEADER_BYTES",
+    "FORMAT_NAME",
+    "LORA_A_SUFFIX",
+    "LORA_B_SUFFIX",
+    "MAX_INSTRUCTION_CHARS",
+    "SCALING_RULES",
+    "ExpertMetadata",
+    "ExpertSpec",
+    "LoraPair",
+    "RawTensor",
+    "SafetensorsHeader",
+    "TensorInfo",
+    "check_finite",
+    "inspect_expert",
+    "leaf_targets",
+    "parse_header",
+    "serialize",
+    "target_matches",
+    "validate_expert_file",
     "write_expert_file",
 ]
 
@@ -168,7 +184,9 @@ class ExpertMetadata:
             raise MetadataError(f"{source}: {bad} is malformed ({exc})", field=bad) from None
         return cls(**kw)
 
-    def merged_with(self, other: ExpertMetadata, *, names: tuple[str, str] = ("file header", "metadata")) -> ExpertMetadata:
+    def merged_with(
+        self, other: ExpertMetadata, *, names: tuple[str, str] = ("file header", "metadata")
+    ) -> ExpertMetadata:
         """Combine two sources; a field both give must agree."""
         kw: dict[str, Any] = {}
         for f in ("task_instruction", "backbone_hash", "rank", "alpha", "target_modules", "dtype", "name"):
@@ -343,7 +361,9 @@ def inspect_expert(
     return ExpertSpec(metadata=meta, lora=pairs, full=full, header=header)
 
 
-def _header_and_declared(header: SafetensorsHeader, declared: ExpertMetadata | Mapping[str, Any] | None) -> ExpertMetadata:
+def _header_and_declared(
+    header: SafetensorsHeader, declared: ExpertMetadata | Mapping[str, Any] | None
+) -> ExpertMetadata:
     """The file header's metadata, merged with what was declared beside the file (they must agree)."""
     file_meta = ExpertMetadata.from_mapping(header.metadata, source="file header")
     if header.metadata.get("format") not in (None, "", FORMAT_NAME, "pt"):
@@ -400,7 +420,9 @@ def _pair_up(a_tensors: Mapping[str, TensorInfo], b_tensors: Mapping[str, Tensor
             )
         for info in (a, b):
             if DTYPES[info.dtype][2] != "float":
-                raise TensorSpecError(f"tensor {info.name!r}: LoRA weights must be floats, not {info.dtype}", field=info.name)
+                raise TensorSpecError(
+                    f"tensor {info.name!r}: LoRA weights must be floats, not {info.dtype}", field=info.name
+                )
         pairs[module] = LoraPair(module=module, a=a, b=b)
     return pairs
 
@@ -422,7 +444,9 @@ def _one_lora_dtype(pairs: Mapping[str, LoraPair], meta: ExpertMetadata) -> str:
     """The metadata name of the one dtype all LoRA factors share."""
     dtypes = list(dict.fromkeys(info.dtype for pair in pairs.values() for info in (pair.a, pair.b)))
     if len(dtypes) > 1:
-        raise TensorSpecError(f"LoRA tensors mix dtypes {sorted(dtypes)}", field="dtype", fix="Save all LoRA weights in one dtype.")
+        raise TensorSpecError(
+            f"LoRA tensors mix dtypes {sorted(dtypes)}", field="dtype", fix="Save all LoRA weights in one dtype."
+        )
     file_dtype = DTYPE_NAMES[dtypes[0]]
     if meta.dtype is not None and meta.dtype != file_dtype:
         raise MetadataError(f"metadata says dtype {meta.dtype!r} but the LoRA tensors are {file_dtype}", field="dtype")
@@ -445,7 +469,9 @@ def _resolve_targets(pairs: Mapping[str, LoraPair], meta: ExpertMetadata) -> tup
     return meta.target_modules
 
 
-def _saved_modules(others: Mapping[str, TensorInfo], modules_to_save: tuple[str, ...]) -> dict[str, dict[str, TensorInfo]]:
+def _saved_modules(
+    others: Mapping[str, TensorInfo], modules_to_save: tuple[str, ...]
+) -> dict[str, dict[str, TensorInfo]]:
     """Every non-LoRA tensor, by the modules_to_save entry that owns it (the longest prefix); each entry must own one."""
     full: dict[str, dict[str, TensorInfo]] = {}
     saved = sorted(modules_to_save, key=len, reverse=True)
@@ -460,7 +486,9 @@ def _saved_modules(others: Mapping[str, TensorInfo], modules_to_save: tuple[str,
         full.setdefault(owner, {})[name[len(owner) + 1 :]] = info
     for module in modules_to_save:
         if module not in full:
-            raise MetadataError(f"modules_to_save names {module!r} but the file holds none of its parameters", field="modules_to_save")
+            raise MetadataError(
+                f"modules_to_save names {module!r} but the file holds none of its parameters", field="modules_to_save"
+            )
     return full
 
 
@@ -480,7 +508,6 @@ def validate_expert_file(
     spec = inspect_expert(header, declared, require=require)
     check_finite(path, header)
     return spec
-
 
 
 def write_expert_file(

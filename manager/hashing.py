@@ -64,17 +64,33 @@ _MAX_MODEL_HEADER = 256 * 1024 * 1024
 
 #: safetensors dtype -> (torch dtype name, itemsize)
 _ST_DTYPES: dict[str, tuple[str, int]] = {
-    "F64": ("float64", 8), "F32": ("float32", 4), "F16": ("float16", 2), "BF16": ("bfloat16", 2),
-    "F8_E4M3": ("float8_e4m3fn", 1), "F8_E5M2": ("float8_e5m2", 1),
-    "I64": ("int64", 8), "I32": ("int32", 4), "I16": ("int16", 2), "I8": ("int8", 1),
-    "U64": ("uint64", 8), "U32": ("uint32", 4), "U16": ("uint16", 2), "U8": ("uint8", 1),
-    "BOOL": ("bool", 1), "C64": ("complex64", 8),
+    "F64": ("float64", 8),
+    "F32": ("float32", 4),
+    "F16": ("float16", 2),
+    "BF16": ("bfloat16", 2),
+    "F8_E4M3": ("float8_e4m3fn", 1),
+    "F8_E5M2": ("float8_e5m2", 1),
+    "I64": ("int64", 8),
+    "I32": ("int32", 4),
+    "I16": ("int16", 2),
+    "I8": ("int8", 1),
+    "U64": ("uint64", 8),
+    "U32": ("uint32", 4),
+    "U16": ("uint16", 2),
+    "U8": ("uint8", 1),
+    "BOOL": ("bool", 1),
+    "C64": ("complex64", 8),
 }
 
 # Tensors PEFT adds beside the base weights (matched as a path component).
 _ADAPTER_PARTS = (
-    LORA_A_SUFFIX[1:], LORA_B_SUFFIX[1:], "lora_embedding_A", "lora_embedding_B", "lora_magnitude_vector",
-    "modules_to_save", "lora_dropout",
+    LORA_A_SUFFIX[1:],
+    LORA_B_SUFFIX[1:],
+    "lora_embedding_A",
+    "lora_embedding_B",
+    "lora_magnitude_vector",
+    "modules_to_save",
+    "lora_dropout",
 )
 
 
@@ -86,7 +102,7 @@ def canonical_name(name: str) -> str | None:
     """The name a tensor is hashed under, or ``None`` if it is not hashed (see the module docstring)."""
     for prefix in ("_orig_mod.", "base_model.model."):
         if name.startswith(prefix):
-            name = name[len(prefix):]
+            name = name[len(prefix) :]
     parts = name.split(".")
     if any(p in _ADAPTER_PARTS for p in parts) or parts[-1] in _DERIVED_BUFFERS:
         return None
@@ -100,7 +116,7 @@ def _canonical_map(names: list[str]) -> dict[str, str]:
     out: dict[str, str] = {}
     seen: dict[str, str] = {}
     for original in names:
-        name = original[len("module."):] if ddp else original
+        name = original[len("module.") :] if ddp else original
         canon = canonical_name(name)
         if canon is None:
             continue
@@ -142,7 +158,7 @@ def _tensor_chunks(t: torch.Tensor) -> Iterator[memoryview]:
     flat = t.reshape(-1).view(torch.uint8) if t.dtype != torch.bool else t.reshape(-1).to(torch.uint8)
     step = _CHUNK
     for start in range(0, flat.numel(), step):
-        yield memoryview(flat[start:start + step].numpy().data)
+        yield memoryview(flat[start : start + step].numpy().data)
 
 
 def _hash_state_dict(state: Mapping[str, Any]) -> str:
@@ -162,7 +178,8 @@ def _hash_state_dict(state: Mapping[str, Any]) -> str:
         if t.device.type == "meta":
             raise ExpertValidationError(
                 f"tensor {n!r} is on the meta device and has no values to hash",
-                field=n, fix="Load the weights first (not with device_map='meta' / init_empty_weights).",
+                field=n,
+                fix="Load the weights first (not with device_map='meta' / init_empty_weights).",
             )
     mapping = _canonical_map(sorted(keep))
     order = sorted(mapping, key=lambda n: mapping[n])
@@ -185,7 +202,9 @@ def _read_header(path: Path) -> tuple[int, dict[str, Any]]:
             raise NotSafetensorsError(f"{path} is {size} bytes, too short to be safetensors", field=str(path))
         (n,) = struct.unpack("<Q", prefix)
         if n == 0 or n > _MAX_MODEL_HEADER or 8 + n > size:
-            raise NotSafetensorsError(f"{path}: header length {n} does not fit the file ({size} bytes)", field=str(path))
+            raise NotSafetensorsError(
+                f"{path}: header length {n} does not fit the file ({size} bytes)", field=str(path)
+            )
         try:
             header = json.loads(fh.read(n).decode("utf-8"))
         except (UnicodeDecodeError, ValueError):
@@ -203,7 +222,9 @@ def _read_header(path: Path) -> tuple[int, dict[str, Any]]:
         for d in spec["shape"]:
             numel *= int(d)
         if end - start != numel * itemsize or end > data_len or start < 0:
-            raise TruncatedFileError(f"{path}: tensor {name!r} has offsets {spec['data_offsets']} that do not fit", field=name)
+            raise TruncatedFileError(
+                f"{path}: tensor {name!r} has offsets {spec['data_offsets']} that do not fit", field=name
+            )
     return 8 + n, header
 
 
@@ -226,7 +247,8 @@ def model_files(path: str | os.PathLike[str]) -> list[Path]:
         if p.suffix in (".bin", ".pt", ".pth", ".ckpt"):
             raise NotSafetensorsError(
                 f"{p} is a pickle checkpoint; CORAL never unpickles model files",
-                field=str(p), fix="Convert it once with safetensors (`save_file(model.state_dict(), 'model.safetensors')`).",
+                field=str(p),
+                fix="Convert it once with safetensors (`save_file(model.state_dict(), 'model.safetensors')`).",
             )
         if p.name.endswith(".index.json"):
             return _index_files(p)
@@ -237,15 +259,19 @@ def model_files(path: str | os.PathLike[str]) -> list[Path]:
     if len(indexes) == 1:
         return _index_files(indexes[0])
     if len(indexes) > 1:
-        raise NotSafetensorsError(f"{p} holds several indexes {[i.name for i in indexes]}", field=str(p),
-                                  fix="Point at the index file of the model to hash.")
+        raise NotSafetensorsError(
+            f"{p} holds several indexes {[i.name for i in indexes]}",
+            field=str(p),
+            fix="Point at the index file of the model to hash.",
+        )
     if (p / "model.safetensors").is_file():
         return [p / "model.safetensors"]
     files = sorted(f for f in p.glob("*.safetensors") if not f.name.startswith("adapter_model"))
     if not files:
         hint = " (it is a PEFT adapter, not a model)" if (p / "adapter_config.json").exists() else ""
-        raise NotSafetensorsError(f"{p} holds no model .safetensors file{hint}", field=str(p),
-                                  fix="Point at the base model's folder or file.")
+        raise NotSafetensorsError(
+            f"{p} holds no model .safetensors file{hint}", field=str(p), fix="Point at the base model's folder or file."
+        )
     return files
 
 
@@ -272,7 +298,12 @@ def _hash_files(files: list[Path]) -> str:
         for original in order:
             f, data_start, spec = entries[original]
             s, e = spec["data_offsets"]
-            yield mapping[original], _ST_DTYPES[spec["dtype"]][0], [int(d) for d in spec["shape"]], _file_chunks(f, data_start + s, e - s)
+            yield (
+                mapping[original],
+                _ST_DTYPES[spec["dtype"]][0],
+                [int(d) for d in spec["shape"]],
+                _file_chunks(f, data_start + s, e - s),
+            )
 
     return hash_records(records())
 

@@ -69,7 +69,9 @@ def find_checkpoints(root: str | os.PathLike[str]) -> dict[tuple[str, str], tupl
     return best
 
 
-def find_library(root: str | os.PathLike[str], *, task_index: str | os.PathLike[str] | None = None) -> list[LibraryTask]:
+def find_library(
+    root: str | os.PathLike[str], *, task_index: str | os.PathLike[str] | None = None
+) -> list[LibraryTask]:
     """The tasks of a library with the checkpoint to import for each (highest step wins).
 
     The instructions come from ``task_index`` when given, else from ``<root>/task_index.json``
@@ -80,8 +82,11 @@ def find_library(root: str | os.PathLike[str], *, task_index: str | os.PathLike[
     index = read_task_index(index_path) if task_index is not None or index_path.is_file() else None
     best = find_checkpoints(base)
     if not best:
-        raise MetadataError(f"{base} holds no <suite>/<task_slug>/lora-<name>-step<N>/ adapter folders", field="path",
-                            fix="Point at the training output root (the reference's --lora-dir, e.g. lora_adapters/coral_libero_r16).")
+        raise MetadataError(
+            f"{base} holds no <suite>/<task_slug>/lora-<name>-step<N>/ adapter folders",
+            field="path",
+            fix="Point at the training output root (the reference's --lora-dir, e.g. lora_adapters/coral_libero_r16).",
+        )
     if index is None:
         return _tasks_from_slugs(base, best)
     return _tasks_from_index(index, index_path, best)
@@ -92,10 +97,22 @@ def _tasks_from_slugs(base: Path, best: dict[tuple[str, str], tuple[int, Path]])
     for (s, t), (step, ckpt) in sorted(best.items()):
         text = instruction_from_slug(t)
         if not text:
-            raise MetadataError(f"{base}/{s}/{t}: the folder name gives no instruction", field="task_index",
-                                fix="Pass the task index (coral import --task-index FILE).")
-        tasks.append(LibraryTask(suite=s, slug=t, instruction=text, adapter_dir=ckpt, checkpoint=ckpt.name, step=step,
-                                 instruction_from="slug"))
+            raise MetadataError(
+                f"{base}/{s}/{t}: the folder name gives no instruction",
+                field="task_index",
+                fix="Pass the task index (coral import --task-index FILE).",
+            )
+        tasks.append(
+            LibraryTask(
+                suite=s,
+                slug=t,
+                instruction=text,
+                adapter_dir=ckpt,
+                checkpoint=ckpt.name,
+                step=step,
+                instruction_from="slug",
+            )
+        )
     cut = [f"{t.suite}/{t.slug}" for t in tasks if t.maybe_truncated]
     if cut:
         warnings.warn(
@@ -103,7 +120,8 @@ def _tasks_from_slugs(base: Path, best: dict[tuple[str, str], tuple[int, Path]])
             f"long, where the reference training script cuts slugs, so their instructions are probably cut short: "
             f"{', '.join(cut)}. Pass the task index (coral import --task-index FILE; the reference writes "
             f"datasets/coral_metas/task_index.json) to import the full instructions.",
-            UserWarning, stacklevel=3,  # find_library's caller
+            UserWarning,
+            stacklevel=3,  # find_library's caller
         )
     return tasks
 
@@ -113,12 +131,22 @@ def _tasks_from_index(
 ) -> list[LibraryTask]:
     unknown = sorted(f"{s}/{t}" for s, t in best if (s, t) not in index)
     if unknown:
-        raise MetadataError(f"{index_path} gives no instruction for {unknown}", field=TASK_INDEX,
-                            fix="Add an entry with the task's suite, slug (its folder name) and instruction, or pass "
-                                "the index the library was trained from with --task-index.")
+        raise MetadataError(
+            f"{index_path} gives no instruction for {unknown}",
+            field=TASK_INDEX,
+            fix="Add an entry with the task's suite, slug (its folder name) and instruction, or pass "
+            "the index the library was trained from with --task-index.",
+        )
     return [
-        LibraryTask(suite=s, slug=t, instruction=index[(s, t)][0], adapter_dir=ckpt, checkpoint=ckpt.name, step=step,
-                    instruction_from=index[(s, t)][1])
+        LibraryTask(
+            suite=s,
+            slug=t,
+            instruction=index[(s, t)][0],
+            adapter_dir=ckpt,
+            checkpoint=ckpt.name,
+            step=step,
+            instruction_from=index[(s, t)][1],
+        )
         for (s, t), (step, ckpt) in sorted(best.items())
     ]
 
@@ -139,8 +167,16 @@ def import_library(
     out = Path(out_dir)
     tags = tuple(tags)
     experts = [
-        (task, import_peft(task.adapter_dir, task_instruction=task.instruction, backbone_hash=backbone_hash,
-                           name=task.expert_name, tags=(task.suite, f"step{task.step}", *tags)))
+        (
+            task,
+            import_peft(
+                task.adapter_dir,
+                task_instruction=task.instruction,
+                backbone_hash=backbone_hash,
+                name=task.expert_name,
+                tags=(task.suite, f"step{task.step}", *tags),
+            ),
+        )
         for task in find_library(root, task_index=task_index)
     ]
     return [(task, save_expert(expert, out / task.suite / f"{task.slug}.safetensors")) for task, expert in experts]

@@ -39,8 +39,11 @@ _B = LORA_B_SUFFIX[1:]
 def _read_config(adapter_dir: Path) -> dict[str, Any]:
     cfg_path = adapter_dir / CONFIG_NAME
     if not cfg_path.is_file():
-        raise MetadataError(f"{adapter_dir} has no {CONFIG_NAME}: not a PEFT adapter folder", field=CONFIG_NAME,
-                            fix="Point at the folder PEFT's save_pretrained wrote (adapter_config.json + adapter_model.safetensors).")
+        raise MetadataError(
+            f"{adapter_dir} has no {CONFIG_NAME}: not a PEFT adapter folder",
+            field=CONFIG_NAME,
+            fix="Point at the folder PEFT's save_pretrained wrote (adapter_config.json + adapter_model.safetensors).",
+        )
     try:
         cfg = json.loads(cfg_path.read_text())
     except (OSError, ValueError) as exc:
@@ -54,20 +57,34 @@ def _check_config(cfg: Mapping[str, Any], where: Path) -> tuple[int, float, bool
     """(r, alpha, rslora) of a plain LoRA config; anything our format cannot express is refused."""
     peft_type = str(cfg.get("peft_type", "LORA")).upper()
     if peft_type != "LORA":
-        raise MetadataError(f"{where}: peft_type {peft_type!r} is not LORA", field="peft_type",
-                            fix="Only LoRA adapters can become CORAL experts.")
+        raise MetadataError(
+            f"{where}: peft_type {peft_type!r} is not LORA",
+            field="peft_type",
+            fix="Only LoRA adapters can become CORAL experts.",
+        )
     try:
         r = int(cfg["r"])
         alpha = float(cfg.get("lora_alpha", r))
     except (KeyError, TypeError, ValueError):
         raise MetadataError(f"{where}: 'r' and 'lora_alpha' must be numbers", field="r") from None
-    for key, default in (("use_dora", False), ("lora_bias", False), ("target_parameters", None), ("layer_replication", None)):
+    for key, default in (
+        ("use_dora", False),
+        ("lora_bias", False),
+        ("target_parameters", None),
+        ("layer_replication", None),
+    ):
         if cfg.get(key) not in (default, None, False, [], {}):
-            raise MetadataError(f"{where}: {key}={cfg[key]!r} is not supported by the CORAL format", field=key,
-                                fix="Train a plain LoRA adapter (no DoRA, no LoRA bias, no parameter targets).")
+            raise MetadataError(
+                f"{where}: {key}={cfg[key]!r} is not supported by the CORAL format",
+                field=key,
+                fix="Train a plain LoRA adapter (no DoRA, no LoRA bias, no parameter targets).",
+            )
     if cfg.get("bias", "none") not in ("none", None):
-        raise MetadataError(f"{where}: bias={cfg['bias']!r} trains base biases, which a CORAL expert cannot carry",
-                            field="bias", fix="Use bias='none', or list the modules in modules_to_save.")
+        raise MetadataError(
+            f"{where}: bias={cfg['bias']!r} trains base biases, which a CORAL expert cannot carry",
+            field="bias",
+            fix="Use bias='none', or list the modules in modules_to_save.",
+        )
     for key, base in (("rank_pattern", r), ("alpha_pattern", alpha)):
         pattern = cfg.get(key) or {}
         odd = {k: v for k, v in pattern.items() if float(v) != float(base)}
@@ -75,7 +92,8 @@ def _check_config(cfg: Mapping[str, Any], where: Path) -> tuple[int, float, bool
             raise MetadataError(
                 f"{where}: {key} gives some modules another {'rank' if key == 'rank_pattern' else 'alpha'} ({odd}); "
                 f"a CORAL expert has one rank and one alpha",
-                field=key, fix="Retrain with a uniform r and lora_alpha, or split the adapter into one expert per setting.",
+                field=key,
+                fix="Retrain with a uniform r and lora_alpha, or split the adapter into one expert per setting.",
             )
     return r, alpha, bool(cfg.get("use_rslora", False))
 
@@ -92,8 +110,8 @@ def _saved_owner(path: str, modules_to_save: Iterable[str]) -> tuple[str, str] |
         eparts = entry.split(".")
         n = len(eparts)
         for start in range(len(parts) - n):
-            if parts[start:start + n] == eparts:
-                rest = parts[start + n:]
+            if parts[start : start + n] == eparts:
+                rest = parts[start + n :]
                 if len(rest) >= 3 and rest[0] == "modules_to_save":
                     rest = rest[2:]
                 if best is None or start < best[0]:
@@ -161,7 +179,7 @@ def _sort_tensors(
     b_t: _Factors = {}
     full: dict[str, dict[str, torch.Tensor]] = {}
     for key, tensor in raw.items():
-        path = key[len(PEFT_PREFIX):] if key.startswith(PEFT_PREFIX) else key
+        path = key[len(PEFT_PREFIX) :] if key.startswith(PEFT_PREFIX) else key
         factor = _lora_factor(d, key, path)
         if factor is not None:
             module, which = factor
@@ -182,19 +200,23 @@ def _lora_factor(d: Path, key: str, path: str) -> tuple[str, str] | None:
     """(module path, "lora_A" or "lora_B") of a LoRA factor's key; None for any other tensor."""
     parts = path.split(".")
     if "lora_embedding_A" in parts or "lora_embedding_B" in parts:
-        raise UnsupportedLayerError(f"{d}: {key!r} adapts an embedding; CORAL merges Linear and Conv1D layers only",
-                                    field=key)
+        raise UnsupportedLayerError(
+            f"{d}: {key!r} adapts an embedding; CORAL merges Linear and Conv1D layers only", field=key
+        )
     factor = next((i for i, p in enumerate(parts) if p in (_A, _B)), None)
     if factor is None:
         return None
     # PEFT's lora.MultiheadAttention wraps its out_proj: "<mha>.base_layer.out_proj" is "<mha>.out_proj"
     module = ".".join(p for p in parts[:factor] if p != "base_layer")
-    tail = parts[factor + 1:]
+    tail = parts[factor + 1 :]
     if tail and tail[0] not in ("weight",):  # ...lora_A.<adapter>.weight (in-memory form)
         tail = tail[1:]
     if tail != ["weight"]:
-        raise TensorSpecError(f"{d}: unexpected LoRA tensor {key!r}", field=key,
-                              fix="Only lora_A.weight and lora_B.weight are expected (no lora bias).")
+        raise TensorSpecError(
+            f"{d}: unexpected LoRA tensor {key!r}",
+            field=key,
+            fix="Only lora_A.weight and lora_B.weight are expected (no lora bias).",
+        )
     return module, parts[factor]
 
 

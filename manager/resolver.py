@@ -124,8 +124,11 @@ class RegistryResolver:
             from manager.signing import CHANNEL_RE
 
             if not CHANNEL_RE.match(channel):
-                raise ConfigError(f"{channel!r} is not a channel name", field="channel",
-                                  fix="Channel names are lowercase letters, digits, '.', '_' or '-' (e.g. stable).")
+                raise ConfigError(
+                    f"{channel!r} is not a channel name",
+                    field="channel",
+                    fix="Channel names are lowercase letters, digits, '.', '_' or '-' (e.g. stable).",
+                )
 
     @property
     def registry_key(self) -> str:
@@ -141,8 +144,11 @@ class RegistryResolver:
     def catalog(self, *, refresh: bool = False) -> list[dict[str, Any]]:
         """The backbone's experts (yanked ones excluded), as API records."""
         if self.backbone_hash is None:
-            raise ConfigError("routing an instruction needs the backbone it runs on", field="backbone_hash",
-                              fix="Pass --backbone H (coral-pull) or backbone_hash=... (RegistryResolver).")
+            raise ConfigError(
+                "routing an instruction needs the backbone it runs on",
+                field="backbone_hash",
+                fix="Pass --backbone H (coral-pull) or backbone_hash=... (RegistryResolver).",
+            )
         fresh = self._catalog is not None and time.monotonic() - self._catalog_at < self.catalog_ttl
         if fresh and not refresh:
             assert self._catalog is not None
@@ -159,7 +165,9 @@ class RegistryResolver:
                 if not cond.not_modified:
                     self._catalog = list(cond.data)
                     self._catalog_etag = cond.etag
-                    self.cache.save_catalog(self.backbone_hash, self._catalog, registry=self.registry_key, etag=cond.etag)
+                    self.cache.save_catalog(
+                        self.backbone_hash, self._catalog, registry=self.registry_key, etag=cond.etag
+                    )
                 self._catalog_at = time.monotonic()
                 self._catalog_source = "registry"
                 assert self._catalog is not None
@@ -211,8 +219,11 @@ class RegistryResolver:
         from manager.channels import WATCH_WAIT_SECONDS, ChannelClient, ChannelStore, watch_channel
 
         if self.channel is None or self.backbone_hash is None or self.client is None:
-            raise ConfigError("following needs a channel, a backbone and a registry client", field="channel",
-                              fix="RegistryResolver(client, cache, backbone_hash=H, channel='stable').follow()")
+            raise ConfigError(
+                "following needs a channel, a backbone and a registry client",
+                field="channel",
+                fix="RegistryResolver(client, cache, backbone_hash=H, channel='stable').follow()",
+            )
         if self._follower is not None and self._follower.is_alive():
             return self._follower
         client = ChannelClient.alongside(self.client)
@@ -225,9 +236,18 @@ class RegistryResolver:
 
         def run() -> None:
             try:
-                watch_channel(client, self.cache, store, self.backbone_hash or "", self.channel or "", trusted=self.trusted,
-                              on_report=changed, stop=self._stop_following, pin=self.pin,
-                              wait=WATCH_WAIT_SECONDS if wait is None else wait)
+                watch_channel(
+                    client,
+                    self.cache,
+                    store,
+                    self.backbone_hash or "",
+                    self.channel or "",
+                    trusted=self.trusted,
+                    on_report=changed,
+                    stop=self._stop_following,
+                    pin=self.pin,
+                    wait=WATCH_WAIT_SECONDS if wait is None else wait,
+                )
             finally:
                 client.close()
                 store.close()
@@ -252,8 +272,14 @@ class RegistryResolver:
         task = task or normalize_instruction(str(expert.get("task_instruction", "")))
         entry = self._entries.get(task) if self.channel is not None else None
         if entry is not None and int(entry["expert"]["id"]) == int(expert["id"]):
-            check_expert(expert, list(entry.get("signatures") or ()), self.trusted, backbone_hash=self.backbone_hash,
-                         channel=self.channel, task=task)
+            check_expert(
+                expert,
+                list(entry.get("signatures") or ()),
+                self.trusted,
+                backbone_hash=self.backbone_hash,
+                channel=self.channel,
+                task=task,
+            )
             return
         client, store = self._channels()
         sha = str(expert["sha256"]).lower()
@@ -265,7 +291,9 @@ class RegistryResolver:
                 self._mark_down()
             else:
                 store.save_signatures(sha, signatures)
-        check_expert(expert, signatures, self.trusted, backbone_hash=self.backbone_hash, channel=self.channel, task=task)
+        check_expert(
+            expert, signatures, self.trusted, backbone_hash=self.backbone_hash, channel=self.channel, task=task
+        )
 
     def router(self) -> InstructionRouter:
         catalog = [e for e in self.catalog() if not e.get("yanked")]
@@ -305,36 +333,71 @@ class RegistryResolver:
         self.last_route = route
         if route.instruction is None:
             timings["total"] = time.perf_counter() - t_start
-            return Resolution(None, "none", None, route.score, route.runner_up, route.runner_up_score,
-                              reason=f"{route.reason}" + (f" (closest: {route.candidate!r})" if route.candidate and route.candidate not in route.reason else ""),
-                              timings=timings)
+            return Resolution(
+                None,
+                "none",
+                None,
+                route.score,
+                route.runner_up,
+                route.runner_up_score,
+                reason=f"{route.reason}"
+                + (
+                    f" (closest: {route.candidate!r})"
+                    if route.candidate and route.candidate not in route.reason
+                    else ""
+                ),
+                timings=timings,
+            )
         task = normalize_instruction(route.instruction)
         if self.channel is not None:
             # The expert the channel points at for the task is the only candidate: never a ranking.
             entry = self._entries.get(task)
             candidates = [dict(entry["expert"])] if entry is not None else []
         else:
-            candidates = sorted((e for e in catalog if normalize_instruction(str(e["task_instruction"])) == task
-                                 and not e.get("yanked")), key=expert_rank_key, reverse=True)
+            candidates = sorted(
+                (
+                    e
+                    for e in catalog
+                    if normalize_instruction(str(e["task_instruction"])) == task and not e.get("yanked")
+                ),
+                key=expert_rank_key,
+                reverse=True,
+            )
         if not candidates:  # a custom router routed to an instruction the catalog lacks
             timings["total"] = time.perf_counter() - t_start
-            return Resolution(None, "none", route.instruction, route.score, route.runner_up, route.runner_up_score,
-                              reason=f"no live expert for {route.instruction!r} on backbone {self.backbone_hash}", timings=timings)
+            return Resolution(
+                None,
+                "none",
+                route.instruction,
+                route.score,
+                route.runner_up,
+                route.runner_up_score,
+                reason=f"no live expert for {route.instruction!r} on backbone {self.backbone_hash}",
+                timings=timings,
+            )
         chosen = candidates[0]
         note = ""
         if self.channel is None and not self._online():
             cached = [e for e in candidates if self.cache.has(str(e["sha256"]))]
             if cached and cached[0] is not chosen:
-                note = f"; offline: using cached v{cached[0].get('version')} instead of the best v{chosen.get('version')}"
+                note = (
+                    f"; offline: using cached v{cached[0].get('version')} instead of the best v{chosen.get('version')}"
+                )
                 chosen = cached[0]
         fetched = self._fetch(chosen, timings, task=task)
         timings["total"] = time.perf_counter() - t_start
         src = "cache" if fetched.cache_hit else f"downloaded {fetched.downloaded_bytes} bytes"
         return Resolution(
-            fetched.path, route.method, route.instruction, route.score, route.runner_up, route.runner_up_score,
-            expert_id=int(chosen["id"]), sha256=fetched.sha256,
+            fetched.path,
+            route.method,
+            route.instruction,
+            route.score,
+            route.runner_up,
+            route.runner_up_score,
+            expert_id=int(chosen["id"]),
+            sha256=fetched.sha256,
             reason=f"{route.reason}; expert {chosen['id']} v{chosen.get('version')} "
-                   f"(success rate {_rate(chosen)}; {src}; catalog: {self._catalog_source}){note}",
+            f"(success rate {_rate(chosen)}; {src}; catalog: {self._catalog_source}){note}",
             timings=timings,
         )
 
@@ -345,8 +408,14 @@ class RegistryResolver:
         t0 = time.perf_counter()
         client = self.client if self._online() else None
         try:
-            fetched = self.cache.fetch(expert, client, pin=self.pin, progress=self.progress, rate_limit=self.rate_limit,
-                                       registry=self.registry_key)
+            fetched = self.cache.fetch(
+                expert,
+                client,
+                pin=self.pin,
+                progress=self.progress,
+                rate_limit=self.rate_limit,
+                registry=self.registry_key,
+            )
         except RegistryUnavailableError:
             self._mark_down()
             raise
@@ -375,16 +444,27 @@ class RegistryResolver:
             except RegistryUnavailableError:
                 self._mark_down()
         if record is None:
-            known = self.cache.experts(expert_id=expert_id, registry=self.registry_key or None) or self.cache.experts(expert_id=expert_id)
+            known = self.cache.experts(expert_id=expert_id, registry=self.registry_key or None) or self.cache.experts(
+                expert_id=expert_id
+            )
             if not known:
-                raise OfflineError(f"expert {expert_id} is not in the cache at {self.cache.root} and the registry is not reachable")
+                raise OfflineError(
+                    f"expert {expert_id} is not in the cache at {self.cache.root} and the registry is not reachable"
+                )
             record = known[0]
         self._check_backbone(record)
         fetched = self._fetch(record, timings)
         timings["total"] = time.perf_counter() - t_start
-        return Resolution(fetched.path, "id", str(record.get("task_instruction")), None, expert_id=int(record["id"]),
-                          sha256=fetched.sha256, reason=f"expert id {expert_id}" + ("" if not record.get("yanked") else " (yanked)"),
-                          timings=timings)
+        return Resolution(
+            fetched.path,
+            "id",
+            str(record.get("task_instruction")),
+            None,
+            expert_id=int(record["id"]),
+            sha256=fetched.sha256,
+            reason=f"expert id {expert_id}" + ("" if not record.get("yanked") else " (yanked)"),
+            timings=timings,
+        )
 
     def _direct_sha(self, sha: str, timings: dict[str, float], t_start: float) -> Resolution:
         t0 = time.perf_counter()
@@ -395,8 +475,11 @@ class RegistryResolver:
                 if not known:
                     from manager.errors import UntrustedExpertError
 
-                    raise UntrustedExpertError(f"sha256 {sha[:12]}… is cached but nothing says which task it is for, "
-                                               "so no approval can be checked", field="sha256")
+                    raise UntrustedExpertError(
+                        f"sha256 {sha[:12]}… is cached but nothing says which task it is for, "
+                        "so no approval can be checked",
+                        field="sha256",
+                    )
                 self._authenticate(known[0])
             timings["verify"] = time.perf_counter() - t0
             timings["fetch"] = 0.0
@@ -405,9 +488,16 @@ class RegistryResolver:
             if self.mark_active:
                 self.cache.mark_active(sha)
             timings["total"] = time.perf_counter() - t_start
-            return Resolution(path, "sha256", known[0].get("task_instruction") if known else None, None,
-                              expert_id=int(known[0]["id"]) if known else None, sha256=sha, reason="sha256, from the cache",
-                              timings=timings)
+            return Resolution(
+                path,
+                "sha256",
+                known[0].get("task_instruction") if known else None,
+                None,
+                expert_id=int(known[0]["id"]) if known else None,
+                sha256=sha,
+                reason="sha256, from the cache",
+                timings=timings,
+            )
         record: dict[str, Any] | None = None
         if self._online():
             assert self.client is not None
@@ -420,12 +510,22 @@ class RegistryResolver:
             if record is None and self._online():
                 raise NotFoundError(f"the registry has no expert with sha256 {sha}", field="sha256")
         if record is None:
-            raise OfflineError(f"sha256 {sha[:12]}… is not in the cache at {self.cache.root} and the registry is not reachable")
+            raise OfflineError(
+                f"sha256 {sha[:12]}… is not in the cache at {self.cache.root} and the registry is not reachable"
+            )
         self._check_backbone(record)
         fetched = self._fetch(record, timings)
         timings["total"] = time.perf_counter() - t_start
-        return Resolution(fetched.path, "sha256", str(record.get("task_instruction")), None, expert_id=int(record["id"]),
-                          sha256=sha, reason="sha256", timings=timings)
+        return Resolution(
+            fetched.path,
+            "sha256",
+            str(record.get("task_instruction")),
+            None,
+            expert_id=int(record["id"]),
+            sha256=sha,
+            reason="sha256",
+            timings=timings,
+        )
 
 
 def _rate(e: Mapping[str, Any]) -> str:

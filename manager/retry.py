@@ -37,8 +37,14 @@ class TryAgain(Exception):
     forward (bytes kept), so it does not count against ``retries``.
     """
 
-    def __init__(self, reason: str, *, final: Callable[[], BaseException], retry_after: float | None = None,
-                 progressed: bool = False) -> None:
+    def __init__(
+        self,
+        reason: str,
+        *,
+        final: Callable[[], BaseException],
+        retry_after: float | None = None,
+        progressed: bool = False,
+    ) -> None:
         super().__init__(reason)
         self.final = final
         self.retry_after = retry_after

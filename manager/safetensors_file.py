@@ -34,8 +34,18 @@ from manager.errors import (
 )
 
 __all__ = [
-    "DEFAULT_MAX_HEADER_BYTES", "DTYPES", "DTYPE_NAMES", "MAX_NDIM", "MAX_TENSORS", "RawTensor", "SafetensorsHeader",
-    "TensorInfo", "check_finite", "dtype_of", "parse_header", "serialize",
+    "DEFAULT_MAX_HEADER_BYTES",
+    "DTYPES",
+    "DTYPE_NAMES",
+    "MAX_NDIM",
+    "MAX_TENSORS",
+    "RawTensor",
+    "SafetensorsHeader",
+    "TensorInfo",
+    "check_finite",
+    "dtype_of",
+    "parse_header",
+    "serialize",
 ]
 
 #: Bound on the JSON header: an expert for a 0.8B model has a few hundred tensors (~50 KB).
@@ -74,13 +84,26 @@ _NONFINITE_MASK: dict[str, int] = {
 
 #: safetensors dtype <-> the names torch and our metadata use.
 DTYPE_NAMES = {
-    "F64": "float64", "F32": "float32", "F16": "float16", "BF16": "bfloat16",
-    "F8_E4M3": "float8_e4m3fn", "F8_E5M2": "float8_e5m2",
+    "F64": "float64",
+    "F32": "float32",
+    "F16": "float16",
+    "BF16": "bfloat16",
+    "F8_E4M3": "float8_e4m3fn",
+    "F8_E5M2": "float8_e5m2",
 }
 _NUMPY_TO_DTYPE = {
-    "float64": "F64", "float32": "F32", "float16": "F16", "int64": "I64", "int32": "I32",
-    "int16": "I16", "int8": "I8", "uint64": "U64", "uint32": "U32", "uint16": "U16",
-    "uint8": "U8", "bool": "BOOL",
+    "float64": "F64",
+    "float32": "F32",
+    "float16": "F16",
+    "int64": "I64",
+    "int32": "I32",
+    "int16": "I16",
+    "int8": "I8",
+    "uint64": "U64",
+    "uint32": "U32",
+    "uint16": "U16",
+    "uint8": "U8",
+    "bool": "BOOL",
 }
 
 _TENSOR_NAME_RE = re.compile(r"^[A-Za-z0-9_\-]+(\.[A-Za-z0-9_\-]+)*$")
@@ -186,7 +209,9 @@ def _read_header_object(fh: IO[bytes], header_len: int) -> dict[str, Any]:
     try:
         header = json.loads(raw.decode("utf-8"))
     except (UnicodeDecodeError, ValueError) as exc:
-        raise NotSafetensorsError(f"the header is not valid UTF-8 JSON ({exc.__class__.__name__}: {exc})", field="file") from None
+        raise NotSafetensorsError(
+            f"the header is not valid UTF-8 JSON ({exc.__class__.__name__}: {exc})", field="file"
+        ) from None
     if not isinstance(header, dict):
         raise NotSafetensorsError(f"the header is a JSON {type(header).__name__}, not an object", field="file")
     return header
@@ -213,20 +238,26 @@ def _tensor_info(name: str, spec: Any, data_len: int) -> TensorInfo:
         raise TensorSpecError(f"tensor {name!r}: entry must be an object", field=name)
     dtype, shape, offsets = spec.get("dtype"), spec.get("shape"), spec.get("data_offsets")
     if dtype not in DTYPES:
-        raise TensorSpecError(f"tensor {name!r}: unknown dtype {dtype!r}", field=name, fix=f"Use one of {sorted(DTYPES)}.")
+        raise TensorSpecError(
+            f"tensor {name!r}: unknown dtype {dtype!r}", field=name, fix=f"Use one of {sorted(DTYPES)}."
+        )
     if (
         not isinstance(shape, list)
         or len(shape) > MAX_NDIM
         or not all(isinstance(d, int) and not isinstance(d, bool) and 0 <= d < 2**40 for d in shape)
     ):
-        raise TensorSpecError(f"tensor {name!r}: shape {shape!r} must be a list of at most {MAX_NDIM} non-negative ints", field=name)
+        raise TensorSpecError(
+            f"tensor {name!r}: shape {shape!r} must be a list of at most {MAX_NDIM} non-negative ints", field=name
+        )
     if (
         not isinstance(offsets, list)
         or len(offsets) != 2
         or not all(isinstance(o, int) and not isinstance(o, bool) and o >= 0 for o in offsets)
         or offsets[0] > offsets[1]
     ):
-        raise TensorSpecError(f"tensor {name!r}: data_offsets {offsets!r} must be [start, end] with 0 <= start <= end", field=name)
+        raise TensorSpecError(
+            f"tensor {name!r}: data_offsets {offsets!r} must be [start, end] with 0 <= start <= end", field=name
+        )
     start, end = offsets
     expected = math.prod(shape) * DTYPES[dtype][0]
     if end - start != expected:
@@ -255,7 +286,9 @@ def _check_layout(tensors: Mapping[str, TensorInfo], data_len: int) -> None:
                 fix="Each tensor needs its own bytes; re-save the file with safetensors.",
             )
         if info.start > cursor:
-            raise TensorSpecError(f"a hole of {info.start - cursor} bytes lies before tensor {info.name!r}", field=info.name)
+            raise TensorSpecError(
+                f"a hole of {info.start - cursor} bytes lies before tensor {info.name!r}", field=info.name
+            )
         cursor = info.end
         previous = info
     if cursor != data_len:
@@ -266,7 +299,9 @@ def _check_layout(tensors: Mapping[str, TensorInfo], data_len: int) -> None:
 
 
 # ============================================================================ finiteness
-def check_finite(path: str | os.PathLike[str], header: SafetensorsHeader, *, chunk_bytes: int = _FINITE_CHUNK_BYTES) -> None:
+def check_finite(
+    path: str | os.PathLike[str], header: SafetensorsHeader, *, chunk_bytes: int = _FINITE_CHUNK_BYTES
+) -> None:
     """Scan every float tensor for NaN/Inf by exponent bits, in bounded memory."""
     with open(path, "rb") as fh:
         for info in sorted(header.tensors.values(), key=lambda t: t.start):

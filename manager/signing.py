@@ -156,15 +156,21 @@ def create_key(name: str, out_dir: str | os.PathLike[str] = ".") -> KeyFiles:
     from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
     if not _KEY_NAME_RE.match(name):
-        raise ConfigError(f"key name {name!r} is not usable as a file name", field="NAME",
-                          fix="Use letters, digits, '.', '_' or '-' (e.g. `coral key create team-2026`).")
+        raise ConfigError(
+            f"key name {name!r} is not usable as a file name",
+            field="NAME",
+            fix="Use letters, digits, '.', '_' or '-' (e.g. `coral key create team-2026`).",
+        )
     out = Path(out_dir).expanduser()
     out.mkdir(parents=True, exist_ok=True)
     private_path, public_path = out / f"{name}.key", out / f"{name}.pub"
     for path in (private_path, public_path):
         if path.exists():
-            raise ConfigError(f"{path} already exists; a key is never overwritten", field="NAME",
-                              fix="Pick another name or --out folder, or delete the old files if that key is retired.")
+            raise ConfigError(
+                f"{path} already exists; a key is never overwritten",
+                field="NAME",
+                fix="Pick another name or --out folder, or delete the old files if that key is retired.",
+            )
     key = Ed25519PrivateKey.generate()
     pem = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
     # O_EXCL with the mode given at creation: the private key is never readable by others, not even briefly.
@@ -187,16 +193,25 @@ def load_signing_key(path: str | os.PathLike[str]) -> SigningKey:
     try:
         data = p.read_bytes()
     except OSError as exc:
-        raise ConfigError(f"cannot read the key file {p}: {exc.strerror or exc}", field="--key",
-                          fix="Pass the .key file `coral key create NAME` wrote.") from None
+        raise ConfigError(
+            f"cannot read the key file {p}: {exc.strerror or exc}",
+            field="--key",
+            fix="Pass the .key file `coral key create NAME` wrote.",
+        ) from None
     try:
         key = serialization.load_pem_private_key(data, password=None)
     except (ValueError, TypeError) as exc:
-        raise ConfigError(f"{p} is not an unencrypted PEM private key ({exc})", field="--key",
-                          fix="Pass the NAME.key file of `coral key create` (not the .pub).") from None
+        raise ConfigError(
+            f"{p} is not an unencrypted PEM private key ({exc})",
+            field="--key",
+            fix="Pass the NAME.key file of `coral key create` (not the .pub).",
+        ) from None
     if not isinstance(key, Ed25519PrivateKey):
-        raise ConfigError(f"{p} holds a {type(key).__name__}, not an Ed25519 key", field="--key",
-                          fix="Create a team key with `coral key create NAME`.")
+        raise ConfigError(
+            f"{p} holds a {type(key).__name__}, not an Ed25519 key",
+            field="--key",
+            fix="Create a team key with `coral key create NAME`.",
+        )
     return SigningKey(key, p)
 
 
@@ -209,19 +224,31 @@ def load_public_key(path: str | os.PathLike[str], *, field: str = "CORAL_TRUSTED
     try:
         data = p.read_bytes()
     except OSError as exc:
-        raise ConfigError(f"cannot read the public key file {p}: {exc.strerror or exc}", field=field,
-                          fix="List readable .pub files (from `coral key create` or `coral key export`), comma-separated.") from None
+        raise ConfigError(
+            f"cannot read the public key file {p}: {exc.strerror or exc}",
+            field=field,
+            fix="List readable .pub files (from `coral key create` or `coral key export`), comma-separated.",
+        ) from None
     if b"PRIVATE KEY" in data:
-        raise ConfigError(f"{p} is a private key; robots need only the public one", field=field,
-                          fix="Give robots the .pub file (`coral key export NAME.key`) and keep the .key with the team.")
+        raise ConfigError(
+            f"{p} is a private key; robots need only the public one",
+            field=field,
+            fix="Give robots the .pub file (`coral key export NAME.key`) and keep the .key with the team.",
+        )
     try:
         key = serialization.load_pem_public_key(data)
     except (ValueError, TypeError) as exc:
-        raise ConfigError(f"{p} is not a PEM public key ({exc})", field=field,
-                          fix="Use the NAME.pub file of `coral key create` or `coral key export`.") from None
+        raise ConfigError(
+            f"{p} is not a PEM public key ({exc})",
+            field=field,
+            fix="Use the NAME.pub file of `coral key create` or `coral key export`.",
+        ) from None
     if not isinstance(key, Ed25519PublicKey):
-        raise ConfigError(f"{p} holds a {type(key).__name__}, not an Ed25519 key", field=field,
-                          fix="Team keys are Ed25519: `coral key create NAME`.")
+        raise ConfigError(
+            f"{p} holds a {type(key).__name__}, not an Ed25519 key",
+            field=field,
+            fix="Team keys are Ed25519: `coral key create NAME`.",
+        )
     return PublicKey(key.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw), str(p))
 
 
@@ -274,16 +301,20 @@ def canonical_json(obj: Mapping[str, Any]) -> str:
     return json.dumps(dict(obj), sort_keys=True, separators=(",", ":"), ensure_ascii=True)
 
 
-def approval_payload(*, sha256: str, backbone_hash: str, task: str, channel: str, signed_at: datetime | None = None) -> str:
+def approval_payload(
+    *, sha256: str, backbone_hash: str, task: str, channel: str, signed_at: datetime | None = None
+) -> str:
     """The canonical payload of an approval of one expert file for one channel of one task."""
-    return canonical_json({
-        "backbone_hash": backbone_hash.lower(),
-        "channel": channel,
-        "format": PAYLOAD_FORMAT,
-        "sha256": sha256.lower(),
-        "signed_at": format_time(signed_at or datetime.now(timezone.utc)),
-        "task": normalize_instruction(task),
-    })
+    return canonical_json(
+        {
+            "backbone_hash": backbone_hash.lower(),
+            "channel": channel,
+            "format": PAYLOAD_FORMAT,
+            "sha256": sha256.lower(),
+            "signed_at": format_time(signed_at or datetime.now(timezone.utc)),
+            "task": normalize_instruction(task),
+        }
+    )
 
 
 def parse_payload(payload: str) -> Approval:
@@ -324,12 +355,21 @@ class Signature:
     signature: str  # base64 of the 64-byte Ed25519 signature
 
     def to_dict(self) -> dict[str, str]:
-        return {"key_id": self.key_id, "public_key": self.public_key, "payload": self.payload, "signature": self.signature}
+        return {
+            "key_id": self.key_id,
+            "public_key": self.public_key,
+            "payload": self.payload,
+            "signature": self.signature,
+        }
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> Signature:
-        return cls(str(d.get("key_id", "")), str(d.get("public_key", "")), str(d.get("payload", "")),
-                   str(d.get("signature", "")))
+        return cls(
+            str(d.get("key_id", "")),
+            str(d.get("public_key", "")),
+            str(d.get("payload", "")),
+            str(d.get("signature", "")),
+        )
 
 
 def verify_signature(sig: Signature) -> Approval:
@@ -346,7 +386,9 @@ def verify_signature(sig: Signature) -> Approval:
     if not key.verify(raw_sig, data):
         raise ValueError(f"the signature does not verify under key {key.key_id}")
     approval = parse_payload(sig.payload)
-    return Approval(approval.sha256, approval.backbone_hash, approval.task, approval.channel, approval.signed_at, key.key_id)
+    return Approval(
+        approval.sha256, approval.backbone_hash, approval.task, approval.channel, approval.signed_at, key.key_id
+    )
 
 
 def check_expert(
@@ -375,7 +417,8 @@ def check_expert(
         raise UntrustedExpertError(
             f"{what} carries no signature, and this robot accepts only experts approved by its trusted keys "
             f"({', '.join(trusted.key_ids) or 'none'}; CORAL_TRUSTED_KEYS)",
-            field="signature", sha256=sha,
+            field="signature",
+            sha256=sha,
         )
     reasons: list[str] = []
     for item in signatures:
@@ -406,11 +449,14 @@ def check_expert(
         if channel is not None and approval.channel != channel:
             mismatch.append(f"channel {approval.channel!r} (expected {channel!r})")
         if mismatch:
-            reasons.append(f"signature by trusted key {presented.key_id} approves another expert: {'; '.join(mismatch)}")
+            reasons.append(
+                f"signature by trusted key {presented.key_id} approves another expert: {'; '.join(mismatch)}"
+            )
             continue
         return approval
-    raise UntrustedExpertError(f"{what} has no valid signature by a trusted key: " + "; ".join(reasons),
-                               field="signature", sha256=sha)
+    raise UntrustedExpertError(
+        f"{what} has no valid signature by a trusted key: " + "; ".join(reasons), field="signature", sha256=sha
+    )
 
 
 __all__ = [

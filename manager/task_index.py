@@ -36,13 +36,22 @@ TASK_INDEX = "task_index.json"
 SLUG_MAX = 80  # the reference training script cuts slugs at 80 characters
 # "task" is the reference's key for the instruction; "prompt" and "language_instruction"
 # are the keys its server and the LIBERO data read it from.
-_INSTRUCTION_KEYS: tuple[str, ...] = ("task", "instruction", "task_instruction", "language", "prompt", "language_instruction")
+_INSTRUCTION_KEYS: tuple[str, ...] = (
+    "task",
+    "instruction",
+    "task_instruction",
+    "language",
+    "prompt",
+    "language_instruction",
+)
 
 #: ``{(suite, slug): (instruction, where it was read: "index" or "meta")}``
 IndexEntries = dict[tuple[str, str], tuple[str, str]]
 
-_INDEX_FIX = ('Write each entry as the reference training script does: {"suite": "libero_10", "slug": "<the folder name>", '
-              '"task": "<the instruction>"} ("instruction" may stand for "task"; "meta_path" is optional).')
+_INDEX_FIX = (
+    'Write each entry as the reference training script does: {"suite": "libero_10", "slug": "<the folder name>", '
+    '"task": "<the instruction>"} ("instruction" may stand for "task"; "meta_path" is optional).'
+)
 
 
 def instruction_from_slug(slug: str) -> str:
@@ -56,8 +65,9 @@ def _text_field(obj: Mapping[str, Any], keys: Iterable[str], where: str, fix: st
         if key in obj:
             value = obj[key]
             if not isinstance(value, str) or not value.strip():
-                raise MetadataError(f"{where}: {key!r} must be a non-empty string, not {value!r}",
-                                    field=prefix + key, fix=fix)
+                raise MetadataError(
+                    f"{where}: {key!r} must be a non-empty string, not {value!r}", field=prefix + key, fix=fix
+                )
             return value.strip()
     return None
 
@@ -76,13 +86,18 @@ def _instruction_from_meta(meta_path: Any, index_path: Path, where: str) -> str:
     """The instruction of a reference meta file (``datalist[*].task``, or a top-level key)."""
     fix = f'Add "task": "<the instruction>" to the entry, or point "meta_path" at the task\'s meta file (beside {index_path.name} or relative to it).'
     if not isinstance(meta_path, str) or not meta_path.strip():
-        raise MetadataError(f"{where} has no instruction, and its 'meta_path' is not a path: {meta_path!r}",
-                            field="meta_path", fix=fix)
+        raise MetadataError(
+            f"{where} has no instruction, and its 'meta_path' is not a path: {meta_path!r}", field="meta_path", fix=fix
+        )
     tried = _meta_candidates(meta_path.strip(), index_path)
     found = next((c for c in tried if c.is_file()), None)
     if found is None:
-        raise MetadataError(f"{where} has no instruction ('task'), and its meta_path {meta_path!r} is no readable file "
-                            f"(looked at {', '.join(str(c) for c in tried)})", field="meta_path", fix=fix)
+        raise MetadataError(
+            f"{where} has no instruction ('task'), and its meta_path {meta_path!r} is no readable file "
+            f"(looked at {', '.join(str(c) for c in tried)})",
+            field="meta_path",
+            fix=fix,
+        )
     try:
         meta = json.loads(found.read_text())
     except (OSError, ValueError) as exc:
@@ -102,23 +117,35 @@ def _instruction_from_meta(meta_path: Any, index_path: Path, where: str) -> str:
     if len(texts) == 1:
         return texts[0]
     if texts:
-        raise MetadataError(f"{here} holds {len(texts)} different instructions in its datalist: {texts}",
-                            field="meta_path", fix='Give the entry its own "task" (the instruction this expert is for).')
-    raise MetadataError(f"{here} names no instruction (no 'task', 'prompt' or 'language_instruction', "
-                        f"at the top or in 'datalist')", field="meta_path", fix=fix)
+        raise MetadataError(
+            f"{here} holds {len(texts)} different instructions in its datalist: {texts}",
+            field="meta_path",
+            fix='Give the entry its own "task" (the instruction this expert is for).',
+        )
+    raise MetadataError(
+        f"{here} names no instruction (no 'task', 'prompt' or 'language_instruction', at the top or in 'datalist')",
+        field="meta_path",
+        fix=fix,
+    )
 
 
 def read_task_index(index_path: Path) -> IndexEntries:
     """The instructions of a task index file (any of the shapes in the module docstring)."""
     if not index_path.is_file():
-        raise MetadataError(f"task index {index_path} is not a file", field="task_index",
-                            fix="Give the path of the library's task_index.json (the reference training script "
-                                "writes it to datasets/coral_metas/task_index.json).")
+        raise MetadataError(
+            f"task index {index_path} is not a file",
+            field="task_index",
+            fix="Give the path of the library's task_index.json (the reference training script "
+            "writes it to datasets/coral_metas/task_index.json).",
+        )
     try:
         data = json.loads(index_path.read_text())
     except (OSError, ValueError) as exc:
-        raise MetadataError(f"{index_path} is not JSON: {exc}", field=TASK_INDEX,
-                            fix="Fix the file, or leave it out to take the instructions from the folder names.") from None
+        raise MetadataError(
+            f"{index_path} is not JSON: {exc}",
+            field=TASK_INDEX,
+            fix="Fix the file, or leave it out to take the instructions from the folder names.",
+        ) from None
     return _index_entries(data, index_path)
 
 
@@ -143,8 +170,10 @@ def _entries_from_list(items: Any, where: Path) -> IndexEntries:
         if key in out and out[key][0] != text:
             raise MetadataError(
                 f"{where}: entries {first[key]} and {i} both name {key[0]}/{key[1]}, with different instructions "
-                f"({out[key][0]!r} and {text!r})", field=f"{TASK_INDEX}[{i}].slug",
-                fix="Give each task its own slug (and adapter folder); slugs cut at 80 characters can collide.")
+                f"({out[key][0]!r} and {text!r})",
+                field=f"{TASK_INDEX}[{i}].slug",
+                fix="Give each task its own slug (and adapter folder); slugs cut at 80 characters can collide.",
+            )
         first.setdefault(key, i)
         out[key] = (text, source)
     return out
@@ -153,7 +182,9 @@ def _entries_from_list(items: Any, where: Path) -> IndexEntries:
 def _list_entry(item: Any, i: int, where: Path) -> tuple[tuple[str, str], str, str]:
     """((suite, slug), instruction, "index" or "meta") of entry ``i``."""
     if not isinstance(item, dict):
-        raise MetadataError(f"{where}: entry {i} is not an object: {item!r}", field=f"{TASK_INDEX}[{i}]", fix=_INDEX_FIX)
+        raise MetadataError(
+            f"{where}: entry {i} is not an object: {item!r}", field=f"{TASK_INDEX}[{i}]", fix=_INDEX_FIX
+        )
     slug_key, text_keys = "slug", _INSTRUCTION_KEYS
     if "slug" not in item and "task" in item and any(k in item for k in _INSTRUCTION_KEYS[1:]):
         slug_key, text_keys = "task", _INSTRUCTION_KEYS[1:]  # the older shape: "task" names the slug
@@ -162,16 +193,22 @@ def _list_entry(item: Any, i: int, where: Path) -> tuple[tuple[str, str], str, s
         value = item.get(key)
         if not isinstance(value, str) or not value.strip():
             got = "it is missing" if key not in item else f"it is {value!r}"
-            raise MetadataError(f"{where}: entry {i} needs a non-empty string {key!r} ({got}): {item!r}",
-                                field=f"{TASK_INDEX}[{i}].{key}", fix=_INDEX_FIX)
+            raise MetadataError(
+                f"{where}: entry {i} needs a non-empty string {key!r} ({got}): {item!r}",
+                field=f"{TASK_INDEX}[{i}].{key}",
+                fix=_INDEX_FIX,
+            )
         names.append(value.strip())
     label = f"{where}: entry {i} ({names[0]}/{names[1]})"
     text = _text_field(item, text_keys, label, _INDEX_FIX, prefix=f"{TASK_INDEX}[{i}].")
     if text is not None:
         return (names[0], names[1]), text, "index"
     if "meta_path" not in item:
-        raise MetadataError(f"{label} has no instruction: none of {list(text_keys)} is there",
-                            field=f"{TASK_INDEX}[{i}].task", fix=_INDEX_FIX)
+        raise MetadataError(
+            f"{label} has no instruction: none of {list(text_keys)} is there",
+            field=f"{TASK_INDEX}[{i}].task",
+            fix=_INDEX_FIX,
+        )
     return (names[0], names[1]), _instruction_from_meta(item["meta_path"], where, label), "meta"
 
 
@@ -180,11 +217,17 @@ def _entries_from_mapping(data: dict[str, Any], where: Path) -> IndexEntries:
     mapping_fix = 'Use {"<suite>/<slug>": "<instruction>"} or the reference\'s list of {"suite", "slug", "task"}.'
     out: IndexEntries = {}
     for key, value in data.items():
-        pairs = ([(key.split("/", 1), value)] if isinstance(value, str) and "/" in key
-                 else [([key, slug], text) for slug, text in value.items()] if isinstance(value, dict) else [])
+        pairs = (
+            [(key.split("/", 1), value)]
+            if isinstance(value, str) and "/" in key
+            else [([key, slug], text) for slug, text in value.items()]
+            if isinstance(value, dict)
+            else []
+        )
         if not pairs or not all(isinstance(t, str) and t.strip() and all(n.strip() for n in ss) for ss, t in pairs):
-            raise MetadataError(f"{where}: cannot read entry {key!r}: {value!r}", field=f"{TASK_INDEX}[{key!r}]",
-                                fix=mapping_fix)
+            raise MetadataError(
+                f"{where}: cannot read entry {key!r}: {value!r}", field=f"{TASK_INDEX}[{key!r}]", fix=mapping_fix
+            )
         for (suite, slug), text in pairs:
             out[(suite, slug)] = (text.strip(), "index")
     return out

@@ -109,7 +109,12 @@ def read_operations(routes: Sequence[BaseRoute]) -> list[tuple[str, str]]:
     found = []
     for route in iter_route_contexts(routes):
         path, original = route.path_format, route.original_route
-        if path and isinstance(original, APIRoute) and route.include_in_schema and _depends_on(original.dependant, require_read):
+        if (
+            path
+            and isinstance(original, APIRoute)
+            and route.include_in_schema
+            and _depends_on(original.dependant, require_read)
+        ):
             found += [(path, method.lower()) for method in sorted(route.methods or ())]
     return found
 
@@ -168,8 +173,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.threads
         if app.state.page_cache.max_bytes and not inspect(db.engine).has_table("catalog_state"):
             # A schema older than 0006 (CORAL_MIGRATE_ON_START=0): no generation, so no page may be kept.
-            log.warning("the catalog has no catalog_state table (schema older than 0006): GET /experts pages "
-                        "are not cached; run `coral db upgrade` to enable the cache")
+            log.warning(
+                "the catalog has no catalog_state table (schema older than 0006): GET /experts pages "
+                "are not cached; run `coral db upgrade` to enable the cache"
+            )
             app.state.page_cache = PageCache(0)
         freeze_startup_objects()
         yield

@@ -67,7 +67,9 @@ def read_generation(session: object) -> int:
 class ChannelWatchHub:
     """Per process: the last channel generation seen, the states computed at it, and the waiters."""
 
-    def __init__(self, db: Database, build: Callable[[object, str, str], bytes], *, poll_seconds: float = POLL_SECONDS) -> None:
+    def __init__(
+        self, db: Database, build: Callable[[object, str, str], bytes], *, poll_seconds: float = POLL_SECONDS
+    ) -> None:
         #: ``build(session, backbone_hash, name) -> body bytes`` (raises for an unknown backbone).
         self._build = build
         self.db = db

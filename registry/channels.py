@@ -69,7 +69,9 @@ class GatePolicy:
         """From a ``ChannelGate`` row (or None: no gate, every rule unset)."""
         if row is None:
             return cls()
-        return cls(row.suite, row.min_episodes, row.min_success_rate, row.min_gain, row.confidence, row.require_signature)
+        return cls(
+            row.suite, row.min_episodes, row.min_success_rate, row.min_gain, row.confidence, row.require_signature
+        )
 
 
 @dataclass(frozen=True)
@@ -85,8 +87,14 @@ class EvaluationView:
 
     @classmethod
     def of(cls, row: Any) -> EvaluationView:
-        return cls(int(row.id), str(row.suite), int(row.episodes), int(row.successes), float(row.success_rate),
-                   dict(row.details or {}))
+        return cls(
+            int(row.id),
+            str(row.suite),
+            int(row.episodes),
+            int(row.successes),
+            float(row.success_rate),
+            dict(row.details or {}),
+        )
 
 
 @dataclass(frozen=True)
@@ -118,15 +126,21 @@ class GateReport:
             return f"channel {self.channel!r} has no gate: any live expert of the backbone may be promoted"
         if self.passed:
             return f"expert {self.expert_id} passes the gate of channel {self.channel!r}: " + "; ".join(
-                r.detail for r in self.rules)
+                r.detail for r in self.rules
+            )
         return f"expert {self.expert_id} fails the gate of channel {self.channel!r}: " + "; ".join(
-            f"{r.rule}: {r.detail}" for r in self.failed)
+            f"{r.rule}: {r.detail}" for r in self.failed
+        )
 
     def to_dict(self) -> dict[str, Any]:
         return {
-            "passed": self.passed, "backbone_hash": self.backbone_hash, "channel": self.channel,
-            "expert_id": self.expert_id, "evaluation_id": self.evaluation_id,
-            "rules": [r.to_dict() for r in self.rules], "summary": self.summary,
+            "passed": self.passed,
+            "backbone_hash": self.backbone_hash,
+            "channel": self.channel,
+            "expert_id": self.expert_id,
+            "evaluation_id": self.evaluation_id,
+            "rules": [r.to_dict() for r in self.rules],
+            "summary": self.summary,
         }
 
     def raise_if_failed(self) -> None:
@@ -170,8 +184,10 @@ def _base_numbers(ev: EvaluationView) -> tuple[int, int] | str:
     if successes is None and isinstance(rate, (int, float)) and isinstance(episodes, int):
         successes = round(float(rate) * episodes)
     if not isinstance(successes, int) or not isinstance(episodes, int) or isinstance(successes, bool):
-        return (f"evaluation {ev.id} carries no base numbers (details.base_successes and base_episodes, "
-                "or base_success_rate); run it with the base, as `coral-eval run` does")
+        return (
+            f"evaluation {ev.id} carries no base numbers (details.base_successes and base_episodes, "
+            "or base_success_rate); run it with the base, as `coral-eval run` does"
+        )
     if episodes <= 0 or not 0 <= successes <= episodes:
         return f"evaluation {ev.id}'s base numbers are inconsistent ({successes}/{episodes})"
     return successes, episodes
@@ -195,14 +211,23 @@ def evaluate_gate(
     ]
     chosen = next((e for e in evaluations if policy.suite is None or e.suite == policy.suite), None)
     backbone_ok = expert_backbone == channel_backbone
-    detail = (f"the expert is on backbone {expert_backbone[:12]}…" if backbone_ok
-              else f"the expert is on backbone {expert_backbone[:12]}…, the channel on {channel_backbone[:12]}…")
+    detail = (
+        f"the expert is on backbone {expert_backbone[:12]}…"
+        if backbone_ok
+        else f"the expert is on backbone {expert_backbone[:12]}…, the channel on {channel_backbone[:12]}…"
+    )
     if backbone_ok and policy.reads_evaluation and chosen is not None:
         ran_on = chosen.details.get("backbone_hash")
         if ran_on is None:
-            backbone_ok, detail = False, f"evaluation {chosen.id} does not say which backbone it ran on (details.backbone_hash)"
+            backbone_ok, detail = (
+                False,
+                f"evaluation {chosen.id} does not say which backbone it ran on (details.backbone_hash)",
+            )
         elif str(ran_on).lower() != channel_backbone:
-            backbone_ok, detail = False, f"evaluation {chosen.id} ran on backbone {str(ran_on)[:12]}…, not the channel's {channel_backbone[:12]}…"
+            backbone_ok, detail = (
+                False,
+                f"evaluation {chosen.id} ran on backbone {str(ran_on)[:12]}…, not the channel's {channel_backbone[:12]}…",
+            )
         else:
             detail += f" and evaluation {chosen.id} ran on it"
     rules.append(RuleResult("same_backbone", backbone_ok, detail))
@@ -211,25 +236,50 @@ def evaluate_gate(
         if chosen is None:
             rules.append(RuleResult("evaluation", False, f"the expert has no evaluation {where}"))
         else:
-            rules.append(RuleResult("evaluation", True, f"evaluation {chosen.id} {where}: "
-                                                        f"{chosen.successes}/{chosen.episodes} = {chosen.success_rate:.3f}"))
+            rules.append(
+                RuleResult(
+                    "evaluation",
+                    True,
+                    f"evaluation {chosen.id} {where}: {chosen.successes}/{chosen.episodes} = {chosen.success_rate:.3f}",
+                )
+            )
             if policy.min_episodes is not None:
                 ok = chosen.episodes >= policy.min_episodes
-                rules.append(RuleResult("min_episodes", ok, f"{chosen.episodes} episodes (needs >= {policy.min_episodes})"))
+                rules.append(
+                    RuleResult("min_episodes", ok, f"{chosen.episodes} episodes (needs >= {policy.min_episodes})")
+                )
             if policy.min_success_rate is not None:
                 ok = chosen.success_rate >= policy.min_success_rate
-                rules.append(RuleResult("min_success_rate", ok,
-                                        f"success rate {chosen.success_rate:.3f} (needs >= {policy.min_success_rate:.3f})"))
+                rules.append(
+                    RuleResult(
+                        "min_success_rate",
+                        ok,
+                        f"success rate {chosen.success_rate:.3f} (needs >= {policy.min_success_rate:.3f})",
+                    )
+                )
             if policy.min_gain is not None:
                 rules.append(_gain_rule(policy, chosen))
     if policy.require_signature:
-        rules.append(RuleResult("signature", signed, "a valid signed approval is attached" if signed
-                                else "the promotion carries no valid signed approval (pass --key TEAM.key)"))
+        rules.append(
+            RuleResult(
+                "signature",
+                signed,
+                "a valid signed approval is attached"
+                if signed
+                else "the promotion carries no valid signed approval (pass --key TEAM.key)",
+            )
+        )
     # "live" and "same_backbone" always hold for a gate with no rules of its own; an empty gate reports no rules.
     explicit = policy.reads_evaluation or policy.require_signature
     shown = rules if explicit or not all(r.passed for r in rules) else []
-    return GateReport(all(r.passed for r in rules), channel_backbone, channel, expert_id,
-                      chosen.id if chosen is not None and policy.reads_evaluation else None, shown)
+    return GateReport(
+        all(r.passed for r in rules),
+        channel_backbone,
+        channel,
+        expert_id,
+        chosen.id if chosen is not None and policy.reads_evaluation else None,
+        shown,
+    )
 
 
 def _gain_rule(policy: GatePolicy, ev: EvaluationView) -> RuleResult:
@@ -242,8 +292,10 @@ def _gain_rule(policy: GatePolicy, ev: EvaluationView) -> RuleResult:
     lo, hi = difference_interval(ev.successes, ev.episodes, bs, bn, policy.confidence)
     ok = gain >= policy.min_gain and lo > 0
     pct = f"{policy.confidence:.0%}"
-    detail = (f"gain {gain:+.3f} ({ev.successes}/{ev.episodes} = {ev.success_rate:.3f} vs base {bs}/{bn} = {bs / bn:.3f}), "
-              f"{pct} interval [{lo:+.3f}, {hi:+.3f}]")
+    detail = (
+        f"gain {gain:+.3f} ({ev.successes}/{ev.episodes} = {ev.success_rate:.3f} vs base {bs}/{bn} = {bs / bn:.3f}), "
+        f"{pct} interval [{lo:+.3f}, {hi:+.3f}]"
+    )
     if ok:
         return RuleResult("min_gain", True, detail + f" (needs gain >= {policy.min_gain:+.3f}, interval above zero)")
     why = []

@@ -60,18 +60,29 @@ def _http_protocol(parser: str) -> Any:
     return "h11"
 
 
-@click.command("serve", cls=Command, help="Run the registry (applies migrations first).", epilog=examples(
-    "coral serve --data-dir /srv/coral",
-    "coral serve --host 0.0.0.0 --port 8000 --workers 4 --database-url postgresql+psycopg://coral@db/coral",
-    "CORAL_DATA_DIR=/srv/coral CORAL_PORT=9000 coral serve",
-))
+@click.command(
+    "serve",
+    cls=Command,
+    help="Run the registry (applies migrations first).",
+    epilog=examples(
+        "coral serve --data-dir /srv/coral",
+        "coral serve --host 0.0.0.0 --port 8000 --workers 4 --database-url postgresql+psycopg://coral@db/coral",
+        "CORAL_DATA_DIR=/srv/coral CORAL_PORT=9000 coral serve",
+    ),
+)
 @local_options
 @click.option("--host", help="CORAL_HOST (default 127.0.0.1)")
 @click.option("--port", type=int, help="CORAL_PORT (default 8000)")
 @click.option("--workers", type=int, help="uvicorn worker processes (CORAL_WORKERS, default 1)")
 @click.option("--log-level", help="CORAL_LOG_LEVEL (default info)")
-def serve_command(data_dir: Path | None, database_url: str | None, host: str | None, port: int | None,
-                  workers: int | None, log_level: str | None) -> int:
+def serve_command(
+    data_dir: Path | None,
+    database_url: str | None,
+    host: str | None,
+    port: int | None,
+    workers: int | None,
+    log_level: str | None,
+) -> int:
     import uvicorn
 
     from registry import migrate
@@ -88,7 +99,11 @@ def serve_command(data_dir: Path | None, database_url: str | None, host: str | N
     from uvicorn.config import LOGGING_CONFIG
 
     log_config = copy.deepcopy(LOGGING_CONFIG)
-    log_config["loggers"]["registry"] = {"handlers": ["default"], "level": settings.log_level.upper(), "propagate": False}
+    log_config["loggers"]["registry"] = {
+        "handlers": ["default"],
+        "level": settings.log_level.upper(),
+        "propagate": False,
+    }
     uvicorn.run(
         "registry.app:create_app_from_env",
         log_config=log_config,
@@ -105,18 +120,27 @@ def serve_command(data_dir: Path | None, database_url: str | None, host: str | N
     return 0
 
 
-@click.group("db", cls=Group, help="Catalog schema migrations.", epilog=examples(
-    "coral db upgrade --data-dir /srv/coral",
-    "coral db current --database-url postgresql+psycopg://coral@db/coral",
-))
+@click.group(
+    "db",
+    cls=Group,
+    help="Catalog schema migrations.",
+    epilog=examples(
+        "coral db upgrade --data-dir /srv/coral",
+        "coral db current --database-url postgresql+psycopg://coral@db/coral",
+    ),
+)
 def db_group() -> None:
     pass
 
 
-@db_group.command("upgrade", help="Apply pending migrations (safe to run concurrently).", epilog=examples(
-    "coral db upgrade --data-dir /srv/coral",
-    "CORAL_DATABASE_URL=postgresql+psycopg://coral@db/coral coral db upgrade",
-))
+@db_group.command(
+    "upgrade",
+    help="Apply pending migrations (safe to run concurrently).",
+    epilog=examples(
+        "coral db upgrade --data-dir /srv/coral",
+        "CORAL_DATABASE_URL=postgresql+psycopg://coral@db/coral coral db upgrade",
+    ),
+)
 @local_options
 def db_upgrade_command(data_dir: Path | None, database_url: str | None) -> int:
     from registry import migrate
@@ -128,9 +152,13 @@ def db_upgrade_command(data_dir: Path | None, database_url: str | None) -> int:
     return 0
 
 
-@db_group.command("current", help="Print the catalog's revision.", epilog=examples(
-    "coral db current --data-dir /srv/coral",
-))
+@db_group.command(
+    "current",
+    help="Print the catalog's revision.",
+    epilog=examples(
+        "coral db current --data-dir /srv/coral",
+    ),
+)
 @local_options
 def db_current_command(data_dir: Path | None, database_url: str | None) -> int:
     from registry import migrate
@@ -143,19 +171,28 @@ def db_current_command(data_dir: Path | None, database_url: str | None) -> int:
     return 0
 
 
-@click.group("token", cls=Group, help="API tokens (on the server's machine).", epilog=examples(
-    "coral token create --name robot-07 --scope read",
-    "coral token list --data-dir /srv/coral",
-    "coral token revoke robot-07",
-))
+@click.group(
+    "token",
+    cls=Group,
+    help="API tokens (on the server's machine).",
+    epilog=examples(
+        "coral token create --name robot-07 --scope read",
+        "coral token list --data-dir /srv/coral",
+        "coral token revoke robot-07",
+    ),
+)
 def token_group() -> None:
     pass
 
 
-@token_group.command("create", help="Create a token; prints it alone on the last line.", epilog=examples(
-    "coral token create --name admin --scope admin --data-dir /srv/coral",
-    "TOKEN=$(coral token create --name trainer --scope write | tail -n1)",
-))
+@token_group.command(
+    "create",
+    help="Create a token; prints it alone on the last line.",
+    epilog=examples(
+        "coral token create --name admin --scope admin --data-dir /srv/coral",
+        "TOKEN=$(coral token create --name trainer --scope write | tail -n1)",
+    ),
+)
 @local_options
 @click.option("--name", required=True, help="a unique name (revoke it by this name)")
 @click.option("--scope", type=click.Choice(["read", "write", "admin"]), default="read", show_default=True)
@@ -174,9 +211,13 @@ def token_create_command(data_dir: Path | None, database_url: str | None, name: 
     return 0
 
 
-@token_group.command("list", help="List tokens (never their secrets).", epilog=examples(
-    "coral token list --data-dir /srv/coral",
-))
+@token_group.command(
+    "list",
+    help="List tokens (never their secrets).",
+    epilog=examples(
+        "coral token list --data-dir /srv/coral",
+    ),
+)
 @local_options
 def token_list_command(data_dir: Path | None, database_url: str | None) -> int:
     from registry import crud
@@ -195,9 +236,13 @@ def token_list_command(data_dir: Path | None, database_url: str | None) -> int:
     return 0
 
 
-@token_group.command("revoke", help="Revoke a token by name.", epilog=examples(
-    "coral token revoke robot-07 --data-dir /srv/coral",
-))
+@token_group.command(
+    "revoke",
+    help="Revoke a token by name.",
+    epilog=examples(
+        "coral token revoke robot-07 --data-dir /srv/coral",
+    ),
+)
 @local_options
 @click.argument("name")
 def token_revoke_command(data_dir: Path | None, database_url: str | None, name: str) -> int:
@@ -213,10 +258,15 @@ def token_revoke_command(data_dir: Path | None, database_url: str | None, name: 
     return 0
 
 
-@click.command("gc", cls=Command, help="Delete orphan blobs and stale upload temp files.", epilog=examples(
-    "coral gc --dry-run --data-dir /srv/coral",
-    "coral gc --grace-seconds 600",
-))
+@click.command(
+    "gc",
+    cls=Command,
+    help="Delete orphan blobs and stale upload temp files.",
+    epilog=examples(
+        "coral gc --dry-run --data-dir /srv/coral",
+        "coral gc --grace-seconds 600",
+    ),
+)
 @local_options
 @click.option("--dry-run", is_flag=True, help="only list what would be removed")
 @click.option("--grace-seconds", type=float, help="keep files younger than this (CORAL_GC_GRACE_SECONDS, default 3600)")
@@ -251,39 +301,61 @@ def gc_command(data_dir: Path | None, database_url: str | None, dry_run: bool, g
 # (--registry/--token, else CORAL_REGISTRY_URL/CORAL_TOKEN or CORAL_CONFIG), retries and error classes.
 
 
-@click.group("backbone", cls=Group, help="Backbones (client of the API).", epilog=examples(
-    "coral backbone register --hash $(coral backbone-hash ./my-vla | tail -n1) --name my-vla-0.8b --token $TOKEN",
-))
+@click.group(
+    "backbone",
+    cls=Group,
+    help="Backbones (client of the API).",
+    epilog=examples(
+        "coral backbone register --hash $(coral backbone-hash ./my-vla | tail -n1) --name my-vla-0.8b --token $TOKEN",
+    ),
+)
 def backbone_group() -> None:
     pass
 
 
-@backbone_group.command("register", help="POST /api/v1/backbones (needs scope write).", epilog=examples(
-    "coral backbone register --hash $BACKBONE --name my-vla-0.8b --param-count 800000000 --size-bytes 3200000000",
-    "coral backbone register --hash $(coral backbone-hash ./my-vla | tail -n1) --name my-vla-0.8b "
-    "--registry http://registry:8000 --token $TOKEN",
-))
+@backbone_group.command(
+    "register",
+    help="POST /api/v1/backbones (needs scope write).",
+    epilog=examples(
+        "coral backbone register --hash $BACKBONE --name my-vla-0.8b --param-count 800000000 --size-bytes 3200000000",
+        "coral backbone register --hash $(coral backbone-hash ./my-vla | tail -n1) --name my-vla-0.8b "
+        "--registry http://registry:8000 --token $TOKEN",
+    ),
+)
 @remote_options
 @click.option("--hash", "backbone_hash", required=True, help="64-hex backbone hash (`coral backbone-hash MODEL`)")
 @click.option("--name", required=True)
 @click.option("--architecture")
 @click.option("--param-count", type=int)
 @click.option("--size-bytes", type=int, help="bytes of a full checkpoint")
-def backbone_register_command(registry: str | None, token: str | None, backbone_hash: str, name: str,
-                              architecture: str | None, param_count: int | None, size_bytes: int | None) -> int:
+def backbone_register_command(
+    registry: str | None,
+    token: str | None,
+    backbone_hash: str,
+    name: str,
+    architecture: str | None,
+    param_count: int | None,
+    size_bytes: int | None,
+) -> int:
     from manager.client import RegistryClient
 
     with RegistryClient(registry, token) as client:
-        data, created = client.register_backbone(hash=backbone_hash, name=name, architecture=architecture,
-                                                 param_count=param_count, size_bytes=size_bytes)
+        data, created = client.register_backbone(
+            hash=backbone_hash, name=name, architecture=architecture, param_count=param_count, size_bytes=size_bytes
+        )
     print(f"{'registered' if created else 'already registered'}: {data['hash']} {data['name']}")
     return 0
 
 
-@click.command("push", cls=Command, help="Upload an expert file (needs scope write).", epilog=examples(
-    "coral push stack-blocks.safetensors --tag libero --token $TOKEN",
-    'coral push e.safetensors --instruction "put the bowl on the plate" --backbone $BACKBONE --alpha 32 --json',
-))
+@click.command(
+    "push",
+    cls=Command,
+    help="Upload an expert file (needs scope write).",
+    epilog=examples(
+        "coral push stack-blocks.safetensors --tag libero --token $TOKEN",
+        'coral push e.safetensors --instruction "put the bowl on the plate" --backbone $BACKBONE --alpha 32 --json',
+    ),
+)
 @remote_options
 @click.argument("file")
 @click.option("--instruction", help="task instruction (else read from the file header)")
@@ -292,14 +364,28 @@ def backbone_register_command(registry: str | None, token: str | None, backbone_
 @click.option("--name")
 @click.option("--tag", multiple=True, help="repeatable")
 @click.option("--json", "as_json", is_flag=True, help="print the expert record as JSON")
-def push_command(registry: str | None, token: str | None, file: str, instruction: str | None, backbone: str | None,
-                 alpha: float | None, name: str | None, tag: tuple[str, ...], as_json: bool) -> int:
+def push_command(
+    registry: str | None,
+    token: str | None,
+    file: str,
+    instruction: str | None,
+    backbone: str | None,
+    alpha: float | None,
+    name: str | None,
+    tag: tuple[str, ...],
+    as_json: bool,
+) -> int:
     path = Path(file)
     if not path.is_file():
         print(f"coral: {path} is not a file", file=sys.stderr)
         return 1
     metadata: dict[str, Any] = {}
-    for key, value in (("task_instruction", instruction), ("backbone_hash", backbone), ("alpha", alpha), ("name", name)):
+    for key, value in (
+        ("task_instruction", instruction),
+        ("backbone_hash", backbone),
+        ("alpha", alpha),
+        ("name", name),
+    ):
         if value is not None:
             metadata[key] = value
     if tag:
@@ -316,11 +402,16 @@ def push_command(registry: str | None, token: str | None, file: str, instruction
     return 0
 
 
-@click.command("ls", cls=Command, help="List experts.", epilog=examples(
-    "coral ls --backbone $BACKBONE",
-    'coral ls --instruction "put the bowl on the plate" --include-yanked',
-    "coral ls -q bowl --tag libero --sort -success_rate --limit 20 --json",
-))
+@click.command(
+    "ls",
+    cls=Command,
+    help="List experts.",
+    epilog=examples(
+        "coral ls --backbone $BACKBONE",
+        'coral ls --instruction "put the bowl on the plate" --include-yanked',
+        "coral ls -q bowl --tag libero --sort -success_rate --limit 20 --json",
+    ),
+)
 @remote_options
 @click.option("--instruction", help="exact task (normalized)")
 @click.option("--backbone", help="backbone hash")
@@ -330,14 +421,31 @@ def push_command(registry: str | None, token: str | None, file: str, instruction
 @click.option("--sort", default="-created_at", show_default=True)
 @click.option("--limit", type=int, default=100, show_default=True)
 @click.option("--json", "as_json", is_flag=True, help="print the API's page as JSON")
-def ls_command(registry: str | None, token: str | None, instruction: str | None, backbone: str | None, q: str | None,
-               tag: tuple[str, ...], include_yanked: bool, sort: str, limit: int, as_json: bool) -> int:
+def ls_command(
+    registry: str | None,
+    token: str | None,
+    instruction: str | None,
+    backbone: str | None,
+    q: str | None,
+    tag: tuple[str, ...],
+    include_yanked: bool,
+    sort: str,
+    limit: int,
+    as_json: bool,
+) -> int:
     from manager.client import RegistryClient
     from manager.constants import format_size
 
     with RegistryClient(registry, token) as client:
-        data = client.list_experts_page(limit=limit, sort=sort, instruction=instruction or None, backbone_hash=backbone or None,
-                                        q=q or None, tag=list(tag) or None, include_yanked=include_yanked or None)
+        data = client.list_experts_page(
+            limit=limit,
+            sort=sort,
+            instruction=instruction or None,
+            backbone_hash=backbone or None,
+            q=q or None,
+            tag=list(tag) or None,
+            include_yanked=include_yanked or None,
+        )
     if as_json:
         print(json.dumps(data, indent=2))
         return 0
@@ -356,8 +464,16 @@ def ls_command(registry: str | None, token: str | None, instruction: str | None,
 
 # =========================================================================== the group
 BUILTIN_COMMANDS: tuple[click.Command, ...] = (
-    serve_command, db_group, token_group, gc_command, fsck_command, backup_command, restore_command,
-    backbone_group, push_command, ls_command,
+    serve_command,
+    db_group,
+    token_group,
+    gc_command,
+    fsck_command,
+    backup_command,
+    restore_command,
+    backbone_group,
+    push_command,
+    ls_command,
 )
 
 
@@ -377,7 +493,9 @@ def add_plugins(group: click.Group) -> None:
             _warn(f"skipping the command {ep.name!r} of {ep.value}: {type(exc).__name__}: {exc}")
             continue
         if not isinstance(command, click.Command):
-            _warn(f"skipping the command {ep.name!r} of {ep.value}: it is a {type(command).__name__}, not a click command")
+            _warn(
+                f"skipping the command {ep.name!r} of {ep.value}: it is a {type(command).__name__}, not a click command"
+            )
             continue
         group.add_command(command, ep.name)
 

@@ -52,10 +52,15 @@ def redact(url: str) -> str:
 # =========================================================================== click options
 def local_options(f: F) -> F:
     """``--data-dir`` and ``--database-url``: the commands that open the catalog on the server's machine."""
-    f = click.option("--database-url", metavar="URL",
-                     help="SQLAlchemy URL, overrides the data dir's SQLite (CORAL_DATABASE_URL)")(f)
-    return click.option("--data-dir", type=click.Path(path_type=Path), metavar="DIR",
-                        help="holds coral.db and blobs/ (CORAL_DATA_DIR; default ~/.local/share/coral)")(f)
+    f = click.option(
+        "--database-url", metavar="URL", help="SQLAlchemy URL, overrides the data dir's SQLite (CORAL_DATABASE_URL)"
+    )(f)
+    return click.option(
+        "--data-dir",
+        type=click.Path(path_type=Path),
+        metavar="DIR",
+        help="holds coral.db and blobs/ (CORAL_DATA_DIR; default ~/.local/share/coral)",
+    )(f)
 
 
 def remote_options(f: F) -> F:
@@ -63,5 +68,6 @@ def remote_options(f: F) -> F:
     # --data-dir is accepted and ignored, so one test helper can run every command against a registry's data.
     f = click.option("--data-dir", hidden=True, expose_value=False)(f)
     f = click.option("--token", help="bearer token (CORAL_TOKEN)")(f)
-    return click.option("--registry", metavar="URL",
-                        help="registry base URL (CORAL_REGISTRY_URL; default http://127.0.0.1:8000)")(f)
+    return click.option(
+        "--registry", metavar="URL", help="registry base URL (CORAL_REGISTRY_URL; default http://127.0.0.1:8000)"
+    )(f)

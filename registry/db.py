@@ -81,16 +81,23 @@ def database_fault(exc: BaseException, *, sqlite_file: Path | None = None) -> Co
             return StorageFullError(
                 f"{what} could not grow: its disk is full ({detail}); the request needs at least "
                 f"{format_bytes(_SQLITE_PAGE_BYTES)} more for the database's log; the disk has {has} now.",
-                needed_bytes=_SQLITE_PAGE_BYTES, free_bytes=free, where=str(sqlite_file or ""), field=None,
+                needed_bytes=_SQLITE_PAGE_BYTES,
+                free_bytes=free,
+                where=str(sqlite_file or ""),
+                field=None,
             )
         if primary in (_SQLITE_BUSY, _SQLITE_LOCKED):
             return DatabaseUnavailableError(
                 f"{what} stayed locked by another process or connection for longer than the busy timeout "
-                f"(CORAL_SQLITE_BUSY_TIMEOUT_SECONDS): {detail}.", field=None)
+                f"(CORAL_SQLITE_BUSY_TIMEOUT_SECONDS): {detail}.",
+                field=None,
+            )
         if primary == _SQLITE_READONLY:
             return DatabaseUnavailableError(f"{what} is read-only, so nothing can be written: {detail}.", field=None)
         if primary in (_SQLITE_IOERR, _SQLITE_CANTOPEN):
-            return DatabaseUnavailableError(f"{what} could not be read or written (an I/O error): {detail}.", field=None)
+            return DatabaseUnavailableError(
+                f"{what} could not be read or written (an I/O error): {detail}.", field=None
+            )
         return None
     state = getattr(orig, "sqlstate", None) or ""
     if state == _PG_DISK_FULL:
@@ -146,8 +153,14 @@ def _on_sqlite_begin(conn: Any) -> None:
     conn.connection.driver_connection.execute("BEGIN IMMEDIATE" if immediate else "BEGIN")
 
 
-def make_engine(url: str, *, pool_size: int = 10, max_overflow: int = 0, pool_timeout: float = 30.0,
-                busy_timeout_ms: int = SQLITE_BUSY_TIMEOUT_MS) -> Engine:
+def make_engine(
+    url: str,
+    *,
+    pool_size: int = 10,
+    max_overflow: int = 0,
+    pool_timeout: float = 30.0,
+    busy_timeout_ms: int = SQLITE_BUSY_TIMEOUT_MS,
+) -> Engine:
     """An engine with the pragmas or pool settings this module's docstring explains."""
     backend = make_url(url).get_backend_name()
     if backend == "sqlite":

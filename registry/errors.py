@@ -41,7 +41,9 @@ class RequestError(CoralError, ValueError):
 class MalformedRequestError(RequestError):
     code = "invalid_multipart"
     http_status = 400
-    default_fix = "Send multipart/form-data with a 'file' part and a 'metadata' JSON part (curl -F file=@x -F metadata='{...}')."
+    default_fix = (
+        "Send multipart/form-data with a 'file' part and a 'metadata' JSON part (curl -F file=@x -F metadata='{...}')."
+    )
 
 
 class UnsupportedMediaTypeError(RequestError):
@@ -95,8 +97,15 @@ class StorageFullError(CoralError, OSError):
         "or move CORAL_DATA_DIR / CORAL_STORAGE_URL / CORAL_DATABASE_URL to a larger disk."
     )
 
-    def __init__(self, message: str, *, needed_bytes: int | None = None, free_bytes: int | None = None,
-                 where: str = "", **kwargs: Any) -> None:
+    def __init__(
+        self,
+        message: str,
+        *,
+        needed_bytes: int | None = None,
+        free_bytes: int | None = None,
+        where: str = "",
+        **kwargs: Any,
+    ) -> None:
         self.needed_bytes = needed_bytes
         self.free_bytes = free_bytes
         self.where = where

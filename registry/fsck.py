@@ -81,7 +81,9 @@ class FsckReport:
 
     @property
     def repaired(self) -> bool:
-        return {b.sha256 for b in self.bad} <= set(self.quarantined) | {b.sha256 for b in self.bad if b.problem == "missing"}
+        return {b.sha256 for b in self.bad} <= set(self.quarantined) | {
+            b.sha256 for b in self.bad if b.problem == "missing"
+        }
 
 
 def _hash_blob(store: BlobStore, sha256: str) -> tuple[str, int]:
@@ -152,7 +154,9 @@ def check(*, db: Database, store: BlobStore, quarantine_dir: Path | None = None)
     with db.read() as session:
         pending = intents.live_sha256s(session, now=now)
         committed = crud.referenced_blobs(session, candidates=unreferenced)
-        stale = session.scalars(select(UploadIntent).where(UploadIntent.expires_at <= now).order_by(UploadIntent.started_at)).all()
+        stale = session.scalars(
+            select(UploadIntent).where(UploadIntent.expires_at <= now).order_by(UploadIntent.started_at)
+        ).all()
         report.stale_intents = [f"{s.id} by {s.host} pid {s.pid} ({s.sha256 or 'no sha256 yet'})" for s in stale]
     report.in_flight = [sha for sha in unreferenced if sha in pending or sha in committed]
     report.orphans = [sha for sha in unreferenced if sha not in pending and sha not in committed]
@@ -246,10 +250,15 @@ def run(*, db: Database, store: BlobStore, data_dir: Path, do_repair: bool) -> t
     return report, lines, code
 
 
-@click.command("fsck", cls=Command, help="Verify every blob against the catalog (sha256 and size).", epilog=examples(
-    "coral fsck --data-dir /srv/coral",
-    "coral fsck --repair --data-dir /srv/coral",
-))
+@click.command(
+    "fsck",
+    cls=Command,
+    help="Verify every blob against the catalog (sha256 and size).",
+    epilog=examples(
+        "coral fsck --data-dir /srv/coral",
+        "coral fsck --repair --data-dir /srv/coral",
+    ),
+)
 @local_options
 @click.option("--repair", is_flag=True, help="quarantine bad blobs into <data dir>/quarantine and yank their experts")
 def fsck_command(data_dir: Path | None, database_url: str | None, repair: bool) -> int:

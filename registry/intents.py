@@ -101,8 +101,16 @@ def begin(db: Database, *, ttl_seconds: float, intent_id: str | None = None) -> 
     intent_id = intent_id or uuid.uuid4().hex
     now = _now()
     with db.write() as session:
-        session.add(UploadIntent(id=intent_id, sha256=None, host=HOST, pid=os.getpid(), started_at=now,
-                                 expires_at=now + timedelta(seconds=ttl_seconds)))
+        session.add(
+            UploadIntent(
+                id=intent_id,
+                sha256=None,
+                host=HOST,
+                pid=os.getpid(),
+                started_at=now,
+                expires_at=now + timedelta(seconds=ttl_seconds),
+            )
+        )
     return intent_id
 
 
@@ -116,7 +124,11 @@ def bind(db: Database, intent_id: str, sha256: str, *, ttl_seconds: float) -> No
         if intent is not None:
             intent.sha256, intent.expires_at = sha256, expires
         else:  # gc found it past its TTL while the body streamed: record it again
-            session.add(UploadIntent(id=intent_id, sha256=sha256, host=HOST, pid=os.getpid(), started_at=now, expires_at=expires))
+            session.add(
+                UploadIntent(
+                    id=intent_id, sha256=sha256, host=HOST, pid=os.getpid(), started_at=now, expires_at=expires
+                )
+            )
 
 
 def finish(session: Session, intent_id: str) -> None:
@@ -175,7 +187,9 @@ def reap_stale(db: Database, *, now: datetime | None = None, dry_run: bool = Fal
     """Delete (or, dry run, list) intents past ``expires_at``: their uploaders died or gave up."""
     now = now or _now()
     with db.write() as session:
-        rows = session.scalars(select(UploadIntent).where(UploadIntent.expires_at <= now).order_by(UploadIntent.started_at)).all()
+        rows = session.scalars(
+            select(UploadIntent).where(UploadIntent.expires_at <= now).order_by(UploadIntent.started_at)
+        ).all()
         stale = [StaleIntent(r.id, r.sha256, r.host, r.pid, r.started_at, r.expires_at) for r in rows]
         if stale and not dry_run:
             session.execute(delete(UploadIntent).where(UploadIntent.expires_at <= now))

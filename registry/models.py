@@ -114,7 +114,10 @@ class Expert(Base):
         # or the planners do not match the two.
         Index(
             "ix_experts_backbone_success",
-            "backbone_hash", "yanked", func.coalesce(literal_column("success_rate"), literal_column("-1.0")), "id",
+            "backbone_hash",
+            "yanked",
+            func.coalesce(literal_column("success_rate"), literal_column("-1.0")),
+            "id",
         ),
         Index("ix_experts_backbone_name", "backbone_hash", "yanked", "name", "id"),
         CheckConstraint("rank > 0", name="rank_positive"),

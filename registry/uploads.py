@@ -133,8 +133,11 @@ class Leftovers:
                 _undo(item)
                 return True
             except Exception as exc:
-                log.warning("could not undo upload %s yet (retrying in the background): %s", intent_id,
-                            str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+                log.warning(
+                    "could not undo upload %s yet (retrying in the background): %s",
+                    intent_id,
+                    str(exc).splitlines()[0] if str(exc) else type(exc).__name__,
+                )
         with self._lock:
             self._pending[intent_id] = item
             if self._thread is None or not self._thread.is_alive():
@@ -226,11 +229,18 @@ def ingest(
         intent_id = begin(db, store, ttl_seconds=settings.upload_intent_ttl_seconds)
     progress = _Progress()
     try:
-        return _ingest(db=db, store=store, settings=settings, writer=writer, declared_raw=declared_raw,
-                       uploader=uploader, intent_id=intent_id, progress=progress)
+        return _ingest(
+            db=db,
+            store=store,
+            settings=settings,
+            writer=writer,
+            declared_raw=declared_raw,
+            uploader=uploader,
+            intent_id=intent_id,
+            progress=progress,
+        )
     except BaseException as exc:
-        LEFTOVERS.undo(db=db, store=store, intent_id=intent_id, sha256=progress.bound_sha256,
-                       now=db.fault(exc) is None)
+        LEFTOVERS.undo(db=db, store=store, intent_id=intent_id, sha256=progress.bound_sha256, now=db.fault(exc) is None)
         raise
 
 

@@ -55,7 +55,12 @@ def oracle_success(suite_name: str, seeds: int) -> dict[str, dict[str, float]]:
                 _, _, done, result = env.step(env.oracle_action())
             ok += bool(result["success"])
             lengths.append(int(result["steps"]))
-        out[info.name] = {"successes": ok, "episodes": seeds, "success_rate": ok / seeds, "mean_steps": float(np.mean(lengths))}
+        out[info.name] = {
+            "successes": ok,
+            "episodes": seeds,
+            "success_rate": ok / seeds,
+            "mean_steps": float(np.mean(lengths)),
+        }
     return out
 
 
@@ -70,8 +75,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     task = suite.tasks()[0].name
     result: dict[str, Any] = {"suite": suite.name, "suite_version": suite.version, "load_average": os.getloadavg()}
     result["state_only"] = steps_per_second(args.suite, task, steps=args.steps)
-    print(f"state only: {result['state_only']['control_steps_per_s']:.0f} control steps/s, "
-          f"{result['state_only']['physics_steps_per_s']:.0f} MuJoCo steps/s (1 thread)")
+    print(
+        f"state only: {result['state_only']['control_steps_per_s']:.0f} control steps/s, "
+        f"{result['state_only']['physics_steps_per_s']:.0f} MuJoCo steps/s (1 thread)"
+    )
     try:
         result["camera_64"] = steps_per_second(args.suite, task, steps=max(200, args.steps // 20), cameras=True)
         print(f"with a 64x64 camera: {result['camera_64']['control_steps_per_s']:.0f} control steps/s")

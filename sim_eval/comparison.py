@@ -94,8 +94,15 @@ def lora_policy(base: Any, tensors: dict[str, Any], *, rank: int, alpha: float, 
 
 
 def train_approach(
-    approach: str, suite: str, base_path: str, demos_path: str, out_dir: str, tasks: Sequence[str],
-    settings: dict[str, Any], seed: int, backbone_hash: str,
+    approach: str,
+    suite: str,
+    base_path: str,
+    demos_path: str,
+    out_dir: str,
+    tasks: Sequence[str],
+    settings: dict[str, Any],
+    seed: int,
+    backbone_hash: str,
 ) -> dict[str, Any]:
     """Train one approach for one training seed and write its files (a process entry point).
 
@@ -123,13 +130,29 @@ def train_approach(
     if approach == "coral":
         for task in tasks:
             ex = train_expert(
-                base, train, task, steps=s.steps_per_task, lr=s.expert_lr, rank=s.rank, alpha=s.alpha,
-                targets=s.targets, **common,  # type: ignore[arg-type]
+                base,
+                train,
+                task,
+                steps=s.steps_per_task,
+                lr=s.expert_lr,
+                rank=s.rank,
+                alpha=s.alpha,
+                targets=s.targets,
+                **common,  # type: ignore[arg-type]
             )
-            files[task] = str(write_lora_expert(
-                out / f"{task}.safetensors", ex.tensors, task_instruction=ex.instruction, backbone_hash=backbone_hash,
-                rank=ex.rank, alpha=ex.alpha, targets=ex.targets, name=task, tags=(suite, f"seed-{seed}"),
-            ))
+            files[task] = str(
+                write_lora_expert(
+                    out / f"{task}.safetensors",
+                    ex.tensors,
+                    task_instruction=ex.instruction,
+                    backbone_hash=backbone_hash,
+                    rank=ex.rank,
+                    alpha=ex.alpha,
+                    targets=ex.targets,
+                    name=task,
+                    tags=(suite, f"seed-{seed}"),
+                )
+            )
             best[task] = ex.result.best_step
     elif approach == "independent":
         for task in tasks:
@@ -142,21 +165,32 @@ def train_approach(
         files = dict.fromkeys(tasks, path)
         best = dict.fromkeys(tasks, res.best_step)
     elif approach == "sequential":
-        model, results = train_sequential(base, train, list(tasks), steps_per_task=s.steps_per_task, lr=s.full_lr, **common)  # type: ignore[arg-type]
+        model, results = train_sequential(
+            base, train, list(tasks), steps_per_task=s.steps_per_task, lr=s.full_lr, **common
+        )  # type: ignore[arg-type]
         path = str(save_policy(model, out / "final.safetensors"))
         files = dict.fromkeys(tasks, path)
         best = {t: r.best_step for t, r in zip(tasks, results, strict=True)}
     else:
         raise ValueError(f"unknown approach {approach!r}; use one of {TRAINED}")
     return {
-        "approach": approach, "suite": suite, "seed": seed, "files": files, "best_steps": best,
-        "kept_start": sum(v == 0 for v in best.values()), "seconds": round(time.perf_counter() - start, 1),
+        "approach": approach,
+        "suite": suite,
+        "seed": seed,
+        "files": files,
+        "best_steps": best,
+        "kept_start": sum(v == 0 for v in best.values()),
+        "seconds": round(time.perf_counter() - start, 1),
         "storage_bytes": sum(Path(p).stat().st_size for p in set(files.values())),
     }
 
 
 def evaluation_plan(
-    approach: str, trained: dict[str, Any] | None, tasks: Sequence[str], base_path: str, backbone_hash: str,
+    approach: str,
+    trained: dict[str, Any] | None,
+    tasks: Sequence[str],
+    base_path: str,
+    backbone_hash: str,
 ) -> list[tuple[list[str], Any]]:
     """``[(tasks, ModelSpec)]``: which model each task of ``approach`` is evaluated with."""
     from sim_eval.jobs import ModelSpec
@@ -201,23 +235,35 @@ class FamilyResult:
 
     def to_dict(self) -> dict[str, Any]:
         return {
-            "suite": self.suite, "suite_version": self.version, "conflicting": self.conflicting, "tasks": self.tasks, "seeds": self.seeds,
-            "episodes_per_seed": self.episodes_per_seed, "episodes_per_task": self.episodes_per_seed * len(self.seeds),
-            "episode_seeds": {str(s): [episode_seeds(s, self.episodes_per_seed)[0], episode_seeds(s, self.episodes_per_seed)[-1]] for s in self.seeds},
+            "suite": self.suite,
+            "suite_version": self.version,
+            "conflicting": self.conflicting,
+            "tasks": self.tasks,
+            "seeds": self.seeds,
+            "episodes_per_seed": self.episodes_per_seed,
+            "episodes_per_task": self.episodes_per_seed * len(self.seeds),
+            "episode_seeds": {
+                str(s): [episode_seeds(s, self.episodes_per_seed)[0], episode_seeds(s, self.episodes_per_seed)[-1]]
+                for s in self.seeds
+            },
             "approaches": {
                 a: {
                     "label": LABELS[a],
                     "tasks": {t: self.rate(a, t).to_dict() for t in self.tasks},
                     "mean": self.mean(a).to_dict(),
                     "seed_means": {str(s): self.seed_mean(a, s) for s in self.seeds},
-                    "seed_successes": {str(s): {t: self.outcomes[a][s][t].successes for t in self.tasks} for s in self.seeds},
+                    "seed_successes": {
+                        str(s): {t: self.outcomes[a][s][t].successes for t in self.tasks} for s in self.seeds
+                    },
                     "storage_bytes": self.storage_bytes[a],
                     "storage": self.storage_what[a],
                 }
                 for a in APPROACHES
             },
-            "training": {a: {str(s): {k: v for k, v in info.items() if k != "files"} for s, info in by.items()}
-                         for a, by in self.training.items()},
+            "training": {
+                a: {str(s): {k: v for k, v in info.items() if k != "files"} for s, info in by.items()}
+                for a, by in self.training.items()
+            },
             "claims": family_claims(self),
         }
 
@@ -229,51 +275,72 @@ def family_claims(r: FamilyResult) -> list[dict[str, Any]]:
     worse = [t for t, c in per_task.items() if c == "lower"]
     better = [t for t, c in per_task.items() if c == "higher"]
     mean_cmp = compare(r.mean("coral"), r.mean("base"))
-    claims.append({
-        "claim": "experts >= base on their own task",
-        "held": not worse and mean_cmp != "lower",
-        "detail": (f"worse beyond noise on {len(worse)} of {len(r.tasks)} tasks{' (' + ', '.join(worse) + ')' if worse else ''}, "
-                   f"better beyond noise on {len(better)}, indistinguishable on {len(r.tasks) - len(worse) - len(better)}; "
-                   f"mean {r.mean('coral')} vs {r.mean('base')} ({mean_cmp})"),
-        "per_task": per_task,
-    })
+    claims.append(
+        {
+            "claim": "experts >= base on their own task",
+            "held": not worse and mean_cmp != "lower",
+            "detail": (
+                f"worse beyond noise on {len(worse)} of {len(r.tasks)} tasks{' (' + ', '.join(worse) + ')' if worse else ''}, "
+                f"better beyond noise on {len(better)}, indistinguishable on {len(r.tasks) - len(worse) - len(better)}; "
+                f"mean {r.mean('coral')} vs {r.mean('base')} ({mean_cmp})"
+            ),
+            "per_task": per_task,
+        }
+    )
     joint = compare(r.mean("coral"), r.mean("joint"))
-    claims.append({
-        "claim": "experts >= joint fine-tuning (mean)",
-        "held": joint != "lower",
-        "beyond_noise": joint,
-        "paper": r.conflicting,
-        "detail": (f"CORAL {r.mean('coral')} vs joint {r.mean('joint')}: {joint}"
-                   + ("; the paper's claim for variants that conflict" if r.conflicting else "")),
-        "seed_means": {"coral": [r.seed_mean("coral", s) for s in r.seeds], "joint": [r.seed_mean("joint", s) for s in r.seeds]},
-    })
+    claims.append(
+        {
+            "claim": "experts >= joint fine-tuning (mean)",
+            "held": joint != "lower",
+            "beyond_noise": joint,
+            "paper": r.conflicting,
+            "detail": (
+                f"CORAL {r.mean('coral')} vs joint {r.mean('joint')}: {joint}"
+                + ("; the paper's claim for variants that conflict" if r.conflicting else "")
+            ),
+            "seed_means": {
+                "coral": [r.seed_mean("coral", s) for s in r.seeds],
+                "joint": [r.seed_mean("joint", s) for s in r.seeds],
+            },
+        }
+    )
     indep = compare(r.mean("coral"), r.mean("independent"))
-    claims.append({
-        "claim": "experts close to independent full fine-tuning (mean)",
-        "held": indep != "lower",
-        "beyond_noise": indep,
-        "detail": f"CORAL {r.mean('coral')} vs independent {r.mean('independent')}: {indep}",
-    })
+    claims.append(
+        {
+            "claim": "experts close to independent full fine-tuning (mean)",
+            "held": indep != "lower",
+            "beyond_noise": indep,
+            "detail": f"CORAL {r.mean('coral')} vs independent {r.mean('independent')}: {indep}",
+        }
+    )
     earlier = r.tasks[:-1]
     if earlier:
         seq, ind, cor = r.mean("sequential", earlier), r.mean("independent", earlier), r.mean("coral", earlier)
         forgets = compare(seq, ind)
         keeps = compare(cor, seq)
-        claims.append({
-            "claim": "sequential fine-tuning forgets the earlier tasks, experts do not",
-            "held": forgets == "lower" and keeps == "higher",
-            "detail": (f"on the {len(earlier)} earlier tasks: sequential (final model) {seq} vs independent {ind} ({forgets}); "
-                       f"CORAL {cor} vs sequential ({keeps}); an expert is never changed by training a later one"),
-        })
+        claims.append(
+            {
+                "claim": "sequential fine-tuning forgets the earlier tasks, experts do not",
+                "held": forgets == "lower" and keeps == "higher",
+                "detail": (
+                    f"on the {len(earlier)} earlier tasks: sequential (final model) {seq} vs independent {ind} ({forgets}); "
+                    f"CORAL {cor} vs sequential ({keeps}); an expert is never changed by training a later one"
+                ),
+            }
+        )
     expert_bytes = r.storage_bytes["coral"] - r.storage_bytes["base"]
     full = r.storage_bytes["joint"]
-    claims.append({
-        "claim": "an expert is a small fraction of a full checkpoint",
-        "held": expert_bytes / len(r.tasks) < full,
-        "detail": (f"{expert_bytes / len(r.tasks) / 1e3:.0f} kB per expert vs {full / 1e3:.0f} kB per full checkpoint "
-                   f"({100 * expert_bytes / len(r.tasks) / full:.0f}%); all {len(r.tasks)} tasks: base + experts "
-                   f"{r.storage_bytes['coral'] / 1e6:.2f} MB vs independent {r.storage_bytes['independent'] / 1e6:.2f} MB"),
-    })
+    claims.append(
+        {
+            "claim": "an expert is a small fraction of a full checkpoint",
+            "held": expert_bytes / len(r.tasks) < full,
+            "detail": (
+                f"{expert_bytes / len(r.tasks) / 1e3:.0f} kB per expert vs {full / 1e3:.0f} kB per full checkpoint "
+                f"({100 * expert_bytes / len(r.tasks) / full:.0f}%); all {len(r.tasks)} tasks: base + experts "
+                f"{r.storage_bytes['coral'] / 1e6:.2f} MB vs independent {r.storage_bytes['independent'] / 1e6:.2f} MB"
+            ),
+        }
+    )
     return claims
 
 
@@ -290,8 +357,10 @@ def format_family(r: FamilyResult) -> list[str]:
     for t in r.tasks:
         lines.append(f"{t:<20} " + " ".join(f"{r.rate(a, t)!s:>{width}}" for a in APPROACHES))
     lines.append(f"{'mean':<20} " + " ".join(f"{r.mean(a)!s:>{width}}" for a in APPROACHES))
-    lines.append(f"{'seed means':<20} " + " ".join(
-        f"{' / '.join(f'{100 * r.seed_mean(a, s):.0f}' for s in r.seeds):>{width}}" for a in APPROACHES))
+    lines.append(
+        f"{'seed means':<20} "
+        + " ".join(f"{' / '.join(f'{100 * r.seed_mean(a, s):.0f}' for s in r.seeds):>{width}}" for a in APPROACHES)
+    )
     lines.append(f"{'storage':<20} " + " ".join(f"{_size(r.storage_bytes[a]):>{width}}" for a in APPROACHES))
     lines.append("")
     for c in family_claims(r):

@@ -40,5 +40,8 @@ def save_expert_tensors(path: Path, tensors: dict[str, np.ndarray], meta: Expert
     for name, a in tensors.items():
         if name.endswith(LORA_A_SUFFIX):
             module = name[: -len(LORA_A_SUFFIX)]
-            lora[module] = (torch.from_numpy(np.ascontiguousarray(a)), torch.from_numpy(np.ascontiguousarray(tensors[module + LORA_B_SUFFIX])))
+            lora[module] = (
+                torch.from_numpy(np.ascontiguousarray(a)),
+                torch.from_numpy(np.ascontiguousarray(tensors[module + LORA_B_SUFFIX])),
+            )
     return Path(save_expert(Expert(metadata=meta, lora=lora), path))

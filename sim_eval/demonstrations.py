@@ -54,14 +54,23 @@ class DemoSet:
         """Only the samples of ``tasks`` (the task table is kept whole, so ids stay valid)."""
         unknown = sorted(set(tasks) - set(self.task_names))
         if unknown:
-            raise ConfigError(f"the demonstrations hold no task {unknown}", field="tasks", fix=f"Use some of {self.task_names}.")
+            raise ConfigError(
+                f"the demonstrations hold no task {unknown}", field="tasks", fix=f"Use some of {self.task_names}."
+            )
         return self.where(np.isin(self.task_ids, [self.task_names.index(t) for t in tasks]))
 
     def where(self, mask: np.ndarray) -> DemoSet:
         """The samples where ``mask`` is True (same task table)."""
         return DemoSet(
-            self.states[mask], self.actions[mask], self.task_ids[mask], self.episode_ids[mask],
-            self.task_names, self.instructions, self.suite, self.suite_version, dict(self.meta),
+            self.states[mask],
+            self.actions[mask],
+            self.task_ids[mask],
+            self.episode_ids[mask],
+            self.task_names,
+            self.instructions,
+            self.suite,
+            self.suite_version,
+            dict(self.meta),
         )
 
     def split_validation(self, fraction: float, *, seed: int = 0) -> tuple[DemoSet, DemoSet]:
@@ -81,7 +90,8 @@ class DemoSet:
             if len(episodes) < 2:
                 raise ConfigError(
                     f"task {self.task_names[int(task_id)]!r} has {len(episodes)} demonstration episode(s): too few to hold one out",
-                    field="val_fraction", fix="Record at least two episodes per task, or train without validation.",
+                    field="val_fraction",
+                    fix="Record at least two episodes per task, or train without validation.",
                 )
             n_val = min(len(episodes) - 1, max(1, round(fraction * len(episodes))))
             held.extend(int(e) for e in rng.choice(episodes, size=n_val, replace=False))
@@ -101,10 +111,18 @@ class DemoSet:
             actions=self.actions,
             task_ids=self.task_ids,
             episode_ids=self.episode_ids,
-            info=np.frombuffer(json.dumps({
-                "task_names": self.task_names, "instructions": self.instructions, "suite": self.suite,
-                "suite_version": self.suite_version, "meta": self.meta,
-            }).encode(), dtype=np.uint8),
+            info=np.frombuffer(
+                json.dumps(
+                    {
+                        "task_names": self.task_names,
+                        "instructions": self.instructions,
+                        "suite": self.suite,
+                        "suite_version": self.suite_version,
+                        "meta": self.meta,
+                    }
+                ).encode(),
+                dtype=np.uint8,
+            ),
         )
         return atomic_write(path, buf.getvalue())
 
@@ -112,19 +130,30 @@ class DemoSet:
     def load(cls, path: str | os.PathLike[str]) -> DemoSet:
         path = Path(path)
         if not path.is_file():
-            raise ConfigError(f"no demonstrations at {path}", field="demos", fix="Record them with `coral-eval record-demos`.")
+            raise ConfigError(
+                f"no demonstrations at {path}", field="demos", fix="Record them with `coral-eval record-demos`."
+            )
         try:
             with np.load(path) as z:
                 info = json.loads(bytes(z["info"]).decode())
                 return cls(
-                    z["states"], z["actions"], z["task_ids"], z["episode_ids"], info["task_names"],
-                    info["instructions"], info["suite"], info["suite_version"], info.get("meta", {}),
+                    z["states"],
+                    z["actions"],
+                    z["task_ids"],
+                    z["episode_ids"],
+                    info["task_names"],
+                    info["instructions"],
+                    info["suite"],
+                    info["suite_version"],
+                    info.get("meta", {}),
                 )
         except (KeyError, ValueError, OSError) as exc:
             raise FormatError(f"{path} is not a demonstration file ({exc})", field="demos") from exc
 
 
-def record_episode(suite: Suite, task: str, seed: int, *, chunk: int, noise: float) -> tuple[np.ndarray, np.ndarray] | None:
+def record_episode(
+    suite: Suite, task: str, seed: int, *, chunk: int, noise: float
+) -> tuple[np.ndarray, np.ndarray] | None:
     """One noisy oracle episode: ``(states [T, S], chunk labels [T, chunk, A])``, or None if it failed."""
     env = suite.make_env(task, seed)
     noise_rng = np.random.default_rng([seed, 7919])  # a stream apart from the env's own
@@ -179,7 +208,9 @@ def record_demos(
             # Seeds: [seed block][task index][attempt], all below EVAL_SEED_BASE.
             ep_seed = (seed * 100 + names.index(task)) * 10_000 + attempt
             if ep_seed >= EVAL_SEED_BASE:
-                raise ConfigError("demonstration seeds would overlap evaluation seeds", field="seed", fix="Use a seed below 10.")
+                raise ConfigError(
+                    "demonstration seeds would overlap evaluation seeds", field="seed", fix="Use a seed below 10."
+                )
             attempt += 1
             if attempt > 4 * episodes_per_task + 20:
                 raise RuntimeError(f"the oracle keeps failing on {task!r}: {kept} of {attempt} episodes succeeded")
@@ -194,7 +225,13 @@ def record_demos(
             episode += 1
             kept += 1
     return DemoSet(
-        np.concatenate(states), np.concatenate(actions), np.concatenate(task_ids), np.concatenate(episode_ids),
-        names, [t.instruction for t in infos], suite.name, suite.version,
+        np.concatenate(states),
+        np.concatenate(actions),
+        np.concatenate(task_ids),
+        np.concatenate(episode_ids),
+        names,
+        [t.instruction for t in infos],
+        suite.name,
+        suite.version,
         {"episodes_per_task": episodes_per_task, "seed": seed, "noise": noise, "tasks": chosen},
     )

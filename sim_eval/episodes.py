@@ -29,7 +29,6 @@ def simulator_version() -> str:
     return f"mujoco {mujoco.__version__}"
 
 
-
 @dataclass(frozen=True)
 class ModelSpec:
     """What a worker loads: a checkpoint, optionally with one expert merged through ExpertManager.
@@ -88,7 +87,9 @@ def _policy(spec: ModelSpec) -> Any:
     return policy
 
 
-def run_episodes(suite_name: str, task: str, seeds: Sequence[int], spec: ModelSpec, execute: int) -> list[dict[str, Any]]:
+def run_episodes(
+    suite_name: str, task: str, seeds: Sequence[int], spec: ModelSpec, execute: int
+) -> list[dict[str, Any]]:
     """Worker entry point (module-level so spawn can pickle it)."""
     suite = get_suite(suite_name)
     results = rollout(suite, task, seeds, _policy(spec), execute=execute)
@@ -171,9 +172,13 @@ class RolloutPool:
         batches = split_batches(tasks, seeds, self.workers)
         pool = self._pool
         if pool is None:
-            return PendingRollouts(lambda: assemble(tasks, seeds, [
-                (task, run_episodes(suite.name, task, batch, spec, execute)) for task, batch in batches
-            ]))
+            return PendingRollouts(
+                lambda: assemble(
+                    tasks,
+                    seeds,
+                    [(task, run_episodes(suite.name, task, batch, spec, execute)) for task, batch in batches],
+                )
+            )
         futures: list[tuple[str, Future[list[dict[str, Any]]]]] = [
             (task, pool.submit(run_episodes, suite.name, task, batch, spec, execute)) for task, batch in batches
         ]
@@ -198,5 +203,3 @@ class EpisodePool(Protocol):
     ) -> dict[str, list[EpisodeResult]]: ...
 
     def close(self) -> None: ...
-
-

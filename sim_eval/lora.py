@@ -49,7 +49,9 @@ def inject_lora(
 ) -> dict[str, LoraLinear]:
     """Replace every ``nn.Linear`` whose path matches a target (PEFT's suffix rule); freeze the rest."""
     model.requires_grad_(False)
-    paths = [n for n, m in model.named_modules() if isinstance(m, nn.Linear) and any(target_matches(n, t) for t in targets)]
+    paths = [
+        n for n, m in model.named_modules() if isinstance(m, nn.Linear) and any(target_matches(n, t) for t in targets)
+    ]
     if not paths:
         raise TargetNotFoundError(f"no nn.Linear in the model matches targets {list(targets)}", field="target_modules")
     wrapped: dict[str, LoraLinear] = {}

@@ -161,7 +161,9 @@ class Block(nn.Module):
         self.norm2 = nn.LayerNorm(d_model)
         self.mlp = MLP(d_model, mlp_ratio)
 
-    def forward(self, x: torch.Tensor, memory: torch.Tensor | None = None, key_padding: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, memory: torch.Tensor | None = None, key_padding: torch.Tensor | None = None
+    ) -> torch.Tensor:
         h = self.norm1(x)
         mem = h if memory is None else torch.cat([memory, h], dim=1)
         x = x + self.attn(h, mem, key_padding)
@@ -190,7 +192,9 @@ class Encoder(nn.Module):
             objs = torch.cat([objs, objs[:, :, :2] - objs[:, :1, :2]], dim=-1)
         obs = self.obs_proj(objs) + self.slot_embed
         x = torch.cat([words, obs], dim=1)
-        key_padding = torch.cat([pad, torch.zeros((b, self.cfg.obs_tokens), dtype=torch.bool, device=pad.device)], dim=1)
+        key_padding = torch.cat(
+            [pad, torch.zeros((b, self.cfg.obs_tokens), dtype=torch.bool, device=pad.device)], dim=1
+        )
         for layer in self.layers:
             x = layer(x, None, key_padding)
         return self.norm(x), key_padding
@@ -211,7 +215,9 @@ class ActionHead(nn.Module):
     def forward(self, context: torch.Tensor, key_padding: torch.Tensor) -> torch.Tensor:
         b = context.shape[0]
         x = self.queries.unsqueeze(0).expand(b, -1, -1)
-        padding = torch.cat([key_padding, torch.zeros((b, self.cfg.chunk), dtype=torch.bool, device=key_padding.device)], dim=1)
+        padding = torch.cat(
+            [key_padding, torch.zeros((b, self.cfg.chunk), dtype=torch.bool, device=key_padding.device)], dim=1
+        )
         for layer in self.layers:
             x = layer(x, context, padding)
         return self.out(self.norm(x))
@@ -279,7 +285,9 @@ def load_policy(path: str | os.PathLike[str], *, map_location: str = "cpu") -> C
 
     path = Path(path)
     if not path.is_file():
-        raise ConfigError(f"no policy checkpoint at {path}", field="base_model", fix="Train one with `coral-eval train-base`.")
+        raise ConfigError(
+            f"no policy checkpoint at {path}", field="base_model", fix="Train one with `coral-eval train-base`."
+        )
     try:
         with safe_open(str(path), framework="pt") as fh:
             meta = fh.metadata() or {}
@@ -304,4 +312,3 @@ def file_nbytes(path: str | os.PathLike[str]) -> int:
 
 def parameter_bytes(model: nn.Module) -> int:
     return sum(p.numel() * p.element_size() for p in model.parameters())
-

@@ -74,7 +74,9 @@ def import_ray() -> Any:
     try:
         import ray
     except ImportError:
-        raise ConfigError("--ray needs the Ray package, which is not installed here", field="ray", fix=INSTALL_FIX) from None
+        raise ConfigError(
+            "--ray needs the Ray package, which is not installed here", field="ray", fix=INSTALL_FIX
+        ) from None
     return ray
 
 
@@ -89,7 +91,7 @@ def parse_address(address: str) -> tuple[str, str | None, int | None]:
         return text, None, None
     kind, rest = "gcs", text
     if text.startswith("ray://"):
-        kind, rest = "client", text[len("ray://"):]
+        kind, rest = "client", text[len("ray://") :]
     host, sep, port = rest.rpartition(":")
     host = host.strip("[]")
     if "://" in rest or "/" in rest or not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
@@ -103,7 +105,8 @@ def _probe(host: str, port: int, address: str) -> None:
             pass
     except OSError as exc:
         raise ClusterError(
-            f"no Ray cluster answers at {address} ({exc.__class__.__name__}: {exc})", field="ray",
+            f"no Ray cluster answers at {address} ({exc.__class__.__name__}: {exc})",
+            field="ray",
             fix="Start one (`ray start --head` on the head node) or check the host and port. " + ADDRESS_FIX,
         ) from None
 
@@ -124,7 +127,8 @@ def connect(address: str, log: Callable[[str], None]) -> tuple[Any, bool]:
             import grpc  # noqa: F401  (Ray Client's transport)
         except ImportError:
             raise ConfigError(
-                "ray:// addresses need Ray Client (grpcio), which is not installed here", field="ray",
+                "ray:// addresses need Ray Client (grpcio), which is not installed here",
+                field="ray",
                 fix="pip install 'coral-registry[ray]' (it installs ray[client]), or connect as HOST:PORT from a node of the cluster.",
             ) from None
     if host is not None and port is not None:
@@ -150,8 +154,10 @@ def connect(address: str, log: Callable[[str], None]) -> tuple[Any, bool]:
                     time.sleep(attempt)
                     continue
             raise ClusterError(
-                f"cannot connect to the Ray cluster at {address} ({exc.__class__.__name__}: {_last_line(exc)})", field="ray",
-                fix="Check that the cluster runs the same Ray and Python versions as this machine (`ray status` on a node). " + ADDRESS_FIX,
+                f"cannot connect to the Ray cluster at {address} ({exc.__class__.__name__}: {_last_line(exc)})",
+                field="ray",
+                fix="Check that the cluster runs the same Ray and Python versions as this machine (`ray status` on a node). "
+                + ADDRESS_FIX,
             ) from None
     raise AssertionError("unreachable")
 
@@ -181,8 +187,11 @@ def runtime_versions(suite_name: str) -> dict[str, str]:
     except PackageNotFoundError:
         coral = "unknown"
     return {
-        "coral-registry": coral, "simulator": simulator_version(), "suite": get_suite(suite_name).version,
-        "torch": str(torch.__version__), "numpy": np.__version__,
+        "coral-registry": coral,
+        "simulator": simulator_version(),
+        "suite": get_suite(suite_name).version,
+        "torch": str(torch.__version__),
+        "numpy": np.__version__,
     }
 
 
@@ -205,15 +214,26 @@ def _local_file(sha256: str, data: np.ndarray) -> str:
 
 
 def run_chunk(
-    suite_name: str, task: str, seeds: Sequence[int], spec: ModelSpec, execute: int,
-    checkpoint_sha256: str | None, checkpoint: np.ndarray | None, expert_sha256: str | None, expert: np.ndarray | None,
+    suite_name: str,
+    task: str,
+    seeds: Sequence[int],
+    spec: ModelSpec,
+    execute: int,
+    checkpoint_sha256: str | None,
+    checkpoint: np.ndarray | None,
+    expert_sha256: str | None,
+    expert: np.ndarray | None,
 ) -> dict[str, Any]:
     """One batch in a Ray worker: exactly what a local worker process runs for it (the body of the Ray task)."""
     init_worker()
     local = ModelSpec(
-        _local_file(checkpoint_sha256, checkpoint) if checkpoint_sha256 is not None and checkpoint is not None else spec.checkpoint,
+        _local_file(checkpoint_sha256, checkpoint)
+        if checkpoint_sha256 is not None and checkpoint is not None
+        else spec.checkpoint,
         _local_file(expert_sha256, expert) if expert_sha256 is not None and expert is not None else spec.expert,
-        spec.backbone_hash, spec.factory, spec.options,
+        spec.backbone_hash,
+        spec.factory,
+        spec.options,
     )
     try:
         episodes = run_episodes(suite_name, task, seeds, local, execute)
@@ -254,7 +274,9 @@ class RayPool:
         try:
             cpus = self.ray.cluster_resources().get("CPU", 0)
             nodes = sum(1 for n in self.ray.nodes() if n.get("Alive"))
-            self.log(f"ray: {address}: {nodes} node(s), {cpus:g} CPU(s); {max(1, workers)} batch(es) per task, one CPU each")
+            self.log(
+                f"ray: {address}: {nodes} node(s), {cpus:g} CPU(s); {max(1, workers)} batch(es) per task, one CPU each"
+            )
             self._task = self.ray.remote(num_cpus=1, max_retries=max_retries, retry_exceptions=False)(run_chunk)
         except BaseException:
             self.close()
@@ -278,7 +300,11 @@ class RayPool:
         """``(sha256, object ref)`` of a file's bytes, put into the object store once per pool."""
         p = Path(path)
         if not p.is_file():
-            raise ConfigError(f"no {what} at {path}", field=field, fix="Check the path on this machine (the driver sends the bytes to the workers).")
+            raise ConfigError(
+                f"no {what} at {path}",
+                field=field,
+                fix="Check the path on this machine (the driver sends the bytes to the workers).",
+            )
         st = p.stat()
         key = (str(p.resolve()), st.st_size, st.st_mtime_ns)
         got = self._files.get(key)
@@ -312,7 +338,11 @@ class RayPool:
         return self.submit(suite, tasks, seeds, spec, execute=execute).result()
 
     def _collect(
-        self, tasks: Sequence[str], seeds: Sequence[int], refs: list[tuple[str, list[int], Any]], expected: dict[str, str]
+        self,
+        tasks: Sequence[str],
+        seeds: Sequence[int],
+        refs: list[tuple[str, list[int], Any]],
+        expected: dict[str, str],
     ) -> dict[str, list[EpisodeResult]]:
         parts: list[tuple[str, list[dict[str, Any]]]] = []
         for i, (task, batch, ref) in enumerate(refs):
@@ -322,13 +352,14 @@ class RayPool:
                     raise ClusterError(
                         f"the Ray worker on {out['host']} runs {out['versions']}, this driver {expected}: "
                         "its episodes would be posted under the driver's versions",
-                        field="ray", fix="Install the same coral-registry, MuJoCo, torch and numpy on every node (one image for all).",
+                        field="ray",
+                        fix="Install the same coral-registry, MuJoCo, torch and numpy on every node (one image for all).",
                     )
             except BaseException as exc:
                 # The model's result is lost anyway: free the cluster. force=True ends those workers: a
                 # plain cancel raises KeyboardInterrupt wherever the task is, which can leave a
                 # half-imported module (torch) behind in a worker that Ray then reuses.
-                for _, _, other in refs[i + 1:]:
+                for _, _, other in refs[i + 1 :]:
                     with contextlib.suppress(Exception):
                         self.ray.cancel(other, force=True)
                 if isinstance(exc, self.ray.exceptions.RayError):
@@ -350,7 +381,8 @@ class RayPool:
             what = f"{cause.__class__.__name__}: {cause}" if cause is not None else (lines[-1] if lines else "")
             return ClusterError(
                 f"a Ray worker (pid {getattr(exc, 'pid', '?')} on {getattr(exc, 'ip', '?')}) failed on {where}: {what}",
-                field="ray", fix="Fix the cause and rerun; the traceback is in the worker's log (`ray logs worker --pid PID --node-ip IP --err`).",
+                field="ray",
+                fix="Fix the cause and rerun; the traceback is in the worker's log (`ray logs worker --pid PID --node-ip IP --err`).",
             )
         if isinstance(exc, errors.TaskCancelledError):
             return ClusterError(f"the Ray task for {where} was cancelled", field="ray")
@@ -360,7 +392,7 @@ class RayPool:
                 f"the Ray worker running {where} died ({exc.__class__.__name__}); it was tried {self.max_retries + 1} time(s)",
                 field="ray",
                 fix="A node ran out of memory or went away: check `ray status` and the node's logs, then rerun "
-                    "(every episode is seeded, so the rerun gives the same result).",
+                "(every episode is seeded, so the rerun gives the same result).",
             )
         line = (str(exc).strip().splitlines() or [""])[0]
         return ClusterError(f"Ray could not run {where} ({exc.__class__.__name__}: {line})", field="ray")

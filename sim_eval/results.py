@@ -27,7 +27,6 @@ def job_id(expert_sha256: str, suite: str, suite_version: str, seeds: Sequence[i
     return f"{JOB_ID_PREFIX}-{hashlib.sha256(key.encode()).hexdigest()[:40]}"
 
 
-
 @dataclass
 class TaskResult:
     task: str
@@ -69,9 +68,14 @@ class ExpertOutcome:
 
     def to_dict(self) -> dict[str, Any]:
         return {
-            "expert_id": self.expert_id, "instruction": self.instruction, "task": self.task,
-            "result": self.result.to_dict() if self.result else None, "status": self.status,
-            "message": self.message, "routing": self.routing, "job_id": (self.payload or {}).get("job_id"),
+            "expert_id": self.expert_id,
+            "instruction": self.instruction,
+            "task": self.task,
+            "result": self.result.to_dict() if self.result else None,
+            "status": self.status,
+            "message": self.message,
+            "routing": self.routing,
+            "job_id": (self.payload or {}).get("job_id"),
         }
 
 
@@ -96,8 +100,15 @@ class JobReport:
 
 
 def build_payload(
-    *, suite: Suite, task: TaskInfo, result: TaskResult, expert: dict[str, Any], base: TaskResult | None,
-    routing: dict[str, Any], execute: int, backbone: str,
+    *,
+    suite: Suite,
+    task: TaskInfo,
+    result: TaskResult,
+    expert: dict[str, Any],
+    base: TaskResult | None,
+    routing: dict[str, Any],
+    execute: int,
+    backbone: str,
 ) -> dict[str, Any]:
     """The body of ``POST /experts/{id}/evaluations`` (the registry's EvaluationCreate)."""
     import mujoco
@@ -135,7 +146,6 @@ def build_payload(
         "details": details,
         "job_id": job_id(expert["sha256"], suite.name, suite.version, result.seeds),
     }
-
 
 
 def mean_rate(results: dict[str, TaskResult]) -> float:

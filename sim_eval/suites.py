@@ -79,7 +79,11 @@ class Suite(Protocol):
 def register_suite(name: str, factory: Callable[[], Suite], *, replace: bool = False) -> None:
     """Make ``factory`` available as ``get_suite(name)``."""
     if not replace and (name in _REGISTERED or name in BUILTIN_SUITES):
-        raise ConfigError(f"a suite named {name!r} is already registered", field="suite", fix="Pick another name or pass replace=True.")
+        raise ConfigError(
+            f"a suite named {name!r} is already registered",
+            field="suite",
+            fix="Pick another name or pass replace=True.",
+        )
     _REGISTERED[name] = factory
     _INSTANCES.pop(name, None)
 

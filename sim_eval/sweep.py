@@ -63,7 +63,12 @@ GRID: dict[str, tuple[tuple[float, ...], tuple[int, ...]]] = {
 SWEEP_TASKS = {
     "coral-tabletop": ("push-red-left", "push-green-back"),
     "coral-doors": (
-        "door-push-left", "door-push-right", "door-pull-left", "door-pull-right", "button-slide-left", "button-slide-right",
+        "door-push-left",
+        "door-push-right",
+        "door-pull-left",
+        "door-pull-right",
+        "button-slide-left",
+        "button-slide-right",
     ),
 }
 
@@ -123,20 +128,41 @@ def run_one(data_dir: str, run: Run, episodes: int, batch_size: int) -> dict[str
     start = time.perf_counter()
     if run.kind == "expert":
         ex = train_expert(
-            base, train, run.task, steps=run.steps, lr=run.lr, rank=run.rank, alpha=2.0 * run.rank, batch_size=batch_size,
-            targets=run.targets, val=val, seed=run.seed,
+            base,
+            train,
+            run.task,
+            steps=run.steps,
+            lr=run.lr,
+            rank=run.rank,
+            alpha=2.0 * run.rank,
+            batch_size=batch_size,
+            targets=run.targets,
+            val=val,
+            seed=run.seed,
         )
         model, result = lora_policy(base, ex.tensors, rank=ex.rank, alpha=ex.alpha, targets=ex.targets), ex.result
     else:
         model, result = train_independent(
-            base, train, run.task, steps=run.steps, lr=run.lr, batch_size=batch_size, val=val, seed=run.seed,
+            base,
+            train,
+            run.task,
+            steps=run.steps,
+            lr=run.lr,
+            batch_size=batch_size,
+            val=val,
+            seed=run.seed,
         )
     seconds = time.perf_counter() - start
     seeds = validation_seeds(run.seed, episodes)
     outcomes = rollout(get_suite(run.suite), run.task, seeds, TorchChunkPolicy(model))
     return {
-        **asdict(run), "targets": list(run.targets), "successes": sum(o.success for o in outcomes), "episodes": episodes,
-        "best_step": result.best_step, "best_val_loss": result.best_val_loss, "base_val_loss": result.val_losses[0][1],
+        **asdict(run),
+        "targets": list(run.targets),
+        "successes": sum(o.success for o in outcomes),
+        "episodes": episodes,
+        "best_step": result.best_step,
+        "best_val_loss": result.best_val_loss,
+        "base_val_loss": result.val_losses[0][1],
         "train_seconds": round(seconds, 2),
     }
 
@@ -161,8 +187,13 @@ def summarize(rows: Sequence[dict[str, Any]], base: Any) -> list[dict[str, Any]]
     out = []
     for (kind, lr, steps, rank, targets), rs in by.items():
         line: dict[str, Any] = {
-            "kind": kind, "lr": lr, "steps": steps, "rank": rank, "targets": list(targets),
-            "successes": sum(r["successes"] for r in rs), "episodes": sum(r["episodes"] for r in rs),
+            "kind": kind,
+            "lr": lr,
+            "steps": steps,
+            "rank": rank,
+            "targets": list(targets),
+            "successes": sum(r["successes"] for r in rs),
+            "episodes": sum(r["episodes"] for r in rs),
             "success": sum(r["successes"] for r in rs) / sum(r["episodes"] for r in rs),
             "trained": trained_numbers(base, kind, rank, targets),
             "val_loss": sum(r["best_val_loss"] for r in rs) / len(rs),
@@ -210,7 +241,9 @@ def prepare(data_dir: Path, *, d_model: int, base_steps: int, episodes_per_task:
     torch.set_num_threads(1)
     data_dir.mkdir(parents=True, exist_ok=True)
     if not (data_dir / "base.safetensors").is_file():
-        pretrain_base(data_dir, d_model=d_model, steps=base_steps, episodes_per_task=episodes_per_task, batch_size=64, log=log)
+        pretrain_base(
+            data_dir, d_model=d_model, steps=base_steps, episodes_per_task=episodes_per_task, batch_size=64, log=log
+        )
     for suite in SWEEP_TASKS:
         path = data_dir / f"finetune-{suite}.npz"
         if not path.is_file():
@@ -221,9 +254,11 @@ def prepare(data_dir: Path, *, d_model: int, base_steps: int, episodes_per_task:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sim_eval.sweep", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--data-dir", default=str(Path(tempfile.gettempdir()) / "coral-sweep"),
-                        help="base, demonstrations and finished runs (made if missing; a rerun skips the runs already in "
-                             "runs.jsonl)")
+    parser.add_argument(
+        "--data-dir",
+        default=str(Path(tempfile.gettempdir()) / "coral-sweep"),
+        help="base, demonstrations and finished runs (made if missing; a rerun skips the runs already in runs.jsonl)",
+    )
     parser.add_argument("--out", default="benchmarks/results/expert_sweep.json")
     parser.add_argument("--episodes", type=int, default=40, help="validation rollouts per run")
     parser.add_argument("--workers", type=int, default=2)
@@ -251,8 +286,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     pool = ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn"))
 
     def key(run: Run) -> str:
-        return json.dumps([run.kind, run.suite, run.task, run.lr, run.steps, run.rank, list(run.targets), run.seed,
-                           args.episodes, args.batch_size])
+        return json.dumps(
+            [
+                run.kind,
+                run.suite,
+                run.task,
+                run.lr,
+                run.steps,
+                run.rank,
+                list(run.targets),
+                run.seed,
+                args.episodes,
+                args.batch_size,
+            ]
+        )
 
     def stage(runs: list[Run]) -> list[dict[str, Any]]:
         todo = [r for r in runs if key(r) not in done]
@@ -271,40 +318,71 @@ def main(argv: Sequence[str] | None = None) -> int:
     stages: dict[str, dict[str, list[dict[str, Any]]]] = {}
     winners: dict[str, dict[str, dict[str, Any]]] = {}
     try:
-        base_rows = [pool.submit(base_rates, str(data_dir), s, t, args.episodes, args.seeds) for s, ts in SWEEP_TASKS.items() for t in ts]
+        base_rows = [
+            pool.submit(base_rates, str(data_dir), s, t, args.episodes, args.seeds)
+            for s, ts in SWEEP_TASKS.items()
+            for t in ts
+        ]
         bases = [f.result() for f in base_rows]
         for suite, tasks in SWEEP_TASKS.items():
             print(f"== {suite}", flush=True)
             lrs, steps_grid = GRID[suite]
-            a = stage([
-                Run("A", "expert", suite, t, lr, steps, seed=s)
-                for lr in lrs for steps in steps_grid for t in tasks for s in args.seeds
-            ])
+            a = stage(
+                [
+                    Run("A", "expert", suite, t, lr, steps, seed=s)
+                    for lr in lrs
+                    for steps in steps_grid
+                    for t in tasks
+                    for s in args.seeds
+                ]
+            )
             wa = winner(a)
-            b = stage([
-                Run("B", "expert", suite, t, wa["lr"], wa["steps"], rank, targets, seed=s)
-                for rank in args.ranks for targets in (ATTENTION, ATTENTION_MLP) for t in tasks for s in args.seeds
-            ])
+            b = stage(
+                [
+                    Run("B", "expert", suite, t, wa["lr"], wa["steps"], rank, targets, seed=s)
+                    for rank in args.ranks
+                    for targets in (ATTENTION, ATTENTION_MLP)
+                    for t in tasks
+                    for s in args.seeds
+                ]
+            )
             wb = winner(b)
-            c = stage([Run("C", "full", suite, t, lr, wa["steps"], seed=s) for lr in args.full_lrs for t in tasks for s in args.seeds])
+            c = stage(
+                [
+                    Run("C", "full", suite, t, lr, wa["steps"], seed=s)
+                    for lr in args.full_lrs
+                    for t in tasks
+                    for s in args.seeds
+                ]
+            )
             wc = winner(c)
             stages[suite] = {"A": a, "B": b, "C": c}
             winners[suite] = {"A": wa, "B": wb, "C": wc}
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
     result = {
-        "tasks": {s: list(t) for s, t in SWEEP_TASKS.items()}, "episodes_per_run": args.episodes,
+        "tasks": {s: list(t) for s, t in SWEEP_TASKS.items()},
+        "episodes_per_run": args.episodes,
         "training_seeds": args.seeds,
-        "validation_seeds": {str(s): [validation_seeds(s, args.episodes)[0], validation_seeds(s, args.episodes)[-1]] for s in args.seeds},
-        "batch_size": args.batch_size, "base": bases, "stages": stages, "winners": winners,
-        "runs": list(done.values()), "wall_s": round(time.perf_counter() - started, 1),
-        "load_average_end": list(os.getloadavg()), "cpus": os.cpu_count(),
+        "validation_seeds": {
+            str(s): [validation_seeds(s, args.episodes)[0], validation_seeds(s, args.episodes)[-1]] for s in args.seeds
+        },
+        "batch_size": args.batch_size,
+        "base": bases,
+        "stages": stages,
+        "winners": winners,
+        "runs": list(done.values()),
+        "wall_s": round(time.perf_counter() - started, 1),
+        "load_average_end": list(os.getloadavg()),
+        "cpus": os.cpu_count(),
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=1))
     for suite, w in winners.items():
-        print(f"{suite}: experts lr {w['A']['lr']} steps {w['A']['steps']}, rank {w['B']['rank']} targets {w['B']['targets']}; "
-              f"full fine-tuning lr {w['C']['lr']}")
+        print(
+            f"{suite}: experts lr {w['A']['lr']} steps {w['A']['steps']}, rank {w['B']['rank']} targets {w['B']['targets']}; "
+            f"full fine-tuning lr {w['C']['lr']}"
+        )
     print(f"-> {args.out}")
     return 0
 

@@ -17,7 +17,10 @@ PACKAGES = ("registry", "manager", "sim_eval")
 def _imported_after(code: str) -> set[str]:
     out = subprocess.run(
         [sys.executable, "-c", f"import sys, json\n{code}\nprint(json.dumps(sorted(sys.modules)))"],
-        capture_output=True, text=True, cwd=REPO, check=True,
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        check=True,
     ).stdout
     return {m.split(".")[0] for m in json.loads(out.strip().splitlines()[-1])}
 
@@ -26,7 +29,10 @@ def _imported_after(code: str) -> set[str]:
     ("code", "forbidden"),
     [
         # The registry validates uploads with this module and must not need torch for it.
-        ("import manager.format, manager.errors, manager.text, manager.constants", {"torch", "fastapi", "sqlalchemy", "httpx"}),
+        (
+            "import manager.format, manager.errors, manager.text, manager.constants",
+            {"torch", "fastapi", "sqlalchemy", "httpx"},
+        ),
         # Robots install little: the public package imports lazily.
         ("import manager", {"torch", "fastapi", "sqlalchemy", "sentence_transformers", "httpx"}),
     ],
@@ -39,8 +45,18 @@ def test_manager_never_imports_server_packages() -> None:
     offenders = []
     for path in (REPO / "manager").rglob("*.py"):
         for node in ast.walk(ast.parse(path.read_text())):
-            names = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""] if isinstance(node, ast.ImportFrom) else []
-            offenders += [f"{path.relative_to(REPO)}: {n}" for n in names if n.split(".")[0] in {"fastapi", "sqlalchemy", "registry", "alembic", "starlette"}]
+            names = (
+                [a.name for a in node.names]
+                if isinstance(node, ast.Import)
+                else [node.module or ""]
+                if isinstance(node, ast.ImportFrom)
+                else []
+            )
+            offenders += [
+                f"{path.relative_to(REPO)}: {n}"
+                for n in names
+                if n.split(".")[0] in {"fastapi", "sqlalchemy", "registry", "alembic", "starlette"}
+            ]
     assert not offenders
 
 
@@ -57,11 +73,17 @@ def test_no_pickle_loading_anywhere() -> None:
             if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute):
                 target = ast.unparse(node.func)
                 if target == "torch.load":
-                    ok = any(k.arg == "weights_only" and isinstance(k.value, ast.Constant) and k.value.value is True for k in node.keywords)
+                    ok = any(
+                        k.arg == "weights_only" and isinstance(k.value, ast.Constant) and k.value.value is True
+                        for k in node.keywords
+                    )
                     if not ok:
                         offenders.append(f"{path.relative_to(REPO)}:{node.lineno} torch.load without weights_only=True")
                 if target in {"pickle.load", "pickle.loads", "numpy.load", "np.load"}:
-                    allow = any(k.arg == "allow_pickle" and isinstance(k.value, ast.Constant) and k.value.value is True for k in node.keywords)
+                    allow = any(
+                        k.arg == "allow_pickle" and isinstance(k.value, ast.Constant) and k.value.value is True
+                        for k in node.keywords
+                    )
                     if target.startswith("pickle") or allow:
                         offenders.append(f"{path.relative_to(REPO)}:{node.lineno} {target}")
     assert not offenders, offenders
@@ -143,7 +165,11 @@ def test_http_stack_internals_only_in_the_adapter() -> None:
                 offenders.append(f"{path.relative_to(REPO)}:{line} imports {mod}")
         for node in ast.walk(ast.parse(path.read_text())):
             # A module path written as a string (a lookup table keyed on it) is the same dependency.
-            if isinstance(node, ast.Constant) and isinstance(node.value, str) and node.value.startswith("uvicorn.protocols"):
+            if (
+                isinstance(node, ast.Constant)
+                and isinstance(node.value, str)
+                and node.value.startswith("uvicorn.protocols")
+            ):
                 offenders.append(f"{path.relative_to(REPO)}:{node.lineno} names {node.value}")
     assert not offenders, offenders
 
@@ -160,6 +186,7 @@ def test_adapter_libraries_are_bounded_above() -> None:
 
 def _module_graph() -> dict[str, set[str]]:
     """Module -> the project modules it imports, at any depth of the file (lazy imports count too)."""
+
     def name_of(path: Path) -> str:
         parts = list(path.relative_to(REPO).with_suffix("").parts)
         return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)

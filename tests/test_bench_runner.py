@@ -37,5 +37,7 @@ def test_quick_outputs_never_land_in_results() -> None:
 
 
 def test_unknown_benchmark_is_a_usage_error() -> None:
-    proc = subprocess.run([sys.executable, "benchmarks/run_all.py", "--only", "nope"], cwd=REPO, capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "benchmarks/run_all.py", "--only", "nope"], cwd=REPO, capture_output=True, text=True
+    )
     assert proc.returncode == 2 and "unknown benchmark" in proc.stderr and "switch" in proc.stderr

@@ -49,9 +49,11 @@ def test_every_command_shows_an_example_of_itself_in_its_help(prog: str, capsys:
         assert any(itself.search(line) for line in examples), f"{full} --help has no example of itself:\n{out}"
         seen.append(full)
     # The walk reached the nested commands and the plugins, not just the groups.
-    expected = {"coral": {"coral token create", "coral db upgrade", "coral import", "coral demo", "coral fsck"},
-                "coral-pull": {"coral-pull expert", "coral-pull unpin"},
-                "coral-eval": {"coral-eval run", "coral-eval serve-policy"}}[prog]
+    expected = {
+        "coral": {"coral token create", "coral db upgrade", "coral import", "coral demo", "coral fsck"},
+        "coral-pull": {"coral-pull expert", "coral-pull unpin"},
+        "coral-eval": {"coral-eval run", "coral-eval serve-policy"},
+    }[prog]
     assert expected <= set(seen), seen
 
 
@@ -87,14 +89,24 @@ def test_usage_errors_exit_2_with_the_cli_s_own_message(capsys: pytest.CaptureFi
 def test_multi_value_options_take_every_value_up_to_the_next_option() -> None:
     names = {"--tasks"}
     assert spread_values(["--tasks", "a", "b", "--episodes", "2", "--tasks", "c"], names) == [
-        "--tasks", "a", "--tasks", "b", "--episodes", "2", "--tasks", "c"]
+        "--tasks",
+        "a",
+        "--tasks",
+        "b",
+        "--episodes",
+        "2",
+        "--tasks",
+        "c",
+    ]
     assert spread_values(["--tasks=a", "b"], names) == ["--tasks=a", "b"]  # one value with '='; b stays positional
     assert spread_values(["--tasks", "a", "--", "--tasks", "b"], names) == ["--tasks", "a", "--", "--tasks", "b"]
     assert spread_values(["--other", "a", "b"], names) == ["--other", "a", "b"]
     # and click receives them as one tuple, in order, however they were written
     import sim_eval.cli
 
-    ctx = sim_eval.cli.evaluate_command.make_context("evaluate", ["--model", "m", "--tasks", "a", "b", "--episodes", "1", "--tasks", "c"])
+    ctx = sim_eval.cli.evaluate_command.make_context(
+        "evaluate", ["--model", "m", "--tasks", "a", "b", "--episodes", "1", "--tasks", "c"]
+    )
     assert ctx.params["tasks"] == ("a", "b", "c") and ctx.params["episodes"] == 1
 
 
@@ -104,9 +116,13 @@ def test_coral_plugin_commands_are_the_entry_point_group() -> None:
 
     group = registry.cli.build_cli()
     declared = {ep.name: ep.value for ep in entry_points(group=registry.cli.PLUGIN_GROUP)}
-    assert {"import": "manager.tools:import_command", "backbone-hash": "manager.tools:backbone_hash_command",
-            "demo": "sim_eval.demo:demo_command"}.items() <= declared.items(), (
-        "the project's entry points are missing: run `.venv/bin/pip install -e . --no-deps` after editing pyproject.toml")
+    assert {
+        "import": "manager.tools:import_command",
+        "backbone-hash": "manager.tools:backbone_hash_command",
+        "demo": "sim_eval.demo:demo_command",
+    }.items() <= declared.items(), (
+        "the project's entry points are missing: run `.venv/bin/pip install -e . --no-deps` after editing pyproject.toml"
+    )
     builtin = {c.name for c in registry.cli.BUILTIN_COMMANDS}
     assert set(group.commands) - builtin == set(declared)
     assert group.commands["import"].name == "import" and group.commands["demo"].callback is not None
@@ -159,7 +175,9 @@ def test_a_plugin_registered_under_the_group_appears_and_a_broken_one_only_warns
     serve = coral("serve", "--help")
     assert serve.returncode == 0 and "--port" in serve.stdout and "Traceback" not in serve.stderr
     warnings = serve.stderr.splitlines()
-    assert any("'broken'" in w and "RuntimeError: this plugin is broken on purpose" in w for w in warnings), serve.stderr
+    assert any("'broken'" in w and "RuntimeError: this plugin is broken on purpose" in w for w in warnings), (
+        serve.stderr
+    )
     assert any("'missing'" in w and "ModuleNotFoundError" in w for w in warnings), serve.stderr
     assert any("'number'" in w and "not a click command" in w for w in warnings), serve.stderr
     # A plugin cannot take over a built-in command: `coral serve` is still the registry.

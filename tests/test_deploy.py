@@ -46,6 +46,6 @@ def test_settings_know_every_coral_variable_compose_sets() -> None:
     services = _compose_config()["services"]
     robot_side = {"CORAL_REGISTRY_URL", "CORAL_TOKEN", "CORAL_CACHE_DIR", "CORAL_EVAL_INTERVAL", "CORAL_BASE_MODEL"}
     for name, svc in services.items():
-        for key in (svc.get("environment") or {}):
+        for key in svc.get("environment") or {}:
             if key.startswith("CORAL_"):
                 assert key in fields | robot_side, f"{name} sets {key}, which no settings object reads"

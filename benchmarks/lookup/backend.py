@@ -23,8 +23,14 @@ PRIME_SECONDS = 10.0
 QUIET_OTHER_SHARE = 0.10
 
 
-def bench_backend(backend: str, catalog: Path, work: Path, args: argparse.Namespace,
-                  server_env: dict[str, str] | None = None, label: str = "") -> dict[str, Any]:
+def bench_backend(
+    backend: str,
+    catalog: Path,
+    work: Path,
+    args: argparse.Namespace,
+    server_env: dict[str, str] | None = None,
+    label: str = "",
+) -> dict[str, Any]:
     from registry import migrate
     from tests.support.server import LiveRegistry, TempPostgresDatabase
 
@@ -41,7 +47,9 @@ def bench_backend(backend: str, catalog: Path, work: Path, args: argparse.Namesp
             database_url = stack.enter_context(TempPostgresDatabase())
             migrate.upgrade(database_url)
             copy_sqlite_to(sqlite_url, database_url)
-            print(f"  copied the catalog into a fresh PostgreSQL database in {time.perf_counter() - t0:.1f}s", flush=True)
+            print(
+                f"  copied the catalog into a fresh PostgreSQL database in {time.perf_counter() - t0:.1f}s", flush=True
+            )
         reqs = build_requests(sqlite_url, 4000, args.seed)
         plans = explain(database_url or sqlite_url, reqs) if args.explain else None
         if plans:
@@ -59,8 +67,15 @@ def bench_backend(backend: str, catalog: Path, work: Path, args: argparse.Namesp
         pool = ClientPool("127.0.0.1", reg.port, args.clients, args.client_procs)
         stack.callback(pool.close)
         # Warm every worker's pool, statement caches and the page cache.
-        run_phase(pool, server_pid, reqs["exact"] + reqs["filtered"] + reqs["cursor"], "mixed",
-                  min(3.0, args.seconds), None, args.seed)
+        run_phase(
+            pool,
+            server_pid,
+            reqs["exact"] + reqs["filtered"] + reqs["cursor"],
+            "mixed",
+            min(3.0, args.seconds),
+            None,
+            args.seed,
+        )
         phases: dict[str, Any] = {}
 
         writer = None
@@ -71,24 +86,46 @@ def bench_backend(backend: str, catalog: Path, work: Path, args: argparse.Namesp
 
         def measured(kind: str, rate: float | None, with_writes: bool = False) -> dict[str, Any]:
             """The phase ``--repeats`` times; which run counts: see ``QUIET_OTHER_SHARE``."""
-            runs = [run_phase(pool, server_pid, reqs[kind], kind, args.seconds, rate, args.seed + i,
-                              writer if with_writes else None) for i in range(args.repeats)]
+            runs = [
+                run_phase(
+                    pool,
+                    server_pid,
+                    reqs[kind],
+                    kind,
+                    args.seconds,
+                    rate,
+                    args.seed + i,
+                    writer if with_writes else None,
+                )
+                for i in range(args.repeats)
+            ]
             for r in runs:
-                mode = ("closed" if rate is None else f"paced at {rate:.0f}/s") + (f"+{r['writes']}w" if with_writes else "")
-                print(f"  {kind:<9}{mode:<18}{r['rps']:>8.1f}{r['p50_ms']!s:>9}{r['p95_ms']!s:>9}{r['p99_ms']!s:>9}"
-                      f"{r['errors']:>7}   client {r['cpu']['client_share']:.0%} server {r['cpu']['server_share']:.0%}"
-                      f" pg {r['cpu']['postgres_share']:.0%} other {r['cpu']['other_share']:.0%}"
-                      f" conns/worker {'+'.join(map(str, r['connections_per_worker']))}"
-                      f" load {r['cpu']['loadavg_1m']} cache hits {r['cache_hit_share']:.0%}", flush=True)
+                mode = ("closed" if rate is None else f"paced at {rate:.0f}/s") + (
+                    f"+{r['writes']}w" if with_writes else ""
+                )
+                print(
+                    f"  {kind:<9}{mode:<18}{r['rps']:>8.1f}{r['p50_ms']!s:>9}{r['p95_ms']!s:>9}{r['p99_ms']!s:>9}"
+                    f"{r['errors']:>7}   client {r['cpu']['client_share']:.0%} server {r['cpu']['server_share']:.0%}"
+                    f" pg {r['cpu']['postgres_share']:.0%} other {r['cpu']['other_share']:.0%}"
+                    f" conns/worker {'+'.join(map(str, r['connections_per_worker']))}"
+                    f" load {r['cpu']['loadavg_1m']} cache hits {r['cache_hit_share']:.0%}",
+                    flush=True,
+                )
             # The worst p99 among the runs on a quiet machine (others under QUIET_OTHER_SHARE of the CPU);
             # if none was quiet, the least disturbed one, flagged.
             quiet = [r for r in runs if (r["cpu"]["other_share"] or 0.0) < QUIET_OTHER_SHARE]
-            best = dict(max(quiet, key=lambda r: r["p99_ms"] or 0.0) if quiet
-                        else min(runs, key=lambda r: r["cpu"]["other_share"] or 0.0))
+            best = dict(
+                max(quiet, key=lambda r: r["p99_ms"] or 0.0)
+                if quiet
+                else min(runs, key=lambda r: r["cpu"]["other_share"] or 0.0)
+            )
             best["disturbed"] = not quiet
             if len(runs) > 1:
-                best["repeats"] = [{k: r[k] for k in ("rps", "p50_ms", "p95_ms", "p99_ms", "errors")}
-                                   | {"other_share": r["cpu"]["other_share"]} for r in runs]
+                best["repeats"] = [
+                    {k: r[k] for k in ("rps", "p50_ms", "p95_ms", "p99_ms", "errors")}
+                    | {"other_share": r["cpu"]["other_share"]}
+                    for r in runs
+                ]
                 best["errors_in_all_repeats"] = sum(r["errors"] for r in runs)
             return best
 
@@ -102,8 +139,11 @@ def bench_backend(backend: str, catalog: Path, work: Path, args: argparse.Namesp
         for kind in KINDS:
             if args.prime and kind != "healthz":
                 primed = prime(kind)
-                print(f"  {kind:<9}primed: {primed['requests']} requests in {primed['seconds']}s, "
-                      f"cache hits {primed['cache_hit_share']:.0%}", flush=True)
+                print(
+                    f"  {kind:<9}primed: {primed['requests']} requests in {primed['seconds']}s, "
+                    f"cache hits {primed['cache_hit_share']:.0%}",
+                    flush=True,
+                )
             closed = measured(kind, None)
             phases[kind] = {"closed": closed}
             for fraction in args.fractions:
@@ -120,8 +160,14 @@ def bench_backend(backend: str, catalog: Path, work: Path, args: argparse.Namesp
                 "p99_ratio": round(r["p99_ms"] / b["p99_ms"], 2) if b["p99_ms"] else None,
             }
             r["p99_under_50ms"] = bool(r["p99_ms"] is not None and r["p99_ms"] < 50 and r["errors"] == 0)
-    return {"backend": backend, "variant": label or "default", "server_env": env, "server_alive_after": health,
-            "phases": phases, "plans": plans}
+    return {
+        "backend": backend,
+        "variant": label or "default",
+        "server_env": env,
+        "server_alive_after": health,
+        "phases": phases,
+        "plans": plans,
+    }
 
 
 def paced_mode(fraction: float) -> str:

@@ -117,9 +117,18 @@ def seed_catalog(url: str, n: int, seed: int, log: Any = print) -> dict[str, Any
     try:
         with db.write() as session:
             for i, (name, _, _, _, params) in enumerate(BACKBONES):
-                crud.create_backbone(session, data=BackboneCreate.model_validate(
-                    {"hash": backbone_hash(i), "name": name, "architecture": "vla", "param_count": params,
-                     "size_bytes": params * 2}))
+                crud.create_backbone(
+                    session,
+                    data=BackboneCreate.model_validate(
+                        {
+                            "hash": backbone_hash(i),
+                            "name": name,
+                            "architecture": "vla",
+                            "param_count": params,
+                            "size_bytes": params * 2,
+                        }
+                    ),
+                )
         uploaders = ["trainer-a", "trainer-b", "trainer-c", "ci-nightly"]
         for start in range(0, len(uploads), BATCH):
             with db.write() as session:
@@ -149,13 +158,18 @@ def seed_catalog(url: str, n: int, seed: int, log: Any = print) -> dict[str, Any
                         crud.create_evaluation(
                             session,
                             expert_id=expert_id,
-                            data=EvaluationCreate.model_validate({
-                                "suite": next(t for t in expert.tags if t.startswith("libero")),
-                                "task": expert.task_instruction, "episodes": episodes, "successes": successes,
-                                "seeds": list(range(run * episodes, (run + 1) * episodes)),
-                                "simulator_version": "mujoco-3.3", "suite_version": "libero-1.0",
-                                "details": {"max_steps": 600},
-                            }),
+                            data=EvaluationCreate.model_validate(
+                                {
+                                    "suite": next(t for t in expert.tags if t.startswith("libero")),
+                                    "task": expert.task_instruction,
+                                    "episodes": episodes,
+                                    "successes": successes,
+                                    "seeds": list(range(run * episodes, (run + 1) * episodes)),
+                                    "simulator_version": "mujoco-3.3",
+                                    "suite_version": "libero-1.0",
+                                    "details": {"max_steps": 600},
+                                }
+                            ),
                             job_id=f"lookup-scale-{seed}-{expert_id}-{run}",
                             uploader="coral-eval",
                         )
@@ -234,11 +248,23 @@ def catalog_contents(catalog: Path) -> dict[str, Any]:
         return {
             "experts": conn.execute("SELECT count(*) FROM experts").fetchone()[0],
             "yanked": conn.execute("SELECT count(*) FROM experts WHERE yanked").fetchone()[0],
-            "evaluated_experts": conn.execute("SELECT count(*) FROM experts WHERE success_rate IS NOT NULL").fetchone()[0],
+            "evaluated_experts": conn.execute("SELECT count(*) FROM experts WHERE success_rate IS NOT NULL").fetchone()[
+                0
+            ],
             "evaluations": conn.execute("SELECT count(*) FROM evaluations").fetchone()[0],
             "tasks": conn.execute("SELECT count(DISTINCT normalized_instruction) FROM experts").fetchone()[0],
-            "task_backbone_pairs": conn.execute("SELECT count(*) FROM (SELECT DISTINCT normalized_instruction, backbone_hash FROM experts)").fetchone()[0],
-            "experts_per_backbone": dict(Counter({name: 0 for name, *_ in BACKBONES}) | Counter(dict(conn.execute(
-                "SELECT b.name, count(*) FROM experts e JOIN backbones b ON b.hash = e.backbone_hash GROUP BY b.name").fetchall()))),
+            "task_backbone_pairs": conn.execute(
+                "SELECT count(*) FROM (SELECT DISTINCT normalized_instruction, backbone_hash FROM experts)"
+            ).fetchone()[0],
+            "experts_per_backbone": dict(
+                Counter({name: 0 for name, *_ in BACKBONES})
+                | Counter(
+                    dict(
+                        conn.execute(
+                            "SELECT b.name, count(*) FROM experts e JOIN backbones b ON b.hash = e.backbone_hash GROUP BY b.name"
+                        ).fetchall()
+                    )
+                )
+            ),
             "tags": dict(conn.execute("SELECT tag, count(*) FROM expert_tags GROUP BY tag ORDER BY 2 DESC").fetchall()),
         }

@@ -39,7 +39,9 @@ class Connection:
             if self.writer is None or self.writer.is_closing():
                 await self.open()
             assert self.reader is not None and self.writer is not None
-            self.writer.write(f"GET {path} HTTP/1.1\r\nHost: {self.host}:{self.port}\r\nAccept: application/json\r\n\r\n".encode())
+            self.writer.write(
+                f"GET {path} HTTP/1.1\r\nHost: {self.host}:{self.port}\r\nAccept: application/json\r\n\r\n".encode()
+            )
             try:
                 head = await self.reader.readuntil(b"\r\n\r\n")
             except (asyncio.IncompleteReadError, ConnectionError):
@@ -68,8 +70,17 @@ class Connection:
         raise AssertionError("unreachable")
 
 
-async def _client_loop(conn: Connection, reqs: list[tuple[str, str, Any]], kind: str, start: float, seconds: float,
-                       interval: float | None, offset: float, rng: random.Random, out: dict[str, Any]) -> None:
+async def _client_loop(
+    conn: Connection,
+    reqs: list[tuple[str, str, Any]],
+    kind: str,
+    start: float,
+    seconds: float,
+    interval: float | None,
+    offset: float,
+    rng: random.Random,
+    out: dict[str, Any],
+) -> None:
     lat: dict[str, list[float]] = out["lat"]
     i = rng.randrange(len(reqs))
     n = 0
@@ -121,7 +132,9 @@ def client_process(conn: Any, host: str, port: int, clients: int, first_client: 
 
         uvloop.install()
 
-    async def phase(reqs: list[tuple[str, str, Any]], kind: str, seconds: float, rate: float | None, seed: int) -> dict[str, Any]:
+    async def phase(
+        reqs: list[tuple[str, str, Any]], kind: str, seconds: float, rate: float | None, seed: int
+    ) -> dict[str, Any]:
         conns = [Connection(host, port) for _ in range(clients)]
         for c in conns:
             # Spread out, as robots connect at random times: a burst of connects is accepted by whichever
@@ -136,11 +149,22 @@ def client_process(conn: Any, host: str, port: int, clients: int, first_client: 
         rng = random.Random(seed)
         cpu0 = time.process_time()
         await asyncio.sleep(max(0.0, start - time.monotonic()))
-        await asyncio.gather(*(
-            _client_loop(c, reqs, kind, start, seconds, interval,
-                         0.0 if interval is None else (first_client + k) * interval / total_clients, random.Random(rng.random()), out)
-            for k, c in enumerate(conns)
-        ))
+        await asyncio.gather(
+            *(
+                _client_loop(
+                    c,
+                    reqs,
+                    kind,
+                    start,
+                    seconds,
+                    interval,
+                    0.0 if interval is None else (first_client + k) * interval / total_clients,
+                    random.Random(rng.random()),
+                    out,
+                )
+                for k, c in enumerate(conns)
+            )
+        )
         out["cpu_s"] = time.process_time() - cpu0
         out["reconnects"] = sum(c.reconnects for c in conns)
         for c in conns:
@@ -173,8 +197,7 @@ class ClientPool:
             self.procs.append(proc)
             first += n
 
-    def run(self, reqs: list[tuple[str, str, Any]], kind: str, seconds: float, rate: float | None,
-            seed: int) -> None:
+    def run(self, reqs: list[tuple[str, str, Any]], kind: str, seconds: float, rate: float | None, seed: int) -> None:
         """Start one phase: returns at its start time (``collect`` waits for its end)."""
         for p, parent in enumerate(self.pipes):
             parent.send((reqs, kind, seconds, rate, seed * 1000 + p))
@@ -240,8 +263,13 @@ class Writer:
                 due += interval
                 expert_id = self.rng.choice(self.ids)
                 episodes = 20
-                body = {"suite": "bench", "task": "bench", "episodes": episodes, "successes": self.rng.randrange(episodes + 1),
-                        "job_id": uuid.uuid4().hex}
+                body = {
+                    "suite": "bench",
+                    "task": "bench",
+                    "episodes": episodes,
+                    "successes": self.rng.randrange(episodes + 1),
+                    "job_id": uuid.uuid4().hex,
+                }
                 try:
                     r = client.post(f"{self.api}/experts/{expert_id}/evaluations", json=body)
                     if r.status_code == 201:

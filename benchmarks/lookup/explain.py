@@ -24,13 +24,22 @@ def explain(db_url: str, reqs: dict[str, list[tuple[str, str, Any]]], repeats: i
         for kind in ("exact", "filtered", "cursor"):
             for label, path, _ in _one_per_label(reqs[kind]):
                 query = dict(parse_qsl(urlsplit(path).query))
-                filters = crud.ExpertFilters(backbone_hash=query.get("backbone_hash"), instruction=query.get("instruction"),
-                                             tags=(query["tag"],) if "tag" in query else ())
-                kw: dict[str, Any] = {"filters": filters, "sort": query.get("sort", "-created_at"), "limit": int(query.get("limit", 100)),
-                      "cursor": query.get("cursor")}
+                filters = crud.ExpertFilters(
+                    backbone_hash=query.get("backbone_hash"),
+                    instruction=query.get("instruction"),
+                    tags=(query["tag"],) if "tag" in query else (),
+                )
+                kw: dict[str, Any] = {
+                    "filters": filters,
+                    "sort": query.get("sort", "-created_at"),
+                    "limit": int(query.get("limit", 100)),
+                    "cursor": query.get("cursor"),
+                }
                 captured: list[tuple[str, Any]] = []
 
-                def grab(conn: Any, cursor: Any, statement: str, parameters: Any, context: Any, executemany: bool) -> None:
+                def grab(
+                    conn: Any, cursor: Any, statement: str, parameters: Any, context: Any, executemany: bool
+                ) -> None:
                     if statement.lstrip().upper().startswith("SELECT"):
                         captured.append((statement, parameters))  # noqa: B023
 
@@ -51,8 +60,10 @@ def explain(db_url: str, reqs: dict[str, list[tuple[str, str, Any]]], repeats: i
                         rows = conn.exec_driver_sql(prefix + statement, params).all()
                         plan = [r[-1] for r in rows] if dialect == "sqlite" else [r[0] for r in rows]
                         plans.append({"sql": " ".join(statement.split())[:600], "plan": plan})
-                out[label] = {"crud_list_experts_median_ms": round(1000 * statistics.median(times), 2),
-                              "queries": plans}
+                out[label] = {
+                    "crud_list_experts_median_ms": round(1000 * statistics.median(times), 2),
+                    "queries": plans,
+                }
     finally:
         db.dispose()
     return out

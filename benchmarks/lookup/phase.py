@@ -55,7 +55,11 @@ def _connections_per_worker(server_pid: int, port: int) -> list[int]:
         return []
     for p in procs:
         with contextlib.suppress(psutil.Error):
-            n = sum(1 for c in p.net_connections(kind="tcp") if c.laddr and c.laddr.port == port and c.status == "ESTABLISHED")
+            n = sum(
+                1
+                for c in p.net_connections(kind="tcp")
+                if c.laddr and c.laddr.port == port and c.status == "ESTABLISHED"
+            )
             if n:
                 counts.append(n)
     return sorted(counts, reverse=True)
@@ -66,8 +70,16 @@ def pct(values: list[float], q: float) -> float:
     return s[min(len(s) - 1, round(q * (len(s) - 1)))] if s else float("nan")
 
 
-def run_phase(pool: ClientPool, server_pid: int, reqs: list[tuple[str, str, Any]], kind: str, seconds: float,
-              rate: float | None, seed: int, writer: Writer | None = None) -> dict[str, Any]:
+def run_phase(
+    pool: ClientPool,
+    server_pid: int,
+    reqs: list[tuple[str, str, Any]],
+    kind: str,
+    seconds: float,
+    rate: float | None,
+    seed: int,
+    writer: Writer | None = None,
+) -> dict[str, Any]:
     import psutil
 
     pool.run(reqs, kind, seconds, rate, seed)
@@ -122,8 +134,11 @@ def run_phase(pool: ClientPool, server_pid: int, reqs: list[tuple[str, str, Any]
             "server_share": round((srv1 - srv0) / (span * ncpu), 3),
             "postgres_share": round((pg1 - pg0) / (span * ncpu), 3),
             # Everything else on the machine (other users' work, the kernel's share not charged to us).
-            "other_share": round(max(0.0, busy / elapsed_cpu - (client_cpu + (srv1 - srv0) + (pg1 - pg0))
-                                     / (span * ncpu)), 3) if elapsed_cpu else None,
+            "other_share": round(
+                max(0.0, busy / elapsed_cpu - (client_cpu + (srv1 - srv0) + (pg1 - pg0)) / (span * ncpu)), 3
+            )
+            if elapsed_cpu
+            else None,
             "loadavg_1m": round(os.getloadavg()[0], 2),
         },
     }

@@ -34,38 +34,63 @@ def build_requests(db_url: str, n: int, seed: int) -> dict[str, list[tuple[str, 
     out["healthz"] = [("healthz", "/healthz", None)]
     try:
         with engine.connect() as conn:
-            live = conn.execute(text(
-                "SELECT min(task_instruction), normalized_instruction, backbone_hash, count(*) FROM experts "
-                "WHERE NOT yanked GROUP BY normalized_instruction, backbone_hash")).all()
+            live = conn.execute(
+                text(
+                    "SELECT min(task_instruction), normalized_instruction, backbone_hash, count(*) FROM experts "
+                    "WHERE NOT yanked GROUP BY normalized_instruction, backbone_hash"
+                )
+            ).all()
             for task, norm, h, count in rng.sample(live, min(n, len(live))):
                 q = {"instruction": messy(task, rng), "backbone_hash": h, "sort": "-version", "limit": 500}
                 out["exact"].append(("exact", "/api/v1/experts?" + urlencode(q), {"count": count, "instruction": norm}))
-            tag_counts = conn.execute(text(
-                "SELECT e.backbone_hash, t.tag, count(*) FROM expert_tags t JOIN experts e ON e.id = t.expert_id "
-                "WHERE NOT e.yanked GROUP BY e.backbone_hash, t.tag")).all()
+            tag_counts = conn.execute(
+                text(
+                    "SELECT e.backbone_hash, t.tag, count(*) FROM expert_tags t JOIN experts e ON e.id = t.expert_id "
+                    "WHERE NOT e.yanked GROUP BY e.backbone_hash, t.tag"
+                )
+            ).all()
             weights = [c for _, _, c in tag_counts]
             for _ in range(n):
                 h, tag, count = rng.choices(tag_counts, weights)[0]
                 sort, limit = rng.choice(FILTER_SORTS), rng.choice(FILTER_LIMITS)
                 q = {"backbone_hash": h, "tag": tag, "sort": sort, "limit": limit}
-                out["filtered"].append((f"filtered sort={sort}", "/api/v1/experts?" + urlencode(q),
-                                        {"count": count, "tag": tag, "backbone": h, "rows": min(limit, count)}))
+                out["filtered"].append(
+                    (
+                        f"filtered sort={sort}",
+                        "/api/v1/experts?" + urlencode(q),
+                        {"count": count, "tag": tag, "backbone": h, "rows": min(limit, count)},
+                    )
+                )
             order: dict[str, list[Any]] = {}
-            for h, created, expert_id in conn.execute(text(
-                    "SELECT backbone_hash, created_at, id FROM experts WHERE NOT yanked ORDER BY created_at DESC, id DESC")):
+            for h, created, expert_id in conn.execute(
+                text(
+                    "SELECT backbone_hash, created_at, id FROM experts WHERE NOT yanked ORDER BY created_at DESC, id DESC"
+                )
+            ):
                 order.setdefault(h, []).append((created, expert_id))
             hashes = sorted(h for h in order if len(order[h]) > 1)
             for _ in range(n):
                 h = rng.choices(hashes, [len(order[x]) for x in hashes])[0]
                 count = len(order[h])
                 # After the first page, before the last one where the backbone has them: a full page deep inside.
-                pos = rng.randrange(CURSOR_LIMIT, count - CURSOR_LIMIT) if count > 2 * CURSOR_LIMIT else rng.randrange(1, count)
+                pos = (
+                    rng.randrange(CURSOR_LIMIT, count - CURSOR_LIMIT)
+                    if count > 2 * CURSOR_LIMIT
+                    else rng.randrange(1, count)
+                )
                 created, expert_id = order[h][pos - 1]
                 when = created if isinstance(created, datetime) else datetime.fromisoformat(str(created))
-                cursor = crud.encode_cursor([when.replace(tzinfo=timezone.utc) if when.tzinfo is None else when, expert_id])
+                cursor = crud.encode_cursor(
+                    [when.replace(tzinfo=timezone.utc) if when.tzinfo is None else when, expert_id]
+                )
                 q = {"backbone_hash": h, "limit": CURSOR_LIMIT, "cursor": cursor}
-                out["cursor"].append(("cursor", "/api/v1/experts?" + urlencode(q),
-                                      {"count": count, "rows": min(CURSOR_LIMIT, count - pos), "backbone": h}))
+                out["cursor"].append(
+                    (
+                        "cursor",
+                        "/api/v1/experts?" + urlencode(q),
+                        {"count": count, "rows": min(CURSOR_LIMIT, count - pos), "backbone": h},
+                    )
+                )
     finally:
         engine.dispose()
     return out

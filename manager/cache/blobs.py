@@ -47,16 +47,22 @@ class BlobStore(CacheIndex):
         if st.st_size != int(row["size"]):
             self._drop_blob(sha, f"size {st.st_size} != {row['size']}")
             return None
-        must_hash = verify is True or (verify is None and (
-            self.verify_on_use == "always"
-            or (self.verify_on_use == "auto" and (row["verified_at"] is None or row["mtime_ns"] != st.st_mtime_ns))
-        ))
+        must_hash = verify is True or (
+            verify is None
+            and (
+                self.verify_on_use == "always"
+                or (self.verify_on_use == "auto" and (row["verified_at"] is None or row["mtime_ns"] != st.st_mtime_ns))
+            )
+        )
         if must_hash:
             if sha256_file(path) != sha:
                 self._drop_blob(sha, "sha256 mismatch")
                 return None
             with self._tx() as db:
-                db.execute("UPDATE blobs SET verified_at = ?, mtime_ns = ? WHERE sha256 = ?", (time.time(), st.st_mtime_ns, sha))
+                db.execute(
+                    "UPDATE blobs SET verified_at = ?, mtime_ns = ? WHERE sha256 = ?",
+                    (time.time(), st.st_mtime_ns, sha),
+                )
         if touch:
             self.touch(sha)
         return path
@@ -64,7 +70,9 @@ class BlobStore(CacheIndex):
     def touch(self, sha256: str) -> None:
         """Mark a blob used now (the LRU clock)."""
         with self._tx() as db:
-            db.execute("UPDATE blobs SET last_used = ?, use_count = use_count + 1 WHERE sha256 = ?", (time.time(), sha256))
+            db.execute(
+                "UPDATE blobs SET last_used = ?, use_count = use_count + 1 WHERE sha256 = ?", (time.time(), sha256)
+            )
 
     def has(self, sha256: str) -> bool:
         return self.path_for(sha256, touch=False, verify=False) is not None
@@ -108,8 +116,10 @@ class BlobStore(CacheIndex):
         with self._tx() as db:
             if exclusive:
                 db.execute("DELETE FROM active WHERE pid = ?", (os.getpid(),))
-            db.execute("INSERT OR REPLACE INTO active (sha256, pid, since) VALUES (?, ?, ?)",
-                       (check_sha(sha256), os.getpid(), time.time()))
+            db.execute(
+                "INSERT OR REPLACE INTO active (sha256, pid, since) VALUES (?, ?, ?)",
+                (check_sha(sha256), os.getpid(), time.time()),
+            )
 
     def release(self, sha256: str | None = None) -> None:
         with self._tx() as db:

@@ -28,12 +28,25 @@ class ExpertRecords(CacheIndex):
                 "VALUES (?, ?, ?, ?, ?, ?, ?) ON CONFLICT (registry, id) DO UPDATE SET sha256=excluded.sha256, "
                 "backbone_hash=excluded.backbone_hash, normalized_instruction=excluded.normalized_instruction, "
                 "record=excluded.record, updated_at=excluded.updated_at",
-                (registry, int(rec["id"]), str(rec["sha256"]), rec.get("backbone_hash"), norm,
-                 json.dumps(rec, default=str), time.time()),
+                (
+                    registry,
+                    int(rec["id"]),
+                    str(rec["sha256"]),
+                    rec.get("backbone_hash"),
+                    norm,
+                    json.dumps(rec, default=str),
+                    time.time(),
+                ),
             )
 
-    def experts(self, *, sha256: str | None = None, expert_id: int | None = None, backbone_hash: str | None = None,
-                registry: str | None = None) -> list[dict[str, Any]]:
+    def experts(
+        self,
+        *,
+        sha256: str | None = None,
+        expert_id: int | None = None,
+        backbone_hash: str | None = None,
+        registry: str | None = None,
+    ) -> list[dict[str, Any]]:
         """Known expert records, filtered; those whose blob is cached carry ``"cached": True``."""
         sql = "SELECT e.record, e.registry, b.sha256 AS have FROM experts e LEFT JOIN blobs b ON b.sha256 = e.sha256"
         params: list[Any] = []
@@ -60,8 +73,9 @@ class ExpertRecords(CacheIndex):
             out.append(rec)
         return out
 
-    def save_catalog(self, backbone_hash: str, experts: Sequence[Mapping[str, Any]], *, registry: str = "",
-                     etag: str | None = None) -> None:
+    def save_catalog(
+        self, backbone_hash: str, experts: Sequence[Mapping[str, Any]], *, registry: str = "", etag: str | None = None
+    ) -> None:
         """The catalog snapshot of a backbone, so routing works with no network."""
         with self._tx() as db:
             db.execute(
@@ -71,7 +85,9 @@ class ExpertRecords(CacheIndex):
                 (registry, backbone_hash, time.time(), etag, json.dumps(list(experts), default=str)),
             )
 
-    def load_catalog(self, backbone_hash: str, *, registry: str | None = None) -> tuple[list[dict[str, Any]], float, str | None] | None:
+    def load_catalog(
+        self, backbone_hash: str, *, registry: str | None = None
+    ) -> tuple[list[dict[str, Any]], float, str | None] | None:
         """``(experts, fetched_at, etag)`` of the newest snapshot (any registry unless named), or None."""
         sql = "SELECT experts, fetched_at, etag FROM catalogs WHERE backbone_hash = ?"
         params: list[Any] = [backbone_hash]

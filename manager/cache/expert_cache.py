@@ -46,14 +46,22 @@ class ExpertCache(Maintenance, Budget, ExpertRecords):
     always, sha256 when the mtime moved), ``"always"`` or ``"size"``.
     """
 
-    def __init__(self, root: str | os.PathLike[str] | None = None, budget: int | str | None = None, *,
-                 verify_on_use: str = "auto") -> None:
+    def __init__(
+        self,
+        root: str | os.PathLike[str] | None = None,
+        budget: int | str | None = None,
+        *,
+        verify_on_use: str = "auto",
+    ) -> None:
         settings = constants.load()
         root_path = Path(root).expanduser() if root is not None else settings.cache_dir
         self.budget = constants.parse_size(budget, name="budget") if budget is not None else settings.cache_budget
         if verify_on_use not in ("auto", "always", "size"):
-            raise CacheError(f"verify_on_use={verify_on_use!r} is not a mode", field="verify_on_use",
-                             fix="Use 'auto' (default), 'always' or 'size'.")
+            raise CacheError(
+                f"verify_on_use={verify_on_use!r} is not a mode",
+                field="verify_on_use",
+                fix="Use 'auto' (default), 'always' or 'size'.",
+            )
         self.verify_on_use = verify_on_use
         super().__init__(root_path)
 
@@ -64,7 +72,9 @@ class ExpertCache(Maintenance, Budget, ExpertRecords):
         self.close()
 
     # ------------------------------------------------------------------ bytes in
-    def add_file(self, src: str | os.PathLike[str], *, sha256: str | None = None, pin: bool = False, move: bool = False) -> Path:
+    def add_file(
+        self, src: str | os.PathLike[str], *, sha256: str | None = None, pin: bool = False, move: bool = False
+    ) -> Path:
         """Put a local file in the cache (verified), e.g. an expert trained on this machine."""
         src = Path(src)
         sha = sha256_file(src)
@@ -97,8 +107,16 @@ class ExpertCache(Maintenance, Budget, ExpertRecords):
                 self.pin(sha)
         return self.blob_path(sha)
 
-    def fetch(self, expert: Mapping[str, Any], client: RegistryClient | None, *, pin: bool = False,
-              progress: bool | None = None, rate_limit: int | None = None, registry: str = "") -> FetchResult:
+    def fetch(
+        self,
+        expert: Mapping[str, Any],
+        client: RegistryClient | None,
+        *,
+        pin: bool = False,
+        progress: bool | None = None,
+        rate_limit: int | None = None,
+        registry: str = "",
+    ) -> FetchResult:
         """The verified local blob of ``expert`` (an API record), downloading it if missing.
 
         Holds the blob's lock throughout, so concurrent pulls of the same expert download
@@ -124,8 +142,14 @@ class ExpertCache(Maintenance, Budget, ExpertRecords):
                 )
             evicted = self._make_room(sha, size)  # CacheBudgetError here: nothing was requested yet
             try:
-                result = client.download(expert, self.blob_path(sha).parent, filename=sha,
-                                         partial_path=self.partial_path(sha), progress=progress, rate_limit=rate_limit)
+                result = client.download(
+                    expert,
+                    self.blob_path(sha).parent,
+                    filename=sha,
+                    partial_path=self.partial_path(sha),
+                    progress=progress,
+                    rate_limit=rate_limit,
+                )
                 try:
                     os.chmod(result.path, 0o444)
                     self._commit_blob(sha, size)
@@ -140,8 +164,16 @@ class ExpertCache(Maintenance, Budget, ExpertRecords):
             self.record_expert(expert, registry=registry)
             if pin:
                 self.pin(sha)
-            return FetchResult(result.path, sha, False, result.downloaded_bytes, result.resumed_from, evicted,
-                               time.perf_counter() - t0, verify_s + result.verify_seconds)
+            return FetchResult(
+                result.path,
+                sha,
+                False,
+                result.downloaded_bytes,
+                result.resumed_from,
+                evicted,
+                time.perf_counter() - t0,
+                verify_s + result.verify_seconds,
+            )
 
 
 def _fsync_dir(path: Path) -> None:

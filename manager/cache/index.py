@@ -169,9 +169,11 @@ class CacheIndex(CacheLayout):
                 f"{format_size(free)} free); nothing was changed",
                 field="CORAL_CACHE_DIR",
             )
-        return CacheError(f"the cache index {self.index_path} could not be written ({exc}); nothing was changed",
-                          field="CORAL_CACHE_DIR",
-                          fix="Another process may hold it locked, or the disk is failing; retry, then `coral-pull verify`.")
+        return CacheError(
+            f"the cache index {self.index_path} could not be written ({exc}); nothing was changed",
+            field="CORAL_CACHE_DIR",
+            fix="Another process may hold it locked, or the disk is failing; retry, then `coral-pull verify`.",
+        )
 
     def _rows(self, sql: str, params: Sequence[Any] = ()) -> list[sqlite3.Row]:
         with self._lock:

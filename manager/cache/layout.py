@@ -39,8 +39,11 @@ def check_sha(sha256: str) -> str:
     """``sha256`` normalized (stripped, lower-case), or IntegrityError if it is not 64 hex digits."""
     sha = sha256.strip().lower()
     if not SHA256_RE.match(sha):
-        raise IntegrityError(f"{sha256!r} is not a sha256 (64 hex digits)", field="sha256",
-                             fix="Pass the expert's sha256 as the registry lists it.")
+        raise IntegrityError(
+            f"{sha256!r} is not a sha256 (64 hex digits)",
+            field="sha256",
+            fix="Pass the expert's sha256 as the registry lists it.",
+        )
     return sha
 
 

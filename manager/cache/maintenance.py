@@ -33,8 +33,19 @@ class Maintenance(BlobStore):
         out = []
         for r in self._rows("SELECT * FROM blobs ORDER BY last_used DESC"):
             sha = r["sha256"]
-            out.append(CachedBlob(sha, int(r["size"]), self.blob_path(sha), float(r["last_used"]), int(r["use_count"]),
-                                  bool(r["pinned"]), sha in active, r["verified_at"], tuple(by_sha.get(sha, ()))))
+            out.append(
+                CachedBlob(
+                    sha,
+                    int(r["size"]),
+                    self.blob_path(sha),
+                    float(r["last_used"]),
+                    int(r["use_count"]),
+                    bool(r["pinned"]),
+                    sha in active,
+                    r["verified_at"],
+                    tuple(by_sha.get(sha, ())),
+                )
+            )
         return out
 
     def resolve_ref(self, ref: str) -> str:
@@ -48,27 +59,41 @@ class Maintenance(BlobStore):
             shas = {r["sha256"] for r in rows}
             shas |= {r["sha256"] for r in self._rows("SELECT sha256 FROM experts WHERE sha256 LIKE ?", (ref + "%",))}
         else:
-            raise NotFoundError(f"{ref!r} is neither an expert id nor a sha256", field="ref",
-                                fix="Pass an expert id (digits) or a sha256 (or its first 8+ hex digits); `coral-pull ls` lists them.")
+            raise NotFoundError(
+                f"{ref!r} is neither an expert id nor a sha256",
+                field="ref",
+                fix="Pass an expert id (digits) or a sha256 (or its first 8+ hex digits); `coral-pull ls` lists them.",
+            )
         if not shas:
-            raise NotFoundError(f"no cached expert matches {ref!r}", field="ref", fix="`coral-pull ls` lists the cached experts.")
+            raise NotFoundError(
+                f"no cached expert matches {ref!r}", field="ref", fix="`coral-pull ls` lists the cached experts."
+            )
         if len(shas) > 1:
-            raise NotFoundError(f"{ref!r} matches several blobs: {', '.join(sorted(s[:12] for s in shas))}", field="ref",
-                                fix="Give more digits of the sha256.")
+            raise NotFoundError(
+                f"{ref!r} matches several blobs: {', '.join(sorted(s[:12] for s in shas))}",
+                field="ref",
+                fix="Give more digits of the sha256.",
+            )
         return shas.pop()
 
     def remove(self, sha256: str, *, force: bool = False) -> int:
         """Delete a blob (and its partial) from the cache; returns the bytes freed."""
         sha = check_sha(sha256)
         if not force and sha in self._active_shas():
-            raise CacheError(f"blob {sha[:12]}… is in use by a running process (the merged expert)", field="sha256",
-                             fix="Deactivate the expert or stop that process first, or pass --force.")
+            raise CacheError(
+                f"blob {sha[:12]}… is in use by a running process (the merged expert)",
+                field="sha256",
+                fix="Deactivate the expert or stop that process first, or pass --force.",
+            )
         with self.blob_lock(sha):
             row = self._blob_row(sha)
             freed = int(row["size"]) if row else 0
             if row is None and not self.blob_path(sha).exists() and not self.partial_path(sha).exists():
-                raise NotFoundError(f"blob {sha[:12]}… is not in the cache at {self.root}", field="sha256",
-                                    fix="`coral-pull ls` lists what the cache holds.")
+                raise NotFoundError(
+                    f"blob {sha[:12]}… is not in the cache at {self.root}",
+                    field="sha256",
+                    fix="`coral-pull ls` lists what the cache holds.",
+                )
             with self._tx() as db:
                 db.execute("DELETE FROM blobs WHERE sha256 = ?", (sha,))
                 db.execute("DELETE FROM active WHERE sha256 = ?", (sha,))
@@ -135,8 +160,10 @@ class Maintenance(BlobStore):
                     repaired.append(sha)
                 continue
             with self._tx() as db:
-                db.execute("UPDATE blobs SET verified_at = ?, mtime_ns = ? WHERE sha256 = ?",
-                           (time.time(), path.stat().st_mtime_ns, sha))
+                db.execute(
+                    "UPDATE blobs SET verified_at = ?, mtime_ns = ? WHERE sha256 = ?",
+                    (time.time(), path.stat().st_mtime_ns, sha),
+                )
             ok.append(sha)
         known = {r["sha256"] for r in self._rows("SELECT sha256 FROM blobs")}
         for p in self.blobs_dir.glob("*/*"):

@@ -23,8 +23,14 @@ class CachedBlob:
 
     def to_dict(self) -> dict[str, Any]:
         return {
-            "sha256": self.sha256, "size": self.size, "path": str(self.path), "last_used": self.last_used,
-            "use_count": self.use_count, "pinned": self.pinned, "active": self.active, "verified_at": self.verified_at,
+            "sha256": self.sha256,
+            "size": self.size,
+            "path": str(self.path),
+            "last_used": self.last_used,
+            "use_count": self.use_count,
+            "pinned": self.pinned,
+            "active": self.active,
+            "verified_at": self.verified_at,
             "experts": list(self.experts),
         }
 

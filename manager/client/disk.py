@@ -43,7 +43,7 @@ def disk_error(exc: OSError, *, what: str, partial: Path, size: int) -> CacheErr
             f"{format_size(free)} free",
             field="CORAL_CACHE_DIR",
             fix="Free space on that disk, then pull again: it resumes from the kept bytes "
-                "(`coral-pull prune` evicts unused experts, `coral-pull rm SHA` also drops this partial file).",
+            "(`coral-pull prune` evicts unused experts, `coral-pull rm SHA` also drops this partial file).",
         )
     return CacheError(
         f"{what}: writing {partial} failed ({exc.strerror or exc}); {have} of {size} bytes are kept there",

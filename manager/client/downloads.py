@@ -104,7 +104,9 @@ class Downloads(RegistryRoutes):
                 have = 0
             check_disk(partial.parent, size - have, what=what)
             resumed_from = have
-            downloaded, attempts = self._fetch_into(expert_id, sha, size, partial, progress=progress, rate_limit=rate_limit)
+            downloaded, attempts = self._fetch_into(
+                expert_id, sha, size, partial, progress=progress, rate_limit=rate_limit
+            )
             tv = time.perf_counter()
             try:
                 actual = sha256_file(partial)
@@ -128,8 +130,9 @@ class Downloads(RegistryRoutes):
             fsync_dir_quietly(final.parent)
         return DownloadResult(final, sha, size, downloaded, resumed_from, attempts, verify_s)
 
-    def _fetch_into(self, expert_id: int, sha: str, size: int, partial: Path, *, progress: bool | None,
-                    rate_limit: int | None) -> tuple[int, int]:
+    def _fetch_into(
+        self, expert_id: int, sha: str, size: int, partial: Path, *, progress: bool | None, rate_limit: int | None
+    ) -> tuple[int, int]:
         """Append the missing bytes to ``partial`` under the retry policy. Returns (bytes moved, attempts)."""
         path = f"/experts/{expert_id}/file"
         what = f"expert {expert_id} ({format_size(size)})"
@@ -161,18 +164,26 @@ class Downloads(RegistryRoutes):
                 with self._http.stream("GET", path, headers=headers) as resp:
                     if resp.status_code in RETRY_STATUSES:
                         resp.read()
-                        raise TryAgain(f"{resp.status_code} from the registry", final=gave_up(f"{resp.status_code} from the registry"),
-                                       retry_after=parse_retry_after(resp.headers.get("retry-after")))
+                        raise TryAgain(
+                            f"{resp.status_code} from the registry",
+                            final=gave_up(f"{resp.status_code} from the registry"),
+                            retry_after=parse_retry_after(resp.headers.get("retry-after")),
+                        )
                     if resp.status_code == 416:
                         partial.unlink(missing_ok=True)
-                        raise TryAgain("416: the partial file is longer than the blob", final=gave_up("416"), progressed=True)
+                        raise TryAgain(
+                            "416: the partial file is longer than the blob", final=gave_up("416"), progressed=True
+                        )
                     if resp.status_code not in (200, 206):
                         resp.read()
                         raise self._error("GET", path, resp)
                     served = resp.headers.get("x-coral-sha256")
                     if served and served.lower() != sha:
-                        raise IntegrityError(f"the registry serves {served} for expert {expert_id}, the catalog says {sha}",
-                                             field="sha256", fix="The catalog changed under us: pull again.")
+                        raise IntegrityError(
+                            f"the registry serves {served} for expert {expert_id}, the catalog says {sha}",
+                            field="sha256",
+                            fix="The catalog changed under us: pull again.",
+                        )
                     mode = "ab"
                     if resp.status_code == 200 or not _range_starts_at(resp.headers.get("content-range"), have):
                         mode = "wb"  # full body (range ignored, If-Range failed, or a redirect target without ranges)
@@ -187,8 +198,11 @@ class Downloads(RegistryRoutes):
                         # bytes (written in order), kept for the next pull.
                         raise disk_error(exc, what=what, partial=partial, size=size) from exc
             except httpx.TransportError as exc:
-                raise TryAgain(f"{type(exc).__name__}: {exc}", final=gave_up(f"{type(exc).__name__}: {exc}"),
-                               progressed=moved[0] > before) from None
+                raise TryAgain(
+                    f"{type(exc).__name__}: {exc}",
+                    final=gave_up(f"{type(exc).__name__}: {exc}"),
+                    progressed=moved[0] > before,
+                ) from None
             if kept() < size:  # the body ended early without an error: ask for the rest
                 raise TryAgain("short body", final=gave_up("the body ended early"), progressed=moved[0] > before)
 
@@ -234,8 +248,16 @@ def _progress_bar(total: int, initial: int, progress: bool | None, desc: str) ->
         from tqdm import tqdm
     except ImportError:  # pragma: no cover - tqdm is a core dependency
         return None
-    return tqdm(total=total, initial=initial, unit="B", unit_scale=True, unit_divisor=1024, desc=desc, file=sys.stderr,
-                leave=False)
+    return tqdm(
+        total=total,
+        initial=initial,
+        unit="B",
+        unit_scale=True,
+        unit_divisor=1024,
+        desc=desc,
+        file=sys.stderr,
+        leave=False,
+    )
 
 
 __all__ = ["DownloadResult", "Downloads"]

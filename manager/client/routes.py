@@ -41,10 +41,23 @@ class RegistryRoutes(RegistryTransport):
     def get_backbone(self, backbone_hash: str) -> dict[str, Any]:
         return dict(self._json(self._request("GET", f"/backbones/{backbone_hash}")))
 
-    def register_backbone(self, *, hash: str, name: str, architecture: str | None = None, param_count: int | None = None,
-                          size_bytes: int | None = None) -> tuple[dict[str, Any], bool]:
+    def register_backbone(
+        self,
+        *,
+        hash: str,
+        name: str,
+        architecture: str | None = None,
+        param_count: int | None = None,
+        size_bytes: int | None = None,
+    ) -> tuple[dict[str, Any], bool]:
         """Register a backbone (scope write). Returns its record and True when new (201), False when already there (200)."""
-        body = {"hash": hash, "name": name, "architecture": architecture, "param_count": param_count, "size_bytes": size_bytes}
+        body = {
+            "hash": hash,
+            "name": name,
+            "architecture": architecture,
+            "param_count": param_count,
+            "size_bytes": size_bytes,
+        }
         resp = self._request("POST", "/backbones", json_body={k: v for k, v in body.items() if v is not None})
         return dict(self._json(resp)), resp.status_code == 201
 
@@ -83,16 +96,28 @@ class RegistryRoutes(RegistryTransport):
     def get_expert(self, expert_id: int) -> dict[str, Any]:
         return dict(self._json(self._request("GET", f"/experts/{int(expert_id)}")))
 
-    def find(self, *, instruction: str, backbone_hash: str | None = None, include_yanked: bool = False) -> list[dict[str, Any]]:
+    def find(
+        self, *, instruction: str, backbone_hash: str | None = None, include_yanked: bool = False
+    ) -> list[dict[str, Any]]:
         """Experts for exactly this task (compared normalized by the server), newest version first."""
-        return list(self.list_experts(instruction=instruction, backbone_hash=backbone_hash,
-                                      include_yanked=include_yanked or None, sort="-version"))
+        return list(
+            self.list_experts(
+                instruction=instruction,
+                backbone_hash=backbone_hash,
+                include_yanked=include_yanked or None,
+                sort="-version",
+            )
+        )
 
     def find_by_sha256(self, sha256: str) -> list[dict[str, Any]]:
         return list(self.list_experts(sha256=sha256, include_yanked=True))
 
     def yank_expert(self, expert_id: int, *, purge: bool = False) -> dict[str, Any]:
-        return dict(self._json(self._request("DELETE", f"/experts/{int(expert_id)}", params={"purge": "true"} if purge else None)))
+        return dict(
+            self._json(
+                self._request("DELETE", f"/experts/{int(expert_id)}", params={"purge": "true"} if purge else None)
+            )
+        )
 
     # ------------------------------------------------------------------ evaluations
     def post_evaluation(self, expert_id: int, payload: Mapping[str, Any]) -> dict[str, Any]:

@@ -51,7 +51,9 @@ def error_for(request: str, resp: httpx.Response) -> RegistryError:
     message = f"{request} failed with {resp.status_code} {code}: {detail}"
     # The registry's detail usually ends with its own "How to fix"; do not add a second one.
     fix: str | None = "" if "How to fix" in detail else None
-    cls = _CLASSES.get(resp.status_code, RegistryUnavailableError if resp.status_code in UNAVAILABLE_STATUSES else RegistryError)
+    cls = _CLASSES.get(
+        resp.status_code, RegistryUnavailableError if resp.status_code in UNAVAILABLE_STATUSES else RegistryError
+    )
     if resp.status_code >= 500 and fix is None and cls is RegistryError:
         fix = "The registry failed; retry later or ask its operator to check the server log."
     err = cls(message, status_code=resp.status_code, field=fld if isinstance(fld, str) else None, fix=fix)

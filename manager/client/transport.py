@@ -47,8 +47,11 @@ class RegistryTransport:
         if base.endswith(API_PREFIX):
             base = base[: -len(API_PREFIX)]
         if not base.startswith(("http://", "https://")):
-            raise RegistryError(f"registry URL {base!r} is not an http(s) URL", field="CORAL_REGISTRY_URL",
-                                fix="Set CORAL_REGISTRY_URL (or --registry) to e.g. http://127.0.0.1:8000.")
+            raise RegistryError(
+                f"registry URL {base!r} is not an http(s) URL",
+                field="CORAL_REGISTRY_URL",
+                fix="Set CORAL_REGISTRY_URL (or --registry) to e.g. http://127.0.0.1:8000.",
+            )
         self.url = base
         self.api = base + API_PREFIX
         self.token = token if token is not None else settings.token
@@ -95,14 +98,18 @@ class RegistryTransport:
                 resp = self._http.request(method, path, params=params, json=json_body, headers=headers, **extra)
             except httpx.TransportError as exc:
                 failure: Exception = exc
-                raise TryAgain(f"{type(exc).__name__}: {exc}",
-                               final=lambda: self._unavailable(method, path, failure, n)) from None
+                raise TryAgain(
+                    f"{type(exc).__name__}: {exc}", final=lambda: self._unavailable(method, path, failure, n)
+                ) from None
             finally:
                 if closer is not None:
                     closer()
             if resp.status_code in RETRY_STATUSES:
-                raise TryAgain(f"{resp.status_code} from the registry", final=lambda: self._error(method, path, resp),
-                               retry_after=parse_retry_after(resp.headers.get("retry-after")))
+                raise TryAgain(
+                    f"{resp.status_code} from the registry",
+                    final=lambda: self._error(method, path, resp),
+                    retry_after=parse_retry_after(resp.headers.get("retry-after")),
+                )
             if resp.status_code in ok or resp.status_code == 304:
                 return resp
             raise self._error(method, path, resp)
@@ -126,8 +133,11 @@ class RegistryTransport:
         try:
             return resp.json()
         except ValueError:
-            raise RegistryError(f"{resp.request.method} {resp.request.url} answered {resp.status_code} with a body that is not JSON",
-                                status_code=resp.status_code, fix="Check that CORAL_REGISTRY_URL points at a CORAL registry.") from None
+            raise RegistryError(
+                f"{resp.request.method} {resp.request.url} answered {resp.status_code} with a body that is not JSON",
+                status_code=resp.status_code,
+                fix="Check that CORAL_REGISTRY_URL points at a CORAL registry.",
+            ) from None
 
     def _paginate(self, path: str, params: Mapping[str, Any]) -> Iterator[dict[str, Any]]:
         query: dict[str, Any] = {k: v for k, v in params.items() if v is not None}

@@ -21,7 +21,11 @@ def _file_body(p: Path, meta_json: str) -> Callable[[], dict[str, Any]]:
 
     def body() -> dict[str, Any]:
         fh = open(p, "rb")  # noqa: SIM115 - closed by _request after the attempt
-        return {"files": {"file": (p.name, fh, "application/octet-stream")}, "data": {"metadata": meta_json}, "_close": fh.close}
+        return {
+            "files": {"file": (p.name, fh, "application/octet-stream")},
+            "data": {"metadata": meta_json},
+            "_close": fh.close,
+        }
 
     return body
 
@@ -45,7 +49,9 @@ class Uploads(RegistryTransport):
         """
         p = Path(path)
         if not p.is_file():
-            raise NotFoundError(f"expert file {p} does not exist", field="path", fix="Pass the path of a .safetensors expert file.")
+            raise NotFoundError(
+                f"expert file {p} does not exist", field="path", fix="Pass the path of a .safetensors expert file."
+            )
         meta: dict[str, Any] = {"task_instruction": task_instruction, "backbone_hash": backbone_hash, "alpha": alpha}
         if name is not None:
             meta["name"] = name

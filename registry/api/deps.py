@@ -126,7 +126,9 @@ def _release_sessions_after(endpoint: Callable[..., Any]) -> Callable[..., Any]:
     return run
 
 
-async def get_principal(request: Request, db: DatabaseDep, _: Annotated[object, Depends(bearer_scheme)]) -> Principal | None:
+async def get_principal(
+    request: Request, db: DatabaseDep, _: Annotated[object, Depends(bearer_scheme)]
+) -> Principal | None:
     header = request.headers.get("authorization")
     if header is None:
         return None

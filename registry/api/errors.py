@@ -79,8 +79,14 @@ def _internal_error(request: Request) -> JSONResponse:
 
 def _fault_response(request: Request, fault: CoralError, exc: BaseException) -> JSONResponse:
     # A fault of the machine, not a bug: one line in the log, no stack trace.
-    log.warning("%s %s: %s (%s: %s)", request.method, request.url.path, fault.code, type(exc).__name__,
-                str(exc).splitlines()[0] if str(exc) else "")
+    log.warning(
+        "%s %s: %s (%s: %s)",
+        request.method,
+        request.url.path,
+        fault.code,
+        type(exc).__name__,
+        str(exc).splitlines()[0] if str(exc) else "",
+    )
     return coral_error_response(fault)
 
 
@@ -106,9 +112,7 @@ def install_error_handlers(app: FastAPI) -> None:
             where = _field_of(e.get("loc", ())) or "request"
             parts.append(f"{where}: {e.get('msg', 'invalid')}")
         detail = "; ".join(parts) + ". How to fix: see the API reference at /docs."
-        return JSONResponse(
-            error_body("invalid_request", detail, _field_of(errors[0].get("loc", ()))), status_code=422
-        )
+        return JSONResponse(error_body("invalid_request", detail, _field_of(errors[0].get("loc", ()))), status_code=422)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(_: Request, exc: StarletteHTTPException) -> JSONResponse:
@@ -143,7 +147,9 @@ def install_error_handlers(app: FastAPI) -> None:
         if exc.errno not in FULL_ERRNOS and exc.errno not in _IO_ERRNOS:
             return _internal_error(request)
         where = exc.filename or getattr(getattr(request.app.state, "settings", None), "data_dir", "the data dir")
-        return _fault_response(request, storage_fault(exc, action=f"{request.method} {request.url.path}", where=where), exc)
+        return _fault_response(
+            request, storage_fault(exc, action=f"{request.method} {request.url.path}", where=where), exc
+        )
 
     @app.exception_handler(Exception)
     async def _internal(request: Request, exc: Exception) -> JSONResponse:

@@ -50,7 +50,10 @@ STORAGE_FULL = 507
 #: The ``cursor`` of every list: whatever the previous page's ``next`` was; nothing a schema can describe.
 CursorQuery = Annotated[
     str | None,
-    Query(max_length=2000, description="The `next` of the previous page, passed back unchanged (opaque; 422 if it is not one)."),
+    Query(
+        max_length=2000,
+        description="The `next` of the previous page, passed back unchanged (opaque; 422 if it is not one).",
+    ),
 ]
 
 

@@ -122,7 +122,9 @@ async def _send_file(cycle: ResponseCycle, send: Send, message: Message, stall_s
         await asyncio.sleep(0.001)
     own_fd = os.dup(fd)
     try:
-        await anyio.to_thread.run_sync(_sendfile_all, own_fd, file.fileno(), offset, count, stall_seconds, limiter=_threads())
+        await anyio.to_thread.run_sync(
+            _sendfile_all, own_fd, file.fileno(), offset, count, stall_seconds, limiter=_threads()
+        )
     except (OSError, TimeoutError) as exc:
         # The client went away or stalled: nothing else can go on this connection. A reset, not a
         # FIN: the kernel would otherwise keep trickling the queued bytes to a stalled client.
@@ -203,8 +205,12 @@ class FileRangeResponse(Response):
         headers: dict[str, str],
         media_type: str = "application/octet-stream",
     ) -> None:
-        super().__init__(content=b"", status_code=status_code, headers={**headers, "Content-Length": str(count)},
-                         media_type=media_type)
+        super().__init__(
+            content=b"",
+            status_code=status_code,
+            headers={**headers, "Content-Length": str(count)},
+            media_type=media_type,
+        )
         self.file = file
         self.offset = offset
         self.count = count
@@ -213,7 +219,15 @@ class FileRangeResponse(Response):
         try:
             await send({"type": "http.response.start", "status": self.status_code, "headers": self.raw_headers})
             if EXTENSION in (scope.get("extensions") or {}):
-                await send({"type": EXTENSION, "file": self.file, "offset": self.offset, "count": self.count, "more_body": False})
+                await send(
+                    {
+                        "type": EXTENSION,
+                        "file": self.file,
+                        "offset": self.offset,
+                        "count": self.count,
+                        "more_body": False,
+                    }
+                )
             else:
                 await _send_chunks(send, self.file, self.offset, self.count, False)
         finally:

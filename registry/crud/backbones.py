@@ -43,7 +43,9 @@ def create_backbone(session: Session, *, data: BackboneCreate) -> tuple[Backbone
     return backbone, True
 
 
-def list_backbones(session: Session, *, limit: int = DEFAULT_LIMIT, cursor: str | None = None) -> tuple[list[Backbone], int, str | None]:
+def list_backbones(
+    session: Session, *, limit: int = DEFAULT_LIMIT, cursor: str | None = None
+) -> tuple[list[Backbone], int, str | None]:
     check_limit(limit)
     stmt = select(Backbone).order_by(Backbone.hash)
     if cursor:

@@ -26,7 +26,9 @@ def get_expert(session: Session, *, expert_id: int) -> Expert:
     return expert
 
 
-def find_expert_by_content(session: Session, *, backbone_hash: str, normalized_instruction: str, sha256: str) -> Expert | None:
+def find_expert_by_content(
+    session: Session, *, backbone_hash: str, normalized_instruction: str, sha256: str
+) -> Expert | None:
     return session.scalar(
         select(Expert).where(
             Expert.backbone_hash == backbone_hash,
@@ -111,7 +113,9 @@ def _sort_spec(key: str) -> tuple[Any, str]:
         "id": (Expert.id, "int"),
     }
     if key not in specs:
-        raise RequestError(f"cannot sort by {key!r}; use one of {sorted(specs)} (prefix '-' for descending)", field="sort")
+        raise RequestError(
+            f"cannot sort by {key!r}; use one of {sorted(specs)} (prefix '-' for descending)", field="sort"
+        )
     return specs[key]
 
 
@@ -178,8 +182,16 @@ def list_experts(
     with_count: bool = True,
 ) -> tuple[list[Expert], int, str | None]:
     """One page of experts (keyset pagination on (sort key, id)), the total count, and the next cursor."""
-    return _list_experts(session, filters=filters, sort=sort, limit=limit, cursor=cursor, with_count=with_count,
-                         stmt=select(Expert), scalars=True)
+    return _list_experts(
+        session,
+        filters=filters,
+        sort=sort,
+        limit=limit,
+        cursor=cursor,
+        with_count=with_count,
+        stmt=select(Expert),
+        scalars=True,
+    )
 
 
 #: The columns of ``ExpertPublic`` (all of ``experts``), for the list route's rows without ORM objects.
@@ -197,8 +209,17 @@ def list_expert_rows(
 ) -> tuple[list[Any], int, str | None]:
     """``list_experts`` as SQLAlchemy Core rows (attribute access by column name; several times cheaper
     than ORM objects for a page of 500). ``count``, when given, replaces the COUNT query (a cached count)."""
-    return _list_experts(session, filters=filters, sort=sort, limit=limit, cursor=cursor, with_count=True,
-                         stmt=select(*EXPERT_COLUMNS), scalars=False, count=count)
+    return _list_experts(
+        session,
+        filters=filters,
+        sort=sort,
+        limit=limit,
+        cursor=cursor,
+        with_count=True,
+        stmt=select(*EXPERT_COLUMNS),
+        scalars=False,
+        count=count,
+    )
 
 
 def _list_experts(
@@ -260,7 +281,10 @@ def count_experts(session: Session, *, filters: ExpertFilters) -> int:
 def _count_experts(session: Session, filters: ExpertFilters, conds: list[ColumnElement[bool]]) -> int:
     """How many experts match: for tag (+ backbone) filters a range of ix_expert_tags_tag_backbone, else a COUNT."""
     only_tags = filters.tags and not (
-        filters.instruction is not None or filters.q or filters.min_success_rate is not None or filters.sha256
+        filters.instruction is not None
+        or filters.q
+        or filters.min_success_rate is not None
+        or filters.sha256
         or filters.latest
     )
     if not only_tags:

@@ -15,7 +15,6 @@ DEFAULT_LIMIT = 100
 MAX_LIMIT = 1000
 
 
-
 def encode_cursor(values: Sequence[Any]) -> str:
     raw = json.dumps([v.isoformat() if isinstance(v, datetime) else v for v in values], separators=(",", ":"))
     return base64.urlsafe_b64encode(raw.encode()).decode().rstrip("=")

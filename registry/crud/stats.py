@@ -63,7 +63,9 @@ def backbone_usage(session: Session, *, default_budget_bytes: int) -> list[Backb
         .subquery()
     )
     rows = session.execute(
-        select(Backbone, agg.c.n, agg.c.bytes, agg.c.tasks).outerjoin(agg, agg.c.hash == Backbone.hash).order_by(Backbone.name, Backbone.hash)
+        select(Backbone, agg.c.n, agg.c.bytes, agg.c.tasks)
+        .outerjoin(agg, agg.c.hash == Backbone.hash)
+        .order_by(Backbone.name, Backbone.hash)
     ).all()
     out: list[BackboneUsage] = []
     for backbone, n, total, tasks in rows:

@@ -33,7 +33,9 @@ def list_tokens(session: Session) -> list[ApiToken]:
 def revoke_token(session: Session, *, name: str) -> ApiToken:
     row = session.scalar(select(ApiToken).where(ApiToken.name == name))
     if row is None:
-        raise NotFoundError(f"no token named {name!r}", field="name", fix="`coral token list` shows the names.", status_code=404)
+        raise NotFoundError(
+            f"no token named {name!r}", field="name", fix="`coral token list` shows the names.", status_code=404
+        )
     if not row.revoked:
         row.revoked = True
         row.revoked_at = utcnow()

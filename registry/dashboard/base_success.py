@@ -52,9 +52,7 @@ def base_success_for(session: Session, *, expert_ids: Sequence[int]) -> dict[int
     if not expert_ids:
         return {}
     latest = (
-        select(func.max(Evaluation.id))
-        .where(Evaluation.expert_id.in_(list(expert_ids)))
-        .group_by(Evaluation.expert_id)
+        select(func.max(Evaluation.id)).where(Evaluation.expert_id.in_(list(expert_ids))).group_by(Evaluation.expert_id)
     )
     rows = session.execute(select(Evaluation.expert_id, Evaluation.details).where(Evaluation.id.in_(latest)))
     return {expert_id: base_success_of(details) for expert_id, details in rows}

@@ -123,17 +123,28 @@ def release_page(session: Session, *, backbone_hash: str, task: str | None, regi
 
         norm = normalize_instruction(task)
         if norm not in tasks:
-            first = session.scalar(select(Expert.task_instruction).where(Expert.backbone_hash == bb,
-                                                                         Expert.normalized_instruction == norm).limit(1))
+            first = session.scalar(
+                select(Expert.task_instruction)
+                .where(Expert.backbone_hash == bb, Expert.normalized_instruction == norm)
+                .limit(1)
+            )
             if first is not None:
                 tasks[norm] = TaskView(first, norm)
     ordered = sorted(tasks.values(), key=lambda t: t.normalized_instruction)
     truncated = len(ordered) > MAX_TASKS
     for view in ordered[:MAX_TASKS]:
-        live = list(session.scalars(
-            select(Expert).where(Expert.backbone_hash == bb, Expert.normalized_instruction == view.normalized_instruction,
-                                 Expert.yanked.is_(False)).order_by(Expert.created_at.desc(), Expert.id.desc()).limit(MAX_CANDIDATES + len(names))
-        ))
+        live = list(
+            session.scalars(
+                select(Expert)
+                .where(
+                    Expert.backbone_hash == bb,
+                    Expert.normalized_instruction == view.normalized_instruction,
+                    Expert.yanked.is_(False),
+                )
+                .order_by(Expert.created_at.desc(), Expert.id.desc())
+                .limit(MAX_CANDIDATES + len(names))
+            )
+        )
         for name in names:
             current = view.pointers.get(name)
             shown = 0
@@ -156,8 +167,16 @@ def _url(backbone: str, task: str | None = None, **extra: str) -> str:
 
 
 @router.get("/channels", response_class=HTMLResponse)
-def channels_page(request: Request, session: SessionDep, db: DatabaseDep, settings: SettingsDep, backbone: str = "",
-                  task: str = "", moved: str = "", error: str = "") -> Response:
+def channels_page(
+    request: Request,
+    session: SessionDep,
+    db: DatabaseDep,
+    settings: SettingsDep,
+    backbone: str = "",
+    task: str = "",
+    moved: str = "",
+    error: str = "",
+) -> Response:
     if (denied := _login_needed(request, db, settings)) is not None:
         return denied
     started = time.perf_counter()
@@ -176,7 +195,9 @@ def channels_page(request: Request, session: SessionDep, db: DatabaseDep, settin
         moved=moved,
         error=error,
         url=_url,
-        history_cmd=f"coral channel history --backbone {page.backbone.hash} --registry {registry}" if page.backbone else "",
+        history_cmd=f"coral channel history --backbone {page.backbone.hash} --registry {registry}"
+        if page.backbone
+        else "",
         **common,
     )
 
@@ -209,14 +230,26 @@ async def promote_from_dashboard(
         return JSONResponse({"error": "forbidden", "detail": "cross-origin form posts are refused", "field": None}, 403)
     principal = await run_in_threadpool(_principal, request, db)
     if principal is None or not principal.has("admin"):
-        return JSONResponse({"error": "forbidden", "detail": "sign in to the dashboard with a token of scope admin to promote",
-                             "field": "Authorization"}, 403)
+        return JSONResponse(
+            {
+                "error": "forbidden",
+                "detail": "sign in to the dashboard with a token of scope admin to promote",
+                "field": "Authorization",
+            },
+            403,
+        )
     name = principal.name
 
     def work() -> int:
         with db.write() as session:
-            move = channel_crud.promote(session, expert_id=expert_id, name=channel, actor=name,
-                                        reason=reason.strip() or "promoted from the dashboard", signature=None)
+            move = channel_crud.promote(
+                session,
+                expert_id=expert_id,
+                name=channel,
+                actor=name,
+                reason=reason.strip() or "promoted from the dashboard",
+                signature=None,
+            )
             return move.event.id
 
     try:

@@ -33,10 +33,35 @@ MAX_POINTS = 160
 BUDGET_SCALE_LIMIT = 8.0
 
 _TIME_STEPS = (
-    0.1, 0.2, 0.5, 1, 2, 5, 10, 15, 30,
-    60, 120, 300, 600, 900, 1800,
-    3600, 2 * 3600, 3 * 3600, 6 * 3600, 12 * 3600,
-    86400, 2 * 86400, 7 * 86400, 14 * 86400, 30 * 86400, 61 * 86400, 91 * 86400, 182 * 86400, 365 * 86400,
+    0.1,
+    0.2,
+    0.5,
+    1,
+    2,
+    5,
+    10,
+    15,
+    30,
+    60,
+    120,
+    300,
+    600,
+    900,
+    1800,
+    3600,
+    2 * 3600,
+    3 * 3600,
+    6 * 3600,
+    12 * 3600,
+    86400,
+    2 * 86400,
+    7 * 86400,
+    14 * 86400,
+    30 * 86400,
+    61 * 86400,
+    91 * 86400,
+    182 * 86400,
+    365 * 86400,
 )
 
 
@@ -261,8 +286,8 @@ def library_size_chart(
     total = buckets[-1].cumulative if buckets else 0
     now = now or datetime.now(timezone.utc)
 
-    scale_budget = budget_bytes is not None and budget_bytes > 0 and (
-        total == 0 or budget_bytes <= total * BUDGET_SCALE_LIMIT
+    scale_budget = (
+        budget_bytes is not None and budget_bytes > 0 and (total == 0 or budget_bytes <= total * BUDGET_SCALE_LIMIT)
     )
     y_top_value = max(total, budget_bytes if scale_budget and budget_bytes else 0)
     y_max, y_step = nice_max(y_top_value * 1.08 if y_top_value else 0)
@@ -284,7 +309,9 @@ def library_size_chart(
 
     points = []
     for b in buckets:
-        what = f"+{b.uploads} experts ({format_size(b.added)})" if b.uploads > 1 else f"+1 expert ({format_size(b.added)})"
+        what = (
+            f"+{b.uploads} experts ({format_size(b.added)})" if b.uploads > 1 else f"+1 expert ({format_size(b.added)})"
+        )
         points.append(
             Point(
                 x(b.end.timestamp()),
@@ -433,4 +460,3 @@ def evaluation_chart(
         y_label="success rate",
         unit="percent",
     )
-

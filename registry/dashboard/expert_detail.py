@@ -84,7 +84,9 @@ def expert_detail(session: Session, *, expert_id: int) -> ExpertDetail:
             .limit(50)
         )
     )
-    name = session.scalar(select(Backbone.name).where(Backbone.hash == expert.backbone_hash)) or expert.backbone_hash[:12]
+    name = (
+        session.scalar(select(Backbone.name).where(Backbone.hash == expert.backbone_hash)) or expert.backbone_hash[:12]
+    )
     return ExpertDetail(expert=expert, backbone_name=name, evaluations=rows, siblings=siblings)
 
 

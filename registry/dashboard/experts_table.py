@@ -67,8 +67,10 @@ def experts_page(session: Session, *, state: TableState) -> TablePage:
         latest = _latest_evaluation_ids()
         ev = aliased(Evaluation)
         base_col = base_success_sql(session, ev)
-        stmt = stmt.add_columns(base_col.label("base")).outerjoin(latest, latest.c.expert_id == Expert.id).outerjoin(
-            ev, ev.id == latest.c.eval_id
+        stmt = (
+            stmt.add_columns(base_col.label("base"))
+            .outerjoin(latest, latest.c.expert_id == Expert.id)
+            .outerjoin(ev, ev.id == latest.c.eval_id)
         )
     sort_expr: dict[str, Any] = {
         "instruction": Expert.normalized_instruction,
@@ -82,9 +84,11 @@ def experts_page(session: Session, *, state: TableState) -> TablePage:
     if base_col is not None:
         sort_expr["base"] = base_col
         sort_expr["gain"] = Expert.success_rate - base_col
-    order = _order(sort_expr[state.sort], desc) if state.sort in ("success", "base", "gain") else [
-        sort_expr[state.sort].desc() if desc else sort_expr[state.sort].asc()
-    ]
+    order = (
+        _order(sort_expr[state.sort], desc)
+        if state.sort in ("success", "base", "gain")
+        else [sort_expr[state.sort].desc() if desc else sort_expr[state.sort].asc()]
+    )
     order.append(Expert.id.desc() if desc else Expert.id.asc())
     page_rows = session.execute(stmt.order_by(*order).limit(state.per_page).offset(state.offset)).all()
 

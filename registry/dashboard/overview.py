@@ -44,7 +44,9 @@ def _int_floor(session: Session, value: ColumnElement[Any]) -> ColumnElement[int
 
 
 # =========================================================================== library size
-def upload_steps(session: Session, *, backbone_hash: str, expert_count: int, max_points: int = MAX_POINTS) -> list[Step]:
+def upload_steps(
+    session: Session, *, backbone_hash: str, expert_count: int, max_points: int = MAX_POINTS
+) -> list[Step]:
     """The size chart's steps for one backbone's live experts, oldest first.
 
     Up to ``max_points`` uploads: one row per upload. Above that the database groups them into
@@ -53,7 +55,9 @@ def upload_steps(session: Session, *, backbone_hash: str, expert_count: int, max
     """
     live = (Expert.backbone_hash == backbone_hash, Expert.yanked == false())
     if expert_count <= max_points:
-        rows = session.execute(select(Expert.created_at, Expert.size_bytes).where(*live).order_by(Expert.created_at, Expert.id))
+        rows = session.execute(
+            select(Expert.created_at, Expert.size_bytes).where(*live).order_by(Expert.created_at, Expert.id)
+        )
         return [Step(created, int(size), 1) for created, size in rows]
     first, last = session.execute(select(func.min(Expert.created_at), func.max(Expert.created_at)).where(*live)).one()
     if first is None or last is None:
@@ -173,7 +177,14 @@ def whatif_candidates(session: Session, *, backbone_hash: str) -> list[dict[str,
         epoch_seconds(session, Expert.created_at),
     ).where(Expert.backbone_hash == backbone_hash, Expert.yanked == false())
     return [
-        {"id": i, "task_instruction": task, "size_bytes": size, "success_rate": rate, "created_at": float(created), "yanked": False}
+        {
+            "id": i,
+            "task_instruction": task,
+            "size_bytes": size,
+            "success_rate": rate,
+            "created_at": float(created),
+            "yanked": False,
+        }
         for i, task, size, rate, created in session.execute(stmt)
     ]
 
@@ -209,12 +220,16 @@ def what_if(session: Session, *, backbone_hash: str, budget_bytes: int, token: s
     chosen_ids = {int(c["id"]) for c in chosen}
     left_out = [c for c in everything if int(c["id"]) not in chosen_ids]
     shown = [int(c["id"]) for c in (*chosen[:WHATIF_SHOWN], *left_out[:WHATIF_SHOWN])]
-    info = {
-        i: (text, version)
-        for i, text, version in session.execute(
-            select(Expert.id, Expert.task_instruction, Expert.version).where(Expert.id.in_(shown))
-        )
-    } if shown else {}
+    info = (
+        {
+            i: (text, version)
+            for i, text, version in session.execute(
+                select(Expert.id, Expert.task_instruction, Expert.version).where(Expert.id.in_(shown))
+            )
+        }
+        if shown
+        else {}
+    )
 
     def row(c: Any) -> WhatIfRow:
         text, version = info.get(int(c["id"]), (str(c["task_instruction"]), 0))

@@ -185,7 +185,9 @@ def experts_page(request: Request, session: SessionDep, db: DatabaseDep, setting
 
 
 @router.get("/experts/{expert_id}", response_class=HTMLResponse)
-def expert_page(expert_id: str, request: Request, session: SessionDep, db: DatabaseDep, settings: SettingsDep) -> Response:
+def expert_page(
+    expert_id: str, request: Request, session: SessionDep, db: DatabaseDep, settings: SettingsDep
+) -> Response:
     """Metadata, sha256, download link, the exact ``coral-pull`` commands, evaluation history."""
     if (denied := _login_needed(request, db, settings)) is not None:
         return denied
@@ -219,7 +221,9 @@ def expert_page(expert_id: str, request: Request, session: SessionDep, db: Datab
 
 
 @router.get("/experts/{expert_id}/download")
-def download(expert_id: int, request: Request, session: SessionDep, db: DatabaseDep, store: StoreDep, settings: SettingsDep) -> Response:
+def download(
+    expert_id: int, request: Request, session: SessionDep, db: DatabaseDep, store: StoreDep, settings: SettingsDep
+) -> Response:
     """The file for the page's Download button: the API's download, authorised by the dashboard's cookie.
 
     A link cannot send an ``Authorization`` header, so with ``CORAL_REQUIRE_READ_TOKEN=1`` the
@@ -281,7 +285,11 @@ def static_file(name: str, request: Request) -> Response:
     if asset is None:
         return Response("not found", status_code=404, media_type="text/plain")
     etag = f'"{asset.digest[:32]}"'
-    headers = {"ETag": etag, "Cache-Control": "public, max-age=31536000, immutable", "X-Content-Type-Options": "nosniff"}
+    headers = {
+        "ETag": etag,
+        "Cache-Control": "public, max-age=31536000, immutable",
+        "X-Content-Type-Options": "nosniff",
+    }
     if request.headers.get("if-none-match") == etag:
         return Response(status_code=304, headers=headers)
     return Response(asset.body, media_type=asset.media_type, headers=headers)

@@ -60,7 +60,8 @@ class ChannelRollback(BaseModel):
     channel: ChannelName
     reason: Reason | None = None
     signature: SignatureIn | None = Field(
-        None, description="A fresh approval of the expert rolled back to; without one, the one it was promoted with.")
+        None, description="A fresh approval of the expert rolled back to; without one, the one it was promoted with."
+    )
 
 
 class ExpertRef(BaseModel):

@@ -88,6 +88,18 @@ def expert_page_json(rows: Sequence[Any], count: int, next_cursor: str | None) -
 
 
 ExpertSort = Literal[
-    "created_at", "-created_at", "name", "-name", "instruction", "-instruction", "size_bytes", "-size_bytes",
-    "version", "-version", "success_rate", "-success_rate", "id", "-id",
+    "created_at",
+    "-created_at",
+    "name",
+    "-name",
+    "instruction",
+    "-instruction",
+    "size_bytes",
+    "-size_bytes",
+    "version",
+    "-version",
+    "success_rate",
+    "-success_rate",
+    "id",
+    "-id",
 ]

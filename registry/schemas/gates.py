@@ -17,12 +17,15 @@ class GatePolicyIn(BaseModel):
     model_config = BODY_CONFIG
 
     suite: Annotated[str, StringConstraints(min_length=1, max_length=200)] | None = Field(
-        None, description="The rules read the expert's newest evaluation on this suite (null: on any suite).")
+        None, description="The rules read the expert's newest evaluation on this suite (null: on any suite)."
+    )
     min_episodes: Annotated[int, Field(ge=1, le=10**9), WholeNumber] | None = None
     min_success_rate: Annotated[float, Field(ge=0, le=1)] | None = None
     min_gain: Annotated[float, Field(ge=-1, le=1)] | None = Field(
-        None, description="Success rate minus the base's (the evaluation's details), and the interval of the "
-                          "difference at `confidence` must lie above zero.")
+        None,
+        description="Success rate minus the base's (the evaluation's details), and the interval of the "
+        "difference at `confidence` must lie above zero.",
+    )
     confidence: Annotated[float, Field(ge=0.5, le=0.999)] = 0.95
     require_signature: bool = Field(False, description="A promotion must carry a valid signed approval.")
 

@@ -16,11 +16,14 @@ class SignatureIn(BaseModel):
     model_config = BODY_CONFIG
 
     public_key: Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9+/]{43}=$")] = Field(
-        description="Base64 of the signer's 32 raw public key bytes.")
+        description="Base64 of the signer's 32 raw public key bytes."
+    )
     payload: Annotated[str, StringConstraints(min_length=2, max_length=4000)] = Field(
-        description="The canonical JSON the key signed: backbone_hash, channel, format, sha256, signed_at, task.")
+        description="The canonical JSON the key signed: backbone_hash, channel, format, sha256, signed_at, task."
+    )
     signature: Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9+/]{86}==$")] = Field(
-        description="Base64 of the 64-byte Ed25519 signature over the payload's bytes.")
+        description="Base64 of the 64-byte Ed25519 signature over the payload's bytes."
+    )
 
 
 class SignaturePublic(BaseModel):

@@ -19,7 +19,9 @@ class BackboneStats(BaseModel):
     used_fraction: float
     experts_that_fit: int | None = Field(description="How many more experts of the median size fit the budget.")
     backbone_size_bytes: int | None
-    full_checkpoint_bytes: int | None = Field(description="backbone size x tasks: the same library as full checkpoints.")
+    full_checkpoint_bytes: int | None = Field(
+        description="backbone size x tasks: the same library as full checkpoints."
+    )
 
 
 class StatsPublic(BaseModel):

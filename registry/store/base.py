@@ -46,8 +46,9 @@ def free_bytes(path: str | os.PathLike[str]) -> int | None:
         return None
 
 
-def storage_fault(exc: OSError, *, action: str, where: str | os.PathLike[str],
-                  needed_bytes: int | None = None) -> StorageFullError | StorageUnavailableError:
+def storage_fault(
+    exc: OSError, *, action: str, where: str | os.PathLike[str], needed_bytes: int | None = None
+) -> StorageFullError | StorageUnavailableError:
     """The registry's answer to an OSError of the store: 507 for a full disk, 503 (retry) for the rest.
 
     ``action`` says what was being done (``"storing the upload"``), ``where`` the folder it was done in;
@@ -60,7 +61,10 @@ def storage_fault(exc: OSError, *, action: str, where: str | os.PathLike[str],
         has = f"{format_bytes(free)} free" if free is not None else "its free space unknown"
         return StorageFullError(
             f"{action} failed: the disk holding {where} is full ({reason}); the request {need}, the disk has {has} now.",
-            needed_bytes=needed_bytes, free_bytes=free, where=str(where), field="file",
+            needed_bytes=needed_bytes,
+            free_bytes=free,
+            where=str(where),
+            field="file",
         )
     return StorageUnavailableError(f"{action} failed on {where}: {reason}.", field="file")
 
@@ -134,7 +138,9 @@ class BlobStore(Protocol):
 
     def stat(self, sha256: str) -> BlobInfo | None: ...
 
-    def read(self, sha256: str, start: int = 0, end: int | None = None, *, chunk_size: int = 1 << 20) -> Iterator[bytes]:
+    def read(
+        self, sha256: str, start: int = 0, end: int | None = None, *, chunk_size: int = 1 << 20
+    ) -> Iterator[bytes]:
         """Bytes ``[start, end)`` of a blob, in chunks, without holding it in memory."""
         ...
 

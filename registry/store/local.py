@@ -123,8 +123,9 @@ class LocalBlobWriter:
                 self._fail(exc)
         if self._fault is not None:
             # Only now is it known how much the upload needed: all of it, as the temp file is gone.
-            raise storage_fault(self._fault, action="storing the upload", where=self._path.parent.parent,
-                                needed_bytes=self._size) from self._fault
+            raise storage_fault(
+                self._fault, action="storing the upload", where=self._path.parent.parent, needed_bytes=self._size
+            ) from self._fault
         self._sha256 = self._hash.hexdigest()
         return self._sha256
 
@@ -193,7 +194,9 @@ class LocalBlobStore:
             return None
         return BlobInfo(sha256=sha256, size=st.st_size, mtime=st.st_mtime)
 
-    def read(self, sha256: str, start: int = 0, end: int | None = None, *, chunk_size: int = 1 << 20) -> Iterator[bytes]:
+    def read(
+        self, sha256: str, start: int = 0, end: int | None = None, *, chunk_size: int = 1 << 20
+    ) -> Iterator[bytes]:
         try:
             fh = open(self.path_for(sha256), "rb", buffering=0)  # noqa: SIM115 - closed by the generator
         except FileNotFoundError:

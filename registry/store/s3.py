@@ -76,10 +76,19 @@ def _is_not_found(exc: Exception) -> bool:
 
 
 #: S3 error codes worth asking again for (besides any 5xx): throttling, timeouts, a lost part.
-_RETRYABLE_CODES = frozenset({
-    "SlowDown", "RequestTimeout", "RequestTimeTooSkewed", "InternalError", "ServiceUnavailable",
-    "InvalidPart", "InvalidPartOrder", "NoSuchUpload", "OperationAborted",
-})
+_RETRYABLE_CODES = frozenset(
+    {
+        "SlowDown",
+        "RequestTimeout",
+        "RequestTimeTooSkewed",
+        "InternalError",
+        "ServiceUnavailable",
+        "InvalidPart",
+        "InvalidPartOrder",
+        "NoSuchUpload",
+        "OperationAborted",
+    }
+)
 _FULL_CODES = frozenset({"XMinioStorageFull", "StorageFull", "QuotaExceeded"})
 
 
@@ -100,15 +109,17 @@ def s3_fault(exc: BaseException, *, action: str, where: str) -> StorageFullError
             return StorageUnavailableError(f"{action} failed: {said}.", field="file")
         if code in {"AccessDenied", "InvalidAccessKeyId", "SignatureDoesNotMatch", "NoSuchBucket", "AllAccessDisabled"}:
             return StorageUnavailableError(
-                f"{action} failed: {said}.", field="file",
+                f"{action} failed: {said}.",
+                field="file",
                 fix="The registry's S3 settings are wrong: check the bucket in CORAL_STORAGE_URL and the credentials "
-                    "(CORAL_S3_ACCESS_KEY_ID, AWS_* variables); retry after they are fixed.",
+                "(CORAL_S3_ACCESS_KEY_ID, AWS_* variables); retry after they are fixed.",
             )
         return None
     if isinstance(exc, BotoCoreError):
         return StorageUnavailableError(
             f"{action} failed: the object store {where} could not be reached or stopped answering "
-            f"({type(exc).__name__}: {str(exc)[:300]}).", field="file",
+            f"({type(exc).__name__}: {str(exc)[:300]}).",
+            field="file",
         )
     return None
 
@@ -154,8 +165,15 @@ class S3BlobStore:
         from botocore.config import Config
 
         bucket, prefix = parse_s3_url(settings.storage_url)
-        endpoint = settings.s3_endpoint_url or os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL") or None
-        region = settings.s3_region or os.environ.get("AWS_REGION") or os.environ.get("AWS_DEFAULT_REGION") or "us-east-1"
+        endpoint = (
+            settings.s3_endpoint_url
+            or os.environ.get("AWS_ENDPOINT_URL_S3")
+            or os.environ.get("AWS_ENDPOINT_URL")
+            or None
+        )
+        region = (
+            settings.s3_region or os.environ.get("AWS_REGION") or os.environ.get("AWS_DEFAULT_REGION") or "us-east-1"
+        )
         config = Config(
             signature_version="s3v4",
             retries={"max_attempts": 5, "mode": "standard"},
@@ -334,7 +352,9 @@ class S3BlobStore:
             raise fault from exc
         return BlobInfo(sha256=sha256, size=int(head["ContentLength"]), mtime=head["LastModified"].timestamp())
 
-    def read(self, sha256: str, start: int = 0, end: int | None = None, *, chunk_size: int = 1 << 20) -> Iterator[bytes]:
+    def read(
+        self, sha256: str, start: int = 0, end: int | None = None, *, chunk_size: int = 1 << 20
+    ) -> Iterator[bytes]:
         """The object's bytes; ``GetObject`` is sent at once, so a store that fails is answered 503
         before a download's headers go out (a failure later cuts the body: robots resume)."""
         if end is not None and end <= start:
@@ -345,7 +365,9 @@ class S3BlobStore:
         try:
             body = self.client.get_object(**kwargs)["Body"]
         except Exception as exc:
-            fault = None if _is_not_found(exc) else s3_fault(exc, action=f"reading blob {sha256}", where=self.describe())
+            fault = (
+                None if _is_not_found(exc) else s3_fault(exc, action=f"reading blob {sha256}", where=self.describe())
+            )
             if fault is None:
                 raise
             raise fault from exc

@@ -81,8 +81,17 @@ class Worker:
 
     def op_tasks(self, req: dict[str, Any]) -> dict[str, Any]:
         s = self.suite(req["suite"])
-        return {"tasks": [{"index": i, "name": s.get_task(i).name, "instruction": s.get_task(i).language,
-                           "n_init_states": len(s.get_task_init_states(i))} for i in range(s.n_tasks)]}
+        return {
+            "tasks": [
+                {
+                    "index": i,
+                    "name": s.get_task(i).name,
+                    "instruction": s.get_task(i).language,
+                    "n_init_states": len(s.get_task_init_states(i)),
+                }
+                for i in range(s.n_tasks)
+            ]
+        }
 
     def op_make(self, req: dict[str, Any]) -> dict[str, Any]:
         from libero.libero import get_libero_path
@@ -97,8 +106,13 @@ class Worker:
             env = self.idle[key].pop()
         else:
             bddl = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
-            env = OffScreenRenderEnv(bddl_file_name=bddl, camera_heights=size, camera_widths=size,
-                                     has_offscreen_renderer=cams, use_camera_obs=cams)
+            env = OffScreenRenderEnv(
+                bddl_file_name=bddl,
+                camera_heights=size,
+                camera_widths=size,
+                has_offscreen_renderer=cams,
+                use_camera_obs=cams,
+            )
         states = s.get_task_init_states(int(req["task_index"]))
         handle = self.next_id
         self.next_id += 1
@@ -106,9 +120,14 @@ class Worker:
         return {"env": handle, "n_init_states": len(states)}
 
     def _obs(self, e: dict[str, Any], raw: dict[str, Any]) -> dict[str, Any]:
-        state = np.concatenate([raw["robot0_eef_pos"], _quat2axisangle(np.asarray(raw["robot0_eef_quat"])), raw["robot0_gripper_qpos"]])
-        out: dict[str, Any] = {"state": state.astype(np.float32), "object_state": np.asarray(raw["object-state"], np.float32),
-                               "proprio_state": np.asarray(raw["robot0_proprio-state"], np.float32)}
+        state = np.concatenate(
+            [raw["robot0_eef_pos"], _quat2axisangle(np.asarray(raw["robot0_eef_quat"])), raw["robot0_gripper_qpos"]]
+        )
+        out: dict[str, Any] = {
+            "state": state.astype(np.float32),
+            "object_state": np.asarray(raw["object-state"], np.float32),
+            "proprio_state": np.asarray(raw["robot0_proprio-state"], np.float32),
+        }
         if e["cams"]:  # rotate 180 degrees, as the LIBERO training data (and openpi's client) do
             out["image"] = np.ascontiguousarray(raw["agentview_image"][::-1, ::-1])
             out["wrist_image"] = np.ascontiguousarray(raw["robot0_eye_in_hand_image"][::-1, ::-1])
@@ -129,7 +148,9 @@ class Worker:
         e = self.envs[int(req["env"])]
         action = np.asarray(req["action"], dtype=np.float64).reshape(-1)
         if action.shape != (7,) or not np.all(np.isfinite(action)):
-            raise ValueError(f"a LIBERO action is 7 finite numbers (6 delta pose + gripper), got shape {list(action.shape)}")
+            raise ValueError(
+                f"a LIBERO action is 7 finite numbers (6 delta pose + gripper), got shape {list(action.shape)}"
+            )
         raw, reward, _done, _ = e["env"].step(action.tolist())
         return {"obs": self._obs(e, raw), "reward": float(reward), "success": bool(e["env"].check_success())}
 

@@ -19,7 +19,9 @@ from sim_eval.policy_server.codec import packb, unpackb
 def check_url(url: str) -> str:
     parsed = urlparse(url)
     if parsed.scheme not in ("ws", "wss") or not parsed.hostname or parsed.port is None:
-        raise ConfigError(f"{url!r} is not a policy-server address", field="policy_server", fix="Write it as ws://HOST:PORT.")
+        raise ConfigError(
+            f"{url!r} is not a policy-server address", field="policy_server", fix="Write it as ws://HOST:PORT."
+        )
     return url
 
 
@@ -33,7 +35,9 @@ class PolicyClient:
     server reports is raised at once, never retried.
     """
 
-    def __init__(self, url: str, *, timeout: float = 30.0, connect_timeout: float = 10.0, retries: int = 4, backoff: float = 0.25) -> None:
+    def __init__(
+        self, url: str, *, timeout: float = 30.0, connect_timeout: float = 10.0, retries: int = 4, backoff: float = 0.25
+    ) -> None:
         self.url = check_url(url)
         self.timeout = timeout
         self.connect_timeout = connect_timeout
@@ -51,7 +55,9 @@ class PolicyClient:
         last_exc: Exception | None = None
         for attempt in range(self.retries + 1):
             try:
-                ws = connect(self.url, open_timeout=self.connect_timeout, compression=None, max_size=None, ping_interval=None)
+                ws = connect(
+                    self.url, open_timeout=self.connect_timeout, compression=None, max_size=None, ping_interval=None
+                )
                 first = ws.recv(timeout=self.timeout)
                 if isinstance(first, str):
                     raise PolicyServerError(f"the policy server sent text instead of its metadata: {first[:200]}")
@@ -65,8 +71,10 @@ class PolicyClient:
             if attempt < self.retries:
                 time.sleep(delay)
                 delay *= 2
-        raise PolicyServerError(f"cannot reach the policy server at {self.url} after {self.retries + 1} tries ({last_exc.__class__.__name__}: {last_exc})",
-                                field="policy_server")
+        raise PolicyServerError(
+            f"cannot reach the policy server at {self.url} after {self.retries + 1} tries ({last_exc.__class__.__name__}: {last_exc})",
+            field="policy_server",
+        )
 
     def close(self) -> None:
         if self._ws is not None:
@@ -94,23 +102,34 @@ class PolicyClient:
                 reply = self._ws.recv(timeout=self.timeout)
             except TimeoutError as exc:
                 self.close()  # a late reply must not be read as the next request's
-                raise PolicyServerError(f"the policy server at {self.url} sent no reply within {self.timeout} s", field="policy_server",
-                                        fix="Raise --policy-timeout, or check the server's load.") from exc
+                raise PolicyServerError(
+                    f"the policy server at {self.url} sent no reply within {self.timeout} s",
+                    field="policy_server",
+                    fix="Raise --policy-timeout, or check the server's load.",
+                ) from exc
             except (ConnectionClosed, ConnectionClosedError, OSError) as exc:
                 self.close()
                 if attempt == self.retries:
-                    raise PolicyServerError(f"the policy server at {self.url} dropped the connection ({exc})", field="policy_server") from exc
+                    raise PolicyServerError(
+                        f"the policy server at {self.url} dropped the connection ({exc})", field="policy_server"
+                    ) from exc
                 self.reconnects += 1
                 continue
             if isinstance(reply, str):  # the server's error (one line for ours; a traceback from openpi's)
                 self.close()
                 lines = reply.strip().splitlines() or [""]
-                raise PolicyServerError(f"the policy server failed on this request: {lines[0] if len(lines) == 1 else lines[-1]}",
-                                        field="observation", fix="Fix the observation as the server says, or read the server's log.")
+                raise PolicyServerError(
+                    f"the policy server failed on this request: {lines[0] if len(lines) == 1 else lines[-1]}",
+                    field="observation",
+                    fix="Fix the observation as the server says, or read the server's log.",
+                )
             out = unpackb(reply)
             if not isinstance(out, dict) or "actions" not in out:
-                raise PolicyServerError(f"the policy server replied without 'actions' (keys: {sorted(out) if isinstance(out, dict) else type(out).__name__})",
-                                        field="actions", fix="Serve an openpi-style policy that returns {'actions': array}.")
+                raise PolicyServerError(
+                    f"the policy server replied without 'actions' (keys: {sorted(out) if isinstance(out, dict) else type(out).__name__})",
+                    field="actions",
+                    fix="Serve an openpi-style policy that returns {'actions': array}.",
+                )
             return out
         raise AssertionError("unreachable")
 
@@ -124,8 +143,14 @@ class ServerChunkPolicy:
     want e.g. ``observation/image``).
     """
 
-    def __init__(self, client: PolicyClient, *, batch: bool = False, state_key: str = "state",
-                 adapt: Callable[[dict[str, np.ndarray]], dict[str, Any]] | None = None) -> None:
+    def __init__(
+        self,
+        client: PolicyClient,
+        *,
+        batch: bool = False,
+        state_key: str = "state",
+        adapt: Callable[[dict[str, np.ndarray]], dict[str, Any]] | None = None,
+    ) -> None:
         self.client = client
         self.batch = batch
         self.state_key = state_key
@@ -145,7 +170,12 @@ class ServerChunkPolicy:
 
     def predict(self, instructions: Sequence[str], observations: Sequence[dict[str, np.ndarray]]) -> np.ndarray:
         if self.batch and len(set(instructions)) == 1 and self.adapt is None:
-            reply = self.client.infer({"prompt": instructions[0], self.state_key: np.stack([o["state"] for o in observations]).astype(np.float32)})
+            reply = self.client.infer(
+                {
+                    "prompt": instructions[0],
+                    self.state_key: np.stack([o["state"] for o in observations]).astype(np.float32),
+                }
+            )
             self._note(reply)
             return np.asarray(reply["actions"])
         chunks = []

@@ -23,7 +23,9 @@ NDARRAY_EXT = 42  # our ext type code for arrays (decoded; we encode openpi's di
 def _encode(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         if obj.dtype.kind in "OVU":  # object/void/unicode arrays have no portable byte layout
-            raise ConfigError(f"cannot send an array of dtype {obj.dtype}", field="observation", fix="Send numeric or bool arrays.")
+            raise ConfigError(
+                f"cannot send an array of dtype {obj.dtype}", field="observation", fix="Send numeric or bool arrays."
+            )
         arr = np.ascontiguousarray(obj)
         return {b"__ndarray__": True, b"data": arr.tobytes(), b"dtype": arr.dtype.str, b"shape": list(arr.shape)}
     if isinstance(obj, np.generic):
@@ -47,7 +49,9 @@ def _array(dtype: Any, shape: Any, data: Any) -> np.ndarray | _Malformed:
         return _Malformed(f"its dtype {dtype!r} is not a numpy dtype")
     if dt.kind in "OV":  # object arrays cannot come from bytes without pickle; void has no meaning here
         return _Malformed(f"its dtype {dt.str} (object/void) is refused")
-    if not isinstance(shape, list | tuple) or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape):
+    if not isinstance(shape, list | tuple) or not all(
+        isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape
+    ):
         return _Malformed(f"its shape {shape!r} is not a list of non-negative ints")
     if not isinstance(data, bytes):
         return _Malformed(f"its data is {type(data).__name__}, not bytes")
@@ -104,7 +108,9 @@ def _not_msgpack(data: bytes, exc: Exception) -> str:
     if not data:
         return "the message is empty"
     if isinstance(exc, msgpack.ExtraData):
-        why = f"{plural(len(exc.extra), 'byte')} {'follows' if len(exc.extra) == 1 else 'follow'} the first msgpack value"
+        why = (
+            f"{plural(len(exc.extra), 'byte')} {'follows' if len(exc.extra) == 1 else 'follow'} the first msgpack value"
+        )
     elif isinstance(exc, msgpack.FormatError):
         why = "it holds a byte that starts no msgpack value"
     elif isinstance(exc, msgpack.StackError):
@@ -138,15 +144,21 @@ def unpackb(data: bytes, *, error: type[CoralError] = PolicyServerError) -> Any:
     try:
         out = msgpack.unpackb(data, object_hook=_decode_map, ext_hook=_ext_hook, raw=False, strict_map_key=False)
     except (ValueError, TypeError, msgpack.UnpackException) as exc:
-        raise error(_not_msgpack(data, exc), field="message",
-                    fix="Send msgpack-encoded dicts (openpi_client.msgpack_numpy.packb).") from exc
+        raise error(
+            _not_msgpack(data, exc),
+            field="message",
+            fix="Send msgpack-encoded dicts (openpi_client.msgpack_numpy.packb).",
+        ) from exc
     bad = _first_malformed(out)
     if bad is not None:
         keys, why = bad
         inner = "".join(f"[{k!r}]" for k in keys[1:])
         where, field = (f"{keys[0]!r}{inner}", f"{keys[0]}{inner}") if keys else ("the message", "message")
-        raise error(f"{where} is not a valid array: {why}", field=field,
-                    fix="Encode arrays with openpi_client.msgpack_numpy.packb (or sim_eval.policy_server.packb).")
+        raise error(
+            f"{where} is not a valid array: {why}",
+            field=field,
+            fix="Encode arrays with openpi_client.msgpack_numpy.packb (or sim_eval.policy_server.packb).",
+        )
     return out
 
 

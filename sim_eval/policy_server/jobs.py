@@ -75,16 +75,28 @@ def run_server_job(config: ServerEvalConfig) -> Any:
     meta = client.connect()
     registry = registry_client(config.registry, config.token, retries=config.client_retries)
     plan = _task_plan(config, suite, registry)
-    report = JobReport(config={
-        "suite": suite.name, "suite_version": suite.version, "policy_server": config.server, "server_metadata": _plain(meta),
-        "episodes": config.episodes, "seeds": config.seeds(), "registry": config.registry, "execute": config.execute,
-    })
-    post_cfg = EvalConfig(registry=config.registry, post_attempts=config.post_attempts, post_backoff=config.post_backoff)
+    report = JobReport(
+        config={
+            "suite": suite.name,
+            "suite_version": suite.version,
+            "policy_server": config.server,
+            "server_metadata": _plain(meta),
+            "episodes": config.episodes,
+            "seeds": config.seeds(),
+            "registry": config.registry,
+            "execute": config.execute,
+        }
+    )
+    post_cfg = EvalConfig(
+        registry=config.registry, post_attempts=config.post_attempts, post_backoff=config.post_backoff
+    )
     outbox = Outbox(config.outbox)
     batch = meta.get("protocol") == PROTOCOL and not getattr(suite, "needs_images", False)
     try:
         for expert, info in plan:
-            outcome = ExpertOutcome(expert_id=int(expert["id"]) if expert else -1, instruction=info.instruction, task=info.name)
+            outcome = ExpertOutcome(
+                expert_id=int(expert["id"]) if expert else -1, instruction=info.instruction, task=info.name
+            )
             report.experts.append(outcome)
             policy = ServerChunkPolicy(client, batch=batch, adapt=getattr(suite, "server_observation", None))
             if _evaluate_task(config, suite, info, policy, outcome, expert, registry, meta, log):
@@ -111,8 +123,17 @@ def _task_plan(config: ServerEvalConfig, suite: Any, registry: Any) -> list[tupl
     return [(None, find_task(suite, t)) for t in (config.tasks or [t.name for t in suite.tasks()])]
 
 
-def _evaluate_task(config: ServerEvalConfig, suite: Any, info: TaskInfo, policy: ServerChunkPolicy, outcome: ExpertOutcome,
-                   expert: dict[str, Any] | None, registry: Any, meta: Mapping[str, Any], log: Callable[[str], None]) -> bool:
+def _evaluate_task(
+    config: ServerEvalConfig,
+    suite: Any,
+    info: TaskInfo,
+    policy: ServerChunkPolicy,
+    outcome: ExpertOutcome,
+    expert: dict[str, Any] | None,
+    registry: Any,
+    meta: Mapping[str, Any],
+    log: Callable[[str], None],
+) -> bool:
     """Roll out one task and fill ``outcome``; True when its payload is ready to post (else ``outcome`` says why not)."""
     from sim_eval.results import TaskResult
     from sim_eval.rollout import rollout
@@ -122,8 +143,16 @@ def _evaluate_task(config: ServerEvalConfig, suite: Any, info: TaskInfo, policy:
         log(f"{info.name}: {config.episodes} episodes through {config.server} ...")
         episodes = []
         for i in range(0, len(seeds), max(1, config.lockstep)):
-            episodes.extend(rollout(suite, info.name, seeds[i : i + config.lockstep], policy, execute=config.execute,
-                                    env_options=config.env_options))
+            episodes.extend(
+                rollout(
+                    suite,
+                    info.name,
+                    seeds[i : i + config.lockstep],
+                    policy,
+                    execute=config.execute,
+                    env_options=config.env_options,
+                )
+            )
         outcome.result = TaskResult.from_episodes(info.name, episodes)
     except (CoralError, RuntimeError) as exc:
         outcome.status, outcome.message = "failed", f"{exc.__class__.__name__}: {exc}"
@@ -134,14 +163,18 @@ def _evaluate_task(config: ServerEvalConfig, suite: Any, info: TaskInfo, policy:
     if who is None:
         outcome.status, outcome.message = "failed", f"the server switched experts within the task: {policy.experts[:4]}"
         return False
-    expert = _reported_expert(outcome, who, registry, log) if expert is None else _check_named(outcome, expert, who, log)
+    expert = (
+        _reported_expert(outcome, who, registry, log) if expert is None else _check_named(outcome, expert, who, log)
+    )
     if expert is None:
         return False
     outcome.payload = _payload(config, suite, info, outcome, expert, meta)
     return True
 
 
-def _reported_expert(outcome: ExpertOutcome, who: Mapping[str, Any], registry: Any, log: Callable[[str], None]) -> dict[str, Any] | None:
+def _reported_expert(
+    outcome: ExpertOutcome, who: Mapping[str, Any], registry: Any, log: Callable[[str], None]
+) -> dict[str, Any] | None:
     """The registry's record of the expert the server says it ran (no expert was named); None: nothing to post."""
     reported_sha = who.get("expert_sha256")
     if reported_sha is None:
@@ -156,13 +189,18 @@ def _reported_expert(outcome: ExpertOutcome, who: Mapping[str, Any], registry: A
         found = [dict(e) for e in registry.find_by_sha256(str(reported_sha))]
     expert = found[0] if found else None
     if expert is None or expert.get("sha256") != reported_sha:
-        outcome.status, outcome.message = "failed", f"the registry holds no expert with the reported sha256 {reported_sha}"
+        outcome.status, outcome.message = (
+            "failed",
+            f"the registry holds no expert with the reported sha256 {reported_sha}",
+        )
         return None
     outcome.expert_id = int(expert["id"])
     return expert
 
 
-def _check_named(outcome: ExpertOutcome, expert: dict[str, Any], who: Mapping[str, Any], log: Callable[[str], None]) -> dict[str, Any] | None:
+def _check_named(
+    outcome: ExpertOutcome, expert: dict[str, Any], who: Mapping[str, Any], log: Callable[[str], None]
+) -> dict[str, Any] | None:
     """``expert`` (named with --expert) if the server ran it, or did not say; None (nothing posted) if it ran another."""
     reported_sha = who.get("expert_sha256")
     if reported_sha is not None and reported_sha != expert["sha256"]:
@@ -172,8 +210,10 @@ def _check_named(outcome: ExpertOutcome, expert: dict[str, Any], who: Mapping[st
         return None
     if reported_sha is None and who.get("reports_identity"):
         outcome.status = "failed"
-        outcome.message = (f"the server ran no expert (the base model) for this instruction, not expert {expert['id']}"
-                           f" (its router: {who.get('route_reason') or who.get('route_method')}); nothing posted")
+        outcome.message = (
+            f"the server ran no expert (the base model) for this instruction, not expert {expert['id']}"
+            f" (its router: {who.get('route_reason') or who.get('route_method')}); nothing posted"
+        )
         log(f"{outcome.task}: {outcome.message}")
         return None
     if reported_sha is None:
@@ -181,19 +221,37 @@ def _check_named(outcome: ExpertOutcome, expert: dict[str, Any], who: Mapping[st
     return expert
 
 
-def _payload(config: ServerEvalConfig, suite: Any, info: TaskInfo, outcome: ExpertOutcome, expert: dict[str, Any],
-             meta: Mapping[str, Any]) -> dict[str, Any]:
+def _payload(
+    config: ServerEvalConfig,
+    suite: Any,
+    info: TaskInfo,
+    outcome: ExpertOutcome,
+    expert: dict[str, Any],
+    meta: Mapping[str, Any],
+) -> dict[str, Any]:
     from sim_eval.results import build_payload
 
     assert outcome.result is not None
-    payload = build_payload(suite=suite, task=info, result=outcome.result, expert=expert, base=None,
-                            routing=outcome.routing, execute=config.execute, backbone=str(meta.get("backbone_hash") or expert.get("backbone_hash") or ""))
+    payload = build_payload(
+        suite=suite,
+        task=info,
+        result=outcome.result,
+        expert=expert,
+        base=None,
+        routing=outcome.routing,
+        execute=config.execute,
+        backbone=str(meta.get("backbone_hash") or expert.get("backbone_hash") or ""),
+    )
     sim_version = str(getattr(suite, "simulator_version", "") or "")
     if sim_version:
         payload["simulator_version"] = sim_version
         payload["details"].pop("mujoco_version", None)
         payload["details"]["simulator_version"] = sim_version
-    payload["details"]["policy_server"] = {"url": config.server, "protocol": meta.get("protocol"), "policy": meta.get("policy")}
+    payload["details"]["policy_server"] = {
+        "url": config.server,
+        "protocol": meta.get("protocol"),
+        "policy": meta.get("policy"),
+    }
     return payload
 
 

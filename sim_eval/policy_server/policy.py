@@ -37,7 +37,9 @@ class LocalLibraryResolver:
     router's reason, as on the registry path.
     """
 
-    def __init__(self, folder: str | Path, *, backbone_hash: str | None = None, router_options: Mapping[str, Any] | None = None) -> None:
+    def __init__(
+        self, folder: str | Path, *, backbone_hash: str | None = None, router_options: Mapping[str, Any] | None = None
+    ) -> None:
         import hashlib
 
         from manager.format import inspect_expert, parse_header
@@ -56,8 +58,11 @@ class LocalLibraryResolver:
             if not key:
                 continue  # no instruction: nothing could route to it
             if key in self.index:
-                raise ConfigError(f"{path.name} and {self.index[key][0].name} both claim {meta.task_instruction!r}",
-                                  field="experts_dir", fix="Keep one expert per instruction in the folder.")
+                raise ConfigError(
+                    f"{path.name} and {self.index[key][0].name} both claim {meta.task_instruction!r}",
+                    field="experts_dir",
+                    fix="Keep one expert per instruction in the folder.",
+                )
             self.index[key] = (path, hashlib.sha256(path.read_bytes()).hexdigest())
             spelled.append(str(meta.task_instruction))
         self.router = InstructionRouter.from_instructions(spelled, **dict(router_options or {}))
@@ -69,12 +74,31 @@ class LocalLibraryResolver:
         self.last_route = route
         timings = {"route": time.perf_counter() - t0}
         if route.instruction is None:  # the registry path's abstention, word for word
-            closest = f" (closest: {route.candidate!r})" if route.candidate and route.candidate not in route.reason else ""
-            return Resolution(None, "none", None, route.score, route.runner_up, route.runner_up_score,
-                              reason=f"{route.reason}{closest}", timings=timings)
+            closest = (
+                f" (closest: {route.candidate!r})" if route.candidate and route.candidate not in route.reason else ""
+            )
+            return Resolution(
+                None,
+                "none",
+                None,
+                route.score,
+                route.runner_up,
+                route.runner_up_score,
+                reason=f"{route.reason}{closest}",
+                timings=timings,
+            )
         path, sha = self.index[normalize_instruction(route.instruction)]
-        return Resolution(path, route.method, route.instruction, route.score, route.runner_up, route.runner_up_score,
-                          sha256=sha, reason=f"{route.reason}; {path.name} in {self.folder}", timings=timings)
+        return Resolution(
+            path,
+            route.method,
+            route.instruction,
+            route.score,
+            route.runner_up,
+            route.runner_up_score,
+            sha256=sha,
+            reason=f"{route.reason}; {path.name} in {self.folder}",
+            timings=timings,
+        )
 
 
 class CoralPolicy:
@@ -95,15 +119,24 @@ class CoralPolicy:
         cfg = getattr(model, "cfg", None)
         self.state_dim: int | None = getattr(cfg, "state_dim", None)
         self.metadata = {
-            "protocol": PROTOCOL, "policy": name, "backbone_hash": backbone_hash, "routing": resolver is not None,
-            "action_dim": getattr(cfg, "action_dim", None), "action_horizon": getattr(cfg, "chunk", None),
+            "protocol": PROTOCOL,
+            "policy": name,
+            "backbone_hash": backbone_hash,
+            "routing": resolver is not None,
+            "action_dim": getattr(cfg, "action_dim", None),
+            "action_horizon": getattr(cfg, "chunk", None),
             "state_dim": self.state_dim,
         }
 
     @classmethod
     def from_files(
-        cls, base_model: str | Path, *, registry: str | None = None, token: str | None = None,
-        experts_dir: str | Path | None = None, cache_dir: str | Path | None = None,
+        cls,
+        base_model: str | Path,
+        *,
+        registry: str | None = None,
+        token: str | None = None,
+        experts_dir: str | Path | None = None,
+        cache_dir: str | Path | None = None,
     ) -> CoralPolicy:
         """The base checkpoint with a registry resolver (``registry``) or a local library (``experts_dir``).
 
@@ -125,8 +158,13 @@ class CoralPolicy:
             from manager.client import RegistryClient
             from manager.resolver import RegistryResolver
 
-            resolver = RegistryResolver(RegistryClient(registry, token), ExpertCache(Path(cache_dir) if cache_dir else None),
-                                        backbone_hash=h, progress=False, mark_active=False)
+            resolver = RegistryResolver(
+                RegistryClient(registry, token),
+                ExpertCache(Path(cache_dir) if cache_dir else None),
+                backbone_hash=h,
+                progress=False,
+                mark_active=False,
+            )
         return cls(model, backbone_hash=h, resolver=resolver, name=Path(base_model).name)
 
     def _activate(self, prompt: str) -> None:
@@ -160,12 +198,17 @@ class CoralPolicy:
         t1 = time.perf_counter()
         batched = state.ndim == 2  # our extension: [B, D] states -> [B, H, A] actions for lockstep rollouts
         with self.manager.inference():
-            actions = np.asarray(self.model.act([prompt] * (len(state) if batched else 1), state if batched else state[None]))
+            actions = np.asarray(
+                self.model.act([prompt] * (len(state) if batched else 1), state if batched else state[None])
+            )
         t2 = time.perf_counter()
         if not np.isfinite(actions).all():  # a robot must never receive NaN or inf, whatever produced them
-            raise PolicyServerError("the policy produced non-finite actions for this observation; none were sent", field="actions",
-                                    fix="The state is finite but far outside what the policy was trained on, or the checkpoint is broken: "
-                                        "check the state's units and the model.")
+            raise PolicyServerError(
+                "the policy produced non-finite actions for this observation; none were sent",
+                field="actions",
+                fix="The state is finite but far outside what the policy was trained on, or the checkpoint is broken: "
+                "check the state's units and the model.",
+            )
         return {
             "actions": (actions if batched else actions[0]).astype(np.float32),
             **self._route,

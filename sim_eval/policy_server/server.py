@@ -38,11 +38,16 @@ def error_frame(exc: BaseException) -> tuple[str, str]:
 def decode_request(message: bytes | str) -> dict[Any, Any]:
     """One WebSocket message as an observation dict, or the :class:`ObservationError` it gets."""
     if isinstance(message, str):
-        raise ObservationError("a text frame is not a request; expected a binary frame holding one msgpack map", field="message")
+        raise ObservationError(
+            "a text frame is not a request; expected a binary frame holding one msgpack map", field="message"
+        )
     obs = unpackb(message, error=ObservationError)
     if not isinstance(obs, dict):
-        raise ObservationError(f"the message is {describe(obs)}, not a msgpack map; expected a map with 'prompt' (str) and "
-                               "'state' (a float32 array)", field="message")
+        raise ObservationError(
+            f"the message is {describe(obs)}, not a msgpack map; expected a map with 'prompt' (str) and "
+            "'state' (a float32 array)",
+            field="message",
+        )
     return obs
 
 
@@ -100,7 +105,9 @@ class PolicyServer:
 
         self._loop = asyncio.get_running_loop()
         self._stop = self._loop.create_future()
-        async with serve(self._handler, self.host, self.port, compression=None, max_size=None, ping_interval=None) as server:
+        async with serve(
+            self._handler, self.host, self.port, compression=None, max_size=None, ping_interval=None
+        ) as server:
             self.port = int(next(iter(server.sockets)).getsockname()[1])
             self._ready.set()
             if on_ready:

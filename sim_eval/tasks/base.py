@@ -219,7 +219,12 @@ class Environment:
         reward = 1.0 if self._success else 0.0
         timeout = self.steps >= self.max_steps
         done = self._success or timeout
-        return self._observe(), reward, done, {"success": self._success, "timeout": timeout and not self._success, "steps": self.steps}
+        return (
+            self._observe(),
+            reward,
+            done,
+            {"success": self._success, "timeout": timeout and not self._success, "steps": self.steps},
+        )
 
     def oracle_action(self) -> np.ndarray:
         return self.task.oracle_action(self.physics)

@@ -85,7 +85,7 @@ def scene_xml() -> str:
               <joint name="{c}_x" type="slide" axis="1 0 0" damping="3" frictionloss="0.3" limited="true" range="-{lim} {lim}"/>
               <joint name="{c}_y" type="slide" axis="0 1 0" damping="3" frictionloss="0.3" limited="true" range="-{lim} {lim}"/>
               <geom name="{c}_geom" type="cylinder" size="{BLOCK_RADIUS} 0.012" mass="0.2"
-                    rgba="{' '.join(str(v) for v in rgba)}" friction="0.3 0.005 0.0001"/>
+                    rgba="{" ".join(str(v) for v in rgba)}" friction="0.3 0.005 0.0001"/>
             </body>"""
         for c, rgba in COLORS.items()
     )
@@ -270,7 +270,10 @@ class TabletopSuite:
 
     def tasks(self) -> Sequence[TaskInfo]:
         steps = round(TIME_LIMIT / CONTROL_TIMESTEP)
-        return [TaskInfo(name=t.name, instruction=t.instruction, max_steps=steps) for t in map(build_task, self.task_names())]
+        return [
+            TaskInfo(name=t.name, instruction=t.instruction, max_steps=steps)
+            for t in map(build_task, self.task_names())
+        ]
 
     def make_env(self, task: str, seed: int, **options: Any) -> Environment:
         return Environment(

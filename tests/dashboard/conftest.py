@@ -73,13 +73,22 @@ class Seeded:
     def upload(self, instruction: str, backbone: str, *, extra_bytes: int, seed: int, rank: int = 4) -> dict[str, Any]:
         path = self.workdir / f"expert-{uuid.uuid4().hex[:10]}.safetensors"
         make_expert_file(
-            path, instruction=instruction, backbone_hash=backbone, rank=rank, alpha=2.0 * rank, seed=seed, extra_bytes=extra_bytes
+            path,
+            instruction=instruction,
+            backbone_hash=backbone,
+            rank=rank,
+            alpha=2.0 * rank,
+            seed=seed,
+            extra_bytes=extra_bytes,
         )
         meta = {"task_instruction": instruction, "backbone_hash": backbone, "alpha": 2.0 * rank}
         with path.open("rb") as f:
             r = httpx.post(
                 self.reg.api + "/experts",
-                files={"file": (path.name, f, "application/octet-stream"), "metadata": (None, json.dumps(meta), "application/json")},
+                files={
+                    "file": (path.name, f, "application/octet-stream"),
+                    "metadata": (None, json.dumps(meta), "application/json"),
+                },
                 headers=self.admin,
                 timeout=60,
             )
@@ -88,7 +97,9 @@ class Seeded:
         self.experts.append(expert)
         return expert
 
-    def evaluate(self, expert_id: int, successes: int, *, episodes: int = 50, base: float | None = None, suite: str = "libero") -> dict[str, Any]:
+    def evaluate(
+        self, expert_id: int, successes: int, *, episodes: int = 50, base: float | None = None, suite: str = "libero"
+    ) -> dict[str, Any]:
         body: dict[str, Any] = {
             "suite": suite,
             "task": "task",
@@ -120,7 +131,9 @@ def _seed(s: Seeded) -> None:
         )
         assert r.status_code == 201, r.text
         if budget is not None:
-            r = httpx.put(f"{s.reg.api}/backbones/{h}/budget", json={"budget_bytes": budget}, headers=s.admin, timeout=30)
+            r = httpx.put(
+                f"{s.reg.api}/backbones/{h}/budget", json={"budget_bytes": budget}, headers=s.admin, timeout=30
+            )
             assert r.status_code == 200, r.text
         s.backbones[h] = r.json()
 
@@ -170,7 +183,9 @@ def seeded_registry(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Seeded
 @pytest.fixture(scope="module")
 def browser() -> Iterator[Any]:
     if not os.path.exists(CHROMIUM) or shutil.which(CHROMIUM) is None:
-        pytest.skip(f"{CHROMIUM} is missing: install Debian's chromium package (apt-get install chromium) to run browser tests")
+        pytest.skip(
+            f"{CHROMIUM} is missing: install Debian's chromium package (apt-get install chromium) to run browser tests"
+        )
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:
@@ -194,7 +209,11 @@ class Guard:
     def check(self) -> None:
         assert not self.blocked, f"requests left loopback: {self.blocked}"
         assert not self.console_errors, f"console errors: {self.console_errors}"
-        outside = [u for u in self.requests if urlparse(u).scheme in ("http", "https", "ws", "wss") and urlparse(u).hostname not in LOOPBACK]
+        outside = [
+            u
+            for u in self.requests
+            if urlparse(u).scheme in ("http", "https", "ws", "wss") and urlparse(u).hostname not in LOOPBACK
+        ]
         assert not outside, outside
 
 
@@ -214,7 +233,9 @@ def guard_context(context: Any) -> Guard:
     context.route("**/*", route)
 
     def on_page(page: Any) -> None:
-        page.on("console", lambda m: guard.console_errors.append(f"{page.url}: {m.text}") if m.type == "error" else None)
+        page.on(
+            "console", lambda m: guard.console_errors.append(f"{page.url}: {m.text}") if m.type == "error" else None
+        )
         page.on("pageerror", lambda exc: guard.console_errors.append(f"{page.url}: uncaught {exc}"))
 
     context.on("page", on_page)

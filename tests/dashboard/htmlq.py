@@ -46,13 +46,17 @@ class _Parser(HTMLParser):
         self.stack: list[Element] = []
 
     def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
-        el = Element(tag, {k: (v if v is not None else "") for k, v in attrs}, parent=self.stack[-1] if self.stack else None)
+        el = Element(
+            tag, {k: (v if v is not None else "") for k, v in attrs}, parent=self.stack[-1] if self.stack else None
+        )
         self.elements.append(el)
         if tag not in VOID:
             self.stack.append(el)
 
     def handle_startendtag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
-        el = Element(tag, {k: (v if v is not None else "") for k, v in attrs}, parent=self.stack[-1] if self.stack else None)
+        el = Element(
+            tag, {k: (v if v is not None else "") for k, v in attrs}, parent=self.stack[-1] if self.stack else None
+        )
         self.elements.append(el)
 
     def handle_endtag(self, tag: str) -> None:

@@ -116,7 +116,10 @@ def test_what_if_control_changes_what_fits(seeded_registry: Seeded, open_context
         page.wait_for_selector(
             f"section[data-backbone='{big}'] [data-whatif-budget='{budget}'][data-whatif-fit='{len(expected)}']"
         )
-        kept = [int(x) for x in result.locator("[data-whatif-selected] li").evaluate_all("els => els.map(e => e.dataset.expertId)")]
+        kept = [
+            int(x)
+            for x in result.locator("[data-whatif-selected] li").evaluate_all("els => els.map(e => e.dataset.expertId)")
+        ]
         assert kept == expected
         assert whatif_line.get_attribute("display") is None and whatif_line.get_attribute("data-value") == str(budget)
         seen.append((len(kept), float(whatif_line.locator("line").get_attribute("y1") or 0)))
@@ -143,7 +146,9 @@ def test_what_if_control_changes_what_fits(seeded_registry: Seeded, open_context
 
 
 def _column(page: Any, col: str) -> list[str]:
-    values: list[str] = page.locator(f"#experts-table td[data-col='{col}']").evaluate_all("els => els.map(e => e.dataset.value)")
+    values: list[str] = page.locator(f"#experts-table td[data-col='{col}']").evaluate_all(
+        "els => els.map(e => e.dataset.value)"
+    )
     return values
 
 
@@ -284,7 +289,9 @@ def test_pages_refresh_when_experts_and_evaluations_arrive(seeded_registry: Seed
     table.goto(s.url + "/experts")
     for p in (overview, table):
         p.evaluate("window.__noReload = true")
-    before = int(overview.locator(f"section[data-backbone='{big}'] [data-stat='experts']").get_attribute("data-value") or 0)
+    before = int(
+        overview.locator(f"section[data-backbone='{big}'] [data-stat='experts']").get_attribute("data-value") or 0
+    )
 
     new = s.upload("pick up the ketchup and place it in the basket", big, extra_bytes=33_000, seed=999)
     stats = {b["hash"]: b for b in s.api_get("/stats")["backbones"]}
@@ -301,7 +308,9 @@ def test_pages_refresh_when_experts_and_evaluations_arrive(seeded_registry: Seed
     table.wait_for_selector(
         f"#experts-table tr[data-expert-id='{new['id']}'] td[data-col='success'][data-value='0.94']", timeout=15_000
     )
-    assert "+69 pt" in table.locator(f"#experts-table tr[data-expert-id='{new['id']}'] td[data-col='gain']").inner_text()
+    assert (
+        "+69 pt" in table.locator(f"#experts-table tr[data-expert-id='{new['id']}'] td[data-col='gain']").inner_text()
+    )
     for p in (overview, table):
         assert p.evaluate("window.__noReload") is True, "the page reloaded instead of refreshing in place"
     screenshot(table, "experts-live")

@@ -32,16 +32,28 @@ def release(tmp_path: Path) -> Iterator[dict[str, Any]]:
             for n, (successes, base) in enumerate([(20, 20), (22, 20), (37, 20)]):
                 f = make_expert_file(tmp_path / f"{n}.safetensors", instruction=TASK, backbone_hash=bb, seed=n)
                 ids.append(c.post("/experts", files={"file": (f.name, f.read_bytes())}).json()["id"])
-                r = c.post(f"/experts/{ids[-1]}/evaluations", json={
-                    "suite": "coral-tabletop", "task": "drawer", "episodes": 40, "successes": successes,
-                    "details": {"backbone_hash": bb, "base_episodes": 40, "base_successes": base}})
+                r = c.post(
+                    f"/experts/{ids[-1]}/evaluations",
+                    json={
+                        "suite": "coral-tabletop",
+                        "task": "drawer",
+                        "episodes": 40,
+                        "successes": successes,
+                        "details": {"backbone_hash": bb, "base_episodes": 40, "base_successes": base},
+                    },
+                )
                 assert r.status_code == 201
             assert c.put(f"/backbones/{bb}/channels/stable/gate", json={"min_gain": 0.1}).status_code == 200
-            assert c.post("/channels/set", json={"expert_id": ids[0], "channel": "stable", "reason": "first"}).status_code == 200
+            assert (
+                c.post("/channels/set", json={"expert_id": ids[0], "channel": "stable", "reason": "first"}).status_code
+                == 200
+            )
         yield {"live": live, "token": token, "backbone": bb, "ids": ids, "headers": h}
 
 
-def test_an_admin_promotes_with_the_button_and_the_page_follows_a_rollback(release: dict[str, Any], open_context: Any) -> None:
+def test_an_admin_promotes_with_the_button_and_the_page_follows_a_rollback(
+    release: dict[str, Any], open_context: Any
+) -> None:
     live, bb = release["live"], release["backbone"]
     first, weak, strong = release["ids"]
     ctx, _guard = open_context()
@@ -62,8 +74,12 @@ def test_an_admin_promotes_with_the_button_and_the_page_follows_a_rollback(relea
     assert "beats the base by 42 points" in page.locator("table[data-history]").inner_text()
     screenshot(page, "channels-promoted")
     # A rollback from a shell: the open page refreshes itself (the change token moves with the channels).
-    r = httpx.post(f"{live.api}/channels/rollback", headers=release["headers"],
-                   json={"backbone_hash": bb, "task_instruction": TASK, "channel": "stable", "reason": "field reports"}, timeout=30)
+    r = httpx.post(
+        f"{live.api}/channels/rollback",
+        headers=release["headers"],
+        json={"backbone_hash": bb, "task_instruction": TASK, "channel": "stable", "reason": "field reports"},
+        timeout=30,
+    )
     assert r.status_code == 200
     page.wait_for_selector(f"tr[data-channel='stable'][data-expert='{first}']", timeout=15_000)
     assert page.locator("table[data-history] tr[data-action='rollback']").count() == 1

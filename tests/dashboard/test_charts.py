@@ -23,7 +23,9 @@ def uploads(n: int, *, every: timedelta = timedelta(hours=7), size: int = 26_000
 
 def test_one_point_per_upload_with_the_running_total() -> None:
     ups = uploads(12)
-    c = library_size_chart(steps_from_uploads(ups), budget_bytes=1_000_000_000, chart_id="c", now=T0 + timedelta(days=5))
+    c = library_size_chart(
+        steps_from_uploads(ups), budget_bytes=1_000_000_000, chart_id="c", now=T0 + timedelta(days=5)
+    )
     assert len(c.points) == 12
     assert [p.raw for p in c.points] == [float(sum(s for _, s in ups[: i + 1])) for i in range(12)]
     ys = [p.y for p in c.points]

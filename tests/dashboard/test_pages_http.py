@@ -110,7 +110,11 @@ def test_what_if_form_without_javascript_uses_the_robot_rule(seeded_registry: Se
         p = page(s, "/", whatif_backbone=big, whatif=str(budget))
         (summary,) = p.find(data_whatif_budget=str(budget))
         assert summary["data-whatif-fit"] == str(len(expected))
-        kept = [int(li["data-expert-id"]) for li in p.find("li") if li.get("data-expert-id") and li.parent and li.parent.get("data-whatif-selected") is not None]
+        kept = [
+            int(li["data-expert-id"])
+            for li in p.find("li")
+            if li.get("data-expert-id") and li.parent and li.parent.get("data-whatif-selected") is not None
+        ]
         assert kept == expected[:50]
         # The JSON form answers the same.
         w = s_json(s, big, str(budget))
@@ -134,9 +138,29 @@ def test_what_if_is_what_coral_pull_sync_chooses(seeded_registry: Seeded, tmp_pa
     big = next(h for h, b in s.backbones.items() if b["name"] == "coral-vla-0.8b")
     for budget in ("60KB", "250KB"):
         out = subprocess.run(
-            [sys.executable, "-m", "manager.cli", "sync", "--registry", s.url, "--cache-dir", str(tmp_path / "cache"),
-             "--cache-budget", "1GB", "--backbone", big, "--budget", budget, "--dry-run", "-q"],
-            env=base_env(), capture_output=True, text=True, timeout=120, cwd=REPO,
+            [
+                sys.executable,
+                "-m",
+                "manager.cli",
+                "sync",
+                "--registry",
+                s.url,
+                "--cache-dir",
+                str(tmp_path / "cache"),
+                "--cache-budget",
+                "1GB",
+                "--backbone",
+                big,
+                "--budget",
+                budget,
+                "--dry-run",
+                "-q",
+            ],
+            env=base_env(),
+            capture_output=True,
+            text=True,
+            timeout=120,
+            cwd=REPO,
         )
         assert out.returncode == 0, out.stdout + out.stderr
         chosen = [int(m.group(1)) for m in re.finditer(r"^\s+(?:would pull|cached)\s+(\d+)\s+v", out.stdout, re.M)]
@@ -249,7 +273,10 @@ def test_no_external_references_and_a_strict_policy(seeded_registry: Seeded) -> 
     assert get(s, "/dashboard/static/../routes.py").status_code == 404
     assert get(s, "/dashboard/static/nothing.js").status_code == 404
     r = get(s, "/dashboard/static/dashboard.css")
-    assert httpx.get(s.url + "/dashboard/static/dashboard.css", headers={"If-None-Match": r.headers["etag"]}).status_code == 304
+    assert (
+        httpx.get(s.url + "/dashboard/static/dashboard.css", headers={"If-None-Match": r.headers["etag"]}).status_code
+        == 304
+    )
 
 
 def test_change_token_moves_when_the_catalog_does(seeded_registry: Seeded) -> None:
@@ -285,7 +312,10 @@ def test_pages_ask_for_a_token_when_reads_need_one(tmp_path: Path) -> None:
             # The page's Download button: a plain link, authorised by the cookie (the API URL needs a header).
             backbone = fake_backbone_hash("dashboard-download")
             admin = reg.headers(reg.token("admin"))
-            assert httpx.post(reg.api + "/backbones", json={"hash": backbone, "name": "b"}, headers=admin).status_code == 201
+            assert (
+                httpx.post(reg.api + "/backbones", json={"hash": backbone, "name": "b"}, headers=admin).status_code
+                == 201
+            )
             data = make_expert_file(tmp_path / "e.safetensors", backbone_hash=backbone).read_bytes()
             e = httpx.post(reg.api + "/experts", files={"file": ("e.safetensors", data)}, headers=admin).json()
             page = browser_like.get(f"/experts/{e['id']}").text

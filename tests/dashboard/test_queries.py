@@ -57,13 +57,31 @@ def _seeded(settings: Settings) -> Iterator[Database]:
         # Irregular times on whole milliseconds (SQLite's julianday keeps milliseconds).
         created = t0 + timedelta(milliseconds=rng.randrange(0, 90 * 86_400_000))
         rate = None if i % 9 == 0 else rng.randrange(0, 51) / 50
-        experts.append({
-            "id": i + 1, "name": f"e{i + 1}", "task_instruction": task.upper() if i % 7 == 0 else task,
-            "normalized_instruction": task, "backbone_hash": BB if i % 10 else OTHER, "rank": 4 + i % 3 * 4, "alpha": 8.0,
-            "scaling": "standard", "target_modules": ["q"], "modules_to_save": [], "dtype": "float32",
-            "size_bytes": rng.randrange(1000, 90_000), "sha256": f"{i:064x}", "format_version": 1, "version": i + 1,
-            "tags": [], "uploader": "t", "created_at": created, "yanked": i % 23 == 0, "yanked_at": None, "success_rate": rate,
-        })
+        experts.append(
+            {
+                "id": i + 1,
+                "name": f"e{i + 1}",
+                "task_instruction": task.upper() if i % 7 == 0 else task,
+                "normalized_instruction": task,
+                "backbone_hash": BB if i % 10 else OTHER,
+                "rank": 4 + i % 3 * 4,
+                "alpha": 8.0,
+                "scaling": "standard",
+                "target_modules": ["q"],
+                "modules_to_save": [],
+                "dtype": "float32",
+                "size_bytes": rng.randrange(1000, 90_000),
+                "sha256": f"{i:064x}",
+                "format_version": 1,
+                "version": i + 1,
+                "tags": [],
+                "uploader": "t",
+                "created_at": created,
+                "yanked": i % 23 == 0,
+                "yanked_at": None,
+                "success_rate": rate,
+            }
+        )
         if rate is not None:
             details: dict[str, Any] = {"base_success_rate": round(rng.random() * 0.5, 3)} if i % 4 else {}
             if i in (5, 6):  # malformed: shown and sorted as unknown, never a failed cast
@@ -72,19 +90,35 @@ def _seeded(settings: Settings) -> Iterator[Database]:
                 details = {"baseline_success_rate": 0.3}
             for k in range(1 + i % 2):
                 last = k == i % 2  # an earlier evaluation says 0.99: the page must show the latest
-                evaluations.append({
-                    "expert_id": i + 1, "suite": "s", "task": task, "episodes": 50, "successes": int(rate * 50),
-                    "success_rate": int(rate * 50) / 50, "seeds": [], "simulator_version": None, "suite_version": None,
-                    "details": details if last else {"base_success_rate": 0.99}, "job_id": f"j{i}-{k}",
-                    "uploader": "t", "created_at": created + timedelta(hours=k + 1),
-                })
+                evaluations.append(
+                    {
+                        "expert_id": i + 1,
+                        "suite": "s",
+                        "task": task,
+                        "episodes": 50,
+                        "successes": int(rate * 50),
+                        "success_rate": int(rate * 50) / 50,
+                        "seeds": [],
+                        "simulator_version": None,
+                        "suite_version": None,
+                        "details": details if last else {"base_success_rate": 0.99},
+                        "job_id": f"j{i}-{k}",
+                        "uploader": "t",
+                        "created_at": created + timedelta(hours=k + 1),
+                    }
+                )
     for e in experts:
-        e["success_rate"] = next((ev["success_rate"] for ev in reversed(evaluations) if ev["expert_id"] == e["id"]), None)
+        e["success_rate"] = next(
+            (ev["success_rate"] for ev in reversed(evaluations) if ev["expert_id"] == e["id"]), None
+        )
     with database.write() as session:
-        session.execute(insert(Backbone), [
-            {"hash": BB, "name": "bb", "size_bytes": 10**9, "created_at": t0},
-            {"hash": OTHER, "name": "other", "size_bytes": None, "created_at": t0},
-        ])
+        session.execute(
+            insert(Backbone),
+            [
+                {"hash": BB, "name": "bb", "size_bytes": 10**9, "created_at": t0},
+                {"hash": OTHER, "name": "other", "size_bytes": None, "created_at": t0},
+            ],
+        )
         session.execute(insert(Expert), experts)
         session.execute(insert(Evaluation), evaluations)
     database.experts = experts  # type: ignore[attr-defined]
@@ -126,7 +160,9 @@ def test_what_if_candidates_choose_what_the_api_shape_chooses(db: Database) -> N
         w = overview.what_if(session, backbone_hash=BB, budget_bytes=400_000)
     assert w.bytes_used <= 400_000 and w.tasks_fit == len(w.selected_ids)
     assert w.tasks_total == len({e["normalized_instruction"] for e in _live(db, BB)})
-    assert {r.instruction for r in w.selected} <= {e["task_instruction"] for e in _live(db, BB)}, "shown as given, not normalized"
+    assert {r.instruction for r in w.selected} <= {e["task_instruction"] for e in _live(db, BB)}, (
+        "shown as given, not normalized"
+    )
 
 
 def _latest_base(db: Database, expert_id: int) -> float | None:
@@ -134,7 +170,9 @@ def _latest_base(db: Database, expert_id: int) -> float | None:
     return base_success.base_success_of(evs[-1]["details"]) if evs else None
 
 
-@pytest.mark.parametrize("sort", ["base", "gain", "success", "size", "instruction", "created", "rank", "version", "backbone"])
+@pytest.mark.parametrize(
+    "sort", ["base", "gain", "success", "size", "instruction", "created", "rank", "version", "backbone"]
+)
 @pytest.mark.parametrize("order", ["asc", "desc"])
 def test_table_sorts_every_column_in_the_database(db: Database, sort: str, order: str) -> None:
     state = TableState.from_query({"sort": sort, "order": order, "per_page": "200", "include_yanked": "1"})
@@ -167,7 +205,9 @@ def test_filters_and_change_token(db: Database) -> None:
     with db.read() as session:
         page = experts_table.experts_page(session, state=TableState.from_query({"q": "OBJECT 7", "per_page": "200"}))
         assert page.rows and all("object 7" in r.task_instruction.lower() for r in page.rows)
-        strong = experts_table.experts_page(session, state=TableState.from_query({"min_success": "80", "per_page": "200"}))
+        strong = experts_table.experts_page(
+            session, state=TableState.from_query({"min_success": "80", "per_page": "200"})
+        )
         assert all(r.success_rate is not None and r.success_rate >= 0.8 for r in strong.rows)
         token = freshness.change_token(session)
         assert token == freshness.change_token(session)

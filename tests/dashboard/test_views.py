@@ -10,10 +10,25 @@ from registry.dashboard.views import PAGE_SIZES, TableState, budget_text, parse_
 
 def test_query_string_round_trip() -> None:
     state = TableState.from_query(
-        {"q": " black bowl ", "backbone": "ab" * 32, "min_success": "75", "include_yanked": "1", "sort": "gain", "order": "asc", "page": "3", "per_page": "100"}
+        {
+            "q": " black bowl ",
+            "backbone": "ab" * 32,
+            "min_success": "75",
+            "include_yanked": "1",
+            "sort": "gain",
+            "order": "asc",
+            "page": "3",
+            "per_page": "100",
+        }
     )
     assert (state.q, state.min_success, state.include_yanked, state.sort, state.order, state.page, state.per_page) == (
-        "black bowl", 0.75, True, "gain", "asc", 3, 100,
+        "black bowl",
+        0.75,
+        True,
+        "gain",
+        "asc",
+        3,
+        100,
     )
     assert TableState.from_query(state.query()) == state
     assert state.offset == 200 and state.filtered

@@ -63,8 +63,13 @@ def lora_adapter(
     from peft import LoraConfig, get_peft_model
 
     cfg = LoraConfig(
-        r=r, lora_alpha=alpha, target_modules=list(targets), modules_to_save=list(modules_to_save) if modules_to_save else None,
-        use_rslora=use_rslora, fan_in_fan_out=fan_in_fan_out, init_lora_weights=True,
+        r=r,
+        lora_alpha=alpha,
+        target_modules=list(targets),
+        modules_to_save=list(modules_to_save) if modules_to_save else None,
+        use_rslora=use_rslora,
+        fan_in_fan_out=fan_in_fan_out,
+        init_lora_weights=True,
     )
     peft_model = get_peft_model(copy.deepcopy(model), cfg)
     gen = torch.Generator().manual_seed(seed)
@@ -131,8 +136,10 @@ def synthetic_expert_for(
         lora[path] = (a, b)
     full = {}
     for path in saved:
-        full[path] = {n: (p.detach().float() + torch.randn(p.shape, generator=gen) * 0.01).to(p.dtype)
-                      for n, p in modules[path].named_parameters()}
+        full[path] = {
+            n: (p.detach().float() + torch.randn(p.shape, generator=gen) * 0.01).to(p.dtype)
+            for n, p in modules[path].named_parameters()
+        }
     meta = ExpertMetadata(task_instruction=instruction, backbone_hash=backbone_hash, alpha=alpha)
     return Expert(metadata=meta, lora=lora, full=full)
 

@@ -85,9 +85,15 @@ def versions() -> dict[str, str]:
     import manager.merge
     import manager.peft  # noqa: F401
 
-    return {"python": sys.version.split()[0], "torch": torch.__version__, "torchvision": torchvision.__version__,
-            "lerobot": lerobot.__version__, "peft": peft.__version__, "transformers": transformers.__version__,
-            "coral-registry": importlib.metadata.version("coral-registry")}
+    return {
+        "python": sys.version.split()[0],
+        "torch": torch.__version__,
+        "torchvision": torchvision.__version__,
+        "lerobot": lerobot.__version__,
+        "peft": peft.__version__,
+        "transformers": transformers.__version__,
+        "coral-registry": importlib.metadata.version("coral-registry"),
+    }
 
 
 def make_policy() -> Any:
@@ -96,12 +102,22 @@ def make_policy() -> Any:
     from lerobot.policies.act.modeling_act import ACTPolicy
 
     config = ACTConfig(
-        input_features={"observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,)),
-                        "observation.images.top": PolicyFeature(FeatureType.VISUAL, IMAGE_SHAPE)},
+        input_features={
+            "observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,)),
+            "observation.images.top": PolicyFeature(FeatureType.VISUAL, IMAGE_SHAPE),
+        },
         output_features={"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
         pretrained_backbone_weights=None,  # random ResNet-18: no torchvision download
-        dim_model=64, n_heads=4, dim_feedforward=128, n_encoder_layers=2, n_decoder_layers=1,
-        n_vae_encoder_layers=1, latent_dim=8, chunk_size=10, n_action_steps=10, device="cpu",
+        dim_model=64,
+        n_heads=4,
+        dim_feedforward=128,
+        n_encoder_layers=2,
+        n_decoder_layers=1,
+        n_vae_encoder_layers=1,
+        latent_dim=8,
+        chunk_size=10,
+        n_action_steps=10,
+        device="cpu",
     )
     torch.manual_seed(SEED)
     return ACTPolicy(config).eval()
@@ -109,8 +125,10 @@ def make_policy() -> Any:
 
 def make_batch() -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(SEED + 1)
-    return {"observation.state": torch.randn(1, STATE_DIM, generator=g),
-            "observation.images.top": torch.rand(1, *IMAGE_SHAPE, generator=g)}
+    return {
+        "observation.state": torch.randn(1, STATE_DIM, generator=g),
+        "observation.images.top": torch.rand(1, *IMAGE_SHAPE, generator=g),
+    }
 
 
 def actions(policy: Any, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -125,8 +143,10 @@ def make_adapter(policy: Any, out: Path, *, target_modules: Any, modules_to_save
     from peft import LoraConfig, get_peft_model
 
     torch.manual_seed(seed)  # LoRA A's init
-    peft_model = get_peft_model(copy.deepcopy(policy), LoraConfig(
-        r=4, lora_alpha=8, lora_dropout=0.0, target_modules=target_modules, modules_to_save=modules_to_save))
+    peft_model = get_peft_model(
+        copy.deepcopy(policy),
+        LoraConfig(r=4, lora_alpha=8, lora_dropout=0.0, target_modules=target_modules, modules_to_save=modules_to_save),
+    )
     g = torch.Generator().manual_seed(seed + 1)
     with torch.no_grad():
         for name, param in peft_model.named_parameters():
@@ -149,8 +169,11 @@ def merged_as_peft_means_it(peft_model: Any, pristine: dict[str, torch.Tensor]) 
     """
     from peft.tuners.lora.layer import MultiheadAttention as LoraMHA
 
-    deltas = {name.removeprefix("base_model.model."): m.base_layer.out_proj.get_delta_weight("default").detach().clone()
-              for name, m in peft_model.named_modules() if isinstance(m, LoraMHA)}
+    deltas = {
+        name.removeprefix("base_model.model."): m.base_layer.out_proj.get_delta_weight("default").detach().clone()
+        for name, m in peft_model.named_modules()
+        if isinstance(m, LoraMHA)
+    }
     merged = copy.deepcopy(peft_model).merge_and_unload().eval()
     doubled = False
     with torch.no_grad():
@@ -171,9 +194,24 @@ def coral_import(adapter: Path, out: Path, instruction: str, backbone: Path) -> 
     That entry point is ``coral import`` without the registry's CLI around it, which needs
     pydantic; this venv holds only the robot side.
     """
-    done = subprocess.run([sys.executable, "-m", "manager.tools", "import", str(adapter), "--out", str(out),
-                           "--instruction", instruction, "--backbone", str(backbone)],
-                          capture_output=True, text=True, timeout=120)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "manager.tools",
+            "import",
+            str(adapter),
+            "--out",
+            str(out),
+            "--instruction",
+            instruction,
+            "--backbone",
+            str(backbone),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     if done.returncode != 0:
         raise RuntimeError(f"coral import failed ({done.returncode}): {done.stderr.strip()}")
     return done.stdout.strip()
@@ -185,6 +223,7 @@ def snapshot(policy: Any) -> dict[str, torch.Tensor]:
 
 def differing(policy: Any, pristine: dict[str, torch.Tensor]) -> list[str]:
     """Names of the state-dict tensors that are not bit-identical to ``pristine`` (or are missing/extra)."""
+
     def bits(t: torch.Tensor) -> torch.Tensor:  # compare the bytes: 0.0 vs -0.0 and NaN payloads count
         return t.detach().contiguous().view(torch.uint8) if t.is_floating_point() else t.detach()
 
@@ -192,8 +231,9 @@ def differing(policy: Any, pristine: dict[str, torch.Tensor]) -> list[str]:
     bad = sorted(set(now) ^ set(pristine))
     for name, tensor in now.items():
         ref = pristine.get(name)
-        if ref is not None and not (tensor.dtype == ref.dtype and tensor.shape == ref.shape
-                                    and torch.equal(bits(tensor), bits(ref))):
+        if ref is not None and not (
+            tensor.dtype == ref.dtype and tensor.shape == ref.shape and torch.equal(bits(tensor), bits(ref))
+        ):
             bad.append(name)
     return bad
 
@@ -230,8 +270,13 @@ def run(work: Path) -> dict[str, Any]:
 
     # An adapter on the attention modules themselves (PEFT's lora.MultiheadAttention: the packed q/k/v
     # in_proj_weight and out_proj): merged like PEFT merges it, restored bit-exactly after.
-    mha_model = make_adapter(policy, work / "mha_adapter", target_modules=["self_attn", "multihead_attn"],
-                             modules_to_save=None, seed=SEED + 20)
+    mha_model = make_adapter(
+        policy,
+        work / "mha_adapter",
+        target_modules=["self_attn", "multihead_attn"],
+        modules_to_save=None,
+        seed=SEED + 20,
+    )
     mha_merged, peft_doubles = merged_as_peft_means_it(mha_model, pristine)
     mha_ref_chunk, _ = actions(mha_merged, batch)
     coral_import(work / "mha_adapter", work / "mha.safetensors", "stack the cubes", work / "base")

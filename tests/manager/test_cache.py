@@ -52,10 +52,10 @@ def test_lru_eviction_keeps_pinned_and_active(tmp_path: Path) -> None:
     for f in (a, b, c):
         cache.add_file(f)
         time.sleep(0.01)
-    cache.pin(_sha(a))                 # oldest, but pinned
-    cache.mark_active(_sha(b))         # in use by this (live) process
+    cache.pin(_sha(a))  # oldest, but pinned
+    cache.mark_active(_sha(b))  # in use by this (live) process
     cache.touch(_sha(c))
-    cache.add_file(d)                  # needs 1000 bytes: a pinned, b active -> c goes although newest
+    cache.add_file(d)  # needs 1000 bytes: a pinned, b active -> c goes although newest
     assert not cache.has(_sha(c))
     assert all(cache.has(_sha(f)) for f in (a, b, d))
     # plain LRU among evictable ones: release b; touch d; the next add evicts b (older use)
@@ -141,8 +141,15 @@ def test_rm_prune_and_refs(tmp_path: Path) -> None:
     files = [_blob(tmp_path, n, 1000) for n in "abc"]
     for i, f in enumerate(files):
         cache.add_file(f)
-        cache.record_expert({"id": 10 + i, "sha256": _sha(f), "task_instruction": f"task {i}", "backbone_hash": "b" * 64,
-                             "size_bytes": 1000})
+        cache.record_expert(
+            {
+                "id": 10 + i,
+                "sha256": _sha(f),
+                "task_instruction": f"task {i}",
+                "backbone_hash": "b" * 64,
+                "size_bytes": 1000,
+            }
+        )
         time.sleep(0.01)
     assert cache.resolve_ref("11") == _sha(files[1])
     assert cache.resolve_ref(_sha(files[2])[:10]) == _sha(files[2])
@@ -206,17 +213,24 @@ def test_concurrent_processes_store_one_blob(tmp_path: Path) -> None:
 
 
 def _expert(i: int, task: str, rate: float | None, size: int, created: str, yanked: bool = False) -> dict:
-    return {"id": i, "task_instruction": task, "success_rate": rate, "size_bytes": size, "created_at": created, "yanked": yanked,
-            "sha256": f"{i:064x}"}
+    return {
+        "id": i,
+        "task_instruction": task,
+        "success_rate": rate,
+        "size_bytes": size,
+        "created_at": created,
+        "yanked": yanked,
+        "sha256": f"{i:064x}",
+    }
 
 
 def test_select_for_budget_rule() -> None:
     experts = [
         _expert(1, "put the bowl on the plate", 0.60, 100, "2024-01-01T00:00:00Z"),
         _expert(2, "Put the bowl on the plate.", 0.80, 100, "2024-01-02T00:00:00Z"),  # same task, better
-        _expert(3, "put the bowl on the plate", 0.80, 100, "2024-01-03T00:00:00Z"),   # tie: newer wins
-        _expert(4, "turn on the stove", None, 50, "2024-02-01T00:00:00Z"),            # never evaluated: last
-        _expert(5, "open the microwave", 0.95, 500, "2024-01-01T00:00:00Z"),          # best but large
+        _expert(3, "put the bowl on the plate", 0.80, 100, "2024-01-03T00:00:00Z"),  # tie: newer wins
+        _expert(4, "turn on the stove", None, 50, "2024-02-01T00:00:00Z"),  # never evaluated: last
+        _expert(5, "open the microwave", 0.95, 500, "2024-01-01T00:00:00Z"),  # best but large
         _expert(6, "close the microwave", 0.99, 80, "2024-01-01T00:00:00Z", yanked=True),
         _expert(7, "push the plate", 0.10, 60, "2024-01-01T00:00:00Z"),
     ]

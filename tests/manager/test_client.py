@@ -32,7 +32,9 @@ from tests.support.server import LiveRegistry, free_port
 @pytest.fixture(scope="module")
 def backbone(live_registry: LiveRegistry, admin_headers: dict[str, str]) -> str:
     h = fake_backbone_hash(f"client-tests-{uuid.uuid4().hex}")
-    r = httpx.post(f"{live_registry.api}/backbones", json={"hash": h, "name": "client-tests"}, headers=admin_headers, timeout=30)
+    r = httpx.post(
+        f"{live_registry.api}/backbones", json={"hash": h, "name": "client-tests"}, headers=admin_headers, timeout=30
+    )
     assert r.status_code == 201, r.text
     return h
 
@@ -46,20 +48,41 @@ def client(live_registry: LiveRegistry, write_token: str) -> Iterator[RegistryCl
 @pytest.fixture(scope="module")
 def big_expert(tmp_path_factory: pytest.TempPathFactory, client: RegistryClient, backbone: str) -> tuple[dict, bytes]:
     """A ~3 MB expert on the registry and its bytes."""
-    path = make_expert_file(tmp_path_factory.mktemp("big") / "big.safetensors", instruction="put the bowl on the plate",
-                            backbone_hash=backbone, extra_bytes=3_000_000, seed=7)
-    rec = client.push_expert(path, task_instruction="put the bowl on the plate", backbone_hash=backbone, alpha=8.0, tags=("t1",))
+    path = make_expert_file(
+        tmp_path_factory.mktemp("big") / "big.safetensors",
+        instruction="put the bowl on the plate",
+        backbone_hash=backbone,
+        extra_bytes=3_000_000,
+        seed=7,
+    )
+    rec = client.push_expert(
+        path, task_instruction="put the bowl on the plate", backbone_hash=backbone, alpha=8.0, tags=("t1",)
+    )
     return rec, path.read_bytes()
 
 
 def test_push_list_get_find_and_pages(client: RegistryClient, backbone: str, tmp_path: Path) -> None:
     made = []
     for i in range(3):
-        f = make_expert_file(tmp_path / f"e{i}.safetensors", instruction=f"stack block {i} on the tower", backbone_hash=backbone, seed=i)
-        made.append(client.push_expert(f, task_instruction=f"stack block {i} on the tower", backbone_hash=backbone, alpha=8.0,
-                                       name=f"stack-{i}"))
-    again = client.push_expert(tmp_path / "e0.safetensors", task_instruction="stack block 0 on the tower", backbone_hash=backbone,
-                               alpha=8.0, name="stack-0")
+        f = make_expert_file(
+            tmp_path / f"e{i}.safetensors", instruction=f"stack block {i} on the tower", backbone_hash=backbone, seed=i
+        )
+        made.append(
+            client.push_expert(
+                f,
+                task_instruction=f"stack block {i} on the tower",
+                backbone_hash=backbone,
+                alpha=8.0,
+                name=f"stack-{i}",
+            )
+        )
+    again = client.push_expert(
+        tmp_path / "e0.safetensors",
+        task_instruction="stack block 0 on the tower",
+        backbone_hash=backbone,
+        alpha=8.0,
+        name="stack-0",
+    )
     assert again["id"] == made[0]["id"]  # same bytes, same task: the existing record (a retry is harmless)
     listed = list(client.list_experts(backbone_hash=backbone, q="stack block", limit=1))  # three pages of one
     assert sorted(e["id"] for e in listed) == sorted(e["id"] for e in made)
@@ -74,7 +97,13 @@ def test_push_list_get_find_and_pages(client: RegistryClient, backbone: str, tmp
 
 def test_evaluations_are_idempotent_by_job_id(client: RegistryClient, big_expert: tuple[dict, bytes]) -> None:
     rec, _ = big_expert
-    body = {"suite": "libero_goal", "task": "put the bowl on the plate", "episodes": 20, "successes": 15, "job_id": f"job-{uuid.uuid4()}"}
+    body = {
+        "suite": "libero_goal",
+        "task": "put the bowl on the plate",
+        "episodes": 20,
+        "successes": 15,
+        "job_id": f"job-{uuid.uuid4()}",
+    }
     first = client.post_evaluation(rec["id"], body)
     second = client.post_evaluation(rec["id"], body)
     assert first["id"] == second["id"] and first["success_rate"] == 0.75
@@ -86,8 +115,9 @@ def test_evaluations_are_idempotent_by_job_id(client: RegistryClient, big_expert
     assert client.get_expert(rec["id"])["success_rate"] == auto["success_rate"]
 
 
-def test_errors_map_to_classes_with_a_fix(live_registry: LiveRegistry, client: RegistryClient, read_token: str,
-                                          big_expert: tuple[dict, bytes], backbone: str) -> None:
+def test_errors_map_to_classes_with_a_fix(
+    live_registry: LiveRegistry, client: RegistryClient, read_token: str, big_expert: tuple[dict, bytes], backbone: str
+) -> None:
     with pytest.raises(NotFoundError) as nf:
         client.get_expert(2_000_000_000)
     assert nf.value.status_code == 404 and "experts/2000000000" in str(nf.value) and "How to fix" in str(nf.value)
@@ -175,7 +205,9 @@ def test_download_follows_a_redirect_and_verifies(faulty: str, big_expert: tuple
     assert _FaultyHandler.counts[f"/api/v1/experts/{rec['id']}/file"] == 1
 
 
-def test_download_resumes_a_partial_from_an_earlier_run(client: RegistryClient, big_expert: tuple[dict, bytes], tmp_path: Path) -> None:
+def test_download_resumes_a_partial_from_an_earlier_run(
+    client: RegistryClient, big_expert: tuple[dict, bytes], tmp_path: Path
+) -> None:
     rec, raw = big_expert
     partial = tmp_path / "p" / f"{rec['sha256']}.partial"
     partial.parent.mkdir()
@@ -191,7 +223,9 @@ def test_download_resumes_a_partial_from_an_earlier_run(client: RegistryClient, 
     assert again.downloaded_bytes == 0
 
 
-def test_a_bad_partial_is_caught_and_deleted(client: RegistryClient, big_expert: tuple[dict, bytes], tmp_path: Path) -> None:
+def test_a_bad_partial_is_caught_and_deleted(
+    client: RegistryClient, big_expert: tuple[dict, bytes], tmp_path: Path
+) -> None:
     rec, raw = big_expert
     partial = tmp_path / f"{rec['sha256']}.partial"
     partial.write_bytes(b"\0" * 1000)  # not the file's first bytes
@@ -234,7 +268,9 @@ class _CuttingProxy(http.server.BaseHTTPRequestHandler):
                 sent += len(chunk)
 
 
-def test_download_resumes_within_the_run_after_a_cut(live_registry: LiveRegistry, big_expert: tuple[dict, bytes], tmp_path: Path) -> None:
+def test_download_resumes_within_the_run_after_a_cut(
+    live_registry: LiveRegistry, big_expert: tuple[dict, bytes], tmp_path: Path
+) -> None:
     rec, raw = big_expert
     _CuttingProxy.target, _CuttingProxy.served, _CuttingProxy.ranges = live_registry.url, 0, []
     srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _CuttingProxy)
@@ -250,7 +286,9 @@ def test_download_resumes_within_the_run_after_a_cut(live_registry: LiveRegistry
     assert res.downloaded_bytes == len(raw)  # half, then the other half: nothing twice
 
 
-def test_disk_space_is_checked_before_any_byte(client: RegistryClient, big_expert: tuple[dict, bytes], tmp_path: Path) -> None:
+def test_disk_space_is_checked_before_any_byte(
+    client: RegistryClient, big_expert: tuple[dict, bytes], tmp_path: Path
+) -> None:
     rec, _ = big_expert
     huge = {**rec, "size_bytes": 10**18}
     sent = client.requests_sent
@@ -268,4 +306,3 @@ def test_if_none_match_moves_no_bytes(client: RegistryClient, big_expert: tuple[
     assert plain.status_code == 304 and plain.content == b""
     cond = client.list_experts_conditional(None, backbone_hash=rec["backbone_hash"])
     assert not cond.not_modified and any(e["id"] == rec["id"] for e in cond.data)
-

@@ -18,12 +18,28 @@ from tests.support.factories import fake_backbone_hash, make_expert_file
 def expert(dtype: torch.dtype = torch.bfloat16, *, saved: bool = True, seed: int = 0) -> Expert:
     gen = torch.Generator().manual_seed(seed)
     lora = {
-        "encoder.layers.0.attn.q_proj": (torch.randn(4, 32, generator=gen).to(dtype), torch.randn(48, 4, generator=gen).to(dtype)),
-        "action_head.attn.o_proj": (torch.randn(4, 16, generator=gen).to(dtype), torch.randn(16, 4, generator=gen).to(dtype)),
+        "encoder.layers.0.attn.q_proj": (
+            torch.randn(4, 32, generator=gen).to(dtype),
+            torch.randn(48, 4, generator=gen).to(dtype),
+        ),
+        "action_head.attn.o_proj": (
+            torch.randn(4, 16, generator=gen).to(dtype),
+            torch.randn(16, 4, generator=gen).to(dtype),
+        ),
     }
-    full = {"action_head.decoder": {"0.weight": torch.randn(7, 16, generator=gen), "0.bias": torch.zeros(7)}} if saved else {}
-    meta = ExpertMetadata(task_instruction="put the bowl on the plate", backbone_hash=fake_backbone_hash(), alpha=32.0,
-                          scaling="rslora", name="bowl-r4", tags=("libero_10",))
+    full = (
+        {"action_head.decoder": {"0.weight": torch.randn(7, 16, generator=gen), "0.bias": torch.zeros(7)}}
+        if saved
+        else {}
+    )
+    meta = ExpertMetadata(
+        task_instruction="put the bowl on the plate",
+        backbone_hash=fake_backbone_hash(),
+        alpha=32.0,
+        scaling="rslora",
+        name="bowl-r4",
+        tags=("libero_10",),
+    )
     return Expert(metadata=meta, lora=lora, full=full)
 
 
@@ -36,7 +52,12 @@ def test_save_load_round_trip(tmp_path: Path, dtype: torch.dtype) -> None:
     assert back.metadata == e.metadata  # resolved: rank, dtype, targets, modules_to_save filled in
     m = back.metadata
     assert (m.rank, m.dtype, m.scaling, m.modules_to_save, m.target_modules) == (
-        4, str(dtype).removeprefix("torch."), "rslora", ("action_head.decoder",), ("o_proj", "q_proj"))
+        4,
+        str(dtype).removeprefix("torch."),
+        "rslora",
+        ("action_head.decoder",),
+        ("o_proj", "q_proj"),
+    )
     assert back.scale == pytest.approx(32 / 2)
     for module, (a, b) in e.lora.items():
         assert torch.equal(back.lora[module][0], a) and torch.equal(back.lora[module][1], b)
@@ -61,11 +82,20 @@ def test_factory_files_load(tmp_path: Path) -> None:
     ("build", "error"),
     [
         (lambda: Expert(ExpertMetadata(alpha=1.0), {"m": (torch.randn(4, 8), torch.randn(8, 3))}), RankMismatchError),
-        (lambda: Expert(ExpertMetadata(alpha=1.0, rank=8), {"m": (torch.randn(4, 8), torch.randn(8, 4))}), RankMismatchError),
-        (lambda: Expert(ExpertMetadata(alpha=1.0), {"m": (torch.randn(4, 8), torch.randn(8, 4).half())}), TensorSpecError),
+        (
+            lambda: Expert(ExpertMetadata(alpha=1.0, rank=8), {"m": (torch.randn(4, 8), torch.randn(8, 4))}),
+            RankMismatchError,
+        ),
+        (
+            lambda: Expert(ExpertMetadata(alpha=1.0), {"m": (torch.randn(4, 8), torch.randn(8, 4).half())}),
+            TensorSpecError,
+        ),
         (lambda: Expert(ExpertMetadata(alpha=1.0), {"m": (torch.randn(4), torch.randn(8, 4))}), TensorSpecError),
         (lambda: Expert(ExpertMetadata(alpha=1.0), {}), TensorSpecError),
-        (lambda: Expert(ExpertMetadata(alpha=1.0, dtype="float16"), {"m": (torch.randn(4, 8), torch.randn(8, 4))}), MetadataError),
+        (
+            lambda: Expert(ExpertMetadata(alpha=1.0, dtype="float16"), {"m": (torch.randn(4, 8), torch.randn(8, 4))}),
+            MetadataError,
+        ),
     ],
     ids=["ranks-disagree", "rank-vs-metadata", "mixed-dtypes", "not-2d", "no-pair", "dtype-vs-metadata"],
 )
@@ -93,7 +123,7 @@ def test_load_refuses_corrupt_files(tmp_path: Path) -> None:
         load_expert(tmp_path / "cut.safetensors")
     header_len = int.from_bytes(data[:8], "little")
     poisoned = bytearray(data)
-    poisoned[8 + header_len: 8 + header_len + 4] = torch.tensor([float("nan")]).numpy().tobytes()
+    poisoned[8 + header_len : 8 + header_len + 4] = torch.tensor([float("nan")]).numpy().tobytes()
     (tmp_path / "nan.safetensors").write_bytes(bytes(poisoned))
     with pytest.raises(NonFiniteError):
         load_expert(tmp_path / "nan.safetensors")

@@ -238,7 +238,9 @@ def test_modules_to_save_without_tensors() -> None:
 @pytest.mark.parametrize("missing", ["task_instruction", "backbone_hash", "alpha"])
 def test_required_metadata(missing: str) -> None:
     a, b = _pair()
-    meta = ExpertMetadata(**{k: v for k, v in {"task_instruction": "t", "backbone_hash": HASH, "alpha": 1.0}.items() if k != missing})
+    meta = ExpertMetadata(
+        **{k: v for k, v in {"task_instruction": "t", "backbone_hash": HASH, "alpha": 1.0}.items() if k != missing}
+    )
     with pytest.raises(errors.MetadataError) as info:
         _inspect({"m.lora_A": a, "m.lora_B": b}, meta)
     assert info.value.field == missing
@@ -289,7 +291,10 @@ def test_non_finite_bf16(tmp_path: Path, bits: int) -> None:
     good = np.full(4, 0x3F80, dtype="<u2")
     bad = good.copy()
     bad[2] = bits
-    tensors = {"m.lora_A": RawTensor("BF16", (2, 2), good.tobytes()), "m.lora_B": RawTensor("BF16", (2, 2), bad.tobytes())}
+    tensors = {
+        "m.lora_A": RawTensor("BF16", (2, 2), good.tobytes()),
+        "m.lora_B": RawTensor("BF16", (2, 2), bad.tobytes()),
+    }
     path = tmp_path / "bf.safetensors"
     path.write_bytes(serialize(tensors, _meta().to_header()))
     with pytest.raises(errors.NonFiniteError):
@@ -345,7 +350,9 @@ _json_values = st.recursive(
 @given(
     st.dictionaries(
         st.sampled_from(["m.lora_A", "m.lora_B", "x.weight", "__metadata__", "n.lora_A"]),
-        st.fixed_dictionaries({"dtype": st.sampled_from(["F32", "BF16", "I8", "X"]), "shape": _json_values, "data_offsets": _json_values})
+        st.fixed_dictionaries(
+            {"dtype": st.sampled_from(["F32", "BF16", "I8", "X"]), "shape": _json_values, "data_offsets": _json_values}
+        )
         | _json_values,
         max_size=4,
     ),
@@ -363,7 +370,27 @@ def test_fuzz_structured_headers_never_crash(header: dict, data: bytes) -> None:
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.dictionaries(st.sampled_from(["task_instruction", "backbone_hash", "rank", "alpha", "scaling", "target_modules", "modules_to_save", "dtype", "tags", "format_version", "name"]), _json_values, max_size=6))
+@given(
+    st.dictionaries(
+        st.sampled_from(
+            [
+                "task_instruction",
+                "backbone_hash",
+                "rank",
+                "alpha",
+                "scaling",
+                "target_modules",
+                "modules_to_save",
+                "dtype",
+                "tags",
+                "format_version",
+                "name",
+            ]
+        ),
+        _json_values,
+        max_size=6,
+    )
+)
 def test_fuzz_metadata_never_crash(data: dict) -> None:
     try:
         ExpertMetadata.from_mapping(data)

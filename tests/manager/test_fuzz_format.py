@@ -14,8 +14,18 @@ REPO = Path(__file__).resolve().parents[2]
 def test_atheris_fuzz_format_validators(tmp_path: Path) -> None:
     pytest.importorskip("atheris", reason="atheris is in the dev extra; `make test` installs it")
     res = subprocess.run(
-        [sys.executable, str(REPO / "fuzz" / "fuzz_format.py"), "-atheris_runs=30000", "-rss_limit_mb=1024", "-timeout=5", str(tmp_path)],
-        capture_output=True, text=True, cwd=REPO, timeout=300,
+        [
+            sys.executable,
+            str(REPO / "fuzz" / "fuzz_format.py"),
+            "-atheris_runs=30000",
+            "-rss_limit_mb=1024",
+            "-timeout=5",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=300,
         env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"},
     )
     # libFuzzer exits non-zero on a crash, a leak over the RSS limit, or a per-input timeout.

@@ -100,8 +100,9 @@ def test_one_byte_changed_in_the_file(tmp_path: Path) -> None:
     assert backbone_hash(path) != before
 
 
-def test_peft_wrapping_and_tied_weights_hash_like_the_base(tmp_path: Path, minilm_model: Callable[..., nn.Module],
-                                                           minilm_dir: Path) -> None:
+def test_peft_wrapping_and_tied_weights_hash_like_the_base(
+    tmp_path: Path, minilm_model: Callable[..., nn.Module], minilm_dir: Path
+) -> None:
     from peft import LoraConfig, get_peft_model
     from transformers import GPT2Config, GPT2LMHeadModel
 

@@ -103,9 +103,18 @@ def save_checkpoint(base: nn.Module, save_dir: Path, *, lora_name: str, step: in
             if ".lora_A." in name or ".lora_B." in name or "modules_to_save" in name:
                 p.add_(torch.randn(p.shape, generator=gen) * 0.05)
     model.save_pretrained(str(save_dir), save_embedding_layers=False, create_model_card=False)
-    (save_dir / "training_config.json").write_text(json.dumps(
-        {"lora_name": lora_name, "global_step": step, "base_model": "tiny", "action_mode": "libero_joint", "framework": "coral"},
-        indent=2))
+    (save_dir / "training_config.json").write_text(
+        json.dumps(
+            {
+                "lora_name": lora_name,
+                "global_step": step,
+                "base_model": "tiny",
+                "action_mode": "libero_joint",
+                "framework": "coral",
+            },
+            indent=2,
+        )
+    )
 
 
 @dataclass
@@ -138,9 +147,19 @@ def project(tmp_path: Path) -> Project:
     for n, (suite, task) in enumerate(TASKS):
         slug = reference_slug(task)
         item = {"subset": suite, "task": task, "path": f"./datasets/libero/{suite}/{slug}_demo.hdf5", "num_demos": 50}
-        meta = {"dataset_name": "libero_hdf5", "data_dir": "./datasets/metas", "datalist": [item], "num_files": 1,
-                "num_episodes": 50, "subsets": [suite], "observation_key": ["obs/agentview_rgb", "obs/eye_in_hand_rgb"],
-                "action_key": "actions", "state_dim": 8, "action_dim": 7, "fps": 10}
+        meta = {
+            "dataset_name": "libero_hdf5",
+            "data_dir": "./datasets/metas",
+            "datalist": [item],
+            "num_files": 1,
+            "num_episodes": 50,
+            "subsets": [suite],
+            "observation_key": ["obs/agentview_rgb", "obs/eye_in_hand_rgb"],
+            "action_key": "actions",
+            "state_dim": 8,
+            "action_dim": 7,
+            "fps": 10,
+        }
         meta_path = os.path.join(metas_dir, f"{suite}_{slug}.json")
         (proj / meta_path).write_text(json.dumps(meta, indent=2))
         entries.append({"suite": suite, "slug": slug, "meta_path": meta_path, "task": task})
@@ -217,7 +236,8 @@ def test_library_function_reads_the_separate_reference_index(tmp_path: Path, pro
         done = import_library(project.root, tmp_path / "out", backbone_hash=BACKBONE, task_index=project.index)
     assert not _no_index_warnings(caught)
     assert [(t.suite, t.slug, t.step, t.instruction_from) for t in tasks] == [
-        (s, t, max(STEPS), "index") for s, t in sorted(project.checkpoints)]
+        (s, t, max(STEPS), "index") for s, t in sorted(project.checkpoints)
+    ]
     assert [t.checkpoint for t in tasks] == [f"lora-{s}_{t}-step{max(STEPS)}" for s, t in sorted(project.checkpoints)]
     assert len(done) == len(TASKS)
     assert_imported(tmp_path / "out", project, full_instructions())
@@ -226,14 +246,32 @@ def test_library_function_reads_the_separate_reference_index(tmp_path: Path, pro
 def test_coral_import_task_index_subprocess(tmp_path: Path, project: Project) -> None:
     """The real `coral` command, run where neither the index nor the meta paths resolve by accident."""
     out = tmp_path / "experts"
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1",
-           "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))}
+    env = {
+        **os.environ,
+        "OMP_NUM_THREADS": "1",
+        "HF_HUB_OFFLINE": "1",
+        "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])),
+    }
     work = tmp_path / "elsewhere"
     work.mkdir()
     res = subprocess.run(
-        [*coral_command(), "import", str(project.root), "--task-index", str(project.index), "--out", str(out),
-         "--backbone", BACKBONE],
-        cwd=work, env=env, capture_output=True, text=True, timeout=300, check=False,
+        [
+            *coral_command(),
+            "import",
+            str(project.root),
+            "--task-index",
+            str(project.index),
+            "--out",
+            str(out),
+            "--backbone",
+            BACKBONE,
+        ],
+        cwd=work,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
     )
     assert res.returncode == 0, res.stderr
     assert_imported(out, project, full_instructions())
@@ -250,8 +288,9 @@ def test_reference_index_inside_the_adapter_root(tmp_path: Path, project: Projec
 
 
 @pytest.mark.parametrize("shape", ["datalist-task", "prompt", "language_instruction", "absolute-meta-path"])
-def test_entry_without_task_reads_its_meta_file(tmp_path: Path, project: Project, shape: str,
-                                                capsys: pytest.CaptureFixture[str]) -> None:
+def test_entry_without_task_reads_its_meta_file(
+    tmp_path: Path, project: Project, shape: str, capsys: pytest.CaptureFixture[str]
+) -> None:
     entries = [{k: v for k, v in e.items() if k != "task"} for e in project.entries]
     for entry in entries:
         meta_file = project.meta_file(entry["suite"], entry["slug"])
@@ -265,16 +304,28 @@ def test_entry_without_task_reads_its_meta_file(tmp_path: Path, project: Project
             entry["meta_path"] = str(meta_file)
         meta_file.write_text(json.dumps(meta))
     index = project.write_index({"tasks": entries})
-    assert coral("import", str(project.root), "--task-index", str(index), "--out", str(tmp_path / "out"),
-                 "--backbone", BACKBONE) == 0
+    assert (
+        coral(
+            "import",
+            str(project.root),
+            "--task-index",
+            str(index),
+            "--out",
+            str(tmp_path / "out"),
+            "--backbone",
+            BACKBONE,
+        )
+        == 0
+    )
     assert_imported(tmp_path / "out", project, full_instructions())
     assert capsys.readouterr().out.count("(instruction from its meta file)") == len(TASKS)
     assert {t.instruction_from for t in find_library(project.root, task_index=index)} == {"meta"}
 
 
 # ============================================================================ without an index
-def test_no_index_takes_the_slugs_and_warns_of_cut_ones(tmp_path: Path, project: Project,
-                                                        capsys: pytest.CaptureFixture[str]) -> None:
+def test_no_index_takes_the_slugs_and_warns_of_cut_ones(
+    tmp_path: Path, project: Project, capsys: pytest.CaptureFixture[str]
+) -> None:
     assert coral("import", str(project.root), "--out", str(tmp_path / "out"), "--backbone", BACKBONE) == 0
     assert_imported(tmp_path / "out", project, slug_instructions())
     assert slug_instructions()[("libero_goal", "put_the_bowl_on_the_plate")] == "put the bowl on the plate"
@@ -291,7 +342,9 @@ def test_no_index_takes_the_slugs_and_warns_of_cut_ones(tmp_path: Path, project:
     assert [t.maybe_truncated for t in tasks] == [True, False, True]  # libero_10, libero_goal, libero_spatial
 
 
-def test_no_index_short_slugs_give_no_warning(tmp_path: Path, project: Project, capsys: pytest.CaptureFixture[str]) -> None:
+def test_no_index_short_slugs_give_no_warning(
+    tmp_path: Path, project: Project, capsys: pytest.CaptureFixture[str]
+) -> None:
     for suite, _ in TASKS[:2]:
         shutil.rmtree(project.root / suite)
     with warnings.catch_warnings(record=True) as caught:
@@ -311,23 +364,42 @@ def _drop(entry: dict, *keys: str) -> dict:
 
 IX = "task_index.json"
 BAD_INDEXES: dict[str, tuple[Callable[[Project], object], list[str], str]] = {
-    "no-suite": (lambda p: [p.entries[0], _drop(p.entries[1], "suite"), p.entries[2]],
-                 ["entry 1 needs a non-empty string 'suite' (it is missing)"], f"{IX}[1].suite"),
-    "slug-not-a-string": (lambda p: [p.entries[0], {**p.entries[1], "slug": 7}, p.entries[2]],
-                          ["entry 1 needs a non-empty string 'slug' (it is 7)"], f"{IX}[1].slug"),
-    "empty-task": (lambda p: [p.entries[0], {**p.entries[1], "task": "  "}, p.entries[2]],
-                   ["entry 1 (libero_10/put_the_white_mug", "'task' must be a non-empty string"], f"{IX}[1].task"),
-    "no-instruction-no-meta": (lambda p: [p.entries[0], _drop(p.entries[1], "task", "meta_path"), p.entries[2]],
-                               ["entry 1 (libero_10/", "has no instruction", "'task'"], f"{IX}[1].task"),
-    "meta-path-missing": (lambda p: [p.entries[0], {**_drop(p.entries[1], "task"), "meta_path": "./gone/missing.json"},
-                                     p.entries[2]],
-                          ["entry 1 (libero_10/", "meta_path './gone/missing.json' is no readable file", "missing.json"],
-                          "meta_path"),
+    "no-suite": (
+        lambda p: [p.entries[0], _drop(p.entries[1], "suite"), p.entries[2]],
+        ["entry 1 needs a non-empty string 'suite' (it is missing)"],
+        f"{IX}[1].suite",
+    ),
+    "slug-not-a-string": (
+        lambda p: [p.entries[0], {**p.entries[1], "slug": 7}, p.entries[2]],
+        ["entry 1 needs a non-empty string 'slug' (it is 7)"],
+        f"{IX}[1].slug",
+    ),
+    "empty-task": (
+        lambda p: [p.entries[0], {**p.entries[1], "task": "  "}, p.entries[2]],
+        ["entry 1 (libero_10/put_the_white_mug", "'task' must be a non-empty string"],
+        f"{IX}[1].task",
+    ),
+    "no-instruction-no-meta": (
+        lambda p: [p.entries[0], _drop(p.entries[1], "task", "meta_path"), p.entries[2]],
+        ["entry 1 (libero_10/", "has no instruction", "'task'"],
+        f"{IX}[1].task",
+    ),
+    "meta-path-missing": (
+        lambda p: [p.entries[0], {**_drop(p.entries[1], "task"), "meta_path": "./gone/missing.json"}, p.entries[2]],
+        ["entry 1 (libero_10/", "meta_path './gone/missing.json' is no readable file", "missing.json"],
+        "meta_path",
+    ),
     "not-an-object": (lambda p: ["libero_spatial/x", *p.entries], ["entry 0 is not an object"], f"{IX}[0]"),
-    "conflicting-duplicate": (lambda p: [*p.entries, {**p.entries[1], "task": "put the mug somewhere else"}],
-                              ["entries 1 and 3 both name libero_10/", "different instructions"], f"{IX}[3].slug"),
-    "task-not-in-index": (lambda p: [p.entries[0], p.entries[2]],
-                          ["gives no instruction for ['libero_10/put_the_white_mug"], IX),
+    "conflicting-duplicate": (
+        lambda p: [*p.entries, {**p.entries[1], "task": "put the mug somewhere else"}],
+        ["entries 1 and 3 both name libero_10/", "different instructions"],
+        f"{IX}[3].slug",
+    ),
+    "task-not-in-index": (
+        lambda p: [p.entries[0], p.entries[2]],
+        ["gives no instruction for ['libero_10/put_the_white_mug"],
+        IX,
+    ),
     "not-json": (lambda p: "[{not json", ["is not JSON"], IX),
 }
 
@@ -343,8 +415,12 @@ def test_bad_index_entries_are_refused_and_nothing_is_written(
     else:
         project.write_index(bad)
     out = tmp_path / "out"
-    assert coral("import", str(project.root), "--task-index", str(project.index), "--out", str(out),
-                 "--backbone", BACKBONE) == 1
+    assert (
+        coral(
+            "import", str(project.root), "--task-index", str(project.index), "--out", str(out), "--backbone", BACKBONE
+        )
+        == 1
+    )
     err = capsys.readouterr().err
     assert all(w in err for w in words), err
     assert str(project.index) in err and "How to fix:" in err
@@ -373,13 +449,19 @@ def test_bad_meta_file_is_refused(tmp_path: Path, project: Project, case: str) -
     assert not (tmp_path / "out").exists()
 
 
-def test_one_bad_checkpoint_writes_nothing(tmp_path: Path, project: Project, capsys: pytest.CaptureFixture[str]) -> None:
+def test_one_bad_checkpoint_writes_nothing(
+    tmp_path: Path, project: Project, capsys: pytest.CaptureFixture[str]
+) -> None:
     """The last task (in import order) holds a pickle; the tasks before it are not written either."""
     last = project.checkpoints[max(project.checkpoints)][max(STEPS)]
     (last / "adapter_model.safetensors").rename(last / "adapter_model.bin")
     out = tmp_path / "out"
-    assert coral("import", str(project.root), "--task-index", str(project.index), "--out", str(out),
-                 "--backbone", BACKBONE) == 1
+    assert (
+        coral(
+            "import", str(project.root), "--task-index", str(project.index), "--out", str(out), "--backbone", BACKBONE
+        )
+        == 1
+    )
     assert "pickle" in capsys.readouterr().err and not out.exists()
     with pytest.raises(NotSafetensorsError):
         import_library(project.root, out, backbone_hash=BACKBONE, task_index=project.index)
@@ -391,7 +473,9 @@ def test_task_index_errors_of_the_cli(tmp_path: Path, project: Project, capsys: 
     assert coral("import", str(project.root), "--task-index", str(missing), "--out", str(tmp_path / "out")) == 1
     assert f"task index {missing} is not a file" in capsys.readouterr().err
     one = project.checkpoints[("libero_goal", "put_the_bowl_on_the_plate")][max(STEPS)]
-    assert coral("import", str(one), "--task-index", str(project.index), "--out", str(tmp_path / "one.safetensors")) == 1
+    assert (
+        coral("import", str(one), "--task-index", str(project.index), "--out", str(tmp_path / "one.safetensors")) == 1
+    )
     assert "not a library root" in capsys.readouterr().err
     empty = tmp_path / "empty"
     empty.mkdir()

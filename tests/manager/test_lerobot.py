@@ -19,10 +19,13 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 VENV_PYTHON = REPO / ".venv-lerobot" / "bin" / "python"
 SCRIPT = Path(__file__).with_name("lerobot_act_roundtrip.py")
-pytestmark = [pytest.mark.slow, pytest.mark.skipif(
-    not VENV_PYTHON.is_file(),
-    reason=f"LeRobot is not installed here: {VENV_PYTHON} is missing (bash scripts/setup_lerobot.sh builds it)",
-)]
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(
+        not VENV_PYTHON.is_file(),
+        reason=f"LeRobot is not installed here: {VENV_PYTHON} is missing (bash scripts/setup_lerobot.sh builds it)",
+    ),
+]
 
 # Actions of the CORAL-merged policy vs PEFT's merge_and_unload, both float32. Each merged weight is
 # W0 + s * (B @ A) on both sides, rounded differently (PEFT rounds the delta, then the sum; CORAL once),
@@ -36,10 +39,17 @@ EFFECT_MIN = 1e-2
 @pytest.fixture(scope="module")
 def roundtrip(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     work = tmp_path_factory.mktemp("lerobot")
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_HOME": str(work / "hf"), "CORAL_CACHE_DIR": str(work / "cache"),
-           "OMP_NUM_THREADS": "1", "PYTHONPATH": ""}
-    done = subprocess.run([str(VENV_PYTHON), str(SCRIPT), str(work)], capture_output=True, text=True, env=env,
-                          cwd=REPO, timeout=300)
+    env = {
+        **os.environ,
+        "HF_HUB_OFFLINE": "1",
+        "HF_HOME": str(work / "hf"),
+        "CORAL_CACHE_DIR": str(work / "cache"),
+        "OMP_NUM_THREADS": "1",
+        "PYTHONPATH": "",
+    }
+    done = subprocess.run(
+        [str(VENV_PYTHON), str(SCRIPT), str(work)], capture_output=True, text=True, env=env, cwd=REPO, timeout=300
+    )
     assert done.returncode == 0, f"the LeRobot run failed ({done.returncode}):\n{done.stderr[-4000:]}"
     result: dict[str, Any] = json.loads(done.stdout.strip().splitlines()[-1])
     return result
@@ -55,10 +65,14 @@ def test_runs_a_real_lerobot_act_policy(roundtrip: dict[str, Any]) -> None:
 def test_coral_import_keeps_every_linear_target_and_the_saved_module(roundtrip: dict[str, Any]) -> None:
     assert roundtrip["targets"] == [
         "model.action_head",
-        "model.decoder.layers.0.linear1", "model.decoder.layers.0.linear2",
-        "model.encoder.layers.0.linear1", "model.encoder.layers.0.linear2",
-        "model.encoder.layers.1.linear1", "model.encoder.layers.1.linear2",
-        "model.encoder_latent_input_proj", "model.encoder_robot_state_input_proj",
+        "model.decoder.layers.0.linear1",
+        "model.decoder.layers.0.linear2",
+        "model.encoder.layers.0.linear1",
+        "model.encoder.layers.0.linear2",
+        "model.encoder.layers.1.linear1",
+        "model.encoder.layers.1.linear2",
+        "model.encoder_latent_input_proj",
+        "model.encoder_robot_state_input_proj",
     ]
     assert roundtrip["saved_modules"] == ["model.encoder_img_feat_input_proj"]
     assert "9 targets, 1 saved modules" in roundtrip["cli"]
@@ -82,7 +96,9 @@ def test_deactivate_restores_every_tensor_bit_exactly(roundtrip: dict[str, Any])
 
 def test_multihead_attention_targets_act_like_peft_and_restore_bit_exactly(roundtrip: dict[str, Any]) -> None:
     assert roundtrip["mha_error"] is None, roundtrip["mha_error"]
-    assert roundtrip["mha_effect"] > EFFECT_MIN, f"the attention adapter barely changes the actions ({roundtrip['mha_effect']:.3g})"
+    assert roundtrip["mha_effect"] > EFFECT_MIN, (
+        f"the attention adapter barely changes the actions ({roundtrip['mha_effect']:.3g})"
+    )
     # Against W + s·B·A on every packed q/k/v and out_proj, as PEFT computes each delta (its 0.18.1 merge
     # adds out_proj's twice; the reference takes one off and says so).
     assert roundtrip["mha_vs_peft_merged"] <= ATOL, roundtrip["mha_vs_peft_merged"]

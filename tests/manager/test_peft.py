@@ -75,12 +75,16 @@ def test_peft_to_coral_to_peft_round_trip_minilm(
 def test_round_trip_gpt2_conv1d_fan_in_fan_out(tmp_path: Path, tiny_gpt2: Callable[..., nn.Module]) -> None:
     from peft import PeftModel
 
-    original = lora_adapter(tiny_gpt2(), tmp_path / "orig", targets=["c_attn", "c_proj"], r=4, alpha=8, fan_in_fan_out=True)
+    original = lora_adapter(
+        tiny_gpt2(), tmp_path / "orig", targets=["c_attn", "c_proj"], r=4, alpha=8, fan_in_fan_out=True
+    )
     assert json.loads((original / "adapter_config.json").read_text())["fan_in_fan_out"] is True
     expert = import_peft(original)
     a, b = expert.lora["h.0.attn.c_attn"]
     assert a.shape == (4, 48) and b.shape == (144, 4)  # Conv1D(nf=144, nx=48): A [r, in], B [out, r]
-    back = export_peft(load_expert(save_expert(expert, tmp_path / "e.safetensors")), tmp_path / "back", fan_in_fan_out=True)
+    back = export_peft(
+        load_expert(save_expert(expert, tmp_path / "e.safetensors")), tmp_path / "back", fan_in_fan_out=True
+    )
     ids = torch.randint(0, 64, (2, 16), generator=torch.Generator().manual_seed(1))
     outs = []
     for adapter in (original, back):
@@ -122,7 +126,10 @@ def _write_adapter(d: Path, config: dict, tensors: dict[str, torch.Tensor] | Non
 
 
 def _pair(module: str = "layers.0.q", r: int = 2) -> dict[str, torch.Tensor]:
-    return {f"base_model.model.{module}.lora_A.weight": torch.randn(r, 8), f"base_model.model.{module}.lora_B.weight": torch.randn(8, r)}
+    return {
+        f"base_model.model.{module}.lora_A.weight": torch.randn(r, 8),
+        f"base_model.model.{module}.lora_B.weight": torch.randn(8, r),
+    }
 
 
 BAD_ADAPTERS = [
@@ -134,12 +141,26 @@ BAD_ADAPTERS = [
     ("bias-all", {"bias": "all"}, _pair(), MetadataError, "bias"),
     ("not-lora", {"peft_type": "IA3"}, _pair(), MetadataError, "LORA"),
     ("unpaired", {}, {"base_model.model.layers.0.q.lora_A.weight": torch.randn(2, 8)}, UnpairedLoraError, "lora_B"),
-    ("stray-tensor", {}, {**_pair(), "base_model.model.head.weight": torch.randn(3, 3)}, MetadataError, "modules_to_save"),
-    ("embedding", {}, {**_pair(), "base_model.model.emb.lora_embedding_A": torch.randn(2, 8)}, UnsupportedLayerError, "embedding"),
+    (
+        "stray-tensor",
+        {},
+        {**_pair(), "base_model.model.head.weight": torch.randn(3, 3)},
+        MetadataError,
+        "modules_to_save",
+    ),
+    (
+        "embedding",
+        {},
+        {**_pair(), "base_model.model.emb.lora_embedding_A": torch.randn(2, 8)},
+        UnsupportedLayerError,
+        "embedding",
+    ),
 ]
 
 
-@pytest.mark.parametrize(("case", "config", "tensors", "error", "words"), BAD_ADAPTERS, ids=[c[0] for c in BAD_ADAPTERS])
+@pytest.mark.parametrize(
+    ("case", "config", "tensors", "error", "words"), BAD_ADAPTERS, ids=[c[0] for c in BAD_ADAPTERS]
+)
 def test_unsupported_adapters_are_refused_clearly(
     tmp_path: Path, case: str, config: dict | None, tensors: dict | None, error: type[Exception], words: str
 ) -> None:
@@ -168,8 +189,10 @@ INDEX_SHAPES = {
     "nested-mapping": lambda tasks: {s: {t: i for (s2, t), i in tasks.items() if s2 == s} for s, _ in tasks},
 }
 TASKS = {
-    ("libero_10", "put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket"):
-        "put both the alphabet soup and the tomato sauce in the basket",
+    (
+        "libero_10",
+        "put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket",
+    ): "put both the alphabet soup and the tomato sauce in the basket",
     ("libero_goal", "open_the_middle_drawer_of_the_cabinet"): "open the middle drawer of the cabinet",
 }
 STEPS = {TASKS_KEY: steps for TASKS_KEY, steps in zip(TASKS, ([500, 3000, 1000], [200]), strict=True)}
@@ -220,15 +243,35 @@ def coral(*argv: str) -> int:
     return int(main(list(argv)))
 
 
-def test_coral_import_one_adapter(tmp_path: Path, tiny_gpt2: Callable[..., nn.Module], capsys: pytest.CaptureFixture[str]) -> None:
+def test_coral_import_one_adapter(
+    tmp_path: Path, tiny_gpt2: Callable[..., nn.Module], capsys: pytest.CaptureFixture[str]
+) -> None:
     model = tiny_gpt2()
     save_file(model.state_dict(), str(tmp_path / "model.safetensors"))
     adapter = lora_adapter(model, tmp_path / "adapter", targets=["c_attn"], r=4, alpha=8)
     out = tmp_path / "expert.safetensors"
-    assert coral("import", str(adapter), "--out", str(out), "--instruction", "stack the blocks",
-                 "--backbone", str(tmp_path / "model.safetensors"), "--tag", "demo") == 0
+    assert (
+        coral(
+            "import",
+            str(adapter),
+            "--out",
+            str(out),
+            "--instruction",
+            "stack the blocks",
+            "--backbone",
+            str(tmp_path / "model.safetensors"),
+            "--tag",
+            "demo",
+        )
+        == 0
+    )
     meta = validate_expert_file(out).metadata
-    assert (meta.task_instruction, meta.backbone_hash, meta.alpha, meta.tags) == ("stack the blocks", backbone_hash(model), 8.0, ("demo",))
+    assert (meta.task_instruction, meta.backbone_hash, meta.alpha, meta.tags) == (
+        "stack the blocks",
+        backbone_hash(model),
+        8.0,
+        ("demo",),
+    )
     assert str(out) in capsys.readouterr().out
 
 
@@ -244,28 +287,81 @@ def test_coral_import_push_a_library_to_a_live_registry(
 ) -> None:
     reg = live_registry
     digest = backbone_hash({"w": torch.full((4,), float(uuid.uuid4().int % 1000))})  # a backbone of its own
-    r = httpx.post(f"{reg.api}/backbones", json={"hash": digest, "name": f"import-test-{digest[:8]}"},  # type: ignore[attr-defined]
-                   headers=admin_headers, timeout=30)
+    r = httpx.post(
+        f"{reg.api}/backbones",
+        json={"hash": digest, "name": f"import-test-{digest[:8]}"},  # type: ignore[attr-defined]
+        headers=admin_headers,
+        timeout=30,
+    )
     assert r.status_code in (200, 201), r.text
     make_library(tmp_path / "lib", "list")
-    assert coral("import", str(tmp_path / "lib"), "--out", str(tmp_path / "out"), "--backbone", digest,
-                 "--push", "--registry", reg.url, "--token", write_token) == 0  # type: ignore[attr-defined]
-    listed = httpx.get(f"{reg.api}/experts", params={"backbone_hash": digest}, headers={"Authorization": f"Bearer {write_token}"},  # type: ignore[attr-defined]
-                       timeout=30).json()
+    assert (
+        coral(
+            "import",
+            str(tmp_path / "lib"),
+            "--out",
+            str(tmp_path / "out"),
+            "--backbone",
+            digest,
+            "--push",
+            "--registry",
+            reg.url,
+            "--token",
+            write_token,
+        )
+        == 0
+    )  # type: ignore[attr-defined]
+    listed = httpx.get(
+        f"{reg.api}/experts",
+        params={"backbone_hash": digest},
+        headers={"Authorization": f"Bearer {write_token}"},  # type: ignore[attr-defined]
+        timeout=30,
+    ).json()
     assert sorted(e["task_instruction"] for e in listed["data"]) == sorted(TASKS.values())
     assert {e["name"] for e in listed["data"]} == {f"{s}.{t}" for s, t in TASKS}
     # pushing the same bytes again is idempotent
-    assert coral("import", str(tmp_path / "lib"), "--out", str(tmp_path / "out2"), "--backbone", digest,
-                 "--push", "--registry", reg.url, "--token", write_token) == 0  # type: ignore[attr-defined]
-    again = httpx.get(f"{reg.api}/experts", params={"backbone_hash": digest}, headers={"Authorization": f"Bearer {write_token}"},  # type: ignore[attr-defined]
-                      timeout=30).json()
+    assert (
+        coral(
+            "import",
+            str(tmp_path / "lib"),
+            "--out",
+            str(tmp_path / "out2"),
+            "--backbone",
+            digest,
+            "--push",
+            "--registry",
+            reg.url,
+            "--token",
+            write_token,
+        )
+        == 0
+    )  # type: ignore[attr-defined]
+    again = httpx.get(
+        f"{reg.api}/experts",
+        params={"backbone_hash": digest},
+        headers={"Authorization": f"Bearer {write_token}"},  # type: ignore[attr-defined]
+        timeout=30,
+    ).json()
     assert again["count"] == len(TASKS)
 
 
 @pytest.mark.skipif(not _registry_available(), reason="the registry (registry.cli serve) is not in this checkout")
-def test_coral_import_push_without_token_is_refused(tmp_path: Path, live_registry: object, capsys: pytest.CaptureFixture[str]) -> None:
+def test_coral_import_push_without_token_is_refused(
+    tmp_path: Path, live_registry: object, capsys: pytest.CaptureFixture[str]
+) -> None:
     make_library(tmp_path / "lib", "list")
-    rc = coral("import", str(tmp_path / "lib"), "--out", str(tmp_path / "out"), "--backbone", "c" * 64,
-               "--push", "--registry", live_registry.url, "--token", "not-a-token")  # type: ignore[attr-defined]
+    rc = coral(
+        "import",
+        str(tmp_path / "lib"),
+        "--out",
+        str(tmp_path / "out"),
+        "--backbone",
+        "c" * 64,
+        "--push",
+        "--registry",
+        live_registry.url,
+        "--token",
+        "not-a-token",
+    )  # type: ignore[attr-defined]
     assert rc == 1
     assert "401" in capsys.readouterr().err

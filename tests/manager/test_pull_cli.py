@@ -45,19 +45,35 @@ MID_TASK = "put the wine bottle on the rack"
 
 
 class Env:
-    def __init__(self, reg: LiveRegistry, token: str, backbone: str, experts: dict[str, dict[str, Any]], tmp: Path) -> None:
+    def __init__(
+        self, reg: LiveRegistry, token: str, backbone: str, experts: dict[str, dict[str, Any]], tmp: Path
+    ) -> None:
         self.reg, self.token, self.backbone, self.experts, self.tmp = reg, token, backbone, experts, tmp
 
     def env(self, cache: Path, **extra: str) -> dict[str, str]:
-        return base_env(**{"CORAL_REGISTRY_URL": self.reg.url, "CORAL_CACHE_DIR": str(cache), "CORAL_RETRIES": "1", **extra})
+        return base_env(
+            **{"CORAL_REGISTRY_URL": self.reg.url, "CORAL_CACHE_DIR": str(cache), "CORAL_RETRIES": "1", **extra}
+        )
 
     def run(self, cache: Path, *args: str, timeout: float = 120, **extra: str) -> subprocess.CompletedProcess[str]:
-        return subprocess.run([sys.executable, "-m", "manager.cli", *args], env=self.env(cache, **extra), cwd=REPO,
-                              capture_output=True, text=True, timeout=timeout)
+        return subprocess.run(
+            [sys.executable, "-m", "manager.cli", *args],
+            env=self.env(cache, **extra),
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+        )
 
     def popen(self, cache: Path, *args: str, **extra: str) -> subprocess.Popen[str]:
-        return subprocess.Popen([sys.executable, "-m", "manager.cli", *args], env=self.env(cache, **extra), cwd=REPO,
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        return subprocess.Popen(
+            [sys.executable, "-m", "manager.cli", *args],
+            env=self.env(cache, **extra),
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
 
     def file_gets(self, expert_id: int) -> int:
         """How many times the server sent this expert's file (its access log)."""
@@ -73,16 +89,27 @@ def env(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Env]:
     try:
         token = reg.token("admin")
         backbone = fake_backbone_hash(f"pull-{uuid.uuid4().hex}")
-        r = httpx.post(f"{reg.api}/backbones", json={"hash": backbone, "name": "pull-tests"}, headers=reg.headers(token), timeout=30)
+        r = httpx.post(
+            f"{reg.api}/backbones",
+            json={"hash": backbone, "name": "pull-tests"},
+            headers=reg.headers(token),
+            timeout=30,
+        )
         assert r.status_code == 201, r.text
         experts: dict[str, dict[str, Any]] = {}
         with RegistryClient(reg.url, token) as c:
             for i, task in enumerate(TASKS):
-                f = make_expert_file(tmp / f"e{i}.safetensors", instruction=task, backbone_hash=backbone, seed=i, extra_bytes=200_000)
+                f = make_expert_file(
+                    tmp / f"e{i}.safetensors", instruction=task, backbone_hash=backbone, seed=i, extra_bytes=200_000
+                )
                 experts[task] = c.push_expert(f, task_instruction=task, backbone_hash=backbone, alpha=8.0)
-            f = make_expert_file(tmp / "big.safetensors", instruction=BIG_TASK, backbone_hash=backbone, seed=99, extra_bytes=24_000_000)
+            f = make_expert_file(
+                tmp / "big.safetensors", instruction=BIG_TASK, backbone_hash=backbone, seed=99, extra_bytes=24_000_000
+            )
             experts[BIG_TASK] = c.push_expert(f, task_instruction=BIG_TASK, backbone_hash=backbone, alpha=8.0)
-            f = make_expert_file(tmp / "mid.safetensors", instruction=MID_TASK, backbone_hash=backbone, seed=98, extra_bytes=6_000_000)
+            f = make_expert_file(
+                tmp / "mid.safetensors", instruction=MID_TASK, backbone_hash=backbone, seed=98, extra_bytes=6_000_000
+            )
             experts[MID_TASK] = c.push_expert(f, task_instruction=MID_TASK, backbone_hash=backbone, alpha=8.0)
         yield Env(reg, token, backbone, experts, tmp)
     finally:
@@ -144,21 +171,26 @@ def test_pull_then_pull_again_moves_no_bytes(env: Env, tmp_path: Path) -> None:
     assert env.file_gets(rec["id"]) == gets  # the server sent no file bytes the second time
 
 
-def test_paraphrase_and_no_match_in_process(env: Env, tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                            monkeypatch: pytest.MonkeyPatch) -> None:
+def test_paraphrase_and_no_match_in_process(
+    env: Env, tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     import torch
 
     torch.set_num_threads(1)
     monkeypatch.setenv("CORAL_REGISTRY_URL", env.reg.url)
     monkeypatch.setenv("CORAL_CACHE_DIR", str(tmp_path / "cache"))
-    code = main(["expert", "grab the black bowl beside the ramekin and put it on the plate", "--backbone", env.backbone, "-q"])
+    code = main(
+        ["expert", "grab the black bowl beside the ramekin and put it on the plate", "--backbone", env.backbone, "-q"]
+    )
     out, err = capsys.readouterr()
     assert code == 0, err
     rec = env.experts["pick up the black bowl next to the ramekin and place it on the plate"]
     assert "method embedding" in out and "runner-up" in out
     assert _sha(_last_line(out)) == rec["sha256"]
     # a near-miss: no expert, exit 1, the reason on stderr, no path on stdout
-    code = main(["expert", "pick up the black bowl next to the ramekin and place it on the stove", "--backbone", env.backbone])
+    code = main(
+        ["expert", "pick up the black bowl next to the ramekin and place it on the stove", "--backbone", env.backbone]
+    )
     out, err = capsys.readouterr()
     assert code == 1 and "no expert for" in err and "'stove'" in err
     assert not out.strip()
@@ -271,10 +303,18 @@ def test_sync_fills_the_budget_with_the_best_per_task(env: Env, tmp_path: Path) 
     cache = tmp_path / "cache"
     with RegistryClient(env.reg.url, env.token) as c:
         # a second, better version of one task: sync must take it, not v1
-        f = make_expert_file(tmp_path / "v2.safetensors", instruction=TASKS[0], backbone_hash=env.backbone, seed=1234, extra_bytes=200_000)
+        f = make_expert_file(
+            tmp_path / "v2.safetensors",
+            instruction=TASKS[0],
+            backbone_hash=env.backbone,
+            seed=1234,
+            extra_bytes=200_000,
+        )
         v2 = c.push_expert(f, task_instruction=TASKS[0], backbone_hash=env.backbone, alpha=8.0)
         for rec, rate in ((env.experts[TASKS[0]], 2), (v2, 9), (env.experts[TASKS[1]], 5), (env.experts[TASKS[2]], 7)):
-            c.post_evaluation(rec["id"], {"suite": "libero_goal", "task": rec["task_instruction"], "episodes": 10, "successes": rate})
+            c.post_evaluation(
+                rec["id"], {"suite": "libero_goal", "task": rec["task_instruction"], "episodes": 10, "successes": rate}
+            )
         catalog = list(c.list_experts(backbone_hash=env.backbone))
     budget = 3 * int(v2["size_bytes"]) + 1000
     expected = {e["sha256"] for e in select_for_budget(catalog, budget)}
@@ -299,16 +339,45 @@ def test_offline_pull_makes_no_network_call(env: Env, tmp_path: Path) -> None:
     try:
         extra = {"CORAL_OFFLINE": "1", "CORAL_REGISTRY_URL": counter.url}
         for query in (rec["task_instruction"].upper(), str(rec["id"]), rec["sha256"]):
-            res = subprocess.run([sys.executable, "-m", "manager.cli", "expert", query, "--backbone", env.backbone],
-                                 env={**env.env(cache), **extra}, cwd=REPO, capture_output=True, text=True, timeout=60)
+            res = subprocess.run(
+                [sys.executable, "-m", "manager.cli", "expert", query, "--backbone", env.backbone],
+                env={**env.env(cache), **extra},
+                cwd=REPO,
+                capture_output=True,
+                text=True,
+                timeout=60,
+            )
             assert res.returncode == 0, res.stderr
             assert _last_line(res.stdout) == _last_line(online.stdout)
-        miss = subprocess.run([sys.executable, "-m", "manager.cli", "expert", str(env.experts[TASKS[1]]["id"]), "--backbone", env.backbone],
-                              env={**env.env(cache), **extra}, cwd=REPO, capture_output=True, text=True, timeout=60)
+        miss = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "manager.cli",
+                "expert",
+                str(env.experts[TASKS[1]]["id"]),
+                "--backbone",
+                env.backbone,
+            ],
+            env={**env.env(cache), **extra},
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert miss.returncode == 3 and "not in the cache" in miss.stderr
         for cmd in (["ls"], ["verify"], ["prune"]):
-            assert subprocess.run([sys.executable, "-m", "manager.cli", *cmd], env={**env.env(cache), **extra}, cwd=REPO,
-                                  capture_output=True, text=True, timeout=60).returncode == 0
+            assert (
+                subprocess.run(
+                    [sys.executable, "-m", "manager.cli", *cmd],
+                    env={**env.env(cache), **extra},
+                    cwd=REPO,
+                    capture_output=True,
+                    text=True,
+                    timeout=60,
+                ).returncode
+                == 0
+            )
         time.sleep(0.3)
         assert counter.count == 0
     finally:

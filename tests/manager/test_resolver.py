@@ -17,22 +17,37 @@ from manager.types import Resolution, Resolver
 from tests.support.factories import fake_backbone_hash, make_expert_file
 from tests.support.server import LiveRegistry, free_port
 
-TASKS = ["put the cream cheese in the bowl", "put the wine bottle on top of the cabinet", "put the wine bottle on the rack"]
+TASKS = [
+    "put the cream cheese in the bowl",
+    "put the wine bottle on top of the cabinet",
+    "put the wine bottle on the rack",
+]
 
 
 @pytest.fixture(scope="module")
-def catalog(live_registry: LiveRegistry, admin_headers: dict[str, str], write_token: str, admin_token: str,
-            tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+def catalog(
+    live_registry: LiveRegistry,
+    admin_headers: dict[str, str],
+    write_token: str,
+    admin_token: str,
+    tmp_path_factory: pytest.TempPathFactory,
+) -> dict[str, Any]:
     tmp = tmp_path_factory.mktemp("resolver")
     bb = fake_backbone_hash(f"resolver-{uuid.uuid4().hex}")
-    r = httpx.post(f"{live_registry.api}/backbones", json={"hash": bb, "name": "resolver"}, headers=admin_headers, timeout=30)
+    r = httpx.post(
+        f"{live_registry.api}/backbones", json={"hash": bb, "name": "resolver"}, headers=admin_headers, timeout=30
+    )
     assert r.status_code == 201, r.text
     out: dict[str, Any] = {"backbone": bb, "experts": {}}
     with RegistryClient(live_registry.url, write_token) as c:
         for i, task in enumerate(TASKS):
             out["experts"][task] = [
-                c.push_expert(make_expert_file(tmp / f"{i}-{v}.safetensors", instruction=task, backbone_hash=bb, seed=10 * i + v),
-                              task_instruction=task, backbone_hash=bb, alpha=8.0)
+                c.push_expert(
+                    make_expert_file(tmp / f"{i}-{v}.safetensors", instruction=task, backbone_hash=bb, seed=10 * i + v),
+                    task_instruction=task,
+                    backbone_hash=bb,
+                    alpha=8.0,
+                )
                 for v in range(3)
             ]
         v1, v2, _v3 = out["experts"][TASKS[0]]
@@ -48,7 +63,9 @@ def catalog(live_registry: LiveRegistry, admin_headers: dict[str, str], write_to
     return out
 
 
-def test_resolves_a_paraphrase_to_the_best_expert(live_registry: LiveRegistry, catalog: dict[str, Any], tmp_path: Path) -> None:
+def test_resolves_a_paraphrase_to_the_best_expert(
+    live_registry: LiveRegistry, catalog: dict[str, Any], tmp_path: Path
+) -> None:
     import torch
 
     torch.set_num_threads(1)
@@ -59,7 +76,12 @@ def test_resolves_a_paraphrase_to_the_best_expert(live_registry: LiveRegistry, c
         res = resolver.resolve("please place the cream cheese into the bowl")
         best = catalog["experts"][TASKS[0]][0]
         assert isinstance(res, Resolution)
-        assert (res.method, res.instruction, res.expert_id, res.sha256) == ("embedding", TASKS[0], best["id"], best["sha256"])
+        assert (res.method, res.instruction, res.expert_id, res.sha256) == (
+            "embedding",
+            TASKS[0],
+            best["id"],
+            best["sha256"],
+        )
         assert res.path is not None and res.path.is_file() and res.score is not None and res.runner_up is not None
         assert {"catalog", "route", "fetch", "verify", "total"} <= set(res.timings)
         assert "success rate 0.90" in res.reason
@@ -88,7 +110,9 @@ def test_ids_and_sha256_resolve_directly(live_registry: LiveRegistry, catalog: d
             other.resolve(str(rec["id"]))
 
 
-def test_offline_uses_the_snapshot_and_the_cache(live_registry: LiveRegistry, catalog: dict[str, Any], tmp_path: Path) -> None:
+def test_offline_uses_the_snapshot_and_the_cache(
+    live_registry: LiveRegistry, catalog: dict[str, Any], tmp_path: Path
+) -> None:
     cache = ExpertCache(tmp_path / "cache")
     with RegistryClient(live_registry.url) as client:
         online = RegistryResolver(client, cache, backbone_hash=catalog["backbone"]).resolve(TASKS[2])
@@ -102,7 +126,9 @@ def test_offline_uses_the_snapshot_and_the_cache(live_registry: LiveRegistry, ca
         empty.resolve(TASKS[2])
 
 
-def test_unreachable_registry_falls_back_and_backs_off(catalog: dict[str, Any], live_registry: LiveRegistry, tmp_path: Path) -> None:
+def test_unreachable_registry_falls_back_and_backs_off(
+    catalog: dict[str, Any], live_registry: LiveRegistry, tmp_path: Path
+) -> None:
     cache = ExpertCache(tmp_path / "cache")
     with RegistryClient(live_registry.url) as client:
         RegistryResolver(client, cache, backbone_hash=catalog["backbone"]).resolve(TASKS[2])
@@ -114,8 +140,9 @@ def test_unreachable_registry_falls_back_and_backs_off(catalog: dict[str, Any], 
         assert dead.requests_sent == sent  # within retry_after the dead registry is not asked again
 
 
-def test_expert_manager_activates_an_instruction_through_the_resolver(live_registry: LiveRegistry, catalog: dict[str, Any],
-                                                                     tmp_path: Path) -> None:
+def test_expert_manager_activates_an_instruction_through_the_resolver(
+    live_registry: LiveRegistry, catalog: dict[str, Any], tmp_path: Path
+) -> None:
     """The paper's algorithm end to end: route, fetch if missing, verify, restore and merge."""
     torch = pytest.importorskip("torch")
     merge = pytest.importorskip("manager.merge")

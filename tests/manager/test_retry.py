@@ -47,8 +47,12 @@ def test_attempts_that_progress_do_not_spend_the_budget() -> None:
 
 def test_retry_after_is_honoured_and_capped() -> None:
     slept: list[float] = []
-    answers = iter([TryAgain("503", final=lambda: Gone("x"), retry_after=3.0),
-                    TryAgain("503", final=lambda: Gone("x"), retry_after=60.0)])
+    answers = iter(
+        [
+            TryAgain("503", final=lambda: Gone("x"), retry_after=3.0),
+            TryAgain("503", final=lambda: Gone("x"), retry_after=60.0),
+        ]
+    )
 
     def attempt(n: int) -> int:
         if n <= 2:

@@ -17,7 +17,9 @@ from manager.selection import select_for_budget
 T0 = datetime(2026, 1, 1, tzinfo=timezone.utc)
 
 
-def expert(i: int, task: str, size: int, rate: float | None, *, minutes: int = 0, yanked: bool = False) -> dict[str, Any]:
+def expert(
+    i: int, task: str, size: int, rate: float | None, *, minutes: int = 0, yanked: bool = False
+) -> dict[str, Any]:
     return {
         "id": i,
         "task_instruction": task,
@@ -66,7 +68,13 @@ def test_a_big_expert_that_does_not_fit_does_not_stop_smaller_ones() -> None:
     assert ids(select_for_budget(catalog, 25)) == [2, 3]
 
 
-_TASKS = ["put the bowl on the plate", "turn on the stove", "open the drawer", "put the mug in the microwave", "push the plate"]
+_TASKS = [
+    "put the bowl on the plate",
+    "turn on the stove",
+    "open the drawer",
+    "put the mug in the microwave",
+    "push the plate",
+]
 _experts = st.lists(
     st.tuples(
         st.sampled_from(_TASKS),

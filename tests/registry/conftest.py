@@ -145,7 +145,9 @@ def running_registry(backend: str, url: str | None, root: Path, env: dict[str, s
             assert res.status_code == 201, res.text
             setattr(r, "writer" if scope == "write" else "reader", live.headers(res.json()["token"]))
         r.backbone = fake_backbone_hash(f"module-backbone-{uuid.uuid4().hex}")
-        res = r.post("/backbones", json={"hash": r.backbone, "name": "tiny-vla", "size_bytes": 3_000_000}, headers=r.admin)
+        res = r.post(
+            "/backbones", json={"hash": r.backbone, "name": "tiny-vla", "size_bytes": 3_000_000}, headers=r.admin
+        )
         assert res.status_code == 201, res.text
         yield r
 

@@ -21,7 +21,9 @@ from tests.support.factories import fake_backbone_hash, make_expert_file
 from tests.support.server import REPO, LiveRegistry, free_port
 
 NGINX = shutil.which("nginx") or ("/usr/sbin/nginx" if Path("/usr/sbin/nginx").exists() else None)
-pytestmark = pytest.mark.skipif(NGINX is None, reason="nginx is not installed (scripts/services.sh installs nginx-light)")
+pytestmark = pytest.mark.skipif(
+    NGINX is None, reason="nginx is not installed (scripts/services.sh installs nginx-light)"
+)
 
 CONF = """
 user root;
@@ -52,7 +54,9 @@ def front(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, dict,
     with LiveRegistry(tmp / "data", env=env) as live:
         admin = live.headers(live.token("admin"))
         backbone = fake_backbone_hash(f"accel-{uuid.uuid4().hex}")
-        assert httpx.post(f"{live.api}/backbones", json={"hash": backbone, "name": "b"}, headers=admin).status_code == 201
+        assert (
+            httpx.post(f"{live.api}/backbones", json={"hash": backbone, "name": "b"}, headers=admin).status_code == 201
+        )
         data = make_expert_file(tmp / "e.safetensors", backbone_hash=backbone, extra_bytes=300_000).read_bytes()
         r = httpx.post(f"{live.api}/experts", files={"file": ("e.safetensors", data)}, headers=admin, timeout=60)
         assert r.status_code == 201, r.text

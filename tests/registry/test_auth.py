@@ -58,7 +58,9 @@ def test_reads_need_a_token_when_configured(reg: Reg) -> None:
 
 def test_scopes_are_ordered(reg: Reg) -> None:
     tokens = {
-        scope: reg.post("/tokens", json={"name": f"{scope}-{uuid.uuid4().hex[:6]}", "scope": scope}, headers=reg.admin).json()
+        scope: reg.post(
+            "/tokens", json={"name": f"{scope}-{uuid.uuid4().hex[:6]}", "scope": scope}, headers=reg.admin
+        ).json()
         for scope in ("read", "write", "admin")
     }
     assert tokens["read"]["scopes"] == ["read"]

@@ -20,12 +20,20 @@ def new_hash() -> str:
 # --------------------------------------------------------------------------- backbones
 def test_register_get_and_list_backbones(reg: Reg) -> None:
     h = new_hash()
-    body = {"hash": h.upper(), "name": "pi0-small", "architecture": "paligemma", "param_count": 800_000_000, "size_bytes": 3_200_000_000}
+    body = {
+        "hash": h.upper(),
+        "name": "pi0-small",
+        "architecture": "paligemma",
+        "param_count": 800_000_000,
+        "size_bytes": 3_200_000_000,
+    }
     r = reg.post("/backbones", json=body, headers=reg.writer)
     assert r.status_code == 201, r.text
     got = r.json()
     assert {k: got[k] for k in ("hash", "name", "architecture", "param_count", "size_bytes", "budget_bytes")} == {
-        **body, "hash": h, "budget_bytes": None,
+        **body,
+        "hash": h,
+        "budget_bytes": None,
     }
     assert reg.get(f"/backbones/{h}").json() == got
     again = reg.post("/backbones", json=body, headers=reg.writer)
@@ -102,8 +110,16 @@ def test_budget_needs_admin_and_feeds_stats(reg: Reg) -> None:
 # --------------------------------------------------------------------------- stats
 def test_stats_count_bytes_per_backbone(reg: Reg) -> None:
     h = new_hash()
-    assert reg.post("/backbones", json={"hash": h, "name": "stats-vla", "size_bytes": 1_000_000}, headers=reg.writer).status_code == 201
-    assert reg.http.put(f"{reg.api}/backbones/{h}/budget", json={"budget_bytes": 100_000}, headers=reg.admin).status_code == 200
+    assert (
+        reg.post(
+            "/backbones", json={"hash": h, "name": "stats-vla", "size_bytes": 1_000_000}, headers=reg.writer
+        ).status_code
+        == 201
+    )
+    assert (
+        reg.http.put(f"{reg.api}/backbones/{h}/budget", json={"budget_bytes": 100_000}, headers=reg.admin).status_code
+        == 200
+    )
     before = reg.get("/stats").json()
     made = []
     shared = reg.expert_file(header_metadata=False, backbone_hash=h, seed=1)
@@ -276,9 +292,7 @@ def test_cors_is_off_by_default(reg: Reg) -> None:
     origin = {"Origin": "http://evil.example"}
     r = reg.get("/experts", headers=origin)
     assert r.status_code == 200 and "access-control-allow-origin" not in r.headers
-    pre = reg.http.options(
-        f"{reg.api}/experts", headers={**origin, "Access-Control-Request-Method": "POST"}
-    )
+    pre = reg.http.options(f"{reg.api}/experts", headers={**origin, "Access-Control-Request-Method": "POST"})
     assert "access-control-allow-origin" not in pre.headers
 
 

@@ -63,17 +63,32 @@ def test_every_write_to_the_catalog_moves_the_generation(fresh_url: str) -> None
             crud.create_backbone(s, data=BackboneCreate.model_validate({"hash": h, "name": "b"}))
 
         def expert_insert(s: Any) -> None:  # experts and expert_tags
-            meta = ExpertMetadata(task_instruction="open the drawer", backbone_hash=h, rank=4, alpha=8.0,
-                                  target_modules=("q_proj",), dtype="float32", tags=("sim",))
+            meta = ExpertMetadata(
+                task_instruction="open the drawer",
+                backbone_hash=h,
+                rank=4,
+                alpha=8.0,
+                target_modules=("q_proj",),
+                dtype="float32",
+                tags=("sim",),
+            )
             crud.create_expert(s, metadata=meta, name="e", sha256="a" * 64, size_bytes=10, uploader="t")
 
         def evaluation_insert(s: Any) -> None:
             expert_id = s.scalar(select(Expert.id))
-            crud.create_evaluation(s, expert_id=expert_id, data=EvaluationCreate(suite="s", task="t", episodes=2, successes=1),
-                                   job_id="j1", uploader="t")
+            crud.create_evaluation(
+                s,
+                expert_id=expert_id,
+                data=EvaluationCreate(suite="s", task="t", episodes=2, successes=1),
+                job_id="j1",
+                uploader="t",
+            )
 
-        steps += [("backbones INSERT", backbone_insert), ("experts+tags INSERT", expert_insert),
-                  ("evaluations INSERT", evaluation_insert)]
+        steps += [
+            ("backbones INSERT", backbone_insert),
+            ("experts+tags INSERT", expert_insert),
+            ("evaluations INSERT", evaluation_insert),
+        ]
         for sql in (
             "UPDATE backbones SET budget_bytes = 5",
             "UPDATE experts SET name = 'renamed'",
@@ -95,8 +110,10 @@ def test_every_write_to_the_catalog_moves_the_generation(fresh_url: str) -> None
         g0 = seen[-1]
         with db.write() as session:
             for i in range(300):
-                session.execute(text("INSERT INTO backbones (hash, name, created_at) VALUES (:h, 'bulk', :t)"),
-                                {"h": f"{i:064x}", "t": "2026-01-01 00:00:00"})
+                session.execute(
+                    text("INSERT INTO backbones (hash, name, created_at) VALUES (:h, 'bulk', :t)"),
+                    {"h": f"{i:064x}", "t": "2026-01-01 00:00:00"},
+                )
         seen.append(_generation(db))
         assert seen[-1] > g0
         if db.dialect == "postgresql":
@@ -124,13 +141,24 @@ def test_page_bytes_equal_the_schema_serialization(fresh_url: str) -> None:
         with db.write() as session:
             crud.create_backbone(session, data=BackboneCreate.model_validate({"hash": h, "name": "b"}))
             for i in range(30):
-                meta = ExpertMetadata(task_instruction=f"Stack the «bowl» {i} — ünïcode \"quoted\" \\ back", backbone_hash=h,
-                                      rank=rng.choice((4, 16)), alpha=rng.choice((8.0, 32.0, 0.1)),
-                                      target_modules=("q_proj", "v_proj")[: 1 + i % 2], dtype="bfloat16",
-                                      tags=tuple(rng.sample(["sim", "real", "r16"], i % 3)),
-                                      modules_to_save=("lm_head",) if i % 4 == 0 else ())
-                e = crud.create_expert(session, metadata=meta, name=f"n{i}", sha256=f"{i:064x}", size_bytes=10**9 + i,
-                                       uploader=None if i % 5 == 0 else "ünï")
+                meta = ExpertMetadata(
+                    task_instruction=f'Stack the «bowl» {i} — ünïcode "quoted" \\ back',
+                    backbone_hash=h,
+                    rank=rng.choice((4, 16)),
+                    alpha=rng.choice((8.0, 32.0, 0.1)),
+                    target_modules=("q_proj", "v_proj")[: 1 + i % 2],
+                    dtype="bfloat16",
+                    tags=tuple(rng.sample(["sim", "real", "r16"], i % 3)),
+                    modules_to_save=("lm_head",) if i % 4 == 0 else (),
+                )
+                e = crud.create_expert(
+                    session,
+                    metadata=meta,
+                    name=f"n{i}",
+                    sha256=f"{i:064x}",
+                    size_bytes=10**9 + i,
+                    uploader=None if i % 5 == 0 else "ünï",
+                )
                 if i % 3 == 0:
                     e.success_rate = rng.random()
         with db.write() as session:
@@ -206,7 +234,9 @@ def test_generation_reads_on_postgresql_are_batched_and_never_older_than_the_req
         finally:
             db.dispose()
         assert len(results) == 200
-        assert all(got is not None and got >= floor for floor, got in results), [r for r in results if r[1] is None or r[1] < r[0]][:5]
+        assert all(got is not None and got >= floor for floor, got in results), [
+            r for r in results if r[1] is None or r[1] < r[0]
+        ][:5]
         assert queries < 200, queries
 
 
@@ -217,7 +247,9 @@ def _bump(db: Database) -> None:
 
 # --------------------------------------------------------------------------- two replicas, one catalog
 @pytest.fixture(scope="module", params=BACKENDS)
-def replicas(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[LiveRegistry, LiveRegistry, str]]:
+def replicas(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[tuple[LiveRegistry, LiveRegistry, str]]:
     """Two ``coral serve`` processes on one catalog (SQLite: one file; PostgreSQL: one database)."""
     root = tmp_path_factory.mktemp(f"replicas-{request.param}")
     with TempPostgresDatabase() if request.param == "postgres" else _nothing() as url:
@@ -242,15 +274,23 @@ def _list(reg: LiveRegistry, params: dict[str, Any], **headers: str) -> httpx.Re
     return r
 
 
-def test_a_replica_serves_what_another_committed_at_once(replicas: tuple[LiveRegistry, LiveRegistry, str], tmp_path: Path) -> None:
+def test_a_replica_serves_what_another_committed_at_once(
+    replicas: tuple[LiveRegistry, LiveRegistry, str], tmp_path: Path
+) -> None:
     a, b, url = replicas
     admin = b.headers(b.token("admin"))
     writer = b.headers(b.token("write"))
     backbone = fake_backbone_hash(f"replicas-{uuid.uuid4().hex}")
-    assert httpx.post(f"{b.api}/backbones", json={"hash": backbone, "name": "vla"}, headers=admin, timeout=30).status_code == 201
+    assert (
+        httpx.post(f"{b.api}/backbones", json={"hash": backbone, "name": "vla"}, headers=admin, timeout=30).status_code
+        == 201
+    )
     task = f"close the top drawer {uuid.uuid4().hex[:8]}"
-    queries = [{"backbone_hash": backbone}, {"backbone_hash": backbone, "instruction": task.upper() + "."},
-               {"backbone_hash": backbone, "sort": "-success_rate", "limit": 1}]
+    queries = [
+        {"backbone_hash": backbone},
+        {"backbone_hash": backbone, "instruction": task.upper() + "."},
+        {"backbone_hash": backbone, "sort": "-success_rate", "limit": 1},
+    ]
 
     def pages() -> list[dict[str, Any]]:
         out = []
@@ -274,8 +314,12 @@ def test_a_replica_serves_what_another_committed_at_once(replicas: tuple[LiveReg
     assert [p["count"] for p in after_upload] == [2, 2, 2]
     assert all(x["etag"] != y["etag"] for x, y in zip(before, after_upload, strict=True))
     # An evaluation through b: a's pages carry its success rate.
-    r = httpx.post(f"{b.api}/experts/{ids[0]}/evaluations", json={"suite": "s", "task": "t", "episodes": 4, "successes": 3},
-                   headers=writer, timeout=30)
+    r = httpx.post(
+        f"{b.api}/experts/{ids[0]}/evaluations",
+        json={"suite": "s", "task": "t", "episodes": 4, "successes": 3},
+        headers=writer,
+        timeout=30,
+    )
     assert r.status_code == 201, r.text
     evaluated = pages()
     assert evaluated[2]["data"][0]["id"] == ids[0] and evaluated[2]["data"][0]["success_rate"] == 0.75
@@ -322,13 +366,21 @@ def _create_triggers(session: Any, dialect: str) -> None:
     for table in TRIGGER_TABLES:
         if dialect == "postgresql":
             session.execute(text(f"DROP TRIGGER IF EXISTS coral_generation_{table} ON {table}"))
-            session.execute(text(f"CREATE TRIGGER coral_generation_{table} AFTER INSERT OR UPDATE OR DELETE OR TRUNCATE "
-                                 f"ON {table} FOR EACH STATEMENT EXECUTE FUNCTION coral_bump_generation()"))
+            session.execute(
+                text(
+                    f"CREATE TRIGGER coral_generation_{table} AFTER INSERT OR UPDATE OR DELETE OR TRUNCATE "
+                    f"ON {table} FOR EACH STATEMENT EXECUTE FUNCTION coral_bump_generation()"
+                )
+            )
         else:
             for event in ("insert", "update", "delete"):
                 session.execute(text(f"DROP TRIGGER IF EXISTS coral_generation_{table}_{event}"))
-                session.execute(text(f"CREATE TRIGGER coral_generation_{table}_{event} AFTER {event.upper()} ON {table} "
-                                     f"BEGIN {bump}; END"))
+                session.execute(
+                    text(
+                        f"CREATE TRIGGER coral_generation_{table}_{event} AFTER {event.upper()} ON {table} "
+                        f"BEGIN {bump}; END"
+                    )
+                )
 
 
 def test_cache_off_serves_the_same_pages(tmp_path: Path) -> None:
@@ -336,10 +388,17 @@ def test_cache_off_serves_the_same_pages(tmp_path: Path) -> None:
     with LiveRegistry(tmp_path / "on") as on:
         token = on.headers(on.token("admin"))
         backbone = fake_backbone_hash("off")
-        assert httpx.post(f"{on.api}/backbones", json={"hash": backbone, "name": "vla"}, headers=token, timeout=30).status_code == 201
+        assert (
+            httpx.post(
+                f"{on.api}/backbones", json={"hash": backbone, "name": "vla"}, headers=token, timeout=30
+            ).status_code
+            == 201
+        )
         path = make_expert_file(tmp_path / "e.safetensors", instruction="wipe the table", backbone_hash=backbone)
         with open(path, "rb") as fh:
-            assert httpx.post(f"{on.api}/experts", files={"file": ("e", fh)}, headers=token, timeout=60).status_code == 201
+            assert (
+                httpx.post(f"{on.api}/experts", files={"file": ("e", fh)}, headers=token, timeout=60).status_code == 201
+            )
         cached = _list(on, {"backbone_hash": backbone})
         cached = _list(on, {"backbone_hash": backbone})
     with LiveRegistry(tmp_path / "on", env={"CORAL_LIST_CACHE_BYTES": "0"}) as off:
@@ -354,7 +413,12 @@ def test_early_answers_only_where_nothing_is_checked_per_caller(tmp_path: Path) 
     with LiveRegistry(tmp_path / "d") as reg:
         admin = reg.headers(reg.token("admin"))
         backbone = fake_backbone_hash("early")
-        assert httpx.post(f"{reg.api}/backbones", json={"hash": backbone, "name": "v"}, headers=admin, timeout=30).status_code == 201
+        assert (
+            httpx.post(
+                f"{reg.api}/backbones", json={"hash": backbone, "name": "v"}, headers=admin, timeout=30
+            ).status_code
+            == 201
+        )
         q = {"backbone_hash": backbone, "limit": 3}
         served = [_list(reg, q).headers["x-coral-cache"] for _ in range(3)]
         assert served == ["miss", "hit-early", "hit-early"], served
@@ -366,7 +430,10 @@ def test_early_answers_only_where_nothing_is_checked_per_caller(tmp_path: Path) 
         etag = r.headers["etag"]
         assert httpx.get(f"{reg.api}/experts", params=q, headers={"If-None-Match": etag}, timeout=30).status_code == 304
         bad = httpx.get(f"{reg.api}/experts", params={**q, "limit": 0}, timeout=30)
-        assert bad.status_code == 422 and httpx.get(f"{reg.api}/experts", params={**q, "limit": 0}, timeout=30).status_code == 422
+        assert (
+            bad.status_code == 422
+            and httpx.get(f"{reg.api}/experts", params={**q, "limit": 0}, timeout=30).status_code == 422
+        )
     with LiveRegistry(tmp_path / "d", env={"CORAL_REQUIRE_READ_TOKEN": "1"}) as strict:
         reader = strict.headers(strict.token("read"))
         for _ in range(2):

@@ -19,15 +19,33 @@ TASK = "hang the mug on the hook"
 def _setup(reg: Reg, tmp_path: Path) -> dict[str, Any]:
     bb = fake_backbone_hash(f"dash-{uuid.uuid4().hex}")
     assert reg.post("/backbones", json={"hash": bb, "name": f"dash-{bb[:6]}"}, headers=reg.admin).status_code == 201
-    ids = [reg.upload_ok(make_expert_file(tmp_path / f"{n}.safetensors", instruction=TASK, backbone_hash=bb, seed=n))["id"]
-           for n in range(3)]
+    ids = [
+        reg.upload_ok(make_expert_file(tmp_path / f"{n}.safetensors", instruction=TASK, backbone_hash=bb, seed=n))["id"]
+        for n in range(3)
+    ]
     for expert_id, (successes, base) in zip(ids, [(20, 20), (21, 20), (38, 20)], strict=True):
-        r = reg.post(f"/experts/{expert_id}/evaluations", headers=reg.writer, json={
-            "suite": "coral-tabletop", "task": "mug", "episodes": 40, "successes": successes,
-            "details": {"backbone_hash": bb, "base_episodes": 40, "base_successes": base, "base_success_rate": base / 40}})
+        r = reg.post(
+            f"/experts/{expert_id}/evaluations",
+            headers=reg.writer,
+            json={
+                "suite": "coral-tabletop",
+                "task": "mug",
+                "episodes": 40,
+                "successes": successes,
+                "details": {
+                    "backbone_hash": bb,
+                    "base_episodes": 40,
+                    "base_successes": base,
+                    "base_success_rate": base / 40,
+                },
+            },
+        )
         assert r.status_code == 201, r.text
-    r = reg.http.put(f"{reg.api}/backbones/{bb}/channels/stable/gate", headers=reg.admin,
-                     json={"suite": "coral-tabletop", "min_gain": 0.05})
+    r = reg.http.put(
+        f"{reg.api}/backbones/{bb}/channels/stable/gate",
+        headers=reg.admin,
+        json={"suite": "coral-tabletop", "min_gain": 0.05},
+    )
     assert r.status_code == 200
     r = reg.post("/channels/set", json={"expert_id": ids[0], "channel": "stable", "reason": "first"}, headers=reg.admin)
     assert r.status_code == 200
@@ -70,9 +88,13 @@ def test_only_a_signed_in_admin_gets_the_promote_button_and_it_moves_the_channel
         r = browser.post(f"{reg.live.url}/dashboard/login", data={"token": reader, "next": f"/channels?backbone={bb}"})
         assert r.status_code == 303
         page = _page(browser, reg, bb)
-        assert not page.find("form", data_promote=True) and "not an admin token" in page.one("section", id="signin").text
-        refused = browser.post(f"{reg.live.url}/dashboard/channels/promote",
-                               data={"expert_id": str(strong), "channel": "stable", "backbone": bb})
+        assert (
+            not page.find("form", data_promote=True) and "not an admin token" in page.one("section", id="signin").text
+        )
+        refused = browser.post(
+            f"{reg.live.url}/dashboard/channels/promote",
+            data={"expert_id": str(strong), "channel": "stable", "backbone": bb},
+        )
         assert refused.status_code == 403
     with httpx.Client(timeout=30) as browser:
         r = browser.post(f"{reg.live.url}/dashboard/login", data={"token": admin, "next": f"/channels?backbone={bb}"})
@@ -83,24 +105,36 @@ def test_only_a_signed_in_admin_gets_the_promote_button_and_it_moves_the_channel
         assert {f.within(page.one("tr", data_candidate=str(strong), data_channel="stable")) for f in forms} >= {True}
         assert not any(f.within(page.one("tr", data_candidate=str(weak), data_channel="stable")) for f in forms)
         # A form posted from another site is refused even with the cookie.
-        foreign = browser.post(f"{reg.live.url}/dashboard/channels/promote", headers={"Origin": "https://evil.example"},
-                               data={"expert_id": str(strong), "channel": "stable", "backbone": bb})
+        foreign = browser.post(
+            f"{reg.live.url}/dashboard/channels/promote",
+            headers={"Origin": "https://evil.example"},
+            data={"expert_id": str(strong), "channel": "stable", "backbone": bb},
+        )
         assert foreign.status_code == 403
-        cross = browser.post(f"{reg.live.url}/dashboard/channels/promote", headers={"Sec-Fetch-Site": "cross-site", "Origin": "null"},
-                             data={"expert_id": str(strong), "channel": "stable", "backbone": bb})
+        cross = browser.post(
+            f"{reg.live.url}/dashboard/channels/promote",
+            headers={"Sec-Fetch-Site": "cross-site", "Origin": "null"},
+            data={"expert_id": str(strong), "channel": "stable", "backbone": bb},
+        )
         assert cross.status_code == 403
-        r = browser.post(f"{reg.live.url}/dashboard/channels/promote",
-                         data={"expert_id": str(strong), "channel": "stable", "backbone": bb, "reason": "from the dashboard"})
+        r = browser.post(
+            f"{reg.live.url}/dashboard/channels/promote",
+            data={"expert_id": str(strong), "channel": "stable", "backbone": bb, "reason": "from the dashboard"},
+        )
         assert r.status_code == 303 and "moved=" in r.headers["location"]
         page = Page(browser.get(reg.live.url + r.headers["location"]).text)
         assert page.one("p", data_moved=True)
         assert page.one("tr", data_channel="stable", data_expert=str(strong))
         # The gate still applies to the button's promotions: the weak one is refused with the rule named.
-        r = browser.post(f"{reg.live.url}/dashboard/channels/promote",
-                         data={"expert_id": str(weak), "channel": "stable", "backbone": bb})
+        r = browser.post(
+            f"{reg.live.url}/dashboard/channels/promote",
+            data={"expert_id": str(weak), "channel": "stable", "backbone": bb},
+        )
         page = Page(browser.get(reg.live.url + r.headers["location"]).text)
         assert "min_gain" in page.one("p", data_move_error=True).text
     events = reg.get(f"/backbones/{bb}/channel-history").json()["data"]
     assert [(e["action"], e["to_expert_id"], e["reason"]) for e in events] == [
-        ("promote", strong, "from the dashboard"), ("set", first, "first")]
+        ("promote", strong, "from the dashboard"),
+        ("set", first, "first"),
+    ]
     assert events[0]["actor"] != "" and events[0]["signature_key_id"] is None

@@ -103,7 +103,8 @@ def fleet(reg: Reg, tmp_path: Path) -> Iterator[dict[str, Any]]:
 
 
 def test_a_robot_refuses_unsigned_untrusted_and_tampered_experts_before_touching_the_model(
-        reg: Reg, fleet: dict[str, Any], tmp_path: Path) -> None:
+    reg: Reg, fleet: dict[str, Any], tmp_path: Path
+) -> None:
     bb, experts = fleet["backbone"], fleet["experts"]
     trusted = TrustedKeys.from_paths([fleet["team"].public_path])
     cache = ExpertCache(tmp_path / "cache")
@@ -115,9 +116,11 @@ def test_a_robot_refuses_unsigned_untrusted_and_tampered_experts_before_touching
         report = em.activate(TASKS["good"])
         assert report.sha256 == experts["good"]["sha256"] and not _same(model, base)
         before = client.bytes_downloaded
-        for case, error, says in (("unsigned", UntrustedExpertError, "carries no signature"),
-                                  ("rogue", UntrustedExpertError, f"key {fleet['rogue'].key_id}, which this robot does not trust"),
-                                  ("tampered", IntegrityError, "hashes to")):
+        for case, error, says in (
+            ("unsigned", UntrustedExpertError, "carries no signature"),
+            ("rogue", UntrustedExpertError, f"key {fleet['rogue'].key_id}, which this robot does not trust"),
+            ("tampered", IntegrityError, "hashes to"),
+        ):
             with pytest.raises(error, match=says):
                 em.activate(TASKS[case])
             # The base model runs (not the previous task's expert) and nothing of it is usable from the cache.
@@ -143,18 +146,23 @@ def test_a_robot_refuses_unsigned_untrusted_and_tampered_experts_before_touching
         em2.activate(experts["rogue"]["sha256"])  # by sha256, straight from the cache: still checked
 
 
-def test_an_edited_registry_database_cannot_make_a_robot_run_an_unsigned_expert(reg: Reg, fleet: dict[str, Any],
-                                                                                tmp_path: Path) -> None:
+def test_an_edited_registry_database_cannot_make_a_robot_run_an_unsigned_expert(
+    reg: Reg, fleet: dict[str, Any], tmp_path: Path
+) -> None:
     """Whoever controls the registry's database moves the good task's pointer to the unsigned expert and
     re-attaches the team's signature of the good expert to it: the signature covers the good file's sha256."""
     bb, experts = fleet["backbone"], fleet["experts"]
     engine = make_engine(_db_url(reg))
     try:
         with engine.begin() as conn:
-            conn.execute(text("UPDATE expert_signatures SET expert_id = :bad WHERE expert_id = :good"),
-                         {"bad": experts["unsigned"]["id"], "good": experts["good"]["id"]})
-            conn.execute(text("UPDATE channels SET expert_id = :bad WHERE expert_id = :good AND backbone_hash = :bb"),
-                         {"bad": experts["unsigned"]["id"], "good": experts["good"]["id"], "bb": bb})
+            conn.execute(
+                text("UPDATE expert_signatures SET expert_id = :bad WHERE expert_id = :good"),
+                {"bad": experts["unsigned"]["id"], "good": experts["good"]["id"]},
+            )
+            conn.execute(
+                text("UPDATE channels SET expert_id = :bad WHERE expert_id = :good AND backbone_hash = :bb"),
+                {"bad": experts["unsigned"]["id"], "good": experts["good"]["id"], "bb": bb},
+            )
     finally:
         engine.dispose()
     state = httpx.get(f"{reg.api}/backbones/{bb}/channels/stable", timeout=30).json()
@@ -163,8 +171,13 @@ def test_an_edited_registry_database_cannot_make_a_robot_run_an_unsigned_expert(
     model = _model()
     base = _weights(model)
     with RegistryClient(reg.live.url) as client:
-        resolver = RegistryResolver(client, ExpertCache(tmp_path / "cache"), backbone_hash=bb, channel="stable",
-                                    trusted_keys=TrustedKeys.from_paths([fleet["team"].public_path]))
+        resolver = RegistryResolver(
+            client,
+            ExpertCache(tmp_path / "cache"),
+            backbone_hash=bb,
+            channel="stable",
+            trusted_keys=TrustedKeys.from_paths([fleet["team"].public_path]),
+        )
         em = merge.ExpertManager(model, bb, resolver=resolver)
         with pytest.raises(UntrustedExpertError, match="approves another expert: sha256"):
             em.activate(TASKS["good"])
@@ -172,15 +185,20 @@ def test_an_edited_registry_database_cannot_make_a_robot_run_an_unsigned_expert(
 
 
 def _pull(*args: str, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "manager.cli", *args], env=env, capture_output=True, text=True,
-                          cwd=REPO, timeout=180)
+    return subprocess.run(
+        [sys.executable, "-m", "manager.cli", *args], env=env, capture_output=True, text=True, cwd=REPO, timeout=180
+    )
 
 
-def test_coral_pull_sync_channel_exits_5_and_caches_only_what_is_signed(reg: Reg, fleet: dict[str, Any],
-                                                                         tmp_path: Path) -> None:
+def test_coral_pull_sync_channel_exits_5_and_caches_only_what_is_signed(
+    reg: Reg, fleet: dict[str, Any], tmp_path: Path
+) -> None:
     bb, experts = fleet["backbone"], fleet["experts"]
-    env = base_env(CORAL_CACHE_DIR=str(tmp_path / "robot"), CORAL_REGISTRY_URL=reg.live.url,
-                   CORAL_TRUSTED_KEYS=str(fleet["team"].public_path))
+    env = base_env(
+        CORAL_CACHE_DIR=str(tmp_path / "robot"),
+        CORAL_REGISTRY_URL=reg.live.url,
+        CORAL_TRUSTED_KEYS=str(fleet["team"].public_path),
+    )
     res = _pull("sync", "--backbone", bb, "--channel", "stable", env=env)
     assert res.returncode == 5, res.stdout + res.stderr
     assert "[untrusted_expert]" in res.stderr and "[integrity_error]" in res.stderr
@@ -193,7 +211,9 @@ def test_coral_pull_sync_channel_exits_5_and_caches_only_what_is_signed(reg: Reg
     assert off.returncode == 5 and "cached state of" in off.stdout, off.stdout + off.stderr
     # One expert by instruction, as a robot's launcher asks for it: the path alone on the last line, or exit 5.
     got = _pull("expert", TASKS["good"], "--backbone", bb, "--channel", "stable", env=env)
-    assert got.returncode == 0 and Path(got.stdout.strip().splitlines()[-1]).name == experts["good"]["sha256"], got.stderr
+    assert got.returncode == 0 and Path(got.stdout.strip().splitlines()[-1]).name == experts["good"]["sha256"], (
+        got.stderr
+    )
     refused = _pull("expert", TASKS["unsigned"], "--backbone", bb, "--channel", "stable", env=env)
     assert refused.returncode == 5 and refused.stderr.startswith("coral-pull: [untrusted_expert]"), refused.stderr
     # Without trusted keys nothing is required: the unsigned and the rogue ones are used (the tampered bytes never).
@@ -212,12 +232,17 @@ def test_coral_pull_sync_budget_with_trusted_keys_fetches_only_what_is_signed(re
     experts: dict[str, dict[str, Any]] = {}
     with ChannelClient(reg.live.url, reg.admin["Authorization"].split()[1]) as client:
         for i, case in enumerate(("good", "unsigned", "rogue")):
-            path = make_expert_file(tmp_path / f"{case}.safetensors", instruction=TASKS[case], backbone_hash=bb, seed=200 + i)
+            path = make_expert_file(
+                tmp_path / f"{case}.safetensors", instruction=TASKS[case], backbone_hash=bb, seed=200 + i
+            )
             experts[case] = client.push_expert(path, task_instruction=TASKS[case], backbone_hash=bb, alpha=8.0)
         client.promote(experts["good"]["id"], "stable", key=load_signing_key(team.private_path))
         client.promote(experts["rogue"]["id"], "stable", key=load_signing_key(rogue.private_path))
-    env = base_env(CORAL_CACHE_DIR=str(tmp_path / "robot"), CORAL_REGISTRY_URL=reg.live.url,
-                   CORAL_TRUSTED_KEYS=str(team.public_path))
+    env = base_env(
+        CORAL_CACHE_DIR=str(tmp_path / "robot"),
+        CORAL_REGISTRY_URL=reg.live.url,
+        CORAL_TRUSTED_KEYS=str(team.public_path),
+    )
     cache = ExpertCache(tmp_path / "robot")
     res = _pull("sync", "--backbone", bb, "--budget", "100MB", env=env)
     assert res.returncode == 5, res.stdout + res.stderr
@@ -242,10 +267,17 @@ def watcher(reg: Reg, tmp_path: Path) -> Iterator[Any]:
     procs: list[subprocess.Popen[str]] = []
 
     def start(bb: str, channel: str) -> tuple[subprocess.Popen[str], queue.Queue[tuple[float, str]]]:
-        env = base_env(CORAL_CACHE_DIR=str(tmp_path / "watch-cache"), CORAL_REGISTRY_URL=reg.live.url,
-                       PYTHONUNBUFFERED="1")
-        proc = subprocess.Popen([sys.executable, "-m", "manager.cli", "sync", "--backbone", bb, "--channel", channel, "--watch"],
-                                env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO)
+        env = base_env(
+            CORAL_CACHE_DIR=str(tmp_path / "watch-cache"), CORAL_REGISTRY_URL=reg.live.url, PYTHONUNBUFFERED="1"
+        )
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "manager.cli", "sync", "--backbone", bb, "--channel", channel, "--watch"],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            cwd=REPO,
+        )
         procs.append(proc)
         lines: queue.Queue[tuple[float, str]] = queue.Queue()
 
@@ -288,8 +320,15 @@ def test_a_rollback_reaches_a_watching_coral_pull_within_5_seconds(reg: Reg, wat
     task = "wipe the table with the sponge"
     admin_token = reg.admin["Authorization"].split()[1]
     with ChannelClient(reg.live.url, admin_token) as client:
-        a, b = (client.push_expert(make_expert_file(tmp_path / f"{n}.safetensors", instruction=task, backbone_hash=bb, seed=n),
-                                   task_instruction=task, backbone_hash=bb, alpha=8.0) for n in (1, 2))
+        a, b = (
+            client.push_expert(
+                make_expert_file(tmp_path / f"{n}.safetensors", instruction=task, backbone_hash=bb, seed=n),
+                task_instruction=task,
+                backbone_hash=bb,
+                alpha=8.0,
+            )
+            for n in (1, 2)
+        )
         client.promote(a["id"], "stable")
         _proc, lines = watcher(bb, "stable")
         _line_with(lines, f"expert {a['id']} ", timeout=60)  # the first sync (the process starts: seconds)
@@ -312,20 +351,34 @@ def test_a_following_resolver_switches_the_model_after_a_move(reg: Reg, tmp_path
     key = load_signing_key(team.private_path)
     admin_token = reg.admin["Authorization"].split()[1]
     with ChannelClient(reg.live.url, admin_token) as admin:
-        a, b = (admin.push_expert(make_expert_file(tmp_path / f"{n}.safetensors", instruction=task, backbone_hash=bb, seed=30 + n),
-                                  task_instruction=task, backbone_hash=bb, alpha=8.0) for n in (1, 2))
+        a, b = (
+            admin.push_expert(
+                make_expert_file(tmp_path / f"{n}.safetensors", instruction=task, backbone_hash=bb, seed=30 + n),
+                task_instruction=task,
+                backbone_hash=bb,
+                alpha=8.0,
+            )
+            for n in (1, 2)
+        )
         admin.promote(a["id"], "stable", key=key)
         moves: queue.Queue[Any] = queue.Queue()
         with RegistryClient(reg.live.url) as client:
-            resolver = RegistryResolver(client, ExpertCache(tmp_path / "cache"), backbone_hash=bb, channel="stable",
-                                        trusted_keys=TrustedKeys.from_paths([team.public_path]))
+            resolver = RegistryResolver(
+                client,
+                ExpertCache(tmp_path / "cache"),
+                backbone_hash=bb,
+                channel="stable",
+                trusted_keys=TrustedKeys.from_paths([team.public_path]),
+            )
             em = merge.ExpertManager(_model(), bb, resolver=resolver)
             assert em.activate(task).sha256 == a["sha256"]
             resolver.follow(on_change=moves.put, wait=2)  # short polls: stop_following returns within 2 s
             try:
                 moves.get(timeout=30)  # the first sync
-                for target, move in ((b, lambda: admin.promote(b["id"], "stable", key=key)),
-                                     (a, lambda: admin.rollback(bb, task, "stable"))):
+                for target, move in (
+                    (b, lambda: admin.promote(b["id"], "stable", key=key)),
+                    (a, lambda: admin.rollback(bb, task, "stable")),
+                ):
                     t0 = time.monotonic()
                     move()
                     report = moves.get(timeout=10)

@@ -36,19 +36,38 @@ def _backbone(reg: Reg) -> str:
 
 
 def _expert(reg: Reg, bb: str, task: str = TASK, seed: int | None = None) -> dict[str, Any]:
-    path = make_expert_file(reg.workdir / f"c-{uuid.uuid4().hex[:10]}.safetensors", instruction=task, backbone_hash=bb,
-                            seed=seed if seed is not None else uuid.uuid4().int % 10**6)
+    path = make_expert_file(
+        reg.workdir / f"c-{uuid.uuid4().hex[:10]}.safetensors",
+        instruction=task,
+        backbone_hash=bb,
+        seed=seed if seed is not None else uuid.uuid4().int % 10**6,
+    )
     return reg.upload_ok(path)
 
 
-def _evaluate(reg: Reg, expert: dict[str, Any], successes: int, episodes: int, base: int | None, *,
-              suite: str = "coral-tabletop", backbone: str | None = None) -> None:
+def _evaluate(
+    reg: Reg,
+    expert: dict[str, Any],
+    successes: int,
+    episodes: int,
+    base: int | None,
+    *,
+    suite: str = "coral-tabletop",
+    backbone: str | None = None,
+) -> None:
     details: dict[str, Any] = {"backbone_hash": backbone or expert["backbone_hash"]}
     if base is not None:
-        details.update(base_episodes=episodes, base_successes=base, base_success_rate=base / episodes,
-                       gain=successes / episodes - base / episodes)
-    r = reg.post(f"/experts/{expert['id']}/evaluations", headers=reg.writer, json={
-        "suite": suite, "task": "drawer", "episodes": episodes, "successes": successes, "details": details})
+        details.update(
+            base_episodes=episodes,
+            base_successes=base,
+            base_success_rate=base / episodes,
+            gain=successes / episodes - base / episodes,
+        )
+    r = reg.post(
+        f"/experts/{expert['id']}/evaluations",
+        headers=reg.writer,
+        json={"suite": suite, "task": "drawer", "episodes": episodes, "successes": successes, "details": details},
+    )
     assert r.status_code == 201, r.text
 
 
@@ -83,7 +102,11 @@ def test_the_gate_refuses_an_expert_that_does_not_beat_the_base_and_accepts_one_
     assert r.status_code == 200, r.text
     assert r.json()["min_gain"] == 0.05 and r.json()["confidence"] == 0.95
 
-    r = reg.post("/channels/set", json={"expert_id": first["id"], "channel": "stable", "reason": "first release"}, headers=reg.admin)
+    r = reg.post(
+        "/channels/set",
+        json={"expert_id": first["id"], "channel": "stable", "reason": "first release"},
+        headers=reg.admin,
+    )
     assert r.status_code == 200, r.text
     assert r.json()["event"]["action"] == "set" and r.json()["gate"]["passed"] is False  # recorded, not enforced
 
@@ -103,8 +126,11 @@ def test_the_gate_refuses_an_expert_that_does_not_beat_the_base_and_accepts_one_
     assert dry["passed"] is True and {x["rule"] for x in dry["rules"]} >= {"min_episodes", "min_gain", "same_backbone"}
     assert _points_at(reg, bb, "stable") == first["id"]  # a check changes nothing
 
-    r = reg.post("/channels/promote", json={"expert_id": better["id"], "channel": "stable", "reason": "beats the base"},
-                 headers=reg.admin)
+    r = reg.post(
+        "/channels/promote",
+        json={"expert_id": better["id"], "channel": "stable", "reason": "beats the base"},
+        headers=reg.admin,
+    )
     assert r.status_code == 200, r.text
     body = r.json()
     assert body["gate"]["passed"] is True and body["event"]["from_expert_id"] == first["id"]
@@ -120,11 +146,18 @@ def test_gate_rules_on_backbone_suite_and_liveness(reg: Reg) -> None:
     _evaluate(reg, yanked, 40, 40, base=0)
     _evaluate(reg, no_base, 40, 40, base=None)
     assert reg.http.delete(f"{reg.api}/experts/{yanked['id']}", headers=reg.admin).status_code == 200
-    r = reg.http.put(f"{reg.api}/backbones/{bb}/channels/stable/gate", headers=reg.admin,
-                     json={"suite": "coral-tabletop", "min_success_rate": 0.5, "min_gain": 0.0})
+    r = reg.http.put(
+        f"{reg.api}/backbones/{bb}/channels/stable/gate",
+        headers=reg.admin,
+        json={"suite": "coral-tabletop", "min_success_rate": 0.5, "min_gain": 0.0},
+    )
     assert r.status_code == 200, r.text
-    cases = {other_suite["id"]: "no evaluation on suite 'coral-tabletop'", elsewhere["id"]: "ran on backbone",
-             yanked["id"]: "the expert is yanked", no_base["id"]: "carries no base numbers"}
+    cases = {
+        other_suite["id"]: "no evaluation on suite 'coral-tabletop'",
+        elsewhere["id"]: "ran on backbone",
+        yanked["id"]: "the expert is yanked",
+        no_base["id"]: "carries no base numbers",
+    }
     for expert_id, says in cases.items():
         r = reg.post("/channels/promote", json={"expert_id": expert_id, "channel": "stable"}, headers=reg.admin)
         assert r.status_code == 409 and error_of(r)["error"] == "gate_failed", r.text
@@ -132,7 +165,9 @@ def test_gate_rules_on_backbone_suite_and_liveness(reg: Reg) -> None:
     # A channel without a gate takes any live expert; a yanked one never.
     ok = reg.post("/channels/promote", json={"expert_id": no_base["id"], "channel": "canary"}, headers=reg.admin)
     assert ok.status_code == 200 and ok.json()["gate"]["rules"] == []
-    r = reg.post("/channels/set", json={"expert_id": yanked["id"], "channel": "canary", "reason": "x"}, headers=reg.admin)
+    r = reg.post(
+        "/channels/set", json={"expert_id": yanked["id"], "channel": "canary", "reason": "x"}, headers=reg.admin
+    )
     assert r.status_code == 409 and error_of(r)["field"] == "expert_id"
     # `set` bypasses the gate, so its schema requires the reason for the history.
     r = reg.post("/channels/set", json={"expert_id": no_base["id"], "channel": "stable"}, headers=reg.admin)
@@ -146,12 +181,17 @@ def test_moves_need_an_admin_token_and_reads_are_open(reg: Reg) -> None:
     assert reg.post("/channels/promote", json=body).status_code == 401
     for headers in (reg.reader, reg.writer):
         assert error_of(reg.post("/channels/promote", json=body, headers=headers))["error"] == "forbidden"
-    assert reg.http.put(f"{reg.api}/backbones/{bb}/channels/stable/gate", json={}, headers=reg.writer).status_code == 403
+    assert (
+        reg.http.put(f"{reg.api}/backbones/{bb}/channels/stable/gate", json={}, headers=reg.writer).status_code == 403
+    )
     assert reg.post("/channels/promote", json=body, headers=reg.admin).status_code == 200
     assert reg.get(f"/backbones/{bb}/channels").json()["count"] == 1
     assert reg.get(f"/backbones/{bb}/channel-history").json()["count"] == 1
     assert reg.get(f"/backbones/{fake_backbone_hash('nobody')}/channels/stable").status_code == 404
-    assert error_of(reg.post("/channels/promote", json={**body, "channel": "Not A Name"}, headers=reg.admin))["field"] == "channel"
+    assert (
+        error_of(reg.post("/channels/promote", json={**body, "channel": "Not A Name"}, headers=reg.admin))["field"]
+        == "channel"
+    )
 
 
 def test_the_history_after_a_sequence_of_moves_is_kept_and_append_only(reg: Reg) -> None:
@@ -163,17 +203,24 @@ def test_the_history_after_a_sequence_of_moves_is_kept_and_append_only(reg: Reg)
         ("set", {"expert_id": a["id"], "channel": name, "reason": "baseline"}),
         ("promote", {"expert_id": b["id"], "channel": name, "reason": "try b"}),
         ("promote", {"expert_id": c["id"], "channel": name}),
-        ("rollback", {"backbone_hash": bb, "task_instruction": TASK.upper() + "!", "channel": name, "reason": "c regressed"}),
+        (
+            "rollback",
+            {"backbone_hash": bb, "task_instruction": TASK.upper() + "!", "channel": name, "reason": "c regressed"},
+        ),
         ("rollback", {"backbone_hash": bb, "task_instruction": TASK, "channel": name, "reason": "b too"}),
     ]
     for action, body in moves:
         r = reg.post(f"/channels/{action}", json=body, headers=headers)
         assert r.status_code == 200, (action, r.text)
     assert _points_at(reg, bb, name) == a["id"]
-    r = reg.post("/channels/rollback", json={"backbone_hash": bb, "task_instruction": TASK, "channel": name}, headers=headers)
+    r = reg.post(
+        "/channels/rollback", json={"backbone_hash": bb, "task_instruction": TASK, "channel": name}, headers=headers
+    )
     assert r.status_code == 409 and "no earlier expert" in error_of(r)["detail"]
     # Promoting what it already runs is refused (and is no move).
-    assert reg.post("/channels/promote", json={"expert_id": a["id"], "channel": name}, headers=headers).status_code == 409
+    assert (
+        reg.post("/channels/promote", json={"expert_id": a["id"], "channel": name}, headers=headers).status_code == 409
+    )
 
     page = reg.get(f"/backbones/{bb}/channel-history", params={"channel": name}).json()
     assert page["count"] == 5
@@ -197,8 +244,10 @@ def test_the_history_after_a_sequence_of_moves_is_kept_and_append_only(reg: Reg)
     url = reg.live.database_url or f"sqlite:///{reg.live.data_dir / 'coral.db'}"
     engine = make_engine(url)
     try:
-        for sql in ("UPDATE channel_events SET reason = 'rewritten' WHERE backbone_hash = :bb",
-                    "DELETE FROM channel_events WHERE backbone_hash = :bb"):
+        for sql in (
+            "UPDATE channel_events SET reason = 'rewritten' WHERE backbone_hash = :bb",
+            "DELETE FROM channel_events WHERE backbone_hash = :bb",
+        ):
             with pytest.raises(Exception, match="append-only"), engine.begin() as conn:
                 conn.execute(text(sql), {"bb": bb})
     finally:
@@ -209,7 +258,10 @@ def test_the_history_after_a_sequence_of_moves_is_kept_and_append_only(reg: Reg)
 def test_a_long_poll_answers_a_move_at_once_and_304_when_nothing_moves(reg: Reg) -> None:
     bb = _backbone(reg)
     a, b = _expert(reg, bb), _expert(reg, bb)
-    assert reg.post("/channels/promote", json={"expert_id": a["id"], "channel": "stable"}, headers=reg.admin).status_code == 200
+    assert (
+        reg.post("/channels/promote", json={"expert_id": a["id"], "channel": "stable"}, headers=reg.admin).status_code
+        == 200
+    )
     first = _state(reg, bb, "stable")
     etag = first.headers["etag"]
     url = f"/backbones/{bb}/channels/stable"
@@ -219,7 +271,10 @@ def test_a_long_poll_answers_a_move_at_once_and_304_when_nothing_moves(reg: Reg)
     assert idle.status_code == 304 and time.monotonic() - t0 >= 0.9
     # An evaluation or another channel's move is no change of this channel.
     _evaluate(reg, a, 5, 10, base=5)
-    assert reg.post("/channels/promote", json={"expert_id": b["id"], "channel": "canary"}, headers=reg.admin).status_code == 200
+    assert (
+        reg.post("/channels/promote", json={"expert_id": b["id"], "channel": "canary"}, headers=reg.admin).status_code
+        == 200
+    )
     assert reg.get(url, headers={"If-None-Match": etag}).status_code == 304
 
     got: dict[str, Any] = {}
@@ -233,7 +288,10 @@ def test_a_long_poll_answers_a_move_at_once_and_304_when_nothing_moves(reg: Reg)
     waiter.start()
     time.sleep(1.0)  # the poll is waiting
     moved_at = time.monotonic()
-    assert reg.post("/channels/promote", json={"expert_id": b["id"], "channel": "stable"}, headers=reg.admin).status_code == 200
+    assert (
+        reg.post("/channels/promote", json={"expert_id": b["id"], "channel": "stable"}, headers=reg.admin).status_code
+        == 200
+    )
     waiter.join(30)
     r = got["response"]
     assert r.status_code == 200 and r.headers["etag"] != etag
@@ -247,11 +305,15 @@ def test_signed_promotions_store_and_serve_the_approval(reg: Reg, tmp_path: Path
     key = load_signing_key(create_key("team", tmp_path).private_path)
 
     def signed(expert: dict[str, Any], channel: str, **kw: Any) -> dict[str, str]:
-        payload = approval_payload(sha256=expert["sha256"], backbone_hash=bb, task=expert["task_instruction"], channel=channel, **kw)
+        payload = approval_payload(
+            sha256=expert["sha256"], backbone_hash=bb, task=expert["task_instruction"], channel=channel, **kw
+        )
         sig = key.sign(payload)
         return {"public_key": sig.public_key, "payload": sig.payload, "signature": sig.signature}
 
-    r = reg.http.put(f"{reg.api}/backbones/{bb}/channels/stable/gate", json={"require_signature": True}, headers=reg.admin)
+    r = reg.http.put(
+        f"{reg.api}/backbones/{bb}/channels/stable/gate", json={"require_signature": True}, headers=reg.admin
+    )
     assert r.status_code == 200
     r = reg.post("/channels/promote", json={"expert_id": a["id"], "channel": "stable"}, headers=reg.admin)
     assert r.status_code == 409 and error_of(r)["error"] == "gate_failed" and "signature" in error_of(r)["detail"]
@@ -262,22 +324,34 @@ def test_signed_promotions_store_and_serve_the_approval(reg: Reg, tmp_path: Path
         (signed(a, "stable", signed_at=datetime.now(timezone.utc) - timedelta(hours=3)), "within the last"),
     ]
     for sig, says in bad:
-        r = reg.post("/channels/promote", json={"expert_id": a["id"], "channel": "stable", "signature": sig}, headers=reg.admin)
+        r = reg.post(
+            "/channels/promote", json={"expert_id": a["id"], "channel": "stable", "signature": sig}, headers=reg.admin
+        )
         assert r.status_code == 422 and error_of(r)["field"] == "signature" and says in error_of(r)["detail"], r.text
     sig = signed(a, "stable")
-    r = reg.post("/channels/promote", json={"expert_id": a["id"], "channel": "stable", "signature": sig}, headers=reg.admin)
+    r = reg.post(
+        "/channels/promote", json={"expert_id": a["id"], "channel": "stable", "signature": sig}, headers=reg.admin
+    )
     assert r.status_code == 200, r.text
     assert r.json()["event"]["signature_key_id"] == key.public.key_id
     entry = _state(reg, bb, "stable").json()["entries"][0]
     assert [(s["payload"], s["signature"], s["key_id"]) for s in entry["signatures"]] == [
-        (sig["payload"], sig["signature"], key.public.key_id)]
+        (sig["payload"], sig["signature"], key.public.key_id)
+    ]
     listed = reg.get(f"/experts/{a['id']}/signatures").json()
     assert listed["count"] == 1 and listed["data"][0]["public_key"] == key.public.b64
     # A rollback reuses the approval the expert was promoted with; the channel requires one.
-    r = reg.post("/channels/promote", json={"expert_id": b["id"], "channel": "stable", "signature": signed(b, "stable")},
-                 headers=reg.admin)
+    r = reg.post(
+        "/channels/promote",
+        json={"expert_id": b["id"], "channel": "stable", "signature": signed(b, "stable")},
+        headers=reg.admin,
+    )
     assert r.status_code == 200, r.text
-    r = reg.post("/channels/rollback", json={"backbone_hash": bb, "task_instruction": TASK, "channel": "stable"}, headers=reg.admin)
+    r = reg.post(
+        "/channels/rollback",
+        json={"backbone_hash": bb, "task_instruction": TASK, "channel": "stable"},
+        headers=reg.admin,
+    )
     assert r.status_code == 200 and r.json()["entry"]["signatures"][0]["signature"] == sig["signature"]
 
 
@@ -290,19 +364,35 @@ def test_the_history_survives_backup_and_restore_and_force_cannot_erase_it(reg: 
     reg.live.cli("backup", str(archive))
     restored = tmp_path / "restored"
     env_url = {"CORAL_DATABASE_URL": ""}  # the restore goes to the new data dir's SQLite, whatever the server uses
-    res = subprocess.run([sys.executable, "-m", "registry.cli", "restore", str(archive), "--data-dir", str(restored)],
-                         env=base_env(**env_url), capture_output=True, text=True, cwd=REPO, timeout=300)
+    res = subprocess.run(
+        [sys.executable, "-m", "registry.cli", "restore", str(archive), "--data-dir", str(restored)],
+        env=base_env(**env_url),
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=300,
+    )
     assert res.returncode == 0, res.stdout + res.stderr
     engine = make_engine(f"sqlite:///{restored / 'coral.db'}")
     try:
         with engine.connect() as conn:
-            rows = conn.execute(text("SELECT action, to_expert_id FROM channel_events WHERE backbone_hash = :bb ORDER BY id"),
-                                {"bb": bb}).all()
-            pointer = conn.execute(text("SELECT expert_id FROM channels WHERE backbone_hash = :bb"), {"bb": bb}).scalar()
+            rows = conn.execute(
+                text("SELECT action, to_expert_id FROM channel_events WHERE backbone_hash = :bb ORDER BY id"),
+                {"bb": bb},
+            ).all()
+            pointer = conn.execute(
+                text("SELECT expert_id FROM channels WHERE backbone_hash = :bb"), {"bb": bb}
+            ).scalar()
     finally:
         engine.dispose()
     assert [tuple(r) for r in rows] == [("promote", a["id"]), ("promote", b["id"])] and pointer == b["id"]
-    again = subprocess.run([sys.executable, "-m", "registry.cli", "restore", str(archive), "--data-dir", str(restored), "--force"],
-                           env=base_env(**env_url), capture_output=True, text=True, cwd=REPO, timeout=300)
+    again = subprocess.run(
+        [sys.executable, "-m", "registry.cli", "restore", str(archive), "--data-dir", str(restored), "--force"],
+        env=base_env(**env_url),
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=300,
+    )
     assert again.returncode == 1 and "append-only: --force cannot replace it" in again.stderr, again.stderr
     assert "Traceback" not in again.stderr

@@ -25,7 +25,10 @@ def test_token_create_prints_the_token_alone_on_the_last_line(live_registry: Liv
     lines = out.strip().splitlines()
     assert TOKEN_RE.match(lines[-1]), out
     assert len(lines) >= 2 and name in lines[0]
-    assert httpx.get(f"{live_registry.api}/experts", headers=live_registry.headers(lines[-1]), timeout=10).status_code == 200
+    assert (
+        httpx.get(f"{live_registry.api}/experts", headers=live_registry.headers(lines[-1]), timeout=10).status_code
+        == 200
+    )
 
 
 def test_token_list_and_revoke(live_registry: LiveRegistry) -> None:
@@ -48,22 +51,41 @@ def test_push_and_ls_are_api_clients(live_registry: LiveRegistry, write_token: s
     task = f"stack the red cube on the blue cube {uuid.uuid4().hex[:6]}"
     path = make_expert_file(tmp_path / "e.safetensors", instruction=task, backbone_hash=backbone, header_metadata=False)
     pushed = live_registry.cli(
-        "push", str(path), "--instruction", task, "--backbone", backbone, "--alpha", "8", "--name", "cube-stack", "--tag", "cli", "--json", *client
+        "push",
+        str(path),
+        "--instruction",
+        task,
+        "--backbone",
+        backbone,
+        "--alpha",
+        "8",
+        "--name",
+        "cube-stack",
+        "--tag",
+        "cli",
+        "--json",
+        *client,
     ).stdout
     record = json.loads(pushed)
     assert (record["name"], record["version"], record["tags"], record["alpha"]) == ("cube-stack", 1, ["cli"], 8.0)
-    again = live_registry.cli("push", str(path), "--instruction", task, "--backbone", backbone, "--alpha", "8", *client).stdout
+    again = live_registry.cli(
+        "push", str(path), "--instruction", task, "--backbone", backbone, "--alpha", "8", *client
+    ).stdout
     assert again.startswith("already there: expert " + str(record["id"]))
     listing = live_registry.cli("ls", "--instruction", task.upper(), "--registry", live_registry.url).stdout
     assert task in listing and "1 of 1 experts" in listing
-    as_json = json.loads(live_registry.cli("ls", "--backbone", backbone, "--json", "--registry", live_registry.url).stdout)
+    as_json = json.loads(
+        live_registry.cli("ls", "--backbone", backbone, "--json", "--registry", live_registry.url).stdout
+    )
     assert [e["id"] for e in as_json["data"]] == [record["id"]]
 
 
 def test_client_errors_are_clear_and_exit_1(live_registry: LiveRegistry, tmp_path: Path) -> None:
     bad = tmp_path / "bad.safetensors"
     bad.write_bytes(b"not a model")
-    res = live_registry.cli("push", str(bad), "--instruction", "x", "--backbone", "0" * 64, "--registry", live_registry.url, check=False)
+    res = live_registry.cli(
+        "push", str(bad), "--instruction", "x", "--backbone", "0" * 64, "--registry", live_registry.url, check=False
+    )
     assert res.returncode == 1
     assert "401" in res.stderr and "unauthorized" in res.stderr and "Traceback" not in res.stderr
 
@@ -76,7 +98,9 @@ def test_no_command_prints_help() -> None:
 def test_serve_reads_its_options_from_the_environment_with_two_workers(tmp_path: Path) -> None:
     """`coral serve` with only CORAL_* variables; two workers start (and race to migrate) on a fresh data dir."""
     port = free_port()
-    env = base_env(CORAL_DATA_DIR=str(tmp_path / "data"), CORAL_PORT=str(port), CORAL_HOST="127.0.0.1", CORAL_WORKERS="2")
+    env = base_env(
+        CORAL_DATA_DIR=str(tmp_path / "data"), CORAL_PORT=str(port), CORAL_HOST="127.0.0.1", CORAL_WORKERS="2"
+    )
     with open(tmp_path / "serve.log", "wb") as log:
         proc = subprocess.Popen([*CORAL, "serve"], env=env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
     try:
@@ -112,5 +136,12 @@ def test_bad_setting_is_a_clear_error(tmp_path: Path) -> None:
 
 
 def test_module_entry_point() -> None:
-    res = subprocess.run([sys.executable, "-m", "registry.cli", "db", "--help"], env=base_env(), cwd=REPO, capture_output=True, text=True, timeout=60)
+    res = subprocess.run(
+        [sys.executable, "-m", "registry.cli", "db", "--help"],
+        env=base_env(),
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert res.returncode == 0 and "upgrade" in res.stdout

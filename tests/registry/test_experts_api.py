@@ -26,7 +26,20 @@ def test_upload_returns_the_record(reg: Reg) -> None:
     assert r.status_code == 201, r.text
     e = r.json()
     assert r.headers["location"] == f"/api/v1/experts/{e['id']}"
-    for key in ("id", "name", "task_instruction", "backbone_hash", "rank", "alpha", "target_modules", "size_bytes", "sha256", "version", "tags", "created_at"):
+    for key in (
+        "id",
+        "name",
+        "task_instruction",
+        "backbone_hash",
+        "rank",
+        "alpha",
+        "target_modules",
+        "size_bytes",
+        "sha256",
+        "version",
+        "tags",
+        "created_at",
+    ):
         assert key in e
     assert e["name"] == "bowl-r4"
     assert e["task_instruction"] == task
@@ -126,7 +139,11 @@ def catalog(reg: Reg) -> dict[str, Any]:
     yanked = reg.http.delete(f"{reg.api}/experts/{made[5]['id']}", headers=reg.admin)
     assert yanked.status_code == 200 and yanked.json()["yanked"] is True
     for e, (successes, episodes) in zip(made[:3], [(9, 10), (5, 10), (2, 10)], strict=True):
-        r = reg.post(f"/experts/{e['id']}/evaluations", json={"suite": "libero", "task": e["task_instruction"], "episodes": episodes, "successes": successes}, headers=reg.writer)
+        r = reg.post(
+            f"/experts/{e['id']}/evaluations",
+            json={"suite": "libero", "task": e["task_instruction"], "episodes": episodes, "successes": successes},
+            headers=reg.writer,
+        )
         assert r.status_code == 201, r.text
     return {"tag": tag, "stem": stem, "experts": made, "other": other}
 
@@ -175,7 +192,11 @@ def test_min_success_rate_uses_the_latest_evaluation(reg: Reg, catalog: dict[str
     assert ids(body) == [made[0]["id"], made[1]["id"]]
     assert [e["success_rate"] for e in body["data"]] == [0.9, 0.5]
     # A newer, worse evaluation replaces the expert's rate.
-    r = reg.post(f"/experts/{made[1]['id']}/evaluations", json={"suite": "libero", "task": "t", "episodes": 10, "successes": 1}, headers=reg.writer)
+    r = reg.post(
+        f"/experts/{made[1]['id']}/evaluations",
+        json={"suite": "libero", "task": "t", "episodes": 10, "successes": 1},
+        headers=reg.writer,
+    )
     assert r.status_code == 201
     body = reg.get("/experts", params={"tag": catalog["tag"], "min_success_rate": 0.5}).json()
     assert ids(body) == [made[0]["id"]]
@@ -340,7 +361,11 @@ def test_yank_needs_admin_and_hides_from_lists(reg: Reg) -> None:
 def test_purge_deletes_row_evaluations_and_unused_blob(reg: Reg) -> None:
     before = reg.snapshot()
     e = reg.upload_ok(reg.expert_file(unique_task(), seed=404, extra_bytes=1234), None)
-    r = reg.post(f"/experts/{e['id']}/evaluations", json={"suite": "s", "task": "t", "episodes": 4, "successes": 2}, headers=reg.writer)
+    r = reg.post(
+        f"/experts/{e['id']}/evaluations",
+        json={"suite": "s", "task": "t", "episodes": 4, "successes": 2},
+        headers=reg.writer,
+    )
     assert r.status_code == 201
     r = reg.http.delete(f"{reg.api}/experts/{e['id']}", params={"purge": "true"}, headers=reg.admin)
     assert r.status_code == 200, r.text
@@ -353,7 +378,9 @@ def test_purge_keeps_a_blob_another_expert_uses(reg: Reg) -> None:
     path = reg.expert_file(header_metadata=False, seed=405)
     a = reg.upload_ok(path, meta(reg, unique_task()))
     b = reg.upload_ok(path, meta(reg, unique_task()))
-    assert reg.http.delete(f"{reg.api}/experts/{a['id']}", params={"purge": "true"}, headers=reg.admin).status_code == 200
+    assert (
+        reg.http.delete(f"{reg.api}/experts/{a['id']}", params={"purge": "true"}, headers=reg.admin).status_code == 200
+    )
     r = reg.get(f"/experts/{b['id']}/file")
     assert r.status_code == 200 and hashlib.sha256(r.content).hexdigest() == b["sha256"]
 

@@ -76,8 +76,14 @@ def _settings(data_dir: Path, url: str, storage: str, endpoint: str | None, **ex
     kw: dict[str, Any] = {"data_dir": data_dir, "database_url": url, **extra}
     if storage == "s3":
         assert endpoint
-        kw.update(storage_url=f"s3://{BUCKET}/{data_dir.parent.name[-20:]}", s3_endpoint_url=endpoint, s3_region="us-east-1",
-                  s3_access_key_id="testing", s3_secret_access_key="testing", s3_part_bytes=5 << 20)
+        kw.update(
+            storage_url=f"s3://{BUCKET}/{data_dir.parent.name[-20:]}",
+            s3_endpoint_url=endpoint,
+            s3_region="us-east-1",
+            s3_access_key_id="testing",
+            s3_secret_access_key="testing",
+            s3_part_bytes=5 << 20,
+        )
     else:
         kw.update(storage_url=str(data_dir.parent / "shared-blobs"))  # one folder both "hosts" mount
     return Settings(**kw)
@@ -163,7 +169,9 @@ def test_gc_elsewhere_between_store_and_row(
         backbone = fake_backbone_hash(f"intents-{uuid.uuid4().hex}")
         with db.write() as session:
             session.add(Backbone(hash=backbone, name="bb"))
-        path = make_expert_file(tmp_path / "e.safetensors", instruction=unique_task(), backbone_hash=backbone, extra_bytes=300_000)
+        path = make_expert_file(
+            tmp_path / "e.safetensors", instruction=unique_task(), backbone_hash=backbone, extra_bytes=300_000
+        )
         data = path.read_bytes()
         sha = hashlib.sha256(data).hexdigest()
         store = open_store(host_a)
@@ -187,8 +195,15 @@ def test_gc_elsewhere_between_store_and_row(
         intent_id = intents.begin(db, ttl_seconds=HOUR)
 
         def upload() -> Any:
-            return ingest(db=db, store=hooked, settings=host_a, writer=writer, declared_raw=None,  # type: ignore[arg-type]
-                          uploader="t", intent_id=intent_id)
+            return ingest(
+                db=db,
+                store=hooked,
+                settings=host_a,
+                writer=writer,
+                declared_raw=None,  # type: ignore[arg-type]
+                uploader="t",
+                intent_id=intent_id,
+            )
 
         if protected:
             result = upload()
@@ -235,8 +250,15 @@ def test_deletion_waits_for_the_blob_lock_and_sees_what_was_committed(fresh_url:
         def uploader() -> None:  # an upload's U3: names the sha256 under the lock, commits late
             with db.write() as session:
                 intents.lock_blob(session, sha)
-                session.add(UploadIntent(id=uuid.uuid4().hex, sha256=sha, host="h", pid=1,
-                                         expires_at=datetime.now(timezone.utc) + timedelta(hours=1)))
+                session.add(
+                    UploadIntent(
+                        id=uuid.uuid4().hex,
+                        sha256=sha,
+                        host="h",
+                        pid=1,
+                        expires_at=datetime.now(timezone.utc) + timedelta(hours=1),
+                    )
+                )
                 session.flush()
                 holding.set()
                 release.wait(30)
@@ -267,7 +289,7 @@ def _paused_upload(url: str, headers: dict[str, str], data: bytes) -> Iterator[d
     """Stream an upload, stop half-way until the block ends, then finish it; the result lands in the dict."""
     boundary = f"intents{uuid.uuid4().hex}"
     head = (
-        f"--{boundary}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"e.safetensors\"\r\n"
+        f'--{boundary}\r\nContent-Disposition: form-data; name="file"; filename="e.safetensors"\r\n'
         "Content-Type: application/octet-stream\r\n\r\n"
     ).encode()
     tail = f"\r\n--{boundary}--\r\n".encode()
@@ -283,7 +305,12 @@ def _paused_upload(url: str, headers: dict[str, str], data: bytes) -> Iterator[d
 
     def run() -> None:
         try:
-            r = httpx.post(url, content=body(), headers={**headers, "Content-Type": f"multipart/form-data; boundary={boundary}"}, timeout=60)
+            r = httpx.post(
+                url,
+                content=body(),
+                headers={**headers, "Content-Type": f"multipart/form-data; boundary={boundary}"},
+                timeout=60,
+            )
             result["status"], result["body"] = r.status_code, r.json()
         except httpx.HTTPError as exc:
             result["error"] = exc
@@ -339,9 +366,19 @@ def s3_replicas(request: pytest.FixtureRequest, s3_endpoint: str, tmp_path: Path
         backbone = fake_backbone_hash(f"s3-replicas-{uuid.uuid4().hex}")
         r = httpx.post(f"{live.api}/backbones", json={"hash": backbone, "name": "bb"}, headers=admin, timeout=30)
         assert r.status_code == 201, r.text
-        gc_env = base_env(**env, CORAL_DATA_DIR=str(tmp_path / "host-b"),
-                          CORAL_DATABASE_URL=url or f"sqlite:///{live.data_dir / 'coral.db'}")
-        yield {"live": live, "admin": admin, "backbone": backbone, "prefix": prefix, "gc_env": gc_env, "endpoint": s3_endpoint}
+        gc_env = base_env(
+            **env,
+            CORAL_DATA_DIR=str(tmp_path / "host-b"),
+            CORAL_DATABASE_URL=url or f"sqlite:///{live.data_dir / 'coral.db'}",
+        )
+        yield {
+            "live": live,
+            "admin": admin,
+            "backbone": backbone,
+            "prefix": prefix,
+            "gc_env": gc_env,
+            "endpoint": s3_endpoint,
+        }
 
 
 def test_upload_streaming_through_gc_on_another_host_s3(s3_replicas: dict[str, Any], tmp_path: Path) -> None:
@@ -349,8 +386,16 @@ def test_upload_streaming_through_gc_on_another_host_s3(s3_replicas: dict[str, A
     import boto3
 
     ctx = s3_replicas
-    s3 = boto3.client("s3", endpoint_url=ctx["endpoint"], region_name="us-east-1", aws_access_key_id="testing", aws_secret_access_key="testing")
-    path = make_expert_file(tmp_path / "e.safetensors", instruction=unique_task(), backbone_hash=ctx["backbone"], extra_bytes=400_000)
+    s3 = boto3.client(
+        "s3",
+        endpoint_url=ctx["endpoint"],
+        region_name="us-east-1",
+        aws_access_key_id="testing",
+        aws_secret_access_key="testing",
+    )
+    path = make_expert_file(
+        tmp_path / "e.safetensors", instruction=unique_task(), backbone_hash=ctx["backbone"], extra_bytes=400_000
+    )
     data = path.read_bytes()
     sha = hashlib.sha256(data).hexdigest()
     key = f"{ctx['prefix']}/{sha[:2]}/{sha[2:4]}/{sha}"
@@ -366,16 +411,25 @@ def test_upload_streaming_through_gc_on_another_host_s3(s3_replicas: dict[str, A
     got = httpx.get(f"{ctx['live'].api}/experts/{result['body']['id']}/file", timeout=30)
     assert got.status_code == 200 and got.content == data
     env = ctx["gc_env"]
-    after = _gc_elsewhere(Settings(data_dir=Path(env["CORAL_DATA_DIR"]), database_url=env["CORAL_DATABASE_URL"],
-                                   storage_url=env["CORAL_STORAGE_URL"], s3_endpoint_url=ctx["endpoint"],
-                                   s3_access_key_id="testing", s3_secret_access_key="testing"))
+    after = _gc_elsewhere(
+        Settings(
+            data_dir=Path(env["CORAL_DATA_DIR"]),
+            database_url=env["CORAL_DATABASE_URL"],
+            storage_url=env["CORAL_STORAGE_URL"],
+            s3_endpoint_url=ctx["endpoint"],
+            s3_access_key_id="testing",
+            s3_secret_access_key="testing",
+        )
+    )
     assert after.orphan_blobs == [] and after.live_intents == 0 and after.stale_intents == []
 
 
 def subprocess_gc(env: dict[str, str]) -> str:
     import subprocess
 
-    res = subprocess.run([*CORAL, "gc", "--grace-seconds", "0"], env=env, cwd=REPO, capture_output=True, text=True, timeout=120)
+    res = subprocess.run(
+        [*CORAL, "gc", "--grace-seconds", "0"], env=env, cwd=REPO, capture_output=True, text=True, timeout=120
+    )
     assert res.returncode == 0, res.stdout + res.stderr
     return res.stdout
 
@@ -399,7 +453,10 @@ def test_killed_replica_leaves_a_stale_intent_that_gc_removes(reg: Reg, tmp_path
         (left,) = [i for i in _intents(db) if i.pid == pid]
         _wait_for(lambda: left.expires_at < datetime.now(timezone.utc), "the intent to expire")
         out = reg.live.cli("gc", "--grace-seconds", "0").stdout
-        assert f"removed stale upload intent {left.id} for (still streaming, no sha256 yet) by {socket.gethostname()} pid {pid}" in out, out
+        assert (
+            f"removed stale upload intent {left.id} for (still streaming, no sha256 yet) by {socket.gethostname()} pid {pid}"
+            in out
+        ), out
         assert f"stale upload upload-{pid}-" in out, out  # its temp file too: the kernel dropped the writer's lock
         assert left.id not in {i.id for i in _intents(db)}
 

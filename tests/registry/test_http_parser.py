@@ -50,7 +50,9 @@ def _trickle(port: int, head: bytes, *, piece: int, total: int) -> tuple[bytes, 
 
 
 @pytest.fixture(scope="module", params=["httptools", "h11"])
-def live(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, LiveRegistry]]:
+def live(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[tuple[str, LiveRegistry]]:
     env = {"CORAL_HTTP_PARSER": request.param, "CORAL_MAX_HTTP_HEADER_BYTES": str(LIMIT)}
     with LiveRegistry(tmp_path_factory.mktemp(f"parser-{request.param}"), env=env) as reg:
         yield request.param, reg
@@ -95,7 +97,9 @@ def test_endless_head_is_refused_with_431_and_memory_stays_bounded(live: tuple[s
 def test_complete_head_over_the_bound_gets_431_from_the_app(live: tuple[str, LiveRegistry]) -> None:
     """A head that arrives whole in one read passes the parser's count; HeaderLimitMiddleware refuses it."""
     parser, reg = live
-    head = b"GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\n" + b"X-Pad: " + b"p" * (LIMIT + 100) + b"\r\n\r\n"
+    head = (
+        b"GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\n" + b"X-Pad: " + b"p" * (LIMIT + 100) + b"\r\n\r\n"
+    )
     with socket.create_connection(("127.0.0.1", reg.port), timeout=30) as s:
         s.sendall(head)
         out = read_until_closed(s)

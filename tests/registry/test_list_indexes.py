@@ -55,10 +55,23 @@ def catalog(fresh_url: str) -> Iterator[tuple[Database, list[str]]]:
             crud.create_backbone(session, data=BackboneCreate.model_validate({"hash": h, "name": h[:8]}))
         for i in range(240):
             tags = tuple(t for t in TAGS if rng.random() < 0.4)
-            meta = ExpertMetadata(task_instruction=f"task {i % 60}", backbone_hash=backbones[i % 2], rank=4, alpha=8.0,
-                                  target_modules=("q_proj",), dtype="float32", tags=tags)
-            expert = crud.create_expert(session, metadata=meta, name=rng.choice(["alpha", "beta", f"n{i}"]),
-                                        sha256=f"{i:064x}", size_bytes=1000 + i, uploader="t")
+            meta = ExpertMetadata(
+                task_instruction=f"task {i % 60}",
+                backbone_hash=backbones[i % 2],
+                rank=4,
+                alpha=8.0,
+                target_modules=("q_proj",),
+                dtype="float32",
+                tags=tags,
+            )
+            expert = crud.create_expert(
+                session,
+                metadata=meta,
+                name=rng.choice(["alpha", "beta", f"n{i}"]),
+                sha256=f"{i:064x}",
+                size_bytes=1000 + i,
+                uploader="t",
+            )
             if rng.random() < 0.5:
                 expert.success_rate = rng.choice([0.0, 0.5, 0.5, 0.9, 1.0])  # many ties
     with db.write() as session:
@@ -73,8 +86,11 @@ def catalog(fresh_url: str) -> Iterator[tuple[Database, list[str]]]:
 
 def _tag_copies_agree(db: Database) -> None:
     with db.read() as session:
-        rows = session.execute(select(ExpertTag.backbone_hash, ExpertTag.yanked, Expert.backbone_hash, Expert.yanked)
-                               .join(Expert, Expert.id == ExpertTag.expert_id)).all()
+        rows = session.execute(
+            select(ExpertTag.backbone_hash, ExpertTag.yanked, Expert.backbone_hash, Expert.yanked).join(
+                Expert, Expert.id == ExpertTag.expert_id
+            )
+        ).all()
     assert rows and all(tb == eb and ty == ey for tb, ty, eb, ey in rows)
 
 
@@ -111,10 +127,13 @@ def _all(db: Database, filters: crud.ExpertFilters, sort: str, limit: int) -> tu
 def _expected(db: Database, filters: crud.ExpertFilters, sort: str) -> list[int]:
     with db.read() as session:
         experts = list(session.scalars(select(Expert)))
-    keep = [e for e in experts
-            if (not filters.backbone_hash or e.backbone_hash == filters.backbone_hash.lower())
-            and (filters.include_yanked or not e.yanked)
-            and all(t in e.tags for t in filters.tags)]
+    keep = [
+        e
+        for e in experts
+        if (not filters.backbone_hash or e.backbone_hash == filters.backbone_hash.lower())
+        and (filters.include_yanked or not e.yanked)
+        and all(t in e.tags for t in filters.tags)
+    ]
     key = sort.lstrip("-")
 
     def value(e: Expert) -> Any:
@@ -154,9 +173,18 @@ def test_sqlite_plans_use_the_list_indexes(tmp_path: Path) -> None:
         with db.write() as session:
             crud.create_backbone(session, data=BackboneCreate.model_validate({"hash": h, "name": "plans"}))
             for i in range(3):
-                meta = ExpertMetadata(task_instruction=f"plan task {i}", backbone_hash=h, rank=4, alpha=8.0,
-                                      target_modules=("q_proj",), dtype="float32", tags=("sim",))
-                crud.create_expert(session, metadata=meta, name=f"e{i}", sha256=f"{i:064x}", size_bytes=1, uploader=None)
+                meta = ExpertMetadata(
+                    task_instruction=f"plan task {i}",
+                    backbone_hash=h,
+                    rank=4,
+                    alpha=8.0,
+                    target_modules=("q_proj",),
+                    dtype="float32",
+                    tags=("sim",),
+                )
+                crud.create_expert(
+                    session, metadata=meta, name=f"e{i}", sha256=f"{i:064x}", size_bytes=1, uploader=None
+                )
 
         def plans(sort: str, limit: int, cursor: bool) -> list[list[str]]:
             filters = crud.ExpertFilters(backbone_hash=h, tags=("sim",))
@@ -182,15 +210,23 @@ def test_sqlite_plans_use_the_list_indexes(tmp_path: Path) -> None:
 
         # limit 1 of 3 matches: the page query and the count query both run.
         page, count = plans("-success_rate", 1, False)
-        assert any("ix_experts_backbone_success" in step for step in page) and not any("TEMP B-TREE" in s for s in page), page
-        assert count == ["SEARCH expert_tags USING COVERING INDEX ix_expert_tags_tag_backbone (tag=? AND backbone_hash=? AND yanked=?)"]
+        assert any("ix_experts_backbone_success" in step for step in page) and not any(
+            "TEMP B-TREE" in s for s in page
+        ), page
+        assert count == [
+            "SEARCH expert_tags USING COVERING INDEX ix_expert_tags_tag_backbone (tag=? AND backbone_hash=? AND yanked=?)"
+        ]
         page, _ = plans("name", 1, False)
-        assert any("ix_experts_backbone_name" in step for step in page) and not any("TEMP B-TREE FOR ORDER BY" in s for s in page), page
+        assert any("ix_experts_backbone_name" in step for step in page) and not any(
+            "TEMP B-TREE FOR ORDER BY" in s for s in page
+        ), page
         # The tag probe stays inside the primary-key index.
         assert any("COVERING INDEX sqlite_autoindex_expert_tags_1" in step for step in page), page
         # A keyset page starts at the cursor (a range on the sort key), for the default sort and by success.
         page, _ = plans("-created_at", 1, True)
-        assert any("ix_experts_backbone_hash_yanked (backbone_hash=? AND yanked=? AND created_at<?)" in s for s in page), page
+        assert any(
+            "ix_experts_backbone_hash_yanked (backbone_hash=? AND yanked=? AND created_at<?)" in s for s in page
+        ), page
         page, _ = plans("-success_rate", 1, True)
         assert any("ix_experts_backbone_success (backbone_hash=? AND yanked=? AND <expr><?)" in s for s in page), page
     finally:
@@ -204,26 +240,42 @@ def test_migration_0005_backfills_tag_rows(fresh_url: str) -> None:
     h = fake_backbone_hash("backfill")
     try:
         with db.engine.begin() as conn:
-            conn.execute(text("INSERT INTO backbones (hash, name, created_at) VALUES (:h, 'b', CURRENT_TIMESTAMP)"), {"h": h})
+            conn.execute(
+                text("INSERT INTO backbones (hash, name, created_at) VALUES (:h, 'b', CURRENT_TIMESTAMP)"), {"h": h}
+            )
             for i, yanked in enumerate((False, True)):
-                conn.execute(text(
-                    "INSERT INTO experts (id, name, task_instruction, normalized_instruction, backbone_hash, rank, alpha, "
-                    "scaling, target_modules, modules_to_save, dtype, size_bytes, sha256, format_version, version, tags, "
-                    "created_at, yanked) VALUES (:i, 'e', 't', 't', :h, 4, 8.0, 'standard', '[]', '[]', 'float32', 1, :sha, "
-                    "1, :v, '[\"sim\", \"real\"]', CURRENT_TIMESTAMP, :y)"), {"i": i + 1, "h": h, "sha": f"{i:064x}", "v": i + 1, "y": yanked})
+                conn.execute(
+                    text(
+                        "INSERT INTO experts (id, name, task_instruction, normalized_instruction, backbone_hash, rank, alpha, "
+                        "scaling, target_modules, modules_to_save, dtype, size_bytes, sha256, format_version, version, tags, "
+                        "created_at, yanked) VALUES (:i, 'e', 't', 't', :h, 4, 8.0, 'standard', '[]', '[]', 'float32', 1, :sha, "
+                        '1, :v, \'["sim", "real"]\', CURRENT_TIMESTAMP, :y)'
+                    ),
+                    {"i": i + 1, "h": h, "sha": f"{i:064x}", "v": i + 1, "y": yanked},
+                )
                 for tag in ("sim", "real"):
-                    conn.execute(text("INSERT INTO expert_tags (expert_id, tag) VALUES (:i, :t)"), {"i": i + 1, "t": tag})
+                    conn.execute(
+                        text("INSERT INTO expert_tags (expert_id, tag) VALUES (:i, :t)"), {"i": i + 1, "t": tag}
+                    )
         migrate.upgrade(fresh_url)
         with db.read() as session:
-            rows = sorted(session.execute(select(ExpertTag.expert_id, ExpertTag.tag, ExpertTag.backbone_hash, ExpertTag.yanked)).all())
+            rows = sorted(
+                session.execute(
+                    select(ExpertTag.expert_id, ExpertTag.tag, ExpertTag.backbone_hash, ExpertTag.yanked)
+                ).all()
+            )
             assert rows == [(1, "real", h, False), (1, "sim", h, False), (2, "real", h, True), (2, "sim", h, True)]
-            rows_, count, _ = crud.list_experts(session, filters=crud.ExpertFilters(backbone_hash=h, tags=("sim",)), limit=1)
+            rows_, count, _ = crud.list_experts(
+                session, filters=crud.ExpertFilters(backbone_hash=h, tags=("sim",)), limit=1
+            )
             assert [e.id for e in rows_] == [1] and count == 1
         with db.engine.connect() as conn:
             if db.dialect == "sqlite":
                 names = set(conn.execute(text("SELECT name FROM sqlite_master WHERE type = 'index'")).scalars())
             else:
-                names = set(conn.execute(text("SELECT indexname FROM pg_indexes WHERE schemaname = current_schema()")).scalars())
+                names = set(
+                    conn.execute(text("SELECT indexname FROM pg_indexes WHERE schemaname = current_schema()")).scalars()
+                )
         # SQLite cannot reflect the expression index, so the models == migrations test cannot see it: look here.
         assert {"ix_expert_tags_tag_backbone", "ix_experts_backbone_success", "ix_experts_backbone_name"} <= names
         assert "ix_expert_tags_tag" not in names
@@ -240,12 +292,22 @@ def test_evaluations_keep_the_success_sort_in_step(catalog: tuple[Database, list
     from registry.schemas import EvaluationCreate
 
     with db.write() as session:
-        crud.create_evaluation(session, expert_id=last.id, data=EvaluationCreate.model_validate(
-            {"suite": "s", "task": "t", "episodes": 4, "successes": 4}), job_id="lists-eval-1", uploader=None)
+        crud.create_evaluation(
+            session,
+            expert_id=last.id,
+            data=EvaluationCreate.model_validate({"suite": "s", "task": "t", "episodes": 4, "successes": 4}),
+            job_id="lists-eval-1",
+            uploader=None,
+        )
     with db.read() as session:
         assert session.scalar(select(Evaluation.expert_id).where(Evaluation.job_id == "lists-eval-1")) == last.id
-        perfect = set(session.scalars(select(Expert.id).where(Expert.backbone_hash == backbones[0], Expert.success_rate == 1.0,
-                                                              Expert.yanked.is_(False))))
+        perfect = set(
+            session.scalars(
+                select(Expert.id).where(
+                    Expert.backbone_hash == backbones[0], Expert.success_rate == 1.0, Expert.yanked.is_(False)
+                )
+            )
+        )
     got, _ = _all(db, filters, "-success_rate", 5)
     assert last.success_rate is None and last.id in got[: len(perfect)]
     assert got == _expected(db, filters, "-success_rate")

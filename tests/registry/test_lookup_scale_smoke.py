@@ -20,9 +20,29 @@ from tests.support.server import REPO, base_env
 @pytest.mark.slow  # ~20 s: a server start, 9 one-second phases and a stop
 def test_quick_mode_runs_and_checks_its_answers(tmp_path: Path) -> None:
     out = tmp_path / "lookup_scale.json"
-    cmd = [sys.executable, str(REPO / "benchmarks" / "lookup_scale.py"), "--quick", "--experts", "300", "--seconds", "1",
-           "--clients", "8", "--workers", "1", "--client-procs", "1", "--backends", "sqlite", "--cache-dir", str(tmp_path / "cache"), "--work-dir", str(tmp_path / "work"),
-           "--out", str(out)]
+    cmd = [
+        sys.executable,
+        str(REPO / "benchmarks" / "lookup_scale.py"),
+        "--quick",
+        "--experts",
+        "300",
+        "--seconds",
+        "1",
+        "--clients",
+        "8",
+        "--workers",
+        "1",
+        "--client-procs",
+        "1",
+        "--backends",
+        "sqlite",
+        "--cache-dir",
+        str(tmp_path / "cache"),
+        "--work-dir",
+        str(tmp_path / "work"),
+        "--out",
+        str(out),
+    ]
     res = subprocess.run(cmd, env=base_env(), cwd=REPO, capture_output=True, text=True, timeout=180)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     doc = json.loads(out.read_text())

@@ -22,14 +22,21 @@ from tests.support.server import LiveRegistry
 API = "/api/v1"
 #: The operations anyone may call where reads are open (CORAL_REQUIRE_READ_TOKEN unset).
 OPEN_READS = {
-    ("get", f"{API}/backbones"), ("get", f"{API}/backbones/{{hash}}"), ("get", f"{API}/experts"),
-    ("get", f"{API}/experts/{{expert_id}}"), ("get", f"{API}/experts/{{expert_id}}/file"),
-    ("head", f"{API}/experts/{{expert_id}}/file"), ("get", f"{API}/experts/{{expert_id}}/evaluations"),
+    ("get", f"{API}/backbones"),
+    ("get", f"{API}/backbones/{{hash}}"),
+    ("get", f"{API}/experts"),
+    ("get", f"{API}/experts/{{expert_id}}"),
+    ("get", f"{API}/experts/{{expert_id}}/file"),
+    ("head", f"{API}/experts/{{expert_id}}/file"),
+    ("get", f"{API}/experts/{{expert_id}}/evaluations"),
     ("get", f"{API}/stats"),
     # Release channels (registry/api/routes/channels.py).
-    ("get", f"{API}/backbones/{{hash}}/channels"), ("get", f"{API}/backbones/{{hash}}/channels/{{name}}"),
-    ("get", f"{API}/backbones/{{hash}}/channels/{{name}}/gate"), ("get", f"{API}/backbones/{{hash}}/channel-history"),
-    ("get", f"{API}/experts/{{expert_id}}/gate"), ("get", f"{API}/experts/{{expert_id}}/signatures"),
+    ("get", f"{API}/backbones/{{hash}}/channels"),
+    ("get", f"{API}/backbones/{{hash}}/channels/{{name}}"),
+    ("get", f"{API}/backbones/{{hash}}/channels/{{name}}/gate"),
+    ("get", f"{API}/backbones/{{hash}}/channel-history"),
+    ("get", f"{API}/experts/{{expert_id}}/gate"),
+    ("get", f"{API}/experts/{{expert_id}}/signatures"),
 }
 
 
@@ -57,7 +64,9 @@ def test_file_route_documents_every_status_it_answers(live_registry: LiveRegistr
     for method, op in ops.items():
         # 410: a row whose blob is gone (BlobMissingError); 304/206/416: conditional and range requests;
         # 431/503: the head bound and an exhausted pool, on every operation.
-        expected = {"200", "206", "304", "401", "404", "410", "416", "422", "431", "503"} | ({"307"} if method == "get" else set())
+        expected = {"200", "206", "304", "401", "404", "410", "416", "422", "431", "503"} | (
+            {"307"} if method == "get" else set()
+        )
         assert set(op["responses"]) == expected, method
 
 
@@ -100,7 +109,7 @@ def test_reads_declare_the_token_optional_where_it_is(live_registry: LiveRegistr
     assert optional == OPEN_READS
     for key in OPEN_READS:
         assert ops[key]["security"] == [{"HTTPBearer": []}, {}]
-    for (method, path) in OPEN_READS - {("head", f"{API}/experts/{{expert_id}}/file")}:
+    for method, path in OPEN_READS - {("head", f"{API}/experts/{{expert_id}}/file")}:
         if "{" not in path:
             assert httpx.request(method, f"{live_registry.url}{path}", timeout=30).status_code == 200, path
 
@@ -139,12 +148,21 @@ def test_schema_states_the_rules_the_server_checks(live_registry: LiveRegistry, 
     # What the schema refuses, the server refuses; what it allows, the server takes.
     headers = {"Authorization": f"Bearer {admin_token}"}
     h = fake_backbone_hash("openapi-rules")
-    for bad in ({"hash": h[:-1], "name": "x"}, {"hash": h, "name": " x"}, {"hash": h, "name": "x", "size_bytes": False},
-                {"hash": h, "name": "x", "size_bytes": "5"}, {"hash": h, "name": "x", "size_bytes": JSON_SAFE_INT_MAX + 1}):
+    for bad in (
+        {"hash": h[:-1], "name": "x"},
+        {"hash": h, "name": " x"},
+        {"hash": h, "name": "x", "size_bytes": False},
+        {"hash": h, "name": "x", "size_bytes": "5"},
+        {"hash": h, "name": "x", "size_bytes": JSON_SAFE_INT_MAX + 1},
+    ):
         res = httpx.post(f"{live_registry.api}/backbones", json=bad, headers=headers, timeout=30)
         assert res.status_code == 422, (bad, res.text)
-    res = httpx.post(f"{live_registry.api}/backbones", json={"hash": h.upper(), "name": "x", "size_bytes": 5.0},
-                     headers=headers, timeout=30)
+    res = httpx.post(
+        f"{live_registry.api}/backbones",
+        json={"hash": h.upper(), "name": "x", "size_bytes": 5.0},
+        headers=headers,
+        timeout=30,
+    )
     assert res.status_code == 201, res.text
     assert (res.json()["hash"], res.json()["size_bytes"]) == (h, 5)
 

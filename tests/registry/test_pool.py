@@ -26,7 +26,9 @@ import pytest
 from tests.registry.conftest import Reg, error_of, running_registry
 from tests.support.server import TempPostgresDatabase, _libpq_url, postgres_available
 
-pytestmark = pytest.mark.skipif(not postgres_available(), reason="PostgreSQL is not reachable (scripts/services.sh starts it)")
+pytestmark = pytest.mark.skipif(
+    not postgres_available(), reason="PostgreSQL is not reachable (scripts/services.sh starts it)"
+)
 
 
 @contextmanager
@@ -66,7 +68,10 @@ def _many_requests(reg: Reg) -> None:
     paths = ["/experts", f"/experts/{expert['id']}", "/stats", f"/experts/{expert['id']}/evaluations"] * 40
     # 160 requests in flight at once against 2 connections and 40 server threads; with sessions
     # held until the response was sent this deadlocked until the pool timeout (500s).
-    with httpx.Client(timeout=60, limits=httpx.Limits(max_connections=200)) as client, cf.ThreadPoolExecutor(80) as pool:
+    with (
+        httpx.Client(timeout=60, limits=httpx.Limits(max_connections=200)) as client,
+        cf.ThreadPoolExecutor(80) as pool,
+    ):
         codes = list(pool.map(lambda p: client.get(reg.api + p).status_code, paths))
     assert codes.count(200) == len(paths), sorted(set(codes))
 
@@ -85,7 +90,9 @@ def _exhaust(reg: Reg, url: str) -> None:
         locker.execute("LOCK TABLE experts IN ACCESS EXCLUSIVE MODE")
         blocked: list[int] = []
         threads = [
-            threading.Thread(target=lambda: blocked.append(httpx.get(f"{reg.api}/experts/{expert['id']}", timeout=60).status_code))
+            threading.Thread(
+                target=lambda: blocked.append(httpx.get(f"{reg.api}/experts/{expert['id']}", timeout=60).status_code)
+            )
             for _ in range(2)
         ]
         for t in threads:
@@ -103,4 +110,3 @@ def _exhaust(reg: Reg, url: str) -> None:
                 t.join(60)
     assert blocked == [200, 200]
     assert httpx.get(f"{reg.api}/experts/{expert['id']}", timeout=60).status_code == 200
-

@@ -51,30 +51,45 @@ def test_replicas_migrate_once_and_agree(tmp_path: Path) -> None:
 
             admin = replicas[0].headers(replicas[0].token("admin"))
             backbone = fake_backbone_hash("replicas")
-            r = httpx.post(f"{replicas[1].api}/backbones", json={"hash": backbone, "name": "rep"}, headers=admin, timeout=30)
+            r = httpx.post(
+                f"{replicas[1].api}/backbones", json={"hash": backbone, "name": "rep"}, headers=admin, timeout=30
+            )
             assert r.status_code == 201, r.text
             task = "stack the replicas on the plate"
             results: list[httpx.Response] = []
 
             def upload(i: int) -> None:
-                path = make_expert_file(tmp_path / f"e{i}.safetensors", backbone_hash=backbone, header_metadata=False, seed=i)
+                path = make_expert_file(
+                    tmp_path / f"e{i}.safetensors", backbone_hash=backbone, header_metadata=False, seed=i
+                )
                 meta = f'{{"task_instruction": "{task}", "backbone_hash": "{backbone}", "alpha": 8}}'
                 with open(path, "rb") as fh:
-                    results.append(httpx.post(f"{replicas[i % 3].api}/experts", files={"file": ("e", fh)},
-                                              data={"metadata": meta}, headers=admin, timeout=60))
+                    results.append(
+                        httpx.post(
+                            f"{replicas[i % 3].api}/experts",
+                            files={"file": ("e", fh)},
+                            data={"metadata": meta},
+                            headers=admin,
+                            timeout=60,
+                        )
+                    )
 
             ups = [threading.Thread(target=upload, args=(i,)) for i in range(9)]
             for t in ups:
                 t.start()
             for t in ups:
                 t.join()
-            assert sorted(r.status_code for r in results) == [201] * 9, [r.text for r in results if r.status_code != 201]
+            assert sorted(r.status_code for r in results) == [201] * 9, [
+                r.text for r in results if r.status_code != 201
+            ]
             seen = []
             for rep in replicas:
                 listed = httpx.get(f"{rep.api}/experts", params={"instruction": task, "limit": 100}, timeout=30).json()
                 seen.append(sorted((e["id"], e["version"], e["sha256"]) for e in listed["data"]))
                 for e in listed["data"]:
-                    assert httpx.get(f"{rep.api}/experts/{e['id']}/file", timeout=30).headers["etag"] == f'"{e["sha256"]}"'
+                    assert (
+                        httpx.get(f"{rep.api}/experts/{e['id']}/file", timeout=30).headers["etag"] == f'"{e["sha256"]}"'
+                    )
             assert seen[0] == seen[1] == seen[2]
             assert sorted(v for _, v, _ in seen[0]) == list(range(1, 10))
             assert len({s for _, _, s in seen[0]}) == 9

@@ -29,12 +29,15 @@ pytest.importorskip("moto.server")
 BUCKET = "coral-test"
 
 
-
-
 @pytest.fixture(scope="module")
 def s3(s3_endpoint: str) -> Any:
-    return boto3.client("s3", endpoint_url=s3_endpoint, region_name="us-east-1",
-                        aws_access_key_id="testing", aws_secret_access_key="testing")
+    return boto3.client(
+        "s3",
+        endpoint_url=s3_endpoint,
+        region_name="us-east-1",
+        aws_access_key_id="testing",
+        aws_secret_access_key="testing",
+    )
 
 
 def _registry(tmp: Path, endpoint: str, prefix: str, **extra: str) -> LiveRegistry:
@@ -52,7 +55,9 @@ def proxied(tmp_path_factory: pytest.TempPathFactory, s3_endpoint: str) -> Itera
 @pytest.fixture(scope="module")
 def presigned(tmp_path_factory: pytest.TempPathFactory, s3_endpoint: str) -> Iterator[dict[str, Any]]:
     """A registry redirecting downloads to presigned URLs (prefix ``presigned``)."""
-    with _registry(tmp_path_factory.mktemp("s3-presigned"), s3_endpoint, "presigned", CORAL_PRESIGN_DOWNLOADS="1") as live:
+    with _registry(
+        tmp_path_factory.mktemp("s3-presigned"), s3_endpoint, "presigned", CORAL_PRESIGN_DOWNLOADS="1"
+    ) as live:
         yield _prepare(live)
 
 
@@ -98,8 +103,15 @@ def _key(prefix: str, sha: str) -> str:
 
 def test_upload_lands_under_content_address_and_dedupes(proxied: dict[str, Any], s3: Any, tmp_path: Path) -> None:
     # 7 MiB of extra tensor: more than one 5 MiB part would be, so the multipart path is really exercised.
-    path = make_expert_file(tmp_path / "e.safetensors", instruction="s3 dedupe task", backbone_hash=proxied["backbone"],
-                            header_metadata=False, extra_bytes=7 << 20, modules_to_save=("encoder.head",), seed=1)
+    path = make_expert_file(
+        tmp_path / "e.safetensors",
+        instruction="s3 dedupe task",
+        backbone_hash=proxied["backbone"],
+        header_metadata=False,
+        extra_bytes=7 << 20,
+        modules_to_save=("encoder.head",),
+        seed=1,
+    )
     sha = hashlib.sha256(path.read_bytes()).hexdigest()
     first = _upload(proxied, path, "put the mug in the s3 basket")
     assert first.status_code == 201, first.text
@@ -120,7 +132,13 @@ def test_upload_lands_under_content_address_and_dedupes(proxied: dict[str, Any],
 
 def test_bad_upload_leaves_nothing(proxied: dict[str, Any], s3: Any, tmp_path: Path) -> None:
     before = _keys(s3, "proxied")
-    good = make_expert_file(tmp_path / "g.safetensors", instruction="s3 bad", backbone_hash=proxied["backbone"], header_metadata=False, seed=5)
+    good = make_expert_file(
+        tmp_path / "g.safetensors",
+        instruction="s3 bad",
+        backbone_hash=proxied["backbone"],
+        header_metadata=False,
+        seed=5,
+    )
     bad = tmp_path / "bad.safetensors"
     bad.write_bytes(good.read_bytes()[:-16])  # truncated: offsets past the end
     r = _upload(proxied, bad, "a refused s3 upload")
@@ -134,8 +152,15 @@ def test_bad_upload_leaves_nothing(proxied: dict[str, Any], s3: Any, tmp_path: P
 
 
 def test_proxied_download_range_etag_304(proxied: dict[str, Any], tmp_path: Path) -> None:
-    path = make_expert_file(tmp_path / "d.safetensors", instruction="s3 dl", backbone_hash=proxied["backbone"], header_metadata=False, seed=7,
-                            extra_bytes=300_000, modules_to_save=("encoder.head",))
+    path = make_expert_file(
+        tmp_path / "d.safetensors",
+        instruction="s3 dl",
+        backbone_hash=proxied["backbone"],
+        header_metadata=False,
+        seed=7,
+        extra_bytes=300_000,
+        modules_to_save=("encoder.head",),
+    )
     data = path.read_bytes()
     sha = hashlib.sha256(data).hexdigest()
     rec = _upload(proxied, path, "download me from s3").json()
@@ -155,8 +180,15 @@ def test_proxied_download_range_etag_304(proxied: dict[str, Any], tmp_path: Path
 
 
 def test_presigned_redirect_followed_and_verified(presigned: dict[str, Any], s3_endpoint: str, tmp_path: Path) -> None:
-    path = make_expert_file(tmp_path / "p.safetensors", instruction="s3 presign", backbone_hash=presigned["backbone"], header_metadata=False,
-                            seed=11, extra_bytes=200_000, modules_to_save=("encoder.head",))
+    path = make_expert_file(
+        tmp_path / "p.safetensors",
+        instruction="s3 presign",
+        backbone_hash=presigned["backbone"],
+        header_metadata=False,
+        seed=11,
+        extra_bytes=200_000,
+        modules_to_save=("encoder.head",),
+    )
     data = path.read_bytes()
     sha = hashlib.sha256(data).hexdigest()
     rec = _upload(presigned, path, "fetch me through a presigned url")
@@ -174,8 +206,23 @@ def test_presigned_redirect_followed_and_verified(presigned: dict[str, Any], s3_
     assert Path(got.path).read_bytes() == data
     cache = tmp_path / "cache"
     res = subprocess.run(
-        [*CORAL[:1], "-m", "manager.cli", "expert", sha, "--registry", presigned["live"].url, "--cache-dir", str(cache), "-q"],
-        env=base_env(), capture_output=True, text=True, cwd=REPO, timeout=120,
+        [
+            *CORAL[:1],
+            "-m",
+            "manager.cli",
+            "expert",
+            sha,
+            "--registry",
+            presigned["live"].url,
+            "--cache-dir",
+            str(cache),
+            "-q",
+        ],
+        env=base_env(),
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=120,
     )
     assert res.returncode == 0, res.stdout + res.stderr
     cached = [p for p in cache.rglob("*") if p.is_file() and p.read_bytes() == data]
@@ -184,7 +231,13 @@ def test_presigned_redirect_followed_and_verified(presigned: dict[str, Any], s3_
 
 def test_gc_removes_orphans_and_stale_multipart(proxied: dict[str, Any], s3: Any, tmp_path: Path) -> None:
     live = proxied["live"]
-    path = make_expert_file(tmp_path / "k.safetensors", instruction="s3 gc", backbone_hash=proxied["backbone"], header_metadata=False, seed=13)
+    path = make_expert_file(
+        tmp_path / "k.safetensors",
+        instruction="s3 gc",
+        backbone_hash=proxied["backbone"],
+        header_metadata=False,
+        seed=13,
+    )
     kept_sha = _upload(proxied, path, "an s3 expert gc keeps").json()["sha256"]
     orphan = hashlib.sha256(b"orphan bytes").hexdigest()
     s3.put_object(Bucket=BUCKET, Key=_key("proxied", orphan), Body=b"orphan bytes")

@@ -82,7 +82,14 @@ def test_concurrent_db_upgrade_runs_the_migration_once(fresh_url: str, tmp_path:
     """
     env = base_env(CORAL_DATABASE_URL=fresh_url, CORAL_DATA_DIR=str(tmp_path / "data"))
     procs = [
-        subprocess.Popen([sys.executable, "-m", "registry.cli", "db", "upgrade"], env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        subprocess.Popen(
+            [sys.executable, "-m", "registry.cli", "db", "upgrade"],
+            env=env,
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         for _ in range(2)
     ]
     outs = [p.communicate(timeout=120) for p in procs]
@@ -92,7 +99,14 @@ def test_concurrent_db_upgrade_runs_the_migration_once(fresh_url: str, tmp_path:
     assert sum("already at revision" in o for o in stdout) == 1, stdout
     assert migrate.current_revision(fresh_url) == migrate.head_revision()
     assert _diff(fresh_url) == []
-    current = subprocess.run([sys.executable, "-m", "registry.cli", "db", "current"], env=env, cwd=REPO, capture_output=True, text=True, check=True)
+    current = subprocess.run(
+        [sys.executable, "-m", "registry.cli", "db", "current"],
+        env=env,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     assert current.stdout.split()[0] == migrate.head_revision() and "(head)" in current.stdout
 
 
@@ -102,7 +116,10 @@ def test_sqlite_is_tuned_for_durability_and_concurrency(tmp_path: Path) -> None:
     engine = make_engine(url)
     try:
         with engine.connect() as conn:
-            pragmas = {p: conn.exec_driver_sql(f"PRAGMA {p}").scalar() for p in ("journal_mode", "synchronous", "foreign_keys", "busy_timeout")}
+            pragmas = {
+                p: conn.exec_driver_sql(f"PRAGMA {p}").scalar()
+                for p in ("journal_mode", "synchronous", "foreign_keys", "busy_timeout")
+            }
     finally:
         engine.dispose()
     # synchronous=2 is FULL: a commit is fsynced before it is acknowledged.

@@ -43,7 +43,9 @@ def served(tmp: Path, **env: str) -> Iterator[tuple[LiveRegistry, dict[str, Any]
         backbone = fake_backbone_hash(f"zc-{uuid.uuid4().hex}")
         r = httpx.post(f"{live.api}/backbones", json={"hash": backbone, "name": "zc"}, headers=admin, timeout=30)
         assert r.status_code == 201, r.text
-        path = make_expert_file(tmp / "big.safetensors", instruction="stack the blocks", backbone_hash=backbone, extra_bytes=BIG)
+        path = make_expert_file(
+            tmp / "big.safetensors", instruction="stack the blocks", backbone_hash=backbone, extra_bytes=BIG
+        )
         data = path.read_bytes()
         r = httpx.post(f"{live.api}/experts", files={"file": ("e.safetensors", data)}, headers=admin, timeout=120)
         assert r.status_code == 201, r.text
@@ -54,7 +56,9 @@ def sendfile_lines(log: str) -> int:
     return log.count("with sendfile")
 
 
-def get_on(conn: http.client.HTTPConnection, path: str, headers: dict[str, str] | None = None) -> tuple[int, dict[str, str], bytes]:
+def get_on(
+    conn: http.client.HTTPConnection, path: str, headers: dict[str, str] | None = None
+) -> tuple[int, dict[str, str], bytes]:
     conn.request("GET", path, headers=headers or {})
     resp = conn.getresponse()
     return resp.status, {k.lower(): v for k, v in resp.getheaders()}, resp.read()
@@ -70,8 +74,12 @@ def test_whole_file_ranges_and_keep_alive_through_sendfile(tmp_path: Path) -> No
         assert status == 200 and body == data
         assert headers["etag"] == f'"{expert["sha256"]}"' and int(headers["content-length"]) == len(data)
         assert hashlib.sha256(body).hexdigest() == expert["sha256"]
-        cases = [("bytes=0-0", 0, 1), ("bytes=100-", 100, len(data)), ("bytes=-4096", len(data) - 4096, len(data)),
-                 (f"bytes=1000-{len(data) // 2}", 1000, len(data) // 2 + 1)]
+        cases = [
+            ("bytes=0-0", 0, 1),
+            ("bytes=100-", 100, len(data)),
+            ("bytes=-4096", len(data) - 4096, len(data)),
+            (f"bytes=1000-{len(data) // 2}", 1000, len(data) // 2 + 1),
+        ]
         for rng, start, end in cases:
             status, headers, body = get_on(conn, path, {"Range": rng})
             assert status == 206, rng
@@ -147,10 +155,31 @@ def uvicorn_directly(tmp: Path, data_dir: Path, *args: str) -> Iterator[tuple[st
     env = base_env(CORAL_DATA_DIR=str(data_dir), CORAL_LOG_LEVEL="debug")
     log = tmp / f"uvicorn-{port}.log"
     log_config = tmp / f"logging-{port}.json"
-    log_config.write_text(json.dumps({**LOGGING_CONFIG, "loggers": {
-        **LOGGING_CONFIG["loggers"], "registry": {"handlers": ["default"], "level": "DEBUG", "propagate": False}}}))
-    cmd = [sys.executable, "-m", "uvicorn", "--factory", "registry.app:create_app_from_env", "--port", str(port),
-           "--log-level", "debug", "--log-config", str(log_config), *args]
+    log_config.write_text(
+        json.dumps(
+            {
+                **LOGGING_CONFIG,
+                "loggers": {
+                    **LOGGING_CONFIG["loggers"],
+                    "registry": {"handlers": ["default"], "level": "DEBUG", "propagate": False},
+                },
+            }
+        )
+    )
+    cmd = [
+        sys.executable,
+        "-m",
+        "uvicorn",
+        "--factory",
+        "registry.app:create_app_from_env",
+        "--port",
+        str(port),
+        "--log-level",
+        "debug",
+        "--log-config",
+        str(log_config),
+        *args,
+    ]
     with open(log, "wb") as out:
         proc = subprocess.Popen(cmd, env=env, cwd=REPO, stdout=out, stderr=subprocess.STDOUT)
     scheme = "https" if "--ssl-certfile" in args else "http"
@@ -181,9 +210,29 @@ def test_httptools_protocol_and_tls(tmp_path: Path) -> None:
             assert c.get(url + path).content == data  # same keep-alive connection
         # TLS: sendfile would put plaintext on the wire, so the body must go through the TLS transport.
         key, cert = tmp_path / "key.pem", tmp_path / "cert.pem"
-        subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(cert),
-                        "-days", "1", "-subj", "/CN=127.0.0.1"], check=True, capture_output=True)
-        tls, tls_log = stack.enter_context(uvicorn_directly(tmp_path, live.data_dir, "--ssl-keyfile", str(key), "--ssl-certfile", str(cert)))
+        subprocess.run(
+            [
+                "openssl",
+                "req",
+                "-x509",
+                "-newkey",
+                "rsa:2048",
+                "-nodes",
+                "-keyout",
+                str(key),
+                "-out",
+                str(cert),
+                "-days",
+                "1",
+                "-subj",
+                "/CN=127.0.0.1",
+            ],
+            check=True,
+            capture_output=True,
+        )
+        tls, tls_log = stack.enter_context(
+            uvicorn_directly(tmp_path, live.data_dir, "--ssl-keyfile", str(key), "--ssl-certfile", str(cert))
+        )
         ctx = ssl.create_default_context(cafile=str(cert))
         ctx.check_hostname = False
         with httpx.Client(timeout=60, verify=ctx) as c:

@@ -35,7 +35,9 @@ class Seeded:
     writer: dict[str, str]
     backbone: str
 
-    def upload(self, path: Path, *, instruction: str, tags: list[str] | None = None, timeout: float = 60) -> httpx.Response:
+    def upload(
+        self, path: Path, *, instruction: str, tags: list[str] | None = None, timeout: float = 60
+    ) -> httpx.Response:
         meta: dict[str, Any] = {"task_instruction": instruction, "backbone_hash": self.backbone, "alpha": 8.0}
         if tags:
             meta["tags"] = tags
@@ -96,7 +98,9 @@ def _fault_stack_or_skip(backend: str) -> Iterator[Any]:
     if backend == fault_scenarios.POSTGRESQL_S3:
         pytest.importorskip("moto.server")
         if not faultkit.pg_cluster_available():
-            pytest.skip("the PostgreSQL faults need PostgreSQL's server binaries (/usr/lib/postgresql/*/bin) and runuser")
+            pytest.skip(
+                "the PostgreSQL faults need PostgreSQL's server binaries (/usr/lib/postgresql/*/bin) and runuser"
+            )
     workdir = Path(tempfile.mkdtemp(prefix=f"coral-faults-{backend}-"))
     try:
         with fault_scenarios.backend_stack(workdir, backend) as st:

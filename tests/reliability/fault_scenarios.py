@@ -149,14 +149,24 @@ class Tally:
     def to_dict(self) -> dict[str, Any]:
         rec = sorted(self.recover_s)
         return {
-            "fault": self.fault, "backend": self.backend, "rounds": self.rounds, "requests": self.requests,
-            "statuses": dict(sorted(self.statuses.items())), "acknowledged_writes": self.acked, "lost": self.lost,
-            "orphaned": self.orphaned, "corrupt_served": self.corrupt_served, "undocumented": self.undocumented,
+            "fault": self.fault,
+            "backend": self.backend,
+            "rounds": self.rounds,
+            "requests": self.requests,
+            "statuses": dict(sorted(self.statuses.items())),
+            "acknowledged_writes": self.acked,
+            "lost": self.lost,
+            "orphaned": self.orphaned,
+            "corrupt_served": self.corrupt_served,
+            "undocumented": self.undocumented,
             "undocumented_samples": self.undocumented_samples,
-            "recover_s": {"median": round(statistics.median(rec), 3) if rec else None,
-                          "p95": round(rec[max(0, math.ceil(0.95 * len(rec)) - 1)], 3) if rec else None,
-                          "max": round(rec[-1], 3) if rec else None},
-            "seconds": round(self.seconds, 1), "notes": self.notes[:10],
+            "recover_s": {
+                "median": round(statistics.median(rec), 3) if rec else None,
+                "p95": round(rec[max(0, math.ceil(0.95 * len(rec)) - 1)], 3) if rec else None,
+                "max": round(rec[-1], 3) if rec else None,
+            },
+            "seconds": round(self.seconds, 1),
+            "notes": self.notes[:10],
         }
 
     @property
@@ -197,15 +207,22 @@ class Stack:
         path = self.workdir / "files" / f"e{self._files}.safetensors"
         path.parent.mkdir(parents=True, exist_ok=True)
         extra = size if size is not None else rng.randint(50_000, 300_000)
-        make_expert_file(path, instruction=instruction, backbone_hash=self.backbone, seed=rng.randrange(1 << 30), extra_bytes=extra)
+        make_expert_file(
+            path, instruction=instruction, backbone_hash=self.backbone, seed=rng.randrange(1 << 30), extra_bytes=extra
+        )
         return path, instruction
 
     def upload(self, path: Path, instruction: str, *, url: str | None = None, timeout: float = 60) -> Answer:
         meta = {"task_instruction": instruction, "backbone_hash": self.backbone, "alpha": 8.0}
         try:
             with open(path, "rb") as fh:
-                r = httpx.post(f"{url or self.live.api}/experts", headers=self.writer, data={"metadata": json.dumps(meta)},
-                               files={"file": (path.name, fh, "application/octet-stream")}, timeout=timeout)
+                r = httpx.post(
+                    f"{url or self.live.api}/experts",
+                    headers=self.writer,
+                    data={"metadata": json.dumps(meta)},
+                    files={"file": (path.name, fh, "application/octet-stream")},
+                    timeout=timeout,
+                )
         except httpx.HTTPError as exc:
             return transport_answer(exc, expected=url is not None)
         a = classify(r)
@@ -216,7 +233,9 @@ class Stack:
     def post_eval(self, expert_id: int, job_id: str, *, timeout: float = 30) -> Answer:
         payload = {"suite": "coral-tabletop", "task": "fault", "episodes": 4, "successes": 3, "job_id": job_id}
         try:
-            r = httpx.post(f"{self.live.api}/experts/{expert_id}/evaluations", json=payload, headers=self.writer, timeout=timeout)
+            r = httpx.post(
+                f"{self.live.api}/experts/{expert_id}/evaluations", json=payload, headers=self.writer, timeout=timeout
+            )
         except httpx.HTTPError as exc:
             return transport_answer(exc, expected=False)
         a = classify(r)
@@ -279,8 +298,12 @@ def stack(
         fs = es.enter_context(Tmpfs(workdir / "mnt", tmpfs_size))
         cache_fs = es.enter_context(Tmpfs(workdir / "cache-mnt", cache_tmpfs_size))
         data = fs.path / "data"
-        extra = {"CORAL_LOG_LEVEL": "warning", "CORAL_THREADS": "16", "CORAL_SQLITE_BUSY_TIMEOUT_SECONDS": "0.3",
-                 **(env or {})}
+        extra = {
+            "CORAL_LOG_LEVEL": "warning",
+            "CORAL_THREADS": "16",
+            "CORAL_SQLITE_BUSY_TIMEOUT_SECONDS": "0.3",
+            **(env or {}),
+        }
         s3 = None
         db_url = None
         if backend == POSTGRESQL_S3:
@@ -324,8 +347,10 @@ def finish(st: Stack, tally: Tally, *, since: tuple[set[int], set[str]] = (set()
         a = audit(st.audit_env)
     tally.orphaned += a.orphaned
     if a.orphaned:
-        tally.notes.append(f"orphans: blobs {a.orphan_blobs[:3]}, temp {a.temp_files[:3]}, intents {a.intents}, "
-                           f"multipart {a.multipart_uploads}")
+        tally.notes.append(
+            f"orphans: blobs {a.orphan_blobs[:3]}, temp {a.temp_files[:3]}, intents {a.intents}, "
+            f"multipart {a.multipart_uploads}"
+        )
     r = httpx.get(f"{st.live.api}/experts", params={"limit": 500, "include_yanked": "true"}, timeout=30)
     listed: dict[int, str] = {}
     body = r.json()
@@ -333,8 +358,11 @@ def finish(st: Stack, tally: Tally, *, since: tuple[set[int], set[str]] = (set()
         listed.update({int(e["id"]): e["sha256"] for e in body["data"]})
         if not body.get("next"):
             break
-        body = httpx.get(f"{st.live.api}/experts", params={"limit": 500, "include_yanked": "true", "cursor": body["next"]},
-                         timeout=30).json()
+        body = httpx.get(
+            f"{st.live.api}/experts",
+            params={"limit": 500, "include_yanked": "true", "cursor": body["next"]},
+            timeout=30,
+        ).json()
     bad = set(a.missing) | set(a.damaged)
     if bad:
         tally.notes.append(f"rows whose blob is missing or damaged: {sorted(bad)[:3]}")
@@ -344,7 +372,9 @@ def finish(st: Stack, tally: Tally, *, since: tuple[set[int], set[str]] = (set()
         if listed.get(expert_id) != sha or sha in bad:
             tally.lost += 1
     for job_id, expert_id in new_posts.items():
-        evals = httpx.get(f"{st.live.api}/experts/{expert_id}/evaluations", params={"limit": 500}, timeout=30).json()["data"]
+        evals = httpx.get(f"{st.live.api}/experts/{expert_id}/evaluations", params={"limit": 500}, timeout=30).json()[
+            "data"
+        ]
         if sum(1 for e in evals if e.get("job_id") == job_id) != 1:
             tally.lost += 1
     tally.acked += len(new_uploads) + len(new_posts)
@@ -436,7 +466,9 @@ def round_s3_5xx(st: Stack, tally: Tally, rng: random.Random) -> None:
 
 def round_s3_slow(st: Stack, tally: Tally, rng: random.Random) -> None:
     """The bucket answers slowly (0.2-1.5 s per request for the next few)."""
-    _s3_round(st, tally, rng, [S3Rule(lambda m, t: True, "delay", seconds=rng.uniform(0.2, 1.5), times=rng.randint(1, 4))])
+    _s3_round(
+        st, tally, rng, [S3Rule(lambda m, t: True, "delay", seconds=rng.uniform(0.2, 1.5), times=rng.randint(1, 4))]
+    )
 
 
 def round_s3_drop_part(st: Stack, tally: Tally, rng: random.Random) -> None:
@@ -452,8 +484,15 @@ def round_s3_reset(st: Stack, tally: Tally, rng: random.Random) -> None:
 # --------------------------------------------------------------------------- database faults
 
 
-def _db_fault_round(st: Stack, tally: Tally, rng: random.Random, inject: Callable[[], None], lift: Callable[[], None],
-                    *, hold: float = 0.0) -> None:
+def _db_fault_round(
+    st: Stack,
+    tally: Tally,
+    rng: random.Random,
+    inject: Callable[[], None],
+    lift: Callable[[], None],
+    *,
+    hold: float = 0.0,
+) -> None:
     """Uploads and evaluation posts while the fault lasts (in threads), then the fault lifted: each write
     retried until acknowledged; recovery timed from the moment the fault is lifted."""
     files = [st.new_file(rng) for _ in range(2)]
@@ -527,8 +566,9 @@ def round_pg_restart(st: Stack, tally: Tally, rng: random.Random) -> None:
 # --------------------------------------------------------------------------- network faults
 
 
-def _pull_through(st: Stack, tally: Tally, rng: random.Random, cut: Callable[[int, int], Cut | None], *,
-                  timeout: float = 10.0) -> None:
+def _pull_through(
+    st: Stack, tally: Tally, rng: random.Random, cut: Callable[[int, int], Cut | None], *, timeout: float = 10.0
+) -> None:
     """Download an acknowledged expert with the robot's client through a proxy that cuts connections."""
     from manager.client import RegistryClient
 
@@ -566,8 +606,9 @@ def round_net_truncate(st: Stack, tally: Tally, rng: random.Random) -> None:
 
 def round_net_stall(st: Stack, tally: Tally, rng: random.Random) -> None:
     """The body stalls for longer than the client's read timeout (1 s) mid-transfer."""
-    _pull_through(st, tally, rng, lambda n, size: Cut("stall", rng.randint(0, size), seconds=2.0) if n == 1 else None,
-                  timeout=1.0)
+    _pull_through(
+        st, tally, rng, lambda n, size: Cut("stall", rng.randint(0, size), seconds=2.0) if n == 1 else None, timeout=1.0
+    )
 
 
 def round_eval_reset(st: Stack, tally: Tally, rng: random.Random) -> None:
@@ -584,8 +625,9 @@ def round_eval_reset(st: Stack, tally: Tally, rng: random.Random) -> None:
         token = st.writer["Authorization"].split()[1]
         t0 = time.monotonic()
         with RegistryClient(proxy.url, token, timeout=10, retries=6, backoff=0.05, max_backoff=0.5) as client:
-            body = client.post_evaluation(expert_id, {"suite": "coral-tabletop", "task": "fault", "episodes": 4,
-                                                      "successes": 1, "job_id": job})
+            body = client.post_evaluation(
+                expert_id, {"suite": "coral-tabletop", "task": "fault", "episodes": 4, "successes": 1, "job_id": job}
+            )
         for _ in proxy.cuts:
             tally.add(Answer("reset"))
         tally.add(Answer("200/201"))
@@ -598,7 +640,9 @@ def round_upload_reset(st: Stack, tally: Tally, rng: random.Random) -> None:
     """An upload's body is cut (RST) on its way up: nothing is left behind; the retry is stored once."""
     path, instruction = st.new_file(rng)
     size = path.stat().st_size
-    with TcpFaultProxy(st.live.port, lambda n: Cut("reset", rng.randint(0, size), direction="up") if n == 1 else None) as proxy:
+    with TcpFaultProxy(
+        st.live.port, lambda n: Cut("reset", rng.randint(0, size), direction="up") if n == 1 else None
+    ) as proxy:
         t0 = time.monotonic()
         done, took = until_ok(tally, lambda: st.upload(path, instruction, url=f"{proxy.url}/api/v1"))
     tally.recovered(None if took is None else time.monotonic() - t0)
@@ -636,7 +680,9 @@ def round_cache_disk_full(st: Stack, tally: Tally, rng: random.Random) -> None:
     worker = threading.Thread(target=fetch)
     worker.start()
     partial = cache.partial_path(sha)
-    wait_for(lambda: partial.exists() and partial.stat().st_size >= rng.uniform(0.1, 0.7) * size, timeout=20, interval=0.02)
+    wait_for(
+        lambda: partial.exists() and partial.stat().st_size >= rng.uniform(0.1, 0.7) * size, timeout=20, interval=0.02
+    )
     cache_fs.fill()
     worker.join(60)
     tally.requests += 1
@@ -707,24 +753,39 @@ class Fault:
     what: str = ""
 
 
-FAULTS: dict[str, Fault] = {f.name: f for f in [
-    Fault("disk_full", BACKENDS, round_disk_full, "the data dir's disk really full (tmpfs)"),
-    Fault("io_error", BACKENDS, round_io_error, "fsync (and SQLite's fdatasync) fail with EIO (libfiu)"),
-    Fault("s3_5xx", (POSTGRESQL_S3,), round_s3_5xx, "the bucket answers 500/503 to the next 1-12 requests"),
-    Fault("s3_slow", (POSTGRESQL_S3,), round_s3_slow, "the bucket answers 0.2-1.5 s late"),
-    Fault("s3_drop_part", (POSTGRESQL_S3,), round_s3_drop_part, "the bucket acknowledges a multipart part and loses it"),
-    Fault("s3_reset", (POSTGRESQL_S3,), round_s3_reset, "connections to the bucket reset"),
-    Fault("db_restart", (POSTGRESQL_S3,), round_pg_restart, "PostgreSQL stopped (fast/immediate) and started mid-request"),
-    Fault("db_locked", (SQLITE_LOCAL,), round_sqlite_locked, "SQLite's write lock held past busy_timeout"),
-    Fault("db_readonly", (SQLITE_LOCAL,), round_sqlite_readonly, "SQLite's writes fail with EROFS (libfiu)"),
-    Fault("db_full", (SQLITE_LOCAL,), round_sqlite_full, "SQLite's WAL writes fail with ENOSPC (libfiu)"),
-    Fault("net_reset", BACKENDS, round_net_reset, "a pull's connection reset mid-body (proxy)"),
-    Fault("net_truncate", BACKENDS, round_net_truncate, "a pull truncated by a proxy (clean close)"),
-    Fault("net_stall", BACKENDS, round_net_stall, "a pull stalls past the client's read timeout"),
-    Fault("eval_reset", BACKENDS, round_eval_reset, "an evaluation post's answer reset after it reached the registry"),
-    Fault("upload_reset", BACKENDS, round_upload_reset, "an upload's body reset on its way up"),
-    Fault("cache_disk_full", (SQLITE_LOCAL,), round_cache_disk_full, "the robot's cache disk fills mid-download"),
-]}
+FAULTS: dict[str, Fault] = {
+    f.name: f
+    for f in [
+        Fault("disk_full", BACKENDS, round_disk_full, "the data dir's disk really full (tmpfs)"),
+        Fault("io_error", BACKENDS, round_io_error, "fsync (and SQLite's fdatasync) fail with EIO (libfiu)"),
+        Fault("s3_5xx", (POSTGRESQL_S3,), round_s3_5xx, "the bucket answers 500/503 to the next 1-12 requests"),
+        Fault("s3_slow", (POSTGRESQL_S3,), round_s3_slow, "the bucket answers 0.2-1.5 s late"),
+        Fault(
+            "s3_drop_part",
+            (POSTGRESQL_S3,),
+            round_s3_drop_part,
+            "the bucket acknowledges a multipart part and loses it",
+        ),
+        Fault("s3_reset", (POSTGRESQL_S3,), round_s3_reset, "connections to the bucket reset"),
+        Fault(
+            "db_restart",
+            (POSTGRESQL_S3,),
+            round_pg_restart,
+            "PostgreSQL stopped (fast/immediate) and started mid-request",
+        ),
+        Fault("db_locked", (SQLITE_LOCAL,), round_sqlite_locked, "SQLite's write lock held past busy_timeout"),
+        Fault("db_readonly", (SQLITE_LOCAL,), round_sqlite_readonly, "SQLite's writes fail with EROFS (libfiu)"),
+        Fault("db_full", (SQLITE_LOCAL,), round_sqlite_full, "SQLite's WAL writes fail with ENOSPC (libfiu)"),
+        Fault("net_reset", BACKENDS, round_net_reset, "a pull's connection reset mid-body (proxy)"),
+        Fault("net_truncate", BACKENDS, round_net_truncate, "a pull truncated by a proxy (clean close)"),
+        Fault("net_stall", BACKENDS, round_net_stall, "a pull stalls past the client's read timeout"),
+        Fault(
+            "eval_reset", BACKENDS, round_eval_reset, "an evaluation post's answer reset after it reached the registry"
+        ),
+        Fault("upload_reset", BACKENDS, round_upload_reset, "an upload's body reset on its way up"),
+        Fault("cache_disk_full", (SQLITE_LOCAL,), round_cache_disk_full, "the robot's cache disk fills mid-download"),
+    ]
+}
 
 
 def run_rounds(st: Stack, fault: Fault, rounds: int, *, seed: int = 0) -> Tally:
@@ -758,5 +819,16 @@ def moto_server() -> Any:
     return server
 
 
-__all__ = ["BACKENDS", "FAULTS", "POSTGRESQL_S3", "SQLITE_LOCAL", "Fault", "Stack", "Tally", "backend_stack",
-           "moto_server", "run_rounds", "stack"]
+__all__ = [
+    "BACKENDS",
+    "FAULTS",
+    "POSTGRESQL_S3",
+    "SQLITE_LOCAL",
+    "Fault",
+    "Stack",
+    "Tally",
+    "backend_stack",
+    "moto_server",
+    "run_rounds",
+    "stack",
+]

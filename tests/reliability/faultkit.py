@@ -53,7 +53,12 @@ def can_mount_tmpfs() -> bool:
         return False
     probe = Path(tempfile.mkdtemp(prefix="coral-tmpfs-probe-"))
     try:
-        ok = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(probe)], capture_output=True).returncode == 0
+        ok = (
+            subprocess.run(
+                ["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(probe)], capture_output=True
+            ).returncode
+            == 0
+        )
         if ok:
             subprocess.run(["umount", str(probe)], capture_output=True)
         return ok
@@ -63,7 +68,11 @@ def can_mount_tmpfs() -> bool:
 
 
 def fiu_available() -> bool:
-    return shutil.which("fiu-run") is not None and shutil.which("fiu-ctrl") is not None and Path("/usr/lib/fiu/fiu_posix_preload.so").exists()
+    return (
+        shutil.which("fiu-run") is not None
+        and shutil.which("fiu-ctrl") is not None
+        and Path("/usr/lib/fiu/fiu_posix_preload.so").exists()
+    )
 
 
 def pg_bin() -> Path | None:
@@ -90,7 +99,9 @@ class Tmpfs:
 
     def __enter__(self) -> Tmpfs:
         self.path.mkdir(parents=True, exist_ok=True)
-        subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={self.size},mode=0755", "tmpfs", str(self.path)], check=True)
+        subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", f"size={self.size},mode=0755", "tmpfs", str(self.path)], check=True
+        )
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -135,7 +146,9 @@ class Tmpfs:
 class FaultyRegistry(LiveRegistry):
     """:class:`LiveRegistry` with a command in front of ``coral serve`` (``fiu-run -x``) and ``CORAL_*`` extras."""
 
-    def __init__(self, data_dir: Path, *, prefix: list[str] | None = None, log_dir: Path | None = None, **kwargs: Any) -> None:
+    def __init__(
+        self, data_dir: Path, *, prefix: list[str] | None = None, log_dir: Path | None = None, **kwargs: Any
+    ) -> None:
         super().__init__(data_dir, **kwargs)
         self.prefix = list(prefix or [])
         # Off the data dir: a test may fill that disk, and the log must still be written.
@@ -164,8 +177,12 @@ class FiuRegistry(FaultyRegistry):
 
     def _ctrl(self, command: str) -> None:
         assert self.proc is not None
-        res = subprocess.run(["fiu-ctrl", "-f", self.ctrl_base, "-c", command, str(self.proc.pid)],
-                             capture_output=True, text=True, timeout=10)
+        res = subprocess.run(
+            ["fiu-ctrl", "-f", self.ctrl_base, "-c", command, str(self.proc.pid)],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
         if res.returncode != 0 or "Error" in res.stderr:
             raise RuntimeError(f"fiu-ctrl {command!r} failed: {res.stdout}{res.stderr}")
 
@@ -200,15 +217,22 @@ class PgCluster:
         self.log = self.root / "pg.log"
 
     def _as_postgres(self, *args: str, check: bool = True, timeout: float = 120) -> subprocess.CompletedProcess[str]:
-        return subprocess.run(["runuser", "-u", "postgres", "--", *args], capture_output=True, text=True, check=check,
-                              timeout=timeout, cwd=self.root)
+        return subprocess.run(
+            ["runuser", "-u", "postgres", "--", *args],
+            capture_output=True,
+            text=True,
+            check=check,
+            timeout=timeout,
+            cwd=self.root,
+        )
 
     def __enter__(self) -> PgCluster:
         self.sock.mkdir()
         shutil.chown(self.root, "postgres", "postgres")
         shutil.chown(self.sock, "postgres", "postgres")
-        self._as_postgres(str(self.bin / "initdb"), "-D", str(self.data), "-A", "trust", "-U", "postgres",
-                          "--no-sync", "-E", "UTF8")
+        self._as_postgres(
+            str(self.bin / "initdb"), "-D", str(self.data), "-A", "trust", "-U", "postgres", "--no-sync", "-E", "UTF8"
+        )
         self.start()
         return self
 
@@ -218,10 +242,14 @@ class PgCluster:
 
     def start(self) -> None:
         opts = f"-p {self.port} -k {self.sock} -c listen_addresses=127.0.0.1 -c fsync=off -c max_connections=60"
-        self._as_postgres(str(self.bin / "pg_ctl"), "-D", str(self.data), "-l", str(self.log), "-o", opts, "-w", "-t", "60", "start")
+        self._as_postgres(
+            str(self.bin / "pg_ctl"), "-D", str(self.data), "-l", str(self.log), "-o", opts, "-w", "-t", "60", "start"
+        )
 
     def stop(self, mode: str = "fast", *, check: bool = True) -> None:
-        self._as_postgres(str(self.bin / "pg_ctl"), "-D", str(self.data), "-m", mode, "-w", "-t", "60", "stop", check=check)
+        self._as_postgres(
+            str(self.bin / "pg_ctl"), "-D", str(self.data), "-m", mode, "-w", "-t", "60", "stop", check=check
+        )
 
     def restart(self, mode: str = "fast") -> None:
         self.stop(mode)
@@ -340,7 +368,7 @@ class TcpFaultProxy:
                             dst.write(head)
                             await dst.drain()
                         moved += len(head)
-                        data = data[len(head):]
+                        data = data[len(head) :]
                         if active.action == "stall":
                             await asyncio.sleep(active.seconds)
                             active = None
@@ -476,8 +504,12 @@ class S3FaultProxy:
                 request_line = head.split(b"\r\n", 1)[0].decode("latin-1")
                 method, target = request_line.split(" ")[0], request_line.split(" ")[1]
                 self.requests += 1
-                headers = {k.strip().lower(): v.strip() for k, _, v in
-                           (line.partition(":") for line in head.decode("latin-1").split("\r\n")[1:] if ":" in line)}
+                headers = {
+                    k.strip().lower(): v.strip()
+                    for k, _, v in (
+                        line.partition(":") for line in head.decode("latin-1").split("\r\n")[1:] if ":" in line
+                    )
+                }
                 rule = self._rule_for(method, target)
                 if rule is not None and rule.action == "reset":
                     _reset(writer)
@@ -488,14 +520,21 @@ class S3FaultProxy:
                     head = re.sub(rb"(?im)^expect:[^\r\n]*\r\n", b"", head)
                 hdrs, body = await self._read_body(reader, head)
                 if rule is not None and rule.action == "status":
-                    payload = (b'<?xml version="1.0" encoding="UTF-8"?><Error><Code>ServiceUnavailable</Code>'
-                               b"<Message>injected fault</Message></Error>")
-                    writer.write(f"HTTP/1.1 {rule.status} Injected\r\nContent-Type: application/xml\r\n"
-                                 f"Content-Length: {len(payload)}\r\n\r\n".encode() + payload)
+                    payload = (
+                        b'<?xml version="1.0" encoding="UTF-8"?><Error><Code>ServiceUnavailable</Code>'
+                        b"<Message>injected fault</Message></Error>"
+                    )
+                    writer.write(
+                        f"HTTP/1.1 {rule.status} Injected\r\nContent-Type: application/xml\r\n"
+                        f"Content-Length: {len(payload)}\r\n\r\n".encode()
+                        + payload
+                    )
                     await writer.drain()
                     continue
                 if rule is not None and rule.action == "drop_part" and is_upload_part(method, target):
-                    writer.write(b'HTTP/1.1 200 OK\r\nETag: "00000000000000000000000000000000"\r\nContent-Length: 0\r\n\r\n')
+                    writer.write(
+                        b'HTTP/1.1 200 OK\r\nETag: "00000000000000000000000000000000"\r\nContent-Length: 0\r\n\r\n'
+                    )
                     await writer.drain()
                     continue
                 if rule is not None and rule.action == "delay":
@@ -520,8 +559,10 @@ class S3FaultProxy:
     @staticmethod
     async def _read_body(reader: asyncio.StreamReader, head: bytes) -> tuple[dict[str, str], bytes]:
         """The request's headers and its body as sent (chunked framing kept)."""
-        headers = {k.strip().lower(): v.strip() for k, _, v in
-                   (line.partition(":") for line in head.decode("latin-1").split("\r\n")[1:] if ":" in line)}
+        headers = {
+            k.strip().lower(): v.strip()
+            for k, _, v in (line.partition(":") for line in head.decode("latin-1").split("\r\n")[1:] if ":" in line)
+        }
         if headers.get("transfer-encoding", "").lower() == "chunked":
             chunks = []
             while True:
@@ -570,7 +611,7 @@ def settings_from_env(env: dict[str, str]) -> Any:
     """The registry's Settings for a server started with ``env`` (its ``CORAL_*`` and ``AWS_*`` variables)."""
     from registry.settings import Settings
 
-    kwargs: dict[str, Any] = {k[len("CORAL_"):].lower(): v for k, v in env.items() if k.startswith("CORAL_")}
+    kwargs: dict[str, Any] = {k[len("CORAL_") :].lower(): v for k, v in env.items() if k.startswith("CORAL_")}
     if "AWS_ACCESS_KEY_ID" in env:
         kwargs.setdefault("s3_access_key_id", env["AWS_ACCESS_KEY_ID"])
         kwargs.setdefault("s3_secret_access_key", env.get("AWS_SECRET_ACCESS_KEY", ""))
@@ -604,8 +645,13 @@ def audit(env: dict[str, str]) -> Audit:
         temp += [p.name for p in spool.incoming.iterdir() if p.is_file()]
         pages = store.client.get_paginator("list_multipart_uploads").paginate(Bucket=store.bucket)
         multipart = sum(len(page.get("Uploads", [])) for page in pages)
-    a = Audit(rows=report.checked, orphan_blobs=list(report.orphans), temp_files=temp, intents=intents,
-              multipart_uploads=multipart)
+    a = Audit(
+        rows=report.checked,
+        orphan_blobs=list(report.orphans),
+        temp_files=temp,
+        intents=intents,
+        multipart_uploads=multipart,
+    )
     for bad in report.bad:
         (a.missing if bad.problem == "missing" else a.damaged).append(bad.sha256)
     return a

@@ -73,23 +73,31 @@ def _upload_content_refused(case: Any, response: Any) -> bool:
 
 EXCLUSIONS: tuple[Exclusion, ...] = (
     Exclusion(
-        VALID_REJECTED, f"POST {API_PREFIX}/experts", _upload_content_refused,
+        VALID_REJECTED,
+        f"POST {API_PREFIX}/experts",
+        _upload_content_refused,
         "A file's bytes: the `file` part must be a coral-expert safetensors file (header, dtypes, A/B pairs, "
         "finite values) whose header agrees with the JSON `metadata` part and names a registered backbone; "
         "a schema can only say `format: binary`.",
     ),
     Exclusion(
-        VALID_REJECTED, f"POST {API_PREFIX}/experts/{{expert_id}}/evaluations", _breaks_evaluation_rule,
+        VALID_REJECTED,
+        f"POST {API_PREFIX}/experts/{{expert_id}}/evaluations",
+        _breaks_evaluation_rule,
         "Cross-field rules (successes <= episodes; success_rate == successes / episodes; the size of `details` "
         "once serialized): JSON Schema compares no field with another. EvaluationCreate's description states them.",
     ),
     Exclusion(
-        VALID_REJECTED, f"GET {API_PREFIX}/*", _refused_field("cursor"),
+        VALID_REJECTED,
+        f"GET {API_PREFIX}/*",
+        _refused_field("cursor"),
         "An opaque cursor (every list): valid only as the `next` of an earlier page with the same filters; "
         "no pattern tells a cursor the registry handed out from a made-up one.",
     ),
     Exclusion(
-        VALID_REJECTED, f"POST {API_PREFIX}/channels/*", _refused_field("signature"),
+        VALID_REJECTED,
+        f"POST {API_PREFIX}/channels/*",
+        _refused_field("signature"),
         "A signature: valid only if made with a trusted team key over the canonical payload; "
         "no schema tells a real Ed25519 signature from random bytes of the same shape.",
     ),
@@ -113,5 +121,8 @@ def filter_failure(context: Any, failure: Any, case: Any, response: Any) -> bool
     exclusion = excluded(failure.code, case.operation.label, case, response)
     if exclusion is not None and (log := os.environ.get(LOG_ENV)):
         with open(log, "a", encoding="utf-8") as fh:
-            fh.write(json.dumps({"code": exclusion.code, "operation": case.operation.label, "status": response.status_code}) + "\n")
+            fh.write(
+                json.dumps({"code": exclusion.code, "operation": case.operation.label, "status": response.status_code})
+                + "\n"
+            )
     return exclusion is None

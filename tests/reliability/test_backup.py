@@ -17,14 +17,20 @@ from tests.support.server import CORAL, REPO, LiveRegistry, TempPostgresDatabase
 
 
 def _coral(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([*CORAL, *args], env=base_env(**(env or {})), cwd=REPO, capture_output=True, text=True, timeout=180)
+    return subprocess.run(
+        [*CORAL, *args], env=base_env(**(env or {})), cwd=REPO, capture_output=True, text=True, timeout=180
+    )
 
 
 def _state(api: str, headers: dict[str, str]) -> dict[str, Any]:
-    experts = httpx.get(f"{api}/experts", params={"include_yanked": "true", "limit": 1000, "sort": "id"}, timeout=30).json()["data"]
+    experts = httpx.get(
+        f"{api}/experts", params={"include_yanked": "true", "limit": 1000, "sort": "id"}, timeout=30
+    ).json()["data"]
     evals = {e["id"]: httpx.get(f"{api}/experts/{e['id']}/evaluations", timeout=30).json()["data"] for e in experts}
     files = {e["id"]: sha256_bytes(httpx.get(f"{api}/experts/{e['id']}/file", timeout=60).content) for e in experts}
-    tokens = sorted((t["name"], t.get("revoked")) for t in httpx.get(f"{api}/tokens", headers=headers, timeout=30).json()["data"])
+    tokens = sorted(
+        (t["name"], t.get("revoked")) for t in httpx.get(f"{api}/tokens", headers=headers, timeout=30).json()["data"]
+    )
     backbones = httpx.get(f"{api}/backbones", timeout=30).json()["data"]
     for e in experts:  # the only field that names the server it came from
         e.pop("file_url", None)
@@ -39,9 +45,18 @@ def _seed(seeded: Seeded, tmp_path: Path) -> str:
         assert r.status_code == 201, r.text
         ids.append(r.json()["id"])
     for n, expert_id in enumerate(ids[:3]):
-        body = {"suite": "libero_spatial", "task": "t", "episodes": 10, "successes": 3 + n, "seeds": [0, 1], "job_id": f"job-{n}",
-                "details": {"note": "seeded"}}
-        r = httpx.post(f"{seeded.live.api}/experts/{expert_id}/evaluations", json=body, headers=seeded.writer, timeout=30)
+        body = {
+            "suite": "libero_spatial",
+            "task": "t",
+            "episodes": 10,
+            "successes": 3 + n,
+            "seeds": [0, 1],
+            "job_id": f"job-{n}",
+            "details": {"note": "seeded"},
+        }
+        r = httpx.post(
+            f"{seeded.live.api}/experts/{expert_id}/evaluations", json=body, headers=seeded.writer, timeout=30
+        )
         assert r.status_code == 201, r.text
     assert httpx.delete(f"{seeded.live.api}/experts/{ids[3]}", headers=seeded.admin, timeout=30).status_code == 200
     seeded.live.token("read", name="reader")
@@ -56,7 +71,9 @@ def test_backup_restore_round_trip(seeded: Seeded, tmp_path: Path) -> None:
     # Uploads keep arriving while the backup runs: the archive is a consistent snapshot of some moment.
     more = expert_files(tmp_path / "more", 6, backbone=seeded.backbone, seed=50, extra_bytes=500_000)
     results: list[int] = []
-    uploader = threading.Thread(target=lambda: results.extend(seeded.upload(p, instruction=i).status_code for p, i in more))
+    uploader = threading.Thread(
+        target=lambda: results.extend(seeded.upload(p, instruction=i).status_code for p, i in more)
+    )
     uploader.start()
     archive = tmp_path / "coral-backup.tar"
     out = live.cli("backup", str(archive))
@@ -93,16 +110,29 @@ def test_backup_restore_round_trip(seeded: Seeded, tmp_path: Path) -> None:
                 got = _state(restored.api, seeded.admin)  # the old admin token works on the restored registry
                 assert got == source, label
                 assert ("gone", True) in got["tokens"]  # a revoked token stays revoked
-                assert httpx.get(f"{restored.api}/experts", headers=restored.headers(gone_token), timeout=30).status_code == 401
+                assert (
+                    httpx.get(f"{restored.api}/experts", headers=restored.headers(gone_token), timeout=30).status_code
+                    == 401
+                )
                 # The old write token still uploads; ids continue after the restored ones (sequences reset).
                 path, instruction = expert_files(tmp_path / f"after-{label}", 1, backbone=seeded.backbone, seed=99)[0]
                 with open(path, "rb") as fh:
-                    r = httpx.post(f"{restored.api}/experts", headers=seeded.writer,
-                                   data={"metadata": json.dumps({"task_instruction": instruction, "backbone_hash": seeded.backbone, "alpha": 8.0})},
-                                   files={"file": ("x.safetensors", fh)}, timeout=60)
+                    r = httpx.post(
+                        f"{restored.api}/experts",
+                        headers=seeded.writer,
+                        data={
+                            "metadata": json.dumps(
+                                {"task_instruction": instruction, "backbone_hash": seeded.backbone, "alpha": 8.0}
+                            )
+                        },
+                        files={"file": ("x.safetensors", fh)},
+                        timeout=60,
+                    )
                 assert r.status_code == 201 and r.json()["id"] > max(archived_ids), r.text
                 body = {"suite": "s", "task": "t", "episodes": 2, "successes": 1, "job_id": f"after-{label}"}
-                r = httpx.post(f"{restored.api}/experts/{r.json()['id']}/evaluations", json=body, headers=seeded.writer, timeout=30)
+                r = httpx.post(
+                    f"{restored.api}/experts/{r.json()['id']}/evaluations", json=body, headers=seeded.writer, timeout=30
+                )
                 assert r.status_code == 201, r.text
                 assert restored.cli("fsck").returncode == 0
             # Restoring over it again is refused without --force.

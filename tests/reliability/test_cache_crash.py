@@ -28,7 +28,9 @@ PULL = [sys.executable, "-m", "manager.cli"]
 
 def _pull(args: list[str], cache: Path, registry: str) -> subprocess.Popen[str]:
     env = base_env(CORAL_CACHE_DIR=str(cache), CORAL_REGISTRY_URL=registry)
-    return subprocess.Popen([*PULL, *args], env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [*PULL, *args], env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
 
 
 def _run(args: list[str], cache: Path, registry: str) -> subprocess.CompletedProcess[str]:
@@ -62,7 +64,7 @@ def _assert_never_serves_bad(cache: Path, registry: str, expert_id: int, sha: st
 @pytest.mark.slow
 def test_killed_pulls_never_leave_a_served_bad_file(seeded: Seeded, tmp_path: Path) -> None:
     rng = random.Random(SEED)
-    (path, instruction), = expert_files(tmp_path / "files", 1, backbone=seeded.backbone, extra_bytes=6_000_000)
+    ((path, instruction),) = expert_files(tmp_path / "files", 1, backbone=seeded.backbone, extra_bytes=6_000_000)
     r = seeded.upload(path, instruction=instruction)
     assert r.status_code == 201, r.text
     expert_id, sha, size = r.json()["id"], r.json()["sha256"], r.json()["size_bytes"]

@@ -42,7 +42,14 @@ class Ledger:
     lock: threading.Lock = field(default_factory=threading.Lock)
 
 
-def _uploader(api: str, headers: dict[str, str], backbone: str, work: queue.Queue[tuple[Path, str]], ledger: Ledger, stop: threading.Event) -> None:
+def _uploader(
+    api: str,
+    headers: dict[str, str],
+    backbone: str,
+    work: queue.Queue[tuple[Path, str]],
+    ledger: Ledger,
+    stop: threading.Event,
+) -> None:
     with httpx.Client(timeout=httpx.Timeout(20.0, connect=2.0)) as client:
         while not stop.is_set():
             try:
@@ -79,7 +86,9 @@ def test_acknowledged_uploads_survive_sigkill(tmp_path: Path) -> None:
     # Sizes from 40 KB to ~3 MB so kills land in every phase: receiving, validating, renaming, committing.
     files = []
     for i in range(FILES):
-        files += expert_files(tmp_path / f"f{i}", 1, backbone=backbone, seed=1000 + i, extra_bytes=rng.choice([0, 300_000, 3_000_000]))
+        files += expert_files(
+            tmp_path / f"f{i}", 1, backbone=backbone, seed=1000 + i, extra_bytes=rng.choice([0, 300_000, 3_000_000])
+        )
     ledger = Ledger()
     kills: list[tuple[int, float]] = []  # (acknowledgments before the kill, extra seconds)
     try:
@@ -103,7 +112,11 @@ def test_acknowledged_uploads_survive_sigkill(tmp_path: Path) -> None:
             jitter = rng.uniform(0.0, 0.2)
             kills.append((target, round(jitter, 3)))
             deadline = time.monotonic() + 60
-            while len(ledger.acked) - start_acks < target and time.monotonic() < deadline and any(t.is_alive() for t in threads):
+            while (
+                len(ledger.acked) - start_acks < target
+                and time.monotonic() < deadline
+                and any(t.is_alive() for t in threads)
+            ):
                 time.sleep(0.002)
             time.sleep(jitter)
             live.kill()  # SIGKILL: no shutdown, no cleanup, as in a power cut
@@ -116,8 +129,13 @@ def test_acknowledged_uploads_survive_sigkill(tmp_path: Path) -> None:
             if str(path) not in ledger.acked:
                 meta = {"task_instruction": instruction, "backbone_hash": backbone, "alpha": 8.0}
                 with open(path, "rb") as fh:
-                    r = httpx.post(f"{live.api}/experts", headers=writer, data={"metadata": json.dumps(meta)},
-                                   files={"file": (path.name, fh, "application/octet-stream")}, timeout=60)
+                    r = httpx.post(
+                        f"{live.api}/experts",
+                        headers=writer,
+                        data={"metadata": json.dumps(meta)},
+                        files={"file": (path.name, fh, "application/octet-stream")},
+                        timeout=60,
+                    )
                 assert r.status_code in (200, 201), r.text
                 ledger.acked[str(path)] = (int(r.json()["id"]), r.json()["sha256"])
 

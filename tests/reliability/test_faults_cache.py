@@ -36,8 +36,14 @@ def test_coral_pull_exits_5_on_a_full_cache_disk(sqlite_faults: Stack) -> None:
     env = base_env(CORAL_CACHE_DIR=str(cache), CORAL_RETRIES="1")
     st.cache_fs.fill()
     try:
-        res = subprocess.run([sys.executable, "-m", "manager.cli", "expert", str(expert_id), "--registry", st.live.url, "-q"],
-                             env=env, capture_output=True, text=True, cwd=REPO, timeout=120)
+        res = subprocess.run(
+            [sys.executable, "-m", "manager.cli", "expert", str(expert_id), "--registry", st.live.url, "-q"],
+            env=env,
+            capture_output=True,
+            text=True,
+            cwd=REPO,
+            timeout=120,
+        )
     finally:
         st.cache_fs.release()
     assert res.returncode == 5, (res.returncode, res.stderr)

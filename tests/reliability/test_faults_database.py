@@ -18,12 +18,15 @@ from tests.reliability.fault_scenarios import FAULTS, Stack, run_rounds
 pytestmark = pytest.mark.faults
 
 
-@pytest.mark.parametrize(("fault", "answers"), [
-    ("db_locked", {"503 database_unavailable"}),
-    ("db_readonly", {"503 database_unavailable"}),
-    # SQLite reports most failed WAL writes as SQLITE_FULL (507), some (a failed rollback) as an I/O error (503).
-    ("db_full", {"507 insufficient_storage", "503 database_unavailable"}),
-])
+@pytest.mark.parametrize(
+    ("fault", "answers"),
+    [
+        ("db_locked", {"503 database_unavailable"}),
+        ("db_readonly", {"503 database_unavailable"}),
+        # SQLite reports most failed WAL writes as SQLITE_FULL (507), some (a failed rollback) as an I/O error (503).
+        ("db_full", {"507 insufficient_storage", "503 database_unavailable"}),
+    ],
+)
 def test_sqlite_fault_rounds(sqlite_faults: Stack, fault: str, answers: set[str]) -> None:
     pid = sqlite_faults.live.proc.pid if sqlite_faults.live.proc else None
     tally = run_rounds(sqlite_faults, FAULTS[fault], 2)

@@ -35,8 +35,14 @@ def test_network_fault_rounds(sqlite_faults: Stack, fault: str) -> None:
 
 def _coral_pull(*args: str, cache: Path) -> subprocess.CompletedProcess[str]:
     env = base_env(CORAL_CACHE_DIR=str(cache), CORAL_RETRIES="2", CORAL_TIMEOUT="5")
-    return subprocess.run([sys.executable, "-m", "manager.cli", *args, "-q"], env=env, capture_output=True, text=True,
-                          cwd=REPO, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "manager.cli", *args, "-q"],
+        env=env,
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=120,
+    )
 
 
 def test_coral_pull_resumes_or_exits_3(sqlite_faults: Stack) -> None:
@@ -80,6 +86,7 @@ def test_outbox_posts_exactly_once(sqlite_faults: Stack, tmp_path: Path) -> None
     payload = {"suite": "coral-tabletop", "task": "fault", "episodes": 4, "successes": 2, "job_id": job}
 
     with TcpFaultProxy(st.live.port, lambda n: Cut("reset", 0)) as down:  # every answer lost
+
         def post_down(url: str, eid: int, body: dict[str, object]) -> object:
             with RegistryClient(down.url, token, retries=2, backoff=0.01, max_backoff=0.05) as client:
                 return client.post_evaluation(eid, body)
@@ -95,6 +102,8 @@ def test_outbox_posts_exactly_once(sqlite_faults: Stack, tmp_path: Path) -> None
     assert outbox.flush(post).posted == 1
     outbox.add(registry=st.live.url, expert_id=expert_id, payload=payload, error="a flush interrupted after the answer")
     assert outbox.flush(post).posted == 1
-    evals = httpx.get(f"{st.live.api}/experts/{expert_id}/evaluations", params={"limit": 500}, timeout=30).json()["data"]
+    evals = httpx.get(f"{st.live.api}/experts/{expert_id}/evaluations", params={"limit": 500}, timeout=30).json()[
+        "data"
+    ]
     assert sum(1 for e in evals if e["job_id"] == job) == 1
     st.evaluations[job] = expert_id

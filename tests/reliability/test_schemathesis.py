@@ -39,7 +39,9 @@ SEED = 20250101
 
 def _pinned(parameters: dict[str, object], path: str, *methods: str) -> str:
     lines = ["[[operations]]", f"include-path = {json.dumps(path)}", f"include-method = {json.dumps(list(methods))}"]
-    lines.append("parameters = { " + ", ".join(f"{json.dumps(k)} = {json.dumps(v)}" for k, v in parameters.items()) + " }")
+    lines.append(
+        "parameters = { " + ", ".join(f"{json.dumps(k)} = {json.dumps(v)}" for k, v in parameters.items()) + " }"
+    )
     return "\n".join(lines) + "\n"
 
 
@@ -51,37 +53,64 @@ def _seed(live: LiveRegistry, admin: dict[str, str], folder: Path) -> str:
         path = make_expert_file(folder / f"e{i}.safetensors", instruction=task, backbone_hash=backbone, seed=i)
         with open(path, "rb") as fh:
             r = httpx.post(
-                f"{live.api}/experts", headers=admin, timeout=60,
+                f"{live.api}/experts",
+                headers=admin,
+                timeout=60,
                 data={"metadata": json.dumps({"task_instruction": task, "backbone_hash": backbone, "alpha": 8.0})},
                 files={"file": (path.name, fh, "application/octet-stream")},
             )
         assert r.status_code == 201, r.text
         ids.append(r.json()["id"])
     kept, doomed = ids
-    r = httpx.post(f"{live.api}/experts/{kept}/evaluations", headers=admin, timeout=30,
-                   json={"suite": "coral-tabletop", "task": "stack", "episodes": 10, "successes": 7})
+    r = httpx.post(
+        f"{live.api}/experts/{kept}/evaluations",
+        headers=admin,
+        timeout=30,
+        json={"suite": "coral-tabletop", "task": "stack", "episodes": 10, "successes": 7},
+    )
     assert r.status_code == 201, r.text
     r = httpx.post(f"{live.api}/tokens", headers=admin, timeout=30, json={"name": "doomed", "scope": "read"})
     assert r.status_code == 201, r.text
     api = "/api/v1"
-    return "".join((
-        _pinned({"hash": backbone}, f"{api}/backbones/{{hash}}", "GET"),
-        _pinned({"hash": backbone}, f"{api}/backbones/{{hash}}/budget", "PUT"),
-        _pinned({"expert_id": kept}, f"{api}/experts/{{expert_id}}", "GET"),
-        _pinned({"expert_id": kept}, f"{api}/experts/{{expert_id}}/file", "GET", "HEAD"),
-        _pinned({"expert_id": kept}, f"{api}/experts/{{expert_id}}/evaluations", "GET", "POST"),
-        # Deletes get records of their own: the admin token and the expert above must outlive them.
-        _pinned({"expert_id": doomed}, f"{api}/experts/{{expert_id}}", "DELETE"),
-        _pinned({"name": "doomed"}, f"{api}/tokens/{{name}}", "DELETE"),
-    ))
+    return "".join(
+        (
+            _pinned({"hash": backbone}, f"{api}/backbones/{{hash}}", "GET"),
+            _pinned({"hash": backbone}, f"{api}/backbones/{{hash}}/budget", "PUT"),
+            _pinned({"expert_id": kept}, f"{api}/experts/{{expert_id}}", "GET"),
+            _pinned({"expert_id": kept}, f"{api}/experts/{{expert_id}}/file", "GET", "HEAD"),
+            _pinned({"expert_id": kept}, f"{api}/experts/{{expert_id}}/evaluations", "GET", "POST"),
+            # Deletes get records of their own: the admin token and the expert above must outlive them.
+            _pinned({"expert_id": doomed}, f"{api}/experts/{{expert_id}}", "DELETE"),
+            _pinned({"name": "doomed"}, f"{api}/tokens/{{name}}", "DELETE"),
+        )
+    )
 
 
 def _schemathesis(location: str, token: str, workdir: Path, *extra: str) -> subprocess.CompletedProcess[str]:
     cmd = [
-        sys.executable, "-m", "schemathesis.cli", "--no-color", "--config-file", str(workdir / "schemathesis.toml"),
-        "run", location, "--checks", "all", "--max-examples", str(MAX_EXAMPLES), "--seed", str(SEED),
-        "--workers", "1", "--generation-database", "none", "--request-timeout", "30",
-        "-H", f"Authorization: Bearer {token}", *extra,
+        sys.executable,
+        "-m",
+        "schemathesis.cli",
+        "--no-color",
+        "--config-file",
+        str(workdir / "schemathesis.toml"),
+        "run",
+        location,
+        "--checks",
+        "all",
+        "--max-examples",
+        str(MAX_EXAMPLES),
+        "--seed",
+        str(SEED),
+        "--workers",
+        "1",
+        "--generation-database",
+        "none",
+        "--request-timeout",
+        "30",
+        "-H",
+        f"Authorization: Bearer {token}",
+        *extra,
     ]
     env = base_env(SCHEMATHESIS_HOOKS=HOOKS, **{LOG_ENV: str(workdir / "excluded.jsonl")})
     # cwd: whatever the CLI leaves behind (caches) stays in the test's folder.
@@ -101,7 +130,9 @@ def test_schemathesis_all_checks(tmp_path: Path, require_read_token: bool) -> No
         out = res.stdout + res.stderr
         print(out[-2500:])  # the summary: cases, phases, how many failures the exclusions dropped
         log = tmp_path / "excluded.jsonl"
-        dropped = Counter(tuple(json.loads(line).values()) for line in log.read_text().splitlines()) if log.exists() else {}
+        dropped = (
+            Counter(tuple(json.loads(line).values()) for line in log.read_text().splitlines()) if log.exists() else {}
+        )
         print("dropped by schemathesis_hooks.EXCLUSIONS (code, operation, status):", dict(dropped))
         assert res.returncode == 0, f"schemathesis found failures (exit {res.returncode}):\n{out[-20000:]}"
         # It did run, every operation and every phase: a run that tested nothing exits 0 too.
@@ -115,10 +146,11 @@ def test_schemathesis_all_checks(tmp_path: Path, require_read_token: bool) -> No
         # The same CLI, hooks and server fail a copy of the schema that promises a field never sent:
         # failures do reach the exit code, and the exclusions let other failures through.
         spec["paths"]["/healthz"]["get"]["responses"]["200"]["content"]["application/json"]["schema"] = {
-            "type": "object", "required": ["never_sent"], "properties": {"never_sent": {"type": "integer"}},
+            "type": "object",
+            "required": ["never_sent"],
+            "properties": {"never_sent": {"type": "integer"}},
         }
         tampered = tmp_path / "tampered.json"
         tampered.write_text(json.dumps(spec))
         res = _schemathesis(str(tampered), token, tmp_path, "--url", live.url, "--include-path", "/healthz")
         assert res.returncode != 0 and "never_sent" in res.stdout, res.stdout[-5000:]
-

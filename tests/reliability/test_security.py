@@ -80,7 +80,10 @@ def test_revocation_is_effective_immediately_and_scopes_hold(sec: Seeded) -> Non
     assert httpx.get(f"{sec.live.api}/stats", headers=other, timeout=30).status_code == 401
     # A made-up token of the right shape, and a truncated real one, are 401 even on open reads.
     for bad in ("coral_" + "A" * 43, token[:-1]):
-        assert httpx.get(f"{sec.live.api}/experts", headers={"Authorization": f"Bearer {bad}"}, timeout=30).status_code == 401
+        assert (
+            httpx.get(f"{sec.live.api}/experts", headers={"Authorization": f"Bearer {bad}"}, timeout=30).status_code
+            == 401
+        )
 
 
 def test_token_comparison_is_constant_time() -> None:
@@ -119,23 +122,41 @@ def test_body_part_upload_and_header_sizes_are_bounded(sec: Seeded, tmp_path: Pa
         for _ in range(40):
             yield b" " * 65536
 
-    r = httpx.post(f"{api}/backbones", content=chunked(), headers={**sec.writer, "Content-Type": "application/json"}, timeout=60)
+    r = httpx.post(
+        f"{api}/backbones", content=chunked(), headers={**sec.writer, "Content-Type": "application/json"}, timeout=60
+    )
     assert r.status_code == 413, r.text
     # The multipart metadata part (64 KiB) and the file part (CORAL_MAX_UPLOAD_BYTES=2MB here).
-    (path, instruction), = expert_files(tmp_path, 1, backbone=sec.backbone)
+    ((path, instruction),) = expert_files(tmp_path, 1, backbone=sec.backbone)
     meta = {"task_instruction": instruction, "backbone_hash": sec.backbone, "alpha": 8.0, "name": "n" * 100_000}
     with open(path, "rb") as fh:
-        r = httpx.post(f"{api}/experts", headers=sec.writer, data={"metadata": json.dumps(meta)}, files={"file": ("a", fh)}, timeout=60)
+        r = httpx.post(
+            f"{api}/experts",
+            headers=sec.writer,
+            data={"metadata": json.dumps(meta)},
+            files={"file": ("a", fh)},
+            timeout=60,
+        )
     assert r.status_code == 413, r.text
-    (big, big_instruction), = expert_files(tmp_path / "big", 1, backbone=sec.backbone, extra_bytes=3_000_000)
+    ((big, big_instruction),) = expert_files(tmp_path / "big", 1, backbone=sec.backbone, extra_bytes=3_000_000)
     meta = {"task_instruction": big_instruction, "backbone_hash": sec.backbone, "alpha": 8.0}
     with open(big, "rb") as fh:
-        r = httpx.post(f"{api}/experts", headers=sec.writer, data={"metadata": json.dumps(meta)}, files={"file": ("a", fh)}, timeout=60)
+        r = httpx.post(
+            f"{api}/experts",
+            headers=sec.writer,
+            data={"metadata": json.dumps(meta)},
+            files={"file": ("a", fh)},
+            timeout=60,
+        )
     assert r.status_code == 413 and r.json()["error"] == "file_too_large", r.text
     assert not list((sec.live.data_dir / "blobs" / ".incoming").glob("*.part"))  # nothing half-written stays
     # The request head: 100 KB of headers (the bound is 64 KiB) is refused before the app; 8 KB is fine.
     port = sec.live.port
-    huge = b"GET /healthz HTTP/1.1\r\nHost: x\r\n" + b"".join(b"X-Pad-%d: %s\r\n" % (i, b"p" * 1000) for i in range(100)) + b"\r\n"
+    huge = (
+        b"GET /healthz HTTP/1.1\r\nHost: x\r\n"
+        + b"".join(b"X-Pad-%d: %s\r\n" % (i, b"p" * 1000) for i in range(100))
+        + b"\r\n"
+    )
     # Sent in pieces, as a slow client does: h11 refuses once its buffer of an unfinished head passes the bound.
     status_line = _raw_request(port, huge, piece=4096).split(b"\r\n", 1)[0]
     assert status_line.split()[1] in (b"431", b"400"), status_line
@@ -144,7 +165,11 @@ def test_body_part_upload_and_header_sizes_are_bounded(sec: Seeded, tmp_path: Pa
     status_line = _raw_request(port, huge).split(b"\r\n", 1)[0]
     assert status_line.split()[1] == b"431", status_line
     # 2 MB at once is refused too.
-    many = b"GET /healthz HTTP/1.1\r\nHost: x\r\n" + b"".join(b"X-Pad-%d: %s\r\n" % (i, b"p" * 1000) for i in range(2000)) + b"\r\n"
+    many = (
+        b"GET /healthz HTTP/1.1\r\nHost: x\r\n"
+        + b"".join(b"X-Pad-%d: %s\r\n" % (i, b"p" * 1000) for i in range(2000))
+        + b"\r\n"
+    )
     status_line = _raw_request(port, many).split(b"\r\n", 1)[0]
     assert status_line.split()[1] in (b"431", b"400"), status_line
     fine = b"GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\nX-Pad: " + b"p" * 8000 + b"\r\n\r\n"
@@ -176,7 +201,7 @@ def test_no_user_input_reaches_the_filesystem(sec: Seeded, tmp_path: Path) -> No
             assert r.status_code in ((404, 422, 405) if method == "HEAD" else (404, 422)), (method, path, r.status_code)
             assert b"root:" not in r.content and b"SQLite format" not in r.content
     # Names and tags that look like paths are refused at upload; nothing is stored for them.
-    (file, instruction), = expert_files(tmp_path, 1, backbone=sec.backbone)
+    ((file, instruction),) = expert_files(tmp_path, 1, backbone=sec.backbone)
     bad_meta = [
         {"name": "../../etc/passwd"},
         {"name": "/etc/passwd"},
@@ -190,20 +215,35 @@ def test_no_user_input_reaches_the_filesystem(sec: Seeded, tmp_path: Path) -> No
     for extra in bad_meta:
         meta = {"task_instruction": instruction, "backbone_hash": sec.backbone, "alpha": 8.0, **extra}
         with open(file, "rb") as fh:
-            r = httpx.post(f"{api}/experts", headers=sec.writer, data={"metadata": json.dumps(meta)},
-                           files={"file": ("../../../../tmp/evil.safetensors", fh)}, timeout=60)
+            r = httpx.post(
+                f"{api}/experts",
+                headers=sec.writer,
+                data={"metadata": json.dumps(meta)},
+                files={"file": ("../../../../tmp/evil.safetensors", fh)},
+                timeout=60,
+            )
         assert r.status_code == 422 and r.json()["field"] in ("name", "tags"), (extra, r.text)
     # The client's file name is ignored: a fine upload with a hostile file name lands under its sha256 only.
     meta = {"task_instruction": instruction, "backbone_hash": sec.backbone, "alpha": 8.0}
     with open(file, "rb") as fh:
-        r = httpx.post(f"{api}/experts", headers=sec.writer, data={"metadata": json.dumps(meta)},
-                       files={"file": ("/../../../../tmp/evil-coral-upload", fh)}, timeout=60)
+        r = httpx.post(
+            f"{api}/experts",
+            headers=sec.writer,
+            data={"metadata": json.dumps(meta)},
+            files={"file": ("/../../../../tmp/evil-coral-upload", fh)},
+            timeout=60,
+        )
     assert r.status_code == 201, r.text
     assert not Path("/tmp/evil-coral-upload").exists()
     sha = r.json()["sha256"]
     after = sorted(str(p.relative_to(live.data_dir)) for p in live.data_dir.rglob("*") if "server-" not in p.name)
     new = set(after) - set(before)
-    assert new <= {"blobs/.lock", f"blobs/{sha[:2]}", f"blobs/{sha[:2]}/{sha[2:4]}", f"blobs/{sha[:2]}/{sha[2:4]}/{sha}"}, new
+    assert new <= {
+        "blobs/.lock",
+        f"blobs/{sha[:2]}",
+        f"blobs/{sha[:2]}/{sha[2:4]}",
+        f"blobs/{sha[:2]}/{sha[2:4]}/{sha}",
+    }, new
     # Token names and backbone hashes from URLs: refused or unknown, never a path.
     for name in ("..%2F..%2Fcoral.db", "%2Fetc%2Fpasswd", "a%00b"):
         assert httpx.delete(f"{api}/tokens/{name}", headers=sec.admin, timeout=30).status_code in (404, 422)

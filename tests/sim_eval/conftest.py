@@ -50,8 +50,14 @@ def train_tiny_library(
     for task in tasks:
         ex = train_expert(base, demos, task, steps=expert_steps, batch_size=32, rank=16, alpha=32)
         experts[task] = write_lora_expert(
-            root / f"{task}.safetensors", ex.tensors, task_instruction=ex.instruction, backbone_hash=h,
-            rank=ex.rank, alpha=ex.alpha, targets=ex.targets, name=task,
+            root / f"{task}.safetensors",
+            ex.tensors,
+            task_instruction=ex.instruction,
+            backbone_hash=h,
+            rank=ex.rank,
+            alpha=ex.alpha,
+            targets=ex.targets,
+            name=task,
         )
         instructions[task] = ex.instruction
     return Trained(base_path, h, experts, instructions)

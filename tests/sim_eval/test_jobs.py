@@ -29,6 +29,7 @@ def mujoco_version() -> str:
 
     return str(mujoco.__version__)
 
+
 EPISODES = 4
 
 
@@ -43,13 +44,18 @@ def _setup_registry(reg: LiveRegistry, trained: Trained) -> tuple[str, dict[str,
 
     token = reg.token("write")
     r = httpx.post(
-        f"{reg.api}/backbones", json={"hash": trained.backbone, "name": "sim-test-base"}, headers=reg.headers(token), timeout=30
+        f"{reg.api}/backbones",
+        json={"hash": trained.backbone, "name": "sim-test-base"},
+        headers=reg.headers(token),
+        timeout=30,
     )
     assert r.status_code in (200, 201, 409), r.text
     client = RegistryClient(reg.url, token=token)
     ids = {}
     for task, path in trained.experts.items():
-        rec = client.push_expert(path, task_instruction=trained.instructions[task], backbone_hash=trained.backbone, alpha=32.0, name=task)
+        rec = client.push_expert(
+            path, task_instruction=trained.instructions[task], backbone_hash=trained.backbone, alpha=32.0, name=task
+        )
         ids[task] = int(rec["id"] if isinstance(rec, dict) else rec.id)
     return token, ids
 
@@ -70,15 +76,25 @@ def registry(tmp_path_factory: pytest.TempPathFactory, trained: Trained) -> tupl
 
 def _config(reg: LiveRegistry, token: str, trained: Trained, tmp_path: Path, **kw: object) -> EvalConfig:
     base = {
-        "suite": "coral-tabletop", "backbone": trained.backbone, "base_model": trained.base, "episodes": EPISODES,
-        "workers": 2, "registry": reg.url, "token": token, "results": tmp_path / "job.json",
-        "outbox": tmp_path / "outbox.jsonl", "cache_dir": tmp_path / "cache", "post_backoff": 0.05,
+        "suite": "coral-tabletop",
+        "backbone": trained.backbone,
+        "base_model": trained.base,
+        "episodes": EPISODES,
+        "workers": 2,
+        "registry": reg.url,
+        "token": token,
+        "results": tmp_path / "job.json",
+        "outbox": tmp_path / "outbox.jsonl",
+        "cache_dir": tmp_path / "cache",
+        "post_backoff": 0.05,
     }
     base.update(kw)
     return EvalConfig(**base)  # type: ignore[arg-type]
 
 
-def test_job_posts_exactly_the_episodes_it_ran(registry: tuple[LiveRegistry, str, dict[str, int]], trained: Trained, tmp_path: Path) -> None:
+def test_job_posts_exactly_the_episodes_it_ran(
+    registry: tuple[LiveRegistry, str, dict[str, int]], trained: Trained, tmp_path: Path
+) -> None:
     reg, token, ids = registry
     report = run_job(_config(reg, token, trained, tmp_path, all_experts=True))
     assert report.ok and sorted(e.task for e in report.experts) == sorted(TASKS)
@@ -86,7 +102,14 @@ def test_job_posts_exactly_the_episodes_it_ran(registry: tuple[LiveRegistry, str
     successes = 0
     for task in TASKS:
         # Re-run the same episodes here, in this process, through the same merge path: the registry must hold these.
-        local = evaluate_checkpoint(trained.base, tasks=[task], episodes=EPISODES, workers=0, expert=trained.experts[task], backbone_hash=trained.backbone)[task]
+        local = evaluate_checkpoint(
+            trained.base,
+            tasks=[task],
+            episodes=EPISODES,
+            workers=0,
+            expert=trained.experts[task],
+            backbone_hash=trained.backbone,
+        )[task]
         base_local = evaluate_checkpoint(trained.base, tasks=[task], episodes=EPISODES, workers=0)[task]
         (posted,) = _evaluations(reg, ids[task])
         assert posted["suite"] == "coral-tabletop" and posted["task"] == task
@@ -109,7 +132,9 @@ def test_job_posts_exactly_the_episodes_it_ran(registry: tuple[LiveRegistry, str
     assert set(saved["base"]) == set(TASKS) and len(saved["experts"]) == len(TASKS)
 
 
-def test_retried_job_does_not_duplicate(registry: tuple[LiveRegistry, str, dict[str, int]], trained: Trained, tmp_path: Path) -> None:
+def test_retried_job_does_not_duplicate(
+    registry: tuple[LiveRegistry, str, dict[str, int]], trained: Trained, tmp_path: Path
+) -> None:
     reg, token, ids = registry
     task = TASKS[0]
     before = _evaluations(reg, ids[task])
@@ -119,11 +144,31 @@ def test_retried_job_does_not_duplicate(registry: tuple[LiveRegistry, str, dict[
     after = _evaluations(reg, ids[task])
     assert len(after) == max(1, len(before))
     # The CLI runs the same job: still one record.
-    rc = coral_eval([
-        "run", "--suite", "coral-tabletop", "--backbone", trained.backbone, "--expert", str(ids[task]),
-        "--episodes", str(EPISODES), "--workers", "0", "--registry", reg.url, "--token", token,
-        "--base-model", str(trained.base), "--outbox", str(tmp_path / "o.jsonl"), "--cache-dir", str(tmp_path / "c"),
-    ])
+    rc = coral_eval(
+        [
+            "run",
+            "--suite",
+            "coral-tabletop",
+            "--backbone",
+            trained.backbone,
+            "--expert",
+            str(ids[task]),
+            "--episodes",
+            str(EPISODES),
+            "--workers",
+            "0",
+            "--registry",
+            reg.url,
+            "--token",
+            token,
+            "--base-model",
+            str(trained.base),
+            "--outbox",
+            str(tmp_path / "o.jsonl"),
+            "--cache-dir",
+            str(tmp_path / "c"),
+        ]
+    )
     assert rc == 0
     assert len(_evaluations(reg, ids[task])) == len(after)
 
@@ -175,4 +220,6 @@ def test_bad_job_configs_are_clear_errors(trained: Trained, tmp_path: Path) -> N
 def test_failed_worker_means_no_result(tmp_path: Path) -> None:
     """A batch that cannot run raises: the pool never hands back a partial result to post."""
     with RolloutPool(1) as pool, pytest.raises(ConfigError, match="no policy checkpoint"):
-        pool.evaluate(get_suite("coral-tabletop"), TASKS, [EVAL_SEED_BASE], ModelSpec(str(tmp_path / "missing.safetensors")))
+        pool.evaluate(
+            get_suite("coral-tabletop"), TASKS, [EVAL_SEED_BASE], ModelSpec(str(tmp_path / "missing.safetensors"))
+        )

@@ -64,8 +64,17 @@ def test_a_spatial_task_through_our_policy_server_posts_to_the_registry(spatial:
     assert isinstance(spatial, LiberoSuite)
     task = spatial.tasks()[0]
     # a tiny VLA-shaped policy for LIBERO's 8-number state and 7-number actions, and one expert for the task
-    model = build_policy([t.instruction for t in spatial.tasks()], obs_tokens=2, obs_token_dim=4, action_dim=7, chunk=4,
-                         d_model=32, n_heads=2, encoder_layers=1, head_layers=1)
+    model = build_policy(
+        [t.instruction for t in spatial.tasks()],
+        obs_tokens=2,
+        obs_token_dim=4,
+        action_dim=7,
+        chunk=4,
+        d_model=32,
+        n_heads=2,
+        encoder_layers=1,
+        head_layers=1,
+    )
     h = backbone_hash(model)
     rng = np.random.default_rng(0)
     modules = dict(model.named_modules())
@@ -74,21 +83,46 @@ def test_a_spatial_task_through_our_policy_server_posts_to_the_registry(spatial:
         w = modules[path].weight
         tensors[f"{path}.lora_A"] = rng.normal(0, 0.02, (16, w.shape[1])).astype(np.float32)
         tensors[f"{path}.lora_B"] = rng.normal(0, 0.02, (w.shape[0], 16)).astype(np.float32)
-    expert_file = write_lora_expert(tmp_path / "e.safetensors", tensors, task_instruction=task.instruction, backbone_hash=h,
-                                    rank=16, alpha=32, targets=model.lora_target_paths(), name="libero-spatial-0")
+    expert_file = write_lora_expert(
+        tmp_path / "e.safetensors",
+        tensors,
+        task_instruction=task.instruction,
+        backbone_hash=h,
+        rank=16,
+        alpha=32,
+        targets=model.lora_target_paths(),
+        name="libero-spatial-0",
+    )
     with LiveRegistry(tmp_path / "registry") as reg:
         token = reg.token("write")
-        r = httpx.post(f"{reg.api}/backbones", json={"hash": h, "name": "libero-smoke"}, headers=reg.headers(token), timeout=30)
+        r = httpx.post(
+            f"{reg.api}/backbones", json={"hash": h, "name": "libero-smoke"}, headers=reg.headers(token), timeout=30
+        )
         assert r.status_code in (200, 201, 409), r.text
         client = RegistryClient(reg.url, token=token)
-        rec = client.push_expert(expert_file, task_instruction=task.instruction, backbone_hash=h, alpha=32.0, name="libero-spatial-0")
+        rec = client.push_expert(
+            expert_file, task_instruction=task.instruction, backbone_hash=h, alpha=32.0, name="libero-spatial-0"
+        )
         expert_id = int(rec["id"])
-        resolver = RegistryResolver(client, ExpertCache(tmp_path / "cache"), backbone_hash=h, progress=False, mark_active=False)
+        resolver = RegistryResolver(
+            client, ExpertCache(tmp_path / "cache"), backbone_hash=h, progress=False, mark_active=False
+        )
         with PolicyServer(CoralPolicy(model, backbone_hash=h, resolver=resolver), port=0) as server:
-            report = run_server_job(ServerEvalConfig(
-                suite="libero_spatial", server=server.url, tasks=[task.name], episodes=1, seed=0, execute=4,
-                registry=reg.url, token=token, outbox=tmp_path / "outbox.jsonl", lockstep=1, env_options={"max_steps": STEPS},
-            ))
+            report = run_server_job(
+                ServerEvalConfig(
+                    suite="libero_spatial",
+                    server=server.url,
+                    tasks=[task.name],
+                    episodes=1,
+                    seed=0,
+                    execute=4,
+                    registry=reg.url,
+                    token=token,
+                    outbox=tmp_path / "outbox.jsonl",
+                    lockstep=1,
+                    env_options={"max_steps": STEPS},
+                )
+            )
             assert server.requests == -(-STEPS // 4)  # one request per executed chunk of 4 steps
         (outcome,) = report.experts
         assert outcome.status == "posted", outcome.message
@@ -96,4 +130,6 @@ def test_a_spatial_task_through_our_policy_server_posts_to_the_registry(spatial:
         posted = httpx.get(f"{reg.api}/experts/{expert_id}/evaluations", timeout=30).json()["data"]
         assert len(posted) == 1 and posted[0]["suite"] == "libero_spatial" and posted[0]["task"] == task.name
         assert posted[0]["seeds"] == [0] and posted[0]["details"]["episode_steps"] == [STEPS]
-        assert "robosuite 1.4.0" in posted[0]["simulator_version"] and posted[0]["simulator_version"].startswith("mujoco 3.")
+        assert "robosuite 1.4.0" in posted[0]["simulator_version"] and posted[0]["simulator_version"].startswith(
+            "mujoco 3."
+        )

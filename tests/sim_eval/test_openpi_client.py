@@ -40,10 +40,12 @@ from tests.sim_eval.test_policy_server import (
 )
 
 OPENPI_PYTHON = ROOT / ".venv-openpi" / "bin" / "python"
-pytestmark = pytest.mark.skipif(not OPENPI_PYTHON.exists(),
-                                reason=f"{OPENPI_PYTHON} is missing: build it with `bash scripts/setup_openpi.sh` (openpi-client 0.1.2)")
+pytestmark = pytest.mark.skipif(
+    not OPENPI_PYTHON.exists(),
+    reason=f"{OPENPI_PYTHON} is missing: build it with `bash scripts/setup_openpi.sh` (openpi-client 0.1.2)",
+)
 
-CLIENT = r'''
+CLIENT = r"""
 import json, sys
 
 import msgpack
@@ -105,7 +107,7 @@ for case in job["cases"]:
 
 out["after_errors"] = plain(WebsocketClientPolicy(host="127.0.0.1", port=job["port"]).infer({"prompt": P, "state": S}))
 json.dump(out, sys.stdout)
-'''
+"""
 
 
 @pytest.fixture(scope="module")
@@ -123,29 +125,60 @@ def run(trained: Trained, state: np.ndarray, tmp_path_factory: pytest.TempPathFa
     """One ``serve-policy --experts-dir`` subprocess and one client script against it; what the client saw."""
     root = tmp_path_factory.mktemp("openpi")
     folder = library_folder(trained, root / "lib")
-    server = ServeProcess(["--base-model", str(trained.base), "--experts-dir", str(folder), "--cache-dir", str(root / "cache")]).start()
+    server = ServeProcess(
+        ["--base-model", str(trained.base), "--experts-dir", str(folder), "--cache-dir", str(root / "cache")]
+    ).start()
     try:
-        job = {"port": server.port, "instruction": INSTRUCTION, "paraphrase": PARAPHRASE, "unknown": UNKNOWN, "state": state.tolist(),
-               "cases": [{"id": c.id, "build": c.build, "kind": c.kind} for c in MALFORMED]}
+        job = {
+            "port": server.port,
+            "instruction": INSTRUCTION,
+            "paraphrase": PARAPHRASE,
+            "unknown": UNKNOWN,
+            "state": state.tolist(),
+            "cases": [{"id": c.id, "build": c.build, "kind": c.kind} for c in MALFORMED],
+        }
         script = root / "client.py"
         script.write_text(CLIENT)
-        done = subprocess.run([str(OPENPI_PYTHON), str(script)], input=json.dumps(job), capture_output=True, text=True, timeout=120, cwd=root)
+        done = subprocess.run(
+            [str(OPENPI_PYTHON), str(script)],
+            input=json.dumps(job),
+            capture_output=True,
+            text=True,
+            timeout=120,
+            cwd=root,
+        )
         assert done.returncode == 0, done.stderr[-4000:]
         yield json.loads(done.stdout)
     finally:
         server.stop()
 
 
-def test_metadata_and_routed_replies_equal_a_local_merge(run: dict[str, Any], trained: Trained, state: np.ndarray) -> None:
+def test_metadata_and_routed_replies_equal_a_local_merge(
+    run: dict[str, Any], trained: Trained, state: np.ndarray
+) -> None:
     meta = run["metadata"]
-    assert meta["protocol"] == "openpi-websocket-msgpack/1" and meta["backbone_hash"] == trained.backbone and meta["routing"] is True
+    assert (
+        meta["protocol"] == "openpi-websocket-msgpack/1"
+        and meta["backbone_hash"] == trained.backbone
+        and meta["routing"] is True
+    )
     expert = _sha256(trained.experts[TASKS[0]])
-    for name, prompt, method in [("exact", INSTRUCTION, "exact"), ("language_instruction", INSTRUCTION, "exact"), ("paraphrase", PARAPHRASE, "embedding")]:
+    for name, prompt, method in [
+        ("exact", INSTRUCTION, "exact"),
+        ("language_instruction", INSTRUCTION, "exact"),
+        ("paraphrase", PARAPHRASE, "embedding"),
+    ]:
         reply = run[name]
         assert (reply["route_method"], reply["expert_sha256"], reply["dtype"]) == (method, expert, "float32"), name
-        np.testing.assert_allclose(np.asarray(reply["actions"]), _local_actions(trained, TASKS[0], prompt, state), atol=1e-5, err_msg=name)
+        np.testing.assert_allclose(
+            np.asarray(reply["actions"]), _local_actions(trained, TASKS[0], prompt, state), atol=1e-5, err_msg=name
+        )
     unknown = run["unknown"]
-    assert unknown["route_method"] == "none" and unknown["expert_sha256"] is None and "below the threshold" in unknown["route_reason"]
+    assert (
+        unknown["route_method"] == "none"
+        and unknown["expert_sha256"] is None
+        and "below the threshold" in unknown["route_reason"]
+    )
     np.testing.assert_allclose(np.asarray(unknown["actions"]), _local_actions(trained, None, UNKNOWN, state), atol=1e-5)
 
 
@@ -158,16 +191,23 @@ def test_action_chunk_broker_steps_through_one_chunk_then_asks_again(run: dict[s
 
 
 @pytest.mark.parametrize("case", MALFORMED, ids=lambda c: c.id)
-def test_the_openpi_client_sees_the_one_line_error_then_close_1011(case: Malformed, run: dict[str, Any], state: np.ndarray) -> None:
+def test_the_openpi_client_sees_the_one_line_error_then_close_1011(
+    case: Malformed, run: dict[str, Any], state: np.ndarray
+) -> None:
     seen = run["cases"][case.id]
     error = seen["error"]
     assert error is not None, "the server accepted it"
     if case.kind == "packed":
-        assert error.startswith("Error in inference server:\nObservationError: "), error  # WebsocketClientPolicy's RuntimeError
+        assert error.startswith("Error in inference server:\nObservationError: "), (
+            error
+        )  # WebsocketClientPolicy's RuntimeError
         error = error.split("\n", 1)[1]
     assert case.text(len(state)) in error and "\n" not in error and "Traceback" not in error
     assert "served_after_error" not in seen  # the failed connection is closed ...
-    assert (seen["close_code"], seen["close_reason"]) == (1011, "invalid observation; the message is in the previous frame")
+    assert (seen["close_code"], seen["close_reason"]) == (
+        1011,
+        "invalid observation; the message is in the previous frame",
+    )
 
 
 def test_a_new_client_is_served_after_every_error(run: dict[str, Any]) -> None:

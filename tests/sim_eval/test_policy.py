@@ -98,8 +98,13 @@ def test_lora_training_touches_only_lora_and_writes_a_valid_expert(demos: DemoSe
     assert paths == set(base.lora_target_paths())
     assert any(np.abs(ex.tensors[p + LORA_B_SUFFIX]).max() > 0 for p in paths)  # B left zero-init: nothing learned
     out = write_lora_expert(
-        tmp_path / "e.safetensors", ex.tensors, task_instruction=ex.instruction, backbone_hash="a" * 64,
-        rank=ex.rank, alpha=ex.alpha, targets=ex.targets,
+        tmp_path / "e.safetensors",
+        ex.tensors,
+        task_instruction=ex.instruction,
+        backbone_hash="a" * 64,
+        rank=ex.rank,
+        alpha=ex.alpha,
+        targets=ex.targets,
     )
     spec = validate_expert_file(out)
     assert spec.metadata.rank == 4 and spec.metadata.alpha == 8 and spec.metadata.backbone_hash == "a" * 64
@@ -123,7 +128,10 @@ def test_demos_round_trip_and_labels(demos: DemoSet, tmp_path: Path) -> None:
     again = DemoSet.load(path)
     np.testing.assert_array_equal(again.states, demos.states)
     assert again.task_names == demos.task_names and again.chunk == demos.chunk
-    assert set(again.task_ids.tolist()) == {demos.task_names.index("push-red-left"), demos.task_names.index("push-blue-right")}
+    assert set(again.task_ids.tolist()) == {
+        demos.task_names.index("push-red-left"),
+        demos.task_names.index("push-blue-right"),
+    }
     assert np.abs(demos.actions).max() <= 1.0
     # Chunk labels are shifted copies of the per-step actions within an episode.
     first = demos.episode_ids == demos.episode_ids[0]
@@ -139,8 +147,13 @@ def test_merged_expert_equals_the_lora_model_and_restores_exactly(demos: DemoSet
     h = backbone_hash(base)
     ex = train_expert(base, demos, "push-blue-right", steps=30, batch_size=16)
     path = write_lora_expert(
-        tmp_path / "e.safetensors", ex.tensors, task_instruction=ex.instruction, backbone_hash=h,
-        rank=ex.rank, alpha=ex.alpha, targets=ex.targets,
+        tmp_path / "e.safetensors",
+        ex.tensors,
+        task_instruction=ex.instruction,
+        backbone_hash=h,
+        rank=ex.rank,
+        alpha=ex.alpha,
+        targets=ex.targets,
     )
     wrapped = copy.deepcopy(base)
     for name, layer in inject_lora(wrapped, ex.targets, rank=ex.rank, alpha=ex.alpha).items():
@@ -188,7 +201,9 @@ def test_an_expert_that_only_gets_worse_is_the_base(demos: DemoSet) -> None:
     """Validation keeps the best checkpoint, the untouched base (B = 0) included."""
     base = build_policy(demos.instructions, **TINY)
     train, val = demos.split_validation(0.34, seed=0)
-    ruined = train_expert(base, train, "push-red-left", steps=20, lr=3e-3, batch_size=16, rank=4, alpha=8, val=_already_perfect(base, val))
+    ruined = train_expert(
+        base, train, "push-red-left", steps=20, lr=3e-3, batch_size=16, rank=4, alpha=8, val=_already_perfect(base, val)
+    )
     assert ruined.result.best_step == 0
     assert ruined.result.val_losses[0][0] == 0 and len(ruined.result.val_losses) == 6
     assert all(not np.any(v) for k, v in ruined.tensors.items() if k.endswith(LORA_B_SUFFIX))
@@ -204,9 +219,13 @@ def test_full_fine_tuning_keeps_its_best_checkpoint(demos: DemoSet) -> None:
     model, res = train_joint(base, train, steps=30, lr=3e-3, batch_size=16, val=val)
     assert res.val_losses[0][1] == pytest.approx(start)
     assert validation_loss(model, val) == pytest.approx(res.best_val_loss)
-    ruined, res = train_independent(base, train, "push-blue-right", steps=10, lr=3e-3, batch_size=16, val=_already_perfect(base, val))
+    ruined, res = train_independent(
+        base, train, "push-blue-right", steps=10, lr=3e-3, batch_size=16, val=_already_perfect(base, val)
+    )
     assert res.best_step == 0
     for k, v in ruined.state_dict().items():
         assert torch.equal(v, base.state_dict()[k]), k
-    _, stages = train_sequential(base, train, ["push-red-left", "push-blue-right"], steps_per_task=10, lr=3e-3, batch_size=16, val=val)
+    _, stages = train_sequential(
+        base, train, ["push-red-left", "push-blue-right"], steps_per_task=10, lr=3e-3, batch_size=16, val=val
+    )
     assert [len(r.val_losses) for r in stages] == [6, 6]

@@ -62,7 +62,11 @@ def test_arrays_round_trip_in_openpi_layout(dtype: str) -> None:
     raw = packb({"prompt": "x", "a": arr, "s": np.float32(1.5)})
     # openpi's layout on the wire (bytes keys, as openpi_client.msgpack_numpy writes and reads them)
     plain = msgpack.unpackb(raw, raw=False)
-    assert plain["a"][b"__ndarray__"] is True and plain["a"][b"shape"] == [2, 3, 4] and plain["a"][b"dtype"] == arr.dtype.str
+    assert (
+        plain["a"][b"__ndarray__"] is True
+        and plain["a"][b"shape"] == [2, 3, 4]
+        and plain["a"][b"dtype"] == arr.dtype.str
+    )
     out = unpackb(raw)
     assert out["prompt"] == "x" and out["a"].dtype == arr.dtype and np.array_equal(out["a"], arr)
     assert out["s"] == np.float32(1.5)
@@ -73,19 +77,30 @@ def test_ext_and_msgpack_numpy_layouts_decode() -> None:
     ext = msgpack.packb({"state": pack_ext(arr)}, use_bin_type=True)
     assert msgpack.unpackb(ext, raw=False)["state"].code == NDARRAY_EXT
     assert np.array_equal(unpackb(ext)["state"], arr)
-    mn = msgpack.packb({b"state": {b"nd": True, b"type": arr.dtype.str, b"kind": b"", b"shape": arr.shape, b"data": arr.tobytes()}})
+    mn = msgpack.packb(
+        {b"state": {b"nd": True, b"type": arr.dtype.str, b"kind": b"", b"shape": arr.shape, b"data": arr.tobytes()}}
+    )
     assert np.array_equal(unpackb(mn)["state"], arr)
 
 
 def test_bad_bytes_are_a_clear_error() -> None:
-    with pytest.raises(PolicyServerError, match=r"does not decode as msgpack: it holds a byte that starts no msgpack value"):
+    with pytest.raises(
+        PolicyServerError, match=r"does not decode as msgpack: it holds a byte that starts no msgpack value"
+    ):
         unpackb(b"\xc1\xc1garbage")
-    with pytest.raises(ObservationError, match=r"\(7 bytes: 67 61 72 62 61 67 65\).*6 bytes follow the first msgpack value"):
+    with pytest.raises(
+        ObservationError, match=r"\(7 bytes: 67 61 72 62 61 67 65\).*6 bytes follow the first msgpack value"
+    ):
         unpackb(b"garbage", error=ObservationError)
-    with pytest.raises(PolicyServerError, match=r"the message is not a valid array: its dtype \|O \(object/void\) is refused"):
+    with pytest.raises(
+        PolicyServerError, match=r"the message is not a valid array: its dtype \|O \(object/void\) is refused"
+    ):
         unpackb(msgpack.packb({"__ndarray__": True, "data": b"", "dtype": "|O", "shape": [0]}))
     bad = {"__ndarray__": True, "data": b"\0" * 12, "dtype": "<f4", "shape": [8]}
-    with pytest.raises(PolicyServerError, match=r"'images'\['wrist'\] is not a valid array: its data holds 12 bytes, but dtype <f4 and shape \[8\] need 32") as err:
+    with pytest.raises(
+        PolicyServerError,
+        match=r"'images'\['wrist'\] is not a valid array: its data holds 12 bytes, but dtype <f4 and shape \[8\] need 32",
+    ) as err:
         unpackb(msgpack.packb({"prompt": "x", "images": {"wrist": bad}}))
     assert err.value.field == "images['wrist']"
 
@@ -147,9 +162,14 @@ def test_a_bug_in_the_served_policy_is_one_line_and_close_1011(caplog: pytest.Lo
         with pytest.raises(ConnectionClosed) as closed:
             ws.recv(timeout=10)
     assert answer == "KeyError: 'head' (an internal error of the policy server; its log has the traceback)"
-    assert closed.value.rcvd is not None and (closed.value.rcvd.code, closed.value.rcvd.reason) == (1011, "internal error; the message is in the previous frame")
+    assert closed.value.rcvd is not None and (closed.value.rcvd.code, closed.value.rcvd.reason) == (
+        1011,
+        "internal error; the message is in the previous frame",
+    )
     logged = [r for r in caplog.records if r.name == "sim_eval.policy_server" and r.levelname == "ERROR"]
-    assert len(logged) == 1 and logged[0].exc_info is not None and logged[0].exc_info[0] is KeyError  # the traceback stays in the log
+    assert (
+        len(logged) == 1 and logged[0].exc_info is not None and logged[0].exc_info[0] is KeyError
+    )  # the traceback stays in the log
 
 
 # ============================================================================ the library every server here serves
@@ -159,7 +179,9 @@ _LIBRARY: list[Trained] = []
 def tiny_library(tmp_path_factory: pytest.TempPathFactory) -> Trained:
     """The tiny base and its two experts, trained once per test session (``test_openpi_client.py`` serves it too)."""
     if not _LIBRARY:
-        _LIBRARY.append(train_tiny_library(tmp_path_factory.mktemp("ps-trained"), TASKS, base_steps=120, expert_steps=40, seed=7))
+        _LIBRARY.append(
+            train_tiny_library(tmp_path_factory.mktemp("ps-trained"), TASKS, base_steps=120, expert_steps=40, seed=7)
+        )
     return _LIBRARY[0]
 
 
@@ -207,59 +229,157 @@ class Malformed:
 
 
 MALFORMED = [
-    Malformed("text-frame", "'push the red block'", "a text frame is not a request; expected a binary frame holding one msgpack map", "text"),
-    Malformed("garbage-bytes", "b'\\xc1\\xc1garbage'", "does not decode as msgpack: it holds a byte that starts no msgpack value", "raw"),
+    Malformed(
+        "text-frame",
+        "'push the red block'",
+        "a text frame is not a request; expected a binary frame holding one msgpack map",
+        "text",
+    ),
+    Malformed(
+        "garbage-bytes",
+        "b'\\xc1\\xc1garbage'",
+        "does not decode as msgpack: it holds a byte that starts no msgpack value",
+        "raw",
+    ),
     Malformed("empty-message", "b''", "ObservationError: the message is empty", "raw"),
-    Malformed("truncated", "msgpack.packb({'prompt': P})[:-4]", "does not decode as msgpack: it ends inside a msgpack value (truncated)", "raw"),
-    Malformed("two-values", "msgpack.packb({'prompt': P}) + b'\\x01'", "the message (46 bytes: 81 a6 70 72 6f 6d 70 74 d9 23 70 75 73 68 20 74 ...) does not decode as msgpack: 1 byte follows the first msgpack value", "raw"),
-    Malformed("not-a-map", "[P, S]", "the message is a list of 2 items, not a msgpack map; expected a map with 'prompt' (str) and 'state'"),
-    Malformed("bad-array-layout", "{'prompt': P, 'state': {b'__ndarray__': True, b'data': b'\\0' * 12, b'dtype': '<f4', b'shape': [D]}}",
-              "'state' is not a valid array: its data holds 12 bytes, but dtype <f4 and shape [{D}] need {D4}"),
-    Malformed("no-instruction", "{'state': S}",
-              "the observation has no instruction; expected 'prompt' (a non-empty str) or 'language_instruction' (keys present: 'state')"),
-    Malformed("prompt-bytes", "{'prompt': P.encode(), 'state': S}", "'prompt' is bytes (35 bytes); expected a non-empty str (the task's instruction)"),
-    Malformed("prompt-array", "{'prompt': np.array([P]), 'state': S}", "'prompt' is a <U35 array of shape [1]; expected a non-empty str"),
+    Malformed(
+        "truncated",
+        "msgpack.packb({'prompt': P})[:-4]",
+        "does not decode as msgpack: it ends inside a msgpack value (truncated)",
+        "raw",
+    ),
+    Malformed(
+        "two-values",
+        "msgpack.packb({'prompt': P}) + b'\\x01'",
+        "the message (46 bytes: 81 a6 70 72 6f 6d 70 74 d9 23 70 75 73 68 20 74 ...) does not decode as msgpack: 1 byte follows the first msgpack value",
+        "raw",
+    ),
+    Malformed(
+        "not-a-map",
+        "[P, S]",
+        "the message is a list of 2 items, not a msgpack map; expected a map with 'prompt' (str) and 'state'",
+    ),
+    Malformed(
+        "bad-array-layout",
+        "{'prompt': P, 'state': {b'__ndarray__': True, b'data': b'\\0' * 12, b'dtype': '<f4', b'shape': [D]}}",
+        "'state' is not a valid array: its data holds 12 bytes, but dtype <f4 and shape [{D}] need {D4}",
+    ),
+    Malformed(
+        "no-instruction",
+        "{'state': S}",
+        "the observation has no instruction; expected 'prompt' (a non-empty str) or 'language_instruction' (keys present: 'state')",
+    ),
+    Malformed(
+        "prompt-bytes",
+        "{'prompt': P.encode(), 'state': S}",
+        "'prompt' is bytes (35 bytes); expected a non-empty str (the task's instruction)",
+    ),
+    Malformed(
+        "prompt-array",
+        "{'prompt': np.array([P]), 'state': S}",
+        "'prompt' is a <U35 array of shape [1]; expected a non-empty str",
+    ),
     Malformed("prompt-int", "{'prompt': 7, 'state': S}", "'prompt' is an int; expected a non-empty str"),
     Malformed("prompt-nil", "{'prompt': None, 'state': S}", "'prompt' is nil; expected a non-empty str"),
-    Malformed("prompt-empty", "{'prompt': '   ', 'state': S}", "'prompt' is an empty str; expected the task's instruction"),
-    Malformed("language-instruction-bytes", "{'language_instruction': P.encode(), 'state': S}", "'language_instruction' is bytes"),
-    Malformed("instructions-disagree", f"{{'prompt': P, 'language_instruction': {OTHER_INSTRUCTION!r}, 'state': S}}",
-              f"'prompt' ({INSTRUCTION!r}) and 'language_instruction' ({OTHER_INSTRUCTION!r}) disagree; expected one instruction"),
-    Malformed("prompt-names-a-server-path", "{'prompt': '/', 'state': S}", "'prompt' ('/') names a file or folder on the server"),
-    Malformed("no-state", "{'prompt': P, 'image': np.zeros((4, 4, 3), np.uint8)}",
-              "the observation has no state; expected 'state' (or 'observation/state'): a float32 array of shape [{D}] (or [B, {D}] "
-              "for B observations at once) (keys present: 'image', 'prompt')"),
-    Malformed("state-str", "{'prompt': P, 'state': '0.1 0.2'}", "'state' is a str; expected a float32 array of shape [{D}]"),
-    Malformed("state-map", "{'prompt': P, 'state': {'x': 1.0}}", "'state' is a map of 1 key; expected a float32 array of shape [{D}]"),
-    Malformed("state-list", "{'prompt': P, 'state': S.tolist()}", "'state' is a list of {D} items; expected a float32 array of shape [{D}]"),
-    Malformed("state-float64", "{'prompt': P, 'state': S.astype(np.float64)}", "'state' has dtype float64; expected float32 (float16, int8"),
+    Malformed(
+        "prompt-empty", "{'prompt': '   ', 'state': S}", "'prompt' is an empty str; expected the task's instruction"
+    ),
+    Malformed(
+        "language-instruction-bytes",
+        "{'language_instruction': P.encode(), 'state': S}",
+        "'language_instruction' is bytes",
+    ),
+    Malformed(
+        "instructions-disagree",
+        f"{{'prompt': P, 'language_instruction': {OTHER_INSTRUCTION!r}, 'state': S}}",
+        f"'prompt' ({INSTRUCTION!r}) and 'language_instruction' ({OTHER_INSTRUCTION!r}) disagree; expected one instruction",
+    ),
+    Malformed(
+        "prompt-names-a-server-path",
+        "{'prompt': '/', 'state': S}",
+        "'prompt' ('/') names a file or folder on the server",
+    ),
+    Malformed(
+        "no-state",
+        "{'prompt': P, 'image': np.zeros((4, 4, 3), np.uint8)}",
+        "the observation has no state; expected 'state' (or 'observation/state'): a float32 array of shape [{D}] (or [B, {D}] "
+        "for B observations at once) (keys present: 'image', 'prompt')",
+    ),
+    Malformed(
+        "state-str", "{'prompt': P, 'state': '0.1 0.2'}", "'state' is a str; expected a float32 array of shape [{D}]"
+    ),
+    Malformed(
+        "state-map",
+        "{'prompt': P, 'state': {'x': 1.0}}",
+        "'state' is a map of 1 key; expected a float32 array of shape [{D}]",
+    ),
+    Malformed(
+        "state-list",
+        "{'prompt': P, 'state': S.tolist()}",
+        "'state' is a list of {D} items; expected a float32 array of shape [{D}]",
+    ),
+    Malformed(
+        "state-float64",
+        "{'prompt': P, 'state': S.astype(np.float64)}",
+        "'state' has dtype float64; expected float32 (float16, int8",
+    ),
     Malformed("state-int32", "{'prompt': P, 'state': S.astype(np.int32)}", "'state' has dtype int32; expected float32"),
     Malformed("state-bool", "{'prompt': P, 'state': S > 0}", "'state' has dtype bool; expected float32"),
-    Malformed("state-short", "{'prompt': P, 'state': S[:3]}", "'state' has shape [3]; expected [{D}] (or [B, {D}] with B >= 1)"),
+    Malformed(
+        "state-short",
+        "{'prompt': P, 'state': S[:3]}",
+        "'state' has shape [3]; expected [{D}] (or [B, {D}] with B >= 1)",
+    ),
     Malformed("state-3d", "{'prompt': P, 'state': S[None, None]}", "'state' has shape [1, 1, {D}]; expected [{D}]"),
-    Malformed("state-empty-batch", "{'prompt': P, 'state': S[None][:0]}", "'state' has shape [0, {D}]; expected [{D}] (or [B, {D}] with B >= 1)"),
-    Malformed("state-nan", "{'prompt': P, 'state': np.where(np.arange(D) == 2, np.nan, S).astype(np.float32)}",
-              "'state' holds 1 non-finite value (nan at [2]); expected finite numbers"),
-    Malformed("state-inf", "{'prompt': P, 'state': np.where(np.arange(2 * D).reshape(2, D) % D < 2, -np.inf, S).astype(np.float32)}",
-              "'state' holds 4 non-finite values (-inf at [0, 0], -inf at [0, 1], -inf at [1, 0], ...); expected finite numbers"),
-    Malformed("observation-state-float64", "{'prompt': P, 'observation/state': S.astype(np.float64)}", "'observation/state' has dtype float64"),
-    Malformed("states-disagree", "{'prompt': P, 'state': S, 'observation/state': S + 1}",
-              "'state' and 'observation/state' disagree; expected one state"),
+    Malformed(
+        "state-empty-batch",
+        "{'prompt': P, 'state': S[None][:0]}",
+        "'state' has shape [0, {D}]; expected [{D}] (or [B, {D}] with B >= 1)",
+    ),
+    Malformed(
+        "state-nan",
+        "{'prompt': P, 'state': np.where(np.arange(D) == 2, np.nan, S).astype(np.float32)}",
+        "'state' holds 1 non-finite value (nan at [2]); expected finite numbers",
+    ),
+    Malformed(
+        "state-inf",
+        "{'prompt': P, 'state': np.where(np.arange(2 * D).reshape(2, D) % D < 2, -np.inf, S).astype(np.float32)}",
+        "'state' holds 4 non-finite values (-inf at [0, 0], -inf at [0, 1], -inf at [1, 0], ...); expected finite numbers",
+    ),
+    Malformed(
+        "observation-state-float64",
+        "{'prompt': P, 'observation/state': S.astype(np.float64)}",
+        "'observation/state' has dtype float64",
+    ),
+    Malformed(
+        "states-disagree",
+        "{'prompt': P, 'state': S, 'observation/state': S + 1}",
+        "'state' and 'observation/state' disagree; expected one state",
+    ),
 ]
 
 
 @pytest.fixture(scope="module")
-def registry(tmp_path_factory: pytest.TempPathFactory, trained: Trained) -> Iterator[tuple[LiveRegistry, str, dict[str, int]]]:
+def registry(
+    tmp_path_factory: pytest.TempPathFactory, trained: Trained
+) -> Iterator[tuple[LiveRegistry, str, dict[str, int]]]:
     from manager.client import RegistryClient
 
     with LiveRegistry(tmp_path_factory.mktemp("ps-registry")) as reg:
         token = reg.token("write")
-        r = httpx.post(f"{reg.api}/backbones", json={"hash": trained.backbone, "name": "ps-test"}, headers=reg.headers(token), timeout=30)
+        r = httpx.post(
+            f"{reg.api}/backbones",
+            json={"hash": trained.backbone, "name": "ps-test"},
+            headers=reg.headers(token),
+            timeout=30,
+        )
         assert r.status_code in (200, 201, 409), r.text
         client = RegistryClient(reg.url, token=token)
         ids = {}
         for task, path in trained.experts.items():
-            rec = client.push_expert(path, task_instruction=trained.instructions[task], backbone_hash=trained.backbone, alpha=32.0, name=task)
+            rec = client.push_expert(
+                path, task_instruction=trained.instructions[task], backbone_hash=trained.backbone, alpha=32.0, name=task
+            )
             ids[task] = int(rec["id"] if isinstance(rec, dict) else rec.id)
         yield reg, token, ids
 
@@ -289,7 +409,9 @@ def library_policy(trained: Trained, tmp_path_factory: pytest.TempPathFactory) -
 
     assert trained.instructions[TASKS[0]] == INSTRUCTION
     folder = library_folder(trained, tmp_path_factory.mktemp("ps-lib"))
-    resolver = LocalLibraryResolver(folder, backbone_hash=trained.backbone, router_options={"cache_dir": tmp_path_factory.mktemp("ps-emb")})
+    resolver = LocalLibraryResolver(
+        folder, backbone_hash=trained.backbone, router_options={"cache_dir": tmp_path_factory.mktemp("ps-emb")}
+    )
     return CoralPolicy(load_policy(trained.base), backbone_hash=trained.backbone, resolver=resolver)
 
 
@@ -306,7 +428,9 @@ def _local_actions(trained: Trained, task: str | None, prompt: str, state: np.nd
 
 
 @pytest.mark.parametrize("case", MALFORMED, ids=lambda c: c.id)
-def test_a_malformed_request_gets_one_line_naming_the_field_then_close_1011(case: Malformed, in_process: PolicyServer) -> None:
+def test_a_malformed_request_gets_one_line_naming_the_field_then_close_1011(
+    case: Malformed, in_process: PolicyServer
+) -> None:
     from websockets.exceptions import ConnectionClosed
     from websockets.sync.client import connect
 
@@ -318,7 +442,12 @@ def test_a_malformed_request_gets_one_line_naming_the_field_then_close_1011(case
         answer = ws.recv(timeout=30)
         assert isinstance(answer, str), answer
         assert case.text(len(state)) in answer
-        assert answer.startswith("ObservationError: ") and " (how to fix: " in answer and "\n" not in answer and "Traceback" not in answer
+        assert (
+            answer.startswith("ObservationError: ")
+            and " (how to fix: " in answer
+            and "\n" not in answer
+            and "Traceback" not in answer
+        )
         with pytest.raises(ConnectionClosed) as closed:
             ws.recv(timeout=30)
     assert closed.value.rcvd is not None and closed.value.rcvd.code == 1011
@@ -343,44 +472,67 @@ def test_the_docs_table_is_what_the_server_says() -> None:
         assert case.text(16) in f"ObservationError: {err.value.message}"
 
 
-def test_a_refused_request_switches_no_expert_and_the_server_goes_on(in_process: PolicyServer, library_policy: CoralPolicy, trained: Trained) -> None:
+def test_a_refused_request_switches_no_expert_and_the_server_goes_on(
+    in_process: PolicyServer, library_policy: CoralPolicy, trained: Trained
+) -> None:
     state = _state(EVAL_SEED_BASE)
     with PolicyClient(in_process.url, timeout=60) as client:
         first = client.infer({"prompt": INSTRUCTION, "state": state})
-    assert library_policy.manager.active is not None and library_policy.manager.active.metadata.task_instruction == INSTRUCTION
+    assert (
+        library_policy.manager.active is not None
+        and library_policy.manager.active.metadata.task_instruction == INSTRUCTION
+    )
     other = trained.instructions[TASKS[1]]
     with PolicyClient(in_process.url, timeout=60) as client:
         with pytest.raises(PolicyServerError, match="'state' holds 1 non-finite value"):
-            client.infer({"prompt": other, "state": np.where(np.arange(len(state)) == 0, np.nan, state).astype(np.float32)})
+            client.infer(
+                {"prompt": other, "state": np.where(np.arange(len(state)) == 0, np.nan, state).astype(np.float32)}
+            )
         assert library_policy.manager.active.metadata.task_instruction == INSTRUCTION  # checked before routing
         again = client.infer({"prompt": INSTRUCTION, "state": state})  # the client reconnects; the server serves it
     np.testing.assert_array_equal(again["actions"], first["actions"])
     assert again["expert_sha256"] == first["expert_sha256"]
 
 
-def test_the_instruction_under_either_key_and_lossless_dtypes_give_the_float32_answer(in_process: PolicyServer, trained: Trained) -> None:
+def test_the_instruction_under_either_key_and_lossless_dtypes_give_the_float32_answer(
+    in_process: PolicyServer, trained: Trained
+) -> None:
     state = np.round(_state(EVAL_SEED_BASE) * 64) / 64  # values float16 and int16 (after scaling) hold exactly
     with PolicyClient(in_process.url, timeout=60) as client:
         want = client.infer({"prompt": INSTRUCTION, "state": state.astype(np.float32)})
         assert want["actions"].dtype == np.float32 and np.isfinite(want["actions"]).all()
-        for obs in ({"language_instruction": INSTRUCTION, "state": state.astype(np.float32)},
-                    {"prompt": INSTRUCTION, "language_instruction": INSTRUCTION, "observation/state": state.astype(np.float32),
-                     "state": state.astype(np.float32)},
-                    {"prompt": INSTRUCTION, "state": state.astype(np.float16)},
-                    {"prompt": INSTRUCTION, "state": state.astype(">f4")}):
+        for obs in (
+            {"language_instruction": INSTRUCTION, "state": state.astype(np.float32)},
+            {
+                "prompt": INSTRUCTION,
+                "language_instruction": INSTRUCTION,
+                "observation/state": state.astype(np.float32),
+                "state": state.astype(np.float32),
+            },
+            {"prompt": INSTRUCTION, "state": state.astype(np.float16)},
+            {"prompt": INSTRUCTION, "state": state.astype(">f4")},
+        ):
             got = client.infer(obs)
             np.testing.assert_array_equal(got["actions"], want["actions"])
             assert got["expert_sha256"] == want["expert_sha256"]
         ints = np.arange(len(state), dtype=np.int16)
-        np.testing.assert_array_equal(client.infer({"prompt": INSTRUCTION, "state": ints})["actions"],
-                                      client.infer({"prompt": INSTRUCTION, "state": ints.astype(np.float32)})["actions"])
-    np.testing.assert_allclose(want["actions"], _local_actions(trained, TASKS[0], INSTRUCTION, state.astype(np.float32)), atol=1e-5)
+        np.testing.assert_array_equal(
+            client.infer({"prompt": INSTRUCTION, "state": ints})["actions"],
+            client.infer({"prompt": INSTRUCTION, "state": ints.astype(np.float32)})["actions"],
+        )
+    np.testing.assert_allclose(
+        want["actions"], _local_actions(trained, TASKS[0], INSTRUCTION, state.astype(np.float32)), atol=1e-5
+    )
 
 
 def test_non_finite_actions_are_never_sent(in_process: PolicyServer) -> None:
     huge = np.full(len(_state(EVAL_SEED_BASE)), 3e38, np.float32)  # finite, but the forward pass overflows
-    with PolicyClient(in_process.url, timeout=60) as client, pytest.raises(
-        PolicyServerError, match="PolicyServerError: the policy produced non-finite actions for this observation; none were sent"
+    with (
+        PolicyClient(in_process.url, timeout=60) as client,
+        pytest.raises(
+            PolicyServerError,
+            match="PolicyServerError: the policy produced non-finite actions for this observation; none were sent",
+        ),
     ):
         client.infer({"prompt": INSTRUCTION, "state": huge})
 
@@ -393,28 +545,45 @@ def test_experts_dir_routes_as_the_registry_path_does(
     from manager.resolver import RegistryResolver
 
     reg, token, _ = registry
-    remote = RegistryResolver(RegistryClient(reg.url, token), ExpertCache(tmp_path / "cache"), backbone_hash=trained.backbone, progress=False)
+    remote = RegistryResolver(
+        RegistryClient(reg.url, token), ExpertCache(tmp_path / "cache"), backbone_hash=trained.backbone, progress=False
+    )
     local = library_policy.manager.resolver
     assert isinstance(local, LocalLibraryResolver)
     methods = []
-    for text in [INSTRUCTION, INSTRUCTION.upper() + "!", PARAPHRASE, trained.instructions[TASKS[1]], UNKNOWN, "push the red block to the back zone"]:
+    for text in [
+        INSTRUCTION,
+        INSTRUCTION.upper() + "!",
+        PARAPHRASE,
+        trained.instructions[TASKS[1]],
+        UNKNOWN,
+        "push the red block to the back zone",
+    ]:
         a, b = local.resolve(text), remote.resolve(text)
         methods.append(a.method)
-        assert (a.method, a.instruction, a.sha256, a.runner_up) == (b.method, b.instruction, b.sha256, b.runner_up), text
+        assert (a.method, a.instruction, a.sha256, a.runner_up) == (b.method, b.instruction, b.sha256, b.runner_up), (
+            text
+        )
         assert a.score == pytest.approx(b.score, abs=1e-6) and (a.path is None) == (b.path is None)
         if a.path is None:
             assert a.reason == b.reason  # the same abstention, word for word
     assert methods == ["exact", "exact", "embedding", "exact", "none", "none"]
 
 
-def test_experts_dir_server_answers_a_paraphrase_with_the_merged_expert(in_process: PolicyServer, trained: Trained) -> None:
+def test_experts_dir_server_answers_a_paraphrase_with_the_merged_expert(
+    in_process: PolicyServer, trained: Trained
+) -> None:
     state = _state(EVAL_SEED_BASE + 1)
     with PolicyClient(in_process.url, timeout=60) as client:
         routed = client.infer({"prompt": PARAPHRASE, "state": state})
         unknown = client.infer({"prompt": UNKNOWN, "state": state})
     assert routed["route_method"] == "embedding" and routed["expert_sha256"] == _sha256(trained.experts[TASKS[0]])
     np.testing.assert_allclose(routed["actions"], _local_actions(trained, TASKS[0], PARAPHRASE, state), atol=1e-5)
-    assert unknown["route_method"] == "none" and unknown["expert_sha256"] is None and "below the threshold" in unknown["route_reason"]
+    assert (
+        unknown["route_method"] == "none"
+        and unknown["expert_sha256"] is None
+        and "below the threshold" in unknown["route_reason"]
+    )
     np.testing.assert_allclose(unknown["actions"], _local_actions(trained, None, UNKNOWN, state), atol=1e-5)
 
 
@@ -434,8 +603,14 @@ class ServeProcess:
 
     def start(self) -> ServeProcess:
         env = base_env(HF_HUB_OFFLINE="1", OMP_NUM_THREADS="1")
-        self.proc = subprocess.Popen([sys.executable, "-m", "sim_eval.cli", "serve-policy", *self.args, "--port", str(self.port)],
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT, env={**os.environ, **env})
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "sim_eval.cli", "serve-policy", *self.args, "--port", str(self.port)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            cwd=ROOT,
+            env={**os.environ, **env},
+        )
         assert self.proc.stdout is not None
         deadline = time.monotonic() + 120
         lines = []
@@ -458,10 +633,22 @@ class ServeProcess:
 
 
 @pytest.fixture(scope="module")
-def served(registry: tuple[LiveRegistry, str, dict[str, int]], trained: Trained, tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServeProcess]:
+def served(
+    registry: tuple[LiveRegistry, str, dict[str, int]], trained: Trained, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[ServeProcess]:
     reg, token, _ = registry
-    proc = ServeProcess(["--base-model", str(trained.base), "--registry", reg.url, "--token", token,
-                         "--cache-dir", str(tmp_path_factory.mktemp("ps-cache"))]).start()
+    proc = ServeProcess(
+        [
+            "--base-model",
+            str(trained.base),
+            "--registry",
+            reg.url,
+            "--token",
+            token,
+            "--cache-dir",
+            str(tmp_path_factory.mktemp("ps-cache")),
+        ]
+    ).start()
     yield proc
     proc.stop()
 
@@ -521,8 +708,25 @@ def test_client_reconnects_after_a_server_restart(
         # this server runs the base model for the other task: a job naming that task's expert posts nothing
         reg, token, ids = registry
         before = len(_evaluations(reg, ids[TASKS[1]]))
-        rc = coral_eval(["run", "--suite", "coral-tabletop", "--policy-server", proc.url, "--episodes", "2", "--registry", reg.url,
-                         "--token", token, "--expert", str(ids[TASKS[1]]), "--outbox", str(tmp_path / "outbox.jsonl")])
+        rc = coral_eval(
+            [
+                "run",
+                "--suite",
+                "coral-tabletop",
+                "--policy-server",
+                proc.url,
+                "--episodes",
+                "2",
+                "--registry",
+                reg.url,
+                "--token",
+                token,
+                "--expert",
+                str(ids[TASKS[1]]),
+                "--outbox",
+                str(tmp_path / "outbox.jsonl"),
+            ]
+        )
         assert rc == 1 and len(_evaluations(reg, ids[TASKS[1]])) == before
     finally:
         proc.stop()
@@ -535,13 +739,28 @@ def _evaluations(reg: LiveRegistry, expert_id: int) -> list[dict[str, Any]]:
 
 
 def test_coral_eval_run_through_the_server_posts_what_it_ran(
-    served: ServeProcess, registry: tuple[LiveRegistry, str, dict[str, int]], trained: Trained, tmp_path: Path,
+    served: ServeProcess,
+    registry: tuple[LiveRegistry, str, dict[str, int]],
+    trained: Trained,
+    tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     reg, token, ids = registry
     episodes = 3
-    common = ["--suite", "coral-tabletop", "--policy-server", served.url, "--episodes", str(episodes), "--registry", reg.url,
-              "--token", token, "--outbox", str(tmp_path / "outbox.jsonl")]
+    common = [
+        "--suite",
+        "coral-tabletop",
+        "--policy-server",
+        served.url,
+        "--episodes",
+        str(episodes),
+        "--registry",
+        reg.url,
+        "--token",
+        token,
+        "--outbox",
+        str(tmp_path / "outbox.jsonl"),
+    ]
     # 1. no expert named: the server reports which expert ran the task, and the result goes there
     assert coral_eval(["run", *common, "--tasks", TASKS[0], "--results", str(tmp_path / "a.json")]) == 0
     # 2. a named expert
@@ -550,8 +769,14 @@ def test_coral_eval_run_through_the_server_posts_what_it_ran(
     assert out.count("posted") >= 2
     seeds = list(range(EVAL_SEED_BASE, EVAL_SEED_BASE + episodes))
     for task in TASKS:
-        local = evaluate_checkpoint(trained.base, tasks=[task], episodes=episodes, workers=0, expert=trained.experts[task],
-                                    backbone_hash=trained.backbone)[task]
+        local = evaluate_checkpoint(
+            trained.base,
+            tasks=[task],
+            episodes=episodes,
+            workers=0,
+            expert=trained.experts[task],
+            backbone_hash=trained.backbone,
+        )[task]
         (posted,) = _evaluations(reg, ids[task])
         assert posted["task"] == task and posted["episodes"] == episodes and posted["seeds"] == seeds
         assert posted["successes"] == local.successes

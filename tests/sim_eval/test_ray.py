@@ -43,8 +43,11 @@ from tests.sim_eval.test_jobs import _setup_registry
 from tests.support.server import LiveRegistry
 
 if os.environ.get("CORAL_NO_LOOPBACK_NAMESPACE") == "1":
-    pytest.skip("no loopback-only network namespace could be made here, and a Ray head listens on every interface "
-                "(scripts/loopback_only.sh says how to allow one)", allow_module_level=True)
+    pytest.skip(
+        "no loopback-only network namespace could be made here, and a Ray head listens on every interface "
+        "(scripts/loopback_only.sh says how to allow one)",
+        allow_module_level=True,
+    )
 torch.set_num_threads(1)
 pytestmark = pytest.mark.slow  # a Ray head, an in-process cluster, fresh Ray workers: 1-2 min on 2 loaded cores
 REPO = Path(__file__).resolve().parents[2]
@@ -111,8 +114,13 @@ def cluster() -> Iterator[Cluster]:
     pytest.importorskip("ray", reason=RAY_REASON)
     temp_dir = tempfile.mkdtemp(prefix="coral-ray-")  # short: Ray's socket paths live under it
     port, client_port = _free_port(), _free_port()
-    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
-           "OMP_NUM_THREADS": "1", "TMPDIR": temp_dir}  # the workers' copies of shipped files go there too
+    env = {
+        **os.environ,
+        "RAY_USAGE_STATS_ENABLED": "0",
+        "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
+        "OMP_NUM_THREADS": "1",
+        "TMPDIR": temp_dir,
+    }  # the workers' copies of shipped files go there too
     env.pop("RAY_ADDRESS", None)
     # Ray >= 2.5x refuses to start a head without a token (RAY_AUTH_MODE=token by default): this cluster
     # gets one, and the drivers (this process, the coral-eval subprocesses) get it through the environment.
@@ -122,11 +130,36 @@ def cluster() -> Iterator[Cluster]:
     log_path = Path(temp_dir) / "head.log"
     with open(log_path, "wb") as log:
         head = subprocess.Popen(
-            [_ray_bin(), "start", "--head", "--block", "--node-ip-address", "127.0.0.1", "--port", str(port),
-             "--ray-client-server-port", str(client_port), "--num-cpus", "2", "--include-dashboard", "false",
-             "--dashboard-port", str(_free_port()), "--dashboard-agent-listen-port", str(_free_port()),
-             "--object-store-memory", str(200 * 2**20), "--temp-dir", temp_dir, "--disable-usage-stats"],
-            stdout=log, stderr=subprocess.STDOUT, env=env, cwd=temp_dir, start_new_session=True,
+            [
+                _ray_bin(),
+                "start",
+                "--head",
+                "--block",
+                "--node-ip-address",
+                "127.0.0.1",
+                "--port",
+                str(port),
+                "--ray-client-server-port",
+                str(client_port),
+                "--num-cpus",
+                "2",
+                "--include-dashboard",
+                "false",
+                "--dashboard-port",
+                str(_free_port()),
+                "--dashboard-agent-listen-port",
+                str(_free_port()),
+                "--object-store-memory",
+                str(200 * 2**20),
+                "--temp-dir",
+                temp_dir,
+                "--disable-usage-stats",
+            ],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=env,
+            cwd=temp_dir,
+            start_new_session=True,
         )
     try:
         yield Cluster(f"127.0.0.1:{port}", f"ray://127.0.0.1:{client_port}", temp_dir, head, log_path)
@@ -164,7 +197,9 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> Trained:
 
 
 @pytest.fixture(scope="module")
-def registry(tmp_path_factory: pytest.TempPathFactory, trained: Trained) -> Iterator[tuple[LiveRegistry, str, dict[str, int]]]:
+def registry(
+    tmp_path_factory: pytest.TempPathFactory, trained: Trained
+) -> Iterator[tuple[LiveRegistry, str, dict[str, int]]]:
     with LiveRegistry(tmp_path_factory.mktemp("ray-registry")) as reg:
         token, ids = _setup_registry(reg, trained)
         yield reg, token, ids
@@ -172,9 +207,18 @@ def registry(tmp_path_factory: pytest.TempPathFactory, trained: Trained) -> Iter
 
 def _config(reg: LiveRegistry, token: str, trained: Trained, out: Path, **kw: Any) -> EvalConfig:
     base: dict[str, Any] = {
-        "suite": "coral-tabletop", "backbone": trained.backbone, "base_model": trained.base, "episodes": EPISODES,
-        "workers": 2, "registry": reg.url, "token": token, "all_experts": True, "results": out / "job.json",
-        "outbox": out / "outbox.jsonl", "cache_dir": out / "cache", "post_backoff": 0.05,
+        "suite": "coral-tabletop",
+        "backbone": trained.backbone,
+        "base_model": trained.base,
+        "episodes": EPISODES,
+        "workers": 2,
+        "registry": reg.url,
+        "token": token,
+        "all_experts": True,
+        "results": out / "job.json",
+        "outbox": out / "outbox.jsonl",
+        "cache_dir": out / "cache",
+        "post_backoff": 0.05,
     }
     base.update(kw)
     return EvalConfig(**base)
@@ -199,7 +243,9 @@ def assert_same(a: Any, b: Any) -> None:
 
 
 @pytest.fixture(scope="module")
-def local_job(registry: tuple[LiveRegistry, str, dict[str, int]], trained: Trained, tmp_path_factory: pytest.TempPathFactory) -> Any:
+def local_job(
+    registry: tuple[LiveRegistry, str, dict[str, int]], trained: Trained, tmp_path_factory: pytest.TempPathFactory
+) -> Any:
     """The reference: the job run locally, with 2 worker processes.
 
     Run twice: the routing reason quotes the registry's current success rate of the
@@ -237,7 +283,8 @@ def test_cluster_reachable_on_loopback_only(cluster: Cluster) -> None:
 
     cluster.ready()
     other_interfaces = sorted(
-        name for name, addrs in psutil.net_if_addrs().items()
+        name
+        for name, addrs in psutil.net_if_addrs().items()
         if any(a.family in (socket.AF_INET, socket.AF_INET6) and _non_loopback(a.address) for a in addrs)
     )
     exposed = []
@@ -259,7 +306,11 @@ def test_cluster_reachable_on_loopback_only(cluster: Cluster) -> None:
 
 
 def test_job_on_ray_equals_local_job(
-    cluster: Cluster, registry: tuple[LiveRegistry, str, dict[str, int]], trained: Trained, local_job: Any, tmp_path: Path
+    cluster: Cluster,
+    registry: tuple[LiveRegistry, str, dict[str, int]],
+    trained: Trained,
+    local_job: Any,
+    tmp_path: Path,
 ) -> None:
     """Through the head's GCS address (HOST:PORT): the result JSON and every posted payload equal the local run's."""
     from sim_eval.ray_pool import RayPool
@@ -280,17 +331,43 @@ def test_job_on_ray_equals_local_job(
 
 
 def test_cli_run_with_ray_client_address(
-    cluster: Cluster, registry: tuple[LiveRegistry, str, dict[str, int]], trained: Trained, local_job: Any, tmp_path: Path,
+    cluster: Cluster,
+    registry: tuple[LiveRegistry, str, dict[str, int]],
+    trained: Trained,
+    local_job: Any,
+    tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     """``coral-eval run --ray ray://...``: same --results JSON as the local job."""
     reg, token, _ = registry
-    rc = coral_eval([
-        "run", "--suite", "coral-tabletop", "--backbone", trained.backbone, "--all", "--episodes", str(EPISODES),
-        "--workers", "2", "--registry", reg.url, "--token", token, "--base-model", str(trained.base),
-        "--results", str(tmp_path / "r.json"), "--outbox", str(tmp_path / "o.jsonl"), "--cache-dir", str(tmp_path / "c"),
-        "--ray", cluster.ready().client,
-    ])
+    rc = coral_eval(
+        [
+            "run",
+            "--suite",
+            "coral-tabletop",
+            "--backbone",
+            trained.backbone,
+            "--all",
+            "--episodes",
+            str(EPISODES),
+            "--workers",
+            "2",
+            "--registry",
+            reg.url,
+            "--token",
+            token,
+            "--base-model",
+            str(trained.base),
+            "--results",
+            str(tmp_path / "r.json"),
+            "--outbox",
+            str(tmp_path / "o.jsonl"),
+            "--cache-dir",
+            str(tmp_path / "c"),
+            "--ray",
+            cluster.ready().client,
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 0, err
     assert f"ray: {cluster.client}: 1 node(s), 2 CPU(s)" in err
@@ -309,10 +386,25 @@ def test_cli_evaluate_on_a_local_cluster(
     monkeypatch.setenv("TMPDIR", temp_dir)
     monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
     try:
-        rc = coral_eval([
-            "evaluate", "--model", spec.checkpoint, "--expert", str(spec.expert), "--tasks", *TASKS, "--episodes", "4",
-            "--workers", "2", "--json", str(tmp_path / "ray.json"), "--ray", "local",
-        ])
+        rc = coral_eval(
+            [
+                "evaluate",
+                "--model",
+                spec.checkpoint,
+                "--expert",
+                str(spec.expert),
+                "--tasks",
+                *TASKS,
+                "--episodes",
+                "4",
+                "--workers",
+                "2",
+                "--json",
+                str(tmp_path / "ray.json"),
+                "--ray",
+                "local",
+            ]
+        )
     finally:
         left = _wait_gone(temp_dir)
         for proc in left:
@@ -321,23 +413,36 @@ def test_cli_evaluate_on_a_local_cluster(
     assert rc == 0
     assert "ray: started a local cluster on 127.0.0.1 (this machine only)" in capsys.readouterr().err
     assert not left, f"the local cluster outlived the command: {[p.pid for p in left]}"
-    assert_same(json.loads((tmp_path / "ray.json").read_text()), {t: TaskResult.from_episodes(t, r).to_dict() for t, r in _local(suite, TASKS, seeds, spec).items()})
+    assert_same(
+        json.loads((tmp_path / "ray.json").read_text()),
+        {t: TaskResult.from_episodes(t, r).to_dict() for t, r in _local(suite, TASKS, seeds, spec).items()},
+    )
 
 
 def _local(suite: Any, tasks: list[str], seeds: list[int], spec: ModelSpec) -> dict[str, Any]:
     """What two local worker processes return, computed here: each of their batches through their entry point."""
-    return assemble(tasks, seeds, [(t, run_episodes(suite.name, t, b, spec, 4)) for t, b in split_batches(tasks, seeds, 2)])
+    return assemble(
+        tasks, seeds, [(t, run_episodes(suite.name, t, b, spec, 4)) for t, b in split_batches(tasks, seeds, 2)]
+    )
 
 
 # ============================================================================ failures
-def test_failed_workers_and_batches(cluster: Cluster, trained: Trained, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_failed_workers_and_batches(
+    cluster: Cluster, trained: Trained, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """A dead worker is retried (same episodes), then a clear error; a batch's own error comes back as itself. (``auto``.)"""
     import sim_eval.ray_pool as ray_pool
 
     suite, seeds = get_suite("coral-tabletop"), list(range(EVAL_SEED_BASE, EVAL_SEED_BASE + 4))
     plain = ModelSpec(str(trained.base), str(trained.experts[TASKS[0]]), trained.backbone)
     marker = tmp_path / "crashed"
-    flaky = ModelSpec(plain.checkpoint, plain.expert, plain.backbone_hash, factory=f"{__name__}:crash_once", options=(("marker", str(marker)),))
+    flaky = ModelSpec(
+        plain.checkpoint,
+        plain.expert,
+        plain.backbone_hash,
+        factory=f"{__name__}:crash_once",
+        options=(("marker", str(marker)),),
+    )
     monkeypatch.setenv("RAY_ADDRESS", cluster.ready().gcs)
     with ray_pool.RayPool("auto", workers=2, max_retries=1) as pool:
         # The first batch kills its worker process; Ray re-runs it and the episodes are the local ones.
@@ -347,7 +452,9 @@ def test_failed_workers_and_batches(cluster: Cluster, trained: Trained, tmp_path
         # The worker's own error comes back as itself, naming the driver's file.
         garbage = tmp_path / "garbage.safetensors"
         garbage.write_bytes(b"\x08" + b"\0" * 7 + b"not a header")
-        with pytest.raises(FormatError, match=f"^{re.escape(str(garbage))} \\(copied to .*is not a readable safetensors") as info:
+        with pytest.raises(
+            FormatError, match=f"^{re.escape(str(garbage))} \\(copied to .*is not a readable safetensors"
+        ) as info:
             pool.evaluate(suite, TASKS[:1], seeds, ModelSpec(str(garbage)))
         assert str(info.value).count("How to fix") == 1
         # Files the driver cannot read never leave it.
@@ -362,7 +469,9 @@ def test_failed_workers_and_batches(cluster: Cluster, trained: Trained, tmp_path
                 pool.evaluate(suite, TASKS[:1], seeds, plain)
         pool._versions.clear()
         # A worker that dies every time: the error names the batch and the tries (last: its workers stay dead).
-        with pytest.raises(ClusterError, match=r"push-red-left, seeds 10000000-10000001 died \(\w+\); it was tried 2 time"):
+        with pytest.raises(
+            ClusterError, match=r"push-red-left, seeds 10000000-10000001 died \(\w+\); it was tried 2 time"
+        ):
             pool.evaluate(suite, TASKS[:1], seeds, ModelSpec(plain.checkpoint, factory=f"{__name__}:crash"))
 
 
@@ -383,11 +492,16 @@ def test_bad_addresses_are_clear_errors(capsys: pytest.CaptureFixture[str]) -> N
     assert rc == 1 and "--ray does not apply with --policy-server" in capsys.readouterr().err
 
 
-def test_without_ray_the_error_says_how_to_install(monkeypatch: pytest.MonkeyPatch, trained: Trained, capsys: pytest.CaptureFixture[str]) -> None:
+def test_without_ray_the_error_says_how_to_install(
+    monkeypatch: pytest.MonkeyPatch, trained: Trained, capsys: pytest.CaptureFixture[str]
+) -> None:
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
     with pytest.raises(ConfigError, match=r"pip install 'coral-registry\[ray\]'"):
         make_pool(2, "auto")
-    assert coral_eval(["evaluate", "--model", str(trained.base), "--tasks", TASKS[0], "--episodes", "1", "--ray", "local"]) == 1
+    assert (
+        coral_eval(["evaluate", "--model", str(trained.base), "--tasks", TASKS[0], "--episodes", "1", "--ray", "local"])
+        == 1
+    )
     assert "pip install 'coral-registry[ray]'" in capsys.readouterr().err
 
 
@@ -396,7 +510,7 @@ def test_sim_eval_and_local_runs_never_import_ray(trained: Trained) -> None:
         "import sys, sim_eval, sim_eval.cli, sim_eval.jobs, sim_eval.ray_pool\n"
         "from sim_eval.jobs import evaluate_checkpoint\n"
         f"evaluate_checkpoint({str(trained.base)!r}, tasks=[{TASKS[0]!r}], episodes=1, workers=0)\n"
-        "assert sim_eval.cli.main([\"run\", \"--help\"]) == 0\n"
+        'assert sim_eval.cli.main(["run", "--help"]) == 0\n'
         "assert 'ray' not in sys.modules, 'ray was imported'\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO, timeout=120)

@@ -51,7 +51,8 @@ def test_every_instruction_has_a_sibling_one_word_away(family: str) -> None:
         words = text.split()
         assert any(
             len(other.split()) == len(words) and sum(a != b for a, b in zip(words, other.split(), strict=True)) == 1
-            for other in instructions if other != text
+            for other in instructions
+            if other != text
         ), text
 
 

@@ -19,7 +19,10 @@ HashPath = Annotated[str, Path(pattern=SHA256_PATTERN, description="The backbone
     "",
     response_model=BackbonePublic,
     status_code=status.HTTP_201_CREATED,
-    responses={200: {"model": BackbonePublic, "description": "Already registered, same record"}, **responses(401, 403, 409, *JSON_BODY_ERRORS, STORAGE_FULL)},
+    responses={
+        200: {"model": BackbonePublic, "description": "Already registered, same record"},
+        **responses(401, 403, 409, *JSON_BODY_ERRORS, STORAGE_FULL),
+    },
 )
 def create_backbone(body: BackboneCreate, session: WriteSessionDep, _: WriteDep, response: Response) -> BackbonePublic:
     backbone, created = crud.create_backbone(session, data=body)
@@ -45,7 +48,9 @@ def get_backbone(hash: HashPath, session: SessionDep, _: ReadDep) -> BackbonePub
     return BackbonePublic.model_validate(crud.get_backbone(session, hash=hash))
 
 
-@router.put("/{hash}/budget", response_model=BackbonePublic, responses=responses(401, 403, 404, *JSON_BODY_ERRORS, STORAGE_FULL))
+@router.put(
+    "/{hash}/budget", response_model=BackbonePublic, responses=responses(401, 403, 404, *JSON_BODY_ERRORS, STORAGE_FULL)
+)
 def set_budget(hash: HashPath, body: BackboneBudgetUpdate, session: WriteSessionDep, _: AdminDep) -> BackbonePublic:
     """Set the storage budget of this backbone's expert library (null: back to the registry default)."""
     backbone = crud.set_backbone_budget(session, hash=hash, budget_bytes=body.budget_bytes)

@@ -62,32 +62,43 @@ HashPath = Annotated[str, Path(pattern=SHA256_PATTERN, description="The backbone
 NamePath = Annotated[str, Path(pattern=CHANNEL_NAME_PATTERN, description="The channel's name, e.g. stable or canary.")]
 ExpertId = Annotated[int, Path(ge=1, le=2**31 - 1, description="The expert's id.")]
 ChannelQuery = Annotated[str | None, Query(pattern=CHANNEL_NAME_PATTERN, description="Only this channel name.")]
-TaskQuery = Annotated[str | None, Query(min_length=1, max_length=4000, description="Only this task (compared normalized).")]
+TaskQuery = Annotated[
+    str | None, Query(min_length=1, max_length=4000, description="Only this task (compared normalized).")
+]
 
 
 # --------------------------------------------------------------------------- schemas from rows
 def entry_public(entry: channel_crud.Entry) -> ChannelEntryPublic:
     c = entry.channel
     return ChannelEntryPublic(
-        backbone_hash=c.backbone_hash, channel=c.name, task_instruction=c.task_instruction,
+        backbone_hash=c.backbone_hash,
+        channel=c.name,
+        task_instruction=c.task_instruction,
         normalized_instruction=c.normalized_instruction,
         expert=ExpertRef.model_validate(entry.expert) if entry.expert is not None else None,
         signatures=[SignaturePublic.model_validate(s) for s in entry.signatures],
-        revision=c.revision, updated_at=c.updated_at, updated_by=c.updated_by,
+        revision=c.revision,
+        updated_at=c.updated_at,
+        updated_by=c.updated_by,
     )
 
 
 def report_public(report: GateReport) -> GateReportPublic:
     return GateReportPublic(
-        passed=report.passed, backbone_hash=report.backbone_hash, channel=report.channel, expert_id=report.expert_id,
-        evaluation_id=report.evaluation_id, summary=report.summary,
+        passed=report.passed,
+        backbone_hash=report.backbone_hash,
+        channel=report.channel,
+        expert_id=report.expert_id,
+        evaluation_id=report.evaluation_id,
+        summary=report.summary,
         rules=[GateRulePublic(rule=r.rule, passed=r.passed, detail=r.detail) for r in report.rules],
     )
 
 
 def move_public(move: channel_crud.Move) -> ChannelMovePublic:
     return ChannelMovePublic(
-        event=ChannelEventPublic.model_validate(move.event), entry=entry_public(move.entry),
+        event=ChannelEventPublic.model_validate(move.event),
+        entry=entry_public(move.entry),
         gate=report_public(move.gate) if move.gate is not None else None,
     )
 
@@ -136,8 +147,9 @@ async def _write(request: Request, db: Database, work: Any) -> Any:
 
 # --------------------------------------------------------------------------- reads
 @router.get("/backbones/{hash}/channels", response_model=ChannelList, responses=responses(401, 404, 422))
-def list_channels(hash: HashPath, session: SessionDep, _: ReadDep, channel: ChannelQuery = None,
-                  task: TaskQuery = None) -> ChannelList:
+def list_channels(
+    hash: HashPath, session: SessionDep, _: ReadDep, channel: ChannelQuery = None, task: TaskQuery = None
+) -> ChannelList:
     """Every task's pointers on the backbone, by task then channel name."""
     entries = channel_crud.list_channels(session, backbone_hash=hash, name=channel, task=task)
     data = [entry_public(e) for e in entries]
@@ -157,8 +169,16 @@ async def get_channel_state(
     name: NamePath,
     request: Request,
     _: ReadDep,
-    wait: Annotated[float, Query(ge=0, le=MAX_WAIT_SECONDS, description=(
-        "With If-None-Match: seconds to wait for the state to change before answering 304 (a long poll)."))] = 0,
+    wait: Annotated[
+        float,
+        Query(
+            ge=0,
+            le=MAX_WAIT_SECONDS,
+            description=(
+                "With If-None-Match: seconds to wait for the state to change before answering 304 (a long poll)."
+            ),
+        ),
+    ] = 0,
 ) -> Response:
     """What a robot following this channel runs: every task's expert and its approvals for the channel.
 
@@ -186,19 +206,27 @@ def get_gate(hash: HashPath, name: NamePath, session: SessionDep, _: ReadDep) ->
     if gate is None:
         from manager.errors import NotFoundError
 
-        raise NotFoundError(f"channel {name!r} on backbone {hash[:12]}… has no gate: any live expert may be promoted",
-                            field="name", fix="Set one with `coral channel gate --backbone H --channel NAME ...`.",
-                            status_code=404)
+        raise NotFoundError(
+            f"channel {name!r} on backbone {hash[:12]}… has no gate: any live expert may be promoted",
+            field="name",
+            fix="Set one with `coral channel gate --backbone H --channel NAME ...`.",
+            status_code=404,
+        )
     return GatePublic.model_validate(gate)
 
 
-@router.put("/backbones/{hash}/channels/{name}/gate", response_model=GatePublic,
-            responses=responses(401, 403, 404, *JSON_BODY_ERRORS, STORAGE_FULL))
-async def set_gate(hash: HashPath, name: NamePath, body: GatePolicyIn, request: Request, db: DatabaseDep,
-                   principal: AdminDep) -> GatePublic:
+@router.put(
+    "/backbones/{hash}/channels/{name}/gate",
+    response_model=GatePublic,
+    responses=responses(401, 403, 404, *JSON_BODY_ERRORS, STORAGE_FULL),
+)
+async def set_gate(
+    hash: HashPath, name: NamePath, body: GatePolicyIn, request: Request, db: DatabaseDep, principal: AdminDep
+) -> GatePublic:
     """Set what a promotion to this channel (every task of it, on this backbone) requires; unset rules are cleared."""
-    policy = GatePolicy(body.suite, body.min_episodes, body.min_success_rate, body.min_gain, body.confidence,
-                        body.require_signature)
+    policy = GatePolicy(
+        body.suite, body.min_episodes, body.min_success_rate, body.min_gain, body.confidence, body.require_signature
+    )
 
     def work(session: Session) -> GatePublic:
         gate = channel_crud.set_gate(session, backbone_hash=hash, name=name, policy=policy, actor=principal.name)
@@ -219,13 +247,19 @@ def channel_history(
     cursor: CursorQuery = None,
 ) -> ChannelEventList:
     """Every move of the backbone's channels, newest first: who, when, from which expert to which, why."""
-    rows, count, nxt = channel_crud.list_events(session, backbone_hash=hash, name=channel, task=task, limit=limit, cursor=cursor)
+    rows, count, nxt = channel_crud.list_events(
+        session, backbone_hash=hash, name=channel, task=task, limit=limit, cursor=cursor
+    )
     return ChannelEventList(data=[ChannelEventPublic.model_validate(r) for r in rows], count=count, next=nxt)
 
 
 @router.get("/experts/{expert_id}/gate", response_model=GateReportPublic, responses=responses(401, 404, 422))
-def check_gate(expert_id: ExpertId, session: SessionDep, _: ReadDep,
-               channel: Annotated[str, Query(pattern=CHANNEL_NAME_PATTERN, description="The channel to check against.")]) -> GateReportPublic:
+def check_gate(
+    expert_id: ExpertId,
+    session: SessionDep,
+    _: ReadDep,
+    channel: Annotated[str, Query(pattern=CHANNEL_NAME_PATTERN, description="The channel to check against.")],
+) -> GateReportPublic:
     """The gate's verdict, rule by rule, if this expert were promoted to ``channel`` now (a signature counted as missing)."""
     expert = crud.get_expert(session, expert_id=expert_id)
     return report_public(channel_crud.check_gate(session, expert=expert, name=channel, signed=False))
@@ -250,8 +284,16 @@ async def promote(body: ChannelMove, request: Request, db: DatabaseDep, principa
     sig = _signature(body.signature)
 
     def work(session: Session) -> ChannelMovePublic:
-        return move_public(channel_crud.promote(session, expert_id=body.expert_id, name=body.channel, actor=principal.name,
-                                                reason=body.reason, signature=sig))
+        return move_public(
+            channel_crud.promote(
+                session,
+                expert_id=body.expert_id,
+                name=body.channel,
+                actor=principal.name,
+                reason=body.reason,
+                signature=sig,
+            )
+        )
 
     result: ChannelMovePublic = await _write(request, db, work)
     return result
@@ -264,8 +306,17 @@ async def set_channel(body: ChannelSet, request: Request, db: DatabaseDep, princ
     sig = _signature(body.signature)
 
     def work(session: Session) -> ChannelMovePublic:
-        return move_public(channel_crud.promote(session, expert_id=body.expert_id, name=body.channel, actor=principal.name,
-                                                reason=body.reason, signature=sig, check=False))
+        return move_public(
+            channel_crud.promote(
+                session,
+                expert_id=body.expert_id,
+                name=body.channel,
+                actor=principal.name,
+                reason=body.reason,
+                signature=sig,
+                check=False,
+            )
+        )
 
     result: ChannelMovePublic = await _write(request, db, work)
     return result
@@ -277,8 +328,17 @@ async def rollback(body: ChannelRollback, request: Request, db: DatabaseDep, pri
     sig = _signature(body.signature)
 
     def work(session: Session) -> ChannelMovePublic:
-        return move_public(channel_crud.rollback(session, backbone_hash=body.backbone_hash, task=body.task_instruction,
-                                                 name=body.channel, actor=principal.name, reason=body.reason, signature=sig))
+        return move_public(
+            channel_crud.rollback(
+                session,
+                backbone_hash=body.backbone_hash,
+                task=body.task_instruction,
+                name=body.channel,
+                actor=principal.name,
+                reason=body.reason,
+                signature=sig,
+            )
+        )
 
     result: ChannelMovePublic = await _write(request, db, work)
     return result

@@ -76,7 +76,10 @@ _UPLOAD_BODY: dict[str, Any] = {
     status_code=status.HTTP_201_CREATED,
     openapi_extra=_UPLOAD_BODY,
     responses={
-        200: {"model": ExpertPublic, "description": "The same bytes for the same task and backbone: the existing expert."},
+        200: {
+            "model": ExpertPublic,
+            "description": "The same bytes for the same task and backbone: the existing expert.",
+        },
         **responses(400, 401, 403, 409, 413, 415, 422, STORAGE_FULL),
     },
 )
@@ -109,8 +112,12 @@ async def upload_expert(
     )
     log.info(
         "upload by %s: %d bytes streamed in %.2fs, validated and stored in %.2fs (%s, expert %d)",
-        principal.name, received.writer.size, t1 - t0, time.perf_counter() - t1,
-        "new" if result.created else "existing", result.expert.id,
+        principal.name,
+        received.writer.size,
+        t1 - t0,
+        time.perf_counter() - t1,
+        "new" if result.created else "existing",
+        result.expert.id,
     )
     body = ExpertPublic.model_validate(result.expert).model_dump(mode="json")
     code = status.HTTP_201_CREATED if result.created else status.HTTP_200_OK
@@ -134,7 +141,8 @@ async def list_experts(
     _: ReadDep,
     backbone_hash: Annotated[str | None, Query(pattern=SHA256_INPUT_PATTERN)] = None,
     instruction: Annotated[
-        str | None, Query(max_length=4000, description="Exact task, compared after normalization (case, punctuation, spaces).")
+        str | None,
+        Query(max_length=4000, description="Exact task, compared after normalization (case, punctuation, spaces)."),
     ] = None,
     q: Annotated[str | None, Query(max_length=200, description="Substring of the instruction or the name.")] = None,
     tag: Annotated[list[str] | None, Query(description="Repeat for several; all must match.")] = None,
@@ -196,7 +204,9 @@ def _compute_page(
                 cache.put_count(generation, filters, n)
             return n
 
-        rows, total, nxt = crud.list_expert_rows(session, filters=filters, sort=sort, limit=limit, cursor=cursor, count=count)
+        rows, total, nxt = crud.list_expert_rows(
+            session, filters=filters, sort=sort, limit=limit, cursor=cursor, count=count
+        )
     page = Page.of(expert_page_json(rows, total, nxt))
     if generation is not None:
         cache.put_page(generation, (filters, sort, limit, cursor), page)
@@ -215,7 +225,9 @@ def delete_expert(
     db: DatabaseDep,
     store: StoreDep,
     _: AdminDep,
-    purge: Annotated[bool, Query(description="Delete the row, its evaluations and (if unused) the file, instead of yanking.")] = False,
+    purge: Annotated[
+        bool, Query(description="Delete the row, its evaluations and (if unused) the file, instead of yanking.")
+    ] = False,
 ) -> ExpertPublic:
     """Yank (hidden from lists, still downloadable by id), or with ``purge=true`` delete for good."""
     if not purge:
@@ -290,7 +302,9 @@ _FILE_RESPONSES: dict[int | str, dict[str, Any]] = {
     summary="Download expert file",
     responses={
         **_FILE_RESPONSES,
-        307: {"description": "CORAL_PRESIGN_DOWNLOADS=1 on S3: a time-limited URL of the object; ETag still names the sha256."},
+        307: {
+            "description": "CORAL_PRESIGN_DOWNLOADS=1 on S3: a time-limited URL of the object; ETag still names the sha256."
+        },
     },
 )
 def download_expert(
@@ -355,9 +369,13 @@ def download_expert(
         try:
             fh = open(local_path(sha), "rb")  # noqa: SIM115 - FileRangeResponse closes it
         except FileNotFoundError:
-            raise BlobMissingError(f"expert {expert_id}'s file {sha} is missing from the store", field="sha256") from None
+            raise BlobMissingError(
+                f"expert {expert_id}'s file {sha} is missing from the store", field="sha256"
+            ) from None
         return FileRangeResponse(fh, offset=start, count=end - start, status_code=code, headers=headers)
     return StreamingResponse(
-        store.read(sha, start, end, chunk_size=DOWNLOAD_CHUNK), status_code=code, headers=headers, media_type="application/octet-stream"
+        store.read(sha, start, end, chunk_size=DOWNLOAD_CHUNK),
+        status_code=code,
+        headers=headers,
+        media_type="application/octet-stream",
     )
-

@@ -20,7 +20,12 @@ router = APIRouter(prefix="/tokens", tags=["tokens"], route_class=SessionReleasi
 TokenName = Annotated[str, Path(pattern=NAME_RE.pattern)]
 
 
-@router.post("", response_model=TokenCreated, status_code=status.HTTP_201_CREATED, responses=responses(401, 403, 409, *JSON_BODY_ERRORS, STORAGE_FULL))
+@router.post(
+    "",
+    response_model=TokenCreated,
+    status_code=status.HTTP_201_CREATED,
+    responses=responses(401, 403, 409, *JSON_BODY_ERRORS, STORAGE_FULL),
+)
 def create_token(body: TokenCreate, session: WriteSessionDep, _: AdminDep) -> TokenCreated:
     """The secret is in this response only; the registry keeps its sha256."""
     row, secret = crud.create_token(session, name=body.name, scope=body.scope)
