@@ -399,15 +399,20 @@ class AlignmentAnalyzer(WordUnits):
         return mapping.get(before, before).split(_JOIN)[0] in cbag and wn.is_kind_of(u, "container")
 
     def _participle(self, u: str, view: QueryView) -> bool:
-        """ "the black bowl *sitting* next to the plate": a verb's -ing form between an object
-        and a relation describes where the object is, not an action."""
+        """ "the black bowl *sitting* next to the plate", "the bowl *that sits* on the box": a
+        verb's -ing form after an object, or a verb after "that"/"which", before a relation
+        describes where the object is, not an action."""
         wn = self.wordnet
-        if wn is None or not u.endswith("ing") or not wn.is_verb(u):
+        if wn is None or not wn.is_verb(u):
             return False
         raw = view.raw
-        k = next((i for i, t in enumerate(raw) if t == u), None)
-        return (k is not None and 0 < k < len(raw) - 1 and raw[k - 1] not in english.FUNCTION_WORDS
-                and self._unit(raw[k + 1]) in RELATIONS)
+        k = next((i for i, t in enumerate(raw) if t == u or self._singular(t) == u), None)
+        if k is None or not 0 < k < len(raw) - 1 or self._unit(raw[k + 1]) not in RELATIONS:
+            return False
+        before = raw[k - 1]
+        if before in english.RELATIVES or (k > 1 and raw[k - 2] in english.RELATIVES and before in english.FUNCTION_WORDS):
+            return True
+        return u.endswith("ing") and before not in english.FUNCTION_WORDS
 
     @staticmethod
     def _glued(u: str, c_left: Counter[str]) -> list[str]:

@@ -20,6 +20,7 @@ FUNCTION_WORDS = frozenset(
     will would can could shall should may might must let lets let's
     please kindly thanks thank pls plz ok okay hey yo now just then also too again already
     go goes going ahead try sure quickly slowly carefully gently softly properly nicely
+    need needs want wants like
     and or but so as well
     some any all every each other another more much very really quite
     up down over away around along about across through throughout toward towards to at of for with
@@ -30,7 +31,7 @@ FUNCTION_WORDS = frozenset(
 #: Prepositions and particles that carry a relation, folded to one token per relation
 #: ("into" is "in", "off"/"out"/"from" name a source). Multi-word forms first.
 RELATIONS: tuple[tuple[str, str], ...] = (
-    ("on the top of", "on"), ("according to", "by"), ("on top of", "on"), ("in front of", "front"), ("out of", "off"), ("off of", "off"), ("next to", "near"),
+    ("on the top of", "on"), ("to the top of", "on"), ("onto the top of", "on"), ("according to", "by"), ("on top of", "on"), ("in front of", "front"), ("out of", "off"), ("off of", "off"), ("next to", "near"),
     ("close to", "near"), ("adjacent to", "near"), ("in between", "between"), ("on to", "on"), ("in to", "in"),
 )
 RELATION_WORDS: dict[str, str] = {
@@ -64,6 +65,9 @@ DETERMINERS = frozenset({"the", "a", "an", "this", "that", "these", "those", "my
 
 #: Particles a phrasal verb may carry ("switch the kettle on", "pick the block up").
 PARTICLES = ("on", "off", "up", "out", "down", "away", "in", "over", "back")
+
+#: Words that introduce a relative clause ("the bowl *that* sits on the box").
+RELATIVES = frozenset({"that", "which", "who"})
 
 #: Tokens that end a goal clause when the clause already named a place.
 CLAUSE_JOINS = frozenset({"and", "then"})

@@ -47,6 +47,10 @@ class WordUnits:
 
     def _raw(self, normalized: str) -> list[str]:
         toks = english.fold_phrases(normalized).split()
+        # "put the milk *back* in the fridge": before a preposition "back" says the object
+        # returns to a place, which the place itself already names (not "the back of").
+        toks = [t for k, t in enumerate(toks)
+                if not (t == "back" and k > 0 and k + 1 < len(toks) and (toks[k + 1] in english.RELATION_WORDS or toks[k + 1] == "to"))]
         # "give the block a push": the noun after the article is the action, the verb is light.
         if len(toks) > 2 and toks[0] in english.LIGHT_VERBS and any(t in ("a", "an") for t in toks[2:]):
             toks = toks[1:]
