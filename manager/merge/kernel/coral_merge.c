@@ -52,6 +52,28 @@ static inline float limit_of(int dt) {
 /* The panel paths run tiles of a few rows x 16 columns; the last columns run the same tile on a
  * zero-padded scratch copy (R' is zero there, so those results are 0 and never flagged), so
  * every element sees the same operations wherever it lies, whatever the split into jobs. */
+typedef struct {
+  char* w; const char* w0; const float* l; const float* R;
+  int64_t es, rb, full; /* element size, row bytes, whole panels per row */
+  size_t tail;          /* bytes per row in the last, partial panel (0: none) */
+} rowblock;
+
+static inline rowblock rowblock_at(const coral_job* J, int64_t i, int64_t r, int dt) {
+  rowblock b;
+  b.es = dt == 0 ? 4 : 2; b.rb = J->n * b.es; b.full = J->n / PANEL;
+  b.tail = (size_t)((J->n - b.full * PANEL) * b.es);
+  b.w = (char*)J->w + i * b.rb; b.w0 = (const char*)J->w0 + i * b.rb;
+  b.l = (const float*)J->l + i * r; b.R = (const float*)J->R;
+  return b;
+}
+/* the partial panel's pristine values of `rows` rows into a zeroed scratch (rows of PANEL * 4 bytes), and its results back */
+static inline void tail_in(char* in, size_t bytes, const rowblock* b, int rows) {
+  memset(in, 0, bytes);
+  for (int a = 0; a < rows; a++) memcpy(in + a * PANEL * 4, b->w0 + a * b->rb + b->full * PANEL * b->es, b->tail);
+}
+static inline void tail_out(const char* out, const rowblock* b, int rows) {
+  for (int a = 0; a < rows; a++) memcpy(b->w + a * b->rb + b->full * PANEL * b->es, out + a * PANEL * 4, b->tail);
+}
 
 #if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
 /* ============================================================================ x86-64 */
@@ -152,50 +174,65 @@ A2 void a2_tile(const int rows, char* w, int64_t ws, const char* w0, int64_t w0s
   }
 }
 
-/* `rows` rows from row i on, every column */
-A2 void a2_block(const coral_job* J, const int rows, int64_t i, const int64_t r, int nt, int chk, __m256 lim, __m256* bad) {
-  const int dt = J->dtype;
-  const int64_t es = dt == 0 ? 4 : 2, n = J->n, rb = n * es, full = n / PANEL;
-  char* w = (char*)J->w + i * rb;
-  const char* w0 = (const char*)J->w0 + i * rb;
-  const float* l = (const float*)J->l + i * r;
-  const float* R = (const float*)J->R;
-  for (int64_t p = 0; p < full; p++)
-    a2_tile(rows, w + p * PANEL * es, rb, w0 + p * PANEL * es, rb, l, r, R + p * r * PANEL, dt, nt, chk, lim, bad);
-  if (full * PANEL < n) {
-    const size_t tail = (size_t)((n - full * PANEL) * es);
+/* `rows` rows from row i on, every column. While it runs, the next `ahead` rows (the next row
+ * block, contiguous with this one) are prefetched a few lines per tile: the pristine values for
+ * reading and the weights for writing. Six row streams leave the hardware prefetcher short, and
+ * a weight line written cold stalls on its read for ownership; on Zen 3 this cut the bf16
+ * switch by about a tenth (69 to 62 ms for the 0.8B benchmark's targets), where prefetching
+ * within the rows, 256-1024 bytes ahead, did not help. */
+A2 void a2_block(const coral_job* J, const int rows, int64_t i, const int64_t r, const int dt, int64_t ahead, int nt,
+                 int chk, __m256 lim, __m256* bad) {
+  const rowblock b = rowblock_at(J, i, r, dt);
+  const char* next0 = b.w0 + rows * b.rb;
+  const char* next = b.w + rows * b.rb;
+  const int64_t lines = ahead * b.rb / 64;
+  int64_t q = 0;
+  for (int64_t p = 0; p < b.full; p++) {
+    for (const int64_t upto = (p + 1) * lines / b.full; q < upto; q++) {
+      _mm_prefetch(next0 + q * 64, _MM_HINT_T0);
+      __builtin_prefetch(next + q * 64, 1, 3);
+    }
+    a2_tile(rows, b.w + p * PANEL * b.es, b.rb, b.w0 + p * PANEL * b.es, b.rb, b.l, r, b.R + p * r * PANEL, dt, nt, chk, lim, bad);
+  }
+  if (b.tail) {
     char in[A2_ROWS][PANEL * 4] __attribute__((aligned(32))), out[A2_ROWS][PANEL * 4] __attribute__((aligned(32)));
-    memset(in, 0, sizeof in);
-    for (int a = 0; a < rows; a++) memcpy(in[a], w0 + a * rb + full * PANEL * es, tail);
-    a2_tile(rows, out[0], PANEL * 4, in[0], PANEL * 4, l, r, R + full * r * PANEL, dt, 0, chk, lim, bad);
-    for (int a = 0; a < rows; a++) memcpy(w + a * rb + full * PANEL * es, out[a], tail);
+    tail_in(in[0], sizeof in, &b, rows);
+    a2_tile(rows, out[0], PANEL * 4, in[0], PANEL * 4, b.l, r, b.R + b.full * r * PANEL, dt, 0, chk, lim, bad);
+    tail_out(out[0], &b, rows);
   }
 }
 
-A2 int a2_rank(const coral_job* J, const int64_t r) {
-  const int64_t es = J->dtype == 0 ? 4 : 2;
+A2 int a2_rank(const coral_job* J, const int64_t r, const int dt) {
+  const int64_t es = dt == 0 ? 4 : 2;
   /* streaming stores need 32-byte aligned rows */
   const int nt = (J->flags & F_NT) && ((uintptr_t)J->w % 32) == 0 && ((J->n * es) % 32) == 0;
   const int chk = (J->flags & F_CHECK) != 0;
-  const __m256 lim = _mm256_set1_ps(limit_of(J->dtype));
+  const __m256 lim = _mm256_set1_ps(limit_of(dt));
   __m256 bad = _mm256_setzero_ps();
   int64_t i = J->m0;
-  for (; i + 6 <= J->m1; i += 6) a2_block(J, 6, i, r, nt, chk, lim, &bad);
-  if (i + 4 <= J->m1) { a2_block(J, 4, i, r, nt, chk, lim, &bad); i += 4; }
-  if (i + 2 <= J->m1) { a2_block(J, 2, i, r, nt, chk, lim, &bad); i += 2; }
-  if (i < J->m1) a2_block(J, 1, i, r, nt, chk, lim, &bad);
+#define A2_AHEAD(rows) (J->m1 - i - (rows) < A2_ROWS ? J->m1 - i - (rows) : A2_ROWS) /* prefetch within this job's rows only */
+  for (; i + 6 <= J->m1; i += 6) a2_block(J, 6, i, r, dt, A2_AHEAD(6), nt, chk, lim, &bad);
+  if (i + 4 <= J->m1) { a2_block(J, 4, i, r, dt, A2_AHEAD(4), nt, chk, lim, &bad); i += 4; }
+  if (i + 2 <= J->m1) { a2_block(J, 2, i, r, dt, A2_AHEAD(2), nt, chk, lim, &bad); i += 2; }
+  if (i < J->m1) a2_block(J, 1, i, r, dt, 0, nt, chk, lim, &bad);
+#undef A2_AHEAD
   return _mm256_movemask_ps(bad) != 0;
 }
 
-/* the common ranks get a loop of known length; any other rank runs the general loop */
-__attribute__((target("avx2,fma,f16c"))) static int merge_avx2(const coral_job* J) {
-  switch (J->r) {
-    case 8: return a2_rank(J, 8);
-    case 16: return a2_rank(J, 16);
-    case 32: return a2_rank(J, 32);
-    case 64: return a2_rank(J, 64);
-    default: return a2_rank(J, J->r);
+/* each dtype gets its own copy of the path (its loads, rounding and stores chosen at compile
+ * time), and the common ranks a loop of known length; any other rank runs the general loop */
+#define A2_RANKS(dt) \
+  switch (J->r) { \
+    case 8: return a2_rank(J, 8, dt); \
+    case 16: return a2_rank(J, 16, dt); \
+    case 32: return a2_rank(J, 32, dt); \
+    case 64: return a2_rank(J, 64, dt); \
+    default: return a2_rank(J, J->r, dt); \
   }
+__attribute__((target("avx2,fma,f16c"))) static int merge_avx2(const coral_job* J) {
+  if (J->dtype == 0) A2_RANKS(0)
+  if (J->dtype == 1) A2_RANKS(1)
+  A2_RANKS(2)
 }
 
 /* ---------------------------------------------------------------- AVX-512 paths */
@@ -503,20 +540,14 @@ static inline __attribute__((always_inline)) void n_tile(const int rows, char* w
 static inline __attribute__((always_inline)) void n_block(const coral_job* J, const int rows, int64_t i, const int64_t r,
                                                           int chk, float32x4_t lim, uint32x4_t* bad) {
   const int dt = J->dtype;
-  const int64_t es = dt == 0 ? 4 : 2, n = J->n, rb = n * es, full = n / PANEL;
-  char* w = (char*)J->w + i * rb;
-  const char* w0 = (const char*)J->w0 + i * rb;
-  const float* l = (const float*)J->l + i * r;
-  const float* R = (const float*)J->R;
-  for (int64_t p = 0; p < full; p++)
-    n_tile(rows, w + p * PANEL * es, rb, w0 + p * PANEL * es, rb, l, r, R + p * r * PANEL, dt, es, chk, lim, bad);
-  if (full * PANEL < n) {
-    const size_t tail = (size_t)((n - full * PANEL) * es);
+  const rowblock b = rowblock_at(J, i, r, dt);
+  for (int64_t p = 0; p < b.full; p++)
+    n_tile(rows, b.w + p * PANEL * b.es, b.rb, b.w0 + p * PANEL * b.es, b.rb, b.l, r, b.R + p * r * PANEL, dt, b.es, chk, lim, bad);
+  if (b.tail) {
     char in[N_ROWS][PANEL * 4] __attribute__((aligned(16))), out[N_ROWS][PANEL * 4] __attribute__((aligned(16)));
-    memset(in, 0, sizeof in);
-    for (int a = 0; a < rows; a++) memcpy(in[a], w0 + a * rb + full * PANEL * es, tail);
-    n_tile(rows, out[0], PANEL * 4, in[0], PANEL * 4, l, r, R + full * r * PANEL, dt, es, chk, lim, bad);
-    for (int a = 0; a < rows; a++) memcpy(w + a * rb + full * PANEL * es, out[a], tail);
+    tail_in(in[0], sizeof in, &b, rows);
+    n_tile(rows, out[0], PANEL * 4, in[0], PANEL * 4, b.l, r, b.R + b.full * r * PANEL, dt, b.es, chk, lim, bad);
+    tail_out(out[0], &b, rows);
   }
 }
 
