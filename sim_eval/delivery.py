@@ -2,13 +2,13 @@
 
 A result is posted only when all its episodes finished, with a job id derived from what
 was evaluated, so a retried or re-run job records once; an unreachable registry gets
-retries with exponential backoff, then the result waits in the outbox
+retries under one :class:`manager.retry.RetryPolicy` (exponential backoff with jitter, the
+server's ``Retry-After`` honoured), then the result waits in the outbox
 (``coral-eval flush`` posts it later).
 """
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Protocol
@@ -27,17 +27,19 @@ class PostSettings(Protocol):
 
 
 def post_with_retries(client: Any, expert_id: int, payload: dict[str, Any], *, attempts: int, backoff: float) -> dict[str, Any]:
-    """POST; on an unreachable registry try again with exponential backoff, then give up (caller queues it)."""
-    delay = backoff
-    for attempt in range(1, attempts + 1):
-        try:
-            return dict(client.post_evaluation(expert_id, payload))
-        except RegistryUnavailableError:
-            if attempt == attempts:
-                raise
-            time.sleep(delay)
-            delay *= 2
-    raise AssertionError("unreachable")
+    """POST under a policy of ``attempts`` tries from ``backoff`` s apart, then give up (caller queues it).
+
+    The post goes through a client of the same registry, token and timeout whose retry policy
+    is this one, so it is the only policy applied: the job's client keeps its own (quick
+    retries, for reads) and they never multiply.
+    """
+    from manager.client import RegistryClient
+
+    retries = max(0, attempts - 1)
+    # The cap is the schedule's last wait, so it bounds a long Retry-After without clipping the backoff.
+    with RegistryClient(client.url, client.token, timeout=client.timeout, retries=retries, backoff=backoff,
+                        max_backoff=backoff * 2 ** max(0, retries - 1)) as poster:
+        return dict(poster.post_evaluation(expert_id, payload))
 
 
 def registry_client(url: str, token: str | None, *, retries: int | None = None) -> Any:

@@ -71,8 +71,9 @@ class EvalConfig:
     results: Path | None = None
     outbox: Path | None = None
     cache_dir: Path | None = None
-    #: Each post is tried ``post_attempts`` times, ``post_backoff * 2**k`` s apart (1+2+4+8 s by default:
-    #: a registry restart), each try with ``client_retries`` quick retries inside the client.
+    #: Each post is tried ``post_attempts`` times, up to ``post_backoff * 2**k`` s apart with jitter (up to
+    #: 1+2+4+8 s by default: a registry restart; a ``Retry-After`` is honoured), under that one policy;
+    #: ``client_retries`` are the quick retries of the job's other calls (catalog, downloads).
     post_attempts: int = 5
     post_backoff: float = 1.0
     client_retries: int = 1
