@@ -277,10 +277,10 @@ def list_signatures(expert_id: ExpertId, session: SessionDep, _: ReadDep) -> Sig
 _MOVE_RESPONSES = responses(401, 403, 404, 409, *JSON_BODY_ERRORS, STORAGE_FULL)
 
 
-@router.post("/channels/promote", response_model=ChannelMovePublic, responses=_MOVE_RESPONSES)
-async def promote(body: ChannelMove, request: Request, db: DatabaseDep, principal: AdminDep) -> ChannelMovePublic:
-    """Point the channel of the expert's task at it, if it passes the channel's gate (else 409 ``gate_failed``
-    naming each failed rule and its numbers). Recorded in the history with the gate's verdict."""
+async def _point(
+    body: ChannelMove | ChannelSet, request: Request, db: DatabaseDep, *, actor: str, check: bool
+) -> ChannelMovePublic:
+    """Promote and set differ only in whether the gate may refuse the move."""
     sig = _signature(body.signature)
 
     def work(session: Session) -> ChannelMovePublic:
@@ -289,37 +289,29 @@ async def promote(body: ChannelMove, request: Request, db: DatabaseDep, principa
                 session,
                 expert_id=body.expert_id,
                 name=body.channel,
-                actor=principal.name,
+                actor=actor,
                 reason=body.reason,
                 signature=sig,
+                check=check,
             )
         )
 
     result: ChannelMovePublic = await _write(request, db, work)
     return result
+
+
+@router.post("/channels/promote", response_model=ChannelMovePublic, responses=_MOVE_RESPONSES)
+async def promote(body: ChannelMove, request: Request, db: DatabaseDep, principal: AdminDep) -> ChannelMovePublic:
+    """Point the channel of the expert's task at it, if it passes the channel's gate (else 409 ``gate_failed``
+    naming each failed rule and its numbers). Recorded in the history with the gate's verdict."""
+    return await _point(body, request, db, actor=principal.name, check=True)
 
 
 @router.post("/channels/set", response_model=ChannelMovePublic, responses=_MOVE_RESPONSES)
 async def set_channel(body: ChannelSet, request: Request, db: DatabaseDep, principal: AdminDep) -> ChannelMovePublic:
     """Point the channel at the expert without checking the gate (an admin's decision; a ``reason`` is required).
     The gate's verdict is still recorded in the history, so what was bypassed stays visible."""
-    sig = _signature(body.signature)
-
-    def work(session: Session) -> ChannelMovePublic:
-        return move_public(
-            channel_crud.promote(
-                session,
-                expert_id=body.expert_id,
-                name=body.channel,
-                actor=principal.name,
-                reason=body.reason,
-                signature=sig,
-                check=False,
-            )
-        )
-
-    result: ChannelMovePublic = await _write(request, db, work)
-    return result
+    return await _point(body, request, db, actor=principal.name, check=False)
 
 
 @router.post("/channels/rollback", response_model=ChannelMovePublic, responses=_MOVE_RESPONSES)
