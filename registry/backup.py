@@ -294,8 +294,6 @@ def _channel_history_rows(db: Database) -> int:
 
 def restore(*, archive: Path, data_dir: Path, database_url: str | None, force: bool) -> dict[str, Any]:
     """Verify ``archive`` whole, then store its blobs, then insert its rows (one transaction)."""
-    from sqlalchemy import delete, insert, text
-
     from registry import migrate
     from registry.db import Database
     from registry.settings import Settings
@@ -314,66 +312,92 @@ def restore(*, archive: Path, data_dir: Path, database_url: str | None, force: b
     migrate.upgrade(settings.database_url)
     db = Database(settings)
     try:
-        if _catalog_rows(db) and not force:
-            raise ConflictError(
-                f"the database {settings.database_url.split('@')[-1]} already holds a catalog",
-                field="--database-url",
-                fix="Restore into an empty database, or pass --force to replace it.",
-            )
-        if force and _channel_history_rows(db):
-            # The database refuses to delete it (migration 0007): say so before anything is written.
-            raise ConflictError(
-                f"the database {settings.database_url.split('@')[-1]} holds a history of channel moves, which is "
-                "append-only: --force cannot replace it",
-                field="--force",
-                fix="Restore into a new data dir or an empty database (the archive carries its own channel history).",
-            )
-        head = migrate.head_revision()
-        if catalog.get("revision") != head:
-            raise BackupError(
-                f"the archive is at schema revision {catalog.get('revision')}, this registry at {head}",
-                field="revision",
-                fix="Restore with the CORAL version that wrote the archive, then upgrade it (`coral db upgrade`).",
-            )
-        store = open_store(settings)
-        with tarfile.open(archive, mode="r:") as tar:
-            for member in tar:
-                if not member.name.startswith(BLOBS):
-                    continue
-                sha = member.name[len(BLOBS) :]
-                fh = tar.extractfile(member)
-                assert fh is not None
-                writer = store.new_upload()
-                try:
-                    while chunk := fh.read(1 << 20):
-                        writer.write(chunk)
-                    if writer.finish() != sha:  # the archive changed since it was verified
-                        raise BackupError(f"blob {sha} changed while being restored", field=member.name)
-                except BaseException:
-                    writer.abort()
-                    raise
-                store.commit(writer)
-        tables = _tables()
-        with db.write() as session:
-            for table in reversed(tables):
-                session.execute(delete(table))
-            for table in tables:
-                rows = [_parse_row(table, r) for r in catalog["tables"].get(table.name, [])]
-                if rows:
-                    session.execute(insert(table), rows)
-            if db.dialect == "postgresql":
-                for table in tables:
-                    for col in table.primary_key.columns:
-                        if col.autoincrement is True or (col.autoincrement == "auto" and col.type.python_type is int):
-                            session.execute(
-                                text(
-                                    f"SELECT setval(pg_get_serial_sequence('{table.name}', '{col.name}'), "
-                                    f"COALESCE((SELECT MAX({col.name}) FROM {table.name}), 0) + 1, false)"
-                                )
-                            )
+        _check_restore_target(db, settings.database_url, catalog, force=force)
+        _restore_blobs(archive, open_store(settings))
+        _restore_rows(db, catalog)
     finally:
         db.dispose()
     return manifest
+
+
+def _check_restore_target(db: Database, database_url: str, catalog: dict[str, Any], *, force: bool) -> None:
+    """Refuse, before anything is written, a database the archive may not replace or a schema it does not match."""
+    from registry import migrate
+
+    where = database_url.split("@")[-1]
+    if _catalog_rows(db) and not force:
+        raise ConflictError(
+            f"the database {where} already holds a catalog",
+            field="--database-url",
+            fix="Restore into an empty database, or pass --force to replace it.",
+        )
+    if force and _channel_history_rows(db):
+        # The database refuses to delete it (migration 0007): say so before anything is written.
+        raise ConflictError(
+            f"the database {where} holds a history of channel moves, which is "
+            "append-only: --force cannot replace it",
+            field="--force",
+            fix="Restore into a new data dir or an empty database (the archive carries its own channel history).",
+        )
+    head = migrate.head_revision()
+    if catalog.get("revision") != head:
+        raise BackupError(
+            f"the archive is at schema revision {catalog.get('revision')}, this registry at {head}",
+            field="revision",
+            fix="Restore with the CORAL version that wrote the archive, then upgrade it (`coral db upgrade`).",
+        )
+
+
+def _restore_blobs(archive: Path, store: BlobStore) -> None:
+    """Every blob of the archive into ``store``, each checked again against its name as it is written."""
+    with tarfile.open(archive, mode="r:") as tar:
+        for member in tar:
+            if not member.name.startswith(BLOBS):
+                continue
+            sha = member.name[len(BLOBS) :]
+            fh = tar.extractfile(member)
+            assert fh is not None
+            writer = store.new_upload()
+            try:
+                while chunk := fh.read(1 << 20):
+                    writer.write(chunk)
+                if writer.finish() != sha:  # the archive changed since it was verified
+                    raise BackupError(f"blob {sha} changed while being restored", field=member.name)
+            except BaseException:
+                writer.abort()
+                raise
+            store.commit(writer)
+
+
+def _restore_rows(db: Database, catalog: dict[str, Any]) -> None:
+    """Replace every table's rows with the archive's, in one transaction."""
+    from sqlalchemy import delete, insert
+
+    tables = _tables()
+    with db.write() as session:
+        for table in reversed(tables):
+            session.execute(delete(table))
+        for table in tables:
+            rows = [_parse_row(table, r) for r in catalog["tables"].get(table.name, [])]
+            if rows:
+                session.execute(insert(table), rows)
+        if db.dialect == "postgresql":
+            _reset_sequences(session, tables)
+
+
+def _reset_sequences(session: Any, tables: list[Any]) -> None:
+    """PostgreSQL: move each serial key's sequence past the restored ids, so the next insert does not collide."""
+    from sqlalchemy import text
+
+    for table in tables:
+        for col in table.primary_key.columns:
+            if col.autoincrement is True or (col.autoincrement == "auto" and col.type.python_type is int):
+                session.execute(
+                    text(
+                        f"SELECT setval(pg_get_serial_sequence('{table.name}', '{col.name}'), "
+                        f"COALESCE((SELECT MAX({col.name}) FROM {table.name}), 0) + 1, false)"
+                    )
+                )
 
 
 # =========================================================================== CLI
