@@ -327,7 +327,8 @@ def main() -> int:
     for key, r in http.items():
         r["ratio_to_floor"] = round(r["median_ms"] / floor, 1) if floor else None
         print(
-            f"{pages[key][0]:<32} {r['median_ms']:>10.1f} {r['p99_ms']:>10.1f} {r['ratio_to_floor']:>8} {r['bytes'] / 1000:>9.1f}"
+            f"{pages[key][0]:<32} {r['median_ms']:>10.1f} {r['p99_ms']:>10.1f} "
+            f"{r['ratio_to_floor']:>8} {r['bytes'] / 1000:>9.1f}"
         )
     print(
         f"overview / api stats (same numbers as JSON): {http['overview']['ratio_to_api_stats']}x, "

@@ -290,7 +290,8 @@ def main(argv: list[str] | None = None) -> int:
                 )
                 print(
                     f"{clients:>3} clients: registry {med['registry']:8.1f} MB/s  nginx {med['nginx']:8.1f} MB/s  "
-                    f"ratio {ratio:.2f} {'OK' if ratio >= TARGET else 'below target'} | registry+nginx X-Accel-Redirect "
+                    f"ratio {ratio:.2f} {'OK' if ratio >= TARGET else 'below target'} | "
+                    "registry+nginx X-Accel-Redirect "
                     f"{med['registry_accel']:8.1f} MB/s ratio {accel_ratio:.2f} | chunked (no sendfile) "
                     f"{med['registry_chunked']:8.1f} MB/s ratio {chunked_ratio:.2f} (target {TARGET:.2f})",
                     flush=True,

@@ -269,7 +269,8 @@ def main(argv: list[str] | None = None) -> int:
         "--hold",
         type=float,
         default=30.0,
-        help="seconds of holding the watchers with nothing moving; longer than --wait, so every poll expires and is renewed once (default 30)",
+        help="seconds of holding the watchers with nothing moving; longer than --wait, so every poll expires and is "
+        "renewed once (default 30)",
     )
     ap.add_argument(
         "--wait", type=float, default=25.0, help="seconds each long poll asks the server to hold (default 25)"
@@ -315,17 +316,20 @@ def main(argv: list[str] | None = None) -> int:
             "load_average_1m_end": round(os.getloadavg()[0], 2),
             "cpus": os.cpu_count(),
             "python": platform.python_version(),
-            "note": "watchers and server share the machine; the watchers' own time to read their answers is inside the delivery times",
+            "note": "watchers and server share the machine; the watchers' own time to read their answers is inside "
+            "the delivery times",
         }
     )
     d = result["delivery_seconds"]
     print(
         f"server RSS {result['server_rss_idle_mb']} MB idle -> {result['server_rss_holding_mb']} MB holding "
-        f"{args.clients} ({result['rss_per_watcher_kb']} kB each); CPU while holding {result['server_cpu_while_holding_percent']}% "
+        f"{args.clients} ({result['rss_per_watcher_kb']} kB each); "
+        f"CPU while holding {result['server_cpu_while_holding_percent']}% "
         f"({result['polls_during_hold']} polls in {args.hold:g} s)"
     )
     print(
-        f"a move reached every watcher: p50 {d['p50'] * 1000:.0f} ms, p99 {d['p99'] * 1000:.0f} ms, max {d['max'] * 1000:.0f} ms "
+        f"a move reached every watcher: p50 {d['p50'] * 1000:.0f} ms, p99 {d['p99'] * 1000:.0f} ms, "
+        f"max {d['max'] * 1000:.0f} ms "
         f"over {d['count']} deliveries; errors: {result['error_count']}"
     )
     args.out.parent.mkdir(parents=True, exist_ok=True)

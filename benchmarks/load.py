@@ -291,7 +291,8 @@ def main(argv: list[str] | None = None) -> int:
             print(
                 f"\n{backend}: {res['clients']} clients, {res['seconds']}s, {res['requests']} requests "
                 f"({res['requests_per_s']}/s), {res['errors']} errors, {res['acknowledged_uploads']} uploads and "
-                f"{res['acknowledged_evaluations']} evaluations acknowledged, {res['lost_writes']} lost, fsck exit {res['fsck_exit']}"
+                f"{res['acknowledged_evaluations']} evaluations acknowledged, {res['lost_writes']} lost, "
+                f"fsck exit {res['fsck_exit']}"
             )
             print(f"  {'op':<8}{'count':>8}{'per s':>9}{'p50 ms':>9}{'p99 ms':>9}{'errors':>8}")
             for op, o in res["ops"].items():

@@ -216,7 +216,8 @@ def main(argv: list[str] | None = None) -> int:
         "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     print(
-        f"\n{args.requests} requests per row (rows interleaved), one keep-alive client, {backend}, {args.experts} experts\n"
+        f"\n{args.requests} requests per row (rows interleaved), one keep-alive client, "
+        f"{backend}, {args.experts} experts\n"
     )
     print(f"{'request':<52} {'median':>8} {'p90':>8} {'p99':>8}   (ms)")
     for label, key in (

@@ -133,8 +133,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--prime",
         action="store_true",
-        help="before each kind's phases, --prime-seconds of its own traffic, unmeasured (the steady state of a read-mostly "
-        "catalog: queries seen before at this generation; the cache still holds only what fits)",
+        help="before each kind's phases, --prime-seconds of its own traffic, unmeasured (the steady state of a "
+        "read-mostly catalog: queries seen before at this generation; the cache still holds only what fits)",
     )
     ap.add_argument("--prime-seconds", type=float, default=PRIME_SECONDS, help="length of each --prime phase")
     ap.add_argument(

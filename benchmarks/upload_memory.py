@@ -24,7 +24,8 @@ What it does, all on loopback with real processes:
    and writes ``benchmarks/results/upload_memory.json``: the local run's fields at
    the top level as before, the S3 run under ``"s3"``.
 
-    .venv/bin/python benchmarks/upload_memory.py [--size-mb 1024] [--storage-url s3://coral-bench/uploads] [--s3-part-mb 16 [64 ...]] [--keep]
+    .venv/bin/python benchmarks/upload_memory.py [--size-mb 1024] [--storage-url s3://coral-bench/uploads]
+        [--s3-part-mb 16 [64 ...]] [--keep]
 """
 
 from __future__ import annotations
@@ -234,7 +235,8 @@ def measure(work: Path, name: str, big: Path, actual: int, backbone: str, env: d
 
 
 def s3_baseline(endpoint: str, big: Path, part_bytes: int) -> float:
-    """Seconds to read, sha256 and multipart-upload the file straight to moto from here (the S3 floor), then delete it."""
+    """Seconds to read, sha256 and multipart-upload the file straight to moto from here (the S3 floor),
+    then delete it."""
     import boto3
     from botocore.config import Config
 

@@ -252,9 +252,10 @@ class ChannelStore:
     def save_state(self, state: Mapping[str, Any], *, etag: str | None, registry: str) -> None:
         with self._lock:
             self._db.execute(
-                "INSERT INTO channel_states (registry, backbone_hash, channel, etag, state, synced_at) VALUES (?, ?, ?, ?, ?, ?) "
-                "ON CONFLICT (registry, backbone_hash, channel) DO UPDATE SET etag=excluded.etag, state=excluded.state, "
-                "synced_at=excluded.synced_at",
+                "INSERT INTO channel_states (registry, backbone_hash, channel, etag, state, synced_at) "
+                "VALUES (?, ?, ?, ?, ?, ?) "
+                "ON CONFLICT (registry, backbone_hash, channel) DO UPDATE SET etag=excluded.etag, "
+                "state=excluded.state, synced_at=excluded.synced_at",
                 (registry, state["backbone_hash"], state["channel"], etag, json.dumps(dict(state)), time.time()),
             )
 
@@ -578,7 +579,8 @@ def run_sync(
                 print_report(report, out=say)
                 for o in report.refused:
                     warn(
-                        f"[{o.error.code if o.error else 'untrusted_expert'}] {o.detail.splitlines()[0]}: the base model runs for {o.task!r}"
+                        f"[{o.error.code if o.error else 'untrusted_expert'}] {o.detail.splitlines()[0]}: "
+                        f"the base model runs for {o.task!r}"
                     )
 
             def failed(exc: CoralError) -> None:

@@ -361,7 +361,10 @@ def sync_command(
     missing = 0
     moved = 0
     for e in chosen:
-        tag = f"{e['id']:>6}  v{e.get('version', '?'):<3} {_rate(e)}  {format_size(int(e['size_bytes'])):>9}  {_short(str(e['task_instruction']), 60)}"
+        tag = (
+            f"{e['id']:>6}  v{e.get('version', '?'):<3} {_rate(e)}  {format_size(int(e['size_bytes'])):>9}  "
+            f"{_short(str(e['task_instruction']), 60)}"
+        )
         if int(e["id"]) in refused:
             print(f"  {'REFUSED':10s} {tag}")
             continue
@@ -386,7 +389,8 @@ def sync_command(
     if client is not None:
         client.close()
     print(
-        f"downloaded {format_size(moved)}; cache holds {format_size(cache.usage().used_bytes)} of {format_size(cache.budget)}"
+        f"downloaded {format_size(moved)}; "
+        f"cache holds {format_size(cache.usage().used_bytes)} of {format_size(cache.budget)}"
     )
     for exc in refused.values():
         _err(f"[{exc.code}] {exc.message}")
@@ -538,7 +542,8 @@ def ls_command(common: Common, backbone: str | None, as_json: bool) -> int:
         )
         flags = ("P" if b.pinned else "") + ("A" if b.active else "")
         print(
-            f"{b.sha256[:12]}… {ids:8s} {format_size(b.size):>9s}  {_ago(b.last_used):10s} {flags or '-':6s} {_short(task, 70)}"
+            f"{b.sha256[:12]}… {ids:8s} {format_size(b.size):>9s}  {_ago(b.last_used):10s} "
+            f"{flags or '-':6s} {_short(task, 70)}"
         )
     u = cache.usage()
     print(

@@ -180,7 +180,10 @@ class BackboneMismatchError(ExpertValidationError):
 
 class TargetNotFoundError(ExpertValidationError, LookupError):
     code = "target_not_found"
-    default_fix = "Target modules are named by their path in model.named_modules(); check the expert was trained on this architecture."
+    default_fix = (
+        "Target modules are named by their path in model.named_modules(); "
+        "check the expert was trained on this architecture."
+    )
 
 
 class UnsupportedLayerError(ExpertValidationError, TypeError):

@@ -415,7 +415,8 @@ def _pair_up(a_tensors: Mapping[str, TensorInfo], b_tensors: Mapping[str, Tensor
             )
         if a.shape[0] != b.shape[1] or a.shape[0] == 0:
             raise RankMismatchError(
-                f"module {module!r}: lora_A {list(a.shape)} has rank {a.shape[0]} but lora_B {list(b.shape)} has {b.shape[1]}",
+                f"module {module!r}: lora_A {list(a.shape)} has rank {a.shape[0]} "
+                f"but lora_B {list(b.shape)} has {b.shape[1]}",
                 field=module,
             )
         for info in (a, b):
@@ -472,14 +473,16 @@ def _resolve_targets(pairs: Mapping[str, LoraPair], meta: ExpertMetadata) -> tup
 def _saved_modules(
     others: Mapping[str, TensorInfo], modules_to_save: tuple[str, ...]
 ) -> dict[str, dict[str, TensorInfo]]:
-    """Every non-LoRA tensor, by the modules_to_save entry that owns it (the longest prefix); each entry must own one."""
+    """Every non-LoRA tensor, by the modules_to_save entry that owns it (the longest prefix); each entry must
+    own one."""
     full: dict[str, dict[str, TensorInfo]] = {}
     saved = sorted(modules_to_save, key=len, reverse=True)
     for name, info in sorted(others.items()):
         owner = next((m for m in saved if name.startswith(m + ".")), None)
         if owner is None:
             raise MetadataError(
-                f"tensor {name!r} is neither a LoRA weight nor a parameter of a module in modules_to_save {list(modules_to_save)}",
+                f"tensor {name!r} is neither a LoRA weight nor a parameter of a module in "
+                f"modules_to_save {list(modules_to_save)}",
                 field="modules_to_save",
                 fix="Name the module in the metadata's modules_to_save, or drop the tensor.",
             )

@@ -178,7 +178,8 @@ class RegistryResolver:
         if snap is None:
             why = "offline (CORAL_OFFLINE=1)" if self.client is None else "the registry is unreachable"
             raise OfflineError(
-                f"{why} and the cache at {self.cache.root} has no catalog snapshot for backbone {self.backbone_hash[:12]}…",
+                f"{why} and the cache at {self.cache.root} has no catalog snapshot "
+                f"for backbone {self.backbone_hash[:12]}…",
                 field="backbone_hash",
             )
         self._catalog = [e for e in snap[0] if not e.get("yanked")]

@@ -10,7 +10,8 @@ The reference training code writes the index as ``task_index.json`` (it keeps it
 ``instruction``, ``task_instruction``, ``language``, ``prompt`` or ``language_instruction``
 may stand for ``task``. An entry without an instruction takes it from its ``meta_path`` file
 (an absolute path, a path relative to the index, or the file's name beside the index): a
-top-level instruction key, or the one ``task`` its ``datalist`` items agree on. Also read: ``{"tasks": [...the same list...]}``,
+top-level instruction key, or the one ``task`` its ``datalist`` items agree on. Also read:
+``{"tasks": [...the same list...]}``,
 ``{"libero_10/put_the_bowl_on_the_plate": "put the bowl on the plate"}``,
 ``{"libero_10": {"put_the_bowl_on_the_plate": "put the bowl on the plate"}}`` and entries
 ``{"suite", "task": <slug>, "instruction"}`` (an older shape: ``task`` is the slug there).
@@ -84,7 +85,10 @@ def _meta_candidates(meta_path: str, index_path: Path) -> list[Path]:
 
 def _instruction_from_meta(meta_path: Any, index_path: Path, where: str) -> str:
     """The instruction of a reference meta file (``datalist[*].task``, or a top-level key)."""
-    fix = f'Add "task": "<the instruction>" to the entry, or point "meta_path" at the task\'s meta file (beside {index_path.name} or relative to it).'
+    fix = (
+        'Add "task": "<the instruction>" to the entry, or point "meta_path" at the task\'s meta file '
+        f"(beside {index_path.name} or relative to it)."
+    )
     if not isinstance(meta_path, str) or not meta_path.strip():
         raise MetadataError(
             f"{where} has no instruction, and its 'meta_path' is not a path: {meta_path!r}", field="meta_path", fix=fix

@@ -2,7 +2,8 @@
 
 ::
 
-    coral key create NAME [--out DIR]              # NAME.key (0600) and NAME.pub; the .pub's path alone on the last line
+    coral key create NAME [--out DIR]              # NAME.key (0600) and NAME.pub; the .pub's path alone on
+                                                   # the last line
     coral key export NAME.key [--out FILE]          # the public key of a private one (PEM), for robots
     coral channel ls --backbone H [--channel NAME]
     coral channel gate --backbone H --channel NAME [--suite S] [--min-episodes N] [--min-success-rate X] [--min-gain X]
@@ -171,7 +172,8 @@ def channel_ls(registry: str | None, token: str | None, backbone: str, name: str
     help="Show a channel's gate, or set it when a rule is given (rules not given are cleared).",
     epilog=examples(
         "coral channel gate --backbone $BACKBONE --channel stable",
-        "coral channel gate --backbone $BACKBONE --channel stable --suite coral-tabletop --min-episodes 40 --min-gain 0.05",
+        "coral channel gate --backbone $BACKBONE --channel stable --suite coral-tabletop "
+        "--min-episodes 40 --min-gain 0.05",
     ),
 )
 @remote_options

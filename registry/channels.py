@@ -226,7 +226,8 @@ def evaluate_gate(
         elif str(ran_on).lower() != channel_backbone:
             backbone_ok, detail = (
                 False,
-                f"evaluation {chosen.id} ran on backbone {str(ran_on)[:12]}…, not the channel's {channel_backbone[:12]}…",
+                f"evaluation {chosen.id} ran on backbone {str(ran_on)[:12]}…, "
+                f"not the channel's {channel_backbone[:12]}…",
             )
         else:
             detail += f" and evaluation {chosen.id} ran on it"

@@ -146,5 +146,6 @@ class UploadInterruptedError(RetryLaterError, OSError):
     http_status = 503
     default_fix = (
         "Retry the upload. The stored bytes were removed (by `coral gc` or `coral fsck --repair`) before the "
-        "catalog row was committed, which happens only when committing took longer than CORAL_UPLOAD_INTENT_TTL_SECONDS."
+        "catalog row was committed, which happens only when committing took longer than "
+        "CORAL_UPLOAD_INTENT_TTL_SECONDS."
     )

@@ -232,7 +232,8 @@ def format_report(report: FsckReport, *, repair_requested: bool, elapsed_s: floa
         lines.append("YANKED   expert(s) " + ", ".join(str(i) for i in report.yanked_ids))
     lines.append(
         f"fsck: {report.checked} blob(s) verified ({report.checked_bytes} bytes) in {elapsed_s:.1f}s; "
-        f"{len(report.bad)} bad, {len(report.already_quarantined)} quarantined earlier, {len(report.orphans)} orphan(s), {len(report.temp_files)} temp file(s)"
+        f"{len(report.bad)} bad, {len(report.already_quarantined)} quarantined earlier, "
+        f"{len(report.orphans)} orphan(s), {len(report.temp_files)} temp file(s)"
     )
     if report.bad and not repair_requested:
         lines.append("fsck: run `coral fsck --repair` to quarantine the bad blobs and yank their experts")

@@ -180,7 +180,10 @@ class StaleIntent:
 
     def describe(self) -> str:
         what = self.sha256 or "(still streaming, no sha256 yet)"
-        return f"{self.id} for {what} by {self.host} pid {self.pid}, started {self.started_at:%Y-%m-%dT%H:%M:%SZ}, expired {self.expires_at:%Y-%m-%dT%H:%M:%SZ}"
+        return (
+            f"{self.id} for {what} by {self.host} pid {self.pid}, started {self.started_at:%Y-%m-%dT%H:%M:%SZ}, "
+            f"expired {self.expires_at:%Y-%m-%dT%H:%M:%SZ}"
+        )
 
 
 def reap_stale(db: Database, *, now: datetime | None = None, dry_run: bool = False) -> list[StaleIntent]:

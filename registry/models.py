@@ -110,8 +110,8 @@ class Expert(Base):
         Index("ix_experts_backbone_hash_yanked", "backbone_hash", "yanked", "created_at", "size_bytes"),
         # A backbone's list sorted by success (the expression ``crud`` sorts by) or by name, read in index
         # order down to the page's last row instead of sorting every match (migration 0005).
-        # The expression must be written as ``crud.experts._sort_spec`` writes it (-1.0 a literal, not a bound parameter),
-        # or the planners do not match the two.
+        # The expression must be written as ``crud.experts._sort_spec`` writes it (-1.0 a literal, not a bound
+        # parameter), or the planners do not match the two.
         Index(
             "ix_experts_backbone_success",
             "backbone_hash",

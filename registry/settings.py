@@ -80,7 +80,8 @@ class Settings(BaseSettings):
     max_metadata_bytes: int = 64 * 1024
     max_json_bytes: int = 1024 * 1024
     max_http_header_bytes: int = 64 * 1024
-    #: HTTP/1.1 parser of ``coral serve``: httptools (C, bounded by ``registry.api.uvicorn_adapter``) or h11 (pure Python).
+    #: HTTP/1.1 parser of ``coral serve``: httptools (C, bounded by ``registry.api.uvicorn_adapter``) or h11
+    #: (pure Python).
     http_parser: Literal["httptools", "h11"] = "httptools"
     require_read_token: bool = False
     storage_budget_bytes: int = 4 * GB
@@ -107,7 +108,8 @@ class Settings(BaseSettings):
     s3_access_key_id: str = ""
     s3_secret_access_key: str = ""
     #: S3 requires parts of at least 5 MiB (except the last); 16 MiB keeps a 4 GB upload under 10,000 parts.
-    #: Endpoint written into presigned URLs when robots reach the store by another address (compose: MinIO's public port).
+    #: Endpoint written into presigned URLs when robots reach the store by another address (compose: MinIO's
+    #: public port).
     s3_presign_endpoint_url: str = ""
     s3_part_bytes: int = Field(default=16 * 1024 * 1024, ge=5 * 1024 * 1024)
     #: Answer S3 downloads with a 307 to a presigned URL instead of proxying the bytes.

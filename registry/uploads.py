@@ -274,7 +274,8 @@ def _ingest(
             )
         if len(normalized.encode()) > MAX_NORMALIZED_BYTES:
             raise MetadataError(
-                f"task_instruction is {len(normalized.encode())} bytes once normalized; the limit is {MAX_NORMALIZED_BYTES}",
+                f"task_instruction is {len(normalized.encode())} bytes once normalized; "
+                f"the limit is {MAX_NORMALIZED_BYTES}",
                 field="task_instruction",
             )
         sha = writer.sha256 or writer.finish()

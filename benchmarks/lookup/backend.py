@@ -130,9 +130,9 @@ def bench_backend(
             return best
 
         def prime(kind: str) -> dict[str, Any]:
-            """``--prime-seconds`` of the kind's own closed-loop traffic, unmeasured, before its phases: the steady state of a
-            read-mostly catalog (queries asked before at this generation) instead of first sightings. Through the
-            same 64 connections, so both workers' caches warm (each keeps its own)."""
+            """``--prime-seconds`` of the kind's own closed-loop traffic, unmeasured, before its phases: the steady
+            state of a read-mostly catalog (queries asked before at this generation) instead of first sightings.
+            Through the same 64 connections, so both workers' caches warm (each keeps its own)."""
             r = run_phase(pool, server_pid, reqs[kind], kind, args.prime_seconds, None, args.seed + 99)
             return {"requests": r["requests"], "seconds": args.prime_seconds, "cache_hit_share": r["cache_hit_share"]}
 

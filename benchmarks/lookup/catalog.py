@@ -261,7 +261,8 @@ def catalog_contents(catalog: Path) -> dict[str, Any]:
                 | Counter(
                     dict(
                         conn.execute(
-                            "SELECT b.name, count(*) FROM experts e JOIN backbones b ON b.hash = e.backbone_hash GROUP BY b.name"
+                            "SELECT b.name, count(*) FROM experts e JOIN backbones b ON b.hash = e.backbone_hash "
+                            "GROUP BY b.name"
                         ).fetchall()
                     )
                 )

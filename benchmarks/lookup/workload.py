@@ -64,7 +64,8 @@ def build_requests(db_url: str, n: int, seed: int) -> dict[str, list[tuple[str, 
             order: dict[str, list[Any]] = {}
             for h, created, expert_id in conn.execute(
                 text(
-                    "SELECT backbone_hash, created_at, id FROM experts WHERE NOT yanked ORDER BY created_at DESC, id DESC"
+                    "SELECT backbone_hash, created_at, id FROM experts WHERE NOT yanked "
+                    "ORDER BY created_at DESC, id DESC"
                 )
             ):
                 order.setdefault(h, []).append((created, expert_id))

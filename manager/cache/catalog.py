@@ -80,8 +80,8 @@ class ExpertRecords(CacheIndex):
         with self._tx() as db:
             db.execute(
                 "INSERT INTO catalogs (registry, backbone_hash, fetched_at, etag, experts) VALUES (?, ?, ?, ?, ?) "
-                "ON CONFLICT (registry, backbone_hash) DO UPDATE SET fetched_at=excluded.fetched_at, etag=excluded.etag, "
-                "experts=excluded.experts",
+                "ON CONFLICT (registry, backbone_hash) DO UPDATE SET fetched_at=excluded.fetched_at, "
+                "etag=excluded.etag, experts=excluded.experts",
                 (registry, backbone_hash, time.time(), etag, json.dumps(list(experts), default=str)),
             )
 

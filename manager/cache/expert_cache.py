@@ -138,7 +138,8 @@ class ExpertCache(Maintenance, Budget, ExpertRecords):
                 return FetchResult(path, sha, True, seconds=time.perf_counter() - t0, verify_seconds=verify_s)
             if client is None:
                 raise OfflineError(
-                    f"expert {expert.get('id')} ({sha[:12]}…) is not in the cache at {self.root} and the registry is not used (offline)",
+                    f"expert {expert.get('id')} ({sha[:12]}…) is not in the cache at {self.root} "
+                    "and the registry is not used (offline)",
                 )
             evicted = self._make_room(sha, size)  # CacheBudgetError here: nothing was requested yet
             try:

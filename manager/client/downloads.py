@@ -118,7 +118,8 @@ class Downloads(RegistryRoutes):
                         f"expert {expert_id}'s download hashes to {actual} ({got} bytes), not {sha} ({size} bytes); "
                         "the partial file was deleted",
                         field="sha256",
-                        fix="Pull again; if it repeats, the registry's copy is damaged: run `coral fsck` on the server.",
+                        fix="Pull again; if it repeats, the registry's copy is damaged: "
+                        "run `coral fsck` on the server.",
                     )
                 with open(partial, "rb") as fh:
                     os.fsync(fh.fileno())

@@ -50,7 +50,8 @@ class RegistryRoutes(RegistryTransport):
         param_count: int | None = None,
         size_bytes: int | None = None,
     ) -> tuple[dict[str, Any], bool]:
-        """Register a backbone (scope write). Returns its record and True when new (201), False when already there (200)."""
+        """Register a backbone (scope write). Returns its record and True when new (201), False when already
+        there (200)."""
         body = {
             "hash": hash,
             "name": name,
@@ -72,7 +73,8 @@ class RegistryRoutes(RegistryTransport):
         return self._paginate("/experts", filters)
 
     def list_experts_page(self, **filters: Any) -> dict[str, Any]:
-        """One page of ``GET /experts`` as the API answers it (``data``, ``count``, ``next``); filters as in :meth:`list_experts`."""
+        """One page of ``GET /experts`` as the API answers it (``data``, ``count``, ``next``); filters as in
+        :meth:`list_experts`."""
         return dict(self._json(self._request("GET", "/experts", params=query_params(filters))))
 
     def list_experts_conditional(self, etag: str | None = None, **filters: Any) -> Conditional:

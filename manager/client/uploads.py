@@ -62,7 +62,8 @@ class Uploads(RegistryTransport):
 
     def upload_expert(self, path: str | os.PathLike[str], metadata: Mapping[str, Any]) -> tuple[dict[str, Any], bool]:
         """Upload an expert file with the API's ``metadata`` part as given (what it leaves out, the registry reads
-        from the file header). Returns the record and True when new (201), False when the same bytes were there (200)."""
+        from the file header). Returns the record and True when new (201), False when the same bytes
+        were there (200)."""
         p = Path(path)
         resp = self._request("POST", "/experts", body_factory=_file_body(p, json.dumps(dict(metadata))))
         return dict(self._json(resp)), resp.status_code == 201

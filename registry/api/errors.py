@@ -128,8 +128,8 @@ def install_error_handlers(app: FastAPI) -> None:
             error_body(
                 "overloaded",
                 "every database connection of this registry worker stayed busy for CORAL_DB_POOL_TIMEOUT_SECONDS; "
-                "retry later, or raise CORAL_DB_POOL_SIZE / CORAL_DB_MAX_OVERFLOW (within the server's max_connections) "
-                "or add replicas",
+                "retry later, or raise CORAL_DB_POOL_SIZE / CORAL_DB_MAX_OVERFLOW "
+                "(within the server's max_connections) or add replicas",
             ),
             status_code=503,
             headers={"Retry-After": "1"},

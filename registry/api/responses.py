@@ -20,7 +20,9 @@ ERROR_DESCRIPTIONS: dict[int, str] = {
     404: "No such resource.",
     409: "Clashes with what the registry holds already.",
     410: "The catalog row exists but its file is gone from the store (`coral fsck` on the server).",
-    413: "The body is over its bound (CORAL_MAX_JSON_BYTES; uploads: CORAL_MAX_UPLOAD_BYTES, CORAL_MAX_METADATA_BYTES).",
+    413: (
+        "The body is over its bound (CORAL_MAX_JSON_BYTES; uploads: CORAL_MAX_UPLOAD_BYTES, CORAL_MAX_METADATA_BYTES)."
+    ),
     415: "The upload is not multipart/form-data.",
     422: "The request is well-formed but refused: `field` names the input at fault.",
     431: "The request head is over CORAL_MAX_HTTP_HEADER_BYTES.",

@@ -39,7 +39,8 @@ def check_channel_name(name: str) -> str:
         raise RequestError(
             f"{name!r} is not a channel name",
             field="channel",
-            fix="Use lowercase letters, digits, '.', '_' or '-', starting with a letter or digit (e.g. stable, canary).",
+            fix="Use lowercase letters, digits, '.', '_' or '-', starting with a letter or digit "
+            "(e.g. stable, canary).",
         )
     return name
 
@@ -136,7 +137,8 @@ def check_signature(
     now = now or datetime.now(timezone.utc)
     if fresh and not now - SIGNATURE_MAX_AGE <= approval.signed_at <= now + SIGNATURE_MAX_SKEW:
         raise RequestError(
-            f"the signature was made at {approval.signed_at:%Y-%m-%d %H:%M:%S} UTC; a move accepts approvals made within "
+            f"the signature was made at {approval.signed_at:%Y-%m-%d %H:%M:%S} UTC; "
+            "a move accepts approvals made within "
             f"the last {int(SIGNATURE_MAX_AGE.total_seconds() // 60)} minutes",
             field="signature",
             fix="Sign again now (a stored approval is reused by rollbacks without sending it), and check the clocks.",

@@ -349,7 +349,8 @@ def library_size_chart(
     y_ticks = tuple(Tick(y(v), compact_size(v)) for v in _frange(0.0, y_max, y_step))
     if buckets:
         desc = (
-            f"{sum(b.uploads for b in buckets)} uploads from {_fmt_time(buckets[0].end)} to {_fmt_time(buckets[-1].end)}; "
+            f"{sum(b.uploads for b in buckets)} uploads from {_fmt_time(buckets[0].end)} "
+            f"to {_fmt_time(buckets[-1].end)}; "
             f"library now {format_size(total)}"
         )
     else:

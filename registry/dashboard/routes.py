@@ -214,7 +214,8 @@ def expert_page(
         chart=expert_detail.evaluation_history_chart(detail),
         siblings=detail.siblings,
         pull_exact=f"coral-pull expert {x.sha256} --backbone {x.backbone_hash} --registry {registry}",
-        pull_route=f"coral-pull expert {_shell_quote(x.task_instruction)} --backbone {x.backbone_hash} --registry {registry}",
+        pull_route=f"coral-pull expert {_shell_quote(x.task_instruction)} --backbone {x.backbone_hash} "
+        f"--registry {registry}",
         curl=f"curl -fLo {x.name}.safetensors {registry}/api/v1/experts/{x.id}/file",
         **_common(request, session, "expert", started),
     )

@@ -1,8 +1,8 @@
 """What the templates see: small typed view models and the experts table's URL state.
 
-Queries (``overview.py``, ``experts_table.py``, ``expert_detail.py``) fill these; templates only format them. Keeping the
-arithmetic here (share used, how many more experts fit, the full-checkpoint
-comparison) means the page and its tests compute each figure one way.
+Queries (``overview.py``, ``experts_table.py``, ``expert_detail.py``) fill these; templates only format them.
+Keeping the arithmetic here (share used, how many more experts fit, the full-checkpoint comparison) means the page
+and its tests compute each figure one way.
 """
 
 from __future__ import annotations

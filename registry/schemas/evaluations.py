@@ -49,7 +49,8 @@ class EvaluationCreate(BaseModel):
             self.success_rate, self.successes / self.episodes, abs_tol=1e-9
         ):
             raise ValueError(
-                f"success_rate {self.success_rate} disagrees with successes/episodes = {self.successes / self.episodes}; leave it out"
+                f"success_rate {self.success_rate} disagrees with "
+                f"successes/episodes = {self.successes / self.episodes}; leave it out"
             )
         return self
 

@@ -60,7 +60,8 @@ def storage_fault(
         need = f"needs {format_bytes(needed_bytes)}" if needed_bytes is not None else "needs more room"
         has = f"{format_bytes(free)} free" if free is not None else "its free space unknown"
         return StorageFullError(
-            f"{action} failed: the disk holding {where} is full ({reason}); the request {need}, the disk has {has} now.",
+            f"{action} failed: the disk holding {where} is full ({reason}); "
+            f"the request {need}, the disk has {has} now.",
             needed_bytes=needed_bytes,
             free_bytes=free,
             where=str(where),

@@ -5,7 +5,8 @@ route                                                    scope  what
 =======================================================  =====  =================================================
 ``GET  /backbones/{hash}/channels``                      read   every pointer of the backbone (``?channel=&task=``)
 ``GET  /backbones/{hash}/channels/{name}``               read   one channel's state over all tasks; a long poll with
-                                                                ``If-None-Match`` + ``?wait=S`` (``registry.channel_watch``)
+                                                                ``If-None-Match`` + ``?wait=S``
+                                                                (``registry.channel_watch``)
 ``GET|PUT /backbones/{hash}/channels/{name}/gate``       read / admin   the gate (``registry.channels``)
 ``GET  /backbones/{hash}/channel-history``               read   the audit log, newest first
 ``GET  /experts/{id}/gate?channel=NAME``                 read   would a promotion pass? (changes nothing)
@@ -260,7 +261,8 @@ def check_gate(
     _: ReadDep,
     channel: Annotated[str, Query(pattern=CHANNEL_NAME_PATTERN, description="The channel to check against.")],
 ) -> GateReportPublic:
-    """The gate's verdict, rule by rule, if this expert were promoted to ``channel`` now (a signature counted as missing)."""
+    """The gate's verdict, rule by rule, if this expert were promoted to ``channel`` now (a signature
+    counted as missing)."""
     expert = crud.get_expert(session, expert_id=expert_id)
     return report_public(channel_crud.check_gate(session, expert=expert, name=channel, signed=False))
 

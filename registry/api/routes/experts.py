@@ -303,7 +303,8 @@ _FILE_RESPONSES: dict[int | str, dict[str, Any]] = {
     responses={
         **_FILE_RESPONSES,
         307: {
-            "description": "CORAL_PRESIGN_DOWNLOADS=1 on S3: a time-limited URL of the object; ETag still names the sha256."
+            "description": "CORAL_PRESIGN_DOWNLOADS=1 on S3: a time-limited URL of the object; "
+            "ETag still names the sha256."
         },
     },
 )
