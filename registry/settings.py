@@ -107,10 +107,10 @@ class Settings(BaseSettings):
     s3_region: str = ""
     s3_access_key_id: str = ""
     s3_secret_access_key: str = ""
-    #: S3 requires parts of at least 5 MiB (except the last); 16 MiB keeps a 4 GB upload under 10,000 parts.
     #: Endpoint written into presigned URLs when robots reach the store by another address (compose: MinIO's
     #: public port).
     s3_presign_endpoint_url: str = ""
+    #: S3 requires parts of at least 5 MiB (except the last); 16 MiB keeps a 4 GB upload under 10,000 parts.
     s3_part_bytes: int = Field(default=16 * 1024 * 1024, ge=5 * 1024 * 1024)
     #: Answer S3 downloads with a 307 to a presigned URL instead of proxying the bytes.
     presign_downloads: bool = False
