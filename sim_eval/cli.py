@@ -124,7 +124,8 @@ cli = Group(
         "coral-eval record-demos --out demos.npz",
         "coral-eval train-base --demos demos.npz --out base.safetensors",
         "coral-eval train-experts --base base.safetensors --demos demos.npz --out-dir experts/ --push",
-        "coral-eval run --all --base-model base.safetensors --episodes 20 --registry http://127.0.0.1:8000 --token $TOKEN",
+        "coral-eval run --all --base-model base.safetensors --episodes 20 "
+        "--registry http://127.0.0.1:8000 --token $TOKEN",
     ),
 )
 
@@ -199,7 +200,8 @@ def train_base_command(
     model, res = train_base(demo_set, steps=steps, lr=lr, batch_size=batch_size, seed=seed, log=_log, d_model=d_model)
     save_policy(model, out)
     print(
-        f"base: {count_parameters(model)} parameters, loss {res.first_loss:.4f} -> {res.last_loss:.4f} in {res.seconds:.1f}s -> {out}"
+        f"base: {count_parameters(model)} parameters, loss {res.first_loss:.4f} -> {res.last_loss:.4f} "
+        f"in {res.seconds:.1f}s -> {out}"
     )
     return 0
 
@@ -380,7 +382,8 @@ def train_sequential_command(
     help="Evaluate a checkpoint locally (posts nothing).",
     epilog=examples(
         "coral-eval evaluate --model base.safetensors --episodes 20",
-        "coral-eval evaluate --model base.safetensors --expert experts/push-red-left.safetensors --tasks push-red-left --json out.json",
+        "coral-eval evaluate --model base.safetensors --expert experts/push-red-left.safetensors "
+        "--tasks push-red-left --json out.json",
     ),
 )
 @_EVAL
@@ -450,7 +453,8 @@ def evaluate_command(
 @click.option(
     "--policy-server",
     metavar="URL",
-    help="ws://HOST:PORT: evaluate the policy an openpi-style server runs (posts for the expert it reports, or --expert)",
+    help="ws://HOST:PORT: evaluate the policy an openpi-style server runs "
+    "(posts for the expert it reports, or --expert)",
 )
 @click.option(
     "--policy-timeout",
@@ -601,7 +605,8 @@ def _run_through_server(
     for e in report.experts:
         r = e.result
         print(
-            f"expert {e.expert_id if e.expert_id >= 0 else '-'}\t{e.task}\t{f'{r.successes}/{r.episodes}' if r else '-'}\t{e.status}\t{e.message}"
+            f"expert {e.expert_id if e.expert_id >= 0 else '-'}\t{e.task}\t"
+            f"{f'{r.successes}/{r.episodes}' if r else '-'}\t{e.status}\t{e.message}"
         )
     print(
         json.dumps(

@@ -166,8 +166,13 @@ def train_approach(
         best = dict.fromkeys(tasks, res.best_step)
     elif approach == "sequential":
         model, results = train_sequential(
-            base, train, list(tasks), steps_per_task=s.steps_per_task, lr=s.full_lr, **common
-        )  # type: ignore[arg-type]
+            base,
+            train,
+            list(tasks),
+            steps_per_task=s.steps_per_task,
+            lr=s.full_lr,
+            **common,  # type: ignore[arg-type]
+        )
         path = str(save_policy(model, out / "final.safetensors"))
         files = dict.fromkeys(tasks, path)
         best = {t: r.best_step for t, r in zip(tasks, results, strict=True)}
@@ -280,8 +285,10 @@ def family_claims(r: FamilyResult) -> list[dict[str, Any]]:
             "claim": "experts >= base on their own task",
             "held": not worse and mean_cmp != "lower",
             "detail": (
-                f"worse beyond noise on {len(worse)} of {len(r.tasks)} tasks{' (' + ', '.join(worse) + ')' if worse else ''}, "
-                f"better beyond noise on {len(better)}, indistinguishable on {len(r.tasks) - len(worse) - len(better)}; "
+                f"worse beyond noise on {len(worse)} of {len(r.tasks)} tasks"
+                f"{' (' + ', '.join(worse) + ')' if worse else ''}, "
+                f"better beyond noise on {len(better)}, "
+                f"indistinguishable on {len(r.tasks) - len(worse) - len(better)}; "
                 f"mean {r.mean('coral')} vs {r.mean('base')} ({mean_cmp})"
             ),
             "per_task": per_task,
@@ -323,7 +330,8 @@ def family_claims(r: FamilyResult) -> list[dict[str, Any]]:
                 "claim": "sequential fine-tuning forgets the earlier tasks, experts do not",
                 "held": forgets == "lower" and keeps == "higher",
                 "detail": (
-                    f"on the {len(earlier)} earlier tasks: sequential (final model) {seq} vs independent {ind} ({forgets}); "
+                    f"on the {len(earlier)} earlier tasks: sequential (final model) {seq} "
+                    f"vs independent {ind} ({forgets}); "
                     f"CORAL {cor} vs sequential ({keeps}); an expert is never changed by training a later one"
                 ),
             }
@@ -350,7 +358,8 @@ def format_family(r: FamilyResult) -> list[str]:
     width = 22
     lines = [
         "",
-        f"{r.suite} {r.version}: success over {n} episodes per task ({len(r.seeds)} training seeds x {r.episodes_per_seed}), "
+        f"{r.suite} {r.version}: success over {n} episodes per task "
+        f"({len(r.seeds)} training seeds x {r.episodes_per_seed}), "
         "95% Wilson intervals",
         f"{'task':<20} " + " ".join(f"{LABELS[a]:>{width}}" for a in APPROACHES),
     ]

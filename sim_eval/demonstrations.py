@@ -89,7 +89,8 @@ class DemoSet:
             episodes = np.unique(self.episode_ids[self.task_ids == task_id])
             if len(episodes) < 2:
                 raise ConfigError(
-                    f"task {self.task_names[int(task_id)]!r} has {len(episodes)} demonstration episode(s): too few to hold one out",
+                    f"task {self.task_names[int(task_id)]!r} has {len(episodes)} demonstration episode(s): "
+                    "too few to hold one out",
                     field="val_fraction",
                     fix="Record at least two episodes per task, or train without validation.",
                 )

@@ -129,7 +129,8 @@ def connect(address: str, log: Callable[[str], None]) -> tuple[Any, bool]:
             raise ConfigError(
                 "ray:// addresses need Ray Client (grpcio), which is not installed here",
                 field="ray",
-                fix="pip install 'coral-registry[ray]' (it installs ray[client]), or connect as HOST:PORT from a node of the cluster.",
+                fix="pip install 'coral-registry[ray]' (it installs ray[client]), "
+                "or connect as HOST:PORT from a node of the cluster.",
             ) from None
     if host is not None and port is not None:
         _probe(host, port, address)
@@ -156,8 +157,8 @@ def connect(address: str, log: Callable[[str], None]) -> tuple[Any, bool]:
             raise ClusterError(
                 f"cannot connect to the Ray cluster at {address} ({exc.__class__.__name__}: {_last_line(exc)})",
                 field="ray",
-                fix="Check that the cluster runs the same Ray and Python versions as this machine (`ray status` on a node). "
-                + ADDRESS_FIX,
+                fix="Check that the cluster runs the same Ray and Python versions as this machine "
+                "(`ray status` on a node). " + ADDRESS_FIX,
             ) from None
     raise AssertionError("unreachable")
 
@@ -353,7 +354,8 @@ class RayPool:
                         f"the Ray worker on {out['host']} runs {out['versions']}, this driver {expected}: "
                         "its episodes would be posted under the driver's versions",
                         field="ray",
-                        fix="Install the same coral-registry, MuJoCo, torch and numpy on every node (one image for all).",
+                        fix="Install the same coral-registry, MuJoCo, torch and numpy on every node "
+                        "(one image for all).",
                     )
             except BaseException as exc:
                 # The model's result is lost anyway: free the cluster. force=True ends those workers: a
@@ -382,14 +384,16 @@ class RayPool:
             return ClusterError(
                 f"a Ray worker (pid {getattr(exc, 'pid', '?')} on {getattr(exc, 'ip', '?')}) failed on {where}: {what}",
                 field="ray",
-                fix="Fix the cause and rerun; the traceback is in the worker's log (`ray logs worker --pid PID --node-ip IP --err`).",
+                fix="Fix the cause and rerun; the traceback is in the worker's log "
+                "(`ray logs worker --pid PID --node-ip IP --err`).",
             )
         if isinstance(exc, errors.TaskCancelledError):
             return ClusterError(f"the Ray task for {where} was cancelled", field="ray")
         died = (errors.WorkerCrashedError, errors.NodeDiedError, errors.ObjectLostError, errors.OutOfMemoryError)
         if isinstance(exc, died):
             return ClusterError(
-                f"the Ray worker running {where} died ({exc.__class__.__name__}); it was tried {self.max_retries + 1} time(s)",
+                f"the Ray worker running {where} died ({exc.__class__.__name__}); "
+                f"it was tried {self.max_retries + 1} time(s)",
                 field="ray",
                 fix="A node ran out of memory or went away: check `ray status` and the node's logs, then rerun "
                 "(every episode is seeded, so the rerun gives the same result).",

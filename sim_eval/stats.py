@@ -68,7 +68,8 @@ def pooled(rates: list[Rate]) -> Rate:
 
 
 def compare(a: Rate, b: Rate) -> str:
-    """``"higher"`` / ``"lower"`` when ``a``'s interval lies wholly above / below ``b``'s, else ``"indistinguishable"``."""
+    """``"higher"`` / ``"lower"`` when ``a``'s interval lies wholly above / below ``b``'s, else
+    ``"indistinguishable"``."""
     a_lo, a_hi = a.interval
     b_lo, b_hi = b.interval
     if a_lo > b_hi:

@@ -380,7 +380,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     Path(args.out).write_text(json.dumps(result, indent=1))
     for suite, w in winners.items():
         print(
-            f"{suite}: experts lr {w['A']['lr']} steps {w['A']['steps']}, rank {w['B']['rank']} targets {w['B']['targets']}; "
+            f"{suite}: experts lr {w['A']['lr']} steps {w['A']['steps']}, "
+            f"rank {w['B']['rank']} targets {w['B']['targets']}; "
             f"full fine-tuning lr {w['C']['lr']}"
         )
     print(f"-> {args.out}")

@@ -1,4 +1,5 @@
-"""The three CLIs (``coral``, ``coral-pull``, ``coral-eval``) on one framework: help with examples, plugins by entry point."""
+"""The three CLIs (``coral``, ``coral-pull``, ``coral-eval``) on one framework: help with examples, plugins by
+entry point."""
 
 from __future__ import annotations
 
@@ -121,7 +122,8 @@ def test_coral_plugin_commands_are_the_entry_point_group() -> None:
         "backbone-hash": "manager.tools:backbone_hash_command",
         "demo": "sim_eval.demo:demo_command",
     }.items() <= declared.items(), (
-        "the project's entry points are missing: run `.venv/bin/pip install -e . --no-deps` after editing pyproject.toml"
+        "the project's entry points are missing: "
+        "run `.venv/bin/pip install -e . --no-deps` after editing pyproject.toml"
     )
     builtin = {c.name for c in registry.cli.BUILTIN_COMMANDS}
     assert set(group.commands) - builtin == set(declared)

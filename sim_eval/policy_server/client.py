@@ -72,7 +72,8 @@ class PolicyClient:
                 time.sleep(delay)
                 delay *= 2
         raise PolicyServerError(
-            f"cannot reach the policy server at {self.url} after {self.retries + 1} tries ({last_exc.__class__.__name__}: {last_exc})",
+            f"cannot reach the policy server at {self.url} after {self.retries + 1} tries "
+            f"({last_exc.__class__.__name__}: {last_exc})",
             field="policy_server",
         )
 
@@ -126,7 +127,8 @@ class PolicyClient:
             out = unpackb(reply)
             if not isinstance(out, dict) or "actions" not in out:
                 raise PolicyServerError(
-                    f"the policy server replied without 'actions' (keys: {sorted(out) if isinstance(out, dict) else type(out).__name__})",
+                    "the policy server replied without 'actions' "
+                    f"(keys: {sorted(out) if isinstance(out, dict) else type(out).__name__})",
                     field="actions",
                     fix="Serve an openpi-style policy that returns {'actions': array}.",
                 )

@@ -134,7 +134,8 @@ def _evaluate_task(
     meta: Mapping[str, Any],
     log: Callable[[str], None],
 ) -> bool:
-    """Roll out one task and fill ``outcome``; True when its payload is ready to post (else ``outcome`` says why not)."""
+    """Roll out one task and fill ``outcome``; True when its payload is ready to post (else ``outcome``
+    says why not)."""
     from sim_eval.results import TaskResult
     from sim_eval.rollout import rollout
 
@@ -180,7 +181,10 @@ def _reported_expert(
     if reported_sha is None:
         assert outcome.result is not None
         outcome.status = "skipped"
-        outcome.message = "the server reports no expert for this instruction (base model, or it does not say); name --expert ID to post"
+        outcome.message = (
+            "the server reports no expert for this instruction (base model, or it does not say); "
+            "name --expert ID to post"
+        )
         log(f"{outcome.task}: {outcome.result.successes}/{outcome.result.episodes}, {outcome.message}")
         return None
     if who.get("expert_id") is not None:
@@ -201,11 +205,15 @@ def _reported_expert(
 def _check_named(
     outcome: ExpertOutcome, expert: dict[str, Any], who: Mapping[str, Any], log: Callable[[str], None]
 ) -> dict[str, Any] | None:
-    """``expert`` (named with --expert) if the server ran it, or did not say; None (nothing posted) if it ran another."""
+    """``expert`` (named with --expert) if the server ran it, or did not say; None (nothing posted) if it
+    ran another."""
     reported_sha = who.get("expert_sha256")
     if reported_sha is not None and reported_sha != expert["sha256"]:
         outcome.status = "failed"
-        outcome.message = f"the server ran expert {reported_sha[:12]} for this instruction, not expert {expert['id']} ({expert['sha256'][:12]}); nothing posted"
+        outcome.message = (
+            f"the server ran expert {reported_sha[:12]} for this instruction, "
+            f"not expert {expert['id']} ({expert['sha256'][:12]}); nothing posted"
+        )
         log(f"{outcome.task}: {outcome.message}")
         return None
     if reported_sha is None and who.get("reports_identity"):

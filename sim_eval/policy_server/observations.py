@@ -84,7 +84,8 @@ def observation_instruction(obs: Mapping[Any, Any]) -> str:
         )
     if len(set(found.values())) > 1:
         raise ObservationError(
-            f"'prompt' ({_short(found['prompt'])}) and 'language_instruction' ({_short(found['language_instruction'])}) "
+            f"'prompt' ({_short(found['prompt'])}) and "
+            f"'language_instruction' ({_short(found['language_instruction'])}) "
             "disagree; expected one instruction",
             field="prompt",
             fix="Send the instruction under one key, or the same str under both.",

@@ -150,7 +150,8 @@ class CoralPolicy:
         h = backbone_hash(model)
         resolver: Any = None
         if experts_dir is not None:
-            # Catalog embeddings persist where the registry path keeps them (<cache>/embeddings), so a restart embeds nothing.
+            # Catalog embeddings persist where the registry path keeps them (<cache>/embeddings),
+            # so a restart embeds nothing.
             options = {"cache_dir": Path(cache_dir) / "embeddings"} if cache_dir else {}
             resolver = LocalLibraryResolver(experts_dir, backbone_hash=h, router_options=options)
         elif registry:

@@ -137,7 +137,9 @@ def scene_xml(mech: Mechanism) -> str:
     # Contacts: the puck (contype 1) touches everything (conaffinity 2 on the fixtures); the door, the
     # button and the walls never touch each other, the joint ranges stand in for their stops.
     fixture = 'contype="2" conaffinity="1"'
-    return f"""
+    # Adjacent string literals join into one, so the long XML lines are split without changing the text.
+    return (
+        f"""
 <mujoco model="coral_doors">
   <compiler angle="radian"/>
   <option timestep="0.01" integrator="implicitfast" gravity="0 0 0"/>
@@ -149,19 +151,25 @@ def scene_xml(mech: Mechanism) -> str:
     <geom name="table" type="box" size="{TABLE_HALF} {TABLE_HALF} 0.005" pos="0 0 -0.005"
           rgba="0.8 0.75 0.65 1" contype="0" conaffinity="0"/>
     <body name="frame" pos="0 0 0">
-      <geom name="wall_a" type="box" size="{seg_a[1]} {WALL_HALF_T} 0.02" pos="{seg_a[0]} {WALL_Y} 0.02" rgba="0.5 0.5 0.55 1" {fixture}/>
-      <geom name="wall_b" type="box" size="{seg_b[1]} {WALL_HALF_T} 0.02" pos="{seg_b[0]} {WALL_Y} 0.02" rgba="0.5 0.5 0.55 1" {fixture}/>
+      <geom name="wall_a" type="box" size="{seg_a[1]} {WALL_HALF_T} 0.02" pos="{seg_a[0]} {WALL_Y} 0.02" """
+        f"""rgba="0.5 0.5 0.55 1" {fixture}/>
+      <geom name="wall_b" type="box" size="{seg_b[1]} {WALL_HALF_T} 0.02" pos="{seg_b[0]} {WALL_Y} 0.02" """
+        f"""rgba="0.5 0.5 0.55 1" {fixture}/>
       <body name="door" pos="{hinge_x} {WALL_Y} 0.02">
-        <joint name="hinge" type="hinge" axis="0 0 1" damping="0.02" frictionloss="1.0" limited="true" range="{lo} {hi}"/>
-        <geom name="panel" type="box" size="{DOOR_HALF_LEN} {DOOR_HALF_T} 0.018" pos="{m * DOOR_HALF_GAP} 0 0" mass="0.3"
+        <joint name="hinge" type="hinge" axis="0 0 1" damping="0.02" frictionloss="1.0" limited="true" """
+        f"""range="{lo} {hi}"/>
+        <geom name="panel" type="box" size="{DOOR_HALF_LEN} {DOOR_HALF_T} 0.018" pos="{m * DOOR_HALF_GAP} 0 0" """
+        f"""mass="0.3"
               rgba="0.55 0.35 0.2 1" {fixture}/>
-        <geom name="stem" type="box" size="0.004 {stem_len / 2} 0.006" pos="{m * DOOR_HALF_GAP} {-(DOOR_HALF_T + stem_len / 2)} 0"
+        <geom name="stem" type="box" size="0.004 {stem_len / 2} 0.006" """
+        f"""pos="{m * DOOR_HALF_GAP} {-(DOOR_HALF_T + stem_len / 2)} 0"
               mass="0.01" rgba="0.7 0.7 0.2 1" {fixture}/>
         <geom name="handle" type="cylinder" size="{HANDLE_RADIUS} 0.012" pos="{m * DOOR_HALF_GAP} {-HANDLE_OFFSET} 0"
               mass="0.02" rgba="0.9 0.8 0.1 1" {fixture}/>
       </body>
       <body name="button" pos="{BUTTON_X} {BUTTON_Y} 0.012">
-        <joint name="rail" type="slide" axis="1 0 0" damping="2" frictionloss="0.4" limited="true" range="{b_lo} {b_hi}"/>
+        <joint name="rail" type="slide" axis="1 0 0" damping="2" frictionloss="0.4" limited="true" """
+        f"""range="{b_lo} {b_hi}"/>
         <geom name="button_geom" type="box" size="{BUTTON_HALF[0]} {BUTTON_HALF[1]} 0.012" mass="0.1"
               rgba="0.85 0.15 0.15 1" {fixture}/>
       </body>
@@ -179,6 +187,7 @@ def scene_xml(mech: Mechanism) -> str:
   </actuator>
 </mujoco>
 """
+    )
 
 
 _MODEL_CACHE: dict[Mechanism, mujoco.MjModel] = {}

@@ -81,9 +81,12 @@ def scene_xml() -> str:
         for z, (x, y) in ZONES.items()
     )
     blocks = "\n".join(
+        # Adjacent string literals join into one, so the long XML lines are split without changing the text.
         f"""<body name="{c}" pos="0 0 0.012">
-              <joint name="{c}_x" type="slide" axis="1 0 0" damping="3" frictionloss="0.3" limited="true" range="-{lim} {lim}"/>
-              <joint name="{c}_y" type="slide" axis="0 1 0" damping="3" frictionloss="0.3" limited="true" range="-{lim} {lim}"/>
+              <joint name="{c}_x" type="slide" axis="1 0 0" damping="3" frictionloss="0.3" limited="true" """
+        f"""range="-{lim} {lim}"/>
+              <joint name="{c}_y" type="slide" axis="0 1 0" damping="3" frictionloss="0.3" limited="true" """
+        f"""range="-{lim} {lim}"/>
               <geom name="{c}_geom" type="cylinder" size="{BLOCK_RADIUS} 0.012" mass="0.2"
                     rgba="{" ".join(str(v) for v in rgba)}" friction="0.3 0.005 0.0001"/>
             </body>"""

@@ -26,22 +26,28 @@ def api_experts(s: Seeded, **params: Any) -> list[dict[str, Any]]:
     return data
 
 
-A11Y_CHECK = """() => {
+# Adjacent string literals join into one, so the long lines are split without changing the script.
+A11Y_CHECK = (
+    """() => {
     const problems = [];
     if (!document.documentElement.lang) problems.push("no lang on <html>");
     if (document.querySelectorAll("h1").length !== 1) problems.push("not exactly one h1");
     if (!document.querySelector("main")) problems.push("no <main>");
     for (const el of document.querySelectorAll("input:not([type=hidden]), select, textarea")) {
-        if (!(el.labels && el.labels.length) && !el.getAttribute("aria-label")) problems.push("unlabelled " + (el.name || el.outerHTML.slice(0, 60)));
+        if (!(el.labels && el.labels.length) && !el.getAttribute("aria-label")) """
+    """problems.push("unlabelled " + (el.name || el.outerHTML.slice(0, 60)));
     }
     for (const el of document.querySelectorAll("a, button")) {
-        if (!(el.textContent.trim() || el.getAttribute("aria-label"))) problems.push("nameless " + el.outerHTML.slice(0, 60));
+        if (!(el.textContent.trim() || el.getAttribute("aria-label"))) """
+    """problems.push("nameless " + el.outerHTML.slice(0, 60));
     }
     for (const svg of document.querySelectorAll("svg.chart-svg")) {
-        if (svg.getAttribute("role") !== "img" || !svg.querySelector("title") || !svg.querySelector("desc")) problems.push("chart without role/title/desc");
+        if (svg.getAttribute("role") !== "img" || !svg.querySelector("title") || !svg.querySelector("desc")) """
+    """problems.push("chart without role/title/desc");
     }
     return problems;
 }"""
+)
 
 
 def assert_accessible_basics(page: Any) -> None:

@@ -41,7 +41,10 @@ IMAGE_SHAPE = (3, 64, 64)
 # Every nn.Linear ACT runs at inference, except MultiheadAttention's out_proj: MultiheadAttention reads
 # out_proj.weight directly, so PEFT's wrapper there never adds its LoRA term (nor trains it) while
 # merge_and_unload does merge it; the unmerged and merged PEFT models would disagree.
-TARGETS = r"model\.(encoder|decoder)\.layers\.\d+\.(linear1|linear2)|model\.(encoder_robot_state_input_proj|encoder_latent_input_proj|action_head)"
+TARGETS = (
+    r"model\.(encoder|decoder)\.layers\.\d+\.(linear1|linear2)"
+    r"|model\.(encoder_robot_state_input_proj|encoder_latent_input_proj|action_head)"
+)
 SAVED = ["encoder_img_feat_input_proj"]
 
 

@@ -1,4 +1,5 @@
-"""``coral``: server-side commands on the data dir, thin API clients, and ``serve`` configured from CORAL_* variables."""
+"""``coral``: server-side commands on the data dir, thin API clients, and ``serve`` configured from
+CORAL_* variables."""
 
 from __future__ import annotations
 

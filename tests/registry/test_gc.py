@@ -96,7 +96,10 @@ def test_gc_during_an_upload_in_flight_loses_nothing(reg: Reg) -> None:
         f'--{boundary}\r\nContent-Disposition: form-data; name="file"; filename="e.safetensors"\r\n'
         "Content-Type: application/octet-stream\r\n\r\n"
     ).encode()
-    tail = f'\r\n--{boundary}\r\nContent-Disposition: form-data; name="metadata"\r\n\r\n{json.dumps({})}\r\n--{boundary}--\r\n'.encode()
+    tail = (
+        f'\r\n--{boundary}\r\nContent-Disposition: form-data; name="metadata"\r\n\r\n'
+        f"{json.dumps({})}\r\n--{boundary}--\r\n"
+    ).encode()
     half = len(data) // 2
     paused = threading.Event()
     resume = threading.Event()

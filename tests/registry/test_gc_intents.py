@@ -382,7 +382,8 @@ def s3_replicas(request: pytest.FixtureRequest, s3_endpoint: str, tmp_path: Path
 
 
 def test_upload_streaming_through_gc_on_another_host_s3(s3_replicas: dict[str, Any], tmp_path: Path) -> None:
-    """The same bytes were an old orphan in the bucket: gc on host B deletes it mid-stream, the upload stores them again."""
+    """The same bytes were an old orphan in the bucket: gc on host B deletes it mid-stream, the upload stores
+    them again."""
     import boto3
 
     ctx = s3_replicas
@@ -436,7 +437,8 @@ def subprocess_gc(env: dict[str, str]) -> str:
 
 # =========================================================================== stale intents
 def test_killed_replica_leaves_a_stale_intent_that_gc_removes(reg: Reg, tmp_path: Path) -> None:
-    """Replica B (same database and blob folder, 1 s intent TTL) is SIGKILLed mid-upload; gc reports and removes its intent."""
+    """Replica B (same database and blob folder, 1 s intent TTL) is SIGKILLed mid-upload; gc reports and
+    removes its intent."""
     url = _reg_url(reg)
     env = {"CORAL_STORAGE_URL": str(reg.blob_root), "CORAL_UPLOAD_INTENT_TTL_SECONDS": "1"}
     replica = LiveRegistry(tmp_path / "replica-b", database_url=url, env=env).start()
@@ -454,8 +456,8 @@ def test_killed_replica_leaves_a_stale_intent_that_gc_removes(reg: Reg, tmp_path
         _wait_for(lambda: left.expires_at < datetime.now(timezone.utc), "the intent to expire")
         out = reg.live.cli("gc", "--grace-seconds", "0").stdout
         assert (
-            f"removed stale upload intent {left.id} for (still streaming, no sha256 yet) by {socket.gethostname()} pid {pid}"
-            in out
+            f"removed stale upload intent {left.id} for (still streaming, no sha256 yet) "
+            f"by {socket.gethostname()} pid {pid}" in out
         ), out
         assert f"stale upload upload-{pid}-" in out, out  # its temp file too: the kernel dropped the writer's lock
         assert left.id not in {i.id for i in _intents(db)}

@@ -67,7 +67,10 @@ def test_serves_keep_alive_and_pipelined_requests(live: tuple[str, LiveRegistry]
         r = client.get("/api/v1/experts", params={"instruction": "pick up the bowl", "limit": 5})
         assert r.status_code == 200 and r.json()["count"] == 0
     # Two requests in one write: both answered, in order.
-    two = b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\nGET /api/v1/experts?limit=1 HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"
+    two = (
+        b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n"
+        b"GET /api/v1/experts?limit=1 HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"
+    )
     with socket.create_connection(("127.0.0.1", reg.port), timeout=30) as s:
         s.sendall(two)
         out = read_until_closed(s)

@@ -164,7 +164,8 @@ def test_counts_and_keyset_pages_equal_a_brute_force_filter(catalog: tuple[Datab
 
 
 def test_sqlite_plans_use_the_list_indexes(tmp_path: Path) -> None:
-    """EXPLAIN QUERY PLAN of the SQL crud.list_experts sends: each filter and sort reads its index, nothing sorts it all."""
+    """EXPLAIN QUERY PLAN of the SQL crud.list_experts sends: each filter and sort reads its index, nothing
+    sorts it all."""
     url = f"sqlite:///{tmp_path / 'plans.db'}"
     migrate.upgrade(url)
     db = Database(Settings(database_url=url))
@@ -214,7 +215,8 @@ def test_sqlite_plans_use_the_list_indexes(tmp_path: Path) -> None:
             "TEMP B-TREE" in s for s in page
         ), page
         assert count == [
-            "SEARCH expert_tags USING COVERING INDEX ix_expert_tags_tag_backbone (tag=? AND backbone_hash=? AND yanked=?)"
+            "SEARCH expert_tags USING COVERING INDEX ix_expert_tags_tag_backbone "
+            "(tag=? AND backbone_hash=? AND yanked=?)"
         ]
         page, _ = plans("name", 1, False)
         assert any("ix_experts_backbone_name" in step for step in page) and not any(
@@ -246,9 +248,10 @@ def test_migration_0005_backfills_tag_rows(fresh_url: str) -> None:
             for i, yanked in enumerate((False, True)):
                 conn.execute(
                     text(
-                        "INSERT INTO experts (id, name, task_instruction, normalized_instruction, backbone_hash, rank, alpha, "
-                        "scaling, target_modules, modules_to_save, dtype, size_bytes, sha256, format_version, version, tags, "
-                        "created_at, yanked) VALUES (:i, 'e', 't', 't', :h, 4, 8.0, 'standard', '[]', '[]', 'float32', 1, :sha, "
+                        "INSERT INTO experts (id, name, task_instruction, normalized_instruction, backbone_hash, "
+                        "rank, alpha, scaling, target_modules, modules_to_save, dtype, size_bytes, sha256, "
+                        "format_version, version, tags, created_at, yanked) "
+                        "VALUES (:i, 'e', 't', 't', :h, 4, 8.0, 'standard', '[]', '[]', 'float32', 1, :sha, "
                         '1, :v, \'["sim", "real"]\', CURRENT_TIMESTAMP, :y)'
                     ),
                     {"i": i + 1, "h": h, "sha": f"{i:064x}", "v": i + 1, "y": yanked},

@@ -1,4 +1,5 @@
-"""``benchmarks/lookup_scale.py`` runs end to end at a toy size: catalog seeded through crud, real server, checked answers.
+"""``benchmarks/lookup_scale.py`` runs end to end at a toy size: catalog seeded through crud, real server,
+checked answers.
 
 Figures are not asserted (the machine is shared); what is: every phase ran, every
 answer was a 200 and the sampled bodies matched the catalog (the script exits 1

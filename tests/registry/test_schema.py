@@ -76,7 +76,8 @@ def test_downgrade_and_upgrade_again(fresh_url: str) -> None:
 
 
 def test_concurrent_db_upgrade_runs_the_migration_once(fresh_url: str, tmp_path: Path) -> None:
-    """Two `coral db upgrade` processes start at once on an empty database: one migrates, the other waits and finds head.
+    """Two `coral db upgrade` processes start at once on an empty database: one migrates, the other waits and
+    finds head.
 
     (``test_cli.py`` also starts `coral serve --workers 2`, whose workers race the same way at start-up.)
     """

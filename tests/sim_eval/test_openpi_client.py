@@ -45,7 +45,9 @@ pytestmark = pytest.mark.skipif(
     reason=f"{OPENPI_PYTHON} is missing: build it with `bash scripts/setup_openpi.sh` (openpi-client 0.1.2)",
 )
 
-CLIENT = r"""
+# Adjacent string literals join into one, so the long line is split without changing the script.
+CLIENT = (
+    r"""
 import json, sys
 
 import msgpack
@@ -72,7 +74,8 @@ def closed(exc):
 out = {"cases": {}}
 policy = WebsocketClientPolicy(host="127.0.0.1", port=job["port"])
 out["metadata"] = policy.get_server_metadata()
-for name, key, text in [("exact", "prompt", P), ("paraphrase", "prompt", job["paraphrase"]), ("unknown", "prompt", job["unknown"]),
+for name, key, text in [("exact", "prompt", P), ("paraphrase", "prompt", job["paraphrase"]), """
+    r"""("unknown", "prompt", job["unknown"]),
                         ("language_instruction", "language_instruction", P)]:
     out[name] = plain(policy.infer({key: text, "observation/state": S}))
 horizon = out["metadata"]["action_horizon"]
@@ -108,6 +111,7 @@ for case in job["cases"]:
 out["after_errors"] = plain(WebsocketClientPolicy(host="127.0.0.1", port=job["port"]).infer({"prompt": P, "state": S}))
 json.dump(out, sys.stdout)
 """
+)
 
 
 @pytest.fixture(scope="module")

@@ -99,7 +99,8 @@ def test_bad_bytes_are_a_clear_error() -> None:
     bad = {"__ndarray__": True, "data": b"\0" * 12, "dtype": "<f4", "shape": [8]}
     with pytest.raises(
         PolicyServerError,
-        match=r"'images'\['wrist'\] is not a valid array: its data holds 12 bytes, but dtype <f4 and shape \[8\] need 32",
+        match=r"'images'\['wrist'\] is not a valid array: "
+        r"its data holds 12 bytes, but dtype <f4 and shape \[8\] need 32",
     ) as err:
         unpackb(msgpack.packb({"prompt": "x", "images": {"wrist": bad}}))
     assert err.value.field == "images['wrist']"
@@ -251,7 +252,8 @@ MALFORMED = [
     Malformed(
         "two-values",
         "msgpack.packb({'prompt': P}) + b'\\x01'",
-        "the message (46 bytes: 81 a6 70 72 6f 6d 70 74 d9 23 70 75 73 68 20 74 ...) does not decode as msgpack: 1 byte follows the first msgpack value",
+        "the message (46 bytes: 81 a6 70 72 6f 6d 70 74 d9 23 70 75 73 68 20 74 ...) does not decode as msgpack: "
+        "1 byte follows the first msgpack value",
         "raw",
     ),
     Malformed(
@@ -267,7 +269,8 @@ MALFORMED = [
     Malformed(
         "no-instruction",
         "{'state': S}",
-        "the observation has no instruction; expected 'prompt' (a non-empty str) or 'language_instruction' (keys present: 'state')",
+        "the observation has no instruction; expected 'prompt' (a non-empty str) or 'language_instruction' "
+        "(keys present: 'state')",
     ),
     Malformed(
         "prompt-bytes",
@@ -292,7 +295,8 @@ MALFORMED = [
     Malformed(
         "instructions-disagree",
         f"{{'prompt': P, 'language_instruction': {OTHER_INSTRUCTION!r}, 'state': S}}",
-        f"'prompt' ({INSTRUCTION!r}) and 'language_instruction' ({OTHER_INSTRUCTION!r}) disagree; expected one instruction",
+        f"'prompt' ({INSTRUCTION!r}) and 'language_instruction' ({OTHER_INSTRUCTION!r}) disagree; "
+        "expected one instruction",
     ),
     Malformed(
         "prompt-names-a-server-path",
@@ -302,8 +306,8 @@ MALFORMED = [
     Malformed(
         "no-state",
         "{'prompt': P, 'image': np.zeros((4, 4, 3), np.uint8)}",
-        "the observation has no state; expected 'state' (or 'observation/state'): a float32 array of shape [{D}] (or [B, {D}] "
-        "for B observations at once) (keys present: 'image', 'prompt')",
+        "the observation has no state; expected 'state' (or 'observation/state'): "
+        "a float32 array of shape [{D}] (or [B, {D}] for B observations at once) (keys present: 'image', 'prompt')",
     ),
     Malformed(
         "state-str", "{'prompt': P, 'state': '0.1 0.2'}", "'state' is a str; expected a float32 array of shape [{D}]"
@@ -344,7 +348,8 @@ MALFORMED = [
     Malformed(
         "state-inf",
         "{'prompt': P, 'state': np.where(np.arange(2 * D).reshape(2, D) % D < 2, -np.inf, S).astype(np.float32)}",
-        "'state' holds 4 non-finite values (-inf at [0, 0], -inf at [0, 1], -inf at [1, 0], ...); expected finite numbers",
+        "'state' holds 4 non-finite values (-inf at [0, 0], -inf at [0, 1], -inf at [1, 0], ...); "
+        "expected finite numbers",
     ),
     Malformed(
         "observation-state-float64",
@@ -384,7 +389,7 @@ def registry(
         yield reg, token, ids
 
 
-# ============================================================================ in process: validation, --experts-dir routing
+# ======================================================================== in process: validation, --experts-dir routing
 def _pack_like_openpi(obj: Any) -> Any:
     """openpi_client.msgpack_numpy's encoder: unlike ours it also sends str arrays (the array-prompt row)."""
     if isinstance(obj, np.ndarray):

@@ -430,7 +430,8 @@ def _local(suite: Any, tasks: list[str], seeds: list[int], spec: ModelSpec) -> d
 def test_failed_workers_and_batches(
     cluster: Cluster, trained: Trained, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """A dead worker is retried (same episodes), then a clear error; a batch's own error comes back as itself. (``auto``.)"""
+    """A dead worker is retried (same episodes), then a clear error; a batch's own error comes back as
+    itself. (``auto``.)"""
     import sim_eval.ray_pool as ray_pool
 
     suite, seeds = get_suite("coral-tabletop"), list(range(EVAL_SEED_BASE, EVAL_SEED_BASE + 4))
@@ -521,7 +522,8 @@ def _raise_not_found() -> None:
 
 
 def test_errors_cross_processes_intact() -> None:
-    """Worker errors cross a real process boundary (as in process pools and Ray): message, fix and context survive, the fix once."""
+    """Worker errors cross a real process boundary (as in process pools and Ray): message, fix and context
+    survive, the fix once."""
     with cf.ProcessPoolExecutor(1, mp_context=mp.get_context("fork")) as pool, pytest.raises(NotFoundError) as caught:
         pool.submit(_raise_not_found).result(timeout=60)
     err = caught.value
