@@ -15,7 +15,14 @@ freed in between) and each pinned thread count it measures, in one process:
   ``merge_and_unload`` (the public reference code);
 * (d) ``peft cycle``: ``unmerge_adapter`` / ``set_adapter`` / ``merge_adapter`` on a
   PeftModel holding both adapters; also its drift from the pristine weights;
-* ``prepared``: the critical-path time of ``activate`` after ``prepare(..., background=True)``.
+* ``prepared``: the critical-path time of ``activate`` after ``prepare(..., background=True)``;
+* ``FMA bound``: the least time one core can spend on the switch's float32 multiply-adds,
+  ``sum over targets of rows x columns (padded to the 16-column panels) x rank`` lane
+  operations at this core's measured FMA peak (``benchmarks/fma_peak.c``, thread CPU time,
+  best of 7), beside the switch and the copy floor in thread CPU time. The copy floor reads
+  and writes the targeted bytes once each (plus the line reads a cached store makes); the
+  switch moves the same bytes and adds the multiply-adds, so ``bound / floor`` is the best
+  ratio any float32-exact switch can reach on one such core.
 
 The switch is measured on every merge path this CPU runs, in the same process (``--paths``;
 default: each native ISA, best first, and the torch path), so that a forced AVX2 row stands
@@ -26,6 +33,7 @@ SIMD flags) and each row its path.
     .venv/bin/python benchmarks/switch_bench.py --threads 1 2     # both counts
     .venv/bin/python benchmarks/switch_bench.py --paths avx2      # one path (CORAL_MERGE_ISA does the same)
     .venv/bin/python benchmarks/switch_bench.py --quick           # small model, smoke test
+    .venv/bin/python benchmarks/switch_bench.py --fma-bound --dtypes bfloat16 --paths avx2   # the bound and the switch only
     .venv/bin/python benchmarks/switch_bench.py --device cuda --dtypes bfloat16   # model on the GPU: the bf16 switch time
 
 Prints a table and writes ``benchmarks/results/switch.json``.
@@ -34,10 +42,15 @@ Prints a table and writes ``benchmarks/results/switch.json``.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import gc
 import json
+import math
 import os
+import platform
+import shutil
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -61,6 +74,9 @@ from manager.merge.kernel import cpu_description  # noqa: E402
 from manager.peft import export_peft  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results" / "switch.json"
+BOUND_RESULTS = ROOT / "benchmarks" / "results" / "switch_fma_bound.json"
+FMA_SOURCE = ROOT / "benchmarks" / "fma_peak.c"
+FMA_ITERS = 20_000_000  # x 12 instructions: about 40 ms per rep on a 3 GHz core
 PROJ = ("q_proj", "k_proj", "v_proj", "o_proj")
 
 
@@ -151,6 +167,48 @@ def timed(fn: Callable[[], Any], device: str) -> float:
 
 def med(xs: list[float]) -> float:
     return statistics.median(xs) if xs else float("nan")
+
+
+# ============================================================================ the compute bound
+def fma_peak(reps: int = 7) -> dict[str, Any] | None:
+    """This core's float32 FMA peak (``benchmarks/fma_peak.c``); None where it cannot be measured (not x86-64 AVX2+FMA)."""
+    flags = set(cpu_description()["flags"])
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+    if platform.machine().lower() not in ("x86_64", "amd64") or not {"avx2", "fma"} <= flags or cc is None:
+        return None
+    with tempfile.TemporaryDirectory(prefix="coral-fma-") as tmp:
+        so = Path(tmp) / "fma_peak.so"
+        subprocess.run([cc, "-O2", "-shared", "-fPIC", str(FMA_SOURCE), "-o", str(so)], check=True, capture_output=True,
+                       timeout=120)
+        lib = ctypes.CDLL(str(so))
+        lib.coral_fma_rate.argtypes = [ctypes.c_int64]
+        lib.coral_fma_rate.restype = ctypes.c_double
+        rates = [float(lib.coral_fma_rate(FMA_ITERS)) for _ in range(reps)]
+        lanes = int(lib.coral_fma_lanes())
+    best = max(rates)
+    return {"source": "benchmarks/fma_peak.c", "reps": reps, "instructions_per_rep": 12 * FMA_ITERS, "lanes": lanes,
+            "fma_instructions_per_s": best, "fma_instructions_per_s_median": med(rates), "lane_fmas_per_s": best * lanes}
+
+
+def fma_work(su: Setup) -> dict[str, Any]:
+    """The switch's float32 multiply-adds: each weight needs ``rank`` of them; the panel paths pad columns to 16."""
+    ranks = sorted({int(su.e1.lora[p][0].shape[0]) for p in su.targets})
+    lanes = 0
+    for p, w in zip(su.targets, su.weights(), strict=True):
+        m, n = w.shape
+        lanes += m * math.ceil(n / 16) * 16 * int(su.e1.lora[p][0].shape[0])
+    elements = sum(w.numel() for w in su.weights())
+    size = su.weights()[0].element_size()
+    return {"ranks": ranks, "weights": elements, "lane_fmas": lanes, "copy_floor_reads_bytes": elements * size,
+            "copy_floor_writes_bytes": elements * size}
+
+
+def bound_row(row: dict[str, Any], peak: dict[str, Any] | None, work: dict[str, Any]) -> dict[str, Any] | None:
+    if peak is None or "switch_cpu_s" not in row:
+        return None
+    bound = work["lane_fmas"] / peak["lane_fmas_per_s"]
+    return {"bound_s": bound, "bound_over_floor": bound / row["copy_floor_cpu_s"],
+            "switch_over_bound": row["switch_cpu_s"] / bound, **work}
 
 
 @dataclass
@@ -309,13 +367,22 @@ def run_dtype(dtype: torch.dtype, threads: list[int], args: argparse.Namespace, 
           f"{len(targets)} targets ({touched / 1e6:.0f} MB), built in {time.perf_counter() - t0:.1f}s", flush=True)
     out: dict[str, Any] = {"dtype": name, "parameters": params, "targets": len(targets), "targeted_bytes": touched,
                            "expert_bytes": su.files[0].stat().st_size, "by_threads": {}}
+    work = fma_work(su)
+    out["fma_work"] = work
     for n in threads:
         torch.set_num_threads(n)
         paths: dict[str, dict[str, Any]] = {}
         base: list[torch.Tensor] = []
         for path in args.paths:
             paths[path], base = measure_ours(su, args.reps, path)
+            paths[path]["threads"] = n
+            paths[path]["fma_bound"] = bound_row(paths[path], args.peak, work)
             gc.collect()
+        if args.fma_bound:
+            for row in paths.values():
+                print_bound(name, row)
+            out["by_threads"][str(n)] = {"threads": n, "paths": paths}
+            continue
         baselines = measure_baselines(su, args.slow_reps)
         baselines.update(measure_peft_cycle(su, base, args.slow_reps))
         del base
@@ -336,15 +403,25 @@ def run_dtype(dtype: torch.dtype, threads: list[int], args: argparse.Namespace, 
     return out
 
 
-def print_row(name: str, row: dict[str, Any]) -> None:
-    r = row["ratios"]
+def print_bound(name: str, row: dict[str, Any]) -> None:
     ms = 1e3
     print(f"{name:9s} threads={row['threads']}  path={row['path']} (kernel={row['kernel']})", flush=True)
-    print(f"  switch {row['switch_s'] * ms:8.1f} ms | copy floor {row['copy_floor_s'] * ms:8.1f} ms -> {r['switch/copy_floor']:.2f}x floor"
-          f" (target <= 1.3x)")
+    print(f"  switch {row['switch_s'] * ms:8.1f} ms | copy floor {row['copy_floor_s'] * ms:8.1f} ms -> {row['switch_over_floor']:.2f}x floor"
+          " (wall)")
     if "switch_cpu_s" in row:
-        print(f"    thread CPU time: switch {row['switch_cpu_s'] * ms:8.1f} ms | copy floor {row['copy_floor_cpu_s'] * ms:8.1f} ms"
+        print(f"  thread CPU time: switch {row['switch_cpu_s'] * ms:8.1f} ms | copy floor {row['copy_floor_cpu_s'] * ms:8.1f} ms"
               f" -> {row['switch_over_floor_cpu']:.2f}x floor")
+    b = row.get("fma_bound")
+    if b:
+        print(f"  FMA bound (rank {', '.join(map(str, b['ranks']))}, {b['lane_fmas'] / 1e9:.3f} G lane FMAs): {b['bound_s'] * ms:.1f} ms"
+              f" = {b['bound_over_floor']:.2f}x floor; the switch takes {b['switch_over_bound']:.2f}x the bound", flush=True)
+
+
+def print_row(name: str, row: dict[str, Any]) -> None:
+    print_bound(name, row)
+    r = row["ratios"]
+    ms = 1e3
+    print("  target: switch <= 1.3x the copy floor")
     print(f"  naive  {row['naive_s'] * ms:8.1f} ms -> {r['naive/switch']:.1f}x slower than switch (target >= 4x)")
     print(f"  reference (restore + PeftModel.from_pretrained + merge_and_unload) {row['reference_s'] * ms:8.1f} ms"
           f" -> {r['reference/switch']:.1f}x (target >= 7x)")
@@ -366,18 +443,39 @@ def cpu_ratio(row: dict[str, Any]) -> str:
     return f"{row['switch_over_floor_cpu']:.2f}x ({row['switch_cpu_s'] * 1e3:.1f} / {row['copy_floor_cpu_s'] * 1e3:.1f} ms)"
 
 
+def bound_cell(row: dict[str, Any]) -> str:
+    b = row.get("fma_bound")
+    return f"{b['bound_over_floor']:.2f}x ({b['bound_s'] * 1e3:.1f} ms)" if b else "—"
+
+
+def bound_table(results: list[dict[str, Any]]) -> str:
+    head = "| dtype | threads | path | switch ms | copy floor ms | switch/floor | switch/floor (CPU time) | FMA bound/floor (CPU time) | switch/bound |"
+    lines = [f"{cpu_line()}:", "", head, "|" + "|".join("---" for _ in range(9)) + "|"]
+    for res in results:
+        for by in res["by_threads"].values():
+            for row in by["paths"].values():
+                b = row.get("fma_bound")
+                over = f"{b['switch_over_bound']:.2f}x" if b else "—"
+                lines.append(f"| {res['dtype']} | {row['threads']} | {row['kernel']} | {row['switch_s'] * 1e3:.1f} |"
+                             f" {row['copy_floor_s'] * 1e3:.1f} | {row['switch_over_floor']:.2f}x | {cpu_ratio(row)} |"
+                             f" {bound_cell(row)} | {over} |")
+    return "\n".join(lines)
+
+
 def table(results: list[dict[str, Any]], device: str) -> str:
     where = torch.cuda.get_device_name() if device.startswith("cuda") else cpu_line()
-    head = ("| dtype | threads | path | switch ms | copy floor ms | switch/floor | switch/floor (CPU time) | naive ms |"
-            " naive/switch | reference ms | reference/switch | PEFT cycle ms | PEFT/switch | prepared critical path ms |")
-    lines = [f"{where}:", "", head, "|" + "|".join("---" for _ in range(14)) + "|"]
+    head = ("| dtype | threads | path | switch ms | copy floor ms | switch/floor | switch/floor (CPU time) |"
+            " FMA bound/floor (CPU time) | naive ms | naive/switch | reference ms | reference/switch | PEFT cycle ms |"
+            " PEFT/switch | prepared critical path ms |")
+    lines = [f"{where}:", "", head, "|" + "|".join("---" for _ in range(15)) + "|"]
     for res in results:
         for by in res["by_threads"].values():
             for row in by["paths"].values():
                 r = row["ratios"]
                 lines.append(
                     f"| {res['dtype']} | {row['threads']} | {row['kernel']} | {row['switch_s'] * 1e3:.1f} | {row['copy_floor_s'] * 1e3:.1f} |"
-                    f" {r['switch/copy_floor']:.2f}x | {cpu_ratio(row)} | {row['naive_s'] * 1e3:.0f} | {r['naive/switch']:.1f}x |"
+                    f" {r['switch/copy_floor']:.2f}x | {cpu_ratio(row)} | {bound_cell(row)} | {row['naive_s'] * 1e3:.0f} |"
+                    f" {r['naive/switch']:.1f}x |"
                     f" {row['reference_s'] * 1e3:.0f} | {r['reference/switch']:.1f}x | {row['peft_cycle_s'] * 1e3:.0f} |"
                     f" {r['peft_cycle/switch']:.1f}x | {row['prepared_critical_path_s'] * 1e3:.2f} |"
                 )
@@ -395,7 +493,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--paths", nargs="+", default=None,
                     help="merge paths to time: amx, avx512, avx2, neon, torch (default: every native one this CPU runs, "
                          "then torch; on CUDA: torch)")
-    ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument("--fma-bound", action="store_true",
+                    help="only the switch, the copy floor and the FMA bound (no naive/reference/PEFT baselines); "
+                         "writes benchmarks/results/switch_fma_bound.json")
+    ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
     torch.set_flush_denormal(True)  # random weights have no denormals; this only guards the torch baselines
     info = kernel_info()
@@ -406,12 +507,20 @@ def main(argv: list[str] | None = None) -> int:
     print(f"merge paths: {', '.join(args.paths)} (native: {info['detail'] or 'none'}; this CPU runs {info['available'] or 'none'})")
     if args.device.startswith("cuda"):
         print(f"GPU: {torch.cuda.get_device_name()}")
+    args.peak = fma_peak() if args.device == "cpu" else None
+    if args.peak:
+        print(f"FMA peak of this core: {args.peak['fma_instructions_per_s'] / 1e9:.2f} G {args.peak['lanes']}-lane float32 FMA"
+              f" instructions/s of thread CPU time (best of {args.peak['reps']}; median"
+              f" {args.peak['fma_instructions_per_s_median'] / 1e9:.2f}), {args.peak['source']}")
+    else:
+        print("FMA peak: not measured here (the probe needs x86-64 AVX2+FMA and a C compiler, and a CPU run)")
+    print(f"load average at start: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     results = []
     with tempfile.TemporaryDirectory() as tmp:
         for dt in args.dtypes:
             results.append(run_dtype(getattr(torch, dt), args.threads, args, Path(tmp)))
             gc.collect()
-    print("\n" + table(results, args.device))
+    print("\n" + (bound_table(results) if args.fma_bound else table(results, args.device)))
     if args.device.startswith("cuda"):
         for res in results:
             for by in res["by_threads"].values():
@@ -421,11 +530,12 @@ def main(argv: list[str] | None = None) -> int:
     payload = {
         "command": "benchmarks/switch_bench.py " + " ".join(argv if argv is not None else sys.argv[1:]),
         "quick": args.quick, "device": args.device, "torch": torch.__version__, "cpus": os.cpu_count(), "paths": args.paths,
-        "kernel": info, "results": results, "generated_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "kernel": info, "fma_peak": args.peak, "load_average_end": list(os.getloadavg()), "results": results,
+        "generated_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
-    out = args.out
-    if args.quick and out == RESULTS:
-        out = RESULTS.with_name("switch_quick.json")
+    out = args.out or (BOUND_RESULTS if args.fma_bound else RESULTS)
+    if args.quick and args.out is None:
+        out = out.with_name(out.stem + "_quick.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(payload, indent=2) + "\n")
     print(f"\nwrote {out}")
