@@ -166,11 +166,12 @@ class AlignmentAnalyzer(WordUnits):
             return None
         if catalog_word and not (pos == "v" and cbag is not None and self._apart(u, cbag)):
             return None
-        # A verb's hyponym is a manner of doing it ("nudge" is a way to push); a noun's is
-        # another thing ("chocolate milk" is not the catalog's milk), its hypernym the same
-        # thing named loosely ("refrigerator" for "fridge") when that holds in the words'
+        # A verb's hyponym is a manner of doing it ("nudge" is a way to push); a noun's
+        # hypernym is the same thing named loosely ("refrigerator" for "fridge"), its one-word
+        # hyponym the same thing named precisely ("lorry" for "truck"; a compound is another
+        # thing: "chocolate milk" is not the catalog's milk), when that holds in the words'
         # first senses ("hook" is a hypernym of a rare sense of "rack") and fits no rival.
-        if pos != "v" and (rel == "hyponym" or wn.relation(u, v, senses=max(self.senses, 0) or 2) != "hypernym"):
+        if pos != "v" and (wn.relation(u, v, senses=max(self.senses, 0) or 2) != rel or (rel == "hyponym" and " " in u)):
             return None
         rivals = [w for w in self.contrasts.get(v, ()) if wn.relation(u, w, senses=self.senses) not in (None, "antonym")]
         return None if rivals else f"WordNet {rel}"
@@ -244,7 +245,7 @@ class AlignmentAnalyzer(WordUnits):
                 matched.append((u, " + ".join(glued), "compound"))
             elif " " in u:
                 conflicts.extend(self._split(u, cbag, c_left, mapping, matched))
-            elif self._packaging(u, view.sequence, mapping, cbag, c_left):
+            elif self._packaging(u, view.sequence, mapping, cbag, c_left, verbs):
                 matched.append((u, "", "packaging"))
             elif self._participle(u, view):
                 matched.append((u, "", "describes where the object is"))
@@ -386,14 +387,15 @@ class AlignmentAnalyzer(WordUnits):
             matched.append((u, " + ".join(hit), "compound, word by word"))
         return left if hit else [u]
 
-    def _packaging(self, u: str, sequence: list[str], mapping: dict[str, str], cbag: Counter[str], c_left: Counter[str]) -> bool:
+    def _packaging(self, u: str, sequence: list[str], mapping: dict[str, str], cbag: Counter[str], c_left: Counter[str],
+                   verbs: Collection[str] = ()) -> bool:
         """ "the milk carton" is the milk: a kind of container right after an object the candidate
         names, where the candidate has no object left that it could stand for ("the crates" for
-        "the boxes" is another object)."""
+        "the boxes" is another object; its verbs may be left, another word may stand for them)."""
         wn = self.wordnet
         if wn is None or u not in sequence or sequence.index(u) <= 1:
             return False
-        if any(n > 0 and w not in RELATIONS and w not in NUMBERS for w, n in c_left.items()):
+        if any(n > 0 and w not in RELATIONS and w not in NUMBERS and w not in verbs for w, n in c_left.items()):
             return False
         before = sequence[sequence.index(u) - 1]
         return mapping.get(before, before).split(_JOIN)[0] in cbag and wn.is_kind_of(u, "container")
