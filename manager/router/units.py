@@ -51,6 +51,14 @@ class WordUnits:
         # returns to a place, which the place itself already names (not "the back of").
         toks = [t for k, t in enumerate(toks)
                 if not (t == "back" and k > 0 and k + 1 < len(toks) and (toks[k + 1] in english.RELATION_WORDS or toks[k + 1] == "to"))]
+        # "inside the large *one*": after an article and an adjective, "one" stands for a noun
+        # said before; no number ("from rack one" keeps it: no article before "rack").
+        wn = self.wordnet
+        if wn is not None:
+            toks = [t for k, t in enumerate(toks)
+                    if not (t == "one" and k > 1 and toks[k - 2] in english.DETERMINERS
+                            and any(pos == "a" for _, pos in wn.lemmas(toks[k - 1]))
+                            and (k + 1 == len(toks) or toks[k + 1] in english.FUNCTION_WORDS or toks[k + 1] in english.RELATION_WORDS))]
         # "give the block a push": the noun after the article is the action, the verb is light.
         if len(toks) > 2 and toks[0] in english.LIGHT_VERBS and any(t in ("a", "an") for t in toks[2:]):
             toks = toks[1:]
