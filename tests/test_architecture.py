@@ -179,7 +179,7 @@ def test_adapter_libraries_are_bounded_above() -> None:
     import re
 
     text = (REPO / "pyproject.toml").read_text()
-    for name in ("uvicorn", "h11"):
+    for name in ("uvicorn", "h11", "httptools"):
         spec = re.search(rf'"{name}(\[[a-z]+\])?([^"]*)"', text)
         assert spec and "<" in spec.group(2), f"{name} needs an upper bound in pyproject.toml"
 
