@@ -164,14 +164,17 @@ class AlignmentAnalyzer(WordUnits):
             return "WordNet synonym"
         if rel not in ("hyponym", "hypernym"):
             return None
+        if verbs is not None and v in verbs and wn.is_verb(u) and wn.is_verb(v):
+            pos = "v"
         if catalog_word and not (pos == "v" and cbag is not None and self._apart(u, cbag)):
             return None
-        # A verb's hyponym is a manner of doing it ("nudge" is a way to push); a noun's
-        # hypernym is the same thing named loosely ("refrigerator" for "fridge"), its one-word
-        # hyponym the same thing named precisely ("lorry" for "truck"; a compound is another
-        # thing: "chocolate milk" is not the catalog's milk), when that holds in the words'
-        # first senses ("hook" is a hypernym of a rare sense of "rack") and fits no rival.
-        if pos != "v" and (wn.relation(u, v, senses=max(self.senses, 0) or 2) != rel or (rel == "hyponym" and " " in u)):
+        # A verb's hyponym is a manner of doing it ("nudge" is a way to push; in a verb's
+        # place two verbs are read as verbs even where WordNet relates only their nouns); a
+        # noun's is another thing ("chocolate milk" is not the catalog's milk, "crates" are not
+        # "boxes"), its hypernym the same thing named loosely ("refrigerator" for "fridge") when
+        # that holds in the words' first senses ("hook" is a hypernym of a rare sense of
+        # "rack") and fits no rival.
+        if pos != "v" and (rel == "hyponym" or wn.relation(u, v, senses=max(self.senses, 0) or 2) != "hypernym"):
             return None
         rivals = [w for w in self.contrasts.get(v, ()) if wn.relation(u, w, senses=self.senses) not in (None, "antonym")]
         return None if rivals else f"WordNet {rel}"
