@@ -48,13 +48,16 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 
 from manager.cli_support import Command, examples, run_cli
 from manager.errors import ConfigError, CoralError, RegistryUnavailableError
-from sim_eval.comparison import FineTuneSettings
+from sim_eval.comparison import FamilyResult, FineTuneSettings
+
+if TYPE_CHECKING:
+    from sim_eval.stats import Rate
 
 
 @dataclass(frozen=True)
@@ -129,10 +132,42 @@ class _Timer:
         return time.perf_counter() - self.start
 
 
-def _free_port() -> int:
+def free_port() -> int:
+    """A loopback port free now (for a server started next)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def wait_until_healthy(proc: subprocess.Popen[bytes], health_url: str, timeout: float, *, poll: float = 0.2) -> str | None:
+    """Poll ``health_url`` until it answers 200, then None; else why not (``proc`` exited, or ``timeout`` passed).
+
+    The caller says what failed to start and cleans up, as the error it raises is its own.
+    """
+    import httpx
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            return f"coral serve exited with {proc.returncode}"
+        try:
+            if httpx.get(health_url, timeout=1.0).status_code == 200:
+                return None
+        except httpx.HTTPError:
+            pass
+        time.sleep(poll)
+    return f"coral serve did not answer {health_url} within {timeout:g}s"
+
+
+def stop_server(proc: subprocess.Popen[bytes] | None) -> None:
+    """SIGTERM (a clean shutdown), SIGKILL if it has not exited within 15 s; nothing if it is not running."""
+    if proc is not None and proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
 
 
 class LocalRegistry:
@@ -140,7 +175,7 @@ class LocalRegistry:
 
     def __init__(self, data_dir: Path) -> None:
         self.data_dir = data_dir
-        self.port = _free_port()
+        self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.proc: subprocess.Popen[bytes] | None = None
         self.log_path = data_dir / "server.log"
@@ -152,26 +187,17 @@ class LocalRegistry:
         return env
 
     def start(self, timeout: float = 90.0) -> LocalRegistry:
-        import httpx
-
         self.data_dir.mkdir(parents=True, exist_ok=True)
         with open(self.log_path, "ab") as log:
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", "registry.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port), "--data-dir", str(self.data_dir)],
                 env=self._env(), stdout=log, stderr=subprocess.STDOUT,
             )
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RegistryUnavailableError(f"coral serve exited with {self.proc.returncode}; see {self.log_path}")
-            try:
-                if httpx.get(self.url + "/healthz", timeout=1.0).status_code == 200:
-                    return self
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.2)
+        why = wait_until_healthy(self.proc, self.url + "/healthz", timeout)
+        if why is None:
+            return self
         self.stop()
-        raise RegistryUnavailableError(f"coral serve did not answer within {timeout:.0f}s; see {self.log_path}")
+        raise RegistryUnavailableError(f"{why}; see {self.log_path}")
 
     def token(self, scope: str = "admin") -> str:
         res = subprocess.run(
@@ -184,13 +210,7 @@ class LocalRegistry:
         return res.stdout.strip().splitlines()[-1].strip()
 
     def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
+        stop_server(self.proc)
         self.proc = None
 
 
@@ -241,6 +261,17 @@ def _cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+@dataclass(frozen=True)
+class _Plan:
+    """What one demo run works on: its sizes, folders and the tasks of each family."""
+
+    cfg: DemoConfig
+    root: Path
+    work: Path
+    suites: dict[str, Any]
+    tasks: dict[str, list[str]]
+
+
 def run_demo(
     data_dir: Path | None = None, *, config: DemoConfig | None = None, out: Callable[[str], None] = print,
     results: Path | None = None,
@@ -249,153 +280,233 @@ def run_demo(
     import torch
 
     from manager.client import RegistryClient
-    from manager.fs import atomic_write
-    from sim_eval.comparison import (
-        APPROACHES,
-        TRAINED,
-        FamilyResult,
-        episode_seeds,
-        evaluation_plan,
-        format_family,
-        train_approach,
-    )
     from sim_eval.compat import backbone_hash
-    from sim_eval.demonstrations import EVAL_SEED_BASE, record_demos
-    from sim_eval.jobs import EvalConfig, RolloutPool, run_job
     from sim_eval.policy import count_parameters
-    from sim_eval.stats import Rate
-    from sim_eval.suites import get_suite
 
-    cfg = config or DemoConfig()
     torch.set_num_threads(1)
-    root = Path(data_dir) if data_dir else Path(tempfile.mkdtemp(prefix="coral-demo-"))
-    root.mkdir(parents=True, exist_ok=True)
-    work = root / "sim"
-    work.mkdir(parents=True, exist_ok=True)
     timer = _Timer(out)
-    suites = {f: get_suite(f) for f in cfg.families}
-    tasks = {f: [t.name for t in s.tasks()][: cfg.tasks_per_family or None] for f, s in suites.items()}
-    out(f"coral demo: {', '.join(f'{len(tasks[f])} tasks of {f}' for f in cfg.families)}, training seeds "
-        f"{list(cfg.seeds)}, {cfg.eval_episodes} episodes per task and seed; data in {root}")
+    plan = _plan(data_dir, config or DemoConfig())
+    cfg = plan.cfg
+    out(f"coral demo: {', '.join(f'{len(plan.tasks[f])} tasks of {f}' for f in cfg.families)}, training seeds "
+        f"{list(cfg.seeds)}, {cfg.eval_episodes} episodes per task and seed; data in {plan.root}")
 
-    registry = LocalRegistry(root / "registry").start()
+    registry = LocalRegistry(plan.root / "registry").start()
     try:
         token = registry.token("admin")
         client = RegistryClient(registry.url, token=token)
         timer.step(f"registry up at {registry.url}")
 
         base_path, base = pretrain_base(
-            work, d_model=cfg.d_model, steps=cfg.base_steps, episodes_per_task=cfg.episodes_per_task,
+            plan.work, d_model=cfg.d_model, steps=cfg.base_steps, episodes_per_task=cfg.episodes_per_task,
             batch_size=cfg.base_batch_size, log=out,
         )
         h = backbone_hash(base)
         _register_backbone(client, registry.url, token, backbone_hash=h, name="coral-demo-base", param_count=count_parameters(base), size_bytes=base_path.stat().st_size)
         timer.step(f"base pre-trained on coral-tabletop ({count_parameters(base)} params), backbone {h[:12]}")
 
-        demo_paths: dict[str, Path] = {}
-        for f in cfg.families:
-            d = record_demos(f, tasks=tasks[f], episodes_per_task=cfg.episodes_per_task, seed=FAMILIES[f].demo_seed)
-            demo_paths[f] = d.save(work / f"finetune-{f}.npz")
+        demo_paths = _record_finetune_demos(plan)
         timer.step("fine-tuning demonstrations recorded (" + ", ".join(
-            f"{f}: {cfg.episodes_per_task} episodes x {len(tasks[f])} tasks" for f in cfg.families) + ")")
+            f"{f}: {cfg.episodes_per_task} episodes x {len(plan.tasks[f])} tasks" for f in cfg.families) + ")")
 
-        # Longest runs first, so the last one to finish is short.
-        jobs = [(f, a, s) for a in ("sequential", "joint", "independent", "coral") for f in cfg.families for s in cfg.seeds]
-        trained: dict[str, dict[str, dict[int, dict[str, Any]]]] = {f: {a: {} for a in TRAINED} for f in cfg.families}
-        with ProcessPoolExecutor(max(1, cfg.workers), mp_context=multiprocessing.get_context("spawn")) as trainer:
-            futures = {
-                (f, a, s): trainer.submit(
-                    train_approach, a, f, str(base_path), str(demo_paths[f]), str(work / f), tasks[f],
-                    cfg.settings[f].to_dict(), s, h,
-                )
-                for f, a, s in jobs
-            }
-            for (f, a, s), fut in futures.items():
-                trained[f][a][s] = fut.result()
-        timer.step(f"{len(jobs)} fine-tuning runs ({len(cfg.families)} families x {len(TRAINED)} approaches x "
-                   f"{len(cfg.seeds)} seeds), {max(1, cfg.workers)} processes")
-
-        first = cfg.seeds[0]
-        pool = RolloutPool(cfg.workers)
-        outcomes: dict[str, dict[str, dict[int, dict[str, Rate]]]] = {f: {a: {} for a in APPROACHES} for f in cfg.families}
-        jobs_posted: dict[str, Any] = {}
-        try:
-            # The first seed's experts go to the registry and are evaluated by the evaluation job, the robot's path.
-            expert_ids: dict[str, dict[str, int]] = {}
-            for f in cfg.families:
-                expert_ids[f] = {}
-                for t in tasks[f]:
-                    path = trained[f]["coral"][first]["files"][t]
-                    instruction = suites[f].tasks()[[x.name for x in suites[f].tasks()].index(t)].instruction
-                    record = client.push_expert(path, task_instruction=instruction, backbone_hash=h,
-                                                alpha=cfg.settings[f].alpha, name=t, tags=(f, "demo"))
-                    expert_ids[f][t] = int(record["id"])
-            timer.step(f"{sum(len(v) for v in expert_ids.values())} experts of seed {first} pushed")
-            for f in cfg.families:
-                job = run_job(EvalConfig(
-                    suite=f, backbone=h, base_model=base_path, experts=list(expert_ids[f].values()),
-                    episodes=cfg.eval_episodes, workers=cfg.workers, registry=registry.url, token=token,
-                    seed=episode_seeds(first, cfg.eval_episodes)[0], results=root / f"eval-job-{f}.json",
-                    outbox=root / "eval-outbox.jsonl", cache_dir=work / "cache", log=lambda _m: None,
-                ), pool=pool)
-                if not job.ok:
-                    raise RuntimeError(f"the evaluation job failed: {[e.message for e in job.experts if e.status == 'failed']}")
-                outcomes[f]["base"][first] = {t: Rate(r.successes, r.episodes) for t, r in job.base.items()}
-                outcomes[f]["coral"][first] = {e.task: Rate(e.result.successes, e.result.episodes)
-                                              for e in job.experts if e.task and e.result}
-                jobs_posted[f] = {e.task: {"expert_id": e.expert_id, "status": e.status} for e in job.experts}
-            timer.step(f"evaluation jobs: base + seed-{first} experts x {cfg.eval_episodes} episodes, posted to the registry")
-
-            pending = []
-            for f in cfg.families:
-                for a in APPROACHES:
-                    for s in cfg.seeds:
-                        if a in ("base", "coral") and s == first:
-                            continue
-                        seeds = episode_seeds(s, cfg.eval_episodes)
-                        for ts, spec in evaluation_plan(a, trained[f].get(a, {}).get(s), tasks[f], str(base_path), h):
-                            pending.append((f, a, s, pool.submit(suites[f], ts, seeds, spec)))
-            for f, a, s, runs in pending:
-                for t, eps in runs.result().items():
-                    outcomes[f][a].setdefault(s, {})[t] = Rate(sum(e.success for e in eps), len(eps))
-            timer.step(f"{len(pending)} local evaluations on the same episode seeds per training seed")
-        finally:
-            pool.close()
-
-        families: dict[str, FamilyResult] = {}
-        for f in cfg.families:
-            base_bytes = base_path.stat().st_size
-            size = {a: int(sum(trained[f][a][s]["storage_bytes"] for s in cfg.seeds) / len(cfg.seeds)) for a in TRAINED}
-            families[f] = FamilyResult(
-                suite=f, version=suites[f].version, tasks=tasks[f], seeds=list(cfg.seeds), episodes_per_seed=cfg.eval_episodes,
-                outcomes=outcomes[f],
-                storage_bytes={"base": base_bytes, "independent": size["independent"], "joint": size["joint"],
-                               "sequential": size["sequential"], "coral": base_bytes + size["coral"]},
-                storage_what={"base": "one checkpoint", "independent": f"{len(tasks[f])} full checkpoints",
-                              "joint": "one full checkpoint", "sequential": "the final full checkpoint",
-                              "coral": f"base + {len(tasks[f])} experts"},
-                training={a: trained[f][a] for a in TRAINED}, conflicting=FAMILIES[f].conflicting,
-            )
-        load = list(os.getloadavg())
-        summary: dict[str, Any] = {
-            "config": cfg.to_dict(), "families": {f: r.to_dict() for f, r in families.items()},
-            "backbone_hash": h, "registry": registry.url, "data_dir": str(root), "posted": jobs_posted,
-            "timings_s": timer.marks, "wall_s": timer.total, "cpu": _cpu_model(), "cpus": os.cpu_count(),
-            "load_average_end": load, "eval_seed_base": EVAL_SEED_BASE,
-        }
-        text = json.dumps(summary, indent=2).encode()
-        atomic_write(root / "demo-results.json", text)
-        if results is not None:
-            atomic_write(results, text)
-        for f in cfg.families:
-            for line in format_family(families[f]):
-                out(line)
-        out("")
-        out(f"wall time {summary['wall_s']:.0f}s on {summary['cpus']} CPUs ({summary['cpu']}), load average at the end "
-            f"{', '.join(f'{x:.1f}' for x in load)} (1, 5, 15 min)")
+        trained = _train_all(plan, base_path, demo_paths, h, timer)
+        outcomes, jobs_posted = _evaluate_all(plan, client, registry.url, token, base_path, h, trained, timer)
+        families = _family_results(plan, base_path, trained, outcomes)
+        summary = _summary(plan, families, h, registry.url, jobs_posted, timer)
+        _write_and_print(plan, families, summary, results, out)
         return summary
     finally:
         registry.stop()
+
+
+def _plan(data_dir: Path | None, cfg: DemoConfig) -> _Plan:
+    from sim_eval.suites import get_suite
+
+    root = Path(data_dir) if data_dir else Path(tempfile.mkdtemp(prefix="coral-demo-"))
+    root.mkdir(parents=True, exist_ok=True)
+    work = root / "sim"
+    work.mkdir(parents=True, exist_ok=True)
+    suites = {f: get_suite(f) for f in cfg.families}
+    tasks = {f: [t.name for t in s.tasks()][: cfg.tasks_per_family or None] for f, s in suites.items()}
+    return _Plan(cfg, root, work, suites, tasks)
+
+
+def _record_finetune_demos(plan: _Plan) -> dict[str, Path]:
+    from sim_eval.demonstrations import record_demos
+
+    demo_paths: dict[str, Path] = {}
+    for f in plan.cfg.families:
+        d = record_demos(f, tasks=plan.tasks[f], episodes_per_task=plan.cfg.episodes_per_task, seed=FAMILIES[f].demo_seed)
+        demo_paths[f] = d.save(plan.work / f"finetune-{f}.npz")
+    return demo_paths
+
+
+#: family -> approach -> training seed -> what :func:`sim_eval.comparison.train_approach` returned.
+_Trained = dict[str, dict[str, dict[int, dict[str, Any]]]]
+#: family -> approach -> training seed -> task -> its success rate.
+_Outcomes = dict[str, dict[str, dict[int, dict[str, "Rate"]]]]
+
+
+def _train_all(plan: _Plan, base_path: Path, demo_paths: dict[str, Path], h: str, timer: _Timer) -> _Trained:
+    """Every approach of every family and seed, in worker processes."""
+    from sim_eval.comparison import TRAINED, train_approach
+
+    cfg = plan.cfg
+    # Longest runs first, so the last one to finish is short.
+    jobs = [(f, a, s) for a in ("sequential", "joint", "independent", "coral") for f in cfg.families for s in cfg.seeds]
+    trained: _Trained = {f: {a: {} for a in TRAINED} for f in cfg.families}
+    with ProcessPoolExecutor(max(1, cfg.workers), mp_context=multiprocessing.get_context("spawn")) as trainer:
+        futures = {
+            (f, a, s): trainer.submit(
+                train_approach, a, f, str(base_path), str(demo_paths[f]), str(plan.work / f), plan.tasks[f],
+                cfg.settings[f].to_dict(), s, h,
+            )
+            for f, a, s in jobs
+        }
+        for (f, a, s), fut in futures.items():
+            trained[f][a][s] = fut.result()
+    timer.step(f"{len(jobs)} fine-tuning runs ({len(cfg.families)} families x {len(TRAINED)} approaches x "
+               f"{len(cfg.seeds)} seeds), {max(1, cfg.workers)} processes")
+    return trained
+
+
+def _evaluate_all(
+    plan: _Plan, client: Any, registry_url: str, token: str, base_path: Path, h: str, trained: _Trained, timer: _Timer,
+) -> tuple[_Outcomes, dict[str, Any]]:
+    """The first seed's experts through the registry and the evaluation job, everything else locally, on one pool."""
+    from sim_eval.comparison import APPROACHES
+    from sim_eval.jobs import RolloutPool
+
+    cfg = plan.cfg
+    pool = RolloutPool(cfg.workers)
+    outcomes: _Outcomes = {f: {a: {} for a in APPROACHES} for f in cfg.families}
+    try:
+        expert_ids = _push_first_seed(plan, client, h, trained)
+        timer.step(f"{sum(len(v) for v in expert_ids.values())} experts of seed {cfg.seeds[0]} pushed")
+        jobs_posted = _run_eval_jobs(plan, pool, registry_url, token, base_path, h, expert_ids, outcomes)
+        timer.step(f"evaluation jobs: base + seed-{cfg.seeds[0]} experts x {cfg.eval_episodes} episodes, posted to the registry")
+        pending = _evaluate_locally(plan, pool, base_path, h, trained, outcomes)
+        timer.step(f"{pending} local evaluations on the same episode seeds per training seed")
+    finally:
+        pool.close()
+    return outcomes, jobs_posted
+
+
+def _push_first_seed(plan: _Plan, client: Any, h: str, trained: _Trained) -> dict[str, dict[str, int]]:
+    """The first seed's experts go to the registry and are evaluated by the evaluation job, the robot's path."""
+    first = plan.cfg.seeds[0]
+    expert_ids: dict[str, dict[str, int]] = {}
+    for f in plan.cfg.families:
+        expert_ids[f] = {}
+        suite_tasks = plan.suites[f].tasks()
+        for t in plan.tasks[f]:
+            path = trained[f]["coral"][first]["files"][t]
+            instruction = suite_tasks[[x.name for x in suite_tasks].index(t)].instruction
+            record = client.push_expert(path, task_instruction=instruction, backbone_hash=h,
+                                        alpha=plan.cfg.settings[f].alpha, name=t, tags=(f, "demo"))
+            expert_ids[f][t] = int(record["id"])
+    return expert_ids
+
+
+def _run_eval_jobs(
+    plan: _Plan, pool: Any, registry_url: str, token: str, base_path: Path, h: str,
+    expert_ids: dict[str, dict[str, int]], outcomes: _Outcomes,
+) -> dict[str, Any]:
+    """``coral-eval run`` on each family's pushed experts (route, merge, roll out, post); what each posted."""
+    from sim_eval.comparison import episode_seeds
+    from sim_eval.jobs import EvalConfig, run_job
+    from sim_eval.stats import Rate
+
+    cfg, first = plan.cfg, plan.cfg.seeds[0]
+    jobs_posted: dict[str, Any] = {}
+    for f in cfg.families:
+        job = run_job(EvalConfig(
+            suite=f, backbone=h, base_model=base_path, experts=list(expert_ids[f].values()),
+            episodes=cfg.eval_episodes, workers=cfg.workers, registry=registry_url, token=token,
+            seed=episode_seeds(first, cfg.eval_episodes)[0], results=plan.root / f"eval-job-{f}.json",
+            outbox=plan.root / "eval-outbox.jsonl", cache_dir=plan.work / "cache", log=lambda _m: None,
+        ), pool=pool)
+        if not job.ok:
+            raise RuntimeError(f"the evaluation job failed: {[e.message for e in job.experts if e.status == 'failed']}")
+        outcomes[f]["base"][first] = {t: Rate(r.successes, r.episodes) for t, r in job.base.items()}
+        outcomes[f]["coral"][first] = {e.task: Rate(e.result.successes, e.result.episodes)
+                                      for e in job.experts if e.task and e.result}
+        jobs_posted[f] = {e.task: {"expert_id": e.expert_id, "status": e.status} for e in job.experts}
+    return jobs_posted
+
+
+def _evaluate_locally(plan: _Plan, pool: Any, base_path: Path, h: str, trained: _Trained, outcomes: _Outcomes) -> int:
+    """Everything the evaluation job did not run, on the same episode seeds per training seed; how many runs."""
+    from sim_eval.comparison import APPROACHES, episode_seeds, evaluation_plan
+    from sim_eval.stats import Rate
+
+    first = plan.cfg.seeds[0]
+    pending = []
+    for f in plan.cfg.families:
+        for a in APPROACHES:
+            for s in plan.cfg.seeds:
+                if a in ("base", "coral") and s == first:
+                    continue
+                seeds = episode_seeds(s, plan.cfg.eval_episodes)
+                for ts, spec in evaluation_plan(a, trained[f].get(a, {}).get(s), plan.tasks[f], str(base_path), h):
+                    pending.append((f, a, s, pool.submit(plan.suites[f], ts, seeds, spec)))
+    for f, a, s, runs in pending:
+        for t, eps in runs.result().items():
+            outcomes[f][a].setdefault(s, {})[t] = Rate(sum(e.success for e in eps), len(eps))
+    return len(pending)
+
+
+def _family_results(plan: _Plan, base_path: Path, trained: _Trained, outcomes: _Outcomes) -> dict[str, FamilyResult]:
+    from sim_eval.comparison import TRAINED
+
+    cfg = plan.cfg
+    families: dict[str, FamilyResult] = {}
+    for f in cfg.families:
+        tasks = plan.tasks[f]
+        base_bytes = base_path.stat().st_size
+        size = {a: int(sum(trained[f][a][s]["storage_bytes"] for s in cfg.seeds) / len(cfg.seeds)) for a in TRAINED}
+        families[f] = FamilyResult(
+            suite=f, version=plan.suites[f].version, tasks=tasks, seeds=list(cfg.seeds), episodes_per_seed=cfg.eval_episodes,
+            outcomes=outcomes[f],
+            storage_bytes={"base": base_bytes, "independent": size["independent"], "joint": size["joint"],
+                           "sequential": size["sequential"], "coral": base_bytes + size["coral"]},
+            storage_what={"base": "one checkpoint", "independent": f"{len(tasks)} full checkpoints",
+                          "joint": "one full checkpoint", "sequential": "the final full checkpoint",
+                          "coral": f"base + {len(tasks)} experts"},
+            training={a: trained[f][a] for a in TRAINED}, conflicting=FAMILIES[f].conflicting,
+        )
+    return families
+
+
+def _summary(
+    plan: _Plan, families: dict[str, FamilyResult], h: str, registry_url: str, jobs_posted: dict[str, Any], timer: _Timer,
+) -> dict[str, Any]:
+    from sim_eval.demonstrations import EVAL_SEED_BASE
+
+    return {
+        "config": plan.cfg.to_dict(), "families": {f: r.to_dict() for f, r in families.items()},
+        "backbone_hash": h, "registry": registry_url, "data_dir": str(plan.root), "posted": jobs_posted,
+        "timings_s": timer.marks, "wall_s": timer.total, "cpu": _cpu_model(), "cpus": os.cpu_count(),
+        "load_average_end": list(os.getloadavg()), "eval_seed_base": EVAL_SEED_BASE,
+    }
+
+
+def _write_and_print(
+    plan: _Plan, families: dict[str, FamilyResult], summary: dict[str, Any], results: Path | None, out: Callable[[str], None],
+) -> None:
+    from manager.fs import atomic_write
+    from sim_eval.comparison import format_family
+
+    text = json.dumps(summary, indent=2).encode()
+    atomic_write(plan.root / "demo-results.json", text)
+    if results is not None:
+        atomic_write(results, text)
+    for f in plan.cfg.families:
+        for line in format_family(families[f]):
+            out(line)
+    out("")
+    load = summary["load_average_end"]
+    out(f"wall time {summary['wall_s']:.0f}s on {summary['cpus']} CPUs ({summary['cpu']}), load average at the end "
+        f"{', '.join(f'{x:.1f}' for x in load)} (1, 5, 15 min)")
 
 
 # ============================================================================ CLI

@@ -7,27 +7,20 @@ stopped, restarted on the same data (same port) and killed with SIGKILL.
 from __future__ import annotations
 
 import os
-import signal
 import socket
 import subprocess
 import sys
-import time
 import uuid
 from pathlib import Path
 from types import TracebackType
 from typing import Self
 
-import httpx
+from sim_eval.demo import free_port as free_port
+from sim_eval.demo import stop_server, wait_until_healthy
 
 REPO = Path(__file__).resolve().parents[2]
 CORAL = [sys.executable, "-m", "registry.cli"]
 POSTGRES_ADMIN_URL = os.environ.get("CORAL_TEST_DATABASE_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def read_until_closed(sock: socket.socket) -> bytes:
@@ -126,27 +119,14 @@ class LiveRegistry:
         self.data_dir.mkdir(parents=True, exist_ok=True)
         with open(self.log_path, "ab") as log:
             self.proc = subprocess.Popen(self.command(), env=self.env(), stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"coral serve exited with {self.proc.returncode}:\n{self.log()}")
-            try:
-                if httpx.get(f"{self.url}/healthz", timeout=1.0).status_code == 200:
-                    return self
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.1)
+        why = wait_until_healthy(self.proc, f"{self.url}/healthz", timeout, poll=0.1)
+        if why is None:
+            return self
         self.kill()
-        raise RuntimeError(f"coral serve did not answer /healthz within {timeout}s:\n{self.log()}")
+        raise RuntimeError(f"{why}:\n{self.log()}")
 
     def stop(self) -> None:
-        if self.proc and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
+        stop_server(self.proc)
         self.proc = None
 
     def kill(self) -> None:
