@@ -160,6 +160,25 @@ async def receive_upload(
     max_metadata_bytes: int,
 ) -> ReceivedUpload:
     """Read the request body into a finished (fsynced, hashed) temp upload plus the parsed metadata."""
+    boundary = _boundary(request)
+    stream = request.stream().__aiter__()
+    await _refuse_declared_oversize(request, stream, max_file_bytes + max_metadata_bytes + FRAMING_SLACK, max_file_bytes)
+    state = _State(max_file_bytes=max_file_bytes, max_metadata_bytes=max_metadata_bytes)
+    parser = _parser(boundary, state)
+    writer = await run_in_threadpool(store.new_upload)
+    try:
+        await _stream_into(stream, parser, state, writer)
+        _check_complete(state)
+        metadata = _parse_metadata(bytes(state.metadata)) if "metadata" in state.seen else None
+        await run_in_threadpool(writer.finish)
+        return ReceivedUpload(writer=writer, metadata=metadata, filename=state.filename)
+    except BaseException:
+        writer.abort()  # synchronous on purpose: it must run even when the task is being cancelled
+        raise
+
+
+def _boundary(request: Request) -> bytes:
+    """The multipart boundary of the request's Content-Type; a clear refusal if it has none."""
     mime, params = parse_options_header(request.headers.get("content-type", ""))
     if mime != b"multipart/form-data":
         raise UnsupportedMediaTypeError(
@@ -169,21 +188,27 @@ async def receive_upload(
     boundary = params.get(b"boundary")
     if not boundary:
         raise MalformedRequestError("the multipart Content-Type has no boundary", field="Content-Type")
+    return boundary
 
-    stream = request.stream().__aiter__()
+
+async def _refuse_declared_oversize(request: Request, stream: AsyncIterator[bytes], max_request_bytes: int,
+                                    max_file_bytes: int) -> None:
+    """A Content-Length over the limits is refused before a byte is stored (the body drained, so the answer arrives)."""
     declared = request.headers.get("content-length")
-    if declared is not None:
-        try:
-            length = int(declared)
-        except ValueError:
-            raise MalformedRequestError(f"Content-Length {declared[:40]!r} is not a number", field="Content-Length") from None
-        if length > max_file_bytes + max_metadata_bytes + FRAMING_SLACK:
-            await _drain(stream)
-            raise FileTooLargeError(
-                f"the request is {length} bytes, over the upload limit of {max_file_bytes} bytes", field="file"
-            )
+    if declared is None:
+        return
+    try:
+        length = int(declared)
+    except ValueError:
+        raise MalformedRequestError(f"Content-Length {declared[:40]!r} is not a number", field="Content-Length") from None
+    if length > max_request_bytes:
+        await _drain(stream)
+        raise FileTooLargeError(
+            f"the request is {length} bytes, over the upload limit of {max_file_bytes} bytes", field="file"
+        )
 
-    state = _State(max_file_bytes=max_file_bytes, max_metadata_bytes=max_metadata_bytes)
+
+def _parser(boundary: bytes, state: _State) -> MultipartParser:
     callbacks: Any = {
         "on_part_begin": state.on_part_begin,
         "on_part_data": state.on_part_data,
@@ -195,38 +220,37 @@ async def receive_upload(
         "on_end": state.on_end,
     }
     try:
-        parser = MultipartParser(boundary, callbacks)
+        return MultipartParser(boundary, callbacks)
     except Exception as exc:  # a boundary python_multipart refuses (e.g. too long)
         raise MalformedRequestError(f"bad multipart boundary: {exc}", field="Content-Type") from None
-    writer = await run_in_threadpool(store.new_upload)
+
+
+async def _stream_into(stream: AsyncIterator[bytes], parser: MultipartParser, state: _State, writer: BlobWriter) -> None:
+    """The body through the parser, the file part's bytes into ``writer`` in FLUSH_BYTES batches (the hot loop)."""
     try:
-        try:
-            async for chunk in stream:
-                parser.write(chunk)
-                if state.pending_bytes >= FLUSH_BYTES:
-                    await run_in_threadpool(writer.write, state.take_pending())
-            parser.finalize()
-        except ClientDisconnect:
-            raise MalformedRequestError("the client disconnected before the upload finished", field="file") from None
-        except MultipartParseError as exc:
-            await _drain(stream)
-            raise MalformedRequestError(f"the multipart body is malformed: {exc}", field="multipart") from None
-        except (FileTooLargeError, RequestError):
-            await _drain(stream)
-            raise
-        if state.pending_bytes:
-            await run_in_threadpool(writer.write, state.take_pending())
-        if not state.ended:
-            raise MalformedRequestError("the multipart body ended before its closing boundary", field="multipart")
-        if "file" not in state.seen:
-            raise RequestError(
-                "the upload has no 'file' part",
-                field="file",
-                fix="Send the expert file as the multipart part named 'file' (curl -F file=@expert.safetensors).",
-            )
-        metadata = _parse_metadata(bytes(state.metadata)) if "metadata" in state.seen else None
-        await run_in_threadpool(writer.finish)
-        return ReceivedUpload(writer=writer, metadata=metadata, filename=state.filename)
-    except BaseException:
-        writer.abort()  # synchronous on purpose: it must run even when the task is being cancelled
+        async for chunk in stream:
+            parser.write(chunk)
+            if state.pending_bytes >= FLUSH_BYTES:
+                await run_in_threadpool(writer.write, state.take_pending())
+        parser.finalize()
+    except ClientDisconnect:
+        raise MalformedRequestError("the client disconnected before the upload finished", field="file") from None
+    except MultipartParseError as exc:
+        await _drain(stream)
+        raise MalformedRequestError(f"the multipart body is malformed: {exc}", field="multipart") from None
+    except (FileTooLargeError, RequestError):
+        await _drain(stream)
         raise
+    if state.pending_bytes:
+        await run_in_threadpool(writer.write, state.take_pending())
+
+
+def _check_complete(state: _State) -> None:
+    if not state.ended:
+        raise MalformedRequestError("the multipart body ended before its closing boundary", field="multipart")
+    if "file" not in state.seen:
+        raise RequestError(
+            "the upload has no 'file' part",
+            field="file",
+            fix="Send the expert file as the multipart part named 'file' (curl -F file=@expert.safetensors).",
+        )
