@@ -50,10 +50,8 @@ class BodyLimitMiddleware:
             fix="JSON bodies are small; raise CORAL_MAX_JSON_BYTES if you really need more.",
         )
 
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or self.exempt(scope):
-            await self.app(scope, receive, send)
-            return
+    def _declared_over(self, scope: Scope) -> bool:
+        """A Content-Length over the bound (one that is not a number declares nothing)."""
         for name, value in scope.get("headers", ()):
             if name == b"content-length":
                 try:
@@ -61,8 +59,16 @@ class BodyLimitMiddleware:
                 except ValueError:
                     declared = 0
                 if declared > self.max_bytes:
-                    await _send_error(send, self._error())
-                    return
+                    return True
+        return False
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or self.exempt(scope):
+            await self.app(scope, receive, send)
+            return
+        if self._declared_over(scope):
+            await _send_error(send, self._error())
+            return
         seen = 0
         overflow = False
         started = False
