@@ -109,18 +109,6 @@ class AlignmentAnalyzer(WordUnits):
                 out.append(Counter(keys or units))
         return out
 
-    def verb_slots(self, raw: list[str]) -> list[str]:
-        """The units in a verb's place, in order: the imperative's first word and the first
-        word after each "and"/"then" that is no article or pronoun ("pick up the bowl and
-        *place* it"; not "the alphabet soup and *the* tomato sauce")."""
-        out: list[str] = []
-        for k, tok in enumerate(raw):
-            if (k == 0 or raw[k - 1] in english.CLAUSE_JOINS) and tok not in english.FUNCTION_WORDS and tok not in english.RELATION_WORDS:
-                units = self._units(raw[k:k + 2])
-                if units:
-                    out.append(units[0])
-        return out
-
     def unsupported_clauses(self, index: int, qbag: Counter[str], cbag: Counter[str]) -> list[Counter[str]]:
         """Candidate goal clauses the query names no key word of (beyond what other clauses
         explain): "put the black bowl on top of the wooden cabinet" names the source clause
@@ -311,7 +299,7 @@ class AlignmentAnalyzer(WordUnits):
         """The query's unmatched verbs paired in order with the candidate's unmatched verbs
         (see :meth:`_forgive`), or [] when any of them does not qualify."""
         wn = self.wordnet
-        qverbs = self.verb_slots(view.raw)
+        qverbs = view.verbs
         if wn is None or not set(out) <= set(qverbs):
             return []
         todo = sorted(set(out), key=qverbs.index)

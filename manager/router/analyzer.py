@@ -27,6 +27,7 @@ class QueryView:
     particles: frozenset[str] = frozenset()
     sequence: list[str] = field(default_factory=list)
     raw: list[str] = field(default_factory=list)
+    verbs: list[str] = field(default_factory=list)  # the units in a verb's place, in order
 
 
 @dataclass

@@ -192,8 +192,21 @@ class WordUnits:
                 c = Counter({w: n for w, n in c.items() if w not in english.SOURCE_RELATIONS})
                 clauses[k] = c
             bag.update(c)
+        raw = self._raw(clause_normalized)
         return QueryView(bag, [c for c in clauses if c], self.particles(clause_normalized),
-                         self.tokens(clause_normalized.replace(" then ", " ")), self._raw(clause_normalized))
+                         self.tokens(clause_normalized.replace(" then ", " ")), raw, self.verb_slots(raw))
+
+    def verb_slots(self, raw: list[str]) -> list[str]:
+        """The units in a verb's place, in order: the imperative's first word and the first
+        word after each "and"/"then" that is no article or pronoun ("pick up the bowl and
+        *place* it"; not "the alphabet soup and *the* tomato sauce")."""
+        out: list[str] = []
+        for k, tok in enumerate(raw):
+            if (k == 0 or raw[k - 1] in english.CLAUSE_JOINS) and tok not in english.FUNCTION_WORDS and tok not in english.RELATION_WORDS:
+                units = self._units(raw[k:k + 2])
+                if units:
+                    out.append(units[0])
+        return out
 
     def _verb_particles(self, normalized: str) -> set[int]:
         """Clauses whose "off"/"out" follows the verb ("turn off the stove and ..."): a polarity,
