@@ -110,6 +110,46 @@ def behavior_clone(
     steps (default: a fifth of the run) and at the end, and ``params`` end at
     the best of those measurements (the earliest on a tie).
     """
+    _check_inputs(demos, steps, val)
+    states, actions, task_ids = _tensors(demos, model.cfg.chunk)
+    # Tokenize each task once; a batch gathers rows.
+    ids_table, pad_table = model.tokenizer.encode(demos.instructions)
+    rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    # foreach: one kernel per step over all tensors instead of a Python loop over them (the default
+    # on CPU); the same arithmetic, measured bit-identical, ~8% less CPU per step for this model.
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, foreach=True)
+    every = val_every if val_every > 0 else max(1, steps // 5)
+    result = TrainResult()
+    best = _BestParams(model, params, val, result)
+    if val is not None:
+        best.measure(0)
+    model.train()
+    start = time.perf_counter()
+    for step in range(steps):
+        idx = torch.from_numpy(rng.integers(0, len(demos), size=batch_size))
+        t = task_ids[idx]
+        pred = model(ids_table[t], pad_table[t], states[idx])
+        loss = torch.mean((pred - actions[idx]) ** 2)
+        for group in opt.param_groups:
+            group["lr"] = _lr_at(step, lr=lr, warmup=warmup, steps=steps)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        result.losses.append(float(loss.detach()))
+        if log and (step + 1) % max(1, steps // 5) == 0:
+            log(f"  step {step + 1}/{steps} loss {np.mean(result.losses[-50:]):.4f}")
+        if val is not None and ((step + 1) % every == 0 or step + 1 == steps):
+            best.measure(step + 1)
+    model.eval()
+    result.best_step = best.restore(default=steps)
+    result.seconds = time.perf_counter() - start
+    result.steps = steps
+    return result
+
+
+def _check_inputs(demos: DemoSet, steps: int, val: DemoSet | None) -> None:
     if len(demos) == 0:
         tasks = demos.meta.get("tasks")
         raise ConfigError(
@@ -121,65 +161,41 @@ def behavior_clone(
         raise ConfigError("steps must be >= 1", field="steps")
     if val is not None and len(val) == 0:
         raise ConfigError("the validation demonstrations are empty", field="val", fix="Hold out at least one episode per task.")
-    states, actions, task_ids = _tensors(demos, model.cfg.chunk)
-    # Tokenize each task once; a batch gathers rows.
-    ids_table, pad_table = model.tokenizer.encode(demos.instructions)
-    rng = np.random.default_rng(seed)
-    torch.manual_seed(seed)
-    # foreach: one kernel per step over all tensors instead of a Python loop over them (the default
-    # on CPU); the same arithmetic, measured bit-identical, ~8% less CPU per step for this model.
-    opt = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, foreach=True)
-    every = val_every if val_every > 0 else max(1, steps // 5)
 
-    def lr_at(step: int) -> float:
-        if step < warmup:
-            return lr * (step + 1) / warmup
-        progress = (step - warmup) / max(1, steps - warmup)
-        return lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * progress)))
 
-    result = TrainResult()
-    best: list[torch.Tensor] | None = None
-    best_loss = math.inf
+def _lr_at(step: int, *, lr: float, warmup: int, steps: int) -> float:
+    """Linear warm-up over ``warmup`` steps, then cosine decay to a tenth of ``lr``."""
+    if step < warmup:
+        return lr * (step + 1) / warmup
+    progress = (step - warmup) / max(1, steps - warmup)
+    return lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * progress)))
 
-    def measure(step: int) -> None:
-        nonlocal best, best_loss
-        assert val is not None
-        loss = validation_loss(model, val)
-        result.val_losses.append((step, loss))
-        if loss < best_loss:
-            best_loss, best = loss, [p.detach().clone() for p in params]
-            result.best_step = step
 
-    if val is not None:
-        measure(0)
-    model.train()
-    start = time.perf_counter()
-    for step in range(steps):
-        idx = torch.from_numpy(rng.integers(0, len(demos), size=batch_size))
-        t = task_ids[idx]
-        pred = model(ids_table[t], pad_table[t], states[idx])
-        loss = torch.mean((pred - actions[idx]) ** 2)
-        for group in opt.param_groups:
-            group["lr"] = lr_at(step)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
-        opt.step()
-        result.losses.append(float(loss.detach()))
-        if log and (step + 1) % max(1, steps // 5) == 0:
-            log(f"  step {step + 1}/{steps} loss {np.mean(result.losses[-50:]):.4f}")
-        if val is not None and ((step + 1) % every == 0 or step + 1 == steps):
-            measure(step + 1)
-    model.eval()
-    if best is not None:
+class _BestParams:
+    """``params`` as they were at the lowest validation loss measured (the earliest on a tie)."""
+
+    def __init__(self, model: CoralPolicy, params: Sequence[nn.Parameter], val: DemoSet | None, result: TrainResult) -> None:
+        self.model, self.params, self.val, self.result = model, params, val, result
+        self.best: list[torch.Tensor] | None = None
+        self.best_loss = math.inf
+        self.best_step = 0
+
+    def measure(self, step: int) -> None:
+        assert self.val is not None
+        loss = validation_loss(self.model, self.val)
+        self.result.val_losses.append((step, loss))
+        if loss < self.best_loss:
+            self.best_loss, self.best = loss, [p.detach().clone() for p in self.params]
+            self.best_step = step
+
+    def restore(self, *, default: int) -> int:
+        """Put the best parameters back; the step they are from (``default`` if none was measured)."""
+        if self.best is None:
+            return default
         with torch.no_grad():
-            for p, b in zip(params, best, strict=True):
+            for p, b in zip(self.params, self.best, strict=True):
                 p.copy_(b)
-    else:
-        result.best_step = steps
-    result.seconds = time.perf_counter() - start
-    result.steps = steps
-    return result
+        return self.best_step
 
 
 def train_base(
