@@ -111,12 +111,26 @@ def build_model(quick: bool, dtype: torch.dtype, device: str) -> VLA:
     from transformers import Qwen2Config, Qwen2Model
 
     if quick:
-        cfg = Qwen2Config(hidden_size=256, num_hidden_layers=4, num_attention_heads=4, num_key_value_heads=2,
-                          intermediate_size=704, vocab_size=1000, max_position_embeddings=128)
+        cfg = Qwen2Config(
+            hidden_size=256,
+            num_hidden_layers=4,
+            num_attention_heads=4,
+            num_key_value_heads=2,
+            intermediate_size=704,
+            vocab_size=1000,
+            max_position_embeddings=128,
+        )
         head = ActionHead(256, 128, 1)
     else:
-        cfg = Qwen2Config(hidden_size=1536, num_hidden_layers=24, num_attention_heads=12, num_key_value_heads=2,
-                          intermediate_size=5632, vocab_size=32000, max_position_embeddings=4096)
+        cfg = Qwen2Config(
+            hidden_size=1536,
+            num_hidden_layers=24,
+            num_attention_heads=12,
+            num_key_value_heads=2,
+            intermediate_size=5632,
+            vocab_size=32000,
+            max_position_embeddings=4096,
+        )
         head = ActionHead(1536, 512, 2)
     prev = torch.get_default_dtype()
     torch.set_default_dtype(dtype)  # initialize in the target dtype: no second full-size copy
@@ -141,7 +155,9 @@ def make_expert(model: nn.Module, targets: list[str], seed: int, dtype: torch.dt
         a = (torch.randn(r, in_f, generator=gen) / in_f**0.5).to(dtype)
         b = (torch.randn(out_f, r, generator=gen) * 0.01).to(dtype)
         lora[path] = (a, b)
-    return Expert(metadata=ExpertMetadata(task_instruction=f"task {seed}", alpha=32.0, name=f"expert-{seed}"), lora=lora)
+    return Expert(
+        metadata=ExpertMetadata(task_instruction=f"task {seed}", alpha=32.0, name=f"expert-{seed}"), lora=lora
+    )
 
 
 # ============================================================================ timing
@@ -178,16 +194,27 @@ def fma_peak(reps: int = 7) -> dict[str, Any] | None:
         return None
     with tempfile.TemporaryDirectory(prefix="coral-fma-") as tmp:
         so = Path(tmp) / "fma_peak.so"
-        subprocess.run([cc, "-O2", "-shared", "-fPIC", str(FMA_SOURCE), "-o", str(so)], check=True, capture_output=True,
-                       timeout=120)
+        subprocess.run(
+            [cc, "-O2", "-shared", "-fPIC", str(FMA_SOURCE), "-o", str(so)],
+            check=True,
+            capture_output=True,
+            timeout=120,
+        )
         lib = ctypes.CDLL(str(so))
         lib.coral_fma_rate.argtypes = [ctypes.c_int64]
         lib.coral_fma_rate.restype = ctypes.c_double
         rates = [float(lib.coral_fma_rate(FMA_ITERS)) for _ in range(reps)]
         lanes = int(lib.coral_fma_lanes())
     best = max(rates)
-    return {"source": "benchmarks/fma_peak.c", "reps": reps, "instructions_per_rep": 12 * FMA_ITERS, "lanes": lanes,
-            "fma_instructions_per_s": best, "fma_instructions_per_s_median": med(rates), "lane_fmas_per_s": best * lanes}
+    return {
+        "source": "benchmarks/fma_peak.c",
+        "reps": reps,
+        "instructions_per_rep": 12 * FMA_ITERS,
+        "lanes": lanes,
+        "fma_instructions_per_s": best,
+        "fma_instructions_per_s_median": med(rates),
+        "lane_fmas_per_s": best * lanes,
+    }
 
 
 def fma_work(su: Setup) -> dict[str, Any]:
@@ -199,16 +226,25 @@ def fma_work(su: Setup) -> dict[str, Any]:
         lanes += m * math.ceil(n / 16) * 16 * int(su.e1.lora[p][0].shape[0])
     elements = sum(w.numel() for w in su.weights())
     size = su.weights()[0].element_size()
-    return {"ranks": ranks, "weights": elements, "lane_fmas": lanes, "copy_floor_reads_bytes": elements * size,
-            "copy_floor_writes_bytes": elements * size}
+    return {
+        "ranks": ranks,
+        "weights": elements,
+        "lane_fmas": lanes,
+        "copy_floor_reads_bytes": elements * size,
+        "copy_floor_writes_bytes": elements * size,
+    }
 
 
 def bound_row(row: dict[str, Any], peak: dict[str, Any] | None, work: dict[str, Any]) -> dict[str, Any] | None:
     if peak is None or "switch_cpu_s" not in row:
         return None
     bound = work["lane_fmas"] / peak["lane_fmas_per_s"]
-    return {"bound_s": bound, "bound_over_floor": bound / row["copy_floor_cpu_s"],
-            "switch_over_bound": row["switch_cpu_s"] / bound, **work}
+    return {
+        "bound_s": bound,
+        "bound_over_floor": bound / row["copy_floor_cpu_s"],
+        "switch_over_bound": row["switch_cpu_s"] / bound,
+        **work,
+    }
 
 
 @dataclass
@@ -268,8 +304,13 @@ def measure_ours(su: Setup, reps: int, path: str) -> tuple[dict[str, Any], list[
         "pairs_ms": [[round(f * 1e3, 2), round(s * 1e3, 2)] for f, s in pairs],
     }
     if cpu_pairs and torch.get_num_threads() == 1:
-        row.update({"copy_floor_cpu_s": med([f for f, _ in cpu_pairs]), "switch_cpu_s": med([s for _, s in cpu_pairs]),
-                    "switch_over_floor_cpu": med([s / f for f, s in cpu_pairs])})
+        row.update(
+            {
+                "copy_floor_cpu_s": med([f for f, _ in cpu_pairs]),
+                "switch_cpu_s": med([s for _, s in cpu_pairs]),
+                "switch_over_floor_cpu": med([s / f for f, s in cpu_pairs]),
+            }
+        )
     crit, prep = [], []
     for _ in range(max(3, reps // 3)):
         target = su.e2 if mgr.active is su.e1 else su.e1
@@ -319,7 +360,9 @@ def measure_baselines(su: Setup, slow_reps: int) -> dict[str, Any]:
     full = {k: v.detach().clone() for k, v in su.model.state_dict().items()}  # the naive paths keep a full copy
     row: dict[str, Any] = {}
     row["naive_s"] = med([timed(partial(naive, su, full, p), dev) for p in (*su.files, su.files[0])[:slow_reps]])
-    row["reference_s"] = med([timed(partial(reference, su, full, d), dev) for d in (*su.adapters, su.adapters[0])[:slow_reps]])
+    row["reference_s"] = med(
+        [timed(partial(reference, su, full, d), dev) for d in (*su.adapters, su.adapters[0])[:slow_reps]]
+    )
     restore_full(su.model.state_dict(), full)
     del full
     gc.collect()
@@ -342,7 +385,10 @@ def measure_peft_cycle(su: Setup, base: list[torch.Tensor], slow_reps: int) -> d
     times = [timed(partial(cycle, "two" if i % 2 == 0 else "one"), su.device) for i in range(2 * slow_reps)]
     pm.base_model.unmerge_adapter()
     modules = dict(pm.base_model.model.named_modules())
-    drift = max(float((modules[p].base_layer.weight.float() - b.float()).abs().max()) for p, b in zip(su.targets, base, strict=True))
+    drift = max(
+        float((modules[p].base_layer.weight.float() - b.float()).abs().max())
+        for p, b in zip(su.targets, base, strict=True)
+    )
     su.model = pm.unload()
     with torch.no_grad():  # PEFT's drift must not leak into the next measurement
         for w, b in zip(su.weights(), base, strict=True):
@@ -357,16 +403,33 @@ def run_dtype(dtype: torch.dtype, threads: list[int], args: argparse.Namespace, 
     params = sum(p.numel() for p in model.parameters())
     targets = targets_of(model)
     e1, e2 = make_expert(model, targets, 1, dtype), make_expert(model, targets, 2, dtype)
-    su = Setup(model=model, targets=targets, e1=e1, e2=e2,
-               files=(save_expert(e1, workdir / f"e1-{name}.safetensors"), save_expert(e2, workdir / f"e2-{name}.safetensors")),
-               adapters=(export_peft(e1, workdir / f"peft1-{name}"), export_peft(e2, workdir / f"peft2-{name}")),
-               device=args.device)
+    su = Setup(
+        model=model,
+        targets=targets,
+        e1=e1,
+        e2=e2,
+        files=(
+            save_expert(e1, workdir / f"e1-{name}.safetensors"),
+            save_expert(e2, workdir / f"e2-{name}.safetensors"),
+        ),
+        adapters=(export_peft(e1, workdir / f"peft1-{name}"), export_peft(e2, workdir / f"peft2-{name}")),
+        device=args.device,
+    )
     del model
     touched = sum(w.numel() * w.element_size() for w in su.weights())
-    print(f"\n== {name}: {params / 1e9:.3f}B parameters ({params * su.weights()[0].element_size() / 1e9:.2f} GB), "
-          f"{len(targets)} targets ({touched / 1e6:.0f} MB), built in {time.perf_counter() - t0:.1f}s", flush=True)
-    out: dict[str, Any] = {"dtype": name, "parameters": params, "targets": len(targets), "targeted_bytes": touched,
-                           "expert_bytes": su.files[0].stat().st_size, "by_threads": {}}
+    print(
+        f"\n== {name}: {params / 1e9:.3f}B parameters ({params * su.weights()[0].element_size() / 1e9:.2f} GB), "
+        f"{len(targets)} targets ({touched / 1e6:.0f} MB), built in {time.perf_counter() - t0:.1f}s",
+        flush=True,
+    )
+    out: dict[str, Any] = {
+        "dtype": name,
+        "parameters": params,
+        "targets": len(targets),
+        "targeted_bytes": touched,
+        "expert_bytes": su.files[0].stat().st_size,
+        "by_threads": {},
+    }
     work = fma_work(su)
     out["fma_work"] = work
     for n in threads:
@@ -406,15 +469,22 @@ def run_dtype(dtype: torch.dtype, threads: list[int], args: argparse.Namespace, 
 def print_bound(name: str, row: dict[str, Any]) -> None:
     ms = 1e3
     print(f"{name:9s} threads={row['threads']}  path={row['path']} (kernel={row['kernel']})", flush=True)
-    print(f"  switch {row['switch_s'] * ms:8.1f} ms | copy floor {row['copy_floor_s'] * ms:8.1f} ms -> {row['switch_over_floor']:.2f}x floor"
-          " (wall)")
+    print(
+        f"  switch {row['switch_s'] * ms:8.1f} ms | copy floor {row['copy_floor_s'] * ms:8.1f} ms -> {row['switch_over_floor']:.2f}x floor"
+        " (wall)"
+    )
     if "switch_cpu_s" in row:
-        print(f"  thread CPU time: switch {row['switch_cpu_s'] * ms:8.1f} ms | copy floor {row['copy_floor_cpu_s'] * ms:8.1f} ms"
-              f" -> {row['switch_over_floor_cpu']:.2f}x floor")
+        print(
+            f"  thread CPU time: switch {row['switch_cpu_s'] * ms:8.1f} ms | copy floor {row['copy_floor_cpu_s'] * ms:8.1f} ms"
+            f" -> {row['switch_over_floor_cpu']:.2f}x floor"
+        )
     b = row.get("fma_bound")
     if b:
-        print(f"  FMA bound (rank {', '.join(map(str, b['ranks']))}, {b['lane_fmas'] / 1e9:.3f} G lane FMAs): {b['bound_s'] * ms:.1f} ms"
-              f" = {b['bound_over_floor']:.2f}x floor; the switch takes {b['switch_over_bound']:.2f}x the bound", flush=True)
+        print(
+            f"  FMA bound (rank {', '.join(map(str, b['ranks']))}, {b['lane_fmas'] / 1e9:.3f} G lane FMAs): {b['bound_s'] * ms:.1f} ms"
+            f" = {b['bound_over_floor']:.2f}x floor; the switch takes {b['switch_over_bound']:.2f}x the bound",
+            flush=True,
+        )
 
 
 def print_row(name: str, row: dict[str, Any]) -> None:
@@ -423,13 +493,20 @@ def print_row(name: str, row: dict[str, Any]) -> None:
     ms = 1e3
     print("  target: switch <= 1.3x the copy floor")
     print(f"  naive  {row['naive_s'] * ms:8.1f} ms -> {r['naive/switch']:.1f}x slower than switch (target >= 4x)")
-    print(f"  reference (restore + PeftModel.from_pretrained + merge_and_unload) {row['reference_s'] * ms:8.1f} ms"
-          f" -> {r['reference/switch']:.1f}x (target >= 7x)")
+    print(
+        f"  reference (restore + PeftModel.from_pretrained + merge_and_unload) {row['reference_s'] * ms:8.1f} ms"
+        f" -> {r['reference/switch']:.1f}x (target >= 7x)"
+    )
     d = row["peft_cycle_drift_after"]
-    print(f"  PEFT unmerge/set_adapter/merge {row['peft_cycle_s'] * ms:8.1f} ms -> {r['peft_cycle/switch']:.1f}x;"
-          f" drift after {d['cycles']} cycles: max |W - W0| = {d['max_abs_error']:.2e} (ours: 0)")
-    print(f"  prepared: critical path {row['prepared_critical_path_s'] * ms:.2f} ms, built in the background in"
-          f" {row['prepare_background_s'] * ms:.0f} ms", flush=True)
+    print(
+        f"  PEFT unmerge/set_adapter/merge {row['peft_cycle_s'] * ms:8.1f} ms -> {r['peft_cycle/switch']:.1f}x;"
+        f" drift after {d['cycles']} cycles: max |W - W0| = {d['max_abs_error']:.2e} (ours: 0)"
+    )
+    print(
+        f"  prepared: critical path {row['prepared_critical_path_s'] * ms:.2f} ms, built in the background in"
+        f" {row['prepare_background_s'] * ms:.0f} ms",
+        flush=True,
+    )
 
 
 def cpu_line() -> str:
@@ -456,17 +533,21 @@ def bound_table(results: list[dict[str, Any]]) -> str:
             for row in by["paths"].values():
                 b = row.get("fma_bound")
                 over = f"{b['switch_over_bound']:.2f}x" if b else "—"
-                lines.append(f"| {res['dtype']} | {row['threads']} | {row['kernel']} | {row['switch_s'] * 1e3:.1f} |"
-                             f" {row['copy_floor_s'] * 1e3:.1f} | {row['switch_over_floor']:.2f}x | {cpu_ratio(row)} |"
-                             f" {bound_cell(row)} | {over} |")
+                lines.append(
+                    f"| {res['dtype']} | {row['threads']} | {row['kernel']} | {row['switch_s'] * 1e3:.1f} |"
+                    f" {row['copy_floor_s'] * 1e3:.1f} | {row['switch_over_floor']:.2f}x | {cpu_ratio(row)} |"
+                    f" {bound_cell(row)} | {over} |"
+                )
     return "\n".join(lines)
 
 
 def table(results: list[dict[str, Any]], device: str) -> str:
     where = torch.cuda.get_device_name() if device.startswith("cuda") else cpu_line()
-    head = ("| dtype | threads | path | switch ms | copy floor ms | switch/floor | switch/floor (CPU time) |"
-            " FMA bound/floor (CPU time) | naive ms | naive/switch | reference ms | reference/switch | PEFT cycle ms |"
-            " PEFT/switch | prepared critical path ms |")
+    head = (
+        "| dtype | threads | path | switch ms | copy floor ms | switch/floor | switch/floor (CPU time) |"
+        " FMA bound/floor (CPU time) | naive ms | naive/switch | reference ms | reference/switch | PEFT cycle ms |"
+        " PEFT/switch | prepared critical path ms |"
+    )
     lines = [f"{where}:", "", head, "|" + "|".join("---" for _ in range(15)) + "|"]
     for res in results:
         for by in res["by_threads"].values():
@@ -488,14 +569,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, nargs="+", default=[1], help="pinned torch/kernel thread counts (default 1)")
     ap.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"])
     ap.add_argument("--reps", type=int, default=15, help="switches (and paired floor copies) per setting")
-    ap.add_argument("--slow-reps", type=int, default=3, help="iterations of the naive/reference baselines (seconds each)")
+    ap.add_argument(
+        "--slow-reps", type=int, default=3, help="iterations of the naive/reference baselines (seconds each)"
+    )
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--paths", nargs="+", default=None,
-                    help="merge paths to time: amx, avx512, avx2, neon, torch (default: every native one this CPU runs, "
-                         "then torch; on CUDA: torch)")
-    ap.add_argument("--fma-bound", action="store_true",
-                    help="only the switch, the copy floor and the FMA bound (no naive/reference/PEFT baselines); "
-                         "writes benchmarks/results/switch_fma_bound.json")
+    ap.add_argument(
+        "--paths",
+        nargs="+",
+        default=None,
+        help="merge paths to time: amx, avx512, avx2, neon, torch (default: every native one this CPU runs, "
+        "then torch; on CUDA: torch)",
+    )
+    ap.add_argument(
+        "--fma-bound",
+        action="store_true",
+        help="only the switch, the copy floor and the FMA bound (no naive/reference/PEFT baselines); "
+        "writes benchmarks/results/switch_fma_bound.json",
+    )
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
     torch.set_flush_denormal(True)  # random weights have no denormals; this only guards the torch baselines
@@ -504,14 +594,18 @@ def main(argv: list[str] | None = None) -> int:
         args.paths = ["torch"] if args.device.startswith("cuda") else [*info["available"], "torch"]
     print(f"torch {torch.__version__}, {os.cpu_count()} CPUs; threads pinned to {args.threads}; device {args.device}")
     print(f"CPU: {cpu_line()}")
-    print(f"merge paths: {', '.join(args.paths)} (native: {info['detail'] or 'none'}; this CPU runs {info['available'] or 'none'})")
+    print(
+        f"merge paths: {', '.join(args.paths)} (native: {info['detail'] or 'none'}; this CPU runs {info['available'] or 'none'})"
+    )
     if args.device.startswith("cuda"):
         print(f"GPU: {torch.cuda.get_device_name()}")
     args.peak = fma_peak() if args.device == "cpu" else None
     if args.peak:
-        print(f"FMA peak of this core: {args.peak['fma_instructions_per_s'] / 1e9:.2f} G {args.peak['lanes']}-lane float32 FMA"
-              f" instructions/s of thread CPU time (best of {args.peak['reps']}; median"
-              f" {args.peak['fma_instructions_per_s_median'] / 1e9:.2f}), {args.peak['source']}")
+        print(
+            f"FMA peak of this core: {args.peak['fma_instructions_per_s'] / 1e9:.2f} G {args.peak['lanes']}-lane float32 FMA"
+            f" instructions/s of thread CPU time (best of {args.peak['reps']}; median"
+            f" {args.peak['fma_instructions_per_s_median'] / 1e9:.2f}), {args.peak['source']}"
+        )
     else:
         print("FMA peak: not measured here (the probe needs x86-64 AVX2+FMA and a C compiler, and a CPU run)")
     print(f"load average at start: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
@@ -525,12 +619,21 @@ def main(argv: list[str] | None = None) -> int:
         for res in results:
             for by in res["by_threads"].values():
                 for row in by["paths"].values():
-                    print(f"CUDA {res['dtype']} switch ({row['kernel']}): {row['switch_s'] * 1e3:.2f} ms, copy floor "
-                          f"{row['copy_floor_s'] * 1e3:.2f} ms ({row['switch_over_floor']:.2f}x)")
+                    print(
+                        f"CUDA {res['dtype']} switch ({row['kernel']}): {row['switch_s'] * 1e3:.2f} ms, copy floor "
+                        f"{row['copy_floor_s'] * 1e3:.2f} ms ({row['switch_over_floor']:.2f}x)"
+                    )
     payload = {
         "command": "benchmarks/switch_bench.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-        "quick": args.quick, "device": args.device, "torch": torch.__version__, "cpus": os.cpu_count(), "paths": args.paths,
-        "kernel": info, "fma_peak": args.peak, "load_average_end": list(os.getloadavg()), "results": results,
+        "quick": args.quick,
+        "device": args.device,
+        "torch": torch.__version__,
+        "cpus": os.cpu_count(),
+        "paths": args.paths,
+        "kernel": info,
+        "fma_peak": args.peak,
+        "load_average_end": list(os.getloadavg()),
+        "results": results,
         "generated_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
     out = args.out or (BOUND_RESULTS if args.fma_bound else RESULTS)

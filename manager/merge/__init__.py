@@ -68,4 +68,11 @@ from manager.merge.engine import STREAMING_STORE_BYTES
 from manager.merge.kernel import kernel_info
 from manager.merge.manager import DEFAULT_CACHE_BYTES, ActivationReport, ExpertManager, PreparedExpert
 
-__all__ = ["DEFAULT_CACHE_BYTES", "STREAMING_STORE_BYTES", "ActivationReport", "ExpertManager", "PreparedExpert", "kernel_info"]
+__all__ = [
+    "DEFAULT_CACHE_BYTES",
+    "STREAMING_STORE_BYTES",
+    "ActivationReport",
+    "ExpertManager",
+    "PreparedExpert",
+    "kernel_info",
+]

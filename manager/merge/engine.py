@@ -90,8 +90,9 @@ class Engine:
     def native_ok(self, w: torch.Tensor) -> bool:
         return self.native is not None and w.device.type == "cpu" and w.dtype in DTYPE_CODE and w.is_contiguous()
 
-    def factors(self, path: str, kind: str, weight: nn.Parameter, a: torch.Tensor, b: torch.Tensor, shared: bool,
-                scale: float) -> Target:
+    def factors(
+        self, path: str, kind: str, weight: nn.Parameter, a: torch.Tensor, b: torch.Tensor, shared: bool, scale: float
+    ) -> Target:
         dev = weight.device
         if kind == "conv1d":  # W [in, out] += scale * (B @ A)^T = scale * A^T @ B^T
             left, right = a.t(), b.t()
@@ -102,8 +103,9 @@ class Engine:
         bound = abs(scale) * float((left.double().abs() @ right.double().abs().amax(dim=1)).max())
 
         def target(L: torch.Tensor, R: torch.Tensor, layout: str, rank: int) -> Target:
-            return Target(path=path, param=weight, kind=kind, L=L, R=R, layout=layout, rank=rank, shared=shared,
-                          delta_bound=bound)
+            return Target(
+                path=path, param=weight, kind=kind, L=L, R=R, layout=layout, rank=rank, shared=shared, delta_bound=bound
+            )
 
         native = self.native
         if native is not None and self.native_ok(weight):
@@ -117,13 +119,21 @@ class Engine:
                 L = (left.to(torch.float32) * torch.tensor(scale, dtype=torch.float32)).contiguous()
                 interleave = native.isa == "avx2" and weight.dtype == torch.bfloat16
                 return target(L, pack_panels(right, interleave), "panels", left.shape[1])
-            return target(left.to(torch.float32).contiguous(), right.to(torch.float32).contiguous(), "rows", left.shape[1])
+            return target(
+                left.to(torch.float32).contiguous(), right.to(torch.float32).contiguous(), "rows", left.shape[1]
+            )
         acc = torch.float64 if weight.dtype == torch.float64 else torch.float32
-        return target(left.to(device=dev, dtype=acc).contiguous(), right.to(device=dev, dtype=acc).contiguous(), "torch",
-                      left.shape[1])
+        return target(
+            left.to(device=dev, dtype=acc).contiguous(),
+            right.to(device=dev, dtype=acc).contiguous(),
+            "torch",
+            left.shape[1],
+        )
 
     # ------------------------------------------------------------------ merging
-    def merge_into(self, outs: list[tuple[Target, torch.Tensor, torch.Tensor, float]], scale: float) -> tuple[str, list[str]]:
+    def merge_into(
+        self, outs: list[tuple[Target, torch.Tensor, torch.Tensor, float]], scale: float
+    ) -> tuple[str, list[str]]:
         """``out = cast(W0 + scale * L @ R)`` for each (target, out, W0, max |W0|); returns (kernel, non-finite targets)."""
         native_jobs: list[tuple[Target, torch.Tensor, torch.Tensor, bool]] = []
         bad: list[str] = []
@@ -131,7 +141,9 @@ class Engine:
         for target, out, w0, w0max in outs:
             check = not safe_from_overflow(w0max, target.delta_bound, out.dtype)
             if target.layout != "torch":
-                assert self.native_ok(out) and self.native_ok(w0), "native factors are built for native CPU tensors only"
+                assert self.native_ok(out) and self.native_ok(w0), (
+                    "native factors are built for native CPU tensors only"
+                )
                 native_jobs.append((target, out, w0, check))
             else:
                 finite = self.merge_torch(out, w0, target.L, target.R, scale, check)
@@ -151,7 +163,9 @@ class Engine:
         if not native_jobs:
             return "torch", bad
         assert self.native is not None
-        kernel = "amx" if any(t.amx for t, _, _, _ in native_jobs) else ("avx512" if self.native.amx else self.native.isa)
+        kernel = (
+            "amx" if any(t.amx for t, _, _, _ in native_jobs) else ("avx512" if self.native.amx else self.native.isa)
+        )
         return kernel + ("+torch" if used_torch else ""), bad
 
     def threads(self) -> int:
@@ -181,8 +195,22 @@ class Engine:
                 if target.amx and i + rows < m:
                     rows = max(16, (rows + 15) // 16 * 16)
                     rows = min(rows, m - i)
-                per_thread[slot].append(Job(out.data_ptr(), w0.data_ptr(), target.L.data_ptr(), target.R.data_ptr(),
-                                            i, i + rows, n, target.rank, job_scale, DTYPE_CODE[out.dtype], flags, 0))
+                per_thread[slot].append(
+                    Job(
+                        out.data_ptr(),
+                        w0.data_ptr(),
+                        target.L.data_ptr(),
+                        target.R.data_ptr(),
+                        i,
+                        i + rows,
+                        n,
+                        target.rank,
+                        job_scale,
+                        DTYPE_CODE[out.dtype],
+                        flags,
+                        0,
+                    )
+                )
                 owners[slot].append(target.path)
                 i += rows
                 acc += rows * row_bytes
@@ -200,8 +228,9 @@ class Engine:
         return sorted(set(bad))
 
     @staticmethod
-    def merge_torch(out: torch.Tensor, w0: torch.Tensor, L: torch.Tensor, R: torch.Tensor, scale: float,
-                    check: bool) -> torch.Tensor | None:
+    def merge_torch(
+        out: torch.Tensor, w0: torch.Tensor, L: torch.Tensor, R: torch.Tensor, scale: float, check: bool
+    ) -> torch.Tensor | None:
         """The torch path: ``out = cast(W0 + scale * L @ R)``, the product in float32 or better, one cast.
 
         Returns a 0-d bool tensor on the weight's device (whether every result is finite) when
@@ -222,9 +251,9 @@ class Engine:
         for i in range(0, m, rows):
             k = min(rows, m - i)
             blk = scratch[:k]
-            blk.copy_(w0[i:i + k])
-            blk.addmm_(L[i:i + k], R, alpha=scale)
-            dst = out[i:i + k]
+            blk.copy_(w0[i : i + k])
+            blk.addmm_(L[i : i + k], R, alpha=scale)
+            dst = out[i : i + k]
             dst.copy_(blk)
             if finite is not None:
                 finite &= torch.isfinite(dst).all()

@@ -103,8 +103,11 @@ class ExpertManager:
         self.num_threads = num_threads
         native = load_native(isa) if kernel != "torch" else None
         if kernel == "native" and native is None:
-            raise ConfigError(f"the native merge kernel is not available here: {native_reason()}",
-                              field="kernel", fix="Use kernel='auto' (falls back to torch) or install a C compiler.")
+            raise ConfigError(
+                f"the native merge kernel is not available here: {native_reason()}",
+                field="kernel",
+                fix="Use kernel='auto' (falls back to torch) or install a C compiler.",
+            )
         self._cache = ByteLRU(cache_bytes)
         self._rw = RWLock()
         self._switch = threading.RLock()  # one switch (or prepare's pristine copies) at a time
@@ -169,10 +172,18 @@ class ExpertManager:
                     timings.update({k: v for k, v in report.timings.items() if k != "total"})
                     timings["total"] = time.perf_counter() - t_start
                     return ActivationReport(
-                        expert=None, path=None, sha256=None, method=resolution.method, instruction=resolution.instruction,
-                        score=resolution.score, runner_up=resolution.runner_up,
+                        expert=None,
+                        path=None,
+                        sha256=None,
+                        method=resolution.method,
+                        instruction=resolution.instruction,
+                        score=resolution.score,
+                        runner_up=resolution.runner_up,
                         reason=resolution.reason or "the resolver abstained: the base model runs",
-                        kernel=report.kernel, bytes_written=report.bytes_written, resolution=resolution, timings=timings,
+                        kernel=report.kernel,
+                        bytes_written=report.bytes_written,
+                        resolution=resolution,
+                        timings=timings,
                     )
                 path = Path(resolution.path)
             else:
@@ -207,10 +218,19 @@ class ExpertManager:
         with self._switch:
             kernel, written = self._switch_to(None)
         dt = time.perf_counter() - t0
-        return ActivationReport(expert=None, path=None, sha256=None, method="deactivate", kernel=kernel,
-                                bytes_written=written, timings={"merge": dt, "total": dt})
+        return ActivationReport(
+            expert=None,
+            path=None,
+            sha256=None,
+            method="deactivate",
+            kernel=kernel,
+            bytes_written=written,
+            timings={"merge": dt, "total": dt},
+        )
 
-    def prepare(self, expert: Expert | str | os.PathLike[str], *, background: bool = False) -> PreparedExpert | Future[PreparedExpert]:
+    def prepare(
+        self, expert: Expert | str | os.PathLike[str], *, background: bool = False
+    ) -> PreparedExpert | Future[PreparedExpert]:
         """Build the merged weights of ``expert`` now, so that activating it is a pointer swap.
 
         ``expert`` may be an instruction when a resolver is set (it is resolved, fetched and
@@ -238,7 +258,9 @@ class ExpertManager:
     # ------------------------------------------------------------------ loading and validation
     def _refuse_inside_inference(self) -> None:
         if self._rw.read_depth():
-            raise RuntimeError("activate/deactivate inside `with manager.inference():` would deadlock; switch outside it")
+            raise RuntimeError(
+                "activate/deactivate inside `with manager.inference():` would deadlock; switch outside it"
+            )
 
     def _load(self, path: Path, *, sha256: str | None = None) -> Expert:
         try:
@@ -266,10 +288,19 @@ class ExpertManager:
         """Validate all of ``expert`` against the model and build its device-ready factors (cached)."""
         key = ("plan", id(expert))
         plan: Plan | None = self._cache.get(key)
-        if plan is not None and plan.expert is expert and all(t.param is _weight(self._module(t.path)) for t in plan.targets):
+        if (
+            plan is not None
+            and plan.expert is expert
+            and all(t.param is _weight(self._module(t.path)) for t in plan.targets)
+        ):
             return plan
-        plan = validate(expert, model=self.model, module_of=self._module, backbone_hash=self.backbone_hash,
-                        factors=self._engine.factors)
+        plan = validate(
+            expert,
+            model=self.model,
+            module_of=self._module,
+            backbone_hash=self.backbone_hash,
+            factors=self._engine.factors,
+        )
         self._cache.put(key, plan, plan.nbytes)
         return plan
 
@@ -327,7 +358,9 @@ class ExpertManager:
         prepared = self._prepared.pop(id(plan.expert), None) if plan else None
         if prepared is None or plan is None:
             return plan, None
-        if prepared.plan.expert is plan.expert and all(p.param is q.param for p, q in zip(prepared.plan.targets, plan.targets, strict=True)):
+        if prepared.plan.expert is plan.expert and all(
+            p.param is q.param for p, q in zip(prepared.plan.targets, plan.targets, strict=True)
+        ):
             return prepared.plan, prepared
         return plan, None
 
@@ -354,8 +387,9 @@ class ExpertManager:
                 t.param.data = prepared.weights[t.path]
         return swapped
 
-    def _merge_or_roll_back(self, plan: Plan, old: Plan | None, rest: list[Target],
-                            swapped: list[tuple[Target, torch.Tensor]]) -> str:
+    def _merge_or_roll_back(
+        self, plan: Plan, old: Plan | None, rest: list[Target], swapped: list[tuple[Target, torch.Tensor]]
+    ) -> str:
         """Merge ``rest`` in place; where a result is not finite, the model goes back to ``old`` and this raises."""
         kernel, bad = self._merge_into([(t, t.param.data) for t in rest], plan.scale)
         if bad:
@@ -410,8 +444,10 @@ class ExpertManager:
             if not isinstance(expert, os.PathLike) and not os.path.exists(text) and self.resolver is not None:
                 resolution = self.resolver.resolve(text)  # the next instruction's expert, fetched ahead
                 if resolution.path is None:
-                    raise RoutingError(f"nothing to prepare for {text!r}: {resolution.reason or 'the resolver abstained'}",
-                                       field="expert")
+                    raise RoutingError(
+                        f"nothing to prepare for {text!r}: {resolution.reason or 'the resolver abstained'}",
+                        field="expert",
+                    )
                 obj = self._load(Path(resolution.path), sha256=resolution.sha256)
             else:
                 obj = self._load(Path(text))
@@ -425,7 +461,11 @@ class ExpertManager:
             for t in plan.targets:
                 key = (tuple(t.param.shape), t.param.dtype, t.param.device)
                 pool = self._pool.get(key)
-                buf = pool.pop() if pool else torch.empty_like(self._pristine[t.path], memory_format=torch.contiguous_format)
+                buf = (
+                    pool.pop()
+                    if pool
+                    else torch.empty_like(self._pristine[t.path], memory_format=torch.contiguous_format)
+                )
                 outs.append((t, buf))
         with torch.no_grad():
             _, bad = self._merge_into(outs, plan.scale)  # reads only pristine copies: no lock needed
@@ -436,16 +476,35 @@ class ExpertManager:
             self._prepared[id(obj)] = prepared
         return prepared
 
-    def _report(self, plan: Plan, method: str, resolution: Resolution | None, path: Path | None, kernel: str,
-                written: int, timings: dict[str, float], *, already_active: bool = False) -> ActivationReport:
+    def _report(
+        self,
+        plan: Plan,
+        method: str,
+        resolution: Resolution | None,
+        path: Path | None,
+        kernel: str,
+        written: int,
+        timings: dict[str, float],
+        *,
+        already_active: bool = False,
+    ) -> ActivationReport:
         e = plan.expert
         return ActivationReport(
-            expert=e.label, path=path or e.source, sha256=e.sha256 or (resolution.sha256 if resolution else None), method=method,
+            expert=e.label,
+            path=path or e.source,
+            sha256=e.sha256 or (resolution.sha256 if resolution else None),
+            method=method,
             instruction=(resolution.instruction if resolution else None) or e.metadata.task_instruction,
-            score=resolution.score if resolution else None, runner_up=resolution.runner_up if resolution else None,
-            reason=resolution.reason if resolution else "", kernel=kernel, targets=len(plan.targets),
-            saved_modules=len({s.module_path for s in plan.saved}), bytes_written=written,
-            already_active=already_active, resolution=resolution, timings=timings,
+            score=resolution.score if resolution else None,
+            runner_up=resolution.runner_up if resolution else None,
+            reason=resolution.reason if resolution else "",
+            kernel=kernel,
+            targets=len(plan.targets),
+            saved_modules=len({s.module_path for s in plan.saved}),
+            bytes_written=written,
+            already_active=already_active,
+            resolution=resolution,
+            timings=timings,
         )
 
     def __del__(self) -> None:

@@ -32,8 +32,18 @@ from manager.errors import (
 from manager.expert import Expert
 
 __all__ = [
-    "Plan", "Saved", "Target", "amx_rank", "bf16_exact", "check_mergeable", "is_conv1d", "layer_of", "missing_target_error",
-    "unsupported_layer_error", "validate", "vnni",
+    "Plan",
+    "Saved",
+    "Target",
+    "amx_rank",
+    "bf16_exact",
+    "check_mergeable",
+    "is_conv1d",
+    "layer_of",
+    "missing_target_error",
+    "unsupported_layer_error",
+    "validate",
+    "vnni",
 ]
 
 SUPPORTED = "CORAL merges nn.Linear, transformers' Conv1D and nn.MultiheadAttention (its packed in_proj_weight)"
@@ -101,7 +111,11 @@ class Plan:
 
 def is_conv1d(module: nn.Module) -> bool:
     # transformers.pytorch_utils.Conv1D, recognized without importing transformers (slow to import).
-    return type(module).__name__ == "Conv1D" and hasattr(module, "nf") and isinstance(getattr(module, "weight", None), torch.Tensor)
+    return (
+        type(module).__name__ == "Conv1D"
+        and hasattr(module, "nf")
+        and isinstance(getattr(module, "weight", None), torch.Tensor)
+    )
 
 
 def layer_of(module: nn.Module) -> tuple[str, torch.Tensor | None] | None:
@@ -120,16 +134,19 @@ def unsupported_layer_error(path: str, what: str, fix: str | None = None) -> Uns
     return UnsupportedLayerError(f"LoRA target {path!r} {what}; {SUPPORTED}", field=path, fix=fix)
 
 
-def check_mergeable(label: str, lora: Mapping[str, tuple[torch.Tensor, torch.Tensor]],
-                    full: Mapping[str, Mapping[str, torch.Tensor]]) -> None:
+def check_mergeable(
+    label: str, lora: Mapping[str, tuple[torch.Tensor, torch.Tensor]], full: Mapping[str, Mapping[str, torch.Tensor]]
+) -> None:
     """The checks of :func:`validate` that need no model (``import_peft`` runs them before it writes anything)."""
     for path in sorted(lora):
         a, b = lora[path]
         if a.dim() != 2 or b.dim() != 2:
             raise unsupported_layer_error(
-                path, f"of {label!r} has factors A {list(a.shape)} and B {list(b.shape)}, not 2-D matrices: it adapts a "
+                path,
+                f"of {label!r} has factors A {list(a.shape)} and B {list(b.shape)}, not 2-D matrices: it adapts a "
                 "convolution (PEFT's lora.Conv1d/Conv2d/Conv3d)",
-                fix="Leave convolutions out of target_modules (or list them in modules_to_save) and train again.")
+                fix="Leave convolutions out of target_modules (or list them in modules_to_save) and train again.",
+            )
         if not (a.is_floating_point() and b.is_floating_point()):
             raise ExpertValidationError(f"LoRA target {path!r}: factors must be floating point", field=path)
         if not (bool(torch.isfinite(a).all()) and bool(torch.isfinite(b).all())):
@@ -142,7 +159,8 @@ def check_mergeable(label: str, lora: Mapping[str, tuple[torch.Tensor, torch.Ten
         inside = [s for s in saved_paths if path == s or path.startswith(s + ".")]
         if inside:
             raise ExpertValidationError(
-                f"expert {label!r}: LoRA target {path!r} lies inside saved module {inside[0]!r}", field=path,
+                f"expert {label!r}: LoRA target {path!r} lies inside saved module {inside[0]!r}",
+                field=path,
                 fix="A module is either adapted by LoRA or saved whole, not both.",
             )
 
@@ -172,8 +190,14 @@ def missing_target_error(model: nn.Module, path: str, what: str) -> TargetNotFou
     return TargetNotFoundError(f"{what} {path!r} is not a module of this {type(model).__name__}{hint}", field=path)
 
 
-def validate(expert: Expert, *, model: nn.Module, module_of: Callable[[str], nn.Module | None], backbone_hash: str | None,
-             factors: Factors) -> Plan:
+def validate(
+    expert: Expert,
+    *,
+    model: nn.Module,
+    module_of: Callable[[str], nn.Module | None],
+    backbone_hash: str | None,
+    factors: Factors,
+) -> Plan:
     """Validate all of ``expert`` against ``model`` and build its plan; raises before anything is written."""
     _check_expert(expert, backbone_hash)
     _check_matches_model(expert, model, module_of)
@@ -204,11 +228,16 @@ def _check_expert(expert: Expert, backbone_hash: str | None) -> None:
     if not expert.lora:
         raise TargetNotFoundError(f"expert {label!r} has no LoRA target, so it matches no module", field="lora")
     if meta.alpha is None:
-        raise ExpertValidationError(f"expert {label!r} has no alpha, so its scale is unknown", field="alpha",
-                                    fix="Give alpha in the expert's metadata (PEFT's lora_alpha).")
+        raise ExpertValidationError(
+            f"expert {label!r} has no alpha, so its scale is unknown",
+            field="alpha",
+            fix="Give alpha in the expert's metadata (PEFT's lora_alpha).",
+        )
     ranks = {a.shape[0] for a, _ in expert.lora.values()}
     if len(ranks) != 1 or (meta.rank is not None and ranks != {meta.rank}):
-        raise RankMismatchError(f"expert {label!r}: ranks {sorted(ranks)} disagree with its rank {meta.rank}", field="rank")
+        raise RankMismatchError(
+            f"expert {label!r}: ranks {sorted(ranks)} disagree with its rank {meta.rank}", field="rank"
+        )
     check_mergeable(label, expert.lora, expert.full)
 
 
@@ -233,8 +262,9 @@ def _storage_users(model: nn.Module) -> dict[int, int]:
     return storages
 
 
-def _target_weight(path: str, a: torch.Tensor, b: torch.Tensor, model: nn.Module,
-                   module_of: Callable[[str], nn.Module | None]) -> tuple[str, nn.Parameter]:
+def _target_weight(
+    path: str, a: torch.Tensor, b: torch.Tensor, model: nn.Module, module_of: Callable[[str], nn.Module | None]
+) -> tuple[str, nn.Parameter]:
     """(kind, the weight the LoRA pair at ``path`` adapts), once the module and the factors' shapes fit."""
     module = module_of(path)
     if module is None:
@@ -242,18 +272,27 @@ def _target_weight(path: str, a: torch.Tensor, b: torch.Tensor, model: nn.Module
     layer = layer_of(module)
     if layer is None:
         raise unsupported_layer_error(
-            path, f"is a {type(module).__module__}.{type(module).__name__}",
-            fix=("The model already carries PEFT layers: pass the base model (or merge_and_unload() first)."
-                 if hasattr(module, "base_layer") else None),
+            path,
+            f"is a {type(module).__module__}.{type(module).__name__}",
+            fix=(
+                "The model already carries PEFT layers: pass the base model (or merge_and_unload() first)."
+                if hasattr(module, "base_layer")
+                else None
+            ),
         )
     kind, weight = layer
     if kind == "mha" and weight is None:
         raise unsupported_layer_error(
-            path, "is an nn.MultiheadAttention whose query, key and value have their own sizes (kdim/vdim), so it "
-            "has no packed in_proj_weight (PEFT adapts only the packed form)")
+            path,
+            "is an nn.MultiheadAttention whose query, key and value have their own sizes (kdim/vdim), so it "
+            "has no packed in_proj_weight (PEFT adapts only the packed form)",
+        )
     if not isinstance(weight, nn.Parameter) or weight.dim() != 2 or not weight.is_floating_point():
-        raise UnsupportedLayerError(f"LoRA target {path!r} has a weight of dtype {getattr(weight, 'dtype', None)}; "
-                                    "merging needs a floating-point 2-D weight", field=path)
+        raise UnsupportedLayerError(
+            f"LoRA target {path!r} has a weight of dtype {getattr(weight, 'dtype', None)}; "
+            "merging needs a floating-point 2-D weight",
+            field=path,
+        )
     out_f, in_f = (weight.shape[1], weight.shape[0]) if kind == "conv1d" else (weight.shape[0], weight.shape[1])
     if tuple(a.shape) != (a.shape[0], in_f) or tuple(b.shape) != (out_f, a.shape[0]):
         what = "an nn.MultiheadAttention's in_proj_weight (q, k, v stacked) with" if kind == "mha" else "a layer with"
@@ -266,8 +305,9 @@ def _target_weight(path: str, a: torch.Tensor, b: torch.Tensor, model: nn.Module
     return kind, weight
 
 
-def _saved_values(expert: Expert, module_path: str, model: nn.Module,
-                  module_of: Callable[[str], nn.Module | None]) -> list[Saved]:
+def _saved_values(
+    expert: Expert, module_path: str, model: nn.Module, module_of: Callable[[str], nn.Module | None]
+) -> list[Saved]:
     """The expert's tensors of one saved module, checked against the model's and cast to their dtype/device."""
     module = module_of(module_path)
     if module is None:
@@ -288,7 +328,9 @@ def _saved_values(expert: Expert, module_path: str, model: nn.Module,
                 field=f"{module_path}.{name}",
             )
         if value.is_floating_point() and not bool(torch.isfinite(value).all()):
-            raise NonFiniteError(f"saved module {module_path!r}: {name!r} holds NaN or Inf", field=f"{module_path}.{name}")
+            raise NonFiniteError(
+                f"saved module {module_path!r}: {name!r} holds NaN or Inf", field=f"{module_path}.{name}"
+            )
         owner_path, _, attr = f"{module_path}.{name}".rpartition(".")
         owner = module_of(owner_path)
         assert owner is not None

@@ -59,7 +59,11 @@ INFO = kernel_info()
 NATIVE = INFO["native"]
 NATIVE_ISAS = INFO["available"]  # every native path this CPU runs (an AVX-512 CPU runs avx2 too)
 PATHS = ["torch", *NATIVE_ISAS]
-ATTN = [f"encoder.layer.{i}.attention.{m}" for i in range(6) for m in ("self.query", "self.key", "self.value", "output.dense")]
+ATTN = [
+    f"encoder.layer.{i}.attention.{m}"
+    for i in range(6)
+    for m in ("self.query", "self.key", "self.value", "output.dense")
+]
 
 
 def snapshot(model: nn.Module) -> dict[str, torch.Tensor]:
@@ -90,7 +94,9 @@ def ulp(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     return torch.clamp(fi.eps * x.abs(), min=fi.smallest_normal * fi.eps)
 
 
-def exact_parts(w0: torch.Tensor, a: torch.Tensor, b: torch.Tensor, s: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def exact_parts(
+    w0: torch.Tensor, a: torch.Tensor, b: torch.Tensor, s: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(x = W0 + D exactly in float64, D, s*|B|@|A|) for a Linear weight."""
     d = s * (b.double() @ a.double())
     return w0.double() + d, d, s * (b.double().abs() @ a.double().abs())
@@ -112,7 +118,11 @@ def expected_kernel(path: str, bf16_factors: bool) -> str:
 @pytest.mark.parametrize("bf16_factors", [False, True], ids=["fp32-factors", "bf16-exact-factors"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
 def test_merge_matches_peft_merge_and_unload(
-    dtype: torch.dtype, bf16_factors: bool, path: str, minilm_model: Callable[..., nn.Module], minilm_adapter: Callable[..., Path]
+    dtype: torch.dtype,
+    bf16_factors: bool,
+    path: str,
+    minilm_model: Callable[..., nn.Module],
+    minilm_adapter: Callable[..., Path],
 ) -> None:
     from peft import PeftModel
 
@@ -154,20 +164,31 @@ def test_merge_matches_peft_merge_and_unload(
 
 
 # ============================================================================ exact restore
-SWITCH_CASES = [
-    (torch.float32, "auto", False, 1000),
-    (torch.bfloat16, "auto", True, 1000),  # bf16-exact factors: AMX tiles where the CPU has them
-    (torch.bfloat16, "auto", False, 1000),
-    (torch.float16, "auto", False, 1000),
-    # the torch path restores with the same copy; 200 switches keep the test within its time budget
-    (torch.bfloat16, "torch", False, 200),
-] + [(torch.bfloat16, isa, False, 200) for isa in NATIVE_ISAS[1:]]  # the paths "auto" does not pick here (avx2 on AVX-512)
+SWITCH_CASES = (
+    [
+        (torch.float32, "auto", False, 1000),
+        (torch.bfloat16, "auto", True, 1000),  # bf16-exact factors: AMX tiles where the CPU has them
+        (torch.bfloat16, "auto", False, 1000),
+        (torch.float16, "auto", False, 1000),
+        # the torch path restores with the same copy; 200 switches keep the test within its time budget
+        (torch.bfloat16, "torch", False, 200),
+    ]
+    + [(torch.bfloat16, isa, False, 200) for isa in NATIVE_ISAS[1:]]
+)  # the paths "auto" does not pick here (avx2 on AVX-512)
 
 
-@pytest.mark.parametrize(("dtype", "kernel", "bf16_factors", "switches"), SWITCH_CASES,
-                         ids=["fp32", "bf16-exact-factors", "bf16", "fp16", "bf16-torch"] + [f"bf16-{i}" for i in NATIVE_ISAS[1:]])
+@pytest.mark.parametrize(
+    ("dtype", "kernel", "bf16_factors", "switches"),
+    SWITCH_CASES,
+    ids=["fp32", "bf16-exact-factors", "bf16", "fp16", "bf16-torch"] + [f"bf16-{i}" for i in NATIVE_ISAS[1:]],
+)
 def test_thousand_switches_restore_bit_exact(
-    dtype: torch.dtype, kernel: str, bf16_factors: bool, switches: int, minilm_model: Callable[..., nn.Module], synthetic_expert: Callable[..., Expert]
+    dtype: torch.dtype,
+    kernel: str,
+    bf16_factors: bool,
+    switches: int,
+    minilm_model: Callable[..., nn.Module],
+    synthetic_expert: Callable[..., Expert],
 ) -> None:
     model = minilm_model(dtype)
     pristine = snapshot(model)
@@ -185,14 +206,20 @@ def test_thousand_switches_restore_bit_exact(
     manager.deactivate()
     assert_bit_identical(model, pristine)
     touched = ATTN[:8] + ATTN[12:14]
-    assert manager.pristine_bytes == sum(pristine[f"{p}.weight"].numel() * pristine[f"{p}.weight"].element_size() for p in touched)
+    assert manager.pristine_bytes == sum(
+        pristine[f"{p}.weight"].numel() * pristine[f"{p}.weight"].element_size() for p in touched
+    )
 
 
-@pytest.mark.parametrize("isa", NATIVE_ISAS or [pytest.param("none", marks=pytest.mark.skip(reason=f"no native path: {INFO['detail']}"))])
+@pytest.mark.parametrize(
+    "isa", NATIVE_ISAS or [pytest.param("none", marks=pytest.mark.skip(reason=f"no native path: {INFO['detail']}"))]
+)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["fp32", "bf16", "fp16"])
 @pytest.mark.parametrize("r", [1, 3, 16, 40], ids=lambda r: f"r{r}")
 @pytest.mark.parametrize("bf16_factors", [False, True], ids=["fp32-factors", "bf16-factors"])
-def test_native_kernel_agrees_with_torch_on_odd_shapes(isa: str, dtype: torch.dtype, r: int, bf16_factors: bool) -> None:
+def test_native_kernel_agrees_with_torch_on_odd_shapes(
+    isa: str, dtype: torch.dtype, r: int, bf16_factors: bool
+) -> None:
     """Row/column tails, ranks that AMX pads (odd) or chunks (> 32), Conv1D orientation."""
     from transformers.pytorch_utils import Conv1D
 
@@ -319,8 +346,13 @@ BAD_CASES = [
 @pytest.mark.parametrize("with_active", [False, True], ids=["from-base", "over-active-expert"])
 @pytest.mark.parametrize(("case", "make", "error", "kernel"), BAD_CASES, ids=[f"{c[0]}-{c[3]}" for c in BAD_CASES])
 def test_bad_expert_raises_and_leaves_model_bit_identical(
-    case: str, make: Callable[..., Expert], error: type[CoralError], kernel: str, with_active: bool,
-    minilm_model: Callable[..., nn.Module], synthetic_expert: Callable[..., Expert],
+    case: str,
+    make: Callable[..., Expert],
+    error: type[CoralError],
+    kernel: str,
+    with_active: bool,
+    minilm_model: Callable[..., nn.Module],
+    synthetic_expert: Callable[..., Expert],
 ) -> None:
     model = minilm_model(torch.float16)
     manager = ExpertManager(model, backbone_hash=fake_backbone_hash("minilm"), kernel=kernel)
@@ -339,7 +371,9 @@ def test_bad_expert_raises_and_leaves_model_bit_identical(
     manager.deactivate()
 
 
-def test_peft_wrapped_model_is_refused_with_a_fix(minilm_model: Callable[..., nn.Module], minilm_adapter: Callable[..., Path]) -> None:
+def test_peft_wrapped_model_is_refused_with_a_fix(
+    minilm_model: Callable[..., nn.Module], minilm_adapter: Callable[..., Path]
+) -> None:
     from peft import PeftModel
 
     wrapped = PeftModel.from_pretrained(minilm_model(), str(minilm_adapter())).base_model.model
@@ -349,8 +383,9 @@ def test_peft_wrapped_model_is_refused_with_a_fix(minilm_model: Callable[..., nn
     assert_bit_identical(wrapped, before)
 
 
-def test_bad_files_are_refused_before_loading(tmp_path: Path, minilm_model: Callable[..., nn.Module],
-                                              synthetic_expert: Callable[..., Expert]) -> None:
+def test_bad_files_are_refused_before_loading(
+    tmp_path: Path, minilm_model: Callable[..., nn.Module], synthetic_expert: Callable[..., Expert]
+) -> None:
     from manager.errors import NotSafetensorsError, TruncatedFileError
 
     model = minilm_model()
@@ -370,7 +405,9 @@ def test_bad_files_are_refused_before_loading(tmp_path: Path, minilm_model: Call
 
 
 # ============================================================================ saved modules, Conv1D, prepared switching
-def test_saved_modules_swap_in_and_restore(minilm_model: Callable[..., nn.Module], synthetic_expert: Callable[..., Expert]) -> None:
+def test_saved_modules_swap_in_and_restore(
+    minilm_model: Callable[..., nn.Module], synthetic_expert: Callable[..., Expert]
+) -> None:
     model = minilm_model()
     pristine = snapshot(model)
     expert = synthetic_expert(model, ATTN[:4], saved=["pooler.dense"])
@@ -391,7 +428,9 @@ def test_conv1d_fan_in_fan_out_matches_peft(tmp_path: Path, tiny_gpt2: Callable[
     from tests.manager.conftest import lora_adapter
 
     model = tiny_gpt2()
-    adapter = lora_adapter(model, tmp_path / "gpt2", targets=["c_attn", "c_proj"], r=4, alpha=8, fan_in_fan_out=True, b_std=0.1)
+    adapter = lora_adapter(
+        model, tmp_path / "gpt2", targets=["c_attn", "c_proj"], r=4, alpha=8, fan_in_fan_out=True, b_std=0.1
+    )
     theirs = PeftModel.from_pretrained(copy.deepcopy(model), str(adapter)).merge_and_unload()
     pristine = snapshot(model)
     manager = ExpertManager(model)
@@ -423,7 +462,9 @@ def test_prepared_switch_is_a_swap_with_the_same_bits(
 
     manager = ExpertManager(model)
     prepared = manager.prepare(one)
-    assert prepared.nbytes == sum(pristine[f"{p}.weight"].numel() * pristine[f"{p}.weight"].element_size() for p in ATTN)
+    assert prepared.nbytes == sum(
+        pristine[f"{p}.weight"].numel() * pristine[f"{p}.weight"].element_size() for p in ATTN
+    )
     assert_bit_identical(model, pristine)  # preparing touches nothing
     report = manager.activate(one)
     assert report.kernel == "swap"
@@ -453,14 +494,22 @@ class DictResolver:
         return Resolution(path=path, method="exact", instruction=instruction, score=1.0, timings={"route": 0.001})
 
 
-def test_activate_by_instruction_and_abstain(tmp_path: Path, minilm_model: Callable[..., nn.Module],
-                                             synthetic_expert: Callable[..., Expert]) -> None:
+def test_activate_by_instruction_and_abstain(
+    tmp_path: Path, minilm_model: Callable[..., nn.Module], synthetic_expert: Callable[..., Expert]
+) -> None:
     model = minilm_model()
     pristine = snapshot(model)
-    path = save_expert(synthetic_expert(model, ATTN[:6], instruction="put the bowl on the plate"), tmp_path / "bowl.safetensors")
+    path = save_expert(
+        synthetic_expert(model, ATTN[:6], instruction="put the bowl on the plate"), tmp_path / "bowl.safetensors"
+    )
     manager = ExpertManager(model, resolver=DictResolver({"put the bowl on the plate": path}))
     report = manager.activate("put the bowl on the plate")
-    assert (report.method, report.score, report.expert, report.path) == ("exact", 1.0, "put the bowl on the plate", path)
+    assert (report.method, report.score, report.expert, report.path) == (
+        "exact",
+        1.0,
+        "put the bowl on the plate",
+        path,
+    )
     assert {"resolve", "resolve.route", "load", "validate", "merge", "total"} <= report.timings.keys()
     assert all(v >= 0 for v in report.timings.values())
     assert manager.active is not None
@@ -476,8 +525,9 @@ def test_activate_by_instruction_and_abstain(tmp_path: Path, minilm_model: Calla
     assert_bit_identical(model, pristine)
 
 
-def test_lru_of_decoded_experts_is_bounded_in_bytes(tmp_path: Path, minilm_model: Callable[..., nn.Module],
-                                                    synthetic_expert: Callable[..., Expert]) -> None:
+def test_lru_of_decoded_experts_is_bounded_in_bytes(
+    tmp_path: Path, minilm_model: Callable[..., nn.Module], synthetic_expert: Callable[..., Expert]
+) -> None:
     model = minilm_model()
     paths = [save_expert(synthetic_expert(model, ATTN[:8], seed=i), tmp_path / f"e{i}.safetensors") for i in range(4)]
     one = load_expert(paths[0])
@@ -541,11 +591,16 @@ def test_forward_in_another_thread_never_sees_a_half_switched_model(
     assert len(seen) >= 10
 
 
-def test_activate_inside_inference_refuses_instead_of_deadlocking(minilm_model: Callable[..., nn.Module],
-                                                                 synthetic_expert: Callable[..., Expert]) -> None:
+def test_activate_inside_inference_refuses_instead_of_deadlocking(
+    minilm_model: Callable[..., nn.Module], synthetic_expert: Callable[..., Expert]
+) -> None:
     model = minilm_model()
     manager = ExpertManager(model)
-    with manager.inference(), manager.inference(), pytest.raises(RuntimeError, match="deadlock"):  # nested reads are fine
+    with (
+        manager.inference(),
+        manager.inference(),
+        pytest.raises(RuntimeError, match="deadlock"),
+    ):  # nested reads are fine
         manager.activate(synthetic_expert(model, ATTN[:1]))
 
 
@@ -641,8 +696,22 @@ def test_multihead_attention_through_coral_import(tmp_path: Path) -> None:
     model = ActStyle().eval()
     adapter = mha_adapter(model, tmp_path / "adapter", seed=4)
     out = tmp_path / "mha.safetensors"
-    done = subprocess.run([sys.executable, "-m", "manager.tools", "import", str(adapter), "--out", str(out),
-                           "--instruction", "stack the cubes"], capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "manager.tools",
+            "import",
+            str(adapter),
+            "--out",
+            str(out),
+            "--instruction",
+            "stack the cubes",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr
     pristine = snapshot(model)
     manager = ExpertManager(model)
@@ -686,21 +755,38 @@ def test_import_refuses_what_activate_would_refuse(tmp_path: Path) -> None:
         import_peft(adapter)
     assert "convolution" in info.value.message and info.value.fix
     out = tmp_path / "conv.safetensors"
-    done = subprocess.run([sys.executable, "-m", "manager.tools", "import", str(adapter), "--out", str(out),
-                           "--instruction", "push the button"], capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "manager.tools",
+            "import",
+            str(adapter),
+            "--out",
+            str(out),
+            "--instruction",
+            "push the button",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode != 0 and "CORAL merges nn.Linear" in done.stderr
     assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["conv"]
     # activate refuses a 2-D pair on the same Conv2d with the same class and wording
     model = nn.Sequential(nn.Conv2d(3, 8, 3))
     with pytest.raises(UnsupportedLayerError, match=r"CORAL merges nn\.Linear"):
-        ExpertManager(model).activate(Expert(metadata=ExpertMetadata(alpha=4.0), lora={"0": (torch.randn(2, 27), torch.randn(8, 2))}))
+        ExpertManager(model).activate(
+            Expert(metadata=ExpertMetadata(alpha=4.0), lora={"0": (torch.randn(2, 27), torch.randn(8, 2))})
+        )
 
 
 # ============================================================================ CUDA (runs only where a GPU is)
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=["fp32", "bf16", "fp16"])
-def test_cuda_merge_one_cast_and_exact_restore(dtype: torch.dtype, minilm_model: Callable[..., nn.Module],
-                                               synthetic_expert: Callable[..., Expert]) -> None:
+def test_cuda_merge_one_cast_and_exact_restore(
+    dtype: torch.dtype, minilm_model: Callable[..., nn.Module], synthetic_expert: Callable[..., Expert]
+) -> None:
     model = minilm_model(dtype).cuda()
     pristine = snapshot(model)
     one, two = synthetic_expert(model, ATTN, seed=1), synthetic_expert(model, ATTN, seed=2)

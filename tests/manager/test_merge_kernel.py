@@ -77,8 +77,15 @@ class Odd(nn.Module):
         self.f = nn.MultiheadAttention(24, 4)  # in_proj_weight [72, 24]
 
 
-TARGETS = {"a": "weight", "b": "weight", "c": "weight", "d": "weight", "e": "weight", "f": "in_proj_weight",
-           "f.out_proj": "weight"}
+TARGETS = {
+    "a": "weight",
+    "b": "weight",
+    "c": "weight",
+    "d": "weight",
+    "e": "weight",
+    "f": "in_proj_weight",
+    "f.out_proj": "weight",
+}
 
 
 def expert_for(model: nn.Module, r: int, seed: int, factor_dtype: torch.dtype, b_std: float = 0.05) -> Expert:
@@ -88,12 +95,16 @@ def expert_for(model: nn.Module, r: int, seed: int, factor_dtype: torch.dtype, b
     for path, attr in TARGETS.items():
         w = getattr(modules[path], attr)
         in_f, out_f = (w.shape[0], w.shape[1]) if path == "e" else (w.shape[1], w.shape[0])
-        lora[path] = ((torch.randn(r, in_f, generator=gen) * 0.1).to(factor_dtype),
-                      (torch.randn(out_f, r, generator=gen) * b_std).to(factor_dtype))
+        lora[path] = (
+            (torch.randn(r, in_f, generator=gen) * 0.1).to(factor_dtype),
+            (torch.randn(out_f, r, generator=gen) * b_std).to(factor_dtype),
+        )
     return Expert(metadata=ExpertMetadata(alpha=float(2 * r)), lora=lora)
 
 
-def exact(w0: torch.Tensor, a: torch.Tensor, b: torch.Tensor, s: float, transposed: bool) -> tuple[torch.Tensor, torch.Tensor]:
+def exact(
+    w0: torch.Tensor, a: torch.Tensor, b: torch.Tensor, s: float, transposed: bool
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(x = W0 + s B @ A in float64, |W0| + |s| |B| @ |A|) in the weight's orientation."""
     d, mag = s * (b.double() @ a.double()), abs(s) * (b.double().abs() @ a.double().abs())
     if transposed:
@@ -107,13 +118,18 @@ def ulp(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
 
 
 # ============================================================================ every path vs float64
-CASES = [(r, dtype, fdt) for r in (1, 2, 3, 8, 16, 31, 40, 64) for dtype in (torch.float32, torch.bfloat16, torch.float16)
-         for fdt in (torch.float32, torch.bfloat16)]
+CASES = [
+    (r, dtype, fdt)
+    for r in (1, 2, 3, 8, 16, 31, 40, 64)
+    for dtype in (torch.float32, torch.bfloat16, torch.float16)
+    for fdt in (torch.float32, torch.bfloat16)
+]
 
 
 @pytest.mark.parametrize("path", PATHS)
-@pytest.mark.parametrize(("r", "dtype", "factor_dtype"), CASES,
-                         ids=[f"r{r}-{str(d)[6:]}-{str(f)[6:]}factors" for r, d, f in CASES])
+@pytest.mark.parametrize(
+    ("r", "dtype", "factor_dtype"), CASES, ids=[f"r{r}-{str(d)[6:]}-{str(f)[6:]}factors" for r, d, f in CASES]
+)
 def test_every_path_against_float64(path: str, r: int, dtype: torch.dtype, factor_dtype: torch.dtype) -> None:
     torch.manual_seed(r)
     model = Odd().to(dtype)
@@ -169,10 +185,15 @@ def _overflow_fp32(model: nn.Module) -> Expert:
 
 
 @pytest.mark.parametrize("path", PATHS)
-@pytest.mark.parametrize(("dtype", "make"), [(torch.float16, _overflow_fp16), (torch.bfloat16, _overflow_fp32),
-                                             (torch.float32, _overflow_fp32)], ids=["fp16", "bf16", "fp32"])
+@pytest.mark.parametrize(
+    ("dtype", "make"),
+    [(torch.float16, _overflow_fp16), (torch.bfloat16, _overflow_fp32), (torch.float32, _overflow_fp32)],
+    ids=["fp16", "bf16", "fp32"],
+)
 @pytest.mark.parametrize("over_active", [False, True], ids=["from-base", "rollback-to-active"])
-def test_non_finite_results_are_refused_and_rolled_back(path: str, dtype: torch.dtype, make: object, over_active: bool) -> None:
+def test_non_finite_results_are_refused_and_rolled_back(
+    path: str, dtype: torch.dtype, make: object, over_active: bool
+) -> None:
     model = Odd().to(dtype)
     manager = manager_for(model, path)
     if over_active:
@@ -225,8 +246,12 @@ def test_c_harness_native(isa: str, tmp_path: Path) -> None:
     if CC is None:
         pytest.skip("no C compiler")
     binary = tmp_path / "harness"
-    subprocess.run([CC, "-O2", "-std=gnu11", str(HERE / "kernel_harness.c"), "-o", str(binary), "-lm"], check=True,
-                   capture_output=True, timeout=300)
+    subprocess.run(
+        [CC, "-O2", "-std=gnu11", str(HERE / "kernel_harness.c"), "-o", str(binary), "-lm"],
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
     out = _run_harness(binary, isa, [])
     assert "ok 393 cases" in out
 
@@ -237,8 +262,12 @@ def test_c_harness_neon_under_qemu(tmp_path: Path) -> None:
     if cross is None or qemu is None:
         pytest.skip("needs aarch64-linux-gnu-gcc and qemu-aarch64 (apt-get install gcc-aarch64-linux-gnu qemu-user)")
     binary = tmp_path / "harness-aarch64"
-    built = subprocess.run([cross, "-O2", "-std=gnu11", "-static", str(HERE / "kernel_harness.c"), "-o", str(binary), "-lm"],
-                           capture_output=True, text=True, timeout=300)
+    built = subprocess.run(
+        [cross, "-O2", "-std=gnu11", "-static", str(HERE / "kernel_harness.c"), "-o", str(binary), "-lm"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert built.returncode == 0, built.stderr[-2000:]
     out = _run_harness(binary, "neon", [qemu])
     assert "ok 393 cases" in out
@@ -246,11 +275,14 @@ def test_c_harness_neon_under_qemu(tmp_path: Path) -> None:
 
 # ============================================================================ choosing the path
 def _kernel_info_in_subprocess(env: dict[str, str]) -> dict[str, object]:
-    code = ("import json, os; from manager.merge import kernel_info; i = kernel_info(); "
-            "i['library_dir_mode'] = os.stat(os.path.dirname(i['library'])).st_mode & 0o777 if i['library'] else None; "
-            "print(json.dumps(i))")
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ, **env},
-                         cwd=ROOT, timeout=300)
+    code = (
+        "import json, os; from manager.merge import kernel_info; i = kernel_info(); "
+        "i['library_dir_mode'] = os.stat(os.path.dirname(i['library'])).st_mode & 0o777 if i['library'] else None; "
+        "print(json.dumps(i))"
+    )
+    res = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ, **env}, cwd=ROOT, timeout=300
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     return json.loads(res.stdout.strip().splitlines()[-1])  # type: ignore[no-any-return]
 

@@ -75,9 +75,18 @@ class Job(ctypes.Structure):
     """One row range of one target (``coral_job`` in the C source)."""
 
     _fields_ = [
-        ("w", ctypes.c_void_p), ("w0", ctypes.c_void_p), ("l", ctypes.c_void_p), ("R", ctypes.c_void_p),
-        ("m0", ctypes.c_int64), ("m1", ctypes.c_int64), ("n", ctypes.c_int64), ("r", ctypes.c_int64),
-        ("scale", ctypes.c_float), ("dtype", ctypes.c_int32), ("flags", ctypes.c_int32), ("nonfinite", ctypes.c_int32),
+        ("w", ctypes.c_void_p),
+        ("w0", ctypes.c_void_p),
+        ("l", ctypes.c_void_p),
+        ("R", ctypes.c_void_p),
+        ("m0", ctypes.c_int64),
+        ("m1", ctypes.c_int64),
+        ("n", ctypes.c_int64),
+        ("r", ctypes.c_int64),
+        ("scale", ctypes.c_float),
+        ("dtype", ctypes.c_int32),
+        ("flags", ctypes.c_int32),
+        ("nonfinite", ctypes.c_int32),
     ]
 
 
@@ -308,8 +317,11 @@ def requested_isa(isa: str | None) -> str | None:
     choice = choice.strip().lower()
     if choice not in _CHOICES:
         where = "isa" if isa is not None else ISA_ENV
-        raise ConfigError(f"{where}={choice!r} is not one of {', '.join(_CHOICES)}", field=where,
-                          fix=f"Unset {ISA_ENV} for the best path this CPU has, or name one of those.")
+        raise ConfigError(
+            f"{where}={choice!r} is not one of {', '.join(_CHOICES)}",
+            field=where,
+            fix=f"Unset {ISA_ENV} for the best path this CPU has, or name one of those.",
+        )
     return choice
 
 
@@ -328,8 +340,11 @@ def load_native(isa: str | None = None) -> Native | None:
         except (OSError, subprocess.SubprocessError, AttributeError) as exc:
             _state["reason"] = str(exc)
             if choice is not None:
-                raise ConfigError(f"the native merge kernel ({choice}) is not available here: {exc}", field="isa",
-                                  fix="Install a C compiler (cc), or use the torch path.") from None
+                raise ConfigError(
+                    f"the native merge kernel ({choice}) is not available here: {exc}",
+                    field="isa",
+                    fix="Install a C compiler (cc), or use the torch path.",
+                ) from None
             return None
         have = available_isas(bits)
         if choice is None:
@@ -338,8 +353,11 @@ def load_native(isa: str | None = None) -> Native | None:
                 return None
             choice = have[0]
         elif choice not in have:
-            raise ConfigError(f"this CPU cannot run the {choice} merge path (it has: {', '.join(have) or 'none'})",
-                              field="isa", fix=f"Use one of {have} or 'torch', or unset {ISA_ENV}.")
+            raise ConfigError(
+                f"this CPU cannot run the {choice} merge path (it has: {', '.join(have) or 'none'})",
+                field="isa",
+                fix=f"Use one of {have} or 'torch', or unset {ISA_ENV}.",
+            )
         if choice == "amx" and lib.coral_amx_init() != 0:
             if isa is not None or os.environ.get(ISA_ENV):
                 raise ConfigError("the kernel cannot enable AMX here (the OS refused the tile state)", field="isa")
@@ -367,8 +385,23 @@ def cpu_description() -> dict[str, Any]:
     if "CPU implementer" in fields and "model name" not in fields:
         model += f" (implementer {fields['CPU implementer']}, part {fields.get('CPU part', '?')})"
     flags = set((fields.get("flags") or fields.get("Features") or "").split())
-    wanted = ("avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512vl", "avx512dq", "avx512_bf16", "amx_tile", "amx_bf16",
-              "asimd", "fphp", "asimdhp", "bf16", "sve")
+    wanted = (
+        "avx2",
+        "fma",
+        "f16c",
+        "avx512f",
+        "avx512bw",
+        "avx512vl",
+        "avx512dq",
+        "avx512_bf16",
+        "amx_tile",
+        "amx_bf16",
+        "asimd",
+        "fphp",
+        "asimdhp",
+        "bf16",
+        "sve",
+    )
     return {"model": model, "machine": platform.machine(), "flags": [f for f in wanted if f in flags]}
 
 
