@@ -51,6 +51,8 @@ class AlignmentAnalyzer(WordUnits):
     #: Relation and number units weigh this much of their rarity in coverage: "wrap the
     #: pallet with plastic film" for "... in plastic film" says everything that matters.
     LIGHT = 0.3
+    #: A catalog verb in front of this many tasks is a general one (see :meth:`_general`).
+    GENERAL_VERB_TASKS = 3
 
     def __init__(self, *, wordnet: Callable[[], WordNet] | None = get_wordnet, senses: int = 0,
                  unseen_verbs: bool = True, verb_cosine: float = 0.85) -> None:
@@ -308,10 +310,15 @@ class AlignmentAnalyzer(WordUnits):
             return []
         pairs = list(zip(todo, open_c, strict=True))
         for u, v in pairs:
-            if ((u in self.vocab and not self._apart(u, cbag)) or self.contrasts.get(v) or not wn.is_verb(u)
+            if ((u in self.vocab and not self._apart(u, cbag) and not self._general(u)) or self.contrasts.get(v) or not wn.is_verb(u)
                     or not (wn.is_verb(v) or " " in v) or wn.relation(u, v, senses=self.senses) == "antonym"):
                 return []
         return pairs
+
+    def _general(self, u: str) -> bool:
+        """A verb the catalog puts in front of many tasks' objects ("put"): it names no one
+        action of its own there, so it may stand for a verb the catalog never contrasts."""
+        return len(self._postings.get(u, ())) >= self.GENERAL_VERB_TASKS
 
     def _resultative(self, verb: str, view: QueryView, mapping: dict[str, str]) -> bool:
         """Whether the query names the candidate's verb after its own first word, other than as
