@@ -83,74 +83,102 @@ def _backbone(value: str | None) -> str | None:
 @click.option("--token", help="API token with scope write (default: CORAL_TOKEN)")
 def import_command(source: str, out: str | None, backbone: str | None, instruction: str | None, task_index: str | None,
                    name: str | None, tag: tuple[str, ...], push: bool, registry: str | None, token: str | None) -> int:
-    from manager.expert import save_expert
     from manager.format import validate_expert_file
-    from manager.library import find_checkpoints, import_library
-    from manager.peft import CONFIG_NAME, import_peft
-    from manager.task_index import TASK_INDEX
+    from manager.peft import CONFIG_NAME
 
     src = Path(source)
     backbone = _backbone(backbone)
-    written: list[tuple[Path, dict[str, Any]]] = []
+    written: list[tuple[Path, dict[str, Any]]]
     adapter = (src / CONFIG_NAME).is_file()
-    library = src.is_dir() and ((src / TASK_INDEX).is_file()
-                                or (not adapter and (task_index is not None or bool(find_checkpoints(src)))))
-    if task_index is not None and not library:
-        raise ConfigError(f"--task-index names the instructions of a library; {src} is not a library root", field="task_index",
-                          fix="Point PATH at the folder holding <suite>/<task_slug>/lora-<name>-step<N>/, or drop --task-index.")
+    library = _is_library(src, adapter=adapter, task_index=task_index)
     if library:
         if instruction or name:
             raise ConfigError("--instruction/--name apply to one adapter; a library's task index names its tasks",
                               field="instruction")
-        out_dir = Path(out or "coral-experts")
-        if task_index is None and not (src / TASK_INDEX).is_file():
-            print(f"{src} has no {TASK_INDEX}: the instructions are the folder names with '_' as spaces "
-                  f"(pass --task-index FILE for the instructions the library was trained with)", file=sys.stderr)
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always", UserWarning)
-            done = import_library(src, out_dir, backbone_hash=backbone, tags=list(tag), task_index=task_index)
-        for w in caught:
-            print(f"coral: warning: {w.message}", file=sys.stderr)
-        origin = {"slug": " (instruction from the folder name)", "meta": " (instruction from its meta file)"}
-        for task, path in done:
-            print(f"{task.expert_name}: {task.checkpoint} -> {path}{origin.get(task.instruction_from, '')}")
-            written.append((path, {"task_instruction": task.instruction, "name": task.expert_name,
-                                   "tags": [task.suite, f"step{task.step}", *tag]}))
+        written = _import_library(src, Path(out or "coral-experts"), backbone, tag, task_index)
     elif adapter:
-        expert = import_peft(src, task_instruction=instruction, backbone_hash=backbone, name=name, tags=list(tag))
-        if out and out.endswith(".safetensors"):
-            out_file = Path(out)
-        else:
-            out_file = Path(out or ".") / f"{src.resolve().name}.safetensors"
-        path = save_expert(expert, out_file)
-        m = expert.metadata
-        print(f"{src} -> {path} (rank {m.rank}, alpha {m.alpha:g}, {len(expert.lora)} targets, "
-              f"{len(expert.full)} saved modules, {path.stat().st_size} bytes)")
-        written.append((path, {}))
+        written = [_import_adapter(src, out, backbone, instruction, name, tag)]
     elif src.is_file():
         validate_expert_file(src, require=())
         print(f"{src}: a valid CORAL expert")
-        written.append((src, {}))
+        written = [(src, {})]
     else:
         raise ConfigError(f"{src} is not an adapter folder, a library root or an expert file", field="path",
                           fix=f"Point at a folder with {CONFIG_NAME}, a library root (<suite>/<task_slug>/lora-<name>-step<N>/), "
                               "or a .safetensors expert.")
     if push:
-        from manager.client import RegistryClient
-        from manager.format import parse_header
-
-        with RegistryClient(registry, token) as client:
-            for file, meta in written:
-                declared = {k: v for k, v in {
-                    "task_instruction": instruction, "backbone_hash": backbone, "name": name,
-                    "tags": list(tag) or None, **meta,
-                }.items() if v}
-                header = parse_header(file).metadata
-                if "alpha" not in declared and "alpha" in header:
-                    declared["alpha"] = float(header["alpha"])
-                record, created = client.upload_expert(file, declared)
-                print(f"{'uploaded' if created else 'already there'}: {file.name} -> expert {record.get('id')} sha256 {record.get('sha256')}")
+        _push(written, registry, token, {"task_instruction": instruction, "backbone_hash": backbone, "name": name,
+                                         "tags": list(tag) or None})
     return 0
+
+
+def _is_library(src: Path, *, adapter: bool, task_index: str | None) -> bool:
+    """A library root: it holds a task index, or (not being an adapter) checkpoints or a --task-index for them."""
+    from manager.library import find_checkpoints
+    from manager.task_index import TASK_INDEX
+
+    library = src.is_dir() and ((src / TASK_INDEX).is_file()
+                                or (not adapter and (task_index is not None or bool(find_checkpoints(src)))))
+    if task_index is not None and not library:
+        raise ConfigError(f"--task-index names the instructions of a library; {src} is not a library root", field="task_index",
+                          fix="Point PATH at the folder holding <suite>/<task_slug>/lora-<name>-step<N>/, or drop --task-index.")
+    return library
+
+
+def _import_library(src: Path, out_dir: Path, backbone: str | None, tag: tuple[str, ...],
+                    task_index: str | None) -> list[tuple[Path, dict[str, Any]]]:
+    """The highest step of each task of the library; each file with what to declare when it is pushed."""
+    from manager.library import import_library
+    from manager.task_index import TASK_INDEX
+
+    if task_index is None and not (src / TASK_INDEX).is_file():
+        print(f"{src} has no {TASK_INDEX}: the instructions are the folder names with '_' as spaces "
+              f"(pass --task-index FILE for the instructions the library was trained with)", file=sys.stderr)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", UserWarning)
+        done = import_library(src, out_dir, backbone_hash=backbone, tags=list(tag), task_index=task_index)
+    for w in caught:
+        print(f"coral: warning: {w.message}", file=sys.stderr)
+    origin = {"slug": " (instruction from the folder name)", "meta": " (instruction from its meta file)"}
+    written: list[tuple[Path, dict[str, Any]]] = []
+    for task, path in done:
+        print(f"{task.expert_name}: {task.checkpoint} -> {path}{origin.get(task.instruction_from, '')}")
+        written.append((path, {"task_instruction": task.instruction, "name": task.expert_name,
+                               "tags": [task.suite, f"step{task.step}", *tag]}))
+    return written
+
+
+def _import_adapter(src: Path, out: str | None, backbone: str | None, instruction: str | None, name: str | None,
+                    tag: tuple[str, ...]) -> tuple[Path, dict[str, Any]]:
+    from manager.expert import save_expert
+    from manager.peft import import_peft
+
+    expert = import_peft(src, task_instruction=instruction, backbone_hash=backbone, name=name, tags=list(tag))
+    if out and out.endswith(".safetensors"):
+        out_file = Path(out)
+    else:
+        out_file = Path(out or ".") / f"{src.resolve().name}.safetensors"
+    path = save_expert(expert, out_file)
+    m = expert.metadata
+    print(f"{src} -> {path} (rank {m.rank}, alpha {m.alpha:g}, {len(expert.lora)} targets, "
+          f"{len(expert.full)} saved modules, {path.stat().st_size} bytes)")
+    return path, {}
+
+
+def _push(written: list[tuple[Path, dict[str, Any]]], registry: str | None, token: str | None,
+          options: dict[str, Any]) -> None:
+    """Upload each file, declaring the command's options, then what its import said, then its header's alpha."""
+    from manager.client import RegistryClient
+    from manager.format import parse_header
+
+    with RegistryClient(registry, token) as client:
+        for file, meta in written:
+            declared = {k: v for k, v in {**options, **meta}.items() if v}
+            header = parse_header(file).metadata
+            if "alpha" not in declared and "alpha" in header:
+                declared["alpha"] = float(header["alpha"])
+            record, created = client.upload_expert(file, declared)
+            print(f"{'uploaded' if created else 'already there'}: {file.name} -> expert {record.get('id')} sha256 {record.get('sha256')}")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
