@@ -37,3 +37,19 @@ if ! command -v nginx >/dev/null && [ ! -x /usr/sbin/nginx ]; then
       || echo "services: could not install nginx; the X-Accel-Redirect test will be skipped"
   fi
 fi
+
+# Tools some tests need and skip without (each skip names its package):
+#   the fault suite: libfiu (fiu-run); the kernel's NEON path: an aarch64 cross compiler and qemu-user.
+missing=()
+command -v fiu-run >/dev/null || missing+=(fiu-utils libfiu-dev)
+command -v aarch64-linux-gnu-gcc >/dev/null || missing+=(gcc-aarch64-linux-gnu libc6-dev-arm64-cross)
+command -v qemu-aarch64 >/dev/null || missing+=(qemu-user)
+if [ ${#missing[@]} -gt 0 ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "services: installing Debian's ${missing[*]}"
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}" >/dev/null) \
+      || echo "services: could not install ${missing[*]}; the tests that need them will be skipped"
+  else
+    echo "services: ${missing[*]} missing and not root; the tests that need them will be skipped"
+  fi
+fi
