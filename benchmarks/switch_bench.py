@@ -33,8 +33,10 @@ SIMD flags) and each row its path.
     .venv/bin/python benchmarks/switch_bench.py --threads 1 2     # both counts
     .venv/bin/python benchmarks/switch_bench.py --paths avx2      # one path (CORAL_MERGE_ISA does the same)
     .venv/bin/python benchmarks/switch_bench.py --quick           # small model, smoke test
-    .venv/bin/python benchmarks/switch_bench.py --fma-bound --dtypes bfloat16 --paths avx2   # the bound and the switch only
-    .venv/bin/python benchmarks/switch_bench.py --device cuda --dtypes bfloat16   # model on the GPU: the bf16 switch time
+    # the bound and the switch only:
+    .venv/bin/python benchmarks/switch_bench.py --fma-bound --dtypes bfloat16 --paths avx2
+    # model on the GPU: the bf16 switch time:
+    .venv/bin/python benchmarks/switch_bench.py --device cuda --dtypes bfloat16
 
 Prints a table and writes ``benchmarks/results/switch.json``.
 """
@@ -187,7 +189,10 @@ def med(xs: list[float]) -> float:
 
 # ============================================================================ the compute bound
 def fma_peak(reps: int = 7) -> dict[str, Any] | None:
-    """This core's float32 FMA peak (``benchmarks/fma_peak.c``); None where it cannot be measured (not x86-64 AVX2+FMA)."""
+    """This core's float32 FMA peak (``benchmarks/fma_peak.c``).
+
+    None where it cannot be measured (not x86-64 AVX2+FMA).
+    """
     flags = set(cpu_description()["flags"])
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
     if platform.machine().lower() not in ("x86_64", "amd64") or not {"avx2", "fma"} <= flags or cc is None:
@@ -470,19 +475,20 @@ def print_bound(name: str, row: dict[str, Any]) -> None:
     ms = 1e3
     print(f"{name:9s} threads={row['threads']}  path={row['path']} (kernel={row['kernel']})", flush=True)
     print(
-        f"  switch {row['switch_s'] * ms:8.1f} ms | copy floor {row['copy_floor_s'] * ms:8.1f} ms -> {row['switch_over_floor']:.2f}x floor"
-        " (wall)"
+        f"  switch {row['switch_s'] * ms:8.1f} ms | copy floor {row['copy_floor_s'] * ms:8.1f} ms"
+        f" -> {row['switch_over_floor']:.2f}x floor (wall)"
     )
     if "switch_cpu_s" in row:
         print(
-            f"  thread CPU time: switch {row['switch_cpu_s'] * ms:8.1f} ms | copy floor {row['copy_floor_cpu_s'] * ms:8.1f} ms"
-            f" -> {row['switch_over_floor_cpu']:.2f}x floor"
+            f"  thread CPU time: switch {row['switch_cpu_s'] * ms:8.1f} ms"
+            f" | copy floor {row['copy_floor_cpu_s'] * ms:8.1f} ms -> {row['switch_over_floor_cpu']:.2f}x floor"
         )
     b = row.get("fma_bound")
     if b:
         print(
-            f"  FMA bound (rank {', '.join(map(str, b['ranks']))}, {b['lane_fmas'] / 1e9:.3f} G lane FMAs): {b['bound_s'] * ms:.1f} ms"
-            f" = {b['bound_over_floor']:.2f}x floor; the switch takes {b['switch_over_bound']:.2f}x the bound",
+            f"  FMA bound (rank {', '.join(map(str, b['ranks']))}, {b['lane_fmas'] / 1e9:.3f} G lane FMAs):"
+            f" {b['bound_s'] * ms:.1f} ms = {b['bound_over_floor']:.2f}x floor;"
+            f" the switch takes {b['switch_over_bound']:.2f}x the bound",
             flush=True,
         )
 
@@ -517,7 +523,10 @@ def cpu_line() -> str:
 def cpu_ratio(row: dict[str, Any]) -> str:
     if "switch_cpu_s" not in row:
         return "—"
-    return f"{row['switch_over_floor_cpu']:.2f}x ({row['switch_cpu_s'] * 1e3:.1f} / {row['copy_floor_cpu_s'] * 1e3:.1f} ms)"
+    return (
+        f"{row['switch_over_floor_cpu']:.2f}x"
+        f" ({row['switch_cpu_s'] * 1e3:.1f} / {row['copy_floor_cpu_s'] * 1e3:.1f} ms)"
+    )
 
 
 def bound_cell(row: dict[str, Any]) -> str:
@@ -526,7 +535,10 @@ def bound_cell(row: dict[str, Any]) -> str:
 
 
 def bound_table(results: list[dict[str, Any]]) -> str:
-    head = "| dtype | threads | path | switch ms | copy floor ms | switch/floor | switch/floor (CPU time) | FMA bound/floor (CPU time) | switch/bound |"
+    head = (
+        "| dtype | threads | path | switch ms | copy floor ms | switch/floor | switch/floor (CPU time) |"
+        " FMA bound/floor (CPU time) | switch/bound |"
+    )
     lines = [f"{cpu_line()}:", "", head, "|" + "|".join("---" for _ in range(9)) + "|"]
     for res in results:
         for by in res["by_threads"].values():
@@ -554,11 +566,12 @@ def table(results: list[dict[str, Any]], device: str) -> str:
             for row in by["paths"].values():
                 r = row["ratios"]
                 lines.append(
-                    f"| {res['dtype']} | {row['threads']} | {row['kernel']} | {row['switch_s'] * 1e3:.1f} | {row['copy_floor_s'] * 1e3:.1f} |"
-                    f" {r['switch/copy_floor']:.2f}x | {cpu_ratio(row)} | {bound_cell(row)} | {row['naive_s'] * 1e3:.0f} |"
-                    f" {r['naive/switch']:.1f}x |"
-                    f" {row['reference_s'] * 1e3:.0f} | {r['reference/switch']:.1f}x | {row['peft_cycle_s'] * 1e3:.0f} |"
-                    f" {r['peft_cycle/switch']:.1f}x | {row['prepared_critical_path_s'] * 1e3:.2f} |"
+                    f"| {res['dtype']} | {row['threads']} | {row['kernel']} | {row['switch_s'] * 1e3:.1f} |"
+                    f" {row['copy_floor_s'] * 1e3:.1f} | {r['switch/copy_floor']:.2f}x | {cpu_ratio(row)} |"
+                    f" {bound_cell(row)} | {row['naive_s'] * 1e3:.0f} | {r['naive/switch']:.1f}x |"
+                    f" {row['reference_s'] * 1e3:.0f} | {r['reference/switch']:.1f}x |"
+                    f" {row['peft_cycle_s'] * 1e3:.0f} | {r['peft_cycle/switch']:.1f}x |"
+                    f" {row['prepared_critical_path_s'] * 1e3:.2f} |"
                 )
     return "\n".join(lines)
 
@@ -595,15 +608,16 @@ def main(argv: list[str] | None = None) -> int:
     print(f"torch {torch.__version__}, {os.cpu_count()} CPUs; threads pinned to {args.threads}; device {args.device}")
     print(f"CPU: {cpu_line()}")
     print(
-        f"merge paths: {', '.join(args.paths)} (native: {info['detail'] or 'none'}; this CPU runs {info['available'] or 'none'})"
+        f"merge paths: {', '.join(args.paths)} (native: {info['detail'] or 'none'};"
+        f" this CPU runs {info['available'] or 'none'})"
     )
     if args.device.startswith("cuda"):
         print(f"GPU: {torch.cuda.get_device_name()}")
     args.peak = fma_peak() if args.device == "cpu" else None
     if args.peak:
         print(
-            f"FMA peak of this core: {args.peak['fma_instructions_per_s'] / 1e9:.2f} G {args.peak['lanes']}-lane float32 FMA"
-            f" instructions/s of thread CPU time (best of {args.peak['reps']}; median"
+            f"FMA peak of this core: {args.peak['fma_instructions_per_s'] / 1e9:.2f} G {args.peak['lanes']}-lane"
+            f" float32 FMA instructions/s of thread CPU time (best of {args.peak['reps']}; median"
             f" {args.peak['fma_instructions_per_s_median'] / 1e9:.2f}), {args.peak['source']}"
         )
     else:

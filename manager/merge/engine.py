@@ -134,7 +134,10 @@ class Engine:
     def merge_into(
         self, outs: list[tuple[Target, torch.Tensor, torch.Tensor, float]], scale: float
     ) -> tuple[str, list[str]]:
-        """``out = cast(W0 + scale * L @ R)`` for each (target, out, W0, max |W0|); returns (kernel, non-finite targets)."""
+        """``out = cast(W0 + scale * L @ R)`` for each (target, out, W0, max |W0|).
+
+        Returns (kernel, non-finite targets).
+        """
         native_jobs: list[tuple[Target, torch.Tensor, torch.Tensor, bool]] = []
         bad: list[str] = []
         flags: list[tuple[str, torch.Tensor]] = []

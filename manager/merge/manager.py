@@ -365,7 +365,10 @@ class ExpertManager:
         return plan, None
 
     def _restore(self, old: Plan | None, *, keep: set[str]) -> int:
-        """Put W0 back into the old expert's targets outside ``keep``, and the originals into its saved modules; returns bytes written."""
+        """Put W0 back into the old expert's targets outside ``keep``, and the originals into its saved modules.
+
+        Returns the bytes written.
+        """
         if old is None:
             return 0
         written = 0
@@ -395,7 +398,8 @@ class ExpertManager:
         if bad:
             self._rollback(plan, old, swapped)
             raise NonFiniteError(
-                f"merging expert {plan.expert.label!r} gives NaN or Inf in {bad[:5]} (a {rest[0].param.dtype} overflow?)",
+                f"merging expert {plan.expert.label!r} gives NaN or Inf in {bad[:5]}"
+                f" (a {rest[0].param.dtype} overflow?)",
                 field=bad[0],
                 fix="The expert's deltas are too large for this dtype: check its scale (alpha/r) and training.",
             )

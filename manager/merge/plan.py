@@ -324,7 +324,8 @@ def _saved_values(
             )
         if tuple(current.shape) != tuple(value.shape):
             raise ShapeMismatchError(
-                f"saved module {module_path!r}: {name!r} is {list(value.shape)} in the expert but {list(current.shape)} in the model",
+                f"saved module {module_path!r}: {name!r} is {list(value.shape)} in the expert"
+                f" but {list(current.shape)} in the model",
                 field=f"{module_path}.{name}",
             )
         if value.is_floating_point() and not bool(torch.isfinite(value).all()):

@@ -241,7 +241,8 @@ def test_native_kernel_agrees_with_torch_on_odd_shapes(
         if name == "3.weight":  # Conv1D: weight [in, out], delta transposed
             d, mag = d.t(), mag.t()
         x = w0 + d
-        # each is within half an ulp of x plus its float32 error (up to r + 2 roundings): within twice that of each other
+        # each is within half an ulp of x plus its float32 error (up to r + 2 roundings):
+        # within twice that of each other
         bound = ulp(x, dtype) + (r + 2) * eps32 * (w0.abs() + mag)
         assert ((got - want).abs() <= bound).all(), name
         assert ((got - x).abs() <= ulp(x, dtype) / 2 + (r + 1) * eps32 * (w0.abs() + mag)).all(), name
@@ -604,7 +605,7 @@ def test_activate_inside_inference_refuses_instead_of_deadlocking(
         manager.activate(synthetic_expert(model, ATTN[:1]))
 
 
-# ============================================================================ nn.MultiheadAttention (ACT-style policies)
+# =========================================================================== nn.MultiheadAttention (ACT-style policies)
 class ActStyle(nn.Module):
     """An ACT-like transformer: encoder self-attention, decoder self- and cross-attention, feed-forward, a head."""
 
@@ -651,7 +652,8 @@ def test_multihead_attention_targets_match_peft(dtype: torch.dtype, path: str, t
     base = copy.deepcopy(model)
     adapter = mha_adapter(model, tmp_path / "adapter")
     expert = import_peft(adapter)
-    # PEFT saves the out_proj pair of a MultiheadAttention under "<mha>.base_layer.out_proj": the module is "<mha>.out_proj"
+    # PEFT saves the out_proj pair of a MultiheadAttention under "<mha>.base_layer.out_proj":
+    # the module is "<mha>.out_proj"
     assert "decoder.multihead_attn" in expert.lora and "decoder.multihead_attn.out_proj" in expert.lora
     assert "encoder.layers.0.self_attn.out_proj" in expert.lora and not any("base_layer" in k for k in expert.lora)
     theirs = PeftModel.from_pretrained(copy.deepcopy(base), str(adapter)).merge_and_unload().eval()
@@ -659,7 +661,8 @@ def test_multihead_attention_targets_match_peft(dtype: torch.dtype, path: str, t
     pristine = snapshot(model)
     manager = manager_on(model, path)
     report = manager.activate(expert)
-    # 2 encoder layers x (self_attn, its out_proj, linear1) + the decoder's self_attn, multihead_attn, their out_projs, linear1 + head
+    # 2 encoder layers x (self_attn, its out_proj, linear1)
+    # + the decoder's self_attn, multihead_attn, their out_projs, linear1 + head
     assert report.targets == len(expert.lora) == 2 * 3 + 5 + 1
     assert report.kernel == path
     eps32, s = torch.finfo(torch.float32).eps, expert.scale
