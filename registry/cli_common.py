@@ -1,8 +1,10 @@
 """What the ``coral`` commands share: their common options, and Settings and the catalog opened from them.
 
-``registry.cli``, ``registry.fsck`` and ``registry.backup`` all import this module and
-none of them imports another's CLI, so there is no import cycle. SQLAlchemy and
-pydantic-settings are imported inside the functions: ``coral --help`` stays light.
+The modules of ``registry.cli``, ``registry.fsck`` and ``registry.backup`` all import this module and
+none of them imports another's CLI, so there is no import cycle. It lies beside the ``registry.cli``
+package, not in it: importing a module of that package runs its ``__init__``, which imports
+``registry.fsck`` and ``registry.backup``. SQLAlchemy and pydantic-settings are imported inside the
+functions: ``coral --help`` stays light.
 """
 
 from __future__ import annotations
