@@ -32,13 +32,15 @@ _HASH_RE = re.compile(r"^[0-9a-fA-F]{64}$")
     "coral backbone-hash model.safetensors",
     "BACKBONE=$(coral backbone-hash ./my-vla-0.8b/ | tail -n1)",
 ), help="Content hash of MODEL (a .safetensors file, a sharded folder with *.safetensors.index.json, or a model "
-        "folder); prints the hex digest on the last line.", short_help="Content hash of a model (the hex digest on the last line).")
+        "folder); prints the hex digest on the last line.",
+   short_help="Content hash of a model (the hex digest on the last line).")
 @click.argument("model")
 def backbone_hash_command(model: str) -> int:
     from manager.hashing import backbone_hash, model_files
 
     files = model_files(model)
-    print(f"hashing {len(files)} file(s): {', '.join(f.name for f in files[:4])}{' ...' if len(files) > 4 else ''}", file=sys.stderr)
+    print(f"hashing {len(files)} file(s): {', '.join(f.name for f in files[:4])}{' ...' if len(files) > 4 else ''}",
+          file=sys.stderr)
     print(backbone_hash(model))
     return 0
 
@@ -70,7 +72,8 @@ def _backbone(value: str | None) -> str | None:
     "folder names) or an expert file in the CORAL format (validated, then pushed)."
 ), short_help="PEFT adapter (or a library of them) -> CORAL expert files; optionally push them.")
 @click.argument("source", metavar="PATH")
-@click.option("--out", help="output file (one adapter) or folder (default: ./<adapter>.safetensors, ./coral-experts/ for a library)")
+@click.option("--out", help="output file (one adapter) or folder "
+                            "(default: ./<adapter>.safetensors, ./coral-experts/ for a library)")
 @click.option("--backbone", help="backbone hash (64 hex), or a model file/folder to hash")
 @click.option("--instruction", help="task instruction (one adapter)")
 @click.option("--task-index", metavar="FILE",
@@ -104,8 +107,8 @@ def import_command(source: str, out: str | None, backbone: str | None, instructi
         written = [(src, {})]
     else:
         raise ConfigError(f"{src} is not an adapter folder, a library root or an expert file", field="path",
-                          fix=f"Point at a folder with {CONFIG_NAME}, a library root (<suite>/<task_slug>/lora-<name>-step<N>/), "
-                              "or a .safetensors expert.")
+                          fix=f"Point at a folder with {CONFIG_NAME}, a library root "
+                              "(<suite>/<task_slug>/lora-<name>-step<N>/), or a .safetensors expert.")
     if push:
         _push(written, registry, token, {"task_instruction": instruction, "backbone_hash": backbone, "name": name,
                                          "tags": list(tag) or None})
@@ -120,8 +123,10 @@ def _is_library(src: Path, *, adapter: bool, task_index: str | None) -> bool:
     library = src.is_dir() and ((src / TASK_INDEX).is_file()
                                 or (not adapter and (task_index is not None or bool(find_checkpoints(src)))))
     if task_index is not None and not library:
-        raise ConfigError(f"--task-index names the instructions of a library; {src} is not a library root", field="task_index",
-                          fix="Point PATH at the folder holding <suite>/<task_slug>/lora-<name>-step<N>/, or drop --task-index.")
+        raise ConfigError(f"--task-index names the instructions of a library; {src} is not a library root",
+                          field="task_index",
+                          fix="Point PATH at the folder holding <suite>/<task_slug>/lora-<name>-step<N>/, "
+                              "or drop --task-index.")
     return library
 
 
@@ -178,14 +183,16 @@ def _push(written: list[tuple[Path, dict[str, Any]]], registry: str | None, toke
             if "alpha" not in declared and "alpha" in header:
                 declared["alpha"] = float(header["alpha"])
             record, created = client.upload_expert(file, declared)
-            print(f"{'uploaded' if created else 'already there'}: {file.name} -> expert {record.get('id')} sha256 {record.get('sha256')}")
+            print(f"{'uploaded' if created else 'already there'}: {file.name} -> expert {record.get('id')} "
+                  f"sha256 {record.get('sha256')}")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m manager.tools import ...``: the two commands without the registry CLI."""
     group = Group("coral", commands=[import_command, backbone_hash_command], context_settings=CONTEXT_SETTINGS,
                   help="The coral commands of the robot side (the registry's `coral` has them too).",
-                  epilog=examples("python -m manager.tools import ./adapter --instruction \"stack the blocks\" --backbone ./base-model",
+                  epilog=examples("python -m manager.tools import ./adapter --instruction \"stack the blocks\" "
+                                  "--backbone ./base-model",
                                   "python -m manager.tools backbone-hash ./my-vla-0.8b/"))
     try:
         return run_cli(group, argv, prog="coral")

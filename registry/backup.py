@@ -240,7 +240,8 @@ def verify_archive(archive: Path) -> tuple[dict[str, Any], dict[str, Any]]:
                 continue
             sha = member.name[len(BLOBS) :]
             if sha not in expected or not member.isfile():
-                raise BackupError(f"the archive holds {member.name!r}, which the manifest does not list", field=member.name)
+                raise BackupError(f"the archive holds {member.name!r}, which the manifest does not list",
+                                  field=member.name)
             fh = tar.extractfile(member)
             assert fh is not None
             digest, size = _hash_member(fh)
@@ -251,10 +252,12 @@ def verify_archive(archive: Path) -> tuple[dict[str, Any], dict[str, Any]]:
             seen.add(sha)
         missing = set(expected) - seen
         if missing:
-            raise BackupError(f"{len(missing)} blob(s) listed in the manifest are not in the archive", field=sorted(missing)[0])
+            raise BackupError(f"{len(missing)} blob(s) listed in the manifest are not in the archive",
+                              field=sorted(missing)[0])
         for row in catalog["tables"].get("experts", []):
             if row["sha256"] not in expected:
-                raise BackupError(f"expert {row['id']} points to blob {row['sha256']} that the archive lacks", field="experts")
+                raise BackupError(f"expert {row['id']} points to blob {row['sha256']} that the archive lacks",
+                                  field="experts")
     return manifest, catalog
 
 
@@ -303,7 +306,8 @@ def restore(*, archive: Path, data_dir: Path, database_url: str | None, force: b
     data_dir = Path(data_dir).expanduser().absolute()
     if data_dir.exists() and any(data_dir.iterdir()) and not force:
         raise ConflictError(
-            f"{data_dir} is not empty", field="--data-dir", fix="Restore into a new folder, or pass --force to replace it."
+            f"{data_dir} is not empty", field="--data-dir",
+            fix="Restore into a new folder, or pass --force to replace it.",
         )
     overrides: dict[str, Any] = {"data_dir": data_dir}
     if database_url:
@@ -401,7 +405,8 @@ def _reset_sequences(session: Any, tables: list[Any]) -> None:
 
 
 # =========================================================================== CLI
-@click.command("backup", cls=Command, help="Write a consistent archive of the catalog and its blobs to OUT (a new .tar file).",
+@click.command("backup", cls=Command,
+               help="Write a consistent archive of the catalog and its blobs to OUT (a new .tar file).",
                short_help="Write a consistent archive of the catalog and its blobs.", epilog=examples(
     "coral backup /backups/coral-2024-06-01.tar --data-dir /srv/coral",
     "coral backup coral.tar --database-url postgresql+psycopg://coral@db/coral",
@@ -417,7 +422,8 @@ def backup_command(data_dir: Path | None, database_url: str | None, out: Path) -
     finally:
         db.dispose()
     rows = ", ".join(f"{n} {t}" for t, n in summary.rows.items())
-    print(f"backup: {summary.path}: {rows}; {summary.blobs} blob(s), {summary.blob_bytes} bytes in {summary.seconds:.1f}s")
+    print(f"backup: {summary.path}: {rows}; {summary.blobs} blob(s), {summary.blob_bytes} bytes "
+          f"in {summary.seconds:.1f}s")
     return 0
 
 

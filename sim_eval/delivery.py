@@ -26,7 +26,9 @@ class PostSettings(Protocol):
     post_backoff: float
 
 
-def post_with_retries(client: Any, expert_id: int, payload: dict[str, Any], *, attempts: int, backoff: float) -> dict[str, Any]:
+def post_with_retries(
+    client: Any, expert_id: int, payload: dict[str, Any], *, attempts: int, backoff: float
+) -> dict[str, Any]:
     """POST under a policy of ``attempts`` tries from ``backoff`` s apart, then give up (caller queues it).
 
     The post goes through a client of the same registry, token and timeout whose retry policy
@@ -49,12 +51,16 @@ def registry_client(url: str, token: str | None, *, retries: int | None = None) 
 
 
 
-def deliver(client: Any, config: PostSettings, outbox: Outbox, outcome: ExpertOutcome, log: Callable[[str], None]) -> None:
+def deliver(
+    client: Any, config: PostSettings, outbox: Outbox, outcome: ExpertOutcome, log: Callable[[str], None]
+) -> None:
     assert outcome.payload is not None and outcome.result is not None
     try:
-        post_with_retries(client, outcome.expert_id, outcome.payload, attempts=config.post_attempts, backoff=config.post_backoff)
+        post_with_retries(client, outcome.expert_id, outcome.payload,
+                          attempts=config.post_attempts, backoff=config.post_backoff)
     except RegistryUnavailableError as exc:
-        outbox.add(registry=config.registry, expert_id=outcome.expert_id, payload=outcome.payload, error=str(exc).splitlines()[0])
+        outbox.add(registry=config.registry, expert_id=outcome.expert_id, payload=outcome.payload,
+                   error=str(exc).splitlines()[0])
         outcome.status = "queued"
         outcome.message = f"registry unreachable; queued in {outbox.path} (post later: coral-eval flush)"
         log(f"expert {outcome.expert_id}: {outcome.message}")

@@ -78,7 +78,8 @@ class Family:
 #: family trains the same steps per task.
 FAMILIES: dict[str, Family] = {
     "coral-tabletop": Family("coral-tabletop", demo_seed=1, conflicting=False, settings=FineTuneSettings(
-        steps_per_task=50, expert_lr=2e-3, full_lr=5e-4, rank=4, alpha=8.0, targets=("q_proj", "k_proj", "v_proj", "o_proj"),
+        steps_per_task=50, expert_lr=2e-3, full_lr=5e-4, rank=4, alpha=8.0,
+        targets=("q_proj", "k_proj", "v_proj", "o_proj"),
     )),
     "coral-doors": Family("coral-doors", demo_seed=0, conflicting=True, settings=FineTuneSettings(
         steps_per_task=200, expert_lr=4e-3, full_lr=5e-4, rank=4, alpha=8.0,
@@ -100,7 +101,8 @@ class DemoConfig:
     seeds: tuple[int, ...] = (0, 1, 2)
     eval_episodes: int = 40  # per task and training seed
     workers: int = 2
-    settings: dict[str, FineTuneSettings] = field(default_factory=lambda: {f.suite: f.settings for f in FAMILIES.values()})
+    settings: dict[str, FineTuneSettings] = field(
+        default_factory=lambda: {f.suite: f.settings for f in FAMILIES.values()})
 
     @classmethod
     def quick(cls) -> DemoConfig:
@@ -139,7 +141,9 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def wait_until_healthy(proc: subprocess.Popen[bytes], health_url: str, timeout: float, *, poll: float = 0.2) -> str | None:
+def wait_until_healthy(
+    proc: subprocess.Popen[bytes], health_url: str, timeout: float, *, poll: float = 0.2
+) -> str | None:
     """Poll ``health_url`` until it answers 200, then None; else why not (``proc`` exited, or ``timeout`` passed).
 
     The caller says what failed to start and cleans up, as the error it raises is its own.
@@ -190,7 +194,8 @@ class LocalRegistry:
         self.data_dir.mkdir(parents=True, exist_ok=True)
         with open(self.log_path, "ab") as log:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "registry.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port), "--data-dir", str(self.data_dir)],
+                [sys.executable, "-m", "registry.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port),
+                 "--data-dir", str(self.data_dir)],
                 env=self._env(), stdout=log, stderr=subprocess.STDOUT,
             )
         why = wait_until_healthy(self.proc, self.url + "/healthz", timeout)
@@ -201,8 +206,8 @@ class LocalRegistry:
 
     def token(self, scope: str = "admin") -> str:
         res = subprocess.run(
-            [sys.executable, "-m", "registry.cli", "token", "create", "--name", f"demo-{uuid.uuid4().hex[:8]}", "--scope", scope,
-             "--data-dir", str(self.data_dir)],
+            [sys.executable, "-m", "registry.cli", "token", "create", "--name", f"demo-{uuid.uuid4().hex[:8]}",
+             "--scope", scope, "--data-dir", str(self.data_dir)],
             env=self._env(), capture_output=True, text=True, timeout=120,
         )
         if res.returncode != 0:
@@ -214,8 +219,11 @@ class LocalRegistry:
         self.proc = None
 
 
-def _register_backbone(client: Any, url: str, token: str, *, backbone_hash: str, name: str, param_count: int, size_bytes: int) -> None:
-    body = {"hash": backbone_hash, "name": name, "architecture": "sim_eval.policy.CoralPolicy", "param_count": param_count, "size_bytes": size_bytes}
+def _register_backbone(
+    client: Any, url: str, token: str, *, backbone_hash: str, name: str, param_count: int, size_bytes: int
+) -> None:
+    body = {"hash": backbone_hash, "name": name, "architecture": "sim_eval.policy.CoralPolicy",
+            "param_count": param_count, "size_bytes": size_bytes}
     register = getattr(client, "register_backbone", None) or getattr(client, "create_backbone", None)
     if register is not None:
         try:
@@ -231,7 +239,8 @@ def _register_backbone(client: Any, url: str, token: str, *, backbone_hash: str,
 
 
 def pretrain_base(
-    work: Path, *, d_model: int, steps: int, episodes_per_task: int, batch_size: int, log: Callable[[str], None] = print,
+    work: Path, *, d_model: int, steps: int, episodes_per_task: int, batch_size: int,
+    log: Callable[[str], None] = print,
 ) -> tuple[Path, Any]:
     """Record the tabletop's pre-training demonstrations and pre-train the base; returns its path and model.
 
@@ -301,7 +310,8 @@ def run_demo(
             batch_size=cfg.base_batch_size, log=out,
         )
         h = backbone_hash(base)
-        _register_backbone(client, registry.url, token, backbone_hash=h, name="coral-demo-base", param_count=count_parameters(base), size_bytes=base_path.stat().st_size)
+        _register_backbone(client, registry.url, token, backbone_hash=h, name="coral-demo-base",
+                           param_count=count_parameters(base), size_bytes=base_path.stat().st_size)
         timer.step(f"base pre-trained on coral-tabletop ({count_parameters(base)} params), backbone {h[:12]}")
 
         demo_paths = _record_finetune_demos(plan)
@@ -335,7 +345,8 @@ def _record_finetune_demos(plan: _Plan) -> dict[str, Path]:
 
     demo_paths: dict[str, Path] = {}
     for f in plan.cfg.families:
-        d = record_demos(f, tasks=plan.tasks[f], episodes_per_task=plan.cfg.episodes_per_task, seed=FAMILIES[f].demo_seed)
+        d = record_demos(f, tasks=plan.tasks[f], episodes_per_task=plan.cfg.episodes_per_task,
+                         seed=FAMILIES[f].demo_seed)
         demo_paths[f] = d.save(plan.work / f"finetune-{f}.npz")
     return demo_paths
 
@@ -383,7 +394,8 @@ def _evaluate_all(
         expert_ids = _push_first_seed(plan, client, h, trained)
         timer.step(f"{sum(len(v) for v in expert_ids.values())} experts of seed {cfg.seeds[0]} pushed")
         jobs_posted = _run_eval_jobs(plan, pool, registry_url, token, base_path, h, expert_ids, outcomes)
-        timer.step(f"evaluation jobs: base + seed-{cfg.seeds[0]} experts x {cfg.eval_episodes} episodes, posted to the registry")
+        timer.step(f"evaluation jobs: base + seed-{cfg.seeds[0]} experts x {cfg.eval_episodes} episodes, "
+                   "posted to the registry")
         pending = _evaluate_locally(plan, pool, base_path, h, trained, outcomes)
         timer.step(f"{pending} local evaluations on the same episode seeds per training seed")
     finally:
@@ -465,7 +477,8 @@ def _family_results(plan: _Plan, base_path: Path, trained: _Trained, outcomes: _
         base_bytes = base_path.stat().st_size
         size = {a: int(sum(trained[f][a][s]["storage_bytes"] for s in cfg.seeds) / len(cfg.seeds)) for a in TRAINED}
         families[f] = FamilyResult(
-            suite=f, version=plan.suites[f].version, tasks=tasks, seeds=list(cfg.seeds), episodes_per_seed=cfg.eval_episodes,
+            suite=f, version=plan.suites[f].version, tasks=tasks, seeds=list(cfg.seeds),
+            episodes_per_seed=cfg.eval_episodes,
             outcomes=outcomes[f],
             storage_bytes={"base": base_bytes, "independent": size["independent"], "joint": size["joint"],
                            "sequential": size["sequential"], "coral": base_bytes + size["coral"]},
@@ -478,7 +491,8 @@ def _family_results(plan: _Plan, base_path: Path, trained: _Trained, outcomes: _
 
 
 def _summary(
-    plan: _Plan, families: dict[str, FamilyResult], h: str, registry_url: str, jobs_posted: dict[str, Any], timer: _Timer,
+    plan: _Plan, families: dict[str, FamilyResult], h: str, registry_url: str, jobs_posted: dict[str, Any],
+    timer: _Timer,
 ) -> dict[str, Any]:
     from sim_eval.demonstrations import EVAL_SEED_BASE
 
@@ -491,7 +505,8 @@ def _summary(
 
 
 def _write_and_print(
-    plan: _Plan, families: dict[str, FamilyResult], summary: dict[str, Any], results: Path | None, out: Callable[[str], None],
+    plan: _Plan, families: dict[str, FamilyResult], summary: dict[str, Any], results: Path | None,
+    out: Callable[[str], None],
 ) -> None:
     from manager.fs import atomic_write
     from sim_eval.comparison import format_family
@@ -529,11 +544,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 @click.command("demo", cls=Command, short_help="The whole CORAL loop on coral-tabletop and coral-doors, end to end.",
                help="Run the whole CORAL loop on coral-tabletop and coral-doors and print the comparison tables.",
-               epilog=examples("coral demo --quick", "coral demo --data-dir ./demo-run --workers 4 --results demo.json"))
+               epilog=examples("coral demo --quick",
+                               "coral demo --data-dir ./demo-run --workers 4 --results demo.json"))
 @click.option("--data-dir", help="where the registry, demonstrations and checkpoints go (default: a new temp dir)")
 @click.option("--quick", is_flag=True, help="a 1-2 minute smoke version (2 tasks per family, 2 seeds, tiny model)")
 @click.option("--workers", type=int, default=None, help="training and evaluation processes (default 2)")
-@click.option("--results", metavar="FILE", help="also write the tables (per task, means, intervals, claims) as JSON here")
+@click.option("--results", metavar="FILE",
+              help="also write the tables (per task, means, intervals, claims) as JSON here")
 def demo_command(**options: Any) -> int:
     """``coral demo``: added to ``coral`` by the ``coral.commands`` entry point ``demo``."""
     return cmd_demo(argparse.Namespace(**options))

@@ -65,7 +65,8 @@ class TrainResult:
 
 def _tensors(demos: DemoSet, chunk: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     if demos.chunk < chunk:
-        raise ConfigError(f"demonstrations hold chunks of {demos.chunk} actions, the policy predicts {chunk}", field="chunk")
+        raise ConfigError(f"demonstrations hold chunks of {demos.chunk} actions, the policy predicts {chunk}",
+                          field="chunk")
     return (
         torch.from_numpy(demos.states),
         torch.from_numpy(np.ascontiguousarray(demos.actions[:, :chunk])),
@@ -155,12 +156,14 @@ def _check_inputs(demos: DemoSet, steps: int, val: DemoSet | None) -> None:
         raise ConfigError(
             "no demonstrations to train on" + (f" (the file holds tasks {tasks})" if tasks else ""),
             field="demos",
-            fix="Record demonstrations of the tasks to train: coral-eval record-demos --tasks TASK ... --out demos.npz.",
+            fix="Record demonstrations of the tasks to train: "
+                "coral-eval record-demos --tasks TASK ... --out demos.npz.",
         )
     if steps < 1:
         raise ConfigError("steps must be >= 1", field="steps")
     if val is not None and len(val) == 0:
-        raise ConfigError("the validation demonstrations are empty", field="val", fix="Hold out at least one episode per task.")
+        raise ConfigError("the validation demonstrations are empty", field="val",
+                          fix="Hold out at least one episode per task.")
 
 
 def _lr_at(step: int, *, lr: float, warmup: int, steps: int) -> float:
@@ -174,7 +177,9 @@ def _lr_at(step: int, *, lr: float, warmup: int, steps: int) -> float:
 class _BestParams:
     """``params`` as they were at the lowest validation loss measured (the earliest on a tie)."""
 
-    def __init__(self, model: CoralPolicy, params: Sequence[nn.Parameter], val: DemoSet | None, result: TrainResult) -> None:
+    def __init__(
+        self, model: CoralPolicy, params: Sequence[nn.Parameter], val: DemoSet | None, result: TrainResult
+    ) -> None:
         self.model, self.params, self.val, self.result = model, params, val, result
         self.best: list[torch.Tensor] | None = None
         self.best_loss = math.inf

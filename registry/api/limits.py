@@ -32,7 +32,9 @@ class HeaderLimitMiddleware:
             size += sum(len(name) + len(value) + 4 for name, value in scope.get("headers", ()))
             if size > self.max_bytes:
                 await _send_error(
-                    send, HeadersTooLargeError(f"the request head is {size} bytes, over the limit of {self.max_bytes}", field="headers")
+                    send,
+                    HeadersTooLargeError(f"the request head is {size} bytes, over the limit of {self.max_bytes}",
+                                         field="headers"),
                 )
                 return
         await self.app(scope, receive, send)
@@ -107,6 +109,8 @@ async def _send_error(send: Send, exc: PayloadTooLargeError | HeadersTooLargeErr
     import json
 
     body = json.dumps(exc.to_dict()).encode()
-    headers: list[Any] = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()), (b"connection", b"close")]
+    headers: list[Any] = [
+        (b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()), (b"connection", b"close"),
+    ]
     await send({"type": "http.response.start", "status": exc.http_status, "headers": headers})
     await send({"type": "http.response.body", "body": body})

@@ -81,7 +81,8 @@ class _State:
         disposition, params = parse_options_header(self.headers.get("content-disposition", ""))
         name = params.get(b"name", b"").decode("utf-8", "replace")
         if disposition != b"form-data" or not name:
-            raise MalformedRequestError("a multipart part has no 'Content-Disposition: form-data; name=...'", field="multipart")
+            raise MalformedRequestError("a multipart part has no 'Content-Disposition: form-data; name=...'",
+                                        field="multipart")
         if name not in PARTS:
             raise RequestError(
                 f"unexpected multipart part {name[:100]!r}; send only {list(PARTS)}",
@@ -162,7 +163,8 @@ async def receive_upload(
     """Read the request body into a finished (fsynced, hashed) temp upload plus the parsed metadata."""
     boundary = _boundary(request)
     stream = request.stream().__aiter__()
-    await _refuse_declared_oversize(request, stream, max_file_bytes + max_metadata_bytes + FRAMING_SLACK, max_file_bytes)
+    await _refuse_declared_oversize(request, stream, max_file_bytes + max_metadata_bytes + FRAMING_SLACK,
+                                    max_file_bytes)
     state = _State(max_file_bytes=max_file_bytes, max_metadata_bytes=max_metadata_bytes)
     parser = _parser(boundary, state)
     writer = await run_in_threadpool(store.new_upload)
@@ -200,7 +202,8 @@ async def _refuse_declared_oversize(request: Request, stream: AsyncIterator[byte
     try:
         length = int(declared)
     except ValueError:
-        raise MalformedRequestError(f"Content-Length {declared[:40]!r} is not a number", field="Content-Length") from None
+        raise MalformedRequestError(f"Content-Length {declared[:40]!r} is not a number",
+                                    field="Content-Length") from None
     if length > max_request_bytes:
         await _drain(stream)
         raise FileTooLargeError(
@@ -225,7 +228,9 @@ def _parser(boundary: bytes, state: _State) -> MultipartParser:
         raise MalformedRequestError(f"bad multipart boundary: {exc}", field="Content-Type") from None
 
 
-async def _stream_into(stream: AsyncIterator[bytes], parser: MultipartParser, state: _State, writer: BlobWriter) -> None:
+async def _stream_into(
+    stream: AsyncIterator[bytes], parser: MultipartParser, state: _State, writer: BlobWriter
+) -> None:
     """The body through the parser, the file part's bytes into ``writer`` in FLUSH_BYTES batches (the hot loop)."""
     try:
         async for chunk in stream:
