@@ -5,7 +5,7 @@
 from __future__ import annotations
 
 import contextlib
-import time
+import functools
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 from urllib.parse import urlparse
@@ -13,6 +13,7 @@ from urllib.parse import urlparse
 import numpy as np
 
 from manager.errors import ConfigError, PolicyServerError
+from manager.retry import RetryPolicy, TryAgain
 from sim_eval.policy_server.codec import packb, unpackb
 
 
@@ -48,32 +49,32 @@ class PolicyClient:
         self.reconnects = 0
 
     def connect(self) -> dict[str, Any]:
-        """(Re)connect, with backoff; returns the server's metadata."""
+        """(Re)connect under the one retry policy (backoff with jitter); returns the server's metadata."""
+        policy = RetryPolicy(retries=self.retries, backoff=self.backoff, max_attempts=self.retries + 1)
+        return policy.call(self._connect_once)
+
+    def _connect_once(self, attempt: int) -> dict[str, Any]:
         from websockets.sync.client import connect
 
-        delay = self.backoff
-        last_exc: Exception | None = None
-        for attempt in range(self.retries + 1):
-            try:
-                ws = connect(
-                    self.url, open_timeout=self.connect_timeout, compression=None, max_size=None, ping_interval=None
-                )
-                first = ws.recv(timeout=self.timeout)
-                if isinstance(first, str):
-                    raise PolicyServerError(f"the policy server sent text instead of its metadata: {first[:200]}")
-                meta = unpackb(first)
-                self._ws, self.metadata = ws, dict(meta) if isinstance(meta, dict) else {"metadata": meta}
-                return self.metadata
-            except PolicyServerError:
-                raise
-            except Exception as exc:  # OSError, TimeoutError, websockets' InvalidHandshake / ConnectionClosed
-                last_exc = exc
-            if attempt < self.retries:
-                time.sleep(delay)
-                delay *= 2
-        raise PolicyServerError(
+        try:
+            ws = connect(
+                self.url, open_timeout=self.connect_timeout, compression=None, max_size=None, ping_interval=None
+            )
+            first = ws.recv(timeout=self.timeout)
+            if isinstance(first, str):
+                raise PolicyServerError(f"the policy server sent text instead of its metadata: {first[:200]}")
+            meta = unpackb(first)
+        except PolicyServerError:
+            raise
+        except Exception as exc:  # OSError, TimeoutError, websockets' InvalidHandshake / ConnectionClosed
+            raise TryAgain(str(exc), final=functools.partial(self._unreachable, exc)) from exc
+        self._ws, self.metadata = ws, dict(meta) if isinstance(meta, dict) else {"metadata": meta}
+        return self.metadata
+
+    def _unreachable(self, exc: Exception) -> PolicyServerError:
+        return PolicyServerError(
             f"cannot reach the policy server at {self.url} after {self.retries + 1} tries "
-            f"({last_exc.__class__.__name__}: {last_exc})",
+            f"({exc.__class__.__name__}: {exc})",
             field="policy_server",
         )
 
