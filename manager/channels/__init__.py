@@ -20,8 +20,9 @@ The state is saved as the registry served it, and checked again each time it is 
 offline): a signature check is microseconds, and nothing unverified is ever kept as "trusted".
 
 One module per seam: ``client.py`` (:class:`ChannelClient`, :func:`sign_expert`), ``store.py``
-(:class:`ChannelStore`), ``trust.py`` (the signature check), ``sync.py`` (one pass), ``watch.py``
-(the long-poll loop) and ``command.py`` (what ``coral-pull sync --channel`` prints and exits with).
+(:class:`ChannelStore`), ``trust.py`` (the signature check, and :func:`fetch_signatures`, which the
+resolver and ``coral-pull sync`` share), ``sync.py`` (one pass), ``watch.py`` (the long-poll loop)
+and ``command.py`` (what ``coral-pull sync --channel`` prints and exits with).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from manager.channels.client import ChannelClient, sign_expert
 from manager.channels.command import EXIT_CACHE, EXIT_OFFLINE, EXIT_OK, print_report, run_sync
 from manager.channels.store import ChannelStore
 from manager.channels.sync import EntryOutcome, SyncReport, apply_state, fetch_state, sync_channel
-from manager.channels.trust import verify_entry
+from manager.channels.trust import fetch_signatures, verify_entry
 from manager.channels.watch import WATCH_WAIT_SECONDS, watch_channel
 
 __all__ = [
@@ -43,6 +44,7 @@ __all__ = [
     "EntryOutcome",
     "SyncReport",
     "apply_state",
+    "fetch_signatures",
     "fetch_state",
     "print_report",
     "run_sync",

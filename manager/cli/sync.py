@@ -169,7 +169,7 @@ def _untrusted(chosen: Sequence[Mapping[str, Any]], client: Any, cache: Any, bac
     trusted = TrustedKeys.from_settings()
     if trusted is None or not chosen:
         return {}
-    from manager.channels import ChannelClient, ChannelStore
+    from manager.channels import ChannelClient, ChannelStore, fetch_signatures
     from manager.errors import UntrustedExpertError
 
     store = ChannelStore(cache.root)
@@ -177,16 +177,10 @@ def _untrusted(chosen: Sequence[Mapping[str, Any]], client: Any, cache: Any, bac
     refused: dict[int, CoralError] = {}
     try:
         for e in chosen:
-            sha = str(e["sha256"]).lower()
-            signatures = store.signatures(sha)
-            if signer is not None:
-                try:
-                    signatures = signer.expert_signatures(int(e["id"]))
-                except RegistryUnavailableError:
-                    signer.close()
-                    signer = None  # the kept signatures decide, as offline
-                else:
-                    store.save_signatures(sha, signatures)
+            signatures, answered = fetch_signatures(e, signer, store)
+            if signer is not None and not answered:
+                signer.close()
+                signer = None  # the kept signatures decide, as offline
             try:
                 check_expert(e, signatures, trusted, backbone_hash=backbone)
             except UntrustedExpertError as exc:

@@ -7,7 +7,7 @@ import time
 from collections.abc import Callable, Mapping
 from typing import Any
 
-from manager.errors import ConfigError, RegistryUnavailableError
+from manager.errors import ConfigError
 from manager.resolver.base import ResolverBase
 from manager.signing import check_expert
 from manager.text import normalize_instruction
@@ -110,16 +110,12 @@ class ChannelFollowing(ResolverBase):
                 task=task,
             )
             return
+        from manager.channels import fetch_signatures
+
         client, store = self._channels()
-        sha = str(expert["sha256"]).lower()
-        signatures = store.signatures(sha)
-        if client is not None:
-            try:
-                signatures = client.expert_signatures(int(expert["id"]))
-            except RegistryUnavailableError:
-                self._mark_down()
-            else:
-                store.save_signatures(sha, signatures)
+        signatures, answered = fetch_signatures(expert, client, store)
+        if client is not None and not answered:
+            self._mark_down()
         check_expert(
             expert, signatures, self.trusted, backbone_hash=self.backbone_hash, channel=self.channel, task=task
         )
