@@ -253,6 +253,11 @@ class AlignmentAnalyzer(WordUnits):
         if not any(self._attribute(w) for w in said & set(cbag)):
             unsaid = []
         bag = _rewrite(view.bag, mapping)
+        if self._placement(view.raw):  # "the milk goes in the fridge": the candidate's verbs are said
+            for v in dict.fromkeys(verbs):
+                if bag[v] < cbag[v]:
+                    bag[v] = cbag[v]
+                    matched.append(("goes", v, "a placement said as where the object goes"))
         clauses = [_rewrite(c, mapping) for c in view.clauses]
         if not conflicts and self._swapped([mapping.get(w, w).split(_JOIN)[0] for w in view.sequence], seq):
             return Alignment(bag, clauses, [], matched, swapped=True)
@@ -314,6 +319,13 @@ class AlignmentAnalyzer(WordUnits):
                     or not (wn.is_verb(v) or " " in v) or wn.relation(u, v, senses=self.senses) == "antonym"):
                 return []
         return pairs
+
+    @staticmethod
+    def _placement(raw: list[str]) -> bool:
+        """ "the milk goes in the fridge", "white mug goes on the left plate": an object, then
+        "go(es)" and a relation, says where the object is to be put, without a verb of its own."""
+        return any(t in ("go", "goes") and 0 < k < len(raw) - 1 and raw[k - 1] not in english.FUNCTION_WORDS
+                   and (raw[k + 1] in english.RELATION_WORDS or raw[k + 1] == "to") for k, t in enumerate(raw))
 
     def _general(self, u: str) -> bool:
         """A verb the catalog puts in front of many tasks' objects ("put"): it names no one
