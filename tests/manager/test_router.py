@@ -161,6 +161,48 @@ def test_words_that_do_and_do_not_change_the_task(text: str, expected: str | Non
     assert r.instruction == expected, r.reason
 
 
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("the milk goes in the fridge", "put the milk in the fridge"),  # where it goes says the verb
+        ("put the milk back in the fridge", "put the milk in the fridge"),  # "back" before a preposition is no place
+        ("I need you to hang the towel on the rack", "hang the towel on the rack"),
+    ],
+)
+def test_general_english_that_does_not_change_the_task(text: str, expected: str) -> None:
+    r = InstructionRouter.from_instructions(KITCHEN, cache_dir=False).route(text)
+    assert r.instruction == expected, r.reason
+
+
+WAREHOUSE = ["scan the barcode on the package", "stick the shipping label on the box", "load the boxes onto the truck",
+             "unload the boxes from the truck", "put the package on the scale", "put the small box inside the large box",
+             "put the bottles in the crate", "return the empty tote to the shelf"]
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("scan the barcode on the box", None),  # box and package are the same only as verbs
+        ("put the boxes onto the truck", "load the boxes onto the truck"),  # "put" is the catalog's general verb
+    ],
+)
+def test_verbs_count_in_a_verbs_place(text: str, expected: str | None) -> None:
+    r = InstructionRouter.from_instructions(WAREHOUSE, cache_dir=False).route(text)
+    assert r.instruction == expected, r.reason
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("pick up the orange juice and drop it into the basket", "pick up the orange juice and place it in the basket"),
+        ("move the black bowl that sits on the cookie box onto the plate", "pick up the black bowl on the cookie box and place it on the plate"),
+    ],
+)
+def test_an_unseen_verb_in_the_second_clause_and_a_relative_clause(router: InstructionRouter, text: str, expected: str) -> None:
+    r = router.route(text)
+    assert r.instruction == expected, r.reason
+
+
 def test_off_after_the_verb_is_a_polarity_not_a_source(catalog: list[str], router: InstructionRouter) -> None:
     r = router.route("turn off the stove and put the moka pot on it")
     assert r.instruction is None and "'off'" in r.reason
