@@ -29,13 +29,13 @@ is missing.
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import logging
 import os
 import socket
 import sys
 import tempfile
-import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -44,6 +44,7 @@ import numpy as np
 
 from manager.errors import ClusterError, ConfigError, CoralError, IntegrityError
 from manager.fs import atomic_write, sha256_file
+from manager.retry import RetryPolicy, TryAgain
 from sim_eval.episodes import (
     ModelSpec,
     PendingRollouts,
@@ -136,7 +137,8 @@ def connect(address: str, log: Callable[[str], None]) -> tuple[Any, bool]:
         _probe(host, port, address)
     # Workers' output is not forwarded: stdout stays the command's result; failures come back as errors.
     options: dict[str, Any] = {"logging_level": logging.WARNING, "log_to_driver": False}
-    for attempt in range(1, CLIENT_ATTEMPTS + 1):
+
+    def init_once(attempt: int) -> tuple[Any, bool]:
         try:
             if kind == "local":
                 # A cluster started here serves this process only: advertise loopback, so its nodes, workers
@@ -150,17 +152,23 @@ def connect(address: str, log: Callable[[str], None]) -> tuple[Any, bool]:
             if kind == "client":
                 _leave_client_mode()
                 # The proxy starts one server process per client; on a busy head that can fail once.
-                if isinstance(exc, ConnectionAbortedError) and attempt < CLIENT_ATTEMPTS:
-                    log(f"ray: {address}: the client server failed to start ({_last_line(exc)}); trying again")
-                    time.sleep(attempt)
-                    continue
-            raise ClusterError(
-                f"cannot connect to the Ray cluster at {address} ({exc.__class__.__name__}: {_last_line(exc)})",
-                field="ray",
-                fix="Check that the cluster runs the same Ray and Python versions as this machine "
-                "(`ray status` on a node). " + ADDRESS_FIX,
-            ) from None
-    raise AssertionError("unreachable")
+                if isinstance(exc, ConnectionAbortedError):
+                    if attempt < CLIENT_ATTEMPTS:
+                        log(f"ray: {address}: the client server failed to start ({_last_line(exc)}); trying again")
+                    raise TryAgain(str(exc), final=functools.partial(_cannot_connect, address, exc)) from None
+            raise _cannot_connect(address, exc) from None
+
+    policy = RetryPolicy(retries=CLIENT_ATTEMPTS - 1, backoff=1.0, max_attempts=CLIENT_ATTEMPTS)
+    return policy.call(init_once)
+
+
+def _cannot_connect(address: str, exc: BaseException) -> ClusterError:
+    return ClusterError(
+        f"cannot connect to the Ray cluster at {address} ({exc.__class__.__name__}: {_last_line(exc)})",
+        field="ray",
+        fix="Check that the cluster runs the same Ray and Python versions as this machine "
+        "(`ray status` on a node). " + ADDRESS_FIX,
+    )
 
 
 def _last_line(exc: BaseException) -> str:
