@@ -240,8 +240,9 @@ def verify_archive(archive: Path) -> tuple[dict[str, Any], dict[str, Any]]:
                 continue
             sha = member.name[len(BLOBS) :]
             if sha not in expected or not member.isfile():
-                raise BackupError(f"the archive holds {member.name!r}, which the manifest does not list",
-                                  field=member.name)
+                raise BackupError(
+                    f"the archive holds {member.name!r}, which the manifest does not list", field=member.name
+                )
             fh = tar.extractfile(member)
             assert fh is not None
             digest, size = _hash_member(fh)
@@ -252,12 +253,14 @@ def verify_archive(archive: Path) -> tuple[dict[str, Any], dict[str, Any]]:
             seen.add(sha)
         missing = set(expected) - seen
         if missing:
-            raise BackupError(f"{len(missing)} blob(s) listed in the manifest are not in the archive",
-                              field=sorted(missing)[0])
+            raise BackupError(
+                f"{len(missing)} blob(s) listed in the manifest are not in the archive", field=sorted(missing)[0]
+            )
         for row in catalog["tables"].get("experts", []):
             if row["sha256"] not in expected:
-                raise BackupError(f"expert {row['id']} points to blob {row['sha256']} that the archive lacks",
-                                  field="experts")
+                raise BackupError(
+                    f"expert {row['id']} points to blob {row['sha256']} that the archive lacks", field="experts"
+                )
     return manifest, catalog
 
 
@@ -306,7 +309,8 @@ def restore(*, archive: Path, data_dir: Path, database_url: str | None, force: b
     data_dir = Path(data_dir).expanduser().absolute()
     if data_dir.exists() and any(data_dir.iterdir()) and not force:
         raise ConflictError(
-            f"{data_dir} is not empty", field="--data-dir",
+            f"{data_dir} is not empty",
+            field="--data-dir",
             fix="Restore into a new folder, or pass --force to replace it.",
         )
     overrides: dict[str, Any] = {"data_dir": data_dir}
@@ -338,8 +342,7 @@ def _check_restore_target(db: Database, database_url: str, catalog: dict[str, An
     if force and _channel_history_rows(db):
         # The database refuses to delete it (migration 0007): say so before anything is written.
         raise ConflictError(
-            f"the database {where} holds a history of channel moves, which is "
-            "append-only: --force cannot replace it",
+            f"the database {where} holds a history of channel moves, which is append-only: --force cannot replace it",
             field="--force",
             fix="Restore into a new data dir or an empty database (the archive carries its own channel history).",
         )
@@ -405,12 +408,16 @@ def _reset_sequences(session: Any, tables: list[Any]) -> None:
 
 
 # =========================================================================== CLI
-@click.command("backup", cls=Command,
-               help="Write a consistent archive of the catalog and its blobs to OUT (a new .tar file).",
-               short_help="Write a consistent archive of the catalog and its blobs.", epilog=examples(
-    "coral backup /backups/coral-2024-06-01.tar --data-dir /srv/coral",
-    "coral backup coral.tar --database-url postgresql+psycopg://coral@db/coral",
-))
+@click.command(
+    "backup",
+    cls=Command,
+    help="Write a consistent archive of the catalog and its blobs to OUT (a new .tar file).",
+    short_help="Write a consistent archive of the catalog and its blobs.",
+    epilog=examples(
+        "coral backup /backups/coral-2024-06-01.tar --data-dir /srv/coral",
+        "coral backup coral.tar --database-url postgresql+psycopg://coral@db/coral",
+    ),
+)
 @local_options
 @click.argument("out", type=click.Path(path_type=Path))
 def backup_command(data_dir: Path | None, database_url: str | None, out: Path) -> int:
@@ -422,16 +429,22 @@ def backup_command(data_dir: Path | None, database_url: str | None, out: Path) -
     finally:
         db.dispose()
     rows = ", ".join(f"{n} {t}" for t, n in summary.rows.items())
-    print(f"backup: {summary.path}: {rows}; {summary.blobs} blob(s), {summary.blob_bytes} bytes "
-          f"in {summary.seconds:.1f}s")
+    print(
+        f"backup: {summary.path}: {rows}; {summary.blobs} blob(s), {summary.blob_bytes} bytes in {summary.seconds:.1f}s"
+    )
     return 0
 
 
-@click.command("restore", cls=Command, help="Verify the archive ARCHIVE, then restore it into a new data dir.",
-               short_help="Verify an archive, then restore it into a new data dir.", epilog=examples(
-    "coral restore /backups/coral-2024-06-01.tar --data-dir /srv/coral-new",
-    "coral restore coral.tar --data-dir /srv/coral --force",
-))
+@click.command(
+    "restore",
+    cls=Command,
+    help="Verify the archive ARCHIVE, then restore it into a new data dir.",
+    short_help="Verify an archive, then restore it into a new data dir.",
+    epilog=examples(
+        "coral restore /backups/coral-2024-06-01.tar --data-dir /srv/coral-new",
+        "coral restore coral.tar --data-dir /srv/coral --force",
+    ),
+)
 @local_options
 @click.argument("archive", type=click.Path(path_type=Path))
 @click.option("--force", is_flag=True, help="replace a non-empty data dir or database")

@@ -39,8 +39,14 @@ def post_with_retries(
 
     retries = max(0, attempts - 1)
     # The cap is the schedule's last wait, so it bounds a long Retry-After without clipping the backoff.
-    with RegistryClient(client.url, client.token, timeout=client.timeout, retries=retries, backoff=backoff,
-                        max_backoff=backoff * 2 ** max(0, retries - 1)) as poster:
+    with RegistryClient(
+        client.url,
+        client.token,
+        timeout=client.timeout,
+        retries=retries,
+        backoff=backoff,
+        max_backoff=backoff * 2 ** max(0, retries - 1),
+    ) as poster:
         return dict(poster.post_evaluation(expert_id, payload))
 
 
@@ -50,17 +56,21 @@ def registry_client(url: str, token: str | None, *, retries: int | None = None) 
     return RegistryClient(url, token, retries=retries)
 
 
-
 def deliver(
     client: Any, config: PostSettings, outbox: Outbox, outcome: ExpertOutcome, log: Callable[[str], None]
 ) -> None:
     assert outcome.payload is not None and outcome.result is not None
     try:
-        post_with_retries(client, outcome.expert_id, outcome.payload,
-                          attempts=config.post_attempts, backoff=config.post_backoff)
+        post_with_retries(
+            client, outcome.expert_id, outcome.payload, attempts=config.post_attempts, backoff=config.post_backoff
+        )
     except RegistryUnavailableError as exc:
-        outbox.add(registry=config.registry, expert_id=outcome.expert_id, payload=outcome.payload,
-                   error=str(exc).splitlines()[0])
+        outbox.add(
+            registry=config.registry,
+            expert_id=outcome.expert_id,
+            payload=outcome.payload,
+            error=str(exc).splitlines()[0],
+        )
         outcome.status = "queued"
         outcome.message = f"registry unreachable; queued in {outbox.path} (post later: coral-eval flush)"
         log(f"expert {outcome.expert_id}: {outcome.message}")
@@ -71,7 +81,6 @@ def deliver(
         return
     outcome.status = "posted"
     log(f"expert {outcome.expert_id} {outcome.task}: {outcome.result.successes}/{outcome.result.episodes} posted")
-
 
 
 def flush_outbox(outbox_path: Path | None, *, token: str | None, registry: str | None = None) -> Any:
@@ -85,5 +94,3 @@ def flush_outbox(outbox_path: Path | None, *, token: str | None, registry: str |
         return client.post_evaluation(expert_id, payload)
 
     return Outbox(outbox_path).flush(post, registry=registry)
-
-

@@ -77,14 +77,32 @@ class Family:
 #: success, and likewise the full fine-tuning learning rate at those steps. Every approach of a
 #: family trains the same steps per task.
 FAMILIES: dict[str, Family] = {
-    "coral-tabletop": Family("coral-tabletop", demo_seed=1, conflicting=False, settings=FineTuneSettings(
-        steps_per_task=50, expert_lr=2e-3, full_lr=5e-4, rank=4, alpha=8.0,
-        targets=("q_proj", "k_proj", "v_proj", "o_proj"),
-    )),
-    "coral-doors": Family("coral-doors", demo_seed=0, conflicting=True, settings=FineTuneSettings(
-        steps_per_task=200, expert_lr=4e-3, full_lr=5e-4, rank=4, alpha=8.0,
-        targets=("q_proj", "k_proj", "v_proj", "o_proj", "fc1", "fc2"),
-    )),
+    "coral-tabletop": Family(
+        "coral-tabletop",
+        demo_seed=1,
+        conflicting=False,
+        settings=FineTuneSettings(
+            steps_per_task=50,
+            expert_lr=2e-3,
+            full_lr=5e-4,
+            rank=4,
+            alpha=8.0,
+            targets=("q_proj", "k_proj", "v_proj", "o_proj"),
+        ),
+    ),
+    "coral-doors": Family(
+        "coral-doors",
+        demo_seed=0,
+        conflicting=True,
+        settings=FineTuneSettings(
+            steps_per_task=200,
+            expert_lr=4e-3,
+            full_lr=5e-4,
+            rank=4,
+            alpha=8.0,
+            targets=("q_proj", "k_proj", "v_proj", "o_proj", "fc1", "fc2"),
+        ),
+    ),
 }
 
 
@@ -102,14 +120,21 @@ class DemoConfig:
     eval_episodes: int = 40  # per task and training seed
     workers: int = 2
     settings: dict[str, FineTuneSettings] = field(
-        default_factory=lambda: {f.suite: f.settings for f in FAMILIES.values()})
+        default_factory=lambda: {f.suite: f.settings for f in FAMILIES.values()}
+    )
 
     @classmethod
     def quick(cls) -> DemoConfig:
         small = FineTuneSettings(steps_per_task=15, batch_size=16)
         return cls(
-            tasks_per_family=2, episodes_per_task=5, d_model=32, base_steps=60, base_batch_size=16, seeds=(0, 1),
-            eval_episodes=4, settings={f: small for f in FAMILIES},
+            tasks_per_family=2,
+            episodes_per_task=5,
+            d_model=32,
+            base_steps=60,
+            base_batch_size=16,
+            seeds=(0, 1),
+            eval_episodes=4,
+            settings={f: small for f in FAMILIES},
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -194,9 +219,21 @@ class LocalRegistry:
         self.data_dir.mkdir(parents=True, exist_ok=True)
         with open(self.log_path, "ab") as log:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "registry.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port),
-                 "--data-dir", str(self.data_dir)],
-                env=self._env(), stdout=log, stderr=subprocess.STDOUT,
+                [
+                    sys.executable,
+                    "-m",
+                    "registry.cli",
+                    "serve",
+                    "--host",
+                    "127.0.0.1",
+                    "--port",
+                    str(self.port),
+                    "--data-dir",
+                    str(self.data_dir),
+                ],
+                env=self._env(),
+                stdout=log,
+                stderr=subprocess.STDOUT,
             )
         why = wait_until_healthy(self.proc, self.url + "/healthz", timeout)
         if why is None:
@@ -206,9 +243,23 @@ class LocalRegistry:
 
     def token(self, scope: str = "admin") -> str:
         res = subprocess.run(
-            [sys.executable, "-m", "registry.cli", "token", "create", "--name", f"demo-{uuid.uuid4().hex[:8]}",
-             "--scope", scope, "--data-dir", str(self.data_dir)],
-            env=self._env(), capture_output=True, text=True, timeout=120,
+            [
+                sys.executable,
+                "-m",
+                "registry.cli",
+                "token",
+                "create",
+                "--name",
+                f"demo-{uuid.uuid4().hex[:8]}",
+                "--scope",
+                scope,
+                "--data-dir",
+                str(self.data_dir),
+            ],
+            env=self._env(),
+            capture_output=True,
+            text=True,
+            timeout=120,
         )
         if res.returncode != 0:
             raise ConfigError(f"coral token create failed: {res.stderr.strip()[-500:]}", field="token")
@@ -222,8 +273,13 @@ class LocalRegistry:
 def _register_backbone(
     client: Any, url: str, token: str, *, backbone_hash: str, name: str, param_count: int, size_bytes: int
 ) -> None:
-    body = {"hash": backbone_hash, "name": name, "architecture": "sim_eval.policy.CoralPolicy",
-            "param_count": param_count, "size_bytes": size_bytes}
+    body = {
+        "hash": backbone_hash,
+        "name": name,
+        "architecture": "sim_eval.policy.CoralPolicy",
+        "param_count": param_count,
+        "size_bytes": size_bytes,
+    }
     register = getattr(client, "register_backbone", None) or getattr(client, "create_backbone", None)
     if register is not None:
         try:
@@ -239,7 +295,12 @@ def _register_backbone(
 
 
 def pretrain_base(
-    work: Path, *, d_model: int, steps: int, episodes_per_task: int, batch_size: int,
+    work: Path,
+    *,
+    d_model: int,
+    steps: int,
+    episodes_per_task: int,
+    batch_size: int,
     log: Callable[[str], None] = print,
 ) -> tuple[Path, Any]:
     """Record the tabletop's pre-training demonstrations and pre-train the base; returns its path and model.
@@ -282,7 +343,10 @@ class _Plan:
 
 
 def run_demo(
-    data_dir: Path | None = None, *, config: DemoConfig | None = None, out: Callable[[str], None] = print,
+    data_dir: Path | None = None,
+    *,
+    config: DemoConfig | None = None,
+    out: Callable[[str], None] = print,
     results: Path | None = None,
 ) -> dict[str, Any]:
     """Run the whole loop; returns the summary (also written to ``<data_dir>/demo-results.json`` and ``results``)."""
@@ -296,8 +360,10 @@ def run_demo(
     timer = _Timer(out)
     plan = _plan(data_dir, config or DemoConfig())
     cfg = plan.cfg
-    out(f"coral demo: {', '.join(f'{len(plan.tasks[f])} tasks of {f}' for f in cfg.families)}, training seeds "
-        f"{list(cfg.seeds)}, {cfg.eval_episodes} episodes per task and seed; data in {plan.root}")
+    out(
+        f"coral demo: {', '.join(f'{len(plan.tasks[f])} tasks of {f}' for f in cfg.families)}, training seeds "
+        f"{list(cfg.seeds)}, {cfg.eval_episodes} episodes per task and seed; data in {plan.root}"
+    )
 
     registry = LocalRegistry(plan.root / "registry").start()
     try:
@@ -306,17 +372,31 @@ def run_demo(
         timer.step(f"registry up at {registry.url}")
 
         base_path, base = pretrain_base(
-            plan.work, d_model=cfg.d_model, steps=cfg.base_steps, episodes_per_task=cfg.episodes_per_task,
-            batch_size=cfg.base_batch_size, log=out,
+            plan.work,
+            d_model=cfg.d_model,
+            steps=cfg.base_steps,
+            episodes_per_task=cfg.episodes_per_task,
+            batch_size=cfg.base_batch_size,
+            log=out,
         )
         h = backbone_hash(base)
-        _register_backbone(client, registry.url, token, backbone_hash=h, name="coral-demo-base",
-                           param_count=count_parameters(base), size_bytes=base_path.stat().st_size)
+        _register_backbone(
+            client,
+            registry.url,
+            token,
+            backbone_hash=h,
+            name="coral-demo-base",
+            param_count=count_parameters(base),
+            size_bytes=base_path.stat().st_size,
+        )
         timer.step(f"base pre-trained on coral-tabletop ({count_parameters(base)} params), backbone {h[:12]}")
 
         demo_paths = _record_finetune_demos(plan)
-        timer.step("fine-tuning demonstrations recorded (" + ", ".join(
-            f"{f}: {cfg.episodes_per_task} episodes x {len(plan.tasks[f])} tasks" for f in cfg.families) + ")")
+        timer.step(
+            "fine-tuning demonstrations recorded ("
+            + ", ".join(f"{f}: {cfg.episodes_per_task} episodes x {len(plan.tasks[f])} tasks" for f in cfg.families)
+            + ")"
+        )
 
         trained = _train_all(plan, base_path, demo_paths, h, timer)
         outcomes, jobs_posted = _evaluate_all(plan, client, registry.url, token, base_path, h, trained, timer)
@@ -345,8 +425,9 @@ def _record_finetune_demos(plan: _Plan) -> dict[str, Path]:
 
     demo_paths: dict[str, Path] = {}
     for f in plan.cfg.families:
-        d = record_demos(f, tasks=plan.tasks[f], episodes_per_task=plan.cfg.episodes_per_task,
-                         seed=FAMILIES[f].demo_seed)
+        d = record_demos(
+            f, tasks=plan.tasks[f], episodes_per_task=plan.cfg.episodes_per_task, seed=FAMILIES[f].demo_seed
+        )
         demo_paths[f] = d.save(plan.work / f"finetune-{f}.npz")
     return demo_paths
 
@@ -368,20 +449,37 @@ def _train_all(plan: _Plan, base_path: Path, demo_paths: dict[str, Path], h: str
     with ProcessPoolExecutor(max(1, cfg.workers), mp_context=multiprocessing.get_context("spawn")) as trainer:
         futures = {
             (f, a, s): trainer.submit(
-                train_approach, a, f, str(base_path), str(demo_paths[f]), str(plan.work / f), plan.tasks[f],
-                cfg.settings[f].to_dict(), s, h,
+                train_approach,
+                a,
+                f,
+                str(base_path),
+                str(demo_paths[f]),
+                str(plan.work / f),
+                plan.tasks[f],
+                cfg.settings[f].to_dict(),
+                s,
+                h,
             )
             for f, a, s in jobs
         }
         for (f, a, s), fut in futures.items():
             trained[f][a][s] = fut.result()
-    timer.step(f"{len(jobs)} fine-tuning runs ({len(cfg.families)} families x {len(TRAINED)} approaches x "
-               f"{len(cfg.seeds)} seeds), {max(1, cfg.workers)} processes")
+    timer.step(
+        f"{len(jobs)} fine-tuning runs ({len(cfg.families)} families x {len(TRAINED)} approaches x "
+        f"{len(cfg.seeds)} seeds), {max(1, cfg.workers)} processes"
+    )
     return trained
 
 
 def _evaluate_all(
-    plan: _Plan, client: Any, registry_url: str, token: str, base_path: Path, h: str, trained: _Trained, timer: _Timer,
+    plan: _Plan,
+    client: Any,
+    registry_url: str,
+    token: str,
+    base_path: Path,
+    h: str,
+    trained: _Trained,
+    timer: _Timer,
 ) -> tuple[_Outcomes, dict[str, Any]]:
     """The first seed's experts through the registry and the evaluation job, everything else locally, on one pool."""
     from sim_eval.comparison import APPROACHES
@@ -394,8 +492,10 @@ def _evaluate_all(
         expert_ids = _push_first_seed(plan, client, h, trained)
         timer.step(f"{sum(len(v) for v in expert_ids.values())} experts of seed {cfg.seeds[0]} pushed")
         jobs_posted = _run_eval_jobs(plan, pool, registry_url, token, base_path, h, expert_ids, outcomes)
-        timer.step(f"evaluation jobs: base + seed-{cfg.seeds[0]} experts x {cfg.eval_episodes} episodes, "
-                   "posted to the registry")
+        timer.step(
+            f"evaluation jobs: base + seed-{cfg.seeds[0]} experts x {cfg.eval_episodes} episodes, "
+            "posted to the registry"
+        )
         pending = _evaluate_locally(plan, pool, base_path, h, trained, outcomes)
         timer.step(f"{pending} local evaluations on the same episode seeds per training seed")
     finally:
@@ -413,15 +513,27 @@ def _push_first_seed(plan: _Plan, client: Any, h: str, trained: _Trained) -> dic
         for t in plan.tasks[f]:
             path = trained[f]["coral"][first]["files"][t]
             instruction = suite_tasks[[x.name for x in suite_tasks].index(t)].instruction
-            record = client.push_expert(path, task_instruction=instruction, backbone_hash=h,
-                                        alpha=plan.cfg.settings[f].alpha, name=t, tags=(f, "demo"))
+            record = client.push_expert(
+                path,
+                task_instruction=instruction,
+                backbone_hash=h,
+                alpha=plan.cfg.settings[f].alpha,
+                name=t,
+                tags=(f, "demo"),
+            )
             expert_ids[f][t] = int(record["id"])
     return expert_ids
 
 
 def _run_eval_jobs(
-    plan: _Plan, pool: Any, registry_url: str, token: str, base_path: Path, h: str,
-    expert_ids: dict[str, dict[str, int]], outcomes: _Outcomes,
+    plan: _Plan,
+    pool: Any,
+    registry_url: str,
+    token: str,
+    base_path: Path,
+    h: str,
+    expert_ids: dict[str, dict[str, int]],
+    outcomes: _Outcomes,
 ) -> dict[str, Any]:
     """``coral-eval run`` on each family's pushed experts (route, merge, roll out, post); what each posted."""
     from sim_eval.comparison import episode_seeds
@@ -431,17 +543,30 @@ def _run_eval_jobs(
     cfg, first = plan.cfg, plan.cfg.seeds[0]
     jobs_posted: dict[str, Any] = {}
     for f in cfg.families:
-        job = run_job(EvalConfig(
-            suite=f, backbone=h, base_model=base_path, experts=list(expert_ids[f].values()),
-            episodes=cfg.eval_episodes, workers=cfg.workers, registry=registry_url, token=token,
-            seed=episode_seeds(first, cfg.eval_episodes)[0], results=plan.root / f"eval-job-{f}.json",
-            outbox=plan.root / "eval-outbox.jsonl", cache_dir=plan.work / "cache", log=lambda _m: None,
-        ), pool=pool)
+        job = run_job(
+            EvalConfig(
+                suite=f,
+                backbone=h,
+                base_model=base_path,
+                experts=list(expert_ids[f].values()),
+                episodes=cfg.eval_episodes,
+                workers=cfg.workers,
+                registry=registry_url,
+                token=token,
+                seed=episode_seeds(first, cfg.eval_episodes)[0],
+                results=plan.root / f"eval-job-{f}.json",
+                outbox=plan.root / "eval-outbox.jsonl",
+                cache_dir=plan.work / "cache",
+                log=lambda _m: None,
+            ),
+            pool=pool,
+        )
         if not job.ok:
             raise RuntimeError(f"the evaluation job failed: {[e.message for e in job.experts if e.status == 'failed']}")
         outcomes[f]["base"][first] = {t: Rate(r.successes, r.episodes) for t, r in job.base.items()}
-        outcomes[f]["coral"][first] = {e.task: Rate(e.result.successes, e.result.episodes)
-                                      for e in job.experts if e.task and e.result}
+        outcomes[f]["coral"][first] = {
+            e.task: Rate(e.result.successes, e.result.episodes) for e in job.experts if e.task and e.result
+        }
         jobs_posted[f] = {e.task: {"expert_id": e.expert_id, "status": e.status} for e in job.experts}
     return jobs_posted
 
@@ -477,35 +602,63 @@ def _family_results(plan: _Plan, base_path: Path, trained: _Trained, outcomes: _
         base_bytes = base_path.stat().st_size
         size = {a: int(sum(trained[f][a][s]["storage_bytes"] for s in cfg.seeds) / len(cfg.seeds)) for a in TRAINED}
         families[f] = FamilyResult(
-            suite=f, version=plan.suites[f].version, tasks=tasks, seeds=list(cfg.seeds),
+            suite=f,
+            version=plan.suites[f].version,
+            tasks=tasks,
+            seeds=list(cfg.seeds),
             episodes_per_seed=cfg.eval_episodes,
             outcomes=outcomes[f],
-            storage_bytes={"base": base_bytes, "independent": size["independent"], "joint": size["joint"],
-                           "sequential": size["sequential"], "coral": base_bytes + size["coral"]},
-            storage_what={"base": "one checkpoint", "independent": f"{len(tasks)} full checkpoints",
-                          "joint": "one full checkpoint", "sequential": "the final full checkpoint",
-                          "coral": f"base + {len(tasks)} experts"},
-            training={a: trained[f][a] for a in TRAINED}, conflicting=FAMILIES[f].conflicting,
+            storage_bytes={
+                "base": base_bytes,
+                "independent": size["independent"],
+                "joint": size["joint"],
+                "sequential": size["sequential"],
+                "coral": base_bytes + size["coral"],
+            },
+            storage_what={
+                "base": "one checkpoint",
+                "independent": f"{len(tasks)} full checkpoints",
+                "joint": "one full checkpoint",
+                "sequential": "the final full checkpoint",
+                "coral": f"base + {len(tasks)} experts",
+            },
+            training={a: trained[f][a] for a in TRAINED},
+            conflicting=FAMILIES[f].conflicting,
         )
     return families
 
 
 def _summary(
-    plan: _Plan, families: dict[str, FamilyResult], h: str, registry_url: str, jobs_posted: dict[str, Any],
+    plan: _Plan,
+    families: dict[str, FamilyResult],
+    h: str,
+    registry_url: str,
+    jobs_posted: dict[str, Any],
     timer: _Timer,
 ) -> dict[str, Any]:
     from sim_eval.demonstrations import EVAL_SEED_BASE
 
     return {
-        "config": plan.cfg.to_dict(), "families": {f: r.to_dict() for f, r in families.items()},
-        "backbone_hash": h, "registry": registry_url, "data_dir": str(plan.root), "posted": jobs_posted,
-        "timings_s": timer.marks, "wall_s": timer.total, "cpu": _cpu_model(), "cpus": os.cpu_count(),
-        "load_average_end": list(os.getloadavg()), "eval_seed_base": EVAL_SEED_BASE,
+        "config": plan.cfg.to_dict(),
+        "families": {f: r.to_dict() for f, r in families.items()},
+        "backbone_hash": h,
+        "registry": registry_url,
+        "data_dir": str(plan.root),
+        "posted": jobs_posted,
+        "timings_s": timer.marks,
+        "wall_s": timer.total,
+        "cpu": _cpu_model(),
+        "cpus": os.cpu_count(),
+        "load_average_end": list(os.getloadavg()),
+        "eval_seed_base": EVAL_SEED_BASE,
     }
 
 
 def _write_and_print(
-    plan: _Plan, families: dict[str, FamilyResult], summary: dict[str, Any], results: Path | None,
+    plan: _Plan,
+    families: dict[str, FamilyResult],
+    summary: dict[str, Any],
+    results: Path | None,
     out: Callable[[str], None],
 ) -> None:
     from manager.fs import atomic_write
@@ -520,8 +673,10 @@ def _write_and_print(
             out(line)
     out("")
     load = summary["load_average_end"]
-    out(f"wall time {summary['wall_s']:.0f}s on {summary['cpus']} CPUs ({summary['cpu']}), load average at the end "
-        f"{', '.join(f'{x:.1f}' for x in load)} (1, 5, 15 min)")
+    out(
+        f"wall time {summary['wall_s']:.0f}s on {summary['cpus']} CPUs ({summary['cpu']}), load average at the end "
+        f"{', '.join(f'{x:.1f}' for x in load)} (1, 5, 15 min)"
+    )
 
 
 # ============================================================================ CLI
@@ -532,25 +687,39 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.workers is not None:
         if args.workers < 1:
             raise ConfigError(f"--workers must be >= 1, got {args.workers}", field="workers")
-        cfg = DemoConfig(**{**asdict(cfg), "workers": args.workers, "settings": cfg.settings,
-                            "families": cfg.families, "seeds": cfg.seeds})
+        cfg = DemoConfig(
+            **{
+                **asdict(cfg),
+                "workers": args.workers,
+                "settings": cfg.settings,
+                "families": cfg.families,
+                "seeds": cfg.seeds,
+            }
+        )
     results = Path(args.results) if args.results else None
     if results is not None and not results.parent.is_dir():
-        raise ConfigError(f"--results {results}: the folder {results.parent} does not exist", field="results",
-                          fix="Create the folder first, or name a file in an existing one.")
+        raise ConfigError(
+            f"--results {results}: the folder {results.parent} does not exist",
+            field="results",
+            fix="Create the folder first, or name a file in an existing one.",
+        )
     run_demo(Path(args.data_dir) if args.data_dir else None, config=cfg, results=results)
     return 0
 
 
-@click.command("demo", cls=Command, short_help="The whole CORAL loop on coral-tabletop and coral-doors, end to end.",
-               help="Run the whole CORAL loop on coral-tabletop and coral-doors and print the comparison tables.",
-               epilog=examples("coral demo --quick",
-                               "coral demo --data-dir ./demo-run --workers 4 --results demo.json"))
+@click.command(
+    "demo",
+    cls=Command,
+    short_help="The whole CORAL loop on coral-tabletop and coral-doors, end to end.",
+    help="Run the whole CORAL loop on coral-tabletop and coral-doors and print the comparison tables.",
+    epilog=examples("coral demo --quick", "coral demo --data-dir ./demo-run --workers 4 --results demo.json"),
+)
 @click.option("--data-dir", help="where the registry, demonstrations and checkpoints go (default: a new temp dir)")
 @click.option("--quick", is_flag=True, help="a 1-2 minute smoke version (2 tasks per family, 2 seeds, tiny model)")
 @click.option("--workers", type=int, default=None, help="training and evaluation processes (default 2)")
-@click.option("--results", metavar="FILE",
-              help="also write the tables (per task, means, intervals, claims) as JSON here")
+@click.option(
+    "--results", metavar="FILE", help="also write the tables (per task, means, intervals, claims) as JSON here"
+)
 def demo_command(**options: Any) -> int:
     """``coral demo``: added to ``coral`` by the ``coral.commands`` entry point ``demo``."""
     return cmd_demo(argparse.Namespace(**options))

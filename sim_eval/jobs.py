@@ -102,12 +102,17 @@ class EvalConfig:
                 fix=f"Use a seed of at least {EVAL_SEED_BASE}, so no policy is evaluated on its training states.",
             )
         if not self.experts and not self.all_experts:
-            raise ConfigError("name the experts to evaluate", field="expert", fix="Pass --expert ID (repeatable) or --all.")
+            raise ConfigError(
+                "name the experts to evaluate", field="expert", fix="Pass --expert ID (repeatable) or --all."
+            )
         if self.experts and self.all_experts:
             raise ConfigError("--expert and --all exclude each other", field="expert")
         if self.base_model is None:
-            raise ConfigError("--base-model is required", field="base_model", fix="Point it at the backbone checkpoint (coral-eval train-base).")
-
+            raise ConfigError(
+                "--base-model is required",
+                field="base_model",
+                fix="Point it at the backbone checkpoint (coral-eval train-base).",
+            )
 
 
 def make_pool(
@@ -119,7 +124,6 @@ def make_pool(
     from sim_eval.ray_pool import RayPool  # imports ray only here
 
     return RayPool(ray, workers=workers, max_retries=ray_retries, log=log)
-
 
 
 def _activate(
@@ -137,7 +141,9 @@ def _activate(
     from manager.resolver import RegistryResolver
     from sim_eval.compat import expert_manager
 
-    resolver = RegistryResolver(client, ExpertCache(cache_dir), backbone_hash=backbone, progress=False, mark_active=False)
+    resolver = RegistryResolver(
+        client, ExpertCache(cache_dir), backbone_hash=backbone, progress=False, mark_active=False
+    )
     manager = expert_manager(base_model, backbone, resolver)
     routing: dict[str, Any] = {"method": "id"}
     report = None
@@ -145,8 +151,11 @@ def _activate(
         report = manager.activate(str(expert["task_instruction"]))  # route, fetch, verify, restore + merge
         resolution = report.resolution
         routing = {
-            "method": report.method, "score": report.score, "runner_up": report.runner_up,
-            "routed_expert_id": resolution.expert_id if resolution is not None else None, "reason": report.reason[:300],
+            "method": report.method,
+            "score": report.score,
+            "runner_up": report.runner_up,
+            "routed_expert_id": resolution.expert_id if resolution is not None else None,
+            "reason": report.reason[:300],
         }
         if report.sha256 != expert["sha256"]:
             routing["note"] = "routing chose another expert (or none); the requested one was activated by id"
@@ -155,7 +164,9 @@ def _activate(
         report = manager.activate(str(expert["id"]))
     manager.deactivate()
     if report.path is None or report.sha256 != expert["sha256"]:
-        raise ConfigError(f"expert {expert['id']} resolved to {report.sha256}, not its sha256 {expert['sha256']}", field="expert")
+        raise ConfigError(
+            f"expert {expert['id']} resolved to {report.sha256}, not its sha256 {expert['sha256']}", field="expert"
+        )
     return Path(report.path), routing
 
 
@@ -182,11 +193,19 @@ def run_job(config: EvalConfig, *, pool: EpisodePool | None = None) -> JobReport
     client = registry_client(config.registry, config.token, retries=config.client_retries)
     experts = _experts(config, client, backbone, log)
     seeds = config.seeds()
-    report = JobReport(config={
-        "suite": suite.name, "suite_version": suite.version, "backbone": backbone, "episodes": config.episodes,
-        "workers": config.workers, "seeds": seeds, "registry": config.registry, "execute": config.execute,
-        "simulator_version": simulator_version(),
-    })
+    report = JobReport(
+        config={
+            "suite": suite.name,
+            "suite_version": suite.version,
+            "backbone": backbone,
+            "episodes": config.episodes,
+            "workers": config.workers,
+            "seeds": seeds,
+            "registry": config.registry,
+            "execute": config.execute,
+            "simulator_version": simulator_version(),
+        }
+    )
     outbox = Outbox(config.outbox)
     cache_dir = Path(config.cache_dir) if config.cache_dir else None  # None: the robot's cache (CORAL_CACHE_DIR)
     plan = _task_plan(config, suite, experts, log)
@@ -200,13 +219,16 @@ def run_job(config: EvalConfig, *, pool: EpisodePool | None = None) -> JobReport
             base_runs = pool.submit(suite, tasks, seeds, ModelSpec(str(base_path)), execute=config.execute)
         submitted: list[_Submitted] = []
         for expert, info in plan:
-            outcome = ExpertOutcome(expert_id=int(expert["id"]), instruction=expert["task_instruction"], task=info.name if info else None)
+            outcome = ExpertOutcome(
+                expert_id=int(expert["id"]), instruction=expert["task_instruction"], task=info.name if info else None
+            )
             report.experts.append(outcome)
             if info is None:
                 outcome.status, outcome.message = "skipped", f"no task of {suite.name} has this instruction"
                 continue
-            runs = _submit_expert(config, pool, suite, outcome, expert, info, (base_path, base_model, backbone), client,
-                                  cache_dir, log)
+            runs = _submit_expert(
+                config, pool, suite, outcome, expert, info, (base_path, base_model, backbone), client, cache_dir, log
+            )
             if runs is not None:
                 submitted.append((outcome, expert, info, runs))
         if base_runs is not None:
@@ -250,8 +272,9 @@ def _experts(config: EvalConfig, client: Any, backbone: str, log: Callable[[str]
     return experts
 
 
-def _task_plan(config: EvalConfig, suite: Any, experts: list[dict[str, Any]],
-               log: Callable[[str], None]) -> list[tuple[dict[str, Any], TaskInfo | None]]:
+def _task_plan(
+    config: EvalConfig, suite: Any, experts: list[dict[str, Any]], log: Callable[[str], None]
+) -> list[tuple[dict[str, Any], TaskInfo | None]]:
     """Each expert with the suite task of its instruction; with ``--all``, None (skipped) where the suite has none."""
     plan: list[tuple[dict[str, Any], TaskInfo | None]] = []
     for expert in experts:
@@ -265,23 +288,43 @@ def _task_plan(config: EvalConfig, suite: Any, experts: list[dict[str, Any]],
     return plan
 
 
-def _submit_expert(config: EvalConfig, pool: EpisodePool, suite: Any, outcome: ExpertOutcome, expert: dict[str, Any],
-                   info: TaskInfo, base: tuple[Path, Any, str], client: Any, cache_dir: Path | None,
-                   log: Callable[[str], None]) -> PendingRollouts | None:
+def _submit_expert(
+    config: EvalConfig,
+    pool: EpisodePool,
+    suite: Any,
+    outcome: ExpertOutcome,
+    expert: dict[str, Any],
+    info: TaskInfo,
+    base: tuple[Path, Any, str],
+    client: Any,
+    cache_dir: Path | None,
+    log: Callable[[str], None],
+) -> PendingRollouts | None:
     """Activate the expert (routing recorded in ``outcome``) and submit its rollouts; None: it failed (``outcome`` says why)."""
     base_path, base_model, backbone = base
     try:
         path, outcome.routing = _activate(client, base_model, backbone, expert, cache_dir, route=config.route)
-        log(f"expert {expert['id']}: rolling out {config.episodes} episodes of {info.name} ({outcome.routing.get('method')})")
-        return pool.submit(suite, [info.name], config.seeds(), ModelSpec(str(base_path), str(path), backbone),
-                           execute=config.execute)
+        log(
+            f"expert {expert['id']}: rolling out {config.episodes} episodes of {info.name} ({outcome.routing.get('method')})"
+        )
+        return pool.submit(
+            suite, [info.name], config.seeds(), ModelSpec(str(base_path), str(path), backbone), execute=config.execute
+        )
     except _FAILURES as exc:  # this expert fails; nothing partial is posted
         _failed(outcome, exc, log)
         return None
 
 
-def _collect_and_post(config: EvalConfig, suite: Any, item: _Submitted, report: JobReport, backbone: str, client: Any,
-                      outbox: Outbox, log: Callable[[str], None]) -> None:
+def _collect_and_post(
+    config: EvalConfig,
+    suite: Any,
+    item: _Submitted,
+    report: JobReport,
+    backbone: str,
+    client: Any,
+    outbox: Outbox,
+    log: Callable[[str], None],
+) -> None:
     """Wait for one expert's rollouts and post its result, only if every episode finished."""
     outcome, expert, info, runs = item
     try:
@@ -293,8 +336,14 @@ def _collect_and_post(config: EvalConfig, suite: Any, item: _Submitted, report: 
         outcome.status, outcome.message = "failed", "incomplete rollouts"
         return
     outcome.payload = build_payload(
-        suite=suite, task=info, result=outcome.result, expert=expert, base=report.base.get(info.name),
-        routing=outcome.routing, execute=config.execute, backbone=backbone,
+        suite=suite,
+        task=info,
+        result=outcome.result,
+        expert=expert,
+        base=report.base.get(info.name),
+        routing=outcome.routing,
+        execute=config.execute,
+        backbone=backbone,
     )
     deliver(client, config, outbox, outcome, log)
 
@@ -304,11 +353,18 @@ def _failed(outcome: ExpertOutcome, exc: BaseException, log: Callable[[str], Non
     log(f"expert {outcome.expert_id}: {exc}")
 
 
-
 def evaluate_checkpoint(
-    checkpoint: str | os.PathLike[str], *, suite: str = "coral-tabletop", tasks: Sequence[str] | None = None,
-    episodes: int = 20, seed: int = EVAL_SEED_BASE, workers: int = 2, execute: int = 4,
-    expert: str | os.PathLike[str] | None = None, backbone_hash: str | None = None, pool: EpisodePool | None = None,
+    checkpoint: str | os.PathLike[str],
+    *,
+    suite: str = "coral-tabletop",
+    tasks: Sequence[str] | None = None,
+    episodes: int = 20,
+    seed: int = EVAL_SEED_BASE,
+    workers: int = 2,
+    execute: int = 4,
+    expert: str | os.PathLike[str] | None = None,
+    backbone_hash: str | None = None,
+    pool: EpisodePool | None = None,
     ray: str | None = None,
 ) -> dict[str, TaskResult]:
     """Local evaluation of one model (a baseline, the base, base + an expert file); nothing is posted.
@@ -327,5 +383,3 @@ def evaluate_checkpoint(
         if own:
             pool.close()
     return {t: TaskResult.from_episodes(t, r) for t, r in runs.items()}
-
-

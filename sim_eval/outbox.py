@@ -78,10 +78,11 @@ class Outbox:
                     "it is unchanged",
                     field="outbox",
                     fix="Free space on that disk, then run `coral-eval flush` (entries already posted are "
-                        "recognised by their job_id and recorded once).",
+                    "recognised by their job_id and recorded once).",
                 ) from exc
-            raise CacheError(f"the evaluation outbox {self.path} could not be rewritten ({exc}); it is unchanged",
-                             field="outbox") from exc
+            raise CacheError(
+                f"the evaluation outbox {self.path} could not be rewritten ({exc}); it is unchanged", field="outbox"
+            ) from exc
 
     def entries(self) -> list[dict[str, Any]]:
         with self._locked():
@@ -91,10 +92,15 @@ class Outbox:
         """Queue one complete result (replacing an older entry of the same job_id)."""
         with self._locked():
             entries = [e for e in self._read() if e["payload"].get("job_id") != payload.get("job_id")]
-            entries.append({
-                "registry": registry, "expert_id": expert_id, "payload": payload,
-                "queued_at": time.time(), "last_error": error,
-            })
+            entries.append(
+                {
+                    "registry": registry,
+                    "expert_id": expert_id,
+                    "payload": payload,
+                    "queued_at": time.time(),
+                    "last_error": error,
+                }
+            )
             self._write(entries)
 
     def flush(self, post: Callable[[str, int, dict[str, Any]], Any], *, registry: str | None = None) -> FlushReport:
@@ -117,7 +123,9 @@ class Outbox:
                     entry["last_error"] = str(exc).splitlines()[0]
                     remaining.append(entry)
                     report.kept += 1
-                    report.errors.append(f"expert {entry['expert_id']} job {entry['payload'].get('job_id')}: {entry['last_error']}")
+                    report.errors.append(
+                        f"expert {entry['expert_id']} job {entry['payload'].get('job_id')}: {entry['last_error']}"
+                    )
                 else:
                     report.posted += 1
             if remaining:

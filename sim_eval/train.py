@@ -65,8 +65,9 @@ class TrainResult:
 
 def _tensors(demos: DemoSet, chunk: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     if demos.chunk < chunk:
-        raise ConfigError(f"demonstrations hold chunks of {demos.chunk} actions, the policy predicts {chunk}",
-                          field="chunk")
+        raise ConfigError(
+            f"demonstrations hold chunks of {demos.chunk} actions, the policy predicts {chunk}", field="chunk"
+        )
     return (
         torch.from_numpy(demos.states),
         torch.from_numpy(np.ascontiguousarray(demos.actions[:, :chunk])),
@@ -157,13 +158,14 @@ def _check_inputs(demos: DemoSet, steps: int, val: DemoSet | None) -> None:
             "no demonstrations to train on" + (f" (the file holds tasks {tasks})" if tasks else ""),
             field="demos",
             fix="Record demonstrations of the tasks to train: "
-                "coral-eval record-demos --tasks TASK ... --out demos.npz.",
+            "coral-eval record-demos --tasks TASK ... --out demos.npz.",
         )
     if steps < 1:
         raise ConfigError("steps must be >= 1", field="steps")
     if val is not None and len(val) == 0:
-        raise ConfigError("the validation demonstrations are empty", field="val",
-                          fix="Hold out at least one episode per task.")
+        raise ConfigError(
+            "the validation demonstrations are empty", field="val", fix="Hold out at least one episode per task."
+        )
 
 
 def _lr_at(step: int, *, lr: float, warmup: int, steps: int) -> float:
@@ -204,8 +206,15 @@ class _BestParams:
 
 
 def train_base(
-    demos: DemoSet, *, steps: int = 2000, lr: float = 1e-3, batch_size: int = 64, seed: int = 0,
-    vocabulary: Sequence[str] = (), log: Callable[[str], None] | None = None, **model_overrides: Any,
+    demos: DemoSet,
+    *,
+    steps: int = 2000,
+    lr: float = 1e-3,
+    batch_size: int = 64,
+    seed: int = 0,
+    vocabulary: Sequence[str] = (),
+    log: Callable[[str], None] | None = None,
+    **model_overrides: Any,
 ) -> tuple[CoralPolicy, TrainResult]:
     """Pre-train a fresh policy on all of ``demos`` (``model_overrides``: PolicyConfig fields).
 
@@ -216,8 +225,16 @@ def train_base(
     model_overrides.setdefault("chunk", demos.chunk)
     model = build_policy([*demos.instructions, *vocabulary], seed=seed, **model_overrides)
     result = behavior_clone(
-        model, demos, list(model.parameters()), steps=steps, lr=lr, batch_size=batch_size, seed=seed,
-        weight_decay=1e-4, warmup=min(100, steps // 10), log=log,
+        model,
+        demos,
+        list(model.parameters()),
+        steps=steps,
+        lr=lr,
+        batch_size=batch_size,
+        seed=seed,
+        weight_decay=1e-4,
+        warmup=min(100, steps // 10),
+        log=log,
     )
     return model, result
 
@@ -234,9 +251,20 @@ class TrainedExpert:
 
 
 def train_expert(
-    base: CoralPolicy, demos: DemoSet, task: str, *, steps: int = 300, lr: float = 2e-3, rank: int = DEFAULT_RANK,
-    alpha: float = DEFAULT_ALPHA, batch_size: int = 64, seed: int = 0, targets: Sequence[str] = LORA_TARGETS,
-    val: DemoSet | None = None, val_every: int = 0, log: Callable[[str], None] | None = None,
+    base: CoralPolicy,
+    demos: DemoSet,
+    task: str,
+    *,
+    steps: int = 300,
+    lr: float = 2e-3,
+    rank: int = DEFAULT_RANK,
+    alpha: float = DEFAULT_ALPHA,
+    batch_size: int = 64,
+    seed: int = 0,
+    targets: Sequence[str] = LORA_TARGETS,
+    val: DemoSet | None = None,
+    val_every: int = 0,
+    log: Callable[[str], None] | None = None,
 ) -> TrainedExpert:
     """LoRA on a frozen copy of ``base`` with ``task``'s demonstrations; the base is not modified.
 
@@ -248,8 +276,16 @@ def train_expert(
     wrapped = inject_lora(model, targets, rank=rank, alpha=alpha)
     data = demos.subset([task])
     result = behavior_clone(
-        model, data, list(lora_parameters(wrapped)), steps=steps, lr=lr, batch_size=batch_size, seed=seed,
-        val=val.subset([task]) if val is not None else None, val_every=val_every, log=log,
+        model,
+        data,
+        list(lora_parameters(wrapped)),
+        steps=steps,
+        lr=lr,
+        batch_size=batch_size,
+        seed=seed,
+        val=val.subset([task]) if val is not None else None,
+        val_every=val_every,
+        log=log,
     )
     return TrainedExpert(
         task=task,
@@ -269,35 +305,77 @@ def _full_copy(base: CoralPolicy) -> CoralPolicy:
 
 
 def train_independent(
-    base: CoralPolicy, demos: DemoSet, task: str, *, steps: int, lr: float = 5e-4, batch_size: int = 64, seed: int = 0,
-    val: DemoSet | None = None, val_every: int = 0, log: Callable[[str], None] | None = None,
+    base: CoralPolicy,
+    demos: DemoSet,
+    task: str,
+    *,
+    steps: int,
+    lr: float = 5e-4,
+    batch_size: int = 64,
+    seed: int = 0,
+    val: DemoSet | None = None,
+    val_every: int = 0,
+    log: Callable[[str], None] | None = None,
 ) -> tuple[CoralPolicy, TrainResult]:
     """Full fine-tuning of a copy of ``base`` on ``task`` alone (one full checkpoint per task)."""
     model = _full_copy(base)
     result = behavior_clone(
-        model, demos.subset([task]), list(model.parameters()), steps=steps, lr=lr, batch_size=batch_size, seed=seed,
-        val=val.subset([task]) if val is not None else None, val_every=val_every, log=log,
+        model,
+        demos.subset([task]),
+        list(model.parameters()),
+        steps=steps,
+        lr=lr,
+        batch_size=batch_size,
+        seed=seed,
+        val=val.subset([task]) if val is not None else None,
+        val_every=val_every,
+        log=log,
     )
     return model, result
 
 
 def train_joint(
-    base: CoralPolicy, demos: DemoSet, *, steps: int, lr: float = 5e-4, batch_size: int = 64, seed: int = 0,
-    val: DemoSet | None = None, val_every: int = 0, log: Callable[[str], None] | None = None,
+    base: CoralPolicy,
+    demos: DemoSet,
+    *,
+    steps: int,
+    lr: float = 5e-4,
+    batch_size: int = 64,
+    seed: int = 0,
+    val: DemoSet | None = None,
+    val_every: int = 0,
+    log: Callable[[str], None] | None = None,
 ) -> tuple[CoralPolicy, TrainResult]:
     """Full fine-tuning of a copy of ``base`` on every task's demonstrations at once."""
     model = _full_copy(base)
     result = behavior_clone(
-        model, demos, list(model.parameters()), steps=steps, lr=lr, batch_size=batch_size, seed=seed,
-        val=val, val_every=val_every, log=log,
+        model,
+        demos,
+        list(model.parameters()),
+        steps=steps,
+        lr=lr,
+        batch_size=batch_size,
+        seed=seed,
+        val=val,
+        val_every=val_every,
+        log=log,
     )
     return model, result
 
 
 def train_sequential(
-    base: CoralPolicy, demos: DemoSet, tasks: Sequence[str], *, steps_per_task: int, lr: float = 5e-4,
-    batch_size: int = 64, seed: int = 0, val: DemoSet | None = None, val_every: int = 0,
-    on_stage: Callable[[int, str, CoralPolicy], None] | None = None, log: Callable[[str], None] | None = None,
+    base: CoralPolicy,
+    demos: DemoSet,
+    tasks: Sequence[str],
+    *,
+    steps_per_task: int,
+    lr: float = 5e-4,
+    batch_size: int = 64,
+    seed: int = 0,
+    val: DemoSet | None = None,
+    val_every: int = 0,
+    on_stage: Callable[[int, str, CoralPolicy], None] | None = None,
+    log: Callable[[str], None] | None = None,
 ) -> tuple[CoralPolicy, list[TrainResult]]:
     """Full fine-tuning of one copy of ``base`` on ``tasks`` in order; ``on_stage`` sees the model after each.
 
@@ -306,10 +384,20 @@ def train_sequential(
     model = _full_copy(base)
     results = []
     for i, task in enumerate(tasks):
-        results.append(behavior_clone(
-            model, demos.subset([task]), list(model.parameters()), steps=steps_per_task, lr=lr, batch_size=batch_size,
-            seed=seed + i, val=val.subset([task]) if val is not None else None, val_every=val_every, log=log,
-        ))
+        results.append(
+            behavior_clone(
+                model,
+                demos.subset([task]),
+                list(model.parameters()),
+                steps=steps_per_task,
+                lr=lr,
+                batch_size=batch_size,
+                seed=seed + i,
+                val=val.subset([task]) if val is not None else None,
+                val_every=val_every,
+                log=log,
+            )
+        )
         if on_stage is not None:
             on_stage(i, task, model)
     return model, results

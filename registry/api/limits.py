@@ -33,8 +33,9 @@ class HeaderLimitMiddleware:
             if size > self.max_bytes:
                 await _send_error(
                     send,
-                    HeadersTooLargeError(f"the request head is {size} bytes, over the limit of {self.max_bytes}",
-                                         field="headers"),
+                    HeadersTooLargeError(
+                        f"the request head is {size} bytes, over the limit of {self.max_bytes}", field="headers"
+                    ),
                 )
                 return
         await self.app(scope, receive, send)
@@ -48,7 +49,8 @@ class BodyLimitMiddleware:
 
     def _error(self) -> PayloadTooLargeError:
         return PayloadTooLargeError(
-            f"the request body is over {self.max_bytes} bytes", field="body",
+            f"the request body is over {self.max_bytes} bytes",
+            field="body",
             fix="JSON bodies are small; raise CORAL_MAX_JSON_BYTES if you really need more.",
         )
 
@@ -110,7 +112,9 @@ async def _send_error(send: Send, exc: PayloadTooLargeError | HeadersTooLargeErr
 
     body = json.dumps(exc.to_dict()).encode()
     headers: list[Any] = [
-        (b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()), (b"connection", b"close"),
+        (b"content-type", b"application/json"),
+        (b"content-length", str(len(body)).encode()),
+        (b"connection", b"close"),
     ]
     await send({"type": "http.response.start", "status": exc.http_status, "headers": headers})
     await send({"type": "http.response.body", "body": body})

@@ -81,8 +81,9 @@ class _State:
         disposition, params = parse_options_header(self.headers.get("content-disposition", ""))
         name = params.get(b"name", b"").decode("utf-8", "replace")
         if disposition != b"form-data" or not name:
-            raise MalformedRequestError("a multipart part has no 'Content-Disposition: form-data; name=...'",
-                                        field="multipart")
+            raise MalformedRequestError(
+                "a multipart part has no 'Content-Disposition: form-data; name=...'", field="multipart"
+            )
         if name not in PARTS:
             raise RequestError(
                 f"unexpected multipart part {name[:100]!r}; send only {list(PARTS)}",
@@ -103,9 +104,7 @@ class _State:
         if self.part == "file":
             self.file_bytes += n
             if self.file_bytes > self.max_file_bytes:
-                raise FileTooLargeError(
-                    f"the file is over the limit of {self.max_file_bytes} bytes", field="file"
-                )
+                raise FileTooLargeError(f"the file is over the limit of {self.max_file_bytes} bytes", field="file")
             self.pending.append(bytes(data[start:end]))
             self.pending_bytes += n
         elif self.part == "metadata":
@@ -163,8 +162,9 @@ async def receive_upload(
     """Read the request body into a finished (fsynced, hashed) temp upload plus the parsed metadata."""
     boundary = _boundary(request)
     stream = request.stream().__aiter__()
-    await _refuse_declared_oversize(request, stream, max_file_bytes + max_metadata_bytes + FRAMING_SLACK,
-                                    max_file_bytes)
+    await _refuse_declared_oversize(
+        request, stream, max_file_bytes + max_metadata_bytes + FRAMING_SLACK, max_file_bytes
+    )
     state = _State(max_file_bytes=max_file_bytes, max_metadata_bytes=max_metadata_bytes)
     parser = _parser(boundary, state)
     writer = await run_in_threadpool(store.new_upload)
@@ -193,8 +193,9 @@ def _boundary(request: Request) -> bytes:
     return boundary
 
 
-async def _refuse_declared_oversize(request: Request, stream: AsyncIterator[bytes], max_request_bytes: int,
-                                    max_file_bytes: int) -> None:
+async def _refuse_declared_oversize(
+    request: Request, stream: AsyncIterator[bytes], max_request_bytes: int, max_file_bytes: int
+) -> None:
     """A Content-Length over the limits is refused before a byte is stored (the body drained, so the answer arrives)."""
     declared = request.headers.get("content-length")
     if declared is None:
@@ -202,8 +203,9 @@ async def _refuse_declared_oversize(request: Request, stream: AsyncIterator[byte
     try:
         length = int(declared)
     except ValueError:
-        raise MalformedRequestError(f"Content-Length {declared[:40]!r} is not a number",
-                                    field="Content-Length") from None
+        raise MalformedRequestError(
+            f"Content-Length {declared[:40]!r} is not a number", field="Content-Length"
+        ) from None
     if length > max_request_bytes:
         await _drain(stream)
         raise FileTooLargeError(

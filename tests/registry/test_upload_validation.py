@@ -129,14 +129,18 @@ def test_stray_tensor_not_in_modules_to_save(clean: Reg) -> None:
 
 # --------------------------------------------------------------------------- metadata vs file
 def test_metadata_instruction_disagrees_with_header(clean: Reg) -> None:
-    data = file_bytes(good_tensors(), task_instruction="open the drawer", backbone_hash=clean.backbone, rank=4, alpha=8.0)
+    data = file_bytes(
+        good_tensors(), task_instruction="open the drawer", backbone_hash=clean.backbone, rank=4, alpha=8.0
+    )
     meta = {"task_instruction": "close the drawer", "backbone_hash": clean.backbone, "alpha": 8}
     body = expect(clean.upload(data, meta), 422, "invalid_metadata", "task_instruction")
     assert "open the drawer" in str(body["detail"]) and "close the drawer" in str(body["detail"])
 
 
 def test_metadata_rank_disagrees_with_header(clean: Reg) -> None:
-    data = file_bytes(good_tensors(), task_instruction="open the drawer", backbone_hash=clean.backbone, rank=4, alpha=8.0)
+    data = file_bytes(
+        good_tensors(), task_instruction="open the drawer", backbone_hash=clean.backbone, rank=4, alpha=8.0
+    )
     expect(clean.upload(data, {"rank": 8}), 422, "invalid_metadata", "rank")
 
 
@@ -161,12 +165,22 @@ def test_unknown_metadata_key(clean: Reg) -> None:
 
 
 def test_metadata_part_not_json(clean: Reg) -> None:
-    files = [("file", ("e.safetensors", file_bytes(good_tensors()), "application/octet-stream")), ("metadata", (None, "{not json", "application/json"))]
-    expect(clean.http.post(clean.api + "/experts", files=files, headers=clean.writer), 422, "invalid_metadata", "metadata")
+    files = [
+        ("file", ("e.safetensors", file_bytes(good_tensors()), "application/octet-stream")),
+        ("metadata", (None, "{not json", "application/json")),
+    ]
+    expect(
+        clean.http.post(clean.api + "/experts", files=files, headers=clean.writer), 422, "invalid_metadata", "metadata"
+    )
 
 
 def test_malformed_backbone_hash(clean: Reg) -> None:
-    expect(clean.upload(file_bytes(good_tensors()), meta_for(clean, backbone_hash="../../etc")), 422, "invalid_metadata", "backbone_hash")
+    expect(
+        clean.upload(file_bytes(good_tensors()), meta_for(clean, backbone_hash="../../etc")),
+        422,
+        "invalid_metadata",
+        "backbone_hash",
+    )
 
 
 def test_unknown_backbone(clean: Reg) -> None:
@@ -187,7 +201,7 @@ def test_oversize_file_streamed_without_content_length(clean: Reg) -> None:
     data = clean.expert_file(extra_bytes=LIMIT + 200_000).read_bytes()
     boundary = "coraltestboundary"
     head = (
-        f"--{boundary}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"big.safetensors\"\r\n"
+        f'--{boundary}\r\nContent-Disposition: form-data; name="file"; filename="big.safetensors"\r\n'
         "Content-Type: application/octet-stream\r\n\r\n"
     ).encode()
 
@@ -219,8 +233,16 @@ def test_missing_token(clean: Reg) -> None:
 
 
 def test_not_a_coral_token(clean: Reg) -> None:
-    expect(clean.upload(file_bytes(good_tensors()), meta_for(clean), headers={"Authorization": "Bearer abc"}), 401, "unauthorized")
-    expect(clean.upload(file_bytes(good_tensors()), meta_for(clean), headers={"Authorization": "Basic dXNlcjpwYXNz"}), 401, "unauthorized")
+    expect(
+        clean.upload(file_bytes(good_tensors()), meta_for(clean), headers={"Authorization": "Bearer abc"}),
+        401,
+        "unauthorized",
+    )
+    expect(
+        clean.upload(file_bytes(good_tensors()), meta_for(clean), headers={"Authorization": "Basic dXNlcjpwYXNz"}),
+        401,
+        "unauthorized",
+    )
 
 
 def test_unknown_token(clean: Reg) -> None:
@@ -229,7 +251,12 @@ def test_unknown_token(clean: Reg) -> None:
 
 
 def test_read_only_token_cannot_upload(clean: Reg) -> None:
-    body = expect(clean.upload(file_bytes(good_tensors()), meta_for(clean), headers=clean.reader), 403, "forbidden", "Authorization")
+    body = expect(
+        clean.upload(file_bytes(good_tensors()), meta_for(clean), headers=clean.reader),
+        403,
+        "forbidden",
+        "Authorization",
+    )
     assert "write" in str(body["detail"])
 
 
@@ -254,13 +281,17 @@ def test_path_like_tag(clean: Reg) -> None:
 
 
 def test_path_like_name_in_file_header(clean: Reg) -> None:
-    data = file_bytes(good_tensors(), task_instruction=unique_task(), backbone_hash=clean.backbone, alpha=8.0, name="../../up")
+    data = file_bytes(
+        good_tensors(), task_instruction=unique_task(), backbone_hash=clean.backbone, alpha=8.0, name="../../up"
+    )
     expect(clean.upload(data, None), 422, "invalid_metadata", "name")
 
 
 def test_client_file_name_never_reaches_the_filesystem(reg: Reg, tmp_path: Path) -> None:
     """The multipart filename is ignored: the bytes land under their sha256 and nowhere else."""
-    record = reg.upload_ok(file_bytes(good_tensors(rank=2)), meta_for(reg), filename="../../../../tmp/coral-escape.safetensors")
+    record = reg.upload_ok(
+        file_bytes(good_tensors(rank=2)), meta_for(reg), filename="../../../../tmp/coral-escape.safetensors"
+    )
     assert (reg.blob_root / record["sha256"][:2] / record["sha256"][2:4] / record["sha256"]).is_file()
     assert not Path("/tmp/coral-escape.safetensors").exists()
     assert not (reg.live.data_dir.parent / "coral-escape.safetensors").exists()
@@ -282,19 +313,24 @@ def test_unexpected_part(clean: Reg) -> None:
         ("file", ("e.safetensors", file_bytes(good_tensors()), "application/octet-stream")),
         ("payload", (None, "x", "text/plain")),
     ]
-    expect(clean.http.post(clean.api + "/experts", files=files, headers=clean.writer), 422, "invalid_request", "payload")
+    expect(
+        clean.http.post(clean.api + "/experts", files=files, headers=clean.writer), 422, "invalid_request", "payload"
+    )
 
 
 def test_file_part_twice(clean: Reg) -> None:
     data = file_bytes(good_tensors())
-    files = [("file", ("a.safetensors", data, "application/octet-stream")), ("file", ("b.safetensors", data, "application/octet-stream"))]
+    files = [
+        ("file", ("a.safetensors", data, "application/octet-stream")),
+        ("file", ("b.safetensors", data, "application/octet-stream")),
+    ]
     expect(clean.http.post(clean.api + "/experts", files=files, headers=clean.writer), 422, "invalid_request", "file")
 
 
 def test_body_cut_before_closing_boundary(clean: Reg) -> None:
     boundary = "cutboundary"
     body = (
-        f"--{boundary}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"e.safetensors\"\r\n\r\n".encode()
+        f'--{boundary}\r\nContent-Disposition: form-data; name="file"; filename="e.safetensors"\r\n\r\n'.encode()
         + file_bytes(good_tensors())
     )
     r = clean.http.post(

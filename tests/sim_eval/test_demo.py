@@ -19,8 +19,22 @@ from tests.support.server import REPO, LiveRegistry, base_env
 def test_quick_demo_end_to_end(tmp_path: Path) -> None:
     results = tmp_path / "tables.json"
     res = subprocess.run(
-        [sys.executable, "-m", "registry.cli", "demo", "--quick", "--data-dir", str(tmp_path), "--results", str(results)],
-        capture_output=True, text=True, cwd=REPO, env=base_env(), timeout=540,
+        [
+            sys.executable,
+            "-m",
+            "registry.cli",
+            "demo",
+            "--quick",
+            "--data-dir",
+            str(tmp_path),
+            "--results",
+            str(results),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env=base_env(),
+        timeout=540,
     )
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     for family in ("coral-tabletop", "coral-doors"):
@@ -45,7 +59,8 @@ def test_quick_demo_end_to_end(tmp_path: Path) -> None:
         assert storage["independent"] == 2 * storage["joint"]
         assert storage["base"] < storage["coral"] < storage["base"] + storage["independent"]
         assert {c["claim"] for c in table["claims"]} >= {
-            "experts >= base on their own task", "experts >= joint fine-tuning (mean)",
+            "experts >= base on their own task",
+            "experts >= joint fine-tuning (mean)",
             "sequential fine-tuning forgets the earlier tasks, experts do not",
             "an expert is a small fraction of a full checkpoint",
         }
@@ -58,7 +73,9 @@ def test_quick_demo_end_to_end(tmp_path: Path) -> None:
 
     # The registry the demo left behind holds the first seed's experts and their posted evaluations.
     with LiveRegistry(tmp_path / "registry") as reg:
-        experts = httpx.get(f"{reg.api}/experts", params={"backbone_hash": summary["backbone_hash"]}, timeout=30).json()["data"]
+        experts = httpx.get(
+            f"{reg.api}/experts", params={"backbone_hash": summary["backbone_hash"]}, timeout=30
+        ).json()["data"]
         all_tasks = [t for table in summary["families"].values() for t in table["tasks"]]
         assert sorted(e["name"] for e in experts) == sorted(all_tasks)
         for e in experts:
