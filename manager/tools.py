@@ -75,7 +75,8 @@ def _backbone(value: str | None) -> str | None:
     cls=Command,
     epilog=examples(
         'coral import ./adapter --instruction "stack the blocks" --backbone ./base-model --out stack.safetensors',
-        "coral import ./lora-library --task-index coral_metas/task_index.json --backbone $BACKBONE --push --token $TOKEN",
+        "coral import ./lora-library --task-index coral_metas/task_index.json --backbone $BACKBONE "
+        "--push --token $TOKEN",
         "coral import expert.safetensors --push --registry http://registry:8000",
     ),
     help=(

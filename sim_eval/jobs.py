@@ -300,12 +300,15 @@ def _submit_expert(
     cache_dir: Path | None,
     log: Callable[[str], None],
 ) -> PendingRollouts | None:
-    """Activate the expert (routing recorded in ``outcome``) and submit its rollouts; None: it failed (``outcome`` says why)."""
+    """Activate the expert (routing recorded in ``outcome``) and submit its rollouts.
+
+    None: it failed (``outcome`` says why)."""
     base_path, base_model, backbone = base
     try:
         path, outcome.routing = _activate(client, base_model, backbone, expert, cache_dir, route=config.route)
         log(
-            f"expert {expert['id']}: rolling out {config.episodes} episodes of {info.name} ({outcome.routing.get('method')})"
+            f"expert {expert['id']}: rolling out {config.episodes} episodes of {info.name} "
+            f"({outcome.routing.get('method')})"
         )
         return pool.submit(
             suite, [info.name], config.seeds(), ModelSpec(str(base_path), str(path), backbone), execute=config.execute
