@@ -77,7 +77,7 @@ def seed(data_dir: Path, n_experts: int, rng: random.Random) -> dict[str, Any]:
     db = Database(settings)
     store = LocalBlobStore(settings.storage_url)
     now = datetime.now(timezone.utc)
-    backbones = [
+    backbones: list[dict[str, Any]] = [
         {
             "hash": hashlib.sha256(b"openvla-0.8b").hexdigest(),
             "name": "coral-vla-0.8b",

@@ -151,14 +151,14 @@ async def bench(args: argparse.Namespace, live: LiveRegistry, work: Path) -> dic
         a, b = experts
         r = await http.post("/channels/promote", json={"expert_id": a, "channel": "stable"})
         assert r.status_code == 200, r.text
-        path = f"/api/v1/backbones/{bb}/channels/stable"
+        channel_path = f"/api/v1/backbones/{bb}/channels/stable"
         for _ in range(20):  # warm the route and the hub, as a running registry is
-            assert (await http.get(path.replace("/api/v1", ""))).status_code == 200
+            assert (await http.get(channel_path.replace("/api/v1", ""))).status_code == 200
         await asyncio.sleep(1.0)
         rss_idle = sampler.rss()
 
         stop = asyncio.Event()
-        watchers = [Watcher("127.0.0.1", live.port, path, args.wait) for _ in range(args.clients)]
+        watchers = [Watcher("127.0.0.1", live.port, channel_path, args.wait) for _ in range(args.clients)]
         tasks: list[asyncio.Task[None]] = []
         t_connect = time.monotonic()
         for i in range(0, len(watchers), 100):  # connect in waves, as a fleet booting would

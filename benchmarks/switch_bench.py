@@ -380,16 +380,18 @@ def measure_peft_cycle(su: Setup, base: list[torch.Tensor], slow_reps: int) -> d
 
     pm = PeftModel.from_pretrained(su.model, str(su.adapters[0]), adapter_name="one")
     pm.load_adapter(str(su.adapters[1]), adapter_name="two")
-    pm.base_model.merge_adapter(["one"])
+    # PEFT's tuner, typed by torch's Module.__getattr__ as a Tensor or Module.
+    tuner: Any = pm.base_model
+    tuner.merge_adapter(["one"])
 
     def cycle(name: str) -> None:
-        pm.base_model.unmerge_adapter()
-        pm.base_model.set_adapter(name)
-        pm.base_model.merge_adapter()
+        tuner.unmerge_adapter()
+        tuner.set_adapter(name)
+        tuner.merge_adapter()
 
     times = [timed(partial(cycle, "two" if i % 2 == 0 else "one"), su.device) for i in range(2 * slow_reps)]
-    pm.base_model.unmerge_adapter()
-    modules = dict(pm.base_model.model.named_modules())
+    tuner.unmerge_adapter()
+    modules = dict(tuner.model.named_modules())
     drift = max(
         float((modules[p].base_layer.weight.float() - b.float()).abs().max())
         for p, b in zip(su.targets, base, strict=True)

@@ -252,7 +252,8 @@ def s3_baseline(endpoint: str, big: Path, part_bytes: int) -> float:
     client.create_bucket(Bucket=bucket)
     t0 = time.perf_counter()
     upload_id = client.create_multipart_upload(Bucket=bucket, Key="big")["UploadId"]
-    parts, h = [], hashlib.sha256()
+    parts: list[dict[str, Any]] = []
+    h = hashlib.sha256()
     with open(big, "rb", buffering=0) as fh:
         while data := fh.read(part_bytes):
             h.update(data)
