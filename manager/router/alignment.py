@@ -125,7 +125,8 @@ class AlignmentAnalyzer(WordUnits):
         return base * self.LIGHT if w in RELATIONS or w in NUMBERS else base
 
     # ------------------------------------------------------------------ alignment
-    def _same(self, u: str, v: str, cbag: Counter[str] | None = None, verbs: Collection[str] | None = None) -> str | None:
+    def _same(self, u: str, v: str, cbag: Counter[str] | None = None,
+              verbs: Collection[str] | None = None) -> str | None:
         """How query unit ``u`` can be candidate unit ``v`` (``verbs``: the candidate's verb slots), or None."""
         if u == v:
             return "same word"
@@ -148,7 +149,8 @@ class AlignmentAnalyzer(WordUnits):
         # the same only as verbs): an imperative's verbs stand where :meth:`verb_slots` finds them.
         if verbs is not None and v not in verbs:
             pos = "n" if pos == "v" else pos
-            if rel == "synonym" and wn.relation_pos(u, v, senses=self.senses)[1] == "v" and not self._noun_synonyms(u, v):
+            verb_only = wn.relation_pos(u, v, senses=self.senses)[1] == "v" and not self._noun_synonyms(u, v)
+            if rel == "synonym" and verb_only:
                 return None
         if rel == "synonym":
             return "WordNet synonym"
@@ -315,7 +317,8 @@ class AlignmentAnalyzer(WordUnits):
             return []
         pairs = list(zip(todo, open_c, strict=True))
         for u, v in pairs:
-            if ((u in self.vocab and not self._apart(u, cbag) and not self._general(u)) or self.contrasts.get(v) or not wn.is_verb(u)
+            used_nearby = u in self.vocab and not self._apart(u, cbag) and not self._general(u)
+            if (used_nearby or self.contrasts.get(v) or not wn.is_verb(u)
                     or not (wn.is_verb(v) or " " in v) or wn.relation(u, v, senses=self.senses) == "antonym"):
                 return []
         return pairs
@@ -422,7 +425,9 @@ class AlignmentAnalyzer(WordUnits):
         if k is None or not 0 < k < len(raw) - 1 or self._unit(raw[k + 1]) not in RELATIONS:
             return False
         before = raw[k - 1]
-        if before in english.RELATIVES or (k > 1 and raw[k - 2] in english.RELATIVES and before in english.FUNCTION_WORDS):
+        if before in english.RELATIVES:
+            return True
+        if k > 1 and raw[k - 2] in english.RELATIVES and before in english.FUNCTION_WORDS:  # "that is sitting"
             return True
         return u.endswith("ing") and before not in english.FUNCTION_WORDS
 

@@ -50,7 +50,7 @@ class WordUnits:
         # "put the milk *back* in the fridge": before a preposition "back" says the object
         # returns to a place, which the place itself already names (not "the back of").
         toks = [t for k, t in enumerate(toks)
-                if not (t == "back" and k > 0 and k + 1 < len(toks) and (toks[k + 1] in english.RELATION_WORDS or toks[k + 1] == "to"))]
+                if not (t == "back" and 0 < k < len(toks) - 1 and _relation_next(toks, k))]
         # "inside the large *one*": after an article and an adjective, "one" stands for a noun
         # said before; no number ("from rack one" keeps it: no article before "rack").
         wn = self.wordnet
@@ -58,7 +58,8 @@ class WordUnits:
             toks = [t for k, t in enumerate(toks)
                     if not (t == "one" and k > 1 and toks[k - 2] in english.DETERMINERS
                             and any(pos == "a" for _, pos in wn.lemmas(toks[k - 1]))
-                            and (k + 1 == len(toks) or toks[k + 1] in english.FUNCTION_WORDS or toks[k + 1] in english.RELATION_WORDS))]
+                            and (k + 1 == len(toks) or toks[k + 1] in english.FUNCTION_WORDS
+                                 or _relation_next(toks, k)))]
         # "give the block a push": the noun after the article is the action, the verb is light.
         if len(toks) > 2 and toks[0] in english.LIGHT_VERBS and any(t in ("a", "an") for t in toks[2:]):
             toks = toks[1:]
@@ -171,13 +172,25 @@ class WordUnits:
 
     def clauses(self, normalized: str) -> list[Counter[str]]:
         """Goal clauses: split at "and"/"then" once the clause has named a place."""
+        return [b for b in (Counter(self._units(p)) for p in self._parts(self._raw(normalized))) if b]
+
+    def _parts(self, raw: list[str]) -> list[list[str]]:
+        """The tokens of each goal clause. A clause that is only a place put in front ("from
+        rack two, take the red tote and ...") belongs to the clause after it."""
         parts: list[list[str]] = [[]]
-        for tok in self._raw(normalized):
+        for tok in raw:
             if tok in english.CLAUSE_JOINS and parts[-1] and any(self._unit(t) in PLACE for t in parts[-1]):
                 parts.append([])
                 continue
             parts[-1].append(tok)
-        return [b for b in (Counter(self._units(p)) for p in parts) if b]
+        merged: list[list[str]] = []
+        for k, part in enumerate(parts):
+            fronted = k > 0 and bool(parts[k - 1]) and parts[k - 1][0] in english.RELATION_WORDS
+            if fronted and merged and merged[-1] is parts[k - 1]:
+                merged[-1] = parts[k - 1] + part
+            else:
+                merged.append(part)
+        return merged
 
     @staticmethod
     def particles(normalized: str) -> frozenset[str]:
@@ -202,7 +215,8 @@ class WordUnits:
         *place* it"; not "the alphabet soup and *the* tomato sauce")."""
         out: list[str] = []
         for k, tok in enumerate(raw):
-            if (k == 0 or raw[k - 1] in english.CLAUSE_JOINS) and tok not in english.FUNCTION_WORDS and tok not in english.RELATION_WORDS:
+            after_join = k == 0 or raw[k - 1] in english.CLAUSE_JOINS
+            if after_join and tok not in english.FUNCTION_WORDS and tok not in english.RELATION_WORDS:
                 units = self._units(raw[k:k + 2])
                 if units:
                     out.append(units[0])
@@ -212,13 +226,7 @@ class WordUnits:
         """Clauses whose "off"/"out" follows the verb ("turn off the stove and ..."): a polarity,
         not the place an object comes from ("take the bowl off the stove and ...")."""
         out: set[int] = set()
-        clauses: list[list[str]] = [[]]
-        for tok in self._raw(normalized):  # split as :meth:`clauses` does
-            if tok in english.CLAUSE_JOINS and clauses[-1] and any(self._unit(t) in PLACE for t in clauses[-1]):
-                clauses.append([])
-            else:
-                clauses[-1].append(tok)
-        for k, toks in enumerate(clauses):
+        for k, toks in enumerate(self._parts(self._raw(normalized))):  # split as :meth:`clauses` does
             content = [i for i, t in enumerate(toks) if t not in english.FUNCTION_WORDS]
             if content and content[0] + 1 < len(toks) and toks[content[0] + 1] in ("off", "out"):
                 out.add(k)
@@ -266,3 +274,8 @@ def _plural(word: str) -> str:
     if len(word) > 3 and word.endswith("s") and not word.endswith(("ss", "us", "is")):
         return word[:-1]
     return word
+
+
+def _relation_next(toks: list[str], k: int) -> bool:
+    """Whether a preposition follows token ``k`` ("back *in* the fridge", "the large one *in* ...")."""
+    return k + 1 < len(toks) and (toks[k + 1] in english.RELATION_WORDS or toks[k + 1] == "to")
