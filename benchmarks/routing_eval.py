@@ -56,7 +56,12 @@ RESULTS = ROOT / "benchmarks" / "results" / "routing_eval.json"
 
 #: domain -> (data file, its splits in table order, its dev splits, its holdout split)
 DOMAINS: dict[str, tuple[Path, tuple[str, ...], tuple[str, ...], str]] = {
-    "libero": (DATA, ("dev", "test", "holdout", "holdout2", "dev2", "holdout3", "holdout4"), ("dev", "dev2"), "holdout3"),
+    "libero": (
+        DATA,
+        ("dev", "test", "holdout", "holdout2", "dev2", "holdout3", "holdout4"),
+        ("dev", "dev2"),
+        "holdout3",
+    ),
     "tabletop": (DATA_DIR / "routing_eval_tabletop.json", ("dev", "holdout", "holdout2"), ("dev",), "holdout"),
     "kitchen": (DATA_DIR / "routing_eval_kitchen.json", ("dev", "holdout", "holdout2"), ("dev",), "holdout"),
     "warehouse": (DATA_DIR / "routing_eval_warehouse.json", ("dev", "holdout", "holdout2"), ("dev",), "holdout"),
@@ -75,14 +80,20 @@ def load_data(path: Path = DATA, *, sealed: bool = False) -> dict[str, Any]:
     """A domain's catalog and rows: without ``sealed``, none of the sealed split's rows."""
     data = json.loads(path.read_text())
     keep = (lambda r: r["split"] == SEALED) if sealed else (lambda r: r["split"] != SEALED)
-    return {**data, "paraphrases": [p for p in data["paraphrases"] if keep(p)],
-            "out_of_catalog": [o for o in data["out_of_catalog"] if keep(o)]}
+    return {
+        **data,
+        "paraphrases": [p for p in data["paraphrases"] if keep(p)],
+        "out_of_catalog": [o for o in data["out_of_catalog"] if keep(o)],
+    }
 
 
 def select(data: dict[str, Any], splits: tuple[str, ...] | list[str] | set[str]) -> dict[str, Any]:
     """The data set restricted to some splits."""
-    return {**data, "paraphrases": [p for p in data["paraphrases"] if p["split"] in splits],
-            "out_of_catalog": [o for o in data["out_of_catalog"] if o["split"] in splits]}
+    return {
+        **data,
+        "paraphrases": [p for p in data["paraphrases"] if p["split"] in splits],
+        "out_of_catalog": [o for o in data["out_of_catalog"] if o["split"] in splits],
+    }
 
 
 def evaluate(route: Callable[[str], RouteResult], data: dict[str, Any], split: str | None) -> dict[str, Any]:
@@ -96,21 +107,48 @@ def evaluate(route: Callable[[str], RouteResult], data: dict[str, Any], split: s
         outcome = "abstain" if r.instruction is None else ("correct" if r.instruction == p["expected"] else "wrong")
         counts[outcome] += 1
         if outcome != "correct":
-            misses.append({"set": "paraphrase", "outcome": outcome, "text": p["text"], "expected": p["expected"], "got": r.instruction,
-                           "score": r.score, "reason": r.reason})
+            misses.append(
+                {
+                    "set": "paraphrase",
+                    "outcome": outcome,
+                    "text": p["text"],
+                    "expected": p["expected"],
+                    "got": r.instruction,
+                    "score": r.score,
+                    "reason": r.reason,
+                }
+            )
     ooc_counts = {"wrong": 0, "abstain": 0}
     for o in ooc:
         r = route(o["text"])
         outcome = "abstain" if r.instruction is None else "wrong"
         ooc_counts[outcome] += 1
         if outcome == "wrong":
-            misses.append({"set": "out_of_catalog", "outcome": "wrong", "text": o["text"], "got": r.instruction, "score": r.score,
-                           "reason": r.reason})
+            misses.append(
+                {
+                    "set": "out_of_catalog",
+                    "outcome": "wrong",
+                    "text": o["text"],
+                    "got": r.instruction,
+                    "score": r.score,
+                    "reason": r.reason,
+                }
+            )
     n, m = max(1, len(para)), max(1, len(ooc))
     return {
-        "paraphrases": {"n": len(para), "accuracy": counts["correct"] / n, "wrong": counts["wrong"] / n, "abstain": counts["abstain"] / n,
-                        "counts": counts},
-        "out_of_catalog": {"n": len(ooc), "wrong": ooc_counts["wrong"] / m, "abstain": ooc_counts["abstain"] / m, "counts": ooc_counts},
+        "paraphrases": {
+            "n": len(para),
+            "accuracy": counts["correct"] / n,
+            "wrong": counts["wrong"] / n,
+            "abstain": counts["abstain"] / n,
+            "counts": counts,
+        },
+        "out_of_catalog": {
+            "n": len(ooc),
+            "wrong": ooc_counts["wrong"] / m,
+            "abstain": ooc_counts["abstain"] / m,
+            "counts": ooc_counts,
+        },
         "wrong_expert_rate": (counts["wrong"] + ooc_counts["wrong"]) / max(1, len(para) + len(ooc)),
         "wrong_experts": counts["wrong"] + ooc_counts["wrong"],
         "misses": misses,
@@ -122,41 +160,61 @@ def _pct(x: float) -> str:
 
 
 def table(rows: list[tuple[str, str, dict[str, Any]]]) -> str:
-    head = ("| router | split | wrong expert (all) | paraphrase accuracy | paraphrase wrong | paraphrase abstain "
-            "| out-of-catalog wrong | out-of-catalog abstain |")
+    head = (
+        "| router | split | wrong expert (all) | paraphrase accuracy | paraphrase wrong | paraphrase abstain "
+        "| out-of-catalog wrong | out-of-catalog abstain |"
+    )
     lines = [head, "|" + "---|" * 8]
     for name, split, r in rows:
         p, o = r["paraphrases"], r["out_of_catalog"]
-        lines.append(f"| {name} | {split} (n={p['n']}+{o['n']}) | {_pct(r['wrong_expert_rate'])} | {_pct(p['accuracy'])} | "
-                     f"{_pct(p['wrong'])} | {_pct(p['abstain'])} | {_pct(o['wrong'])} | {_pct(o['abstain'])} |")
+        lines.append(
+            f"| {name} | {split} (n={p['n']}+{o['n']}) | {_pct(r['wrong_expert_rate'])} | {_pct(p['accuracy'])} | "
+            f"{_pct(p['wrong'])} | {_pct(p['abstain'])} | {_pct(o['wrong'])} | {_pct(o['abstain'])} |"
+        )
     return "\n".join(lines)
 
 
 def summary_table(rows: list[tuple[str, str, str, dict[str, Any]]]) -> str:
     """One line per (domain, split, router): counts, as the README shows them."""
-    lines = ["| domain | split | router | paraphrases routed right | wrong experts (paraphrases + out-of-catalog) | out-of-catalog abstained |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        "| domain | split | router | paraphrases routed right | wrong experts (paraphrases + out-of-catalog) | out-of-catalog abstained |",
+        "|---|---|---|---|---|---|",
+    ]
     for dom, split, name, r in rows:
         p, o = r["paraphrases"], r["out_of_catalog"]
-        lines.append(f"| {dom} | {split} ({p['n']}+{o['n']}) | {name} | {p['counts']['correct']}/{p['n']} ({100 * p['accuracy']:.0f}%) | "
-                     f"{r['wrong_experts']} ({p['counts']['wrong']} + {o['counts']['wrong']}) of {p['n'] + o['n']} | "
-                     f"{o['counts']['abstain']}/{o['n']} |")
+        lines.append(
+            f"| {dom} | {split} ({p['n']}+{o['n']}) | {name} | {p['counts']['correct']}/{p['n']} ({100 * p['accuracy']:.0f}%) | "
+            f"{r['wrong_experts']} ({p['counts']['wrong']} + {o['counts']['wrong']}) of {p['n'] + o['n']} | "
+            f"{o['counts']['abstain']}/{o['n']} |"
+        )
     return "\n".join(lines)
 
 
-def routers_for(catalog: list[str], threshold: float | None, margin: float | None) -> list[tuple[str, str, Callable[[str], RouteResult]]]:
+def routers_for(
+    catalog: list[str], threshold: float | None, margin: float | None
+) -> list[tuple[str, str, Callable[[str], RouteResult]]]:
     """(short name, long name, route) for every compared router over one catalog."""
     ours = InstructionRouter.from_instructions(catalog, threshold=threshold, margin=margin, cache_dir=False)
-    plain = InstructionRouter.from_instructions(catalog, threshold=threshold, margin=margin, discriminative=False, cache_dir=False)
-    minilm = InstructionRouter.from_instructions(catalog, threshold=0.85, margin=0.0, discriminative=False, spell_correct=False,
-                                                 cache_dir=False)
-    minilm_m = InstructionRouter.from_instructions(catalog, threshold=0.85, margin=0.02, discriminative=False, spell_correct=False,
-                                                   cache_dir=False)
-    lexicon = InstructionRouter.from_instructions(catalog, threshold=0.75, margin=0.03, lexicon=Lexicon(), cache_dir=False)
+    plain = InstructionRouter.from_instructions(
+        catalog, threshold=threshold, margin=margin, discriminative=False, cache_dir=False
+    )
+    minilm = InstructionRouter.from_instructions(
+        catalog, threshold=0.85, margin=0.0, discriminative=False, spell_correct=False, cache_dir=False
+    )
+    minilm_m = InstructionRouter.from_instructions(
+        catalog, threshold=0.85, margin=0.02, discriminative=False, spell_correct=False, cache_dir=False
+    )
+    lexicon = InstructionRouter.from_instructions(
+        catalog, threshold=0.75, margin=0.03, lexicon=Lexicon(), cache_dir=False
+    )
     base = DifflibRouter.from_instructions(catalog)
     return [
         ("ours", f"ours: InstructionRouter defaults (t={ours.threshold}, m={ours.margin})", ours.route),
-        ("LIBERO lexicon", "the LIBERO lexicon option (lexicon=Lexicon(), t=0.75, m=0.03): the router before", lexicon.route),
+        (
+            "LIBERO lexicon",
+            "the LIBERO lexicon option (lexicon=Lexicon(), t=0.75, m=0.03): the router before",
+            lexicon.route,
+        ),
         ("ours, no word check", f"same embedding, no word check (t={plain.threshold}, m={plain.margin})", plain.route),
         ("MiniLM >= 0.85", "plain MiniLM cosine >= 0.85", minilm.route),
         ("MiniLM >= 0.85, m 0.02", "plain MiniLM cosine >= 0.85, margin 0.02", minilm_m.route),
@@ -167,16 +225,29 @@ def routers_for(catalog: list[str], threshold: float | None, margin: float | Non
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--domain", choices=[*DOMAINS, "all"], default="all")
-    ap.add_argument("--threshold", type=float, default=None, help="our cosine threshold (default CORAL_ROUTER_THRESHOLD)")
-    ap.add_argument("--margin", type=float, default=None, help="our best-minus-runner-up margin (default CORAL_ROUTER_MARGIN)")
+    ap.add_argument(
+        "--threshold", type=float, default=None, help="our cosine threshold (default CORAL_ROUTER_THRESHOLD)"
+    )
+    ap.add_argument(
+        "--margin", type=float, default=None, help="our best-minus-runner-up margin (default CORAL_ROUTER_MARGIN)"
+    )
     ap.add_argument("--threads", type=int, default=1, help="torch threads (pinned, printed)")
     ap.add_argument("--errors", action="store_true", help="list every wrong or abstained row of our router")
-    ap.add_argument("--split", default=None, help="only this split (e.g. dev): in --errors, and the only split evaluated")
-    ap.add_argument("--holdout", action="store_true", help="only each domain's holdout split (measured before tuning and at the end)")
+    ap.add_argument(
+        "--split", default=None, help="only this split (e.g. dev): in --errors, and the only split evaluated"
+    )
+    ap.add_argument(
+        "--holdout",
+        action="store_true",
+        help="only each domain's holdout split (measured before tuning and at the end)",
+    )
     ap.add_argument("--holdout2", action="store_true", help="only each domain's second holdout split")
     ap.add_argument("--dev", action="store_true", help="only each domain's dev splits (the ones tuning may look at)")
-    ap.add_argument("--sealed", action="store_true",
-                    help=f"only each domain's {SEALED!r} split (written last, run once at the end; no other option reads it)")
+    ap.add_argument(
+        "--sealed",
+        action="store_true",
+        help=f"only each domain's {SEALED!r} split (written last, run once at the end; no other option reads it)",
+    )
     ap.add_argument("--only-ours", action="store_true", help="evaluate our router only (quick dev iterations)")
     ap.add_argument("--sweep", action="store_true", help="grid of threshold x margin on the dev splits")
     ap.add_argument("--out", type=Path, default=RESULTS)
@@ -205,8 +276,11 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  t{th:.2f}  " + "  ".join(cells))
         return 0
 
-    payload: dict[str, Any] = {"command": "python benchmarks/routing_eval.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-                               "torch_threads": torch.get_num_threads(), "domains": {}}
+    payload: dict[str, Any] = {
+        "command": "python benchmarks/routing_eval.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "torch_threads": torch.get_num_threads(),
+        "domains": {},
+    }
     summary: list[tuple[str, str, str, dict[str, Any]]] = []
     for dom in domains:
         path, splits, dev_splits, holdout = DOMAINS[dom]
@@ -237,9 +311,11 @@ def main(argv: list[str] | None = None) -> int:
                 summary.append((dom, split, short, res))
             if len(splits) > 2:
                 rows.append((name, "all", evaluate(route, select(data, splits), None)))
-        print(f"\n## {dom}: catalog {len(catalog)} instructions, {len(data['paraphrases'])} paraphrases, "
-              f"{len(data['out_of_catalog'])} out-of-catalog; routers built in {build_s:.2f}s; every catalog instruction routes exact: "
-              f"{exact_ok}; holdout split: {holdout}\n")
+        print(
+            f"\n## {dom}: catalog {len(catalog)} instructions, {len(data['paraphrases'])} paraphrases, "
+            f"{len(data['out_of_catalog'])} out-of-catalog; routers built in {build_s:.2f}s; every catalog instruction routes exact: "
+            f"{exact_ok}; holdout split: {holdout}\n"
+        )
         print(table(rows))
         if args.errors:
             for name, split, r in rows[: len(splits)]:
@@ -248,9 +324,15 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"\n### {dom} {name} [{split}]: {len(r['misses'])} misses")
                 for m in r["misses"]:
                     score = m["score"] if m["score"] is None else round(m["score"], 3)
-                    print(f"  {m['outcome']:7s} {m['set'][:4]} {m['text']!r}\n          -> {m['got']!r} ({score})\n          {m['reason']}")
-        payload["domains"][dom] = {"data": str(path.relative_to(ROOT)), "holdout_split": holdout, "catalog": len(catalog),
-                                   "results": [{"router": n, "split": s, **r} for n, s, r in rows]}
+                    print(
+                        f"  {m['outcome']:7s} {m['set'][:4]} {m['text']!r}\n          -> {m['got']!r} ({score})\n          {m['reason']}"
+                    )
+        payload["domains"][dom] = {
+            "data": str(path.relative_to(ROOT)),
+            "holdout_split": holdout,
+            "catalog": len(catalog),
+            "results": [{"router": n, "split": s, **r} for n, s, r in rows],
+        }
 
     print("\n## summary\n")
     print(summary_table(summary))

@@ -54,8 +54,14 @@ class AlignmentAnalyzer(WordUnits):
     #: A catalog verb in front of this many tasks is a general one (see :meth:`_general`).
     GENERAL_VERB_TASKS = 3
 
-    def __init__(self, *, wordnet: Callable[[], WordNet] | None = get_wordnet, senses: int = 0,
-                 unseen_verbs: bool = True, verb_cosine: float = 0.85) -> None:
+    def __init__(
+        self,
+        *,
+        wordnet: Callable[[], WordNet] | None = get_wordnet,
+        senses: int = 0,
+        unseen_verbs: bool = True,
+        verb_cosine: float = 0.85,
+    ) -> None:
         super().__init__(wordnet=wordnet)
         self.senses = senses
         self.unseen_verbs = unseen_verbs
@@ -125,8 +131,9 @@ class AlignmentAnalyzer(WordUnits):
         return base * self.LIGHT if w in RELATIONS or w in NUMBERS else base
 
     # ------------------------------------------------------------------ alignment
-    def _same(self, u: str, v: str, cbag: Counter[str] | None = None,
-              verbs: Collection[str] | None = None) -> str | None:
+    def _same(
+        self, u: str, v: str, cbag: Counter[str] | None = None, verbs: Collection[str] | None = None
+    ) -> str | None:
         """How query unit ``u`` can be candidate unit ``v`` (``verbs``: the candidate's verb slots), or None."""
         if u == v:
             return "same word"
@@ -168,7 +175,9 @@ class AlignmentAnalyzer(WordUnits):
         # "rack") and fits no rival.
         if pos != "v" and (rel == "hyponym" or wn.relation(u, v, senses=max(self.senses, 0) or 2) != "hypernym"):
             return None
-        rivals = [w for w in self.contrasts.get(v, ()) if wn.relation(u, w, senses=self.senses) not in (None, "antonym")]
+        rivals = [
+            w for w in self.contrasts.get(v, ()) if wn.relation(u, w, senses=self.senses) not in (None, "antonym")
+        ]
         return None if rivals else f"WordNet {rel}"
 
     def _noun_synonyms(self, u: str, v: str) -> bool:
@@ -265,8 +274,17 @@ class AlignmentAnalyzer(WordUnits):
             return Alignment(bag, clauses, [], matched, swapped=True)
         return Alignment(bag, clauses, sorted(set(conflicts)), matched, unsaid=unsaid)
 
-    def _forgive(self, conflicts: list[str], c_rest: set[str], view: QueryView, seq: list[str], cverbs: list[str],
-                 mapping: dict[str, str], matched: list[tuple[str, str, str]], score: float) -> list[str]:
+    def _forgive(
+        self,
+        conflicts: list[str],
+        c_rest: set[str],
+        view: QueryView,
+        seq: list[str],
+        cverbs: list[str],
+        mapping: dict[str, str],
+        matched: list[tuple[str, str, str]],
+        score: float,
+    ) -> list[str]:
         """Query words that do not change the task although they match no candidate word.
 
         * A relation the candidate has no other relation in place of ("sweep the floor *in*
@@ -289,8 +307,15 @@ class AlignmentAnalyzer(WordUnits):
         for u in conflicts:
             if u in RELATIONS and not cand_relations:
                 continue
-            if (wn is not None and u == first and seq and len(view.clauses) == 1 and wn.is_verb(u) and seq[0] not in c_rest
-                    and self._resultative(seq[0], view, mapping)):
+            if (
+                wn is not None
+                and u == first
+                and seq
+                and len(view.clauses) == 1
+                and wn.is_verb(u)
+                and seq[0] not in c_rest
+                and self._resultative(seq[0], view, mapping)
+            ):
                 matched.append((u, "", "manner verb"))
                 continue
             out.append(u)
@@ -303,8 +328,9 @@ class AlignmentAnalyzer(WordUnits):
                 return []
         return out
 
-    def _unseen_verbs(self, out: list[str], c_rest: set[str], view: QueryView, cverbs: list[str],
-                      cbag: Counter[str]) -> list[tuple[str, str]]:
+    def _unseen_verbs(
+        self, out: list[str], c_rest: set[str], view: QueryView, cverbs: list[str], cbag: Counter[str]
+    ) -> list[tuple[str, str]]:
         """The query's unmatched verbs paired in order with the candidate's unmatched verbs
         (see :meth:`_forgive`), or [] when any of them does not qualify."""
         wn = self.wordnet
@@ -318,8 +344,13 @@ class AlignmentAnalyzer(WordUnits):
         pairs = list(zip(todo, open_c, strict=True))
         for u, v in pairs:
             used_nearby = u in self.vocab and not self._apart(u, cbag) and not self._general(u)
-            if (used_nearby or self.contrasts.get(v) or not wn.is_verb(u)
-                    or not (wn.is_verb(v) or " " in v) or wn.relation(u, v, senses=self.senses) == "antonym"):
+            if (
+                used_nearby
+                or self.contrasts.get(v)
+                or not wn.is_verb(u)
+                or not (wn.is_verb(v) or " " in v)
+                or wn.relation(u, v, senses=self.senses) == "antonym"
+            ):
                 return []
         return pairs
 
@@ -327,8 +358,13 @@ class AlignmentAnalyzer(WordUnits):
     def _placement(raw: list[str]) -> bool:
         """ "the milk goes in the fridge", "white mug goes on the left plate": an object, then
         "go(es)" and a relation, says where the object is to be put, without a verb of its own."""
-        return any(t in ("go", "goes") and 0 < k < len(raw) - 1 and raw[k - 1] not in english.FUNCTION_WORDS
-                   and (raw[k + 1] in english.RELATION_WORDS or raw[k + 1] == "to") for k, t in enumerate(raw))
+        return any(
+            t in ("go", "goes")
+            and 0 < k < len(raw) - 1
+            and raw[k - 1] not in english.FUNCTION_WORDS
+            and (raw[k + 1] in english.RELATION_WORDS or raw[k + 1] == "to")
+            for k, t in enumerate(raw)
+        )
 
     def _general(self, u: str) -> bool:
         """A verb the catalog puts in front of many tasks' objects ("put"): it names no one
@@ -360,9 +396,10 @@ class AlignmentAnalyzer(WordUnits):
     def _swapped(query: list[str], cand: list[str]) -> bool:
         """The same words on the other side of the relation: "put the large box in the small
         box" for "put the small box in the large box"."""
+
         def sides(seq: list[str]) -> tuple[Counter[str], Counter[str]] | None:
             k = next((i for i, w in enumerate(seq) if w in RELATIONS), None)
-            return None if k is None or k == 0 else (Counter(seq[:k]), Counter(seq[k + 1:]))
+            return None if k is None or k == 0 else (Counter(seq[:k]), Counter(seq[k + 1 :]))
 
         q, c = sides(query), sides(cand)
         if q is None or c is None:
@@ -370,8 +407,14 @@ class AlignmentAnalyzer(WordUnits):
         (qh, qt), (ch, ct) = q, c
         return bool((qh & (ct - ch)) and (qt & (ch - ct)))
 
-    def _split(self, u: str, cbag: Counter[str], c_left: Counter[str], mapping: dict[str, str],
-               matched: list[tuple[str, str, str]]) -> list[str]:
+    def _split(
+        self,
+        u: str,
+        cbag: Counter[str],
+        c_left: Counter[str],
+        mapping: dict[str, str],
+        matched: list[tuple[str, str, str]],
+    ) -> list[str]:
         """A compound the candidate does not name as a whole, word by word: "sliding door" is
         "slide" + "door"; "ketchup bottle" is "ketchup" in its packaging (a WordNet kind of
         container after a word the candidate names); "coffee mug" leaves "coffee" unmatched."""
@@ -400,8 +443,15 @@ class AlignmentAnalyzer(WordUnits):
             matched.append((u, " + ".join(hit), "compound, word by word"))
         return left if hit else [u]
 
-    def _packaging(self, u: str, sequence: list[str], mapping: dict[str, str], cbag: Counter[str], c_left: Counter[str],
-                   verbs: Collection[str] = ()) -> bool:
+    def _packaging(
+        self,
+        u: str,
+        sequence: list[str],
+        mapping: dict[str, str],
+        cbag: Counter[str],
+        c_left: Counter[str],
+        verbs: Collection[str] = (),
+    ) -> bool:
         """ "the milk carton" is the milk: a kind of container right after an object the candidate
         names, where the candidate has no object left that it could stand for ("the crates" for
         "the boxes" is another object; its verbs may be left, another word may stand for them)."""
@@ -435,7 +485,7 @@ class AlignmentAnalyzer(WordUnits):
     def _glued(u: str, c_left: Counter[str]) -> list[str]:
         for a in c_left:
             if c_left[a] > 0 and u.startswith(a) and u != a:
-                rest = u[len(a):]
+                rest = u[len(a) :]
                 if c_left.get(rest, 0) > 0:
                     return [a, rest]
         return []

@@ -14,8 +14,29 @@ from manager.router.lexicon import Lexicon
 CLAUSE_PUNCT = re.compile(r"[,;:]")
 _CLAUSE_JOINS = frozenset({"and", "then"})
 _SOURCE_WORDS = frozenset({"off", "out"})
-_PLACE_WORDS = frozenset({"on", "in", "into", "onto", "inside", "to", "at", "next", "beside", "near", "from", "under",
-                          "behind", "over", "off", "out", "right", "left", "front"})
+_PLACE_WORDS = frozenset(
+    {
+        "on",
+        "in",
+        "into",
+        "onto",
+        "inside",
+        "to",
+        "at",
+        "next",
+        "beside",
+        "near",
+        "from",
+        "under",
+        "behind",
+        "over",
+        "off",
+        "out",
+        "right",
+        "left",
+        "front",
+    }
+)
 
 
 @dataclass
@@ -155,7 +176,9 @@ class Analyzer:
         return Alignment(view.bag, view.clauses, self.contradictions(view.bag, cbag))
 
     @staticmethod
-    def unsupported_clauses(qbag: Counter[str], c_clauses: list[Counter[str]], cbag: Counter[str]) -> list[Counter[str]]:
+    def unsupported_clauses(
+        qbag: Counter[str], c_clauses: list[Counter[str]], cbag: Counter[str]
+    ) -> list[Counter[str]]:
         """Candidate goal clauses the query says nothing of (beyond what other clauses explain).
 
         "put the black bowl on top of the wooden cabinet" names the source clause of "pick up
@@ -175,8 +198,16 @@ class Analyzer:
         self.surface = frozenset(t for n in normalized for t in n.split())
         lex = self.lex
         phrase_words = {w for phrase, repl in lex.phrases for w in (*phrase.split(), *repl.split())}
-        self.known = frozenset(self.surface | self.vocab | lex.stopwords | set(lex.synonyms) | set(lex.synonyms.values())
-                               | phrase_words | lex.critical | lex.weak)
+        self.known = frozenset(
+            self.surface
+            | self.vocab
+            | lex.stopwords
+            | set(lex.synonyms)
+            | set(lex.synonyms.values())
+            | phrase_words
+            | lex.critical
+            | lex.weak
+        )
         n = max(1, len(bags))
         # Rare words tell tasks apart; "bowl" (in 16 of 40 LIBERO tasks) matters less than "yellow".
         self.idf = {w: math.log((n + 1) / (c + 0.5)) for w, c in df.items()}
@@ -206,8 +237,7 @@ class Analyzer:
     def contradictions(self, query: Counter[str], cand: Counter[str]) -> list[str]:
         """Query words with a meaning in this domain that the candidate lacks."""
         return sorted(
-            w for w in query
-            if w not in cand and w not in self.lex.weak and (w in self.vocab or w in self.lex.critical)
+            w for w in query if w not in cand and w not in self.lex.weak and (w in self.vocab or w in self.lex.critical)
         )
 
     def coverage(self, query: Counter[str], cand: Counter[str]) -> float:
@@ -218,7 +248,9 @@ class Analyzer:
         return sum(self.idf.get(w, 1.0) * min(query[w], k) for w, k in cand.items()) / total
 
     @staticmethod
-    def misbound(q_clauses: list[Counter[str]], c_clauses: list[Counter[str]], qbag: Counter[str], cbag: Counter[str]) -> list[str]:
+    def misbound(
+        q_clauses: list[Counter[str]], c_clauses: list[Counter[str]], qbag: Counter[str], cbag: Counter[str]
+    ) -> list[str]:
         """Words the query puts in a different goal clause than the candidate does.
 
         For every query clause there must be a candidate clause it does not contradict,

@@ -125,9 +125,15 @@ class InstructionRouter:
         self.threshold = float(settings.router_threshold if threshold is None else threshold)
         self.margin = float(settings.router_margin if margin is None else margin)
         if not -1.0 <= self.threshold <= 1.0:
-            raise ConfigError(f"threshold={self.threshold} is not a cosine", field="threshold", fix="Use a value between 0 and 1, e.g. 0.75.")
+            raise ConfigError(
+                f"threshold={self.threshold} is not a cosine",
+                field="threshold",
+                fix="Use a value between 0 and 1, e.g. 0.75.",
+            )
         if not 0.0 <= self.margin < 1.0:
-            raise ConfigError(f"margin={self.margin} is out of range", field="margin", fix="Use a value between 0 and 1, e.g. 0.03.")
+            raise ConfigError(
+                f"margin={self.margin} is out of range", field="margin", fix="Use a value between 0 and 1, e.g. 0.03."
+            )
         self.discriminative = discriminative
         self.min_coverage = float(min_coverage)
         self.window = float(window)
@@ -135,7 +141,9 @@ class InstructionRouter:
         # The default word check knows general English and WordNet, nothing of one domain;
         # a Lexicon (e.g. ``Lexicon()``, written for LIBERO) replaces it with word lists.
         self.lexicon = lexicon
-        self._analyzer: Analyzer | AlignmentAnalyzer = Analyzer(lexicon) if lexicon is not None else AlignmentAnalyzer(senses=wordnet_senses)
+        self._analyzer: Analyzer | AlignmentAnalyzer = (
+            Analyzer(lexicon) if lexicon is not None else AlignmentAnalyzer(senses=wordnet_senses)
+        )
 
         # Catalog: first spelling of each normalized instruction wins (duplicates are
         # several experts for one task, which the resolver sorts out).
@@ -213,7 +221,9 @@ class InstructionRouter:
         return len(self.instructions)
 
     @staticmethod
-    def _resolve_cache_dir(cache_dir: str | os.PathLike[str] | bool | None, settings: constants.ManagerSettings) -> Path | None:
+    def _resolve_cache_dir(
+        cache_dir: str | os.PathLike[str] | bool | None, settings: constants.ManagerSettings
+    ) -> Path | None:
         if cache_dir is False:
             return None
         if cache_dir is None or cache_dir is True:
@@ -246,13 +256,23 @@ class InstructionRouter:
         if not norm:
             return RouteResult(None, None, "none", reason="the instruction is empty", query=norm)
         if not self.instructions:
-            return RouteResult(None, None, "none", reason="the catalog is empty: no expert for this backbone", query=norm)
+            return RouteResult(
+                None, None, "none", reason="the catalog is empty: no expert for this backbone", query=norm
+            )
         idx = self._exact.get(norm)
         if idx is not None:
-            return RouteResult(self.instructions[idx], 1.0, "exact", reason="exact match after normalization", query=norm,
-                               candidate=self.instructions[idx])
+            return RouteResult(
+                self.instructions[idx],
+                1.0,
+                "exact",
+                reason="exact match after normalization",
+                query=norm,
+                candidate=self.instructions[idx],
+            )
         if not self._ensure_embeddings() or self.matrix is None or self.encoder is None:
-            return RouteResult(None, None, "none", reason="no exact match and the embedding fallback is off", query=norm)
+            return RouteResult(
+                None, None, "none", reason="no exact match and the embedding fallback is off", query=norm
+            )
 
         fixes: list[tuple[str, str]] = []
         text_in = norm
@@ -275,14 +295,26 @@ class InstructionRouter:
         second_s = float(scores[second]) if second is not None else None
 
         if best_s < self.threshold:
-            return self._abstain(norm, best, best_s, second, second_s,
-                                 f"best candidate {self.instructions[best]!r} scored {best_s:.3f}, "
-                                 f"below the threshold {self.threshold:.2f}{note}")
+            return self._abstain(
+                norm,
+                best,
+                best_s,
+                second,
+                second_s,
+                f"best candidate {self.instructions[best]!r} scored {best_s:.3f}, "
+                f"below the threshold {self.threshold:.2f}{note}",
+            )
         if not self.discriminative:
             if second is not None and second_s is not None and best_s - second_s < self.margin:
-                return self._abstain(norm, best, best_s, second, second_s,
-                                     f"{self.instructions[best]!r} ({best_s:.3f}) and {self.instructions[second]!r} ({second_s:.3f}) "
-                                     f"are within the margin {self.margin:.2f}: ambiguous{note}")
+                return self._abstain(
+                    norm,
+                    best,
+                    best_s,
+                    second,
+                    second_s,
+                    f"{self.instructions[best]!r} ({best_s:.3f}) and {self.instructions[second]!r} ({second_s:.3f}) "
+                    f"are within the margin {self.margin:.2f}: ambiguous{note}",
+                )
             return self._match(norm, best, best_s, second, second_s, f"embedding match, cosine {best_s:.3f}{note}")
         return self._route_discriminative(norm, clause_in, order, scores, note)
 
@@ -303,7 +335,13 @@ class InstructionRouter:
         fixed, fixes = self._analyzer.correct(norm)
         clause_in, _ = self._analyzer.correct(normalize_instruction(CLAUSE_PUNCT.sub(" then ", text)))
         view = self._analyzer.query_view(clause_in)
-        return {"normalized": norm, "corrected": fixed, "fixes": fixes, "bag": dict(view.bag), "clauses": [dict(c) for c in view.clauses]}
+        return {
+            "normalized": norm,
+            "corrected": fixed,
+            "fixes": fixes,
+            "bag": dict(view.bag),
+            "clauses": [dict(c) for c in view.clauses],
+        }
 
     def _check(self, i: int, al: Alignment) -> str | None:
         """Why candidate ``i`` cannot be what the query asks for, or None."""
@@ -312,19 +350,25 @@ class InstructionRouter:
         if al.conflicts:
             return f"the query says {', '.join(repr(w) for w in al.conflicts)}, which {cand!r} does not"
         if al.unsaid:
-            return (f"the query does not say {', '.join(repr(w) for w in al.unsaid)}, which {cand!r} uses to tell "
-                    f"its object apart from another task's")
+            return (
+                f"the query does not say {', '.join(repr(w) for w in al.unsaid)}, which {cand!r} uses to tell "
+                f"its object apart from another task's"
+            )
         if al.swapped:
             return f"the query puts {cand!r}'s objects in each other's places"
         qbag = al.bag
         cov = an.coverage(qbag, self._bags[i])
         if cov < self.min_coverage:
             missing = sorted(w for w, n in self._bags[i].items() if qbag[w] < n)
-            return (f"the query names only {cov:.0%} of {cand!r} (weighted by rarity; below {self.min_coverage:.0%}; "
-                    f"missing {', '.join(repr(w) for w in missing)})")
+            return (
+                f"the query names only {cov:.0%} of {cand!r} (weighted by rarity; below {self.min_coverage:.0%}; "
+                f"missing {', '.join(repr(w) for w in missing)})"
+            )
         wrong = Analyzer.misbound(al.clauses, self._clauses[i], qbag, self._bags[i])
         if wrong:
-            return f"the query pairs {', '.join(repr(w) for w in wrong)} with other objects or places than {cand!r} does"
+            return (
+                f"the query pairs {', '.join(repr(w) for w in wrong)} with other objects or places than {cand!r} does"
+            )
         if isinstance(an, AlignmentAnalyzer):
             silent = an.unsupported_clauses(i, qbag, self._bags[i])
         else:
@@ -334,7 +378,9 @@ class InstructionRouter:
             return f"the query says nothing of the goal {words!r} of {cand!r}"
         return None
 
-    def _route_discriminative(self, norm: str, clause_in: str, order: list[int], scores: np.ndarray, note: str) -> RouteResult:
+    def _route_discriminative(
+        self, norm: str, clause_in: str, order: list[int], scores: np.ndarray, note: str
+    ) -> RouteResult:
         an = self._analyzer
         view = an.query_view(clause_in)
         best_s = float(scores[order[0]])
@@ -366,8 +412,10 @@ class InstructionRouter:
                     break
             if rival is not None:
                 only = sorted(self._bags[i] - self._bags[rival])
-                verdicts[i] = (f"nothing in the query supports {', '.join(repr(w) for w in only)}, "
-                               f"which tells {self.instructions[i]!r} from {self.instructions[rival]!r}")
+                verdicts[i] = (
+                    f"nothing in the query supports {', '.join(repr(w) for w in only)}, "
+                    f"which tells {self.instructions[i]!r} from {self.instructions[rival]!r}"
+                )
                 continue
             survivors.append(i)
 
@@ -376,17 +424,29 @@ class InstructionRouter:
             second = order[1] if len(order) > 1 else None
             shown = [verdicts[i] for i in order if i in verdicts][:2]
             reason = "; ".join(shown) or "no candidate passed the discriminative check"
-            return self._abstain(norm, first, best_s, second, float(scores[second]) if second is not None else None,
-                                 f"discriminative check: {reason}{note}")
+            return self._abstain(
+                norm,
+                first,
+                best_s,
+                second,
+                float(scores[second]) if second is not None else None,
+                f"discriminative check: {reason}{note}",
+            )
         win = survivors[0]
         win_s = float(scores[win])
         if len(survivors) > 1:
             other = survivors[1]
             other_s = float(scores[other])
             if win_s - other_s < self.margin:
-                return self._abstain(norm, win, win_s, other, other_s,
-                                     f"{self.instructions[win]!r} ({win_s:.3f}) and {self.instructions[other]!r} ({other_s:.3f}) "
-                                     f"both fit the query's words and are within the margin {self.margin:.2f}: ambiguous{note}")
+                return self._abstain(
+                    norm,
+                    win,
+                    win_s,
+                    other,
+                    other_s,
+                    f"{self.instructions[win]!r} ({win_s:.3f}) and {self.instructions[other]!r} ({other_s:.3f}) "
+                    f"both fit the query's words and are within the margin {self.margin:.2f}: ambiguous{note}",
+                )
             runner: int | None = other
         else:
             runner = next((i for i in order if i != win), None)
@@ -401,7 +461,9 @@ class InstructionRouter:
 
     def _match(self, norm: str, i: int, s: float, j: int | None, sj: float | None, reason: str) -> RouteResult:
         runner = self.instructions[j] if j is not None else None
-        return RouteResult(self.instructions[i], s, "embedding", runner, sj, reason, norm, candidate=self.instructions[i])
+        return RouteResult(
+            self.instructions[i], s, "embedding", runner, sj, reason, norm, candidate=self.instructions[i]
+        )
 
     def _abstain(self, norm: str, i: int, s: float, j: int | None, sj: float | None, reason: str) -> RouteResult:
         # ``candidate``/``score`` describe the closest instruction even when abstaining, so a

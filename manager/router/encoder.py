@@ -81,7 +81,9 @@ class SentenceEncoder:
         self.model.eval()
         self._torch = torch
         self._direct = self._can_run_direct()
-        getter = getattr(self.model, "get_embedding_dimension", None) or getattr(self.model, "get_sentence_embedding_dimension", None)
+        getter = getattr(self.model, "get_embedding_dimension", None) or getattr(
+            self.model, "get_sentence_embedding_dimension", None
+        )
         dim = getter() if getter is not None else None
         self.dim = int(dim or self.encode(["probe"]).shape[1])
         self.key = _model_key(self.path)
@@ -103,7 +105,9 @@ class SentenceEncoder:
         if not texts:
             return np.zeros((0, getattr(self, "dim", 0)), dtype=np.float32)
         if not self._direct:
-            out = self.model.encode(texts, batch_size=batch_size, normalize_embeddings=True, convert_to_numpy=True, show_progress_bar=False)
+            out = self.model.encode(
+                texts, batch_size=batch_size, normalize_embeddings=True, convert_to_numpy=True, show_progress_bar=False
+            )
             return np.ascontiguousarray(out, dtype=np.float32)
         torch = self._torch
         tok = self.model.tokenizer
@@ -112,7 +116,13 @@ class SentenceEncoder:
         chunks = []
         with torch.inference_mode():
             for start in range(0, len(texts), batch_size):
-                batch = tok(texts[start:start + batch_size], padding=True, truncation=True, max_length=max_len, return_tensors="pt")
+                batch = tok(
+                    texts[start : start + batch_size],
+                    padding=True,
+                    truncation=True,
+                    max_length=max_len,
+                    return_tensors="pt",
+                )
                 hidden = bert(**batch).last_hidden_state
                 mask = batch["attention_mask"].unsqueeze(-1).to(hidden.dtype)
                 pooled = (hidden * mask).sum(1) / mask.sum(1).clamp(min=1e-9)

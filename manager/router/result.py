@@ -45,6 +45,5 @@ class RouteResult:
         }
 
 
-
 def with_elapsed(result: RouteResult, seconds: float) -> RouteResult:
     return dataclasses.replace(result, elapsed_s=seconds)

@@ -49,17 +49,24 @@ class WordUnits:
         toks = english.fold_phrases(normalized).split()
         # "put the milk *back* in the fridge": before a preposition "back" says the object
         # returns to a place, which the place itself already names (not "the back of").
-        toks = [t for k, t in enumerate(toks)
-                if not (t == "back" and 0 < k < len(toks) - 1 and _relation_next(toks, k))]
+        toks = [
+            t for k, t in enumerate(toks) if not (t == "back" and 0 < k < len(toks) - 1 and _relation_next(toks, k))
+        ]
         # "inside the large *one*": after an article and an adjective, "one" stands for a noun
         # said before; no number ("from rack one" keeps it: no article before "rack").
         wn = self.wordnet
         if wn is not None:
-            toks = [t for k, t in enumerate(toks)
-                    if not (t == "one" and k > 1 and toks[k - 2] in english.DETERMINERS
-                            and any(pos == "a" for _, pos in wn.lemmas(toks[k - 1]))
-                            and (k + 1 == len(toks) or toks[k + 1] in english.FUNCTION_WORDS
-                                 or _relation_next(toks, k)))]
+            toks = [
+                t
+                for k, t in enumerate(toks)
+                if not (
+                    t == "one"
+                    and k > 1
+                    and toks[k - 2] in english.DETERMINERS
+                    and any(pos == "a" for _, pos in wn.lemmas(toks[k - 1]))
+                    and (k + 1 == len(toks) or toks[k + 1] in english.FUNCTION_WORDS or _relation_next(toks, k))
+                )
+            ]
         # "give the block a push": the noun after the article is the action, the verb is light.
         if len(toks) > 2 and toks[0] in english.LIGHT_VERBS and any(t in ("a", "an") for t in toks[2:]):
             toks = toks[1:]
@@ -123,8 +130,14 @@ class WordUnits:
             if i + 1 < len(toks):
                 b = toks[i + 1]
                 b_ok = b not in english.FUNCTION_WORDS or b in english.PARTICLES or b == "can"
-                if not (a in english.FUNCTION_WORDS or a in english.RELATION_WORDS or b in english.RELATION_WORDS
-                        or a.isdigit() or b.isdigit() or not b_ok):
+                if not (
+                    a in english.FUNCTION_WORDS
+                    or a in english.RELATION_WORDS
+                    or b in english.RELATION_WORDS
+                    or a.isdigit()
+                    or b.isdigit()
+                    or not b_ok
+                ):
                     lemma = self._lemma(f"{a} {b}")
                     if lemma is not None:
                         out.append(lemma)
@@ -206,8 +219,14 @@ class WordUnits:
                 clauses[k] = c
             bag.update(c)
         raw = self._raw(clause_normalized)
-        return QueryView(bag, [c for c in clauses if c], self.particles(clause_normalized),
-                         self.tokens(clause_normalized.replace(" then ", " ")), raw, self.verb_slots(raw))
+        return QueryView(
+            bag,
+            [c for c in clauses if c],
+            self.particles(clause_normalized),
+            self.tokens(clause_normalized.replace(" then ", " ")),
+            raw,
+            self.verb_slots(raw),
+        )
 
     def verb_slots(self, raw: list[str]) -> list[str]:
         """The units in a verb's place, in order: the imperative's first word and the first
@@ -217,7 +236,7 @@ class WordUnits:
         for k, tok in enumerate(raw):
             after_join = k == 0 or raw[k - 1] in english.CLAUSE_JOINS
             if after_join and tok not in english.FUNCTION_WORDS and tok not in english.RELATION_WORDS:
-                units = self._units(raw[k:k + 2])
+                units = self._units(raw[k : k + 2])
                 if units:
                     out.append(units[0])
         return out
@@ -234,7 +253,12 @@ class WordUnits:
 
     # ------------------------------------------------------------------ spelling
     def _known(self, tok: str) -> bool:
-        if tok in english.FUNCTION_WORDS or tok in english.RELATION_WORDS or tok in english.NUMBER_WORDS or tok in self.surface:
+        if (
+            tok in english.FUNCTION_WORDS
+            or tok in english.RELATION_WORDS
+            or tok in english.NUMBER_WORDS
+            or tok in self.surface
+        ):
             return True
         if english.direction(tok) != tok or tok.isdigit():
             return True

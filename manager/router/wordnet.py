@@ -34,7 +34,16 @@ _POS = {"n": "noun", "v": "verb", "a": "adj", "r": "adv"}
 
 #: Inflection rules (WordNet's "morphy"): suffix -> replacement, per part of speech.
 _RULES: dict[str, tuple[tuple[str, str], ...]] = {
-    "n": (("s", ""), ("ses", "s"), ("xes", "x"), ("zes", "z"), ("ches", "ch"), ("shes", "sh"), ("men", "man"), ("ies", "y")),
+    "n": (
+        ("s", ""),
+        ("ses", "s"),
+        ("xes", "x"),
+        ("zes", "z"),
+        ("ches", "ch"),
+        ("shes", "sh"),
+        ("men", "man"),
+        ("ies", "y"),
+    ),
     "v": (("s", ""), ("ies", "y"), ("es", "e"), ("es", ""), ("ed", "e"), ("ed", ""), ("ing", "e"), ("ing", "")),
     "a": (("er", ""), ("est", ""), ("er", "e"), ("est", "e")),
     "r": (),
@@ -203,7 +212,7 @@ def build(src: Path, out: Path) -> dict[str, Any]:
             parts = line.split()
             lemma = parts[0].replace("_", " ")
             skip = int(parts[3])
-            offsets = parts[4 + skip + 2:]
+            offsets = parts[4 + skip + 2 :]
             lemmas.setdefault(lemma, []).append(pos + ",".join(str(ids[(pos, o)]) for o in offsets))
     exc: dict[str, dict[str, str]] = {}
     for pos, name in _POS.items():

@@ -49,7 +49,9 @@ def lexicon_router(catalog: list[str]) -> InstructionRouter:
 @pytest.fixture(scope="module")
 def tabletop() -> InstructionRouter:
     torch.set_num_threads(1)
-    return InstructionRouter.from_instructions([t["instruction"] for t in json.loads(TABLETOP.read_text())["catalog"]], cache_dir=False)
+    return InstructionRouter.from_instructions(
+        [t["instruction"] for t in json.loads(TABLETOP.read_text())["catalog"]], cache_dir=False
+    )
 
 
 def test_exact_match_after_normalization(router: InstructionRouter) -> None:
@@ -120,7 +122,9 @@ def test_the_libero_lexicon_stays_an_option(lexicon_router: InstructionRouter, t
         ("put the block you are holding in the drawer", "store the grasped block in the drawer", "'holding'='grasped'"),
     ],
 )
-def test_a_catalog_outside_libero_needs_no_lexicon(tabletop: InstructionRouter, text: str, expected: str, evidence: str) -> None:
+def test_a_catalog_outside_libero_needs_no_lexicon(
+    tabletop: InstructionRouter, text: str, expected: str, evidence: str
+) -> None:
     r = tabletop.route(text)
     assert r.instruction == expected, r.reason
     assert evidence in r.reason
@@ -141,8 +145,16 @@ def test_an_unknown_attribute_or_object_is_a_contradiction(tabletop: Instruction
     assert r.instruction is None and f"'{word}'" in r.reason, r.reason
 
 
-KITCHEN = ["put the milk in the fridge", "take the milk out of the fridge", "hang the towel on the rack", "turn on the stove",
-           "turn off the stove", "put the mug in the dishwasher", "stack the boxes on the pallet", "stack the blocks"]
+KITCHEN = [
+    "put the milk in the fridge",
+    "take the milk out of the fridge",
+    "hang the towel on the rack",
+    "turn on the stove",
+    "turn off the stove",
+    "put the mug in the dishwasher",
+    "stack the boxes on the pallet",
+    "stack the blocks",
+]
 
 
 @pytest.mark.parametrize(
@@ -174,9 +186,16 @@ def test_general_english_that_does_not_change_the_task(text: str, expected: str)
     assert r.instruction == expected, r.reason
 
 
-WAREHOUSE = ["scan the barcode on the package", "stick the shipping label on the box", "load the boxes onto the truck",
-             "unload the boxes from the truck", "put the package on the scale", "put the small box inside the large box",
-             "put the bottles in the crate", "return the empty tote to the shelf"]
+WAREHOUSE = [
+    "scan the barcode on the package",
+    "stick the shipping label on the box",
+    "load the boxes onto the truck",
+    "unload the boxes from the truck",
+    "put the package on the scale",
+    "put the small box inside the large box",
+    "put the bottles in the crate",
+    "return the empty tote to the shelf",
+]
 
 
 @pytest.mark.parametrize(
@@ -195,10 +214,15 @@ def test_verbs_count_in_a_verbs_place(text: str, expected: str | None) -> None:
     ("text", "expected"),
     [
         ("pick up the orange juice and drop it into the basket", "pick up the orange juice and place it in the basket"),
-        ("move the black bowl that sits on the cookie box onto the plate", "pick up the black bowl on the cookie box and place it on the plate"),
+        (
+            "move the black bowl that sits on the cookie box onto the plate",
+            "pick up the black bowl on the cookie box and place it on the plate",
+        ),
     ],
 )
-def test_an_unseen_verb_in_the_second_clause_and_a_relative_clause(router: InstructionRouter, text: str, expected: str) -> None:
+def test_an_unseen_verb_in_the_second_clause_and_a_relative_clause(
+    router: InstructionRouter, text: str, expected: str
+) -> None:
     r = router.route(text)
     assert r.instruction == expected, r.reason
 
@@ -218,7 +242,9 @@ def test_the_better_evidence_wins_the_word(router: InstructionRouter) -> None:
 
 
 def test_swapped_objects_abstain() -> None:
-    r = InstructionRouter.from_instructions(["put the small box inside the large box", "open the cardboard box"], cache_dir=False)
+    r = InstructionRouter.from_instructions(
+        ["put the small box inside the large box", "open the cardboard box"], cache_dir=False
+    )
     assert r.route("put the small box into the large box").instruction == "put the small box inside the large box"
     swapped = r.route("put the large box inside the small box")
     assert swapped.instruction is None and "each other's places" in swapped.reason
@@ -242,7 +268,10 @@ def test_wordnet_relations() -> None:
 def test_contrasts_come_from_the_catalog() -> None:
     from collections import Counter
 
-    bags = [Counter(s.split()) for s in ("push red block left", "push red block right", "push blue block left", "open drawer")]
+    bags = [
+        Counter(s.split())
+        for s in ("push red block left", "push red block right", "push blue block left", "open drawer")
+    ]
     c = _contrasts(bags)
     assert c["left"] == {"right"} and c["red"] == {"blue"} and "open" not in c
 
@@ -278,7 +307,9 @@ def test_unrelated_instruction_is_below_threshold(router: InstructionRouter) -> 
 
 def test_without_the_check_the_same_near_miss_goes_to_a_wrong_expert(catalog: list[str]) -> None:
     """The ablation the routing evaluation measures, on one case."""
-    plain = InstructionRouter.from_instructions(catalog, threshold=0.75, margin=0.03, discriminative=False, cache_dir=False)
+    plain = InstructionRouter.from_instructions(
+        catalog, threshold=0.75, margin=0.03, discriminative=False, cache_dir=False
+    )
     r = plain.route("put the black bowl in the top drawer of the cabinet and close it")
     assert r.instruction == "put the black bowl in the bottom drawer of the cabinet and close it"  # wrong task
 
@@ -287,7 +318,9 @@ def test_threshold_and_margin_are_configurable(catalog: list[str]) -> None:
     strict = InstructionRouter.from_instructions(catalog, threshold=0.999, cache_dir=False)
     r = strict.route("place the bowl on the plate")
     assert r.instruction is None and "below the threshold 1.00" in r.reason
-    wide = InstructionRouter.from_instructions(catalog, threshold=0.5, margin=0.9, discriminative=False, cache_dir=False)
+    wide = InstructionRouter.from_instructions(
+        catalog, threshold=0.5, margin=0.9, discriminative=False, cache_dir=False
+    )
     r = wide.route("place the bowl on the plate")
     assert r.instruction is None and "margin" in r.reason
     with pytest.raises(ConfigError):
@@ -305,7 +338,9 @@ def test_edge_cases(catalog: list[str]) -> None:
     exact_only = InstructionRouter.from_instructions(catalog, embedding=False)
     assert exact_only.route("PUT THE BOWL ON THE PLATE").method == "exact"
     assert "embedding fallback is off" in exact_only.route("place the bowl on the plate").reason
-    dup = InstructionRouter.from_instructions(["Put the bowl on the plate", "put the bowl on the plate."], embedding=False)
+    dup = InstructionRouter.from_instructions(
+        ["Put the bowl on the plate", "put the bowl on the plate."], embedding=False
+    )
     assert len(dup) == 1 and dup.route("put the bowl on the plate").instruction == "Put the bowl on the plate"
 
 
@@ -375,8 +410,11 @@ def test_routing_evaluation_targets(lexicon_router: InstructionRouter, data: dic
     assert len(data["out_of_catalog"]) >= 40
     # The splits the lexicon router was tuned and first measured on; the later rows have their own figures.
     tuned = {"dev", "test", "holdout", "holdout2"}
-    rows = {**data, "paraphrases": [p for p in data["paraphrases"] if p["split"] in tuned],
-            "out_of_catalog": [o for o in data["out_of_catalog"] if o["split"] in tuned]}
+    rows = {
+        **data,
+        "paraphrases": [p for p in data["paraphrases"] if p["split"] in tuned],
+        "out_of_catalog": [o for o in data["out_of_catalog"] if o["split"] in tuned],
+    }
     res = evaluate(lexicon_router.route, rows, None)
     assert res["wrong_expert_rate"] == 0.0, res["misses"]
     assert res["paraphrases"]["accuracy"] >= 0.9
