@@ -124,13 +124,19 @@ def synthetic_catalog(n: int, seed: int = 0) -> list[str]:
             a, b = rng.sample(OBJECTS, 2)
             s = f"put both the {a} and the {b} {p}"
         elif kind == 3:
-            s = f"{rng.choice(['open', 'close'])} the {rng.choice(['top', 'middle', 'bottom'])} drawer of the {rng.choice(FURNITURE)}"
+            s = (
+                f"{rng.choice(['open', 'close'])} the {rng.choice(['top', 'middle', 'bottom'])} "
+                f"drawer of the {rng.choice(FURNITURE)}"
+            )
             if rng.random() < 0.7:
                 s += f" and put the {c} {o} inside"
         elif kind == 4:
             s = f"turn {rng.choice(['on', 'off'])} the {rng.choice(APPLIANCES)} and put the {o} {p}"
         else:
-            s = f"push the {c} {o} to the {rng.choice(['front', 'back', 'left', 'right'])} of the {rng.choice(APPLIANCES + FURNITURE)}"
+            s = (
+                f"push the {c} {o} to the {rng.choice(['front', 'back', 'left', 'right'])} "
+                f"of the {rng.choice(APPLIANCES + FURNITURE)}"
+            )
         out[s] = None
     return list(out)
 
@@ -186,14 +192,16 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(args.threads)
     print(
-        f"torch {torch.__version__}, threads pinned to {torch.get_num_threads()}; {platform.processor() or platform.machine()}, "
+        f"torch {torch.__version__}, threads pinned to {torch.get_num_threads()}; "
+        f"{platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} CPUs; model all-MiniLM-L6-v2 (packaged)"
     )
     t0 = time.perf_counter()
     enc = get_encoder(None)
     load_s = time.perf_counter() - t0
     print(
-        f"model load {load_s:.2f}s; load average {os.getloadavg()[0]:.2f} (this machine is shared: medians move with it)"
+        f"model load {load_s:.2f}s; load average {os.getloadavg()[0]:.2f} "
+        "(this machine is shared: medians move with it)"
     )
     rng = random.Random(1)
     rows: list[dict[str, Any]] = []
@@ -271,22 +279,27 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(row)
             print(
                 f"  {n:>6}: built cold {cold:.2f}s, warm {warm:.3f}s; exact {exact['median_ms']:.3f} ms; "
-                f"embedding {emb['median_ms']:.2f} ms (p99 {emb['p99_ms']:.2f}, best round {emb['best_round_median_ms']:.2f}); "
+                f"embedding {emb['median_ms']:.2f} ms (p99 {emb['p99_ms']:.2f}, "
+                f"best round {emb['best_round_median_ms']:.2f}); "
                 f"difflib {difflib_ms['median_ms']:.2f} ms; load {os.getloadavg()[0]:.2f}"
             )
 
     print(
-        "\n| catalog | exact median / p99 (ms) | embedding fallback median / p99 (ms) [best round] | query embedding alone, median (ms) "
-        "| embedding, no word check, median (ms) | repeated query median (ms) | difflib reference median (ms) | difflib / embedding "
+        "\n| catalog | exact median / p99 (ms) | embedding fallback median / p99 (ms) [best round] "
+        "| query embedding alone, median (ms) "
+        "| embedding, no word check, median (ms) | repeated query median (ms) | difflib reference median (ms) "
+        "| difflib / embedding "
         "| catalog build cold / warm (s) |"
     )
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['catalog']:,} | {r['exact']['median_ms']:.3f} / {r['exact']['p99_ms']:.3f} | "
-            f"{r['embedding']['median_ms']:.2f} / {r['embedding']['p99_ms']:.2f} [{r['embedding']['best_round_median_ms']:.2f}] | "
+            f"{r['embedding']['median_ms']:.2f} / {r['embedding']['p99_ms']:.2f} "
+            f"[{r['embedding']['best_round_median_ms']:.2f}] | "
             f"{r['query_encode']['median_ms']:.2f} | "
-            f"{r['embedding_no_check']['median_ms']:.2f} | {r['embedding_repeated_query']['median_ms']:.3f} | {r['difflib']['median_ms']:.2f} | {r['embedding_vs_difflib_median']:.2f}x | "
+            f"{r['embedding_no_check']['median_ms']:.2f} | {r['embedding_repeated_query']['median_ms']:.3f} | "
+            f"{r['difflib']['median_ms']:.2f} | {r['embedding_vs_difflib_median']:.2f}x | "
             f"{r['build_cold_s']:.2f} / {r['build_warm_s']:.3f} |"
         )
     print(f"load average at the end: {os.getloadavg()[0]:.2f}")

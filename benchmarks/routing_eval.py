@@ -177,13 +177,15 @@ def table(rows: list[tuple[str, str, dict[str, Any]]]) -> str:
 def summary_table(rows: list[tuple[str, str, str, dict[str, Any]]]) -> str:
     """One line per (domain, split, router): counts, as the README shows them."""
     lines = [
-        "| domain | split | router | paraphrases routed right | wrong experts (paraphrases + out-of-catalog) | out-of-catalog abstained |",
+        "| domain | split | router | paraphrases routed right | wrong experts (paraphrases + out-of-catalog) "
+        "| out-of-catalog abstained |",
         "|---|---|---|---|---|---|",
     ]
     for dom, split, name, r in rows:
         p, o = r["paraphrases"], r["out_of_catalog"]
         lines.append(
-            f"| {dom} | {split} ({p['n']}+{o['n']}) | {name} | {p['counts']['correct']}/{p['n']} ({100 * p['accuracy']:.0f}%) | "
+            f"| {dom} | {split} ({p['n']}+{o['n']}) | {name} | "
+            f"{p['counts']['correct']}/{p['n']} ({100 * p['accuracy']:.0f}%) | "
             f"{r['wrong_experts']} ({p['counts']['wrong']} + {o['counts']['wrong']}) of {p['n'] + o['n']} | "
             f"{o['counts']['abstain']}/{o['n']} |"
         )
@@ -313,7 +315,8 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append((name, "all", evaluate(route, select(data, splits), None)))
         print(
             f"\n## {dom}: catalog {len(catalog)} instructions, {len(data['paraphrases'])} paraphrases, "
-            f"{len(data['out_of_catalog'])} out-of-catalog; routers built in {build_s:.2f}s; every catalog instruction routes exact: "
+            f"{len(data['out_of_catalog'])} out-of-catalog; routers built in {build_s:.2f}s; "
+            "every catalog instruction routes exact: "
             f"{exact_ok}; holdout split: {holdout}\n"
         )
         print(table(rows))
@@ -325,7 +328,8 @@ def main(argv: list[str] | None = None) -> int:
                 for m in r["misses"]:
                     score = m["score"] if m["score"] is None else round(m["score"], 3)
                     print(
-                        f"  {m['outcome']:7s} {m['set'][:4]} {m['text']!r}\n          -> {m['got']!r} ({score})\n          {m['reason']}"
+                        f"  {m['outcome']:7s} {m['set'][:4]} {m['text']!r}\n"
+                        f"          -> {m['got']!r} ({score})\n          {m['reason']}"
                     )
         payload["domains"][dom] = {
             "data": str(path.relative_to(ROOT)),

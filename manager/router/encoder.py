@@ -68,7 +68,8 @@ class SentenceEncoder:
             raise ConfigError(
                 "the embedding router needs sentence-transformers",
                 field="CORAL_EMBEDDING_MODEL",
-                fix="pip install 'coral-registry[router]', or route exact-only with InstructionRouter(..., embedding=False).",
+                fix="pip install 'coral-registry[router]', "
+                "or route exact-only with InstructionRouter(..., embedding=False).",
             ) from None
         try:
             self.model = SentenceTransformer(self.path, device=device)
@@ -76,7 +77,8 @@ class SentenceEncoder:
             raise ConfigError(
                 f"cannot load the embedding model {self.path!r}: {exc}",
                 field="CORAL_EMBEDDING_MODEL",
-                fix="Point CORAL_EMBEDDING_MODEL at a local sentence-transformers folder (there is no model hub offline).",
+                fix="Point CORAL_EMBEDDING_MODEL at a local sentence-transformers folder "
+                "(there is no model hub offline).",
             ) from None
         self.model.eval()
         self._torch = torch

@@ -16,7 +16,9 @@ other pointers dropped), derived from the Princeton files by :func:`build` and s
 with WordNet's licence (``manager/data/WORDNET_LICENSE``). It is loaded once per process,
 on the first query that needs it.
 
-    python -m manager.router.wordnet build <dir with Princeton data.* / index.* / *.exc> manager/data/wordnet-3.0-lite.json.gz
+    python -m manager.router.wordnet build WORDNET_DIR manager/data/wordnet-3.0-lite.json.gz
+
+where WORDNET_DIR holds Princeton's ``data.*``, ``index.*`` and ``*.exc`` files.
 """
 
 from __future__ import annotations
