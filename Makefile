@@ -7,7 +7,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.coral-installed
 DATA_DIR ?= $(HOME)/.local/share/coral
 
-.PHONY: install serve test lint typecheck bench clean
+.PHONY: install serve test lint bench clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -31,11 +31,17 @@ test: $(STAMP)
 	# reason if its venv could not be built.
 	bash scripts/setup_openpi.sh $(PYTHON) || echo "openpi-client environment not built; tests/sim_eval/test_openpi_client.py will skip"
 	bash scripts/setup_lerobot.sh $(PYTHON) || echo "LeRobot environment not built; tests/manager/test_lerobot.py will skip"
-	$(PY) -m ruff check registry manager sim_eval tests benchmarks fuzz
-	$(PY) -m mypy
+	$(MAKE) --no-print-directory lint
 	$(PY) -m pytest -q --durations=15 --ignore=tests/sim_eval/test_ray.py
 	# Ray listens on every interface whatever its node address: its tests run where loopback is the only one.
 	bash scripts/loopback_only.sh $(PY) -m pytest -q --durations=5 tests/sim_eval/test_ray.py
+
+# ruff format (line length 120, enforced by E501), ruff's rules, mypy on the packages and on the benchmarks.
+lint: $(STAMP)
+	$(PY) -m ruff format --check registry manager sim_eval tests benchmarks fuzz migrations
+	$(PY) -m ruff check registry manager sim_eval tests benchmarks fuzz migrations
+	$(PY) -m mypy
+	$(PY) -m mypy --explicit-package-bases benchmarks fuzz
 
 bench: $(STAMP)
 	$(PY) benchmarks/run_all.py
