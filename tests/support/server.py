@@ -15,8 +15,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import Self
 
-from sim_eval.demo import free_port as free_port
-from sim_eval.demo import stop_server, wait_until_healthy
+from sim_eval.demo.local_registry import free_port as free_port
+from sim_eval.demo.local_registry import stop_server, wait_until_healthy
 
 REPO = Path(__file__).resolve().parents[2]
 CORAL = [sys.executable, "-m", "registry.cli"]
