@@ -163,41 +163,8 @@ class Downloads(RegistryRoutes):
             try:
                 self.requests_sent += 1
                 with self._http.stream("GET", path, headers=headers) as resp:
-                    if resp.status_code in RETRY_STATUSES:
-                        resp.read()
-                        raise TryAgain(
-                            f"{resp.status_code} from the registry",
-                            final=gave_up(f"{resp.status_code} from the registry"),
-                            retry_after=parse_retry_after(resp.headers.get("retry-after")),
-                        )
-                    if resp.status_code == 416:
-                        partial.unlink(missing_ok=True)
-                        raise TryAgain(
-                            "416: the partial file is longer than the blob", final=gave_up("416"), progressed=True
-                        )
-                    if resp.status_code not in (200, 206):
-                        resp.read()
-                        raise self._error("GET", path, resp)
-                    served = resp.headers.get("x-coral-sha256")
-                    if served and served.lower() != sha:
-                        raise IntegrityError(
-                            f"the registry serves {served} for expert {expert_id}, the catalog says {sha}",
-                            field="sha256",
-                            fix="The catalog changed under us: pull again.",
-                        )
-                    mode = "ab"
-                    if resp.status_code == 200 or not _range_starts_at(resp.headers.get("content-range"), have):
-                        mode = "wb"  # full body (range ignored, If-Range failed, or a redirect target without ranges)
-                        if bar is not None:
-                            bar.reset(total=size)
-                    try:
-                        with open(partial, mode) as out:
-                            self._copy(resp, out, bar, rate_limit, moved)
-                            out.flush()
-                    except OSError as exc:
-                        # Not retried: the disk will not empty itself. The partial is a prefix of the right
-                        # bytes (written in order), kept for the next pull.
-                        raise disk_error(exc, what=what, partial=partial, size=size) from exc
+                    self._check_response(resp, path, expert_id, sha, partial, gave_up)
+                    self._write_body(resp, partial, have, size, bar, rate_limit, moved, what)
             except httpx.TransportError as exc:
                 raise TryAgain(
                     f"{type(exc).__name__}: {exc}",
@@ -213,6 +180,63 @@ class Downloads(RegistryRoutes):
         finally:
             if bar is not None:
                 bar.close()
+
+    def _check_response(
+        self,
+        resp: httpx.Response,
+        path: str,
+        expert_id: int,
+        sha: str,
+        partial: Path,
+        gave_up: Callable[[str], Callable[[], BaseException]],
+    ) -> None:
+        """Raise what a status or a served sha256 other than ours means (retry, restart, or stop)."""
+        if resp.status_code in RETRY_STATUSES:
+            resp.read()
+            raise TryAgain(
+                f"{resp.status_code} from the registry",
+                final=gave_up(f"{resp.status_code} from the registry"),
+                retry_after=parse_retry_after(resp.headers.get("retry-after")),
+            )
+        if resp.status_code == 416:
+            partial.unlink(missing_ok=True)
+            raise TryAgain("416: the partial file is longer than the blob", final=gave_up("416"), progressed=True)
+        if resp.status_code not in (200, 206):
+            resp.read()
+            raise self._error("GET", path, resp)
+        served = resp.headers.get("x-coral-sha256")
+        if served and served.lower() != sha:
+            raise IntegrityError(
+                f"the registry serves {served} for expert {expert_id}, the catalog says {sha}",
+                field="sha256",
+                fix="The catalog changed under us: pull again.",
+            )
+
+    def _write_body(
+        self,
+        resp: httpx.Response,
+        partial: Path,
+        have: int,
+        size: int,
+        bar: Any,
+        rate_limit: int | None,
+        moved: list[int],
+        what: str,
+    ) -> None:
+        """Append the body to ``partial`` when it continues the bytes kept, else write it from the start."""
+        mode = "ab"
+        if resp.status_code == 200 or not _range_starts_at(resp.headers.get("content-range"), have):
+            mode = "wb"  # full body (range ignored, If-Range failed, or a redirect target without ranges)
+            if bar is not None:
+                bar.reset(total=size)
+        try:
+            with open(partial, mode) as out:
+                self._copy(resp, out, bar, rate_limit, moved)
+                out.flush()
+        except OSError as exc:
+            # Not retried: the disk will not empty itself. The partial is a prefix of the right
+            # bytes (written in order), kept for the next pull.
+            raise disk_error(exc, what=what, partial=partial, size=size) from exc
 
     def _copy(self, resp: httpx.Response, out: IO[bytes], bar: Any, rate_limit: int | None, moved: list[int]) -> None:
         start = moved[0]
