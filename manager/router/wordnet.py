@@ -181,46 +181,9 @@ def get_wordnet(path: Path | None = None) -> WordNet:
 # --------------------------------------------------------------------------- builder
 def build(src: Path, out: Path) -> dict[str, Any]:
     """The lite database from the Princeton files in ``src`` (data.*, index.*, *.exc)."""
-    ids: dict[tuple[str, str], int] = {}
-    hyper: list[list[tuple[str, str]]] = []
-    anto: dict[int, list[tuple[str, str]]] = {}
-    for pos, name in _POS.items():
-        for line in (src / f"data.{name}").read_text(encoding="utf-8").splitlines():
-            if line.startswith(" "):
-                continue
-            head = line.split(" | ")[0].split()
-            key = (pos, head[0])
-            ids[key] = len(hyper)
-            w = int(head[3], 16)
-            k = 4 + 2 * w
-            ups: list[tuple[str, str]] = []
-            opp: list[tuple[str, str]] = []
-            for _ in range(int(head[k])):
-                sym, off, p = head[k + 1], head[k + 2], head[k + 3]
-                target = ("a" if p in "as" else p, off)
-                if sym in ("@", "@i"):
-                    ups.append(target)
-                elif sym == "!":
-                    opp.append(target)
-                k += 4
-            hyper.append(ups)
-            if opp:
-                anto[ids[key]] = opp
-    lemmas: dict[str, list[str]] = {}
-    for pos, name in _POS.items():
-        for line in (src / f"index.{name}").read_text(encoding="utf-8").splitlines():
-            if line.startswith(" "):
-                continue
-            parts = line.split()
-            lemma = parts[0].replace("_", " ")
-            skip = int(parts[3])
-            offsets = parts[4 + skip + 2 :]
-            lemmas.setdefault(lemma, []).append(pos + ",".join(str(ids[(pos, o)]) for o in offsets))
-    exc: dict[str, dict[str, str]] = {}
-    for pos, name in _POS.items():
-        for line in (src / f"{name}.exc").read_text(encoding="utf-8").splitlines():
-            word, *bases = line.split()
-            exc.setdefault(pos, {})[word.replace("_", " ")] = ",".join(b.replace("_", " ") for b in bases)
+    ids, hyper, anto = _read_data(src)
+    lemmas = _read_index(src, ids)
+    exc = _read_exceptions(src)
     payload = {
         "version": "Princeton WordNet 3.0: lemmas, hypernyms (@, @i), antonyms (!), exceptions; see WORDNET_LICENSE",
         "lemmas": {k: " ".join(v) for k, v in sorted(lemmas.items())},
@@ -232,6 +195,69 @@ def build(src: Path, out: Path) -> dict[str, Any]:
     with gzip.GzipFile(out, "wb", mtime=0) as fh:  # mtime 0: the same input builds the same bytes
         fh.write(json.dumps(payload, separators=(",", ":"), sort_keys=True).encode())
     return {"synsets": len(hyper), "lemmas": len(lemmas), "bytes": out.stat().st_size}
+
+
+def _read_data(
+    src: Path,
+) -> tuple[dict[tuple[str, str], int], list[list[tuple[str, str]]], dict[int, list[tuple[str, str]]]]:
+    """Synset ids by (pos, offset) in file order, and each synset's hypernym and antonym targets."""
+    ids: dict[tuple[str, str], int] = {}
+    hyper: list[list[tuple[str, str]]] = []
+    anto: dict[int, list[tuple[str, str]]] = {}
+    for pos, name in _POS.items():
+        for line in (src / f"data.{name}").read_text(encoding="utf-8").splitlines():
+            if line.startswith(" "):
+                continue
+            head = line.split(" | ")[0].split()
+            key = (pos, head[0])
+            ids[key] = len(hyper)
+            ups, opp = _pointers(head)
+            hyper.append(ups)
+            if opp:
+                anto[ids[key]] = opp
+    return ids, hyper, anto
+
+
+def _pointers(head: list[str]) -> tuple[list[tuple[str, str]], list[tuple[str, str]]]:
+    """A data line's hypernym (@, @i) and antonym (!) targets as (pos, offset)."""
+    w = int(head[3], 16)
+    k = 4 + 2 * w
+    ups: list[tuple[str, str]] = []
+    opp: list[tuple[str, str]] = []
+    for _ in range(int(head[k])):
+        sym, off, p = head[k + 1], head[k + 2], head[k + 3]
+        target = ("a" if p in "as" else p, off)
+        if sym in ("@", "@i"):
+            ups.append(target)
+        elif sym == "!":
+            opp.append(target)
+        k += 4
+    return ups, opp
+
+
+def _read_index(src: Path, ids: dict[tuple[str, str], int]) -> dict[str, list[str]]:
+    """Each lemma's synset ids in sense order, one "<pos>id,id" entry per part of speech."""
+    lemmas: dict[str, list[str]] = {}
+    for pos, name in _POS.items():
+        for line in (src / f"index.{name}").read_text(encoding="utf-8").splitlines():
+            if line.startswith(" "):
+                continue
+            parts = line.split()
+            lemma = parts[0].replace("_", " ")
+            skip = int(parts[3])
+            offsets = parts[4 + skip + 2 :]
+            lemmas.setdefault(lemma, []).append(pos + ",".join(str(ids[(pos, o)]) for o in offsets))
+    return lemmas
+
+
+def _read_exceptions(src: Path) -> dict[str, dict[str, str]]:
+    """Irregular inflections per part of speech: inflected form -> "base,base"."""
+    exc: dict[str, dict[str, str]] = {}
+    for pos, name in _POS.items():
+        for line in (src / f"{name}.exc").read_text(encoding="utf-8").splitlines():
+            word, *bases = line.split()
+            exc.setdefault(pos, {})[word.replace("_", " ")] = ",".join(b.replace("_", " ") for b in bases)
+    return exc
 
 
 if __name__ == "__main__":  # pragma: no cover - a maintenance command
