@@ -21,6 +21,7 @@ from manager.merge.engine import Engine
 from manager.merge.kernel import load_native, native_reason
 from manager.merge.locks import RWLock
 from manager.merge.lru import ByteLRU
+from manager.merge.originals import Originals
 from manager.merge.plan import Plan, Target, layer_of, validate
 from manager.types import Resolution, Resolver
 
@@ -111,9 +112,7 @@ class ExpertManager:
         self._cache = ByteLRU(cache_bytes)
         self._rw = RWLock()
         self._switch = threading.RLock()  # one switch (or prepare's pristine copies) at a time
-        self._pristine: dict[str, torch.Tensor] = {}  # target path -> W0 (never written after creation)
-        self._pristine_absmax: dict[str, float] = {}  # target path -> max |W0| (NaN where W0 has NaN)
-        self._saved_originals: dict[tuple[str, str], torch.Tensor] = {}
+        self._originals = Originals()  # pristine copies and replaced saved tensors, to restore the base exactly
         self._active_plan: Plan | None = None
         self._prepared: dict[int, PreparedExpert] = {}
         self._pool: dict[tuple[tuple[int, ...], torch.dtype, torch.device], list[torch.Tensor]] = {}
@@ -131,9 +130,7 @@ class ExpertManager:
     @property
     def pristine_bytes(self) -> int:
         """Memory held by the pristine copies (only the tensors experts touched so far)."""
-        return sum(t.numel() * t.element_size() for t in self._pristine.values()) + sum(
-            t.numel() * t.element_size() for t in self._saved_originals.values()
-        )
+        return self._originals.nbytes
 
     @contextlib.contextmanager
     def inference(self) -> Iterator[nn.Module]:
@@ -305,24 +302,12 @@ class ExpertManager:
         return plan
 
     # ------------------------------------------------------------------ switching
-    def _pristine_of(self, target: Target) -> torch.Tensor:
-        w0 = self._pristine.get(target.path)
-        if w0 is None:
-            w0 = target.param.detach().clone(memory_format=torch.contiguous_format)
-            self._pristine[target.path] = w0
-        return w0
-
-    def _absmax(self, target: Target) -> float:
-        value = self._pristine_absmax.get(target.path)
-        if value is None:
-            lo, hi = torch.aminmax(self._pristine_of(target))  # one read, no temporary; NaN propagates
-            value = float(torch.maximum(hi.abs(), lo.abs()).double())
-            self._pristine_absmax[target.path] = value
-        return value
-
     def _merge_into(self, outs: list[tuple[Target, torch.Tensor]], scale: float) -> tuple[str, list[str]]:
         """``out = cast(W0 + scale * L @ R)`` for each (target, out); returns (kernel, non-finite targets)."""
-        return self._engine.merge_into([(t, out, self._pristine_of(t), self._absmax(t)) for t, out in outs], scale)
+        originals = self._originals
+        return self._engine.merge_into(
+            [(t, out, originals.pristine_of(t), originals.absmax(t)) for t, out in outs], scale
+        )
 
     def _switch_to(self, plan: Plan | None) -> tuple[str, int]:
         """Restore the old expert's tensors and merge the new one's, under the write lock."""
@@ -331,7 +316,7 @@ class ExpertManager:
         with torch.no_grad():
             if plan is not None:
                 for t in plan.targets:  # every merged target already has one: new copies come from base weights
-                    self._pristine_of(t)
+                    self._originals.pristine_of(t)
             with self._rw.write():
                 written = self._restore(old, keep={t.path for t in plan.targets} if plan else set())
                 kernel = "restore" if old is not None else ""
@@ -349,7 +334,7 @@ class ExpertManager:
                     written += sum(t.nbytes for t in rest)
                 for _, previous in swapped:  # the replaced buffers serve the next prepare
                     self._pool.setdefault((tuple(previous.shape), previous.dtype, previous.device), []).append(previous)
-                self._put_saved(plan)
+                self._originals.put_saved(plan)
                 self._active_plan = plan
                 return kernel, written
 
@@ -374,10 +359,9 @@ class ExpertManager:
         written = 0
         for t in old.targets:
             if t.path not in keep:
-                t.param.data.copy_(self._pristine[t.path])
+                t.param.data.copy_(self._originals.pristine[t.path])
                 written += t.nbytes
-        for s in old.saved:
-            self._set(s.owner, s.attr, self._saved_originals.pop((s.module_path, s.name)))
+        self._originals.restore_saved(old)
         return written
 
     @staticmethod
@@ -405,12 +389,6 @@ class ExpertManager:
             )
         return kernel
 
-    def _put_saved(self, plan: Plan) -> None:
-        """Set the plan's saved-module values, keeping the tensors they replace to restore later."""
-        for s in plan.saved:
-            self._saved_originals[(s.module_path, s.name)] = self._get(s.owner, s.attr)
-            self._set(s.owner, s.attr, s.value)
-
     def _rollback(self, plan: Plan, old: Plan | None, swapped: list[tuple[Target, torch.Tensor]]) -> None:
         """Undo a failed merge (still under the write lock): the model returns to the old expert, bit for bit."""
         for t, previous in swapped:
@@ -418,26 +396,13 @@ class ExpertManager:
         old_paths = {t.path for t in old.targets} if old else set()
         for t in plan.targets:
             if t.path not in old_paths:
-                t.param.data.copy_(self._pristine[t.path])
+                t.param.data.copy_(self._originals.pristine[t.path])
         if old is not None:
             # Every old target (restored above or overwritten by the failed merge) gets the old delta again;
             # the kernel is deterministic, so these are the bits the model held before the call.
             self._merge_into([(t, t.param.data) for t in old.targets], old.scale)
-            self._put_saved(old)
+            self._originals.put_saved(old)
         self._active_plan = old
-
-    @staticmethod
-    def _get(owner: nn.Module, attr: str) -> torch.Tensor:
-        value = getattr(owner, attr)
-        return value.data if isinstance(value, nn.Parameter) else value
-
-    @staticmethod
-    def _set(owner: nn.Module, attr: str, value: torch.Tensor) -> None:
-        current = getattr(owner, attr)
-        if isinstance(current, nn.Parameter):
-            current.data = value
-        else:
-            owner._buffers[attr] = value
 
     def _prepare(self, expert: Expert | str | os.PathLike[str]) -> PreparedExpert:
         t0 = time.perf_counter()
@@ -459,8 +424,8 @@ class ExpertManager:
         with self._switch:  # pristine copies read live weights; no switch may write them meanwhile
             active = {t.path for t in self._active_plan.targets} if self._active_plan else set()
             for t in plan.targets:
-                if t.path not in self._pristine and t.path not in active:
-                    self._pristine_of(t)
+                if t.path not in self._originals.pristine and t.path not in active:
+                    self._originals.pristine_of(t)
             outs: list[tuple[Target, torch.Tensor]] = []
             for t in plan.targets:
                 key = (tuple(t.param.shape), t.param.dtype, t.param.device)
@@ -468,7 +433,7 @@ class ExpertManager:
                 buf = (
                     pool.pop()
                     if pool
-                    else torch.empty_like(self._pristine[t.path], memory_format=torch.contiguous_format)
+                    else torch.empty_like(self._originals.pristine[t.path], memory_format=torch.contiguous_format)
                 )
                 outs.append((t, buf))
         with torch.no_grad():
