@@ -381,11 +381,28 @@ class InstructionRouter:
     def _route_discriminative(
         self, norm: str, clause_in: str, order: list[int], scores: np.ndarray, note: str
     ) -> RouteResult:
-        an = self._analyzer
-        view = an.query_view(clause_in)
         best_s = float(scores[order[0]])
         verdicts: dict[int, str] = {}
         aligned: dict[int, Alignment] = {}
+        plausible = self._plausible(clause_in, order, scores, best_s, verdicts, aligned)
+        survivors = self._discriminated(plausible, aligned, verdicts)
+        if not survivors:
+            return self._abstain_none_left(norm, order, scores, best_s, verdicts, note)
+        return self._pick(norm, order, scores, best_s, survivors, verdicts, aligned[survivors[0]], note)
+
+    def _plausible(
+        self,
+        clause_in: str,
+        order: list[int],
+        scores: np.ndarray,
+        best_s: float,
+        verdicts: dict[int, str],
+        aligned: dict[int, Alignment],
+    ) -> list[int]:
+        """The candidates within ``window`` of the best cosine whose words fit the query; each other
+        one's reason goes to ``verdicts``, every alignment to ``aligned``."""
+        an = self._analyzer
+        view = an.query_view(clause_in)
         plausible: list[int] = []
         for i in order:
             s = float(scores[i])
@@ -397,19 +414,16 @@ class InstructionRouter:
                 plausible.append(i)
             else:
                 verdicts[i] = why
-        # Discrimination: a survivor must be told apart from every other plausible one by
-        # a word of its own that the query names (more often than the other has it).
+        return plausible
+
+    def _discriminated(
+        self, plausible: list[int], aligned: dict[int, Alignment], verdicts: dict[int, str]
+    ) -> list[int]:
+        """Discrimination: a survivor must be told apart from every other plausible one by
+        a word of its own that the query names (more often than the other has it)."""
         survivors: list[int] = []
         for i in plausible:
-            rival = None
-            qbag = aligned[i].bag
-            for j in plausible:
-                if j == i:
-                    continue
-                only_i = self._bags[i] - self._bags[j]
-                if only_i and not any(qbag[w] > self._bags[j][w] for w in only_i):
-                    rival = j
-                    break
+            rival = self._rival(i, plausible, aligned[i].bag)
             if rival is not None:
                 only = sorted(self._bags[i] - self._bags[rival])
                 verdicts[i] = (
@@ -418,20 +432,47 @@ class InstructionRouter:
                 )
                 continue
             survivors.append(i)
+        return survivors
 
+    def _rival(self, i: int, plausible: list[int], qbag: Counter[str]) -> int | None:
+        """The first other plausible candidate that no word the query names tells ``i`` apart from."""
+        for j in plausible:
+            if j == i:
+                continue
+            only_i = self._bags[i] - self._bags[j]
+            if only_i and not any(qbag[w] > self._bags[j][w] for w in only_i):
+                return j
+        return None
+
+    def _abstain_none_left(
+        self, norm: str, order: list[int], scores: np.ndarray, best_s: float, verdicts: dict[int, str], note: str
+    ) -> RouteResult:
         first = order[0]
-        if not survivors:
-            second = order[1] if len(order) > 1 else None
-            shown = [verdicts[i] for i in order if i in verdicts][:2]
-            reason = "; ".join(shown) or "no candidate passed the discriminative check"
-            return self._abstain(
-                norm,
-                first,
-                best_s,
-                second,
-                float(scores[second]) if second is not None else None,
-                f"discriminative check: {reason}{note}",
-            )
+        second = order[1] if len(order) > 1 else None
+        shown = [verdicts[i] for i in order if i in verdicts][:2]
+        reason = "; ".join(shown) or "no candidate passed the discriminative check"
+        return self._abstain(
+            norm,
+            first,
+            best_s,
+            second,
+            float(scores[second]) if second is not None else None,
+            f"discriminative check: {reason}{note}",
+        )
+
+    def _pick(
+        self,
+        norm: str,
+        order: list[int],
+        scores: np.ndarray,
+        best_s: float,
+        survivors: list[int],
+        verdicts: dict[int, str],
+        win_alignment: Alignment,
+        note: str,
+    ) -> RouteResult:
+        """The first survivor, unless the second is within ``margin`` of it (ambiguous: abstain)."""
+        first = order[0]
         win = survivors[0]
         win_s = float(scores[win])
         if len(survivors) > 1:
@@ -452,7 +493,7 @@ class InstructionRouter:
             runner = next((i for i in order if i != win), None)
         runner_s = float(scores[runner]) if runner is not None else None
         why = f"embedding match, cosine {win_s:.3f}; the words agree"
-        pairs = [f"{u!r}={v!r} ({how})" for u, v, how in aligned[win].matched]
+        pairs = [f"{u!r}={v!r} ({how})" for u, v, how in win_alignment.matched]
         if pairs:
             why += " (" + ", ".join(pairs) + ")"
         if win != first:
