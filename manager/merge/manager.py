@@ -132,6 +132,11 @@ class ExpertManager:
         """Memory held by the pristine copies (only the tensors experts touched so far)."""
         return self._originals.nbytes
 
+    @property
+    def _pristine(self) -> dict[str, torch.Tensor]:
+        # benchmarks/switch_bench.py times its copy floor against these pristine copies (target path -> W0).
+        return self._originals.pristine
+
     @contextlib.contextmanager
     def inference(self) -> Iterator[nn.Module]:
         """``with manager.inference() as model: model(x)``: no switch happens inside the block."""
