@@ -151,6 +151,18 @@ class AlignmentAnalyzer(WordUnits):
             return "spelling"
         if wn is None:
             return None
+        return self._same_wordnet(wn, u, v, cbag, verbs, catalog_word)
+
+    def _same_wordnet(
+        self,
+        wn: WordNet,
+        u: str,
+        v: str,
+        cbag: Counter[str] | None,
+        verbs: Collection[str] | None,
+        catalog_word: bool,
+    ) -> str | None:
+        """:meth:`_same` once spelling and inflection have said nothing: a WordNet relation."""
         rel, pos = wn.relation_pos(u, v, senses=self.senses)
         # A verb sense where the candidate has no verb is a pun ("box" and "package" are
         # the same only as verbs): an imperative's verbs stand where :meth:`verb_slots` finds them.
@@ -163,6 +175,20 @@ class AlignmentAnalyzer(WordUnits):
             return "WordNet synonym"
         if rel not in ("hyponym", "hypernym"):
             return None
+        return self._same_kind(wn, u, v, rel, pos, cbag, verbs, catalog_word)
+
+    def _same_kind(
+        self,
+        wn: WordNet,
+        u: str,
+        v: str,
+        rel: str,
+        pos: str,
+        cbag: Counter[str] | None,
+        verbs: Collection[str] | None,
+        catalog_word: bool,
+    ) -> str | None:
+        """:meth:`_same` for a hyponym or hypernym ``rel``: when a kind of a thing may stand for it."""
         if verbs is not None and v in verbs and wn.is_verb(u) and wn.is_verb(v):
             pos = "v"
         if catalog_word and not (pos == "v" and cbag is not None and self._apart(u, cbag)):
@@ -217,10 +243,37 @@ class AlignmentAnalyzer(WordUnits):
         c_left = cbag - view.bag
         mapping: dict[str, str] = {}
         matched: list[tuple[str, str, str]] = []
-        conflicts: list[str] = []
         cparts = self._particles[index] if index < len(self._particles) else frozenset()
         seq = self._sequences[index] if index < len(self._sequences) else []
         verbs = self._verbs[index] if index < len(self._verbs) else seq[:1]
+        left_q = self._pair_up(view, q_left, c_left, cbag, verbs, cparts, mapping, matched)
+        conflicts = self._unmatched(left_q, view, cbag, c_left, verbs, mapping, matched)
+        c_rest = {w for w, n in c_left.items() if n > 0}
+        conflicts = self._forgive(conflicts, c_rest, view, seq, verbs, mapping, matched, score)
+        unsaid = self._unsaid(view, cbag, c_rest, mapping)
+        bag = _rewrite(view.bag, mapping)
+        if self._placement(view.raw):  # "the milk goes in the fridge": the candidate's verbs are said
+            for v in dict.fromkeys(verbs):
+                if bag[v] < cbag[v]:
+                    bag[v] = cbag[v]
+                    matched.append(("goes", v, "a placement said as where the object goes"))
+        clauses = [_rewrite(c, mapping) for c in view.clauses]
+        if not conflicts and self._swapped([mapping.get(w, w).split(_JOIN)[0] for w in view.sequence], seq):
+            return Alignment(bag, clauses, [], matched, swapped=True)
+        return Alignment(bag, clauses, sorted(set(conflicts)), matched, unsaid=unsaid)
+
+    def _pair_up(
+        self,
+        view: QueryView,
+        q_left: Counter[str],
+        c_left: Counter[str],
+        cbag: Counter[str],
+        verbs: list[str],
+        cparts: frozenset[str],
+        mapping: dict[str, str],
+        matched: list[tuple[str, str, str]],
+    ) -> Counter[str]:
+        """Match query words with candidate words, best evidence first; what is left of the query."""
         # Every possible pair with how good its evidence is; the best pairs are taken first,
         # so "take ... and put it" gives "put" (a synonym) the candidate's "place", not "take".
         pairs: list[tuple[int, float, str, str, str]] = []
@@ -238,15 +291,30 @@ class AlignmentAnalyzer(WordUnits):
             c_left[v] -= take
             mapping[u] = v
             matched.append((u, v, how))
+        return left_q
+
+    def _unmatched(
+        self,
+        left_q: Counter[str],
+        view: QueryView,
+        cbag: Counter[str],
+        c_left: Counter[str],
+        verbs: list[str],
+        mapping: dict[str, str],
+        matched: list[tuple[str, str, str]],
+    ) -> list[str]:
+        """The query words no pair took, explained where they can be (said again, a compound,
+        packaging, a participle); the rest are conflicts."""
+        conflicts: list[str] = []
         for u in sorted(w for w, n in left_q.items() if n > 0):
-            glued = self._glued(u, c_left)
+            glued_parts = self._glued(u, c_left)
             if u in cbag:  # said again ("... then close the microwave" for "... and close it")
                 matched.append((u, u, "said again"))
-            elif glued:
-                for v in glued:
+            elif glued_parts:
+                for v in glued_parts:
                     c_left[v] -= 1
-                mapping[u] = _JOIN.join(glued)
-                matched.append((u, " + ".join(glued), "compound"))
+                mapping[u] = _JOIN.join(glued_parts)
+                matched.append((u, " + ".join(glued_parts), "compound"))
             elif " " in u:
                 conflicts.extend(self._split(u, cbag, c_left, mapping, matched))
             elif self._packaging(u, view.sequence, mapping, cbag, c_left, verbs):
@@ -255,24 +323,16 @@ class AlignmentAnalyzer(WordUnits):
                 matched.append((u, "", "describes where the object is"))
             else:
                 conflicts.append(u)
-        c_rest = {w for w, n in c_left.items() if n > 0}
-        conflicts = self._forgive(conflicts, c_rest, view, seq, verbs, mapping, matched, score)
-        # A candidate attribute the query leaves out, while naming another of the same
-        # object's: "the white mug" for "the yellow and white mug" may be the other mug.
+        return conflicts
+
+    def _unsaid(self, view: QueryView, cbag: Counter[str], c_rest: set[str], mapping: dict[str, str]) -> list[str]:
+        """A candidate attribute the query leaves out, while naming another of the same
+        object's: "the white mug" for "the yellow and white mug" may be the other mug."""
         said = {mapping.get(w, w) for w in view.bag}
         unsaid = [v for v in sorted(c_rest - said) if self._attribute(v)]
         if not any(self._attribute(w) for w in said & set(cbag)):
             unsaid = []
-        bag = _rewrite(view.bag, mapping)
-        if self._placement(view.raw):  # "the milk goes in the fridge": the candidate's verbs are said
-            for v in dict.fromkeys(verbs):
-                if bag[v] < cbag[v]:
-                    bag[v] = cbag[v]
-                    matched.append(("goes", v, "a placement said as where the object goes"))
-        clauses = [_rewrite(c, mapping) for c in view.clauses]
-        if not conflicts and self._swapped([mapping.get(w, w).split(_JOIN)[0] for w in view.sequence], seq):
-            return Alignment(bag, clauses, [], matched, swapped=True)
-        return Alignment(bag, clauses, sorted(set(conflicts)), matched, unsaid=unsaid)
+        return unsaid
 
     def _forgive(
         self,
