@@ -29,19 +29,21 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Callable, Collection, Iterable, Sequence
+from collections.abc import Callable, Collection, Sequence
 
 from manager.router import english
-from manager.router.analyzer import Alignment, QueryView, _osa_distance
-from manager.router.units import NUMBERS, PLACE, RELATIONS, WordUnits
+from manager.router.analyzer import Alignment, QueryView
+from manager.router.bags import JOIN, glued, placement, rank, rewrite, swapped
+from manager.router.bags import contrasts as _contrasts
+from manager.router.evidence import WordEvidence
+from manager.router.units import NUMBERS, PLACE, RELATIONS
 from manager.router.wordnet import WordNet, get_wordnet
 
-_JOIN = "\t"  # one query word standing for several candidate words ("lightbulb": "light", "bulb")
 
-
-class AlignmentAnalyzer(WordUnits):
+class AlignmentAnalyzer(WordEvidence):
     """The catalog's statistics and the query/candidate alignment (see the module docstring);
-    the word units themselves come from :class:`~manager.router.units.WordUnits`.
+    the word units come from :class:`~manager.router.units.WordUnits`, the word-pair evidence
+    from :class:`~manager.router.evidence.WordEvidence`.
 
     ``senses`` > 0 limits WordNet to each word's first senses; ``unseen_verbs`` lets an
     unseen verb stand for the candidate's verb where the catalog never contrasts that verb
@@ -131,112 +133,6 @@ class AlignmentAnalyzer(WordUnits):
         return base * self.LIGHT if w in RELATIONS or w in NUMBERS else base
 
     # ------------------------------------------------------------------ alignment
-    def _same(
-        self, u: str, v: str, cbag: Counter[str] | None = None, verbs: Collection[str] | None = None
-    ) -> str | None:
-        """How query unit ``u`` can be candidate unit ``v`` (``verbs``: the candidate's verb slots), or None."""
-        if u == v:
-            return "same word"
-        if u.replace(" ", "") == v.replace(" ", ""):
-            return "compound"
-        if u in RELATIONS or v in RELATIONS or v in self.contrasts.get(u, ()):  # the catalog tells them apart
-            return None
-        wn = self.wordnet
-        catalog_word = u in self.vocab
-        if wn is not None:
-            lu = {lemma for lemma, _ in wn.lemmas(u)}
-            if lu and lu & {lemma for lemma, _ in wn.lemmas(v)}:
-                return "inflection"
-        if not catalog_word and min(len(u), len(v)) >= 4 and " " not in u + v and _osa_distance(u, v, 1) <= 1:
-            return "spelling"
-        if wn is None:
-            return None
-        return self._same_wordnet(wn, u, v, cbag, verbs, catalog_word)
-
-    def _same_wordnet(
-        self,
-        wn: WordNet,
-        u: str,
-        v: str,
-        cbag: Counter[str] | None,
-        verbs: Collection[str] | None,
-        catalog_word: bool,
-    ) -> str | None:
-        """:meth:`_same` once spelling and inflection have said nothing: a WordNet relation."""
-        rel, pos = wn.relation_pos(u, v, senses=self.senses)
-        # A verb sense where the candidate has no verb is a pun ("box" and "package" are
-        # the same only as verbs): an imperative's verbs stand where :meth:`verb_slots` finds them.
-        if verbs is not None and v not in verbs:
-            pos = "n" if pos == "v" else pos
-            verb_only = wn.relation_pos(u, v, senses=self.senses)[1] == "v" and not self._noun_synonyms(u, v)
-            if rel == "synonym" and verb_only:
-                return None
-        if rel == "synonym":
-            return "WordNet synonym"
-        if rel not in ("hyponym", "hypernym"):
-            return None
-        return self._same_kind(wn, u, v, rel, pos, cbag, verbs, catalog_word)
-
-    def _same_kind(
-        self,
-        wn: WordNet,
-        u: str,
-        v: str,
-        rel: str,
-        pos: str,
-        cbag: Counter[str] | None,
-        verbs: Collection[str] | None,
-        catalog_word: bool,
-    ) -> str | None:
-        """:meth:`_same` for a hyponym or hypernym ``rel``: when a kind of a thing may stand for it."""
-        if verbs is not None and v in verbs and wn.is_verb(u) and wn.is_verb(v):
-            pos = "v"
-        if catalog_word and not (pos == "v" and cbag is not None and self._apart(u, cbag)):
-            return None
-        # A verb's hyponym is a manner of doing it ("nudge" is a way to push; in a verb's
-        # place two verbs are read as verbs even where WordNet relates only their nouns); a
-        # noun's is another thing ("chocolate milk" is not the catalog's milk, "crates" are not
-        # "boxes"), its hypernym the same thing named loosely ("refrigerator" for "fridge") when
-        # that holds in the words' first senses ("hook" is a hypernym of a rare sense of
-        # "rack") and fits no rival.
-        if pos != "v" and (rel == "hyponym" or wn.relation(u, v, senses=max(self.senses, 0) or 2) != "hypernym"):
-            return None
-        rivals = [
-            w for w in self.contrasts.get(v, ()) if wn.relation(u, w, senses=self.senses) not in (None, "antonym")
-        ]
-        return None if rivals else f"WordNet {rel}"
-
-    def _noun_synonyms(self, u: str, v: str) -> bool:
-        wn = self.wordnet
-        if wn is None:
-            return False
-        su = {x for x in wn.synsets(u, self.senses) if wn.pos_of(x) != "v"}
-        return bool(su & wn.synsets(v, self.senses))
-
-    def _apart(self, u: str, cbag: Counter[str]) -> bool:
-        """Whether the catalog uses ``u`` only in tasks that share no object, place or
-        attribute with the candidate: then "turn" (as in "turn on the light bulb") may be
-        the candidate's "rotate", while "wipe" ("wipe the kitchen counter") may not be the
-        "sweep" of "sweep the kitchen floor"."""
-        words = {w for w in cbag if w not in RELATIONS and w not in NUMBERS}
-        return all(not (words & set(self._bags[i])) for i in self._postings.get(u, ()))
-
-    def _same_phrasal(self, u: str, v: str, qp: Iterable[str], cp: Iterable[str]) -> str | None:
-        """ "switch ... on" for "turn on", "pick ... up" for "lift": the verbs with their particles."""
-        wn = self.wordnet
-        if wn is None or u in RELATIONS or v in RELATIONS:
-            return None
-        qforms = [u] + [f"{u} {p}" for p in qp if " " not in u]
-        cforms = [v] + [f"{v} {p}" for p in cp if " " not in v]
-        for a in qforms:
-            for b in cforms:
-                if (a, b) == (u, v) or not (wn.knows(a) and wn.knows(b)):
-                    continue
-                rel, pos = wn.relation_pos(a, b, senses=self.senses)
-                if rel == "synonym" or (rel in ("hyponym", "hypernym") and pos == "v" and u not in self.vocab):
-                    return f"WordNet {rel} ({a!r}/{b!r})"
-        return None
-
     def align(self, view: QueryView, cbag: Counter[str], index: int, score: float = 1.0) -> Alignment:
         """The query in candidate ``index``'s words (see the module docstring)."""
         q_left = view.bag - cbag
@@ -251,14 +147,14 @@ class AlignmentAnalyzer(WordUnits):
         c_rest = {w for w, n in c_left.items() if n > 0}
         conflicts = self._forgive(conflicts, c_rest, view, seq, verbs, mapping, matched, score)
         unsaid = self._unsaid(view, cbag, c_rest, mapping)
-        bag = _rewrite(view.bag, mapping)
-        if self._placement(view.raw):  # "the milk goes in the fridge": the candidate's verbs are said
+        bag = rewrite(view.bag, mapping)
+        if placement(view.raw):  # "the milk goes in the fridge": the candidate's verbs are said
             for v in dict.fromkeys(verbs):
                 if bag[v] < cbag[v]:
                     bag[v] = cbag[v]
                     matched.append(("goes", v, "a placement said as where the object goes"))
-        clauses = [_rewrite(c, mapping) for c in view.clauses]
-        if not conflicts and self._swapped([mapping.get(w, w).split(_JOIN)[0] for w in view.sequence], seq):
+        clauses = [rewrite(c, mapping) for c in view.clauses]
+        if not conflicts and swapped([mapping.get(w, w).split(JOIN)[0] for w in view.sequence], seq):
             return Alignment(bag, clauses, [], matched, swapped=True)
         return Alignment(bag, clauses, sorted(set(conflicts)), matched, unsaid=unsaid)
 
@@ -281,7 +177,7 @@ class AlignmentAnalyzer(WordUnits):
             for v in c_left:
                 how = self._same(u, v, cbag, verbs) or self._same_phrasal(u, v, view.particles, cparts)
                 if how is not None:
-                    pairs.append((_rank(how), -self.idf.get(u, 10.0), u, v, how))
+                    pairs.append((rank(how), -self.idf.get(u, 10.0), u, v, how))
         left_q = Counter(q_left)
         for _, _, u, v, how in sorted(pairs):
             if left_q[u] <= 0 or c_left[v] <= 0:
@@ -307,13 +203,13 @@ class AlignmentAnalyzer(WordUnits):
         packaging, a participle); the rest are conflicts."""
         conflicts: list[str] = []
         for u in sorted(w for w, n in left_q.items() if n > 0):
-            glued_parts = self._glued(u, c_left)
+            glued_parts = glued(u, c_left)
             if u in cbag:  # said again ("... then close the microwave" for "... and close it")
                 matched.append((u, u, "said again"))
             elif glued_parts:
                 for v in glued_parts:
                     c_left[v] -= 1
-                mapping[u] = _JOIN.join(glued_parts)
+                mapping[u] = JOIN.join(glued_parts)
                 matched.append((u, " + ".join(glued_parts), "compound"))
             elif " " in u:
                 conflicts.extend(self._split(u, cbag, c_left, mapping, matched))
@@ -414,18 +310,6 @@ class AlignmentAnalyzer(WordUnits):
                 return []
         return pairs
 
-    @staticmethod
-    def _placement(raw: list[str]) -> bool:
-        """ "the milk goes in the fridge", "white mug goes on the left plate": an object, then
-        "go(es)" and a relation, says where the object is to be put, without a verb of its own."""
-        return any(
-            t in ("go", "goes")
-            and 0 < k < len(raw) - 1
-            and raw[k - 1] not in english.FUNCTION_WORDS
-            and (raw[k + 1] in english.RELATION_WORDS or raw[k + 1] == "to")
-            for k, t in enumerate(raw)
-        )
-
     def _general(self, u: str) -> bool:
         """A verb the catalog puts in front of many tasks' objects ("put"): it names no one
         action of its own there, so it may stand for a verb the catalog never contrasts."""
@@ -434,7 +318,7 @@ class AlignmentAnalyzer(WordUnits):
     def _resultative(self, verb: str, view: QueryView, mapping: dict[str, str]) -> bool:
         """Whether the query names the candidate's verb after its own first word, other than as
         a modifier ("pull the drawer *open*", "cut *open* the box"; not "separate the *stacked* blocks")."""
-        later = [w for w in view.sequence[1:] if mapping.get(w, w).split(_JOIN)[0] == verb]
+        later = [w for w in view.sequence[1:] if mapping.get(w, w).split(JOIN)[0] == verb]
         if not later:
             return False
         for k, tok in enumerate(view.raw):
@@ -451,21 +335,6 @@ class AlignmentAnalyzer(WordUnits):
             return False
         df = len(self._postings.get(v, ()))
         return 0 < df < len(self._bags) / 2
-
-    @staticmethod
-    def _swapped(query: list[str], cand: list[str]) -> bool:
-        """The same words on the other side of the relation: "put the large box in the small
-        box" for "put the small box in the large box"."""
-
-        def sides(seq: list[str]) -> tuple[Counter[str], Counter[str]] | None:
-            k = next((i for i, w in enumerate(seq) if w in RELATIONS), None)
-            return None if k is None or k == 0 else (Counter(seq[:k]), Counter(seq[k + 1 :]))
-
-        q, c = sides(query), sides(cand)
-        if q is None or c is None:
-            return False
-        (qh, qt), (ch, ct) = q, c
-        return bool((qh & (ct - ch)) and (qt & (ch - ct)))
 
     def _split(
         self,
@@ -499,7 +368,7 @@ class AlignmentAnalyzer(WordUnits):
                 continue
             left.append(part)
         if hit:
-            mapping[u] = _JOIN.join(hit)
+            mapping[u] = JOIN.join(hit)
             matched.append((u, " + ".join(hit), "compound, word by word"))
         return left if hit else [u]
 
@@ -521,7 +390,7 @@ class AlignmentAnalyzer(WordUnits):
         if any(n > 0 and w not in RELATIONS and w not in NUMBERS and w not in verbs for w, n in c_left.items()):
             return False
         before = sequence[sequence.index(u) - 1]
-        return mapping.get(before, before).split(_JOIN)[0] in cbag and wn.is_kind_of(u, "container")
+        return mapping.get(before, before).split(JOIN)[0] in cbag and wn.is_kind_of(u, "container")
 
     def _participle(self, u: str, view: QueryView) -> bool:
         """ "the black bowl *sitting* next to the plate", "the bowl *that sits* on the box": a
@@ -541,55 +410,8 @@ class AlignmentAnalyzer(WordUnits):
             return True
         return u.endswith("ing") and before not in english.FUNCTION_WORDS
 
-    @staticmethod
-    def _glued(u: str, c_left: Counter[str]) -> list[str]:
-        for a in c_left:
-            if c_left[a] > 0 and u.startswith(a) and u != a:
-                rest = u[len(a) :]
-                if c_left.get(rest, 0) > 0:
-                    return [a, rest]
-        return []
-
     def coverage(self, query: Counter[str], cand: Counter[str]) -> float:
         total = sum(self.weight(w) * k for w, k in cand.items())
         if total <= 0:
             return 1.0
         return sum(self.weight(w) * min(query[w], k) for w, k in cand.items()) / total
-
-
-_RANKS = ("same word", "inflection", "compound", "spelling", "WordNet synonym", "WordNet hypernym", "WordNet hyponym")
-
-
-def _rank(how: str) -> int:
-    """How strong a match's evidence is (lower is stronger); phrasal forms come last."""
-    return _RANKS.index(how) if how in _RANKS else len(_RANKS)
-
-
-def _rewrite(bag: Counter[str], mapping: dict[str, str]) -> Counter[str]:
-    out: Counter[str] = Counter()
-    for w, n in bag.items():
-        for v in mapping.get(w, w).split(_JOIN):
-            out[v] += n
-    return out
-
-
-def _contrasts(bags: Sequence[Counter[str]]) -> dict[str, frozenset[str]]:
-    """Word pairs the catalog tells apart: two instructions whose words differ in exactly one.
-
-    One pass per (instruction, word): instructions that agree once one word is left out
-    differ in that slot, so hashing "the bag minus one word" finds every such pair in
-    O(words) instead of comparing all pairs of instructions.
-    """
-    slots: dict[tuple[tuple[str, int], ...], set[str]] = {}
-    for bag in bags:
-        for w in bag:
-            rest = bag.copy()
-            rest[w] -= 1
-            key = tuple(sorted((k, n) for k, n in rest.items() if n > 0))
-            slots.setdefault(key, set()).add(w)
-    out: dict[str, set[str]] = {}
-    for words in slots.values():
-        if len(words) > 1:
-            for w in words:
-                out.setdefault(w, set()).update(words - {w})
-    return {w: frozenset(s) for w, s in out.items()}

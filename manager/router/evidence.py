@@ -1,0 +1,134 @@
+"""Word-pair evidence: how one query word can be one candidate word, given the catalog.
+
+:class:`WordEvidence` sits between :class:`~manager.router.units.WordUnits` (the word units)
+and :class:`~manager.router.alignment.AlignmentAnalyzer` (the whole query/candidate
+alignment, which sets the catalog's statistics these methods read). A pair is the same word,
+a compound, an inflection, a misspelling, or a WordNet synonym, hypernym or hyponym, unless
+the catalog contrasts the two words or the relation holds only in a sense that does not fit
+where the candidate uses the word (see :mod:`manager.router.alignment`).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Collection, Iterable
+
+from manager.router.analyzer import _osa_distance
+from manager.router.units import NUMBERS, RELATIONS, WordUnits
+from manager.router.wordnet import WordNet
+
+
+class WordEvidence(WordUnits):
+    """The word-pair checks of the alignment; the catalog statistics they read are set by
+    :meth:`~manager.router.alignment.AlignmentAnalyzer.set_catalog`."""
+
+    senses: int
+    contrasts: dict[str, frozenset[str]]
+    _postings: dict[str, list[int]]
+    _bags: list[Counter[str]]
+
+    def _same(
+        self, u: str, v: str, cbag: Counter[str] | None = None, verbs: Collection[str] | None = None
+    ) -> str | None:
+        """How query unit ``u`` can be candidate unit ``v`` (``verbs``: the candidate's verb slots), or None."""
+        if u == v:
+            return "same word"
+        if u.replace(" ", "") == v.replace(" ", ""):
+            return "compound"
+        if u in RELATIONS or v in RELATIONS or v in self.contrasts.get(u, ()):  # the catalog tells them apart
+            return None
+        wn = self.wordnet
+        catalog_word = u in self.vocab
+        if wn is not None:
+            lu = {lemma for lemma, _ in wn.lemmas(u)}
+            if lu and lu & {lemma for lemma, _ in wn.lemmas(v)}:
+                return "inflection"
+        if not catalog_word and min(len(u), len(v)) >= 4 and " " not in u + v and _osa_distance(u, v, 1) <= 1:
+            return "spelling"
+        if wn is None:
+            return None
+        return self._same_wordnet(wn, u, v, cbag, verbs, catalog_word)
+
+    def _same_wordnet(
+        self,
+        wn: WordNet,
+        u: str,
+        v: str,
+        cbag: Counter[str] | None,
+        verbs: Collection[str] | None,
+        catalog_word: bool,
+    ) -> str | None:
+        """:meth:`_same` once spelling and inflection have said nothing: a WordNet relation."""
+        rel, pos = wn.relation_pos(u, v, senses=self.senses)
+        # A verb sense where the candidate has no verb is a pun ("box" and "package" are
+        # the same only as verbs): an imperative's verbs stand where :meth:`verb_slots` finds them.
+        if verbs is not None and v not in verbs:
+            pos = "n" if pos == "v" else pos
+            verb_only = wn.relation_pos(u, v, senses=self.senses)[1] == "v" and not self._noun_synonyms(u, v)
+            if rel == "synonym" and verb_only:
+                return None
+        if rel == "synonym":
+            return "WordNet synonym"
+        if rel not in ("hyponym", "hypernym"):
+            return None
+        return self._same_kind(wn, u, v, rel, pos, cbag, verbs, catalog_word)
+
+    def _same_kind(
+        self,
+        wn: WordNet,
+        u: str,
+        v: str,
+        rel: str,
+        pos: str,
+        cbag: Counter[str] | None,
+        verbs: Collection[str] | None,
+        catalog_word: bool,
+    ) -> str | None:
+        """:meth:`_same` for a hyponym or hypernym ``rel``: when a kind of a thing may stand for it."""
+        if verbs is not None and v in verbs and wn.is_verb(u) and wn.is_verb(v):
+            pos = "v"
+        if catalog_word and not (pos == "v" and cbag is not None and self._apart(u, cbag)):
+            return None
+        # A verb's hyponym is a manner of doing it ("nudge" is a way to push; in a verb's
+        # place two verbs are read as verbs even where WordNet relates only their nouns); a
+        # noun's is another thing ("chocolate milk" is not the catalog's milk, "crates" are not
+        # "boxes"), its hypernym the same thing named loosely ("refrigerator" for "fridge") when
+        # that holds in the words' first senses ("hook" is a hypernym of a rare sense of
+        # "rack") and fits no rival.
+        if pos != "v" and (rel == "hyponym" or wn.relation(u, v, senses=max(self.senses, 0) or 2) != "hypernym"):
+            return None
+        rivals = [
+            w for w in self.contrasts.get(v, ()) if wn.relation(u, w, senses=self.senses) not in (None, "antonym")
+        ]
+        return None if rivals else f"WordNet {rel}"
+
+    def _noun_synonyms(self, u: str, v: str) -> bool:
+        wn = self.wordnet
+        if wn is None:
+            return False
+        su = {x for x in wn.synsets(u, self.senses) if wn.pos_of(x) != "v"}
+        return bool(su & wn.synsets(v, self.senses))
+
+    def _apart(self, u: str, cbag: Counter[str]) -> bool:
+        """Whether the catalog uses ``u`` only in tasks that share no object, place or
+        attribute with the candidate: then "turn" (as in "turn on the light bulb") may be
+        the candidate's "rotate", while "wipe" ("wipe the kitchen counter") may not be the
+        "sweep" of "sweep the kitchen floor"."""
+        words = {w for w in cbag if w not in RELATIONS and w not in NUMBERS}
+        return all(not (words & set(self._bags[i])) for i in self._postings.get(u, ()))
+
+    def _same_phrasal(self, u: str, v: str, qp: Iterable[str], cp: Iterable[str]) -> str | None:
+        """ "switch ... on" for "turn on", "pick ... up" for "lift": the verbs with their particles."""
+        wn = self.wordnet
+        if wn is None or u in RELATIONS or v in RELATIONS:
+            return None
+        qforms = [u] + [f"{u} {p}" for p in qp if " " not in u]
+        cforms = [v] + [f"{v} {p}" for p in cp if " " not in v]
+        for a in qforms:
+            for b in cforms:
+                if (a, b) == (u, v) or not (wn.knows(a) and wn.knows(b)):
+                    continue
+                rel, pos = wn.relation_pos(a, b, senses=self.senses)
+                if rel == "synonym" or (rel in ("hyponym", "hypernym") and pos == "v" and u not in self.vocab):
+                    return f"WordNet {rel} ({a!r}/{b!r})"
+        return None
