@@ -6,6 +6,8 @@
 - :mod:`~manager.router.core`: :class:`InstructionRouter` (exact, embedding, word check);
 - :mod:`~manager.router.alignment`: the default word check (query/candidate word alignment);
 - :mod:`~manager.router.units`: the word units it compares (tokenisation, compounds, spelling);
+- :mod:`~manager.router.evidence`: whether two words name the same thing (WordNet, phrasal verbs, kinds);
+- :mod:`~manager.router.bags`: word-bag helpers that need no catalog (contrasts, rewrites, placement);
 - :mod:`~manager.router.english`: closed-class English (function words, prepositions, numbers);
 - :mod:`~manager.router.wordnet`: WordNet 3.0 relations (synonyms, hypernyms, antonyms), shipped;
 - :mod:`~manager.router.encoder`: sentence encoders (packaged all-MiniLM-L6-v2, offline);
