@@ -14,7 +14,7 @@ size it times, in this process and with a pinned torch thread count:
 * catalog build: cold (embed every instruction) and warm (from the on-disk embedding
   cache, as a robot boots the second time).
 
-Target (issue 4): embedding fallback median under 20 ms at 10,000.
+Target: embedding fallback median under 20 ms at 10,000.
 
     .venv/bin/python benchmarks/router_latency.py [--threads 1] [--queries 200]
 """

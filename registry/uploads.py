@@ -1,6 +1,6 @@
 """The upload flow after the bytes are on disk: validate -> backbone check -> blob -> row.
 
-One way, no back and forth (DESIGN.md, "Flows"): the temp file written by
+One way, no back and forth: the temp file written by
 ``registry.api.multipart`` is checked by :func:`manager.format.validate_expert_file`
 (no torch), its backbone must be registered, then the upload's intent is given
 the sha256, the blob is made durable and only then is the catalog row committed

@@ -1,8 +1,8 @@
 """Seeded rollouts of a chunking policy, several episodes in lockstep so one forward serves them all.
 
 The runner speaks to policies through :class:`ChunkPolicy` only, so a policy in
-this process (:class:`TorchChunkPolicy`), or one behind a policy server (issue
-9's openpi-style client), plugs in the same way.
+this process (:class:`TorchChunkPolicy`), or one behind a policy server (the
+openpi-style client), plugs in the same way.
 """
 
 from __future__ import annotations

@@ -4,8 +4,8 @@ One module per entity (``backbones``, ``experts``, ``evaluations``, ``tokens``, 
 ``signatures``, ``gates``, ``channels``); what they share (validated types, the body config, the list
 page, the error body) is in ``common``. Everything is importable from here: ``from registry.schemas import X``.
 
-Field names are part of the interface robots and other services rely on
-(issue 2, "The interface"): change them only together with ``manager.client``.
+Field names are part of the interface robots and other services rely on: change them only
+together with ``manager.client``.
 """
 
 from registry.schemas.backbones import (

@@ -1,7 +1,7 @@
 """Blob stores: content-addressed expert files behind one protocol.
 
-``local.py`` keeps them in a folder (the embedded default); issue 7 adds
-``s3.py`` for S3-compatible object stores. :func:`open_store` picks one from
+``local.py`` keeps them in a folder (the embedded default); ``s3.py`` in
+S3-compatible object stores. :func:`open_store` picks one from
 ``CORAL_STORAGE_URL``.
 """
 
@@ -12,12 +12,12 @@ from registry.store.base import BlobInfo, BlobStore, BlobWriter, GcReport, is_sh
 
 
 def open_store(settings: Settings) -> BlobStore:
-    """The store ``settings.storage_url`` names: a folder path or ``file://`` URL (``s3://`` in issue 7)."""
+    """The store ``settings.storage_url`` names: a folder path, a ``file://`` URL or an ``s3://`` URL."""
     url = settings.storage_url
     if url.startswith("s3://"):
         from importlib import import_module
 
-        # Issue 7 provides registry/store/s3.py with S3BlobStore.from_settings(settings).
+        # Loaded only for s3:// URLs, so a registry on a local folder never imports the S3 code.
         module = import_module("registry.store.s3")
         store: BlobStore = module.S3BlobStore.from_settings(settings)
         return store

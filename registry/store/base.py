@@ -1,4 +1,4 @@
-"""The blob store protocol every backend implements (local folder now, S3 in issue 7).
+"""The blob store protocol every backend implements (a local folder, S3).
 
 The upload flow is one way: :meth:`BlobStore.new_upload` gives a
 :class:`BlobWriter` (a temp file on local disk, hashed while written, so the

@@ -394,7 +394,7 @@ def test_difflib_baseline(catalog: list[str]) -> None:
     r = base.route("put the bowl on the plat")
     assert (r.method, r.instruction) == ("difflib", "put the bowl on the plate")
     assert base.route("fold the towel").method == "none"
-    # the failure the issue describes: a near-identical instruction goes to the wrong expert
+    # difflib's failure: a near-identical instruction goes to the wrong expert
     assert base.route("pick up the black bowl next to the plate and place it on the stove").instruction is not None
 
 
