@@ -5,12 +5,16 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
 from manager.cli_support import Command, examples, multi_value_option
 from manager.errors import ConfigError
 from sim_eval.cli.options import EVAL, REGISTRY, TASKS, TOKEN, common_options, log
+
+if TYPE_CHECKING:
+    from sim_eval.results import JobReport
 
 
 @click.command(
@@ -202,6 +206,11 @@ def run_command(
             f"expert {e.expert_id}\t{e.result.task}\t{e.result.successes}/{e.result.episodes}"
             f"\tbase {b.successes if b else '?'}/{b.episodes if b else '?'}\t{e.status}"
         )
+    return _summary(report)
+
+
+def _summary(report: JobReport) -> int:
+    """The run's last line, one JSON object for scripts; the exit status it implies."""
     print(
         json.dumps(
             {
@@ -266,17 +275,7 @@ def _run_through_server(
             f"expert {e.expert_id if e.expert_id >= 0 else '-'}\t{e.task}\t"
             f"{f'{r.successes}/{r.episodes}' if r else '-'}\t{e.status}\t{e.message}"
         )
-    print(
-        json.dumps(
-            {
-                "ok": report.ok,
-                "seconds": round(report.seconds, 1),
-                "posted": sum(e.status == "posted" for e in report.experts),
-                "queued": sum(e.status == "queued" for e in report.experts),
-            }
-        )
-    )
-    return 0 if report.ok else 1
+    return _summary(report)
 
 
 @click.command(
