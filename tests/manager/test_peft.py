@@ -6,6 +6,7 @@ import json
 import uuid
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -295,54 +296,24 @@ def test_coral_import_push_a_library_to_a_live_registry(
     )
     assert r.status_code in (200, 201), r.text
     make_library(tmp_path / "lib", "list")
-    assert (
-        coral(
-            "import",
-            str(tmp_path / "lib"),
-            "--out",
-            str(tmp_path / "out"),
-            "--backbone",
-            digest,
-            "--push",
-            "--registry",
-            reg.url,
-            "--token",
-            write_token,
-        )
-        == 0
-    )  # type: ignore[attr-defined]
-    listed = httpx.get(
-        f"{reg.api}/experts",
-        params={"backbone_hash": digest},
-        headers={"Authorization": f"Bearer {write_token}"},  # type: ignore[attr-defined]
-        timeout=30,
-    ).json()
-    assert sorted(e["task_instruction"] for e in listed["data"]) == sorted(TASKS.values())
-    assert {e["name"] for e in listed["data"]} == {f"{s}.{t}" for s, t in TASKS}
+    api, url = reg.api, reg.url  # type: ignore[attr-defined]
+
+    def push(out: str) -> int:
+        lib = str(tmp_path / "lib")
+        args = ["--out", str(tmp_path / out), "--backbone", digest, "--push", "--registry", url, "--token", write_token]
+        return coral("import", lib, *args)
+
+    def listed() -> dict[str, Any]:
+        auth = {"Authorization": f"Bearer {write_token}"}
+        return httpx.get(f"{api}/experts", params={"backbone_hash": digest}, headers=auth, timeout=30).json()
+
+    assert push("out") == 0
+    first = listed()
+    assert sorted(e["task_instruction"] for e in first["data"]) == sorted(TASKS.values())
+    assert {e["name"] for e in first["data"]} == {f"{s}.{t}" for s, t in TASKS}
     # pushing the same bytes again is idempotent
-    assert (
-        coral(
-            "import",
-            str(tmp_path / "lib"),
-            "--out",
-            str(tmp_path / "out2"),
-            "--backbone",
-            digest,
-            "--push",
-            "--registry",
-            reg.url,
-            "--token",
-            write_token,
-        )
-        == 0
-    )  # type: ignore[attr-defined]
-    again = httpx.get(
-        f"{reg.api}/experts",
-        params={"backbone_hash": digest},
-        headers={"Authorization": f"Bearer {write_token}"},  # type: ignore[attr-defined]
-        timeout=30,
-    ).json()
-    assert again["count"] == len(TASKS)
+    assert push("out2") == 0
+    assert listed()["count"] == len(TASKS)
 
 
 @pytest.mark.skipif(not _registry_available(), reason="the registry (registry.cli serve) is not in this checkout")
