@@ -182,7 +182,7 @@ def load() -> ManagerSettings:
         timeout=_float("CORAL_TIMEOUT", 30.0),
         retries=_int("CORAL_RETRIES", 4),
         embedding_model=os.environ.get("CORAL_EMBEDDING_MODEL") or None,
-        router_threshold=_float("CORAL_ROUTER_THRESHOLD", 0.6),
+        router_threshold=_float("CORAL_ROUTER_THRESHOLD", 0.5),
         router_margin=_float("CORAL_ROUTER_MARGIN", 0.03),
         num_threads=_int("CORAL_NUM_THREADS", 0),
         trusted_keys=_paths("CORAL_TRUSTED_KEYS"),

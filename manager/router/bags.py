@@ -17,7 +17,16 @@ from manager.router.units import RELATIONS
 
 JOIN = "\t"  # one query word standing for several candidate words ("lightbulb": "light", "bulb")
 
-_RANKS = ("same word", "inflection", "compound", "spelling", "WordNet synonym", "WordNet hypernym", "WordNet hyponym")
+_RANKS = (
+    "same word",
+    "inflection",
+    "compound",
+    "spelling",
+    "WordNet synonym",
+    "WordNet hypernym",
+    "WordNet hyponym",
+    "WordNet sibling verb",
+)
 
 
 def rank(how: str) -> int:

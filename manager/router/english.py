@@ -25,6 +25,7 @@ FUNCTION_WORDS = frozenset(
     some any all every each other another more much very really quite
     up down over away around along about across through throughout toward towards to at of for with
     what which who whom whose where when how
+    able using
     s re ll ve d m t""".split()  # noqa: SIM905
 )
 
@@ -101,6 +102,14 @@ NUMBER_WORDS: dict[str, str] = {
     "both": "two",
 }
 
+#: Degree phrases: "push the red block *a bit* to the left" names the same task.
+#: "a little" only where no noun follows ("a little box" is a size).
+DEGREE_PHRASES: tuple[str, ...] = ("a little bit", "a tiny bit", "a bit", "a tad", "slightly", "somewhat")
+_LITTLE = re.compile(r"\ba little\b(?= (?:to|on|in|off|toward|towards|more|further|left|right|forward|backward)\b|$)")
+
+#: Words that only mark the number after them: "aisle *number* five", "aisle *no.* 3", "rack *#*2".
+NUMBER_MARKERS = frozenset({"number", "no", "nr", "num"})
+
 #: "give the block a push", "take a look at": a light verb whose noun is the action.
 LIGHT_VERBS = frozenset({"give", "make", "do", "take", "have"})
 
@@ -129,6 +138,9 @@ def direction(token: str) -> str:
 def fold_phrases(normalized: str) -> str:
     """Multi-word relations and direction phrases to one token ("to the right hand side" -> "to the right")."""
     text = f" {_DIRECTION_PHRASE.sub(lambda m: m.group(1), normalized)} "
+    for phrase in DEGREE_PHRASES:
+        text = text.replace(f" {phrase} ", " ").replace(f" {phrase} ", " ")
+    text = f" {_LITTLE.sub('', text.strip())} "
     for phrase, repl in RELATIONS:
         text = text.replace(f" {phrase} ", f" {repl} ")
     return text.strip()

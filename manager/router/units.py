@@ -67,9 +67,25 @@ class WordUnits:
                     and (k + 1 == len(toks) or toks[k + 1] in english.FUNCTION_WORDS or _relation_next(toks, k))
                 )
             ]
-        # "give the block a push": the noun after the article is the action, the verb is light.
-        if len(toks) > 2 and toks[0] in english.LIGHT_VERBS and any(t in ("a", "an") for t in toks[2:]):
-            toks = toks[1:]
+        # "aisle *number* five": the marker says nothing the number does not.
+        toks = [
+            t
+            for k, t in enumerate(toks)
+            if not (t in english.NUMBER_MARKERS and k + 1 < len(toks) and _is_number(toks[k + 1]))
+        ]
+        # "fold the towels *neatly*": a manner adverb (a word WordNet knows only as an
+        # adverb, in -ly) says how, not which task.
+        if wn is not None:
+            toks = [t for t in toks if not (t.endswith("ly") and {pos for _, pos in wn.lemmas(t)} == {"r"})]
+        # "(could you) give the block a push": the noun after the article is the action, the verb is light.
+        first = next((k for k, t in enumerate(toks) if t not in english.FUNCTION_WORDS), None)
+        if (
+            first is not None
+            and len(toks) > first + 2
+            and toks[first] in english.LIGHT_VERBS
+            and any(t in ("a", "an") for t in toks[first + 2 :])
+        ):
+            toks = toks[:first] + toks[first + 1 :]
         return toks
 
     @staticmethod
@@ -151,7 +167,17 @@ class WordUnits:
         if spaced in self.vocab:
             return spaced
         wn = self.wordnet
-        return None if wn is None else next((x for x, _ in wn.lemmas(spaced) if " " in x), None)
+        if wn is None:
+            return None
+        hit = next((x for x, _ in wn.lemmas(spaced) if " " in x), None)
+        if hit is None and " " in spaced:
+            # "picked up" is "pick up": WordNet inflects a phrasal verb's first word only.
+            head, rest = spaced.split(" ", 1)
+            for base in dict.fromkeys(x for x, pos in wn.lemmas(head) if pos == "v" and x != head):
+                phrase = f"{base} {rest}"
+                if phrase in self.vocab or any(pos == "v" for _, pos in wn.lemmas(phrase)):
+                    return phrase
+        return hit
 
     def _glue(self, units: list[str]) -> list[str]:
         """Two words the catalog writes as one ("window sill" for "windowsill"); plurals folded."""
@@ -298,6 +324,10 @@ def _plural(word: str) -> str:
     if len(word) > 3 and word.endswith("s") and not word.endswith(("ss", "us", "is")):
         return word[:-1]
     return word
+
+
+def _is_number(tok: str) -> bool:
+    return tok.isdigit() or tok in english.NUMBER_WORDS or tok in NUMBERS
 
 
 def _relation_next(toks: list[str], k: int) -> bool:

@@ -120,6 +120,11 @@ def test_the_libero_lexicon_stays_an_option(lexicon_router: InstructionRouter, t
         ("push the red cube to the left", "push the red block to the left", "'cube'='block' (WordNet synonym)"),
         ("spin the red block to the right", "rotate the red block to the right", "'spin'='rotate' (WordNet hyponym)"),
         ("put the block you are holding in the drawer", "store the grasped block in the drawer", "'holding'='grasped'"),
+        # a verb WordNet files beside the candidate's, as another manner of one action, and
+        # beside none of the verbs the catalog contrasts it with
+        ("twist the red block to the right", "rotate the red block to the right", "'twist'='rotate'"),
+        ("slide the blue block to the left", "push the blue block to the left", "'slide'='push'"),
+        ("could you give the red block a twist to the left", "rotate the red block to the left", "'twist'='rotate'"),
     ],
 )
 def test_a_catalog_outside_libero_needs_no_lexicon(
@@ -138,6 +143,8 @@ def test_a_catalog_outside_libero_needs_no_lexicon(
         ("push the large red block to the left", "large"),  # a size
         ("rotate the pink block to the left", "left"),  # a direction the catalog has for other blocks only
         ("turn on the fan", "fan"),
+        ("pull the red block to the left", "pull"),  # an antonym, though WordNet files it beside "push"
+        ("knock the red block off the table", "knock"),  # no manner of lifting
     ],
 )
 def test_an_unknown_attribute_or_object_is_a_contradiction(tabletop: InstructionRouter, text: str, word: str) -> None:
@@ -179,6 +186,10 @@ def test_words_that_do_and_do_not_change_the_task(text: str, expected: str | Non
         ("the milk goes in the fridge", "put the milk in the fridge"),  # where it goes says the verb
         ("put the milk back in the fridge", "put the milk in the fridge"),  # "back" before a preposition is no place
         ("I need you to hang the towel on the rack", "hang the towel on the rack"),
+        ("hang the towel on the rack neatly", "hang the towel on the rack"),  # a manner adverb says how
+        ("could you give the stove a turn off", "turn off the stove"),  # a light verb after politeness
+        ("would you be able to stack the blocks", "stack the blocks"),
+        ("stack the boxes on the pallet a little bit", "stack the boxes on the pallet"),  # a degree phrase
     ],
 )
 def test_general_english_that_does_not_change_the_task(text: str, expected: str) -> None:
@@ -225,6 +236,11 @@ def test_an_unseen_verb_in_the_second_clause_and_a_relative_clause(
 ) -> None:
     r = router.route(text)
     assert r.instruction == expected, r.reason
+
+
+def test_an_inflected_phrasal_verb_is_the_phrasal_verb(router: InstructionRouter) -> None:
+    r = router.route("I need the orange juice picked up and put in the basket")
+    assert r.instruction == "pick up the orange juice and place it in the basket", r.reason
 
 
 def test_off_after_the_verb_is_a_polarity_not_a_source(catalog: list[str], router: InstructionRouter) -> None:
