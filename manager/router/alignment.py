@@ -148,15 +148,34 @@ class AlignmentAnalyzer(WordEvidence):
         conflicts = self._forgive(conflicts, c_rest, view, seq, verbs, mapping, matched, score)
         unsaid = self._unsaid(view, cbag, c_rest, mapping)
         bag = rewrite(view.bag, mapping)
-        if placement(view.raw):  # "the milk goes in the fridge": the candidate's verbs are said
+        said_as = (
+            "a placement said as where the object goes"
+            if placement(view.raw)  # "the milk goes in the fridge": the candidate's verbs are said
+            else "a placement said without a verb"
+            if self._verbless(view, cbag, verbs, mapping)
+            else None
+        )
+        if said_as is not None:
             for v in dict.fromkeys(verbs):
                 if bag[v] < cbag[v]:
                     bag[v] = cbag[v]
-                    matched.append(("goes", v, "a placement said as where the object goes"))
+                    matched.append(("", v, said_as))
         clauses = [rewrite(c, mapping) for c in view.clauses]
         if not conflicts and swapped([mapping.get(w, w).split(JOIN)[0] for w in view.sequence], seq):
             return Alignment(bag, clauses, [], matched, swapped=True)
         return Alignment(bag, clauses, sorted(set(conflicts)), matched, unsaid=unsaid)
+
+    @staticmethod
+    def _verbless(view: QueryView, cbag: Counter[str], verbs: list[str], mapping: dict[str, str]) -> bool:
+        """ "milk in the fridge please", "red tote from rack one onto the conveyor": an object
+        and where it goes, with no verb at all: every word in a verb's place is one of the
+        candidate's objects, and the query names a relation the candidate has."""
+        if not view.verbs or not verbs:
+            return False
+        said = [mapping.get(w, w).split(JOIN)[0] for w in view.verbs]
+        if not all(w in cbag and w not in verbs for w in said):
+            return False
+        return any(w in RELATIONS and cbag[w] > 0 for w in view.bag)
 
     def _pair_up(
         self,

@@ -110,6 +110,25 @@ _LITTLE = re.compile(r"\ba little\b(?= (?:to|on|in|off|toward|towards|more|furth
 #: Words that only mark the number after them: "aisle *number* five", "aisle *no.* 3", "rack *#*2".
 NUMBER_MARKERS = frozenset({"number", "no", "nr", "num"})
 
+#: Position adjectives said as superlatives: "the *highest* shelf" is "the top shelf"
+#: (after a determiner only: "lower the box" is a verb).
+POSITIONS: dict[str, str] = {
+    "highest": "top",
+    "uppermost": "top",
+    "topmost": "top",
+    "upper": "top",
+    "lowest": "bottom",
+    "lowermost": "bottom",
+    "bottommost": "bottom",
+    "lower": "bottom",
+}
+
+#: What opens and closes a thing: to open "the dishwasher door" is to open the dishwasher.
+CLOSURES = frozenset({"door", "doors", "lid", "lids"})
+OPENING_VERBS = frozenset(
+    {"open", "opens", "opened", "opening", "close", "closes", "closed", "closing", "shut", "shuts", "shutting"}
+)
+
 #: "give the block a push", "take a look at": a light verb whose noun is the action.
 LIGHT_VERBS = frozenset({"give", "make", "do", "take", "have"})
 

@@ -67,6 +67,11 @@ class WordUnits:
                     and (k + 1 == len(toks) or toks[k + 1] in english.FUNCTION_WORDS or _relation_next(toks, k))
                 )
             ]
+        toks = [
+            english.POSITIONS[t] if t in english.POSITIONS and k and toks[k - 1] in english.DETERMINERS else t
+            for k, t in enumerate(toks)
+        ]
+        toks = _drop_closures(toks)
         # "aisle *number* five": the marker says nothing the number does not.
         toks = [
             t
@@ -324,6 +329,36 @@ def _plural(word: str) -> str:
     if len(word) > 3 and word.endswith("s") and not word.endswith(("ss", "us", "is")):
         return word[:-1]
     return word
+
+
+def _drop_closures(toks: list[str]) -> list[str]:
+    """ "open the dishwasher door", "shut the door of the microwave": with a verb of opening,
+    the door or lid of a thing named beside it is that thing ("open the sliding door" and
+    "wipe the oven door" keep theirs)."""
+    if not any(t in english.OPENING_VERBS for t in toks):
+        return toks
+    out: list[str] = []
+    k = 0
+    while k < len(toks):
+        t = toks[k]
+        if t in english.CLOSURES:
+            if len(out) > 1 and out[-1] == "s":  # "the oven's door": the possessive goes too
+                out.pop()
+            before = out[-1] if out else ""
+            if before and before not in english.FUNCTION_WORDS and before not in english.OPENING_VERBS:
+                k += 1  # "the dishwasher door"
+                continue
+            j = k + 1
+            if j < len(toks) and toks[j] == "of":
+                j += 1
+                while j < len(toks) and toks[j] in english.DETERMINERS:
+                    j += 1
+                if j < len(toks) and toks[j] not in english.FUNCTION_WORDS:
+                    k = j  # "the door of the microwave": keep "the", then the thing
+                    continue
+        out.append(t)
+        k += 1
+    return out
 
 
 def _is_number(tok: str) -> bool:

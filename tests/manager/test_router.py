@@ -238,6 +238,44 @@ def test_an_unseen_verb_in_the_second_clause_and_a_relative_clause(
     assert r.instruction == expected, r.reason
 
 
+APPLIANCES = [
+    "open the dishwasher",
+    "close the dishwasher",
+    "open the oven door",
+    "close the oven door",
+    "put the milk in the fridge",
+    "take the milk out of the fridge",
+    "put the box on the top shelf",
+    "put the box on the bottom shelf",
+    "slide the door to the left",
+    "wipe the oven door",
+]
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        # with a verb of opening, a thing's door or lid is the thing, either way round
+        ("shut the dishwasher door please", "close the dishwasher"),
+        ("open the door of the dishwasher", "open the dishwasher"),
+        ("open the oven", "open the oven door"),
+        ("close the oven's door", "close the oven door"),
+        ("wipe the oven", None),  # not a verb of opening: the door is another object
+        ("open the fridge door", None),  # the catalog never opens the fridge
+        # a superlative of position is the position
+        ("put the box on the highest shelf", "put the box on the top shelf"),
+        ("put the box on the lowest shelf", "put the box on the bottom shelf"),
+        # an object and where it goes, with no verb at all
+        ("milk in the fridge please", "put the milk in the fridge"),
+        ("milk out of the fridge", "take the milk out of the fridge"),
+        ("the box please", None),  # no place: which shelf?
+    ],
+)
+def test_closures_positions_and_verbless_placements(text: str, expected: str | None) -> None:
+    r = InstructionRouter.from_instructions(APPLIANCES, cache_dir=False).route(text)
+    assert r.instruction == expected, r.reason
+
+
 def test_an_inflected_phrasal_verb_is_the_phrasal_verb(router: InstructionRouter) -> None:
     r = router.route("I need the orange juice picked up and put in the basket")
     assert r.instruction == "pick up the orange juice and place it in the basket", r.reason
