@@ -36,7 +36,7 @@ from manager.router.analyzer import Alignment, QueryView
 from manager.router.bags import JOIN, glued, placement, rank, rewrite, swapped
 from manager.router.bags import contrasts as _contrasts
 from manager.router.evidence import WordEvidence
-from manager.router.units import NUMBERS, PLACE, RELATIONS
+from manager.router.units import NUMBERS, RELATIONS
 from manager.router.wordnet import WordNet, get_wordnet
 
 
@@ -108,7 +108,7 @@ class AlignmentAnalyzer(WordEvidence):
         out: list[Counter[str]] = []
         parts: list[list[str]] = [[]]
         for tok in self._raw(normalized):
-            if tok in english.CLAUSE_JOINS and parts[-1] and any(self._unit(t) in PLACE for t in parts[-1]):
+            if self.ends_clause(tok, parts[-1]):
                 parts.append([])
                 continue
             parts[-1].append(tok)
@@ -223,7 +223,9 @@ class AlignmentAnalyzer(WordEvidence):
         conflicts: list[str] = []
         for u in sorted(w for w, n in left_q.items() if n > 0):
             glued_parts = glued(u, c_left)
-            if u in cbag:  # said again ("... then close the microwave" for "... and close it")
+            # said again ("... then close the microwave" for "... and close it"; "the wine
+            # bottle on the *wine* rack")
+            if u in cbag or any(u in w.split() for w in cbag if " " in w and view.bag[w] > 0):
                 matched.append((u, u, "said again"))
             elif glued_parts:
                 for v in glued_parts:

@@ -15,7 +15,7 @@ alignment of a query with a candidate.
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 
 from manager.router import english
 from manager.router.analyzer import QueryView, nearest_spelling
@@ -72,6 +72,7 @@ class WordUnits:
             for k, t in enumerate(toks)
         ]
         toks = _drop_closures(toks)
+        toks = self._surfaces(toks)
         # "aisle *number* five": the marker says nothing the number does not.
         toks = [
             t
@@ -92,6 +93,24 @@ class WordUnits:
         ):
             toks = toks[:first] + toks[first + 1 :]
         return toks
+
+    def _surfaces(self, toks: list[str]) -> list[str]:
+        """ "on the stove top", "off the tabletop": a thing's top surface, as a place, is the
+        thing the catalog names ("tabletop" where the catalog says "table")."""
+        out: list[str] = []
+        for k, t in enumerate(toks):
+            if t.endswith("top") and len(t) > 5 and t[:-3] in self.surface and t not in self.surface:
+                t = t[:-3]
+            elif (
+                t == "top"
+                and out
+                and out[-1] not in english.FUNCTION_WORDS
+                and out[-1] not in english.RELATION_WORDS
+                and any(x in english.RELATION_WORDS for x in toks[max(0, k - 3) : k])
+            ):
+                continue
+            out.append(t)
+        return out
 
     @staticmethod
     def _unit(tok: str) -> str | None:
@@ -223,7 +242,7 @@ class WordUnits:
         rack two, take the red tote and ...") belongs to the clause after it."""
         parts: list[list[str]] = [[]]
         for tok in raw:
-            if tok in english.CLAUSE_JOINS and parts[-1] and any(self._unit(t) in PLACE for t in parts[-1]):
+            if self.ends_clause(tok, parts[-1]):
                 parts.append([])
                 continue
             parts[-1].append(tok)
@@ -235,6 +254,15 @@ class WordUnits:
             else:
                 merged.append(part)
         return merged
+
+    def ends_clause(self, tok: str, part: list[str]) -> bool:
+        """Whether ``tok`` ("and", "then") ends the goal clause ``part``: once it has named a
+        place, unless that place is the first of two "between" joins ("between the plate
+        *and* the ramekin")."""
+        if tok not in english.CLAUSE_JOINS or not any(self._unit(t) in PLACE for t in part):
+            return False
+        last = next((k for k in range(len(part) - 1, -1, -1) if self._unit(part[k]) in RELATIONS), None)
+        return not (tok == "and" and last is not None and part[last] == "between" and "and" not in part[last:])
 
     @staticmethod
     def particles(normalized: str) -> frozenset[str]:
@@ -303,6 +331,8 @@ class WordUnits:
         if len(word) >= 3 and not word.isdigit():
             # Short words are corrected only to function words: "teh" is "the", not a three-letter noun.
             result = nearest_spelling(word, self.surface if len(word) >= 4 else english.FUNCTION_WORDS)
+        if result is None:
+            result = _unabbreviate(word, self.surface)
         if len(self._typo_cache) > 10_000:
             self._typo_cache.clear()
         self._typo_cache[word] = result
@@ -359,6 +389,22 @@ def _drop_closures(toks: list[str]) -> list[str]:
         out.append(t)
         k += 1
     return out
+
+
+_VOWELS = frozenset("aeiou")
+
+
+def _skeleton(word: str) -> str:
+    return word[0] + "".join(c for c in word[1:] if c not in _VOWELS)
+
+
+def _unabbreviate(word: str, pool: Iterable[str]) -> str | None:
+    """A word typed without its vowels ("nxt", "bx", "drwr") is the one catalog word whose
+    consonants it is (first letter kept), or None."""
+    if len(word) < 2 or not word.isalpha() or any(c in _VOWELS for c in word[1:]):
+        return None
+    hits = {v for v in pool if len(v) > len(word) and v.isalpha() and _skeleton(v) == word}
+    return next(iter(hits)) if len(hits) == 1 else None
 
 
 def _is_number(tok: str) -> bool:

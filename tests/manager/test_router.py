@@ -276,6 +276,29 @@ def test_closures_positions_and_verbless_placements(text: str, expected: str | N
     assert r.instruction == expected, r.reason
 
 
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        # "and" inside "between ... and ..." joins two places, not two goals
+        (
+            "grab the black bowl between the ramekin and the plate and place it on the plate",
+            "pick up the black bowl between the plate and the ramekin and place it on the plate",
+        ),
+        # a word typed without its vowels is the one catalog word with those consonants
+        (
+            "pick up the black bowl nxt to the plate and place it on the plate",
+            "pick up the black bowl next to the plate and place it on the plate",
+        ),
+        ("place the bowl onto the stove top", "put the bowl on the stove"),  # a thing's top, as a place
+        ("put the wine bottle onto the wine rack", "put the wine bottle on the rack"),  # a modifier said again
+        ("put the black bowl between the plate and the bowl", None),  # another place in the pair
+    ],
+)
+def test_places_said_other_ways(router: InstructionRouter, text: str, expected: str | None) -> None:
+    r = router.route(text)
+    assert r.instruction == expected, r.reason
+
+
 def test_an_inflected_phrasal_verb_is_the_phrasal_verb(router: InstructionRouter) -> None:
     r = router.route("I need the orange juice picked up and put in the basket")
     assert r.instruction == "pick up the orange juice and place it in the basket", r.reason
