@@ -129,6 +129,65 @@ OPENING_VERBS = frozenset(
     {"open", "opens", "opened", "opening", "close", "closes", "closed", "closing", "shut", "shuts", "shutting"}
 )
 
+#: British everyday nouns that Princeton WordNet (American English) lacks in that sense or
+#: files as another thing ("trolley" only as a tram, "lorry" as a kind of truck), said the
+#: American way before anything else reads them, in the catalog and the query alike.
+#: Nouns only (not in a verb's place: "tap the screen"); ambiguous ones ("bin": a tote or
+#: a trash can) are left out.
+BRITISH: dict[str, str] = {
+    "aubergine": "eggplant",
+    "biscuit": "cookie",
+    "bin bag": "trash bag",
+    "bin liner": "trash bag",
+    "car park": "parking lot",
+    "cling film": "plastic wrap",
+    "cooker": "stove",
+    "cooker hood": "range hood",
+    "coriander": "cilantro",
+    "courgette": "zucchini",
+    "crisps": "chips",
+    "drawing pin": "thumbtack",
+    "dustbin": "trash can",
+    "duvet": "comforter",
+    "fizzy drink": "soda",
+    "flannel": "washcloth",
+    "hob": "stove",
+    "hoover": "vacuum",
+    "jug": "pitcher",
+    "kitchen roll": "paper towel",
+    "loading bay": "loading dock",
+    "lorry": "truck",
+    "mobile phone": "cell phone",
+    "motorway": "highway",
+    "nappy": "diaper",
+    "number plate": "license plate",
+    "pavement": "sidewalk",
+    "pedal bin": "trash can",
+    "petrol": "gasoline",
+    "postbox": "mailbox",
+    "postcode": "zip code",
+    "pushchair": "stroller",
+    "rubbish": "trash",
+    "rubbish bin": "trash can",
+    "sellotape": "tape",
+    "spanner": "wrench",
+    "sticky tape": "tape",
+    "sweets": "candy",
+    "tap": "faucet",
+    "tea towel": "dish towel",
+    "tin foil": "aluminum foil",
+    "torch": "flashlight",
+    "trainers": "sneakers",
+    "trolley": "cart",
+    "trousers": "pants",
+    "tumble dryer": "dryer",
+    "wardrobe": "closet",
+    "washing up liquid": "dish soap",
+    "waste bin": "trash can",
+    "windscreen": "windshield",
+    "worktop": "counter",
+}
+
 #: "give the block a push", "take a look at": a light verb whose noun is the action.
 LIGHT_VERBS = frozenset({"give", "make", "do", "take", "have"})
 
@@ -163,3 +222,44 @@ def fold_phrases(normalized: str) -> str:
     for phrase, repl in RELATIONS:
         text = text.replace(f" {phrase} ", f" {repl} ")
     return text.strip()
+
+
+def _plural(word: str) -> str:
+    if word.endswith("y") and word[-2:-1] not in ("a", "e", "o", "u"):
+        return word[:-1] + "ies"
+    if word.endswith(("s", "x", "ch", "sh")):
+        return word + "es"
+    return word + "s"
+
+
+def _british_forms() -> dict[tuple[str, ...], tuple[str, ...]]:
+    forms: dict[tuple[str, ...], tuple[str, ...]] = {}
+    for gb, us in BRITISH.items():
+        g, u = gb.split(), us.split()
+        forms[tuple(g)] = tuple(u)
+        if not g[-1].endswith("s"):  # "lorries" -> "trucks"
+            forms[(*g[:-1], _plural(g[-1]))] = (*u[:-1], _plural(u[-1]))
+    return forms
+
+
+_BRITISH_FORMS = _british_forms()
+_BRITISH_LONGEST = max(len(k) for k in _BRITISH_FORMS)
+
+
+def american(toks: list[str]) -> list[str]:
+    """British nouns (:data:`BRITISH`, singular or plural) said the American way, except in
+    a verb's place (the first word of a clause: "tap the screen")."""
+    out: list[str] = []
+    k = 0
+    while k < len(toks):
+        verb_place = all(t in FUNCTION_WORDS for t in toks[:k]) or toks[k - 1] in CLAUSE_JOINS
+        for n in range(min(_BRITISH_LONGEST, len(toks) - k), 0, -1):
+            us = _BRITISH_FORMS.get(tuple(toks[k : k + n]))
+            if us is not None and not verb_place:
+                out.extend(us)
+                k += n
+                break
+        else:
+            out.append(toks[k])
+            k += 1
+    return out

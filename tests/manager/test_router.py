@@ -299,6 +299,29 @@ def test_places_said_other_ways(router: InstructionRouter, text: str, expected: 
     assert r.instruction == expected, r.reason
 
 
+WAREHOUSE_UK = [
+    "push the cart to aisle three",
+    "unload the boxes from the truck",
+    "turn on the faucet",
+    "tap the screen",
+]
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("push the trolley to aisle three", "push the cart to aisle three"),  # British for the cart
+        ("unload the boxes from the lorries", "unload the boxes from the truck"),  # plural too
+        ("turn on the tap", "turn on the faucet"),
+        ("tap the screen", "tap the screen"),  # in a verb's place it stays a verb
+        ("push the trolley to aisle four", None),  # still another aisle
+    ],
+)
+def test_british_nouns_are_read_the_american_way(text: str, expected: str | None) -> None:
+    r = InstructionRouter.from_instructions(WAREHOUSE_UK, cache_dir=False).route(text)
+    assert r.instruction == expected, r.reason
+
+
 def test_an_inflected_phrasal_verb_is_the_phrasal_verb(router: InstructionRouter) -> None:
     r = router.route("I need the orange juice picked up and put in the basket")
     assert r.instruction == "pick up the orange juice and place it in the basket", r.reason
