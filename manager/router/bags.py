@@ -25,7 +25,6 @@ _RANKS = (
     "WordNet synonym",
     "WordNet hypernym",
     "WordNet hyponym",
-    "WordNet sibling verb",
 )
 
 

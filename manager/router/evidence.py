@@ -14,7 +14,7 @@ from collections import Counter
 from collections.abc import Collection, Iterable
 
 from manager.router.analyzer import _osa_distance
-from manager.router.units import NUMBERS, PLACE, RELATIONS, WordUnits
+from manager.router.units import NUMBERS, RELATIONS, WordUnits
 from manager.router.wordnet import WordNet
 
 
@@ -69,38 +69,9 @@ class WordEvidence(WordUnits):
                 return None
         if rel == "synonym":
             return "WordNet synonym"
-        # A catalog verb only for other objects ("slide the door" beside "push the red
-        # block") may still be another manner of the candidate's action.
-        if (
-            rel is None
-            and verbs is not None
-            and v in verbs
-            and cbag is not None
-            and (not catalog_word or self._apart(u, cbag, places=True))
-        ):
-            return self._sibling_verb(wn, u, v)
         if rel not in ("hyponym", "hypernym"):
             return None
         return self._same_kind(wn, u, v, rel, pos, cbag, verbs, catalog_word)
-
-    #: A sibling verb counts in the query word's first senses only: a rare sense of a
-    #: common verb ("drop" as "lose a game") relates it to half of WordNet's verbs.
-    SIBLING_SENSES = 3
-
-    def _sibling_verb(self, wn: WordNet, u: str, v: str) -> str | None:
-        """An unseen verb that WordNet files beside the candidate's verb, as another manner of
-        one action ("slide" beside "push" under "move"; "twist" beside "rotate" under "turn"),
-        where the catalog contrasts ``v`` with no verb it is also beside or related to: then
-        the catalog's own alternatives ("rotate" for "push the red block to the left") do not
-        fit it as well. Not an antonym ("pull" for "push")."""
-        if not (wn.is_verb(u) and wn.is_verb(v)) or not wn.siblings(u, v, pos="v", senses=self.SIBLING_SENSES):
-            return None
-        if wn.relation(u, v) == "antonym":
-            return None
-        for w in self.contrasts.get(v, ()):
-            if wn.relation(u, w) is not None or wn.siblings(u, w, pos="v", senses=self.SIBLING_SENSES):
-                return None
-        return "WordNet sibling verb"
 
     def _same_kind(
         self,
@@ -138,13 +109,12 @@ class WordEvidence(WordUnits):
         su = {x for x in wn.synsets(u, self.senses) if wn.pos_of(x) != "v"}
         return bool(su & wn.synsets(v, self.senses))
 
-    def _apart(self, u: str, cbag: Counter[str], *, places: bool = False) -> bool:
+    def _apart(self, u: str, cbag: Counter[str]) -> bool:
         """Whether the catalog uses ``u`` only in tasks that share no object, place or
         attribute with the candidate: then "turn" (as in "turn on the light bulb") may be
         the candidate's "rotate", while "wipe" ("wipe the kitchen counter") may not be the
         "sweep" of "sweep the kitchen floor"."""
-        skip = PLACE if places else RELATIONS  # with ``places``, a shared direction ties no two tasks
-        words = {w for w in cbag if w not in skip and w not in NUMBERS}
+        words = {w for w in cbag if w not in RELATIONS and w not in NUMBERS}
         return all(not (words & set(self._bags[i])) for i in self._postings.get(u, ()))
 
     def _same_phrasal(self, u: str, v: str, qp: Iterable[str], cp: Iterable[str]) -> str | None:

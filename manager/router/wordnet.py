@@ -138,15 +138,6 @@ class WordNet:
             seen |= frontier
         return target in frontier
 
-    def siblings(self, a: str, b: str, *, pos: str, senses: int = 0) -> bool:
-        """Whether a sense of ``a`` (its first ``senses``, all if 0) and a sense of ``b``, both
-        of part of speech ``pos``, are direct hyponyms of one synset: two manners of one
-        action ("twist" and "rotate" are both ways to "turn")."""
-        ups_a = {h for s in self.synsets(a, senses) if self._pos[s] == pos for h in self.hypernyms(s)}
-        return bool(ups_a) and any(
-            h in ups_a for s in self.synsets(b) if self._pos[s] == pos for h in self.hypernyms(s)
-        )
-
     def is_verb(self, word: str) -> bool:
         return any(pos == "v" for _, pos in self.lemmas(word))
 

@@ -120,11 +120,6 @@ def test_the_libero_lexicon_stays_an_option(lexicon_router: InstructionRouter, t
         ("push the red cube to the left", "push the red block to the left", "'cube'='block' (WordNet synonym)"),
         ("spin the red block to the right", "rotate the red block to the right", "'spin'='rotate' (WordNet hyponym)"),
         ("put the block you are holding in the drawer", "store the grasped block in the drawer", "'holding'='grasped'"),
-        # a verb WordNet files beside the candidate's, as another manner of one action, and
-        # beside none of the verbs the catalog contrasts it with
-        ("twist the red block to the right", "rotate the red block to the right", "'twist'='rotate'"),
-        ("slide the blue block to the left", "push the blue block to the left", "'slide'='push'"),
-        ("could you give the red block a twist to the left", "rotate the red block to the left", "'twist'='rotate'"),
     ],
 )
 def test_a_catalog_outside_libero_needs_no_lexicon(
@@ -143,8 +138,12 @@ def test_a_catalog_outside_libero_needs_no_lexicon(
         ("push the large red block to the left", "large"),  # a size
         ("rotate the pink block to the left", "left"),  # a direction the catalog has for other blocks only
         ("turn on the fan", "fan"),
-        ("pull the red block to the left", "pull"),  # an antonym, though WordNet files it beside "push"
-        ("knock the red block off the table", "knock"),  # no manner of lifting
+        # WordNet files these verbs beside the candidate's ("move", "turn"), as it does the
+        # paraphrases "slide" and "twist": a sibling verb is no evidence of the same action
+        ("pull the red block to the left", "pull"),
+        ("raise the blue block to the right", "raise"),
+        ("knock the red block off the table", "knock"),
+        ("tilt the drawer", "tilt"),
     ],
 )
 def test_an_unknown_attribute_or_object_is_a_contradiction(tabletop: InstructionRouter, text: str, word: str) -> None:
