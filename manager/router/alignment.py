@@ -76,6 +76,7 @@ class AlignmentAnalyzer(WordEvidence):
         self._bags: list[Counter[str]] = []
         self._clause_keys: list[list[Counter[str]]] = []
         self._verbs: list[list[str]] = []
+        self._raws: list[list[str]] = []
 
     # ------------------------------------------------------------------ catalog
     def set_catalog(self, normalized: Sequence[str], bags: Sequence[Counter[str]]) -> None:
@@ -98,7 +99,8 @@ class AlignmentAnalyzer(WordEvidence):
         self._particles = [self.particles(x) for x in normalized]
         self._sequences = [self.tokens(x) for x in normalized]
         self._clause_keys = [self._keys(x) for x in normalized]
-        self._verbs = [self.verb_slots(self._raw(x)) for x in normalized]
+        self._raws = [self._raw(x) for x in normalized]
+        self._verbs = [self.verb_slots(r) for r in self._raws]
         self._typo_cache.clear()
 
     def _keys(self, normalized: str) -> list[Counter[str]]:
@@ -145,6 +147,7 @@ class AlignmentAnalyzer(WordEvidence):
         left_q = self._pair_up(view, q_left, c_left, cbag, verbs, cparts, mapping, matched)
         conflicts = self._unmatched(left_q, view, cbag, c_left, verbs, mapping, matched)
         c_rest = {w for w, n in c_left.items() if n > 0}
+        conflicts = self._counted(conflicts, view, index, matched)
         conflicts = self._forgive(conflicts, c_rest, view, seq, verbs, mapping, matched, score)
         unsaid = self._unsaid(view, cbag, c_rest, mapping)
         bag = rewrite(view.bag, mapping)
@@ -241,6 +244,24 @@ class AlignmentAnalyzer(WordEvidence):
             else:
                 conflicts.append(u)
         return conflicts
+
+    def _counted(
+        self, conflicts: list[str], view: QueryView, index: int, matched: list[tuple[str, str, str]]
+    ) -> list[str]:
+        """ "stack the *two* blocks" for "stack the blocks": a count the catalog never uses,
+        before a noun the candidate names in the plural without one, says nothing new ("the
+        two red blocks" for "the red block" is another task)."""
+        raw = self._raws[index] if index < len(self._raws) else []
+        out: list[str] = []
+        for u in conflicts:
+            if u in NUMBERS and u not in ("zero", "one") and u not in self.vocab:
+                k = next((i for i, t in enumerate(view.raw) if self._unit(t) == u), None)
+                after = view.raw[k + 1] if k is not None and k + 1 < len(view.raw) else ""
+                if after and after in raw and self._singular(after) != after:
+                    matched.append((u, "", "a count of what the candidate names in the plural"))
+                    continue
+            out.append(u)
+        return out
 
     def _unsaid(self, view: QueryView, cbag: Counter[str], c_rest: set[str], mapping: dict[str, str]) -> list[str]:
         """A candidate attribute the query leaves out, while naming another of the same

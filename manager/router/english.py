@@ -188,6 +188,37 @@ BRITISH: dict[str, str] = {
     "worktop": "counter",
 }
 
+#: What a robot says of the object it holds, after that object: "the block *in your
+#: gripper*", "the block *you grabbed*" are the block it is holding.
+HELD_PHRASES: tuple[tuple[str, ...], ...] = tuple(
+    tuple(p.split())
+    for p in (
+        "that you are holding",
+        "that you re holding",
+        "you are holding",
+        "you re holding",
+        "you are carrying",
+        "you re carrying",
+        "you are gripping",
+        "you re gripping",
+        "you have got",
+        "you ve got",
+        "you have",
+        "you got",
+        "you just grabbed",
+        "you grabbed",
+        "you just picked up",
+        "you picked up",
+        "you hold",
+        "in your hand",
+        "in your hands",
+        "in your gripper",
+        "in the gripper",
+        "in your grip",
+        "in hand",
+    )
+)
+
 #: "give the block a push", "take a look at": a light verb whose noun is the action.
 LIGHT_VERBS = frozenset({"give", "make", "do", "take", "have"})
 
@@ -262,4 +293,21 @@ def american(toks: list[str]) -> list[str]:
         else:
             out.append(toks[k])
             k += 1
+    return out
+
+
+def held(toks: list[str]) -> list[str]:
+    """ "the block in your gripper" -> "the block holding" (see :data:`HELD_PHRASES`): after
+    an object only, so "put it in your hand" keeps its place."""
+    out: list[str] = []
+    k = 0
+    while k < len(toks):
+        if out and out[-1] not in FUNCTION_WORDS and out[-1] not in RELATION_WORDS:
+            hit = next((p for p in HELD_PHRASES if tuple(toks[k : k + len(p)]) == p), None)
+            if hit is not None:
+                out.append("holding")
+                k += len(hit)
+                continue
+        out.append(toks[k])
+        k += 1
     return out

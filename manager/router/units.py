@@ -46,7 +46,7 @@ class WordUnits:
         return self._wn
 
     def _raw(self, normalized: str) -> list[str]:
-        toks = english.american(english.fold_phrases(normalized).split())
+        toks = english.held(english.american(english.fold_phrases(normalized).split()))
         # "put the milk *back* in the fridge": before a preposition "back" says the object
         # returns to a place, which the place itself already names (not "the back of").
         toks = [
@@ -266,7 +266,9 @@ class WordUnits:
 
     @staticmethod
     def particles(normalized: str) -> frozenset[str]:
-        return frozenset(t for t in normalized.split() if t in english.PARTICLES)
+        # "into"/"onto" carry the particle of "put in"/"put on" as well as their relation
+        folded = (english.RELATION_WORDS.get(t, t) if t in ("into", "onto") else t for t in normalized.split())
+        return frozenset(t for t in folded if t in english.PARTICLES)
 
     def query_view(self, clause_normalized: str) -> QueryView:
         clauses = self.clauses(clause_normalized)

@@ -120,6 +120,11 @@ def test_the_libero_lexicon_stays_an_option(lexicon_router: InstructionRouter, t
         ("push the red cube to the left", "push the red block to the left", "'cube'='block' (WordNet synonym)"),
         ("spin the red block to the right", "rotate the red block to the right", "'spin'='rotate' (WordNet hyponym)"),
         ("put the block you are holding in the drawer", "store the grasped block in the drawer", "'holding'='grasped'"),
+        # what a robot says of the object in its gripper
+        ("put the block you grabbed into the cabinet", "store the grasped block in the cabinet", "'holding'='grasped'"),
+        ("stash the block you've got in the cabinet", "store the grasped block in the cabinet", "'holding'='grasped'"),
+        # a count of what the candidate names in the plural without one
+        ("stack the two blocks", "stack the blocks", "a count of what the candidate names in the plural"),
     ],
 )
 def test_a_catalog_outside_libero_needs_no_lexicon(
@@ -144,6 +149,7 @@ def test_a_catalog_outside_libero_needs_no_lexicon(
         ("raise the blue block to the right", "raise"),
         ("knock the red block off the table", "knock"),
         ("tilt the drawer", "tilt"),
+        ("push the two red blocks to the left", "two"),  # a count where the candidate has one block
     ],
 )
 def test_an_unknown_attribute_or_object_is_a_contradiction(tabletop: InstructionRouter, text: str, word: str) -> None:
