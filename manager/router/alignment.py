@@ -163,10 +163,24 @@ class AlignmentAnalyzer(WordEvidence):
                 if bag[v] < cbag[v]:
                     bag[v] = cbag[v]
                     matched.append(("", v, said_as))
+        # "take the bowl *off* the ramekin and put it ..." says the bowl is *on* the ramekin: a
+        # source dropped from a clause another follows stands for the candidate's location there.
+        if view.sources:
+            for v in ("on", "in"):
+                if bag[v] < cbag[v] and self._first_clause_has(index, v):
+                    bag[v] += 1
+                    matched.append(("off", v, "a source said as where the object is"))
+                    break
         clauses = [rewrite(c, mapping) for c in view.clauses]
         if not conflicts and swapped([mapping.get(w, w).split(JOIN)[0] for w in view.sequence], seq):
             return Alignment(bag, clauses, [], matched, swapped=True)
         return Alignment(bag, clauses, sorted(set(conflicts)), matched, unsaid=unsaid)
+
+    def _first_clause_has(self, index: int, relation: str) -> bool:
+        """Whether candidate ``index``'s first goal clause names ``relation`` (where its object is)."""
+        raw = self._raws[index] if index < len(self._raws) else []
+        parts = self._parts(raw)
+        return len(parts) > 1 and any(self._unit(t) == relation for t in parts[0])
 
     @staticmethod
     def _verbless(view: QueryView, cbag: Counter[str], verbs: list[str], mapping: dict[str, str]) -> bool:

@@ -49,6 +49,7 @@ class QueryView:
     sequence: list[str] = field(default_factory=list)
     raw: list[str] = field(default_factory=list)
     verbs: list[str] = field(default_factory=list)  # the units in a verb's place, in order
+    sources: int = 0  # source relations dropped from clauses another clause follows ("take it *off* X and ...")
 
 
 @dataclass

@@ -274,8 +274,10 @@ class WordUnits:
         clauses = self.clauses(clause_normalized)
         particle = self._verb_particles(clause_normalized)
         bag: Counter[str] = Counter()
+        sources = 0
         for k, c in enumerate(clauses):
             if k < len(clauses) - 1 and k not in particle:
+                sources += sum(n for w, n in c.items() if w in english.SOURCE_RELATIONS)
                 c = Counter({w: n for w, n in c.items() if w not in english.SOURCE_RELATIONS})
                 clauses[k] = c
             bag.update(c)
@@ -287,6 +289,7 @@ class WordUnits:
             self.tokens(clause_normalized.replace(" then ", " ")),
             raw,
             self.verb_slots(raw),
+            sources,
         )
 
     def verb_slots(self, raw: list[str]) -> list[str]:

@@ -297,6 +297,11 @@ def test_closures_positions_and_verbless_placements(text: str, expected: str | N
         ("place the bowl onto the stove top", "put the bowl on the stove"),  # a thing's top, as a place
         ("put the wine bottle onto the wine rack", "put the wine bottle on the rack"),  # a modifier said again
         ("put the black bowl between the plate and the bowl", None),  # another place in the pair
+        # taken off the ramekin, the bowl was on it (not next to it)
+        (
+            "take the black bowl off the ramekin and place it on the plate",
+            "pick up the black bowl on the ramekin and place it on the plate",
+        ),
     ],
 )
 def test_places_said_other_ways(router: InstructionRouter, text: str, expected: str | None) -> None:
