@@ -30,6 +30,7 @@ without the word check, plain MiniLM cosine >= 0.85 (without and with a
     .venv/bin/python benchmarks/routing_eval.py --holdout          # only the holdout splits
     .venv/bin/python benchmarks/routing_eval.py --sweep            # threshold/margin grid on the dev splits
     .venv/bin/python benchmarks/routing_eval.py --sealed           # only the sealed split (run once, at the end)
+    .venv/bin/python benchmarks/routing_eval.py --final            # routing_holdout_final.json (run once)
 """
 
 from __future__ import annotations
@@ -74,6 +75,23 @@ SECOND_HOLDOUT = {"libero": "holdout4", "tabletop": "holdout2", "kitchen": "hold
 #: Rows written after every other measurement, evaluated once (``--sealed``) and never tuned
 #: on: every other use of the data files leaves them out at load time.
 SEALED = "sealed"
+
+
+#: Rows for every domain written from the catalogs alone (by someone who saw neither the
+#: router nor the other rows), before the router changes measured on them; run once
+#: (``--final``). No other option reads the file.
+FINAL = DATA_DIR / "routing_holdout_final.json"
+
+
+def load_final(dom: str) -> dict[str, Any]:
+    """Domain ``dom``'s catalog with the rows of :data:`FINAL` (split "final")."""
+    data = json.loads(DOMAINS[dom][0].read_text())
+    rows = json.loads(FINAL.read_text())["domains"][dom]
+    return {
+        **data,
+        "paraphrases": [{**p, "split": "final"} for p in rows["paraphrases"]],
+        "out_of_catalog": [{**o, "split": "final"} for o in rows["out_of_catalog"]],
+    }
 
 
 def load_data(path: Path = DATA, *, sealed: bool = False) -> dict[str, Any]:
@@ -250,12 +268,19 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help=f"only each domain's {SEALED!r} split (written last, run once at the end; no other option reads it)",
     )
+    ap.add_argument(
+        "--final",
+        action="store_true",
+        help=f"only the rows of {FINAL.name} (written from the catalogs alone; run once, at the end)",
+    )
     ap.add_argument("--only-ours", action="store_true", help="evaluate our router only (quick dev iterations)")
     ap.add_argument("--sweep", action="store_true", help="grid of threshold x margin on the dev splits")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
     if args.sealed and args.out == RESULTS:  # the other splits' results stay where they are
         args.out = RESULTS.with_name("routing_eval_sealed.json")
+    if args.final and args.out == RESULTS:
+        args.out = RESULTS.with_name("routing_eval_final.json")
 
     import torch
 
@@ -286,8 +311,10 @@ def main(argv: list[str] | None = None) -> int:
     summary: list[tuple[str, str, str, dict[str, Any]]] = []
     for dom in domains:
         path, splits, dev_splits, holdout = DOMAINS[dom]
-        data = load_data(path, sealed=args.sealed)
-        if args.sealed:
+        data = load_final(dom) if args.final else load_data(path, sealed=args.sealed)
+        if args.final:
+            splits = ("final",)
+        elif args.sealed:
             splits = (SEALED,)
         elif args.dev:
             splits = dev_splits
