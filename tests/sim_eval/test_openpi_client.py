@@ -181,7 +181,8 @@ def test_metadata_and_routed_replies_equal_a_local_merge(
     assert (
         unknown["route_method"] == "none"
         and unknown["expert_sha256"] is None
-        and "below the threshold" in unknown["route_reason"]
+        # abstained by the cosine threshold or by its words ("blue", "green", "stack")
+        and ("below the threshold" in unknown["route_reason"] or "the query says 'blue'" in unknown["route_reason"])
     )
     np.testing.assert_allclose(np.asarray(unknown["actions"]), _local_actions(trained, None, UNKNOWN, state), atol=1e-5)
 

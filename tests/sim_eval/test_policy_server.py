@@ -587,7 +587,8 @@ def test_experts_dir_server_answers_a_paraphrase_with_the_merged_expert(
     assert (
         unknown["route_method"] == "none"
         and unknown["expert_sha256"] is None
-        and "below the threshold" in unknown["route_reason"]
+        # abstained by the cosine threshold or by its words ("blue", "green", "stack")
+        and ("below the threshold" in unknown["route_reason"] or "the query says 'blue'" in unknown["route_reason"])
     )
     np.testing.assert_allclose(unknown["actions"], _local_actions(trained, None, UNKNOWN, state), atol=1e-5)
 
