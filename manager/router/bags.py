@@ -25,6 +25,7 @@ _RANKS = (
     "WordNet synonym",
     "WordNet hypernym",
     "WordNet hyponym",
+    "derived adjective",
 )
 
 
@@ -73,16 +74,25 @@ def glued(u: str, c_left: Counter[str]) -> list[str]:
     return []
 
 
+#: Between an object and "go": "the cream cheese *should* go into the bowl", "the tote
+#: *needs to* go back on the shelf".
+_BEFORE_GO = frozenset({"should", "must", "can", "could", "will", "would", "needs", "need", "has", "have", "to"})
+
+
 def placement(raw: list[str]) -> bool:
     """ "the milk goes in the fridge", "white mug goes on the left plate": an object, then
     "go(es)" and a relation, says where the object is to be put, without a verb of its own."""
-    return any(
-        t in ("go", "goes")
-        and 0 < k < len(raw) - 1
-        and raw[k - 1] not in english.FUNCTION_WORDS
-        and (raw[k + 1] in english.RELATION_WORDS or raw[k + 1] == "to")
-        for k, t in enumerate(raw)
-    )
+    for k, t in enumerate(raw):
+        if t not in ("go", "goes") or not 0 < k < len(raw) - 1:
+            continue
+        if not (raw[k + 1] in english.RELATION_WORDS or raw[k + 1] == "to"):
+            continue
+        j = k - 1
+        while j > 0 and raw[j] in _BEFORE_GO:
+            j -= 1
+        if raw[j] not in english.FUNCTION_WORDS:
+            return True
+    return False
 
 
 def swapped(query: list[str], cand: list[str]) -> bool:

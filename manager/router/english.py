@@ -107,6 +107,18 @@ NUMBER_WORDS: dict[str, str] = {
 DEGREE_PHRASES: tuple[str, ...] = ("a little bit", "a tiny bit", "a bit", "a tad", "slightly", "somewhat")
 _LITTLE = re.compile(r"\ba little\b(?= (?:to|on|in|off|toward|towards|more|further|left|right|forward|backward)\b|$)")
 
+#: Shorthands and idioms of the words that link: "fill the kettle *w/* water" (normalized
+#: "w"), "*full of* water"; "the block *that's in* the drawer" is the block from the drawer.
+SHORTHANDS: tuple[tuple[str, str], ...] = (
+    ("w", "with"),
+    ("full of", "with"),
+    ("that is in", "from"),
+    ("that s in", "from"),
+    ("which is in", "from"),
+    ("that is inside", "from"),
+    ("that s inside", "from"),
+)
+
 #: Words that only mark the number after them: "aisle *number* five", "aisle *no.* 3", "rack *#*2".
 NUMBER_MARKERS = frozenset({"number", "no", "nr", "num"})
 
@@ -247,6 +259,8 @@ def direction(token: str) -> str:
 def fold_phrases(normalized: str) -> str:
     """Multi-word relations and direction phrases to one token ("to the right hand side" -> "to the right")."""
     text = f" {_DIRECTION_PHRASE.sub(lambda m: m.group(1), normalized)} "
+    for phrase, repl in SHORTHANDS:
+        text = text.replace(f" {phrase} ", f" {repl} ")
     for phrase in DEGREE_PHRASES:
         text = text.replace(f" {phrase} ", " ").replace(f" {phrase} ", " ")
     text = f" {_LITTLE.sub('', text.strip())} "

@@ -45,6 +45,8 @@ class WordEvidence(WordUnits):
                 return "inflection"
         if not catalog_word and min(len(u), len(v)) >= 4 and " " not in u + v and _osa_distance(u, v, 1) <= 1:
             return "spelling"
+        if wn is not None and _material(wn, u, v):
+            return "derived adjective"
         if wn is None:
             return None
         return self._same_wordnet(wn, u, v, cbag, verbs, catalog_word)
@@ -132,3 +134,12 @@ class WordEvidence(WordUnits):
                 if rel == "synonym" or (rel in ("hyponym", "hypernym") and pos == "v" and u not in self.vocab):
                     return f"WordNet {rel} ({a!r}/{b!r})"
         return None
+
+
+def _material(wn: WordNet, u: str, v: str) -> bool:
+    """ "the wood cabinet" is "the wooden cabinet": a noun and its "-en" adjective of material
+    ("wool"/"woollen", "gold"/"golden"), both known to WordNet."""
+    noun, adj = (u, v) if len(u) < len(v) else (v, u)
+    if adj not in (noun + "en", noun + "len", noun + "n"):
+        return False
+    return any(pos == "n" for _, pos in wn.lemmas(noun)) and any(pos == "a" for _, pos in wn.lemmas(adj))

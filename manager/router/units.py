@@ -36,6 +36,8 @@ class WordUnits:
         self.surface: frozenset[str] = frozenset()
         self._unspaced: dict[str, str] = {}
         self._typo_cache: dict[str, str | None] = {}
+        self._compounds: dict[tuple[str, ...], str] = {}
+        self._compounds_for: frozenset[str] | None = None
         self._unit_cache: dict[tuple[tuple[str, ...], int], tuple[str, ...]] = {}
 
     # ------------------------------------------------------------------ words
@@ -73,6 +75,7 @@ class WordUnits:
         ]
         toks = _drop_closures(toks)
         toks = self._surfaces(toks)
+        toks = self._needs(toks)
         # "aisle *number* five": the marker says nothing the number does not.
         toks = [
             t
@@ -93,6 +96,46 @@ class WordUnits:
         ):
             toks = toks[:first] + toks[first + 1 :]
         return toks
+
+    #: Adjectives a light verb's noun may carry without changing the action ("a *good* sweep").
+    _LIGHT_ADJECTIVES = frozenset({"good", "quick", "proper", "thorough", "little", "gentle", "careful", "nice"})
+
+    def _needs(self, toks: list[str]) -> list[str]:
+        """The object first, the action after: "the kitchen floor needs a good sweep", "the drawer
+        needs closing", "get the LED switched on" are "sweep the kitchen floor", "close the
+        drawer", "switch the LED on"."""
+        wn = self.wordnet
+        if wn is None:
+            return toks
+        first = next((k for k, t in enumerate(toks) if t not in english.FUNCTION_WORDS), None)
+        if first is None:
+            return toks
+        if (
+            toks[first] in ("get", "gets", "have", "has")
+            and first + 1 < len(toks)
+            and toks[first + 1] in english.DETERMINERS
+        ):
+            # "get the LED switched on": the participle is the action
+            for k in range(first + 2, len(toks)):
+                if toks[k].endswith("ed") and self._verb_base(toks[k]) is not None:
+                    return [*toks[:first], toks[k], *toks[first + 1 : k], *toks[k + 1 :]]
+            return toks
+        k = next((i for i, t in enumerate(toks) if t in ("needs", "need") and i > first), None)
+        if k is None:
+            return toks
+        j = k + 1
+        while j < len(toks) and (toks[j] in ("a", "an", "to", "be", "some") or toks[j] in self._LIGHT_ADJECTIVES):
+            j += 1
+        if j >= len(toks) or toks[j] in english.FUNCTION_WORDS or self._verb_base(toks[j]) is None:
+            return toks
+        return [*toks[:first], toks[j], *toks[first:k], *toks[j + 1 :]]
+
+    def _verb_base(self, tok: str) -> str | None:
+        """The verb ``tok`` is a form of ("sweep", "closing", "swept"), or None."""
+        wn = self.wordnet
+        if wn is None:
+            return None
+        return next((lemma for lemma, pos in wn.lemmas(tok) if pos == "v"), None)
 
     def _surfaces(self, toks: list[str]) -> list[str]:
         """ "on the stove top", "off the tabletop": a thing's top surface, as a place, is the
@@ -195,6 +238,9 @@ class WordUnits:
             return None
         hit = next((x for x, _ in wn.lemmas(spaced) if " " in x), None)
         if hit is None and " " in spaced:
+            # "fry pan" is the catalog's "frying pan": the same words up to inflection
+            hit = self._catalog_compounds().get(self._bases(spaced))
+        if hit is None and " " in spaced:
             # "picked up" is "pick up": WordNet inflects a phrasal verb's first word only.
             head, rest = spaced.split(" ", 1)
             for base in dict.fromkeys(x for x, pos in wn.lemmas(head) if pos == "v" and x != head):
@@ -202,6 +248,21 @@ class WordUnits:
                 if phrase in self.vocab or any(pos == "v" for _, pos in wn.lemmas(phrase)):
                     return phrase
         return hit
+
+    def _bases(self, spaced: str) -> tuple[str, ...]:
+        wn = self.wordnet
+        out = []
+        for w in spaced.split():
+            forms = sorted({lemma for lemma, _ in wn.lemmas(w)}) if wn is not None else []
+            out.append(forms[0] if forms else w)
+        return tuple(out)
+
+    def _catalog_compounds(self) -> dict[tuple[str, ...], str]:
+        """The catalog's multi-word units by their words' base forms (computed once per catalog)."""
+        if self._compounds_for is not self.vocab:
+            self._compounds = {self._bases(w): w for w in self.vocab if " " in w}
+            self._compounds_for = self.vocab
+        return self._compounds
 
     def _glue(self, units: list[str]) -> list[str]:
         """Two words the catalog writes as one ("window sill" for "windowsill"); plurals folded."""
@@ -336,6 +397,9 @@ class WordUnits:
         if len(word) >= 3 and not word.isdigit():
             # Short words are corrected only to function words: "teh" is "the", not a three-letter noun.
             result = nearest_spelling(word, self.surface if len(word) >= 4 else english.FUNCTION_WORDS)
+        if result is None and len(word) == 3 and word.isalpha():
+            # "pik" for "pick": a short word missing one letter of one catalog word
+            result = nearest_spelling(word, [w for w in self.surface if len(w) == 4])
         if result is None:
             result = _unabbreviate(word, self.surface)
         if len(self._typo_cache) > 10_000:
@@ -384,7 +448,7 @@ def _drop_closures(toks: list[str]) -> list[str]:
                 k += 1  # "the dishwasher door"
                 continue
             j = k + 1
-            if j < len(toks) and toks[j] == "of":
+            if j < len(toks) and toks[j] in ("of", "on"):  # "the door of the microwave", "the door on the oven"
                 j += 1
                 while j < len(toks) and toks[j] in english.DETERMINERS:
                     j += 1

@@ -332,6 +332,48 @@ def test_british_nouns_are_read_the_american_way(text: str, expected: str | None
     assert r.instruction == expected, r.reason
 
 
+CHORES = [
+    "sweep the kitchen floor",
+    "close the drawer",
+    "open the drawer",
+    "fill the kettle with water",
+    "wash the frying pan",
+    "turn on the LED",
+    "lift the red block from the drawer",
+    "put the cream cheese in the bowl",
+    "close the oven door",
+    "pick up the black bowl on the wooden cabinet",
+]
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("the kitchen floor needs a good sweep", "sweep the kitchen floor"),  # the action said after its object
+        ("the drawer needs closing", "close the drawer"),
+        ("get the LED switched on", "turn on the LED"),  # a causative: the participle is the action
+        ("the cream cheese should go into the bowl", "put the cream cheese in the bowl"),  # where it should go
+        ("fill kettle w/ water", "fill the kettle with water"),  # shorthand
+        ("fill the kettle full of water", "fill the kettle with water"),
+        ("wash the fry pan", "wash the frying pan"),  # a compound up to inflection
+        ("pick up the red block that's in the drawer", "lift the red block from the drawer"),
+        ("shut the door on the oven", "close the oven door"),
+        ("pick up the black bowl on the wood cabinet", "pick up the black bowl on the wooden cabinet"),
+        ("pik up the black bowl on the wooden cabinet", "pick up the black bowl on the wooden cabinet"),
+        # and what they must not turn into another task
+        ("the kitchen floor needs a good mop", None),
+        ("the drawer needs painting", None),
+        ("get the LED painted", None),
+        ("the cream cheese should go into the fridge", None),
+        ("fill the kettle full of milk", None),
+        ("pick up the black bowl on the metal cabinet", None),
+    ],
+)
+def test_constructions_that_do_and_do_not_change_the_task(text: str, expected: str | None) -> None:
+    r = InstructionRouter.from_instructions(CHORES, cache_dir=False).route(text)
+    assert r.instruction == expected, r.reason
+
+
 def test_an_inflected_phrasal_verb_is_the_phrasal_verb(router: InstructionRouter) -> None:
     r = router.route("I need the orange juice picked up and put in the basket")
     assert r.instruction == "pick up the orange juice and place it in the basket", r.reason
