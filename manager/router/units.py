@@ -116,13 +116,14 @@ class WordUnits:
             and toks[first + 1] in english.DETERMINERS
         ):
             # "get the LED switched on": the participle is the action
-            for k in range(first + 2, len(toks)):
-                if toks[k].endswith("ed") and self._verb_base(toks[k]) is not None:
-                    return [*toks[:first], toks[k], *toks[first + 1 : k], *toks[k + 1 :]]
+            for p in range(first + 2, len(toks)):
+                if toks[p].endswith("ed") and self._verb_base(toks[p]) is not None:
+                    return [*toks[:first], toks[p], *toks[first + 1 : p], *toks[p + 1 :]]
             return toks
-        k = next((i for i, t in enumerate(toks) if t in ("needs", "need") and i > first), None)
-        if k is None:
+        need = next((i for i, t in enumerate(toks) if t in ("needs", "need") and i > first), None)
+        if need is None:
             return toks
+        k = need
         j = k + 1
         while j < len(toks) and (toks[j] in ("a", "an", "to", "be", "some") or toks[j] in self._LIGHT_ADJECTIVES):
             j += 1
