@@ -119,6 +119,10 @@ SHORTHANDS: tuple[tuple[str, str], ...] = (
     ("that s inside", "from"),
 )
 
+#: Device verbs WordNet lacks as phrasal verbs: "power on the LED" is "turn on the LED"
+#: (the particle may follow the object: "power the kettle off").
+POWER_VERBS: dict[str, str] = {"on": "on", "up": "on", "off": "off", "down": "off"}
+
 #: Words that only mark the number after them: "aisle *number* five", "aisle *no.* 3", "rack *#*2".
 NUMBER_MARKERS = frozenset({"number", "no", "nr", "num"})
 
@@ -324,4 +328,19 @@ def held(toks: list[str]) -> list[str]:
                 continue
         out.append(toks[k])
         k += 1
+    return out
+
+
+def powered(toks: list[str]) -> list[str]:
+    """ "power on/up X", "power X off/down" -> "turn on X", "turn X off" (see :data:`POWER_VERBS`)."""
+    if "power" not in toks:
+        return toks
+    out = list(toks)
+    for k, t in enumerate(toks):
+        if t != "power":
+            continue
+        particle = next((j for j in range(k + 1, min(k + 5, len(toks))) if toks[j] in POWER_VERBS), None)
+        if particle is not None:
+            out[k] = "turn"
+            out[particle] = POWER_VERBS[toks[particle]]
     return out

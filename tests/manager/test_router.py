@@ -352,6 +352,8 @@ CHORES = [
         ("the kitchen floor needs a good sweep", "sweep the kitchen floor"),  # the action said after its object
         ("the drawer needs closing", "close the drawer"),
         ("get the LED switched on", "turn on the LED"),  # a causative: the participle is the action
+        ("power on the LED", "turn on the LED"),  # a device verb WordNet lacks
+        ("power the LED down", None),  # off, and the catalog only turns it on
         ("the cream cheese should go into the bowl", "put the cream cheese in the bowl"),  # where it should go
         ("fill kettle w/ water", "fill the kettle with water"),  # shorthand
         ("fill the kettle full of water", "fill the kettle with water"),
