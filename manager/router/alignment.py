@@ -79,6 +79,11 @@ class AlignmentAnalyzer(WordEvidence):
         self._raws: list[list[str]] = []
 
     # ------------------------------------------------------------------ catalog
+    def set_surface(self, normalized: Sequence[str]) -> None:
+        """The catalog's raw words, before its bags are read (see :meth:`set_catalog`)."""
+        self.surface = frozenset(t for n in normalized for t in n.split())
+        self._unit_cache.clear()
+
     def set_catalog(self, normalized: Sequence[str], bags: Sequence[Counter[str]]) -> None:
         vocab: set[str] = set()
         df: Counter[str] = Counter()

@@ -200,6 +200,9 @@ class InstructionRouter:
 
     def _ensure_words(self) -> None:
         if (self.discriminative or self.spell_correct) and len(self._bags) != len(self._normalized):
+            if isinstance(self._analyzer, AlignmentAnalyzer):
+                # the catalog's words shape how any text reads ("tabletop" where it says "table")
+                self._analyzer.set_surface(self._normalized)
             self._bags = [self._analyzer.bag(n) for n in self._normalized]
             self._clauses = [self._analyzer.clauses(n) for n in self._normalized]
             self._analyzer.set_catalog(self._normalized, self._bags)

@@ -235,6 +235,14 @@ HELD_PHRASES: tuple[tuple[str, ...], ...] = tuple(
     )
 )
 
+#: British nouns with two American readings, read as the one the catalog uses: "the bin"
+#: is the trash can in a kitchen that throws things in the trash, and stays itself in a
+#: warehouse of totes. British form -> (American form, catalog words that choose it).
+BRITISH_IF: dict[str, tuple[str, frozenset[str]]] = {
+    "bin": ("trash can", frozenset({"trash", "garbage", "rubbish"})),
+    "bins": ("trash cans", frozenset({"trash", "garbage", "rubbish"})),
+}
+
 #: "give the block a push", "take a look at": a light verb whose noun is the action.
 LIGHT_VERBS = frozenset({"give", "make", "do", "take", "have"})
 
@@ -295,13 +303,19 @@ _BRITISH_FORMS = _british_forms()
 _BRITISH_LONGEST = max(len(k) for k in _BRITISH_FORMS)
 
 
-def american(toks: list[str]) -> list[str]:
-    """British nouns (:data:`BRITISH`, singular or plural) said the American way, except in
-    a verb's place (the first word of a clause: "tap the screen")."""
+def american(toks: list[str], catalog: frozenset[str] = frozenset()) -> list[str]:
+    """British nouns (:data:`BRITISH`, singular or plural; :data:`BRITISH_IF` where the
+    ``catalog``'s words choose the reading) said the American way, except in a verb's place
+    (the first word of a clause: "tap the screen")."""
     out: list[str] = []
     k = 0
     while k < len(toks):
         verb_place = all(t in FUNCTION_WORDS for t in toks[:k]) or toks[k - 1] in CLAUSE_JOINS
+        alt = BRITISH_IF.get(toks[k])
+        if alt is not None and not verb_place and alt[1] & catalog:
+            out.extend(alt[0].split())
+            k += 1
+            continue
         for n in range(min(_BRITISH_LONGEST, len(toks) - k), 0, -1):
             us = _BRITISH_FORMS.get(tuple(toks[k : k + n]))
             if us is not None and not verb_place:

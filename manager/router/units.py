@@ -48,7 +48,7 @@ class WordUnits:
         return self._wn
 
     def _raw(self, normalized: str) -> list[str]:
-        toks = english.powered(english.held(english.american(english.fold_phrases(normalized).split())))
+        toks = english.powered(english.held(english.american(english.fold_phrases(normalized).split(), self.surface)))
         # "put the milk *back* in the fridge": before a preposition "back" says the object
         # returns to a place, which the place itself already names (not "the back of").
         toks = [

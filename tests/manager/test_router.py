@@ -376,6 +376,32 @@ def test_constructions_that_do_and_do_not_change_the_task(text: str, expected: s
     assert r.instruction == expected, r.reason
 
 
+@pytest.mark.parametrize(
+    ("catalog", "text", "expected"),
+    [
+        # a kitchen that throws things in the trash: its bin is the trash can, in the
+        # catalog and the query alike
+        (["empty the bin", "throw the banana peel in the trash"], "please empty the bins", "empty the bin"),
+        (
+            ["empty the bin", "throw the banana peel in the trash"],
+            "throw the banana peel in the bin",
+            "throw the banana peel in the trash",
+        ),
+        # a warehouse of totes: a bin is not a trash can there, nor a tote either
+        (
+            ["return the empty tote to the shelf", "throw the wrapper in the trash can"],
+            "return the empty bin to the shelf",
+            None,
+        ),
+    ],
+)
+def test_a_british_noun_with_two_readings_takes_the_catalogs(
+    catalog: list[str], text: str, expected: str | None
+) -> None:
+    r = InstructionRouter.from_instructions(catalog, cache_dir=False).route(text)
+    assert r.instruction == expected, r.reason
+
+
 def test_an_inflected_phrasal_verb_is_the_phrasal_verb(router: InstructionRouter) -> None:
     r = router.route("I need the orange juice picked up and put in the basket")
     assert r.instruction == "pick up the orange juice and place it in the basket", r.reason
