@@ -215,8 +215,11 @@ class AlignmentAnalyzer(WordEvidence):
         # so "take ... and put it" gives "put" (a synonym) the candidate's "place", not "take".
         pairs: list[tuple[int, float, str, str, str]] = []
         for u in q_left:
+            other = u in self.vocab and u in view.verbs and self.other_sense(u, view.bag)
             for v in c_left:
-                how = self._same(u, v, cbag, verbs) or self._same_phrasal(u, v, view.particles, cparts)
+                how = self._same(u, v, cbag, verbs, other_sense=other) or self._same_phrasal(
+                    u, v, view.particles, cparts
+                )
                 if how is not None:
                     pairs.append((rank(how), -self.idf.get(u, 10.0), u, v, how))
         left_q = Counter(q_left)

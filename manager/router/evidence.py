@@ -28,9 +28,17 @@ class WordEvidence(WordUnits):
     _bags: list[Counter[str]]
 
     def _same(
-        self, u: str, v: str, cbag: Counter[str] | None = None, verbs: Collection[str] | None = None
+        self,
+        u: str,
+        v: str,
+        cbag: Counter[str] | None = None,
+        verbs: Collection[str] | None = None,
+        *,
+        other_sense: bool = False,
     ) -> str | None:
-        """How query unit ``u`` can be candidate unit ``v`` (``verbs``: the candidate's verb slots), or None."""
+        """How query unit ``u`` can be candidate unit ``v`` (``verbs``: the candidate's verb slots;
+        ``other_sense``: the query uses the catalog word ``u`` as another verb, see
+        :meth:`other_sense`), or None."""
         if u == v:
             return "same word"
         if u.replace(" ", "") == v.replace(" ", ""):
@@ -38,7 +46,7 @@ class WordEvidence(WordUnits):
         if u in RELATIONS or v in RELATIONS or v in self.contrasts.get(u, ()):  # the catalog tells them apart
             return None
         wn = self.wordnet
-        catalog_word = u in self.vocab
+        catalog_word = u in self.vocab and not other_sense
         if wn is not None:
             lu = {lemma for lemma, _ in wn.lemmas(u)}
             if lu and lu & {lemma for lemma, _ in wn.lemmas(v)}:
@@ -110,6 +118,13 @@ class WordEvidence(WordUnits):
             return False
         su = {x for x in wn.synsets(u, self.senses) if wn.pos_of(x) != "v"}
         return bool(su & wn.synsets(v, self.senses))
+
+    def other_sense(self, u: str, qbag: Counter[str]) -> bool:
+        """Whether the catalog says verb ``u`` only with a source ("take the boxes *off* the
+        pallet": to take off) and the query says it with none ("take the pallet to the loading
+        dock": to carry): then the query's ``u`` is not the catalog's."""
+        uses = self._postings.get(u, ())
+        return bool(uses) and qbag["off"] == 0 and all(self._bags[i]["off"] > 0 for i in uses)
 
     def _apart(self, u: str, cbag: Counter[str]) -> bool:
         """Whether the catalog uses ``u`` only in tasks that share no object, place or

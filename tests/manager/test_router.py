@@ -376,6 +376,15 @@ def test_constructions_that_do_and_do_not_change_the_task(text: str, expected: s
     assert r.instruction == expected, r.reason
 
 
+def test_a_catalog_verb_said_in_another_sense() -> None:
+    catalog = ["take the boxes off the pallet", "move the pallet to the loading dock", "stack the boxes on the pallet"]
+    router = InstructionRouter.from_instructions(catalog, cache_dir=False)
+    # the catalog only takes things off: "take ... to" is carrying, a kind of moving
+    assert router.route("take the pallet to the loading dock").instruction == "move the pallet to the loading dock"
+    assert router.route("take the pallet to the parking lot").instruction is None
+    assert router.route("take the boxes off of the pallet").instruction == "take the boxes off the pallet"
+
+
 @pytest.mark.parametrize(
     ("catalog", "text", "expected"),
     [
