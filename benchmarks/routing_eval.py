@@ -31,6 +31,7 @@ without the word check, plain MiniLM cosine >= 0.85 (without and with a
     .venv/bin/python benchmarks/routing_eval.py --sweep            # threshold/margin grid on the dev splits
     .venv/bin/python benchmarks/routing_eval.py --sealed           # only the sealed split (run once, at the end)
     .venv/bin/python benchmarks/routing_eval.py --final            # routing_holdout_final.json (run once)
+    .venv/bin/python benchmarks/routing_eval.py --final2           # routing_holdout_final2.json (run once)
 """
 
 from __future__ import annotations
@@ -81,16 +82,19 @@ SEALED = "sealed"
 #: router nor the other rows), before the router changes measured on them; run once
 #: (``--final``). No other option reads the file.
 FINAL = DATA_DIR / "routing_holdout_final.json"
+#: A second such file, written the same way after the first was measured, before the router
+#: changes its misses suggested; run once (``--final2``).
+FINAL2 = DATA_DIR / "routing_holdout_final2.json"
 
 
-def load_final(dom: str) -> dict[str, Any]:
-    """Domain ``dom``'s catalog with the rows of :data:`FINAL` (split "final")."""
+def load_final(dom: str, path: Path = FINAL, split: str = "final") -> dict[str, Any]:
+    """Domain ``dom``'s catalog with the rows of ``path`` (as split ``split``)."""
     data = json.loads(DOMAINS[dom][0].read_text())
-    rows = json.loads(FINAL.read_text())["domains"][dom]
+    rows = json.loads(path.read_text())["domains"][dom]
     return {
         **data,
-        "paraphrases": [{**p, "split": "final"} for p in rows["paraphrases"]],
-        "out_of_catalog": [{**o, "split": "final"} for o in rows["out_of_catalog"]],
+        "paraphrases": [{**p, "split": split} for p in rows["paraphrases"]],
+        "out_of_catalog": [{**o, "split": split} for o in rows["out_of_catalog"]],
     }
 
 
@@ -273,6 +277,11 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help=f"only the rows of {FINAL.name} (written from the catalogs alone; run once, at the end)",
     )
+    ap.add_argument(
+        "--final2",
+        action="store_true",
+        help=f"only the rows of {FINAL2.name} (written the same way, after --final; run once, at the end)",
+    )
     ap.add_argument("--only-ours", action="store_true", help="evaluate our router only (quick dev iterations)")
     ap.add_argument("--sweep", action="store_true", help="grid of threshold x margin on the dev splits")
     ap.add_argument("--out", type=Path, default=RESULTS)
@@ -281,6 +290,8 @@ def main(argv: list[str] | None = None) -> int:
         args.out = RESULTS.with_name("routing_eval_sealed.json")
     if args.final and args.out == RESULTS:
         args.out = RESULTS.with_name("routing_eval_final.json")
+    if args.final2 and args.out == RESULTS:
+        args.out = RESULTS.with_name("routing_eval_final2.json")
 
     import torch
 
@@ -311,8 +322,15 @@ def main(argv: list[str] | None = None) -> int:
     summary: list[tuple[str, str, str, dict[str, Any]]] = []
     for dom in domains:
         path, splits, dev_splits, holdout = DOMAINS[dom]
-        data = load_final(dom) if args.final else load_data(path, sealed=args.sealed)
-        if args.final:
+        if args.final2:
+            data = load_final(dom, FINAL2, "final2")
+        elif args.final:
+            data = load_final(dom)
+        else:
+            data = load_data(path, sealed=args.sealed)
+        if args.final2:
+            splits = ("final2",)
+        elif args.final:
             splits = ("final",)
         elif args.sealed:
             splits = (SEALED,)
