@@ -53,6 +53,10 @@ class AlignmentAnalyzer(WordEvidence):
     #: Relation and number units weigh this much of their rarity in coverage: "wrap the
     #: pallet with plastic film" for "... in plastic film" says everything that matters.
     LIGHT = 0.3
+    #: An unseen verb that, in its most frequent sense, changes or makes its object ("dry",
+    #: "heat", "paint", "cook") is its own task, not a way of saying the candidate's: it never
+    #: stands in for a catalog verb (moving, taking and putting verbs may: "grab", "pop", "wheel").
+    CHANGE_CLASSES = frozenset({"change", "creation"})
     #: A catalog verb in front of this many tasks is a general one (see :meth:`_general`).
     GENERAL_VERB_TASKS = 3
 
@@ -318,7 +322,8 @@ class AlignmentAnalyzer(WordEvidence):
           verbs are all that differs (numbers aside) and the sentences are close
           (``verb_cosine``): "grab the book and place it ..." for "pick up the book and place
           it ...", "pick up the butter and drop it in the basket" for "... and place it in
-          the basket". Not an antonym ("pull" for "push").
+          the basket". Not an antonym ("pull" for "push"), nor a verb of changing or
+          making ("dry the frying pan" is not "wash the frying pan": :data:`CHANGE_CLASSES`).
         """
         wn = self.wordnet
         out: list[str] = []
@@ -366,6 +371,7 @@ class AlignmentAnalyzer(WordEvidence):
             used_nearby = u in self.vocab and not self._apart(u, cbag) and not self._general(u)
             if (
                 used_nearby
+                or wn.first_verb_class(u) in self.CHANGE_CLASSES
                 or self.contrasts.get(v)
                 or not wn.is_verb(u)
                 or not (wn.is_verb(v) or " " in v)

@@ -32,6 +32,15 @@ from pathlib import Path
 from typing import Any
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "wordnet-3.0-lite.json.gz"
+#: WordNet's lexicographer files, by number (lexnames(5WN)).
+LEXNAMES = (
+    "adj.all adj.pert adv.all noun.Tops noun.act noun.animal noun.artifact noun.attribute noun.body "
+    "noun.cognition noun.communication noun.event noun.feeling noun.food noun.group noun.location "
+    "noun.motive noun.object noun.person noun.phenomenon noun.plant noun.possession noun.process "
+    "noun.quantity noun.relation noun.shape noun.state noun.substance noun.time verb.body verb.change "
+    "verb.cognition verb.communication verb.competition verb.consumption verb.contact verb.creation "
+    "verb.emotion verb.motion verb.perception verb.possession verb.social verb.stative verb.weather adj.ppl"
+).split()
 _POS = {"n": "noun", "v": "verb", "a": "adj", "r": "adv"}
 
 #: Inflection rules (WordNet's "morphy"): suffix -> replacement, per part of speech.
@@ -62,6 +71,8 @@ class WordNet:
         self._hyper: list[str] = raw["hyper"]  # synset id -> "3,9" (hypernyms, instance hypernyms)
         self._anto: dict[str, str] = raw["anto"]  # synset id -> antonym synset ids
         self._exc: dict[str, dict[str, str]] = raw["exc"]  # pos -> inflected -> "base,base"
+        # synset id -> lexicographer file ("verb.change", ...), two base-36 digits each
+        self._lex: str = raw.get("lex", "")
         self.version: str = raw.get("version", "")
         self._pos: list[str] = [""] * len(self._hyper)
         for entry in self._lemmas.values():
@@ -138,6 +149,18 @@ class WordNet:
             seen |= frontier
         return target in frontier
 
+    def first_verb_class(self, word: str) -> str | None:
+        """The lexicographer class of ``word``'s most frequent verb sense ("change" for "dry",
+        "contact" for "put", "motion" for "slide"), or None if WordNet has no verb ``word``."""
+        for lemma, pos in self.lemmas(word):
+            if pos != "v":
+                continue
+            first = next((int(p[1:].split(",")[0]) for p in self._lemmas[lemma].split() if p[0] == "v"), None)
+            if first is not None and self._lex:
+                name = LEXNAMES[int(self._lex[2 * first : 2 * first + 2], 36)]
+                return name.split(".", 1)[1]
+        return None
+
     def is_verb(self, word: str) -> bool:
         return any(pos == "v" for _, pos in self.lemmas(word))
 
@@ -181,11 +204,15 @@ def get_wordnet(path: Path | None = None) -> WordNet:
 # --------------------------------------------------------------------------- builder
 def build(src: Path, out: Path) -> dict[str, Any]:
     """The lite database from the Princeton files in ``src`` (data.*, index.*, *.exc)."""
-    ids, hyper, anto = _read_data(src)
+    ids, hyper, anto, lex = _read_data(src)
     lemmas = _read_index(src, ids)
     exc = _read_exceptions(src)
     payload = {
-        "version": "Princeton WordNet 3.0: lemmas, hypernyms (@, @i), antonyms (!), exceptions; see WORDNET_LICENSE",
+        "version": (
+            "Princeton WordNet 3.0: lemmas, hypernyms (@, @i), antonyms (!), lexicographer files, exceptions; "
+            "see WORDNET_LICENSE"
+        ),
+        "lex": "".join(_base36(n) for n in lex),
         "lemmas": {k: " ".join(v) for k, v in sorted(lemmas.items())},
         "hyper": [",".join(str(ids[t]) for t in ups) for ups in hyper],
         "anto": {str(k): ",".join(str(ids[t]) for t in v) for k, v in sorted(anto.items())},
@@ -197,13 +224,20 @@ def build(src: Path, out: Path) -> dict[str, Any]:
     return {"synsets": len(hyper), "lemmas": len(lemmas), "bytes": out.stat().st_size}
 
 
+def _base36(n: int) -> str:
+    digits = "0123456789abcdefghijklmnopqrstuvwxyz"
+    return digits[n // 36] + digits[n % 36]
+
+
 def _read_data(
     src: Path,
-) -> tuple[dict[tuple[str, str], int], list[list[tuple[str, str]]], dict[int, list[tuple[str, str]]]]:
-    """Synset ids by (pos, offset) in file order, and each synset's hypernym and antonym targets."""
+) -> tuple[dict[tuple[str, str], int], list[list[tuple[str, str]]], dict[int, list[tuple[str, str]]], list[int]]:
+    """Synset ids by (pos, offset) in file order, each synset's hypernym and antonym targets,
+    and its lexicographer file number."""
     ids: dict[tuple[str, str], int] = {}
     hyper: list[list[tuple[str, str]]] = []
     anto: dict[int, list[tuple[str, str]]] = {}
+    lex: list[int] = []
     for pos, name in _POS.items():
         for line in (src / f"data.{name}").read_text(encoding="utf-8").splitlines():
             if line.startswith(" "):
@@ -211,11 +245,12 @@ def _read_data(
             head = line.split(" | ")[0].split()
             key = (pos, head[0])
             ids[key] = len(hyper)
+            lex.append(int(head[1]))
             ups, opp = _pointers(head)
             hyper.append(ups)
             if opp:
                 anto[ids[key]] = opp
-    return ids, hyper, anto
+    return ids, hyper, anto, lex
 
 
 def _pointers(head: list[str]) -> tuple[list[tuple[str, str]], list[tuple[str, str]]]:

@@ -369,6 +369,10 @@ CHORES = [
         ("the cream cheese should go into the fridge", None),
         ("fill the kettle full of milk", None),
         ("pick up the black bowl on the metal cabinet", None),
+        # an unseen verb that changes its object is its own task
+        ("dry the frying pan", None),
+        ("heat the frying pan", None),
+        ("pop the frying pan in the sink", None),  # a verb of putting may stand in, but the sink is new
     ],
 )
 def test_constructions_that_do_and_do_not_change_the_task(text: str, expected: str | None) -> None:
