@@ -33,7 +33,7 @@ from typing import Any
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "wordnet-3.0-lite.json.gz"
 #: WordNet's lexicographer files, by number (lexnames(5WN)).
-LEXNAMES = (
+LEXNAMES = (  # noqa: SIM905
     "adj.all adj.pert adv.all noun.Tops noun.act noun.animal noun.artifact noun.attribute noun.body "
     "noun.cognition noun.communication noun.event noun.feeling noun.food noun.group noun.location "
     "noun.motive noun.object noun.person noun.phenomenon noun.plant noun.possession noun.process "
