@@ -256,6 +256,12 @@ class AlignmentAnalyzer(WordEvidence):
             # bottle on the *wine* rack")
             if u in cbag or any(u in w.split() for w in cbag if " " in w and view.bag[w] > 0):
                 matched.append((u, u, "said again"))
+            elif self._modifier_for(u, c_left) is not None:
+                v = self._modifier_for(u, c_left)
+                assert v is not None
+                c_left[v] -= 1
+                mapping[u] = v
+                matched.append((u, v, "a compound named by its first word"))
             elif glued_parts:
                 for v in glued_parts:
                     c_left[v] -= 1
@@ -288,6 +294,19 @@ class AlignmentAnalyzer(WordEvidence):
                     continue
             out.append(u)
         return out
+
+    def _modifier_for(self, u: str, c_left: Counter[str]) -> str | None:
+        """ "move the pallet to staging" for "... to the staging area": the candidate's
+        compound left unmatched whose first word the query says, where no other catalog word
+        starts with it."""
+        if " " in u or u in RELATIONS or u in NUMBERS:
+            return None
+        hits = [v for v, n in c_left.items() if n > 0 and " " in v and v.split()[0] == u]
+        if len(hits) != 1:
+            return None
+        if sum(1 for w in self.vocab if w == u or w.split()[0] == u) > 1:
+            return None
+        return hits[0]
 
     def _unsaid(self, view: QueryView, cbag: Counter[str], c_rest: set[str], mapping: dict[str, str]) -> list[str]:
         """A candidate attribute the query leaves out, while naming another of the same
@@ -478,7 +497,8 @@ class AlignmentAnalyzer(WordEvidence):
             return True
         if k > 1 and raw[k - 2] in english.RELATIVES and before in english.FUNCTION_WORDS:  # "that is sitting"
             return True
-        return u.endswith("ing") and before not in english.FUNCTION_WORDS
+        # "the bowl sitting on", "the barcode printed on": a participle after its noun
+        return u.endswith(("ing", "ed")) and before not in english.FUNCTION_WORDS
 
     def coverage(self, query: Counter[str], cand: Counter[str]) -> float:
         total = sum(self.weight(w) * k for w, k in cand.items())

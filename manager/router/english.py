@@ -26,6 +26,7 @@ FUNCTION_WORDS = frozenset(
     up down over away around along about across through throughout toward towards to at of for with
     what which who whom whose where when how
     able using
+    u ur thx
     s re ll ve d m t""".split()  # noqa: SIM905
 )
 
@@ -33,6 +34,9 @@ FUNCTION_WORDS = frozenset(
 #: ("into" is "in", "off"/"out"/"from" name a source). Multi-word forms first.
 RELATIONS: tuple[tuple[str, str], ...] = (
     ("on the top of", "on"),
+    ("off the top of", "off"),
+    ("from the top of", "off"),
+    ("off of the top of", "off"),
     ("to the top of", "on"),
     ("onto the top of", "on"),
     ("according to", "by"),

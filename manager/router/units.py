@@ -70,10 +70,10 @@ class WordUnits:
                 )
             ]
         toks = [
-            english.POSITIONS[t] if t in english.POSITIONS and k and toks[k - 1] in english.DETERMINERS else t
+            english.POSITIONS[t] if t in english.POSITIONS and k and toks[k - 1] in (*english.DETERMINERS, "s") else t
             for k, t in enumerate(toks)
         ]
-        toks = _drop_closures(toks)
+        toks = _drop_closures(toks, self.surface)
         toks = self._surfaces(toks)
         toks = self._needs(toks)
         # "aisle *number* five": the marker says nothing the number does not.
@@ -92,9 +92,19 @@ class WordUnits:
             first is not None
             and len(toks) > first + 2
             and toks[first] in english.LIGHT_VERBS
-            and any(t in ("a", "an") for t in toks[first + 2 :])
+            and (
+                any(t in ("a", "an") for t in toks[first + 2 :])
+                # "make a stack of the blocks" (not "take a block from the drawer")
+                or (toks[first + 1] in ("a", "an") and toks[first] in ("make", "give", "do"))
+            )
         ):
             toks = toks[:first] + toks[first + 1 :]
+            # "give the block a rotation": the action's noun, said as its verb
+            k = next(i for i in range(first, len(toks)) if toks[i] in ("a", "an"))
+            if k + 1 < len(toks) and wn is not None and not wn.is_verb(toks[k + 1]):
+                verb = _deverbal(toks[k + 1])
+                if verb is not None and wn.is_verb(verb):
+                    toks = [*toks[: k + 1], verb, *toks[k + 2 :]]
         return toks
 
     #: Adjectives a light verb's noun may carry without changing the action ("a *good* sweep").
@@ -120,7 +130,14 @@ class WordUnits:
                 if toks[p].endswith("ed") and self._verb_base(toks[p]) is not None:
                     return [*toks[:first], toks[p], *toks[first + 1 : p], *toks[p + 1 :]]
             return toks
-        need = next((i for i, t in enumerate(toks) if t in ("needs", "need") and i > first), None)
+        need = next(
+            (
+                i
+                for i, t in enumerate(toks)
+                if i > first and (t in ("needs", "need") or (t == "use" and toks[i - 1] in ("could", "can")))
+            ),
+            None,
+        )
         if need is None:
             return toks
         k = need
@@ -431,16 +448,31 @@ def _plural(word: str) -> str:
     return word
 
 
-def _drop_closures(toks: list[str]) -> list[str]:
+def _deverbal(noun: str) -> str | None:
+    """ "rotation" -> "rotate", "inspection" -> "inspect": the verb an action noun is made from."""
+    if noun.endswith("ation"):
+        return noun[: -len("ation")] + "ate"
+    if noun.endswith("ion"):
+        return noun[: -len("ion")]
+    return None
+
+
+def _drop_closures(toks: list[str], catalog: frozenset[str] = frozenset()) -> list[str]:
     """ "open the dishwasher door", "shut the door of the microwave": with a verb of opening,
     the door or lid of a thing named beside it is that thing ("open the sliding door" and
-    "wipe the oven door" keep theirs)."""
+    "wipe the oven door" keep theirs); "put the mug in the microwave and shut the door" in a
+    catalog that names no door is the microwave's."""
     if not any(t in english.OPENING_VERBS for t in toks):
         return toks
     out: list[str] = []
     k = 0
     while k < len(toks):
         t = toks[k]
+        if t in english.CLOSURES and catalog and not (english.CLOSURES & catalog) and out and out[-1] == "the":
+            out.append("it")  # "shut the door": the thing just named
+            out.pop(-2)
+            k += 1
+            continue
         if t in english.CLOSURES:
             if len(out) > 1 and out[-1] == "s":  # "the oven's door": the possessive goes too
                 out.pop()

@@ -297,6 +297,20 @@ def test_closures_positions_and_verbless_placements(text: str, expected: str | N
         ("place the bowl onto the stove top", "put the bowl on the stove"),  # a thing's top, as a place
         ("put the wine bottle onto the wine rack", "put the wine bottle on the rack"),  # a modifier said again
         ("put the black bowl between the plate and the bowl", None),  # another place in the pair
+        # "shut the door" where the catalog names no door: the microwave's
+        (
+            "put the white and yellow mug in the microwave and shut the door",
+            "put the yellow and white mug in the microwave and close it",
+        ),
+        ("could u open the middle drawer in the cabinet", "open the middle drawer of the cabinet"),  # texting
+        (
+            "the black bowl goes in the cabinet's lowest drawer, and then close that drawer",
+            "put the black bowl in the bottom drawer of the cabinet and close it",
+        ),
+        (
+            "take the black bowl off the top of the cookie box and put it onto the plate",
+            "pick up the black bowl on the cookie box and place it on the plate",
+        ),
         # taken off the ramekin, the bowl was on it (not next to it)
         (
             "take the black bowl off the ramekin and place it on the plate",
@@ -353,6 +367,8 @@ CHORES = [
         ("the drawer needs closing", "close the drawer"),
         ("get the LED switched on", "turn on the LED"),  # a causative: the participle is the action
         ("power on the LED", "turn on the LED"),  # a device verb WordNet lacks
+        ("the kitchen floor could use a sweep", "sweep the kitchen floor"),
+        ("give the kitchen floor a sweeping", "sweep the kitchen floor"),
         ("power the LED down", None),  # off, and the catalog only turns it on
         ("the cream cheese should go into the bowl", "put the cream cheese in the bowl"),  # where it should go
         ("fill kettle w/ water", "fill the kettle with water"),  # shorthand
@@ -378,6 +394,19 @@ CHORES = [
 def test_constructions_that_do_and_do_not_change_the_task(text: str, expected: str | None) -> None:
     r = InstructionRouter.from_instructions(CHORES, cache_dir=False).route(text)
     assert r.instruction == expected, r.reason
+
+
+def test_a_compound_named_by_its_first_word_and_a_participle_that_describes() -> None:
+    catalog = [
+        "move the pallet to the staging area",
+        "move the pallet to the loading dock",
+        "scan the barcode on the box",
+    ]
+    router = InstructionRouter.from_instructions(catalog, cache_dir=False)
+    assert router.route("move pallet to staging").instruction == "move the pallet to the staging area"
+    assert router.route("move the pallet to loading").instruction == "move the pallet to the loading dock"
+    assert router.route("scan the barcode printed on the box").instruction == "scan the barcode on the box"
+    assert router.route("move the pallet to parking").instruction is None
 
 
 def test_a_catalog_verb_said_in_another_sense() -> None:
