@@ -32,6 +32,7 @@ without the word check, plain MiniLM cosine >= 0.85 (without and with a
     .venv/bin/python benchmarks/routing_eval.py --sealed           # only the sealed split (run once, at the end)
     .venv/bin/python benchmarks/routing_eval.py --final            # routing_holdout_final.json (run once)
     .venv/bin/python benchmarks/routing_eval.py --final2           # routing_holdout_final2.json (run once)
+    .venv/bin/python benchmarks/routing_eval.py --final3           # routing_holdout_final3.json (run once)
 """
 
 from __future__ import annotations
@@ -85,6 +86,8 @@ FINAL = DATA_DIR / "routing_holdout_final.json"
 #: A second such file, written the same way after the first was measured, before the router
 #: changes its misses suggested; run once (``--final2``).
 FINAL2 = DATA_DIR / "routing_holdout_final2.json"
+#: A third, written the same way after the second was measured (``--final3``).
+FINAL3 = DATA_DIR / "routing_holdout_final3.json"
 
 
 def load_final(dom: str, path: Path = FINAL, split: str = "final") -> dict[str, Any]:
@@ -282,6 +285,11 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help=f"only the rows of {FINAL2.name} (written the same way, after --final; run once, at the end)",
     )
+    ap.add_argument(
+        "--final3",
+        action="store_true",
+        help=f"only the rows of {FINAL3.name} (written the same way, after --final2; run once, at the end)",
+    )
     ap.add_argument("--only-ours", action="store_true", help="evaluate our router only (quick dev iterations)")
     ap.add_argument("--sweep", action="store_true", help="grid of threshold x margin on the dev splits")
     ap.add_argument("--out", type=Path, default=RESULTS)
@@ -292,6 +300,8 @@ def main(argv: list[str] | None = None) -> int:
         args.out = RESULTS.with_name("routing_eval_final.json")
     if args.final2 and args.out == RESULTS:
         args.out = RESULTS.with_name("routing_eval_final2.json")
+    if args.final3 and args.out == RESULTS:
+        args.out = RESULTS.with_name("routing_eval_final3.json")
 
     import torch
 
@@ -322,13 +332,17 @@ def main(argv: list[str] | None = None) -> int:
     summary: list[tuple[str, str, str, dict[str, Any]]] = []
     for dom in domains:
         path, splits, dev_splits, holdout = DOMAINS[dom]
-        if args.final2:
+        if args.final3:
+            data = load_final(dom, FINAL3, "final3")
+        elif args.final2:
             data = load_final(dom, FINAL2, "final2")
         elif args.final:
             data = load_final(dom)
         else:
             data = load_data(path, sealed=args.sealed)
-        if args.final2:
+        if args.final3:
+            splits = ("final3",)
+        elif args.final2:
             splits = ("final2",)
         elif args.final:
             splits = ("final",)
