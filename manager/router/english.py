@@ -111,6 +111,56 @@ NUMBER_WORDS: dict[str, str] = {
 DEGREE_PHRASES: tuple[str, ...] = ("a little bit", "a tiny bit", "a bit", "a tad", "slightly", "somewhat")
 _LITTLE = re.compile(r"\ba little\b(?= (?:to|on|in|off|toward|towards|more|further|left|right|forward|backward)\b|$)")
 
+#: Conversational padding around a command, dropped whole: "when you get a chance",
+#: "if you could", "for me", "right now" (a phrase: "right" alone is a direction).
+FILLER_PHRASES: tuple[str, ...] = tuple(
+    sorted(
+        (
+            "when you get a chance",
+            "when you get a sec",
+            "when you get a second",
+            "when you get a minute",
+            "when you get a moment",
+            "when you have a chance",
+            "when you have a sec",
+            "when you have a second",
+            "when you have a minute",
+            "when you have a moment",
+            "when you can",
+            "whenever you can",
+            "if you can",
+            "if you could",
+            "if you would",
+            "if possible",
+            "if you don t mind",
+            "would you mind",
+            "do you mind",
+            "do me a favor and",
+            "do me a favour and",
+            "i d like you to",
+            "i would like you to",
+            "for me",
+            "right now",
+            "right away",
+            "straight away",
+            "real quick",
+            "at once",
+            "as soon as possible",
+            "asap",
+            "time to",
+            "let s",
+            "ok so",
+            "okay so",
+            "alright",
+            "all right",
+            "cheers",
+            "thank you",
+            "thanks a lot",
+        ),
+        key=lambda p: -len(p),
+    )
+)
+
 #: Shorthands and idioms of the words that link: "fill the kettle *w/* water" (normalized
 #: "w"), "*full of* water"; "the block *that's in* the drawer" is the block from the drawer.
 SHORTHANDS: tuple[tuple[str, str], ...] = (
@@ -275,6 +325,8 @@ def direction(token: str) -> str:
 def fold_phrases(normalized: str) -> str:
     """Multi-word relations and direction phrases to one token ("to the right hand side" -> "to the right")."""
     text = f" {_DIRECTION_PHRASE.sub(lambda m: m.group(1), normalized)} "
+    for phrase in FILLER_PHRASES:
+        text = text.replace(f" {phrase} ", " ")
     for phrase, repl in SHORTHANDS:
         text = text.replace(f" {phrase} ", f" {repl} ")
     for phrase in DEGREE_PHRASES:

@@ -368,6 +368,9 @@ CHORES = [
         ("get the LED switched on", "turn on the LED"),  # a causative: the participle is the action
         ("power on the LED", "turn on the LED"),  # a device verb WordNet lacks
         ("the kitchen floor could use a sweep", "sweep the kitchen floor"),
+        ("when you get a sec, sweep the kitchen floor for me", "sweep the kitchen floor"),  # padding
+        ("if you could close the drawer right now", "close the drawer"),
+        ("when you get a sec, sweep the bathroom floor for me", None),
         ("give the kitchen floor a sweeping", "sweep the kitchen floor"),
         ("power the LED down", None),  # off, and the catalog only turns it on
         ("the cream cheese should go into the bowl", "put the cream cheese in the bowl"),  # where it should go
