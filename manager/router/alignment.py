@@ -410,9 +410,19 @@ class AlignmentAnalyzer(WordEvidence):
         later = [w for w in view.sequence[1:] if mapping.get(w, w).split(JOIN)[0] == verb]
         if not later:
             return False
+        wn = self.wordnet
         for k, tok in enumerate(view.raw):
             if k and (tok == later[0] or self._singular(tok) == later[0]):
-                return view.raw[k - 1] not in english.DETERMINERS
+                if view.raw[k - 1] in english.DETERMINERS:
+                    return False
+                # right after the manner verb ("shrink wrap"), its purpose ("put the towel on the
+                # rack *to hang*"), or a result said as an adjective ("pull the drawer open");
+                # not a noun ("break up the block *stack*")
+                return (
+                    k == 1
+                    or view.raw[k - 1] == "to"
+                    or (wn is not None and any(pos in ("a", "s") for _, pos in wn.lemmas(tok)))
+                )
         return True
 
     def _attribute(self, v: str) -> bool:

@@ -83,7 +83,7 @@ def placement(raw: list[str]) -> bool:
     """ "the milk goes in the fridge", "white mug goes on the left plate": an object, then
     "go(es)" and a relation, says where the object is to be put, without a verb of its own."""
     for k, t in enumerate(raw):
-        if t not in ("go", "goes") or not 0 < k < len(raw) - 1:
+        if t not in ("go", "goes", "belong", "belongs") or not 0 < k < len(raw) - 1:
             continue
         if not (raw[k + 1] in english.RELATION_WORDS or raw[k + 1] == "to"):
             continue

@@ -27,6 +27,7 @@ FUNCTION_WORDS = frozenset(
     what which who whom whose where when how
     able using
     u ur thx
+    whole entire
     s re ll ve d m t""".split()  # noqa: SIM905
 )
 
@@ -156,6 +157,12 @@ FILLER_PHRASES: tuple[str, ...] = tuple(
             "cheers",
             "thank you",
             "thanks a lot",
+            "hey robot",
+            "ok robot",
+            "okay robot",
+            "robot please",
+            "next up",
+            "and now",
         ),
         key=lambda p: -len(p),
     )

@@ -93,14 +93,17 @@ class WordUnits:
             and len(toks) > first + 2
             and toks[first] in english.LIGHT_VERBS
             and (
-                any(t in ("a", "an") for t in toks[first + 2 :])
+                any(t in ("a", "an", "some") for t in toks[first + 2 :])
                 # "make a stack of the blocks" (not "take a block from the drawer")
                 or (toks[first + 1] in ("a", "an") and toks[first] in ("make", "give", "do"))
             )
         ):
             toks = toks[:first] + toks[first + 1 :]
+            # "give the counter a *good* wipe": the action's adjective says how
+            k = next(i for i in range(first, len(toks)) if toks[i] in ("a", "an", "some"))
+            while k + 2 < len(toks) and toks[k + 1] in self._LIGHT_ADJECTIVES:
+                del toks[k + 1]
             # "give the block a rotation": the action's noun, said as its verb
-            k = next(i for i in range(first, len(toks)) if toks[i] in ("a", "an"))
             if k + 1 < len(toks) and wn is not None and not wn.is_verb(toks[k + 1]):
                 verb = _deverbal(toks[k + 1])
                 if verb is not None and wn.is_verb(verb):

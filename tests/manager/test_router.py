@@ -371,6 +371,8 @@ CHORES = [
         ("when you get a sec, sweep the kitchen floor for me", "sweep the kitchen floor"),  # padding
         ("if you could close the drawer right now", "close the drawer"),
         ("when you get a sec, sweep the bathroom floor for me", None),
+        ("give the kitchen floor a good sweep", "sweep the kitchen floor"),
+        ("hey robot, close the drawer", "close the drawer"),
         ("give the kitchen floor a sweeping", "sweep the kitchen floor"),
         ("power the LED down", None),  # off, and the catalog only turns it on
         ("the cream cheese should go into the bowl", "put the cream cheese in the bowl"),  # where it should go
@@ -410,6 +412,18 @@ def test_a_compound_named_by_its_first_word_and_a_participle_that_describes() ->
     assert router.route("move the pallet to loading").instruction == "move the pallet to the loading dock"
     assert router.route("scan the barcode printed on the box").instruction == "scan the barcode on the box"
     assert router.route("move the pallet to parking").instruction is None
+
+
+def test_a_manner_verb_needs_its_result_said_as_one() -> None:
+    router = InstructionRouter.from_instructions(
+        ["stack the blocks", "unstack the blocks", "open the drawer", "water the plants", "hang the towel on the rack"],
+        cache_dir=False,
+    )
+    assert router.route("pull the drawer open").instruction == "open the drawer"  # the result, an adjective
+    assert router.route("put the towel up on the rack to hang").instruction == "hang the towel on the rack"
+    assert router.route("give the plants some water").instruction == "water the plants"  # a light verb
+    # "stack" here is the thing broken up, not the result: no manner of stacking
+    assert router.route("break up the block stack").instruction is None
 
 
 def test_a_catalog_verb_said_in_another_sense() -> None:
