@@ -18,6 +18,11 @@ before any change and at the end, never tuned on). A second holdout (``holdout2`
 holdout's misses suggested, and is measured before and after them (``--holdout2``). Out-of-catalog rows are near-misses
 (another object, colour, size, direction, number or verb) and unrelated commands.
 
+Three more files, ``manager/data/routing_holdout_final*.json``, hold 224 rows each for the
+same catalogs, written from the catalogs alone by someone who saw neither the router nor any
+other row; each is read only by its own option (``--final``, ``--final2``, ``--final3``),
+measured once, before the router was changed on its misses.
+
 For a paraphrase the answer is *correct* (its task), *wrong* (another task) or
 *abstain*; for an out-of-catalog instruction any match is *wrong*. A wrong expert is the
 worst outcome, so the tables lead with it. Compared routers: ours (default options), the
