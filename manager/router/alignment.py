@@ -87,6 +87,7 @@ class AlignmentAnalyzer(WordEvidence):
         """The catalog's raw words, before its bags are read (see :meth:`set_catalog`)."""
         self.surface = frozenset(t for n in normalized for t in n.split())
         self._unit_cache.clear()
+        self._raw_cache.clear()
 
     def set_catalog(self, normalized: Sequence[str], bags: Sequence[Counter[str]]) -> None:
         vocab: set[str] = set()
@@ -95,7 +96,9 @@ class AlignmentAnalyzer(WordEvidence):
             vocab.update(b)
             df.update(set(b))
         self.vocab = frozenset(vocab)
-        self.surface = frozenset(t for n in normalized for t in n.split())
+        surface = frozenset(t for n in normalized for t in n.split())
+        if surface != self.surface:
+            self.set_surface(normalized)
         self._unspaced = {w.replace(" ", ""): w for w in vocab}
         self._postings = {}
         for i, b in enumerate(bags):

@@ -329,18 +329,30 @@ def direction(token: str) -> str:
     return "forward" if base == "for" else ("backward" if base == "back" else base)
 
 
+def _replacements() -> tuple[tuple[str, str, str], ...]:
+    """Every phrase rewrite of :func:`fold_phrases`, in order, as (first word, phrase, replacement)."""
+    rules = [(p, "") for p in FILLER_PHRASES] + list(SHORTHANDS) + [(p, "") for p in DEGREE_PHRASES]
+    return tuple((p.split()[0], f" {p} ", f" {r} " if r else " ") for p, r in rules)
+
+
+_REPLACEMENTS = _replacements()
+_RELATION_REPLACEMENTS = tuple((p.split()[0], f" {p} ", f" {r} ") for p, r in RELATIONS)
+
+
 def fold_phrases(normalized: str) -> str:
     """Multi-word relations and direction phrases to one token ("to the right hand side" -> "to the right")."""
     text = f" {_DIRECTION_PHRASE.sub(lambda m: m.group(1), normalized)} "
-    for phrase in FILLER_PHRASES:
-        text = text.replace(f" {phrase} ", " ")
-    for phrase, repl in SHORTHANDS:
-        text = text.replace(f" {phrase} ", f" {repl} ")
-    for phrase in DEGREE_PHRASES:
-        text = text.replace(f" {phrase} ", " ").replace(f" {phrase} ", " ")
-    text = f" {_LITTLE.sub('', text.strip())} "
-    for phrase, repl in RELATIONS:
-        text = text.replace(f" {phrase} ", f" {repl} ")
+    words = set(text.split())
+    # a phrase can only be there if its first word is: most texts skip every rewrite
+    for first, phrase, repl in _REPLACEMENTS:
+        if first in words and phrase in text:
+            text = text.replace(phrase, repl).replace(phrase, repl)
+            words.update(repl.split())
+    if "little" in words:
+        text = f" {_LITTLE.sub('', text.strip())} "
+    for first, phrase, repl in _RELATION_REPLACEMENTS:
+        if first in words:
+            text = text.replace(phrase, repl)
     return text.strip()
 
 
@@ -363,6 +375,7 @@ def _british_forms() -> dict[tuple[str, ...], tuple[str, ...]]:
 
 
 _BRITISH_FORMS = _british_forms()
+_BRITISH_FIRST = frozenset({k[0] for k in _BRITISH_FORMS} | set(BRITISH_IF))
 _BRITISH_LONGEST = max(len(k) for k in _BRITISH_FORMS)
 
 
@@ -370,9 +383,15 @@ def american(toks: list[str], catalog: frozenset[str] = frozenset()) -> list[str
     """British nouns (:data:`BRITISH`, singular or plural; :data:`BRITISH_IF` where the
     ``catalog``'s words choose the reading) said the American way, except in a verb's place
     (the first word of a clause: "tap the screen")."""
+    if not _BRITISH_FIRST.intersection(toks):
+        return toks
     out: list[str] = []
     k = 0
     while k < len(toks):
+        if toks[k] not in _BRITISH_FIRST:
+            out.append(toks[k])
+            k += 1
+            continue
         verb_place = all(t in FUNCTION_WORDS for t in toks[:k]) or toks[k - 1] in CLAUSE_JOINS
         alt = BRITISH_IF.get(toks[k])
         if alt is not None and not verb_place and alt[1] & catalog:
@@ -391,13 +410,18 @@ def american(toks: list[str], catalog: frozenset[str] = frozenset()) -> list[str
     return out
 
 
+_HELD_FIRST = frozenset(p[0] for p in HELD_PHRASES)
+
+
 def held(toks: list[str]) -> list[str]:
     """ "the block in your gripper" -> "the block holding" (see :data:`HELD_PHRASES`): after
     an object only, so "put it in your hand" keeps its place."""
+    if not _HELD_FIRST.intersection(toks):
+        return toks
     out: list[str] = []
     k = 0
     while k < len(toks):
-        if out and out[-1] not in FUNCTION_WORDS and out[-1] not in RELATION_WORDS:
+        if toks[k] in _HELD_FIRST and out and out[-1] not in FUNCTION_WORDS and out[-1] not in RELATION_WORDS:
             hit = next((p for p in HELD_PHRASES if tuple(toks[k : k + len(p)]) == p), None)
             if hit is not None:
                 out.append("holding")

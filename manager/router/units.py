@@ -36,6 +36,7 @@ class WordUnits:
         self.surface: frozenset[str] = frozenset()
         self._unspaced: dict[str, str] = {}
         self._typo_cache: dict[str, str | None] = {}
+        self._raw_cache: dict[str, tuple[str, ...]] = {}
         self._compounds: dict[tuple[str, ...], str] = {}
         self._compounds_for: frozenset[str] | None = None
         self._unit_cache: dict[tuple[tuple[str, ...], int], tuple[str, ...]] = {}
@@ -48,6 +49,18 @@ class WordUnits:
         return self._wn
 
     def _raw(self, normalized: str) -> list[str]:
+        # A catalog is read several ways (bags, clauses, keys, verbs) and robots repeat
+        # instructions: the same text gives the same tokens for one catalog surface.
+        hit = self._raw_cache.get(normalized)
+        if hit is not None:
+            return list(hit)
+        toks = self._compute_raw(normalized)
+        if len(self._raw_cache) > 100_000:
+            self._raw_cache.clear()
+        self._raw_cache[normalized] = tuple(toks)
+        return toks
+
+    def _compute_raw(self, normalized: str) -> list[str]:
         toks = english.powered(english.held(english.american(english.fold_phrases(normalized).split(), self.surface)))
         # "put the milk *back* in the fridge": before a preposition "back" says the object
         # returns to a place, which the place itself already names (not "the back of").
