@@ -20,7 +20,7 @@ FUNCTION_WORDS = frozenset(
     will would can could shall should may might must let lets let's
     please kindly thanks thank pls plz ok okay hey yo now just then also too again already
     go goes going ahead try sure quickly slowly carefully gently softly properly nicely
-    need needs want wants like
+    need needs want wants like belong belongs
     and or but so as well
     some any all every each other another more much very really quite
     up down over away around along about across through throughout toward towards to at of for with

@@ -65,7 +65,13 @@ class WordUnits:
         # "put the milk *back* in the fridge": before a preposition "back" says the object
         # returns to a place, which the place itself already names (not "the back of").
         toks = [
-            t for k, t in enumerate(toks) if not (t == "back" and 0 < k < len(toks) - 1 and _relation_next(toks, k))
+            t
+            for k, t in enumerate(toks)
+            if not (
+                t == "back"
+                and 0 < k < len(toks) - 1
+                and (_relation_next(toks, k) or (toks[k + 1] in ("down", "up") and _relation_next(toks, k + 1)))
+            )
         ]
         # "inside the large *one*": after an article and an adjective, "one" stands for a noun
         # said before; no number ("from rack one" keeps it: no article before "rack").
@@ -89,6 +95,7 @@ class WordUnits:
         toks = _drop_closures(toks, self.surface)
         toks = self._surfaces(toks)
         toks = self._needs(toks)
+        toks = self._arranged(toks)
         # "aisle *number* five": the marker says nothing the number does not.
         toks = [
             t
@@ -163,6 +170,17 @@ class WordUnits:
         if j >= len(toks) or toks[j] in english.FUNCTION_WORDS or self._verb_base(toks[j]) is None:
             return toks
         return [*toks[:first], toks[j], *toks[first:k], *toks[j + 1 :]]
+
+    def _arranged(self, toks: list[str]) -> list[str]:
+        """ "put the blocks in a stack" is "stack the blocks": a verb of putting whose place is
+        "a" + an action noun says that action."""
+        first = next((k for k, t in enumerate(toks) if t not in english.FUNCTION_WORDS), None)
+        if first is None or toks[first] not in ("put", "place", "set", "arrange"):
+            return toks
+        for k in range(first + 2, len(toks) - 2):
+            if toks[k] in ("in", "into") and toks[k + 1] in ("a", "an") and self._verb_base(toks[k + 2]) is not None:
+                return [*toks[:first], toks[k + 2], *toks[first + 1 : k], *toks[k + 3 :]]
+        return toks
 
     def _verb_base(self, tok: str) -> str | None:
         """The verb ``tok`` is a form of ("sweep", "closing", "swept"), or None."""

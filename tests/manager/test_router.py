@@ -373,6 +373,7 @@ CHORES = [
         ("when you get a sec, sweep the bathroom floor for me", None),
         ("give the kitchen floor a good sweep", "sweep the kitchen floor"),
         ("hey robot, close the drawer", "close the drawer"),
+        ("the cream cheese belongs in the bowl", "put the cream cheese in the bowl"),
         ("give the kitchen floor a sweeping", "sweep the kitchen floor"),
         ("power the LED down", None),  # off, and the catalog only turns it on
         ("the cream cheese should go into the bowl", "put the cream cheese in the bowl"),  # where it should go
@@ -422,6 +423,8 @@ def test_a_manner_verb_needs_its_result_said_as_one() -> None:
     assert router.route("pull the drawer open").instruction == "open the drawer"  # the result, an adjective
     assert router.route("put the towel up on the rack to hang").instruction == "hang the towel on the rack"
     assert router.route("give the plants some water").instruction == "water the plants"  # a light verb
+    assert router.route("put the blocks in a stack").instruction == "stack the blocks"  # the place says the action
+    assert router.route("put the blocks in a drawer").instruction is None
     # "stack" here is the thing broken up, not the result: no manner of stacking
     assert router.route("break up the block stack").instruction is None
 
