@@ -86,6 +86,7 @@ class AlignmentAnalyzer(WordEvidence):
     def set_surface(self, normalized: Sequence[str]) -> None:
         """The catalog's raw words, before its bags are read (see :meth:`set_catalog`)."""
         self.surface = frozenset(t for n in normalized for t in n.split())
+        self.catalog_verbs = frozenset(n.split()[0] for n in normalized if n.split())
         self._unit_cache.clear()
         self._raw_cache.clear()
 

@@ -37,6 +37,7 @@ class WordUnits:
         self._unspaced: dict[str, str] = {}
         self._typo_cache: dict[str, str | None] = {}
         self._raw_cache: dict[str, tuple[str, ...]] = {}
+        self.catalog_verbs: frozenset[str] = frozenset()  # each catalog instruction's first word
         self._compounds: dict[tuple[str, ...], str] = {}
         self._compounds_for: frozenset[str] | None = None
         self._unit_cache: dict[tuple[tuple[str, ...], int], tuple[str, ...]] = {}
@@ -173,12 +174,13 @@ class WordUnits:
 
     def _arranged(self, toks: list[str]) -> list[str]:
         """ "put the blocks in a stack" is "stack the blocks": a verb of putting whose place is
-        "a" + an action noun says that action."""
+        "a" + one of the catalog's verbs as a noun says that action ("put the apple in a bowl"
+        stays a placement)."""
         first = next((k for k, t in enumerate(toks) if t not in english.FUNCTION_WORDS), None)
         if first is None or toks[first] not in ("put", "place", "set", "arrange"):
             return toks
         for k in range(first + 2, len(toks) - 2):
-            if toks[k] in ("in", "into") and toks[k + 1] in ("a", "an") and self._verb_base(toks[k + 2]) is not None:
+            if toks[k] in ("in", "into") and toks[k + 1] in ("a", "an") and toks[k + 2] in self.catalog_verbs:
                 return [*toks[:first], toks[k + 2], *toks[first + 1 : k], *toks[k + 3 :]]
         return toks
 

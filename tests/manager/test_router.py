@@ -425,6 +425,10 @@ def test_a_manner_verb_needs_its_result_said_as_one() -> None:
     assert router.route("give the plants some water").instruction == "water the plants"  # a light verb
     assert router.route("put the blocks in a stack").instruction == "stack the blocks"  # the place says the action
     assert router.route("put the blocks in a drawer").instruction is None
+    bowls = InstructionRouter.from_instructions(["put the apple in a bowl", "stack the bowls"], cache_dir=False)
+    assert (
+        bowls.route("put the apple in the bowl").instruction == "put the apple in a bowl"
+    )  # "bowl" is no catalog verb
     # "stack" here is the thing broken up, not the result: no manner of stacking
     assert router.route("break up the block stack").instruction is None
 
