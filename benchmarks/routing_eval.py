@@ -21,7 +21,7 @@ holdout's misses suggested, and is measured before and after them (``--holdout2`
 Three more files, ``manager/data/routing_holdout_final*.json``, hold 224 rows each for the
 same catalogs, written from the catalogs alone by someone who saw neither the router nor any
 other row; each is read only by its own option (``--final``, ``--final2``, ``--final3``),
-measured once, before the router was changed on its misses.
+measured once, before the router was changed on its misses (and ``--final4``).
 
 For a paraphrase the answer is *correct* (its task), *wrong* (another task) or
 *abstain*; for an out-of-catalog instruction any match is *wrong*. A wrong expert is the
@@ -38,6 +38,7 @@ without the word check, plain MiniLM cosine >= 0.85 (without and with a
     .venv/bin/python benchmarks/routing_eval.py --final            # routing_holdout_final.json (run once)
     .venv/bin/python benchmarks/routing_eval.py --final2           # routing_holdout_final2.json (run once)
     .venv/bin/python benchmarks/routing_eval.py --final3           # routing_holdout_final3.json (run once)
+    .venv/bin/python benchmarks/routing_eval.py --final4           # routing_holdout_final4.json (run once)
 """
 
 from __future__ import annotations
@@ -93,6 +94,8 @@ FINAL = DATA_DIR / "routing_holdout_final.json"
 FINAL2 = DATA_DIR / "routing_holdout_final2.json"
 #: A third, written the same way after the second was measured (``--final3``).
 FINAL3 = DATA_DIR / "routing_holdout_final3.json"
+#: A fourth, written the same way after the third was measured (``--final4``).
+FINAL4 = DATA_DIR / "routing_holdout_final4.json"
 
 
 def load_final(dom: str, path: Path = FINAL, split: str = "final") -> dict[str, Any]:
@@ -295,6 +298,11 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help=f"only the rows of {FINAL3.name} (written the same way, after --final2; run once, at the end)",
     )
+    ap.add_argument(
+        "--final4",
+        action="store_true",
+        help=f"only the rows of {FINAL4.name} (written the same way, after --final3; run once, at the end)",
+    )
     ap.add_argument("--only-ours", action="store_true", help="evaluate our router only (quick dev iterations)")
     ap.add_argument("--sweep", action="store_true", help="grid of threshold x margin on the dev splits")
     ap.add_argument("--out", type=Path, default=RESULTS)
@@ -307,6 +315,8 @@ def main(argv: list[str] | None = None) -> int:
         args.out = RESULTS.with_name("routing_eval_final2.json")
     if args.final3 and args.out == RESULTS:
         args.out = RESULTS.with_name("routing_eval_final3.json")
+    if args.final4 and args.out == RESULTS:
+        args.out = RESULTS.with_name("routing_eval_final4.json")
 
     import torch
 
@@ -337,7 +347,9 @@ def main(argv: list[str] | None = None) -> int:
     summary: list[tuple[str, str, str, dict[str, Any]]] = []
     for dom in domains:
         path, splits, dev_splits, holdout = DOMAINS[dom]
-        if args.final3:
+        if args.final4:
+            data = load_final(dom, FINAL4, "final4")
+        elif args.final3:
             data = load_final(dom, FINAL3, "final3")
         elif args.final2:
             data = load_final(dom, FINAL2, "final2")
@@ -345,7 +357,9 @@ def main(argv: list[str] | None = None) -> int:
             data = load_final(dom)
         else:
             data = load_data(path, sealed=args.sealed)
-        if args.final3:
+        if args.final4:
+            splits = ("final4",)
+        elif args.final3:
             splits = ("final3",)
         elif args.final2:
             splits = ("final2",)
