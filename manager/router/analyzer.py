@@ -103,6 +103,22 @@ def nearest_spelling(word: str, pool: Iterable[str]) -> str | None:
     return next(iter(near)) if len(near) == 1 else None
 
 
+_VOWELS = frozenset("aeiou")
+
+
+def _skeleton(word: str) -> str:
+    return word[0] + "".join(c for c in word[1:] if c not in _VOWELS)
+
+
+def unabbreviate(word: str, pool: Iterable[str]) -> str | None:
+    """A word typed without its vowels ("nxt", "bx", "drwr") is the one word of ``pool`` whose
+    consonants it is (first letter kept), or None."""
+    if len(word) < 2 or not word.isalpha() or any(c in _VOWELS for c in word[1:]):
+        return None
+    hits = {v for v in pool if len(v) > len(word) and v.isalpha() and _skeleton(v) == word}
+    return next(iter(hits)) if len(hits) == 1 else None
+
+
 class Analyzer:
     """Turns text into bags of canonical content words, knowing the catalog's vocabulary.
 

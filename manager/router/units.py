@@ -15,10 +15,10 @@ alignment of a query with a candidate.
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 
-from manager.router import english
-from manager.router.analyzer import QueryView, nearest_spelling
+from manager.router import constructions, english
+from manager.router.analyzer import QueryView, nearest_spelling, unabbreviate
 from manager.router.wordnet import WordNet, get_wordnet
 
 RELATIONS = frozenset(english.RELATION_WORDS.values())
@@ -63,151 +63,7 @@ class WordUnits:
 
     def _compute_raw(self, normalized: str) -> list[str]:
         toks = english.powered(english.held(english.american(english.fold_phrases(normalized).split(), self.surface)))
-        # "put the milk *back* in the fridge": before a preposition "back" says the object
-        # returns to a place, which the place itself already names (not "the back of").
-        toks = [
-            t
-            for k, t in enumerate(toks)
-            if not (
-                t == "back"
-                and 0 < k < len(toks) - 1
-                and (_relation_next(toks, k) or (toks[k + 1] in ("down", "up") and _relation_next(toks, k + 1)))
-            )
-        ]
-        # "inside the large *one*": after an article and an adjective, "one" stands for a noun
-        # said before; no number ("from rack one" keeps it: no article before "rack").
-        wn = self.wordnet
-        if wn is not None:
-            toks = [
-                t
-                for k, t in enumerate(toks)
-                if not (
-                    t == "one"
-                    and k > 1
-                    and toks[k - 2] in english.DETERMINERS
-                    and any(pos == "a" for _, pos in wn.lemmas(toks[k - 1]))
-                    and (k + 1 == len(toks) or toks[k + 1] in english.FUNCTION_WORDS or _relation_next(toks, k))
-                )
-            ]
-        toks = [
-            english.POSITIONS[t] if t in english.POSITIONS and k and toks[k - 1] in (*english.DETERMINERS, "s") else t
-            for k, t in enumerate(toks)
-        ]
-        toks = _drop_closures(toks, self.surface)
-        toks = self._surfaces(toks)
-        toks = self._needs(toks)
-        toks = self._arranged(toks)
-        # "aisle *number* five": the marker says nothing the number does not.
-        toks = [
-            t
-            for k, t in enumerate(toks)
-            if not (t in english.NUMBER_MARKERS and k + 1 < len(toks) and _is_number(toks[k + 1]))
-        ]
-        # "fold the towels *neatly*": a manner adverb (a word WordNet knows only as an
-        # adverb, in -ly) says how, not which task.
-        if wn is not None:
-            toks = [t for t in toks if not (t.endswith("ly") and {pos for _, pos in wn.lemmas(t)} == {"r"})]
-        # "(could you) give the block a push": the noun after the article is the action, the verb is light.
-        first = next((k for k, t in enumerate(toks) if t not in english.FUNCTION_WORDS), None)
-        if (
-            first is not None
-            and len(toks) > first + 2
-            and toks[first] in english.LIGHT_VERBS
-            and (
-                any(t in ("a", "an", "some") for t in toks[first + 2 :])
-                # "make a stack of the blocks" (not "take a block from the drawer")
-                or (toks[first + 1] in ("a", "an") and toks[first] in ("make", "give", "do"))
-            )
-        ):
-            toks = toks[:first] + toks[first + 1 :]
-            # "give the counter a *good* wipe": the action's adjective says how
-            k = next(i for i in range(first, len(toks)) if toks[i] in ("a", "an", "some"))
-            while k + 2 < len(toks) and toks[k + 1] in self._LIGHT_ADJECTIVES:
-                del toks[k + 1]
-            # "give the block a rotation": the action's noun, said as its verb
-            if k + 1 < len(toks) and wn is not None and not wn.is_verb(toks[k + 1]):
-                verb = _deverbal(toks[k + 1])
-                if verb is not None and wn.is_verb(verb):
-                    toks = [*toks[: k + 1], verb, *toks[k + 2 :]]
-        return toks
-
-    #: Adjectives a light verb's noun may carry without changing the action ("a *good* sweep").
-    _LIGHT_ADJECTIVES = frozenset({"good", "quick", "proper", "thorough", "little", "gentle", "careful", "nice"})
-
-    def _needs(self, toks: list[str]) -> list[str]:
-        """The object first, the action after: "the kitchen floor needs a good sweep", "the drawer
-        needs closing", "get the LED switched on" are "sweep the kitchen floor", "close the
-        drawer", "switch the LED on"."""
-        wn = self.wordnet
-        if wn is None:
-            return toks
-        first = next((k for k, t in enumerate(toks) if t not in english.FUNCTION_WORDS), None)
-        if first is None:
-            return toks
-        if (
-            toks[first] in ("get", "gets", "have", "has")
-            and first + 1 < len(toks)
-            and toks[first + 1] in english.DETERMINERS
-        ):
-            # "get the LED switched on": the participle is the action
-            for p in range(first + 2, len(toks)):
-                if toks[p].endswith("ed") and self._verb_base(toks[p]) is not None:
-                    return [*toks[:first], toks[p], *toks[first + 1 : p], *toks[p + 1 :]]
-            return toks
-        need = next(
-            (
-                i
-                for i, t in enumerate(toks)
-                if i > first and (t in ("needs", "need") or (t == "use" and toks[i - 1] in ("could", "can")))
-            ),
-            None,
-        )
-        if need is None:
-            return toks
-        k = need
-        j = k + 1
-        while j < len(toks) and (toks[j] in ("a", "an", "to", "be", "some") or toks[j] in self._LIGHT_ADJECTIVES):
-            j += 1
-        if j >= len(toks) or toks[j] in english.FUNCTION_WORDS or self._verb_base(toks[j]) is None:
-            return toks
-        return [*toks[:first], toks[j], *toks[first:k], *toks[j + 1 :]]
-
-    def _arranged(self, toks: list[str]) -> list[str]:
-        """ "put the blocks in a stack" is "stack the blocks": a verb of putting whose place is
-        "a" + one of the catalog's verbs as a noun says that action ("put the apple in a bowl"
-        stays a placement)."""
-        first = next((k for k, t in enumerate(toks) if t not in english.FUNCTION_WORDS), None)
-        if first is None or toks[first] not in ("put", "place", "set", "arrange"):
-            return toks
-        for k in range(first + 2, len(toks) - 2):
-            if toks[k] in ("in", "into") and toks[k + 1] in ("a", "an") and toks[k + 2] in self.catalog_verbs:
-                return [*toks[:first], toks[k + 2], *toks[first + 1 : k], *toks[k + 3 :]]
-        return toks
-
-    def _verb_base(self, tok: str) -> str | None:
-        """The verb ``tok`` is a form of ("sweep", "closing", "swept"), or None."""
-        wn = self.wordnet
-        if wn is None:
-            return None
-        return next((lemma for lemma, pos in wn.lemmas(tok) if pos == "v"), None)
-
-    def _surfaces(self, toks: list[str]) -> list[str]:
-        """ "on the stove top", "off the tabletop": a thing's top surface, as a place, is the
-        thing the catalog names ("tabletop" where the catalog says "table")."""
-        out: list[str] = []
-        for k, t in enumerate(toks):
-            if t.endswith("top") and len(t) > 5 and t[:-3] in self.surface and t not in self.surface:
-                t = t[:-3]
-            elif (
-                t == "top"
-                and out
-                and out[-1] not in english.FUNCTION_WORDS
-                and out[-1] not in english.RELATION_WORDS
-                and any(x in english.RELATION_WORDS for x in toks[max(0, k - 3) : k])
-            ):
-                continue
-            out.append(t)
-        return out
+        return constructions.rewrite(toks, self.wordnet, self.surface, self.catalog_verbs)
 
     @staticmethod
     def _unit(tok: str) -> str | None:
@@ -455,7 +311,7 @@ class WordUnits:
             # "pik" for "pick": a short word missing one letter of one catalog word
             result = nearest_spelling(word, [w for w in self.surface if len(w) == 4])
         if result is None:
-            result = _unabbreviate(word, self.surface)
+            result = unabbreviate(word, self.surface)
         if len(self._typo_cache) > 10_000:
             self._typo_cache.clear()
         self._typo_cache[word] = result
@@ -482,73 +338,3 @@ def _plural(word: str) -> str:
     if len(word) > 3 and word.endswith("s") and not word.endswith(("ss", "us", "is")):
         return word[:-1]
     return word
-
-
-def _deverbal(noun: str) -> str | None:
-    """ "rotation" -> "rotate", "inspection" -> "inspect": the verb an action noun is made from."""
-    if noun.endswith("ation"):
-        return noun[: -len("ation")] + "ate"
-    if noun.endswith("ion"):
-        return noun[: -len("ion")]
-    return None
-
-
-def _drop_closures(toks: list[str], catalog: frozenset[str] = frozenset()) -> list[str]:
-    """ "open the dishwasher door", "shut the door of the microwave": with a verb of opening,
-    the door or lid of a thing named beside it is that thing ("open the sliding door" and
-    "wipe the oven door" keep theirs); "put the mug in the microwave and shut the door" in a
-    catalog that names no door is the microwave's."""
-    if not any(t in english.OPENING_VERBS for t in toks):
-        return toks
-    out: list[str] = []
-    k = 0
-    while k < len(toks):
-        t = toks[k]
-        if t in english.CLOSURES and catalog and not (english.CLOSURES & catalog) and out and out[-1] == "the":
-            out.append("it")  # "shut the door": the thing just named
-            out.pop(-2)
-            k += 1
-            continue
-        if t in english.CLOSURES:
-            if len(out) > 1 and out[-1] == "s":  # "the oven's door": the possessive goes too
-                out.pop()
-            before = out[-1] if out else ""
-            if before and before not in english.FUNCTION_WORDS and before not in english.OPENING_VERBS:
-                k += 1  # "the dishwasher door"
-                continue
-            j = k + 1
-            if j < len(toks) and toks[j] in ("of", "on"):  # "the door of the microwave", "the door on the oven"
-                j += 1
-                while j < len(toks) and toks[j] in english.DETERMINERS:
-                    j += 1
-                if j < len(toks) and toks[j] not in english.FUNCTION_WORDS:
-                    k = j  # "the door of the microwave": keep "the", then the thing
-                    continue
-        out.append(t)
-        k += 1
-    return out
-
-
-_VOWELS = frozenset("aeiou")
-
-
-def _skeleton(word: str) -> str:
-    return word[0] + "".join(c for c in word[1:] if c not in _VOWELS)
-
-
-def _unabbreviate(word: str, pool: Iterable[str]) -> str | None:
-    """A word typed without its vowels ("nxt", "bx", "drwr") is the one catalog word whose
-    consonants it is (first letter kept), or None."""
-    if len(word) < 2 or not word.isalpha() or any(c in _VOWELS for c in word[1:]):
-        return None
-    hits = {v for v in pool if len(v) > len(word) and v.isalpha() and _skeleton(v) == word}
-    return next(iter(hits)) if len(hits) == 1 else None
-
-
-def _is_number(tok: str) -> bool:
-    return tok.isdigit() or tok in english.NUMBER_WORDS or tok in NUMBERS
-
-
-def _relation_next(toks: list[str], k: int) -> bool:
-    """Whether a preposition follows token ``k`` ("back *in* the fridge", "the large one *in* ...")."""
-    return k + 1 < len(toks) and (toks[k + 1] in english.RELATION_WORDS or toks[k + 1] == "to")
