@@ -18,10 +18,10 @@ before any change and at the end, never tuned on). A second holdout (``holdout2`
 holdout's misses suggested, and is measured before and after them (``--holdout2``). Out-of-catalog rows are near-misses
 (another object, colour, size, direction, number or verb) and unrelated commands.
 
-Three more files, ``manager/data/routing_holdout_final*.json``, hold 224 rows each for the
+Four more files, ``manager/data/routing_holdout_final*.json``, hold 224 rows each for the
 same catalogs, written from the catalogs alone by someone who saw neither the router nor any
-other row; each is read only by its own option (``--final``, ``--final2``, ``--final3``),
-measured once, before the router was changed on its misses (and ``--final4``).
+other row; each is read only by its own option (``--final`` to ``--final4``), measured once,
+before the router was changed on its misses.
 
 For a paraphrase the answer is *correct* (its task), *wrong* (another task) or
 *abstain*; for an out-of-catalog instruction any match is *wrong*. A wrong expert is the
@@ -86,22 +86,18 @@ SEALED = "sealed"
 
 
 #: Rows for every domain written from the catalogs alone (by someone who saw neither the
-#: router nor the other rows), before the router changes measured on them; run once
-#: (``--final``). No other option reads the file.
-FINAL = DATA_DIR / "routing_holdout_final.json"
-#: A second such file, written the same way after the first was measured, before the router
-#: changes its misses suggested; run once (``--final2``).
-FINAL2 = DATA_DIR / "routing_holdout_final2.json"
-#: A third, written the same way after the second was measured (``--final3``).
-FINAL3 = DATA_DIR / "routing_holdout_final3.json"
-#: A fourth, written the same way after the third was measured (``--final4``).
-FINAL4 = DATA_DIR / "routing_holdout_final4.json"
+#: router nor any other row), each file before the router changes measured on it; each is
+#: run once by its own option (``--final``, ``--final2``, ...), which alone reads it. Each
+#: later file was written after the one before was measured.
+FINALS: dict[str, Path] = {
+    name: DATA_DIR / f"routing_holdout_{name}.json" for name in ("final", "final2", "final3", "final4")
+}
 
 
-def load_final(dom: str, path: Path = FINAL, split: str = "final") -> dict[str, Any]:
-    """Domain ``dom``'s catalog with the rows of ``path`` (as split ``split``)."""
+def load_final(dom: str, split: str = "final") -> dict[str, Any]:
+    """Domain ``dom``'s catalog with the rows of ``FINALS[split]`` (as split ``split``)."""
     data = json.loads(DOMAINS[dom][0].read_text())
-    rows = json.loads(path.read_text())["domains"][dom]
+    rows = json.loads(FINALS[split].read_text())["domains"][dom]
     return {
         **data,
         "paraphrases": [{**p, "split": split} for p in rows["paraphrases"]],
@@ -283,40 +279,21 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help=f"only each domain's {SEALED!r} split (written last, run once at the end; no other option reads it)",
     )
-    ap.add_argument(
-        "--final",
-        action="store_true",
-        help=f"only the rows of {FINAL.name} (written from the catalogs alone; run once, at the end)",
-    )
-    ap.add_argument(
-        "--final2",
-        action="store_true",
-        help=f"only the rows of {FINAL2.name} (written the same way, after --final; run once, at the end)",
-    )
-    ap.add_argument(
-        "--final3",
-        action="store_true",
-        help=f"only the rows of {FINAL3.name} (written the same way, after --final2; run once, at the end)",
-    )
-    ap.add_argument(
-        "--final4",
-        action="store_true",
-        help=f"only the rows of {FINAL4.name} (written the same way, after --final3; run once, at the end)",
-    )
+    for name, path in FINALS.items():
+        ap.add_argument(
+            f"--{name}",
+            action="store_true",
+            help=f"only the rows of {path.name} (written from the catalogs alone; run once, at the end)",
+        )
     ap.add_argument("--only-ours", action="store_true", help="evaluate our router only (quick dev iterations)")
     ap.add_argument("--sweep", action="store_true", help="grid of threshold x margin on the dev splits")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
     if args.sealed and args.out == RESULTS:  # the other splits' results stay where they are
         args.out = RESULTS.with_name("routing_eval_sealed.json")
-    if args.final and args.out == RESULTS:
-        args.out = RESULTS.with_name("routing_eval_final.json")
-    if args.final2 and args.out == RESULTS:
-        args.out = RESULTS.with_name("routing_eval_final2.json")
-    if args.final3 and args.out == RESULTS:
-        args.out = RESULTS.with_name("routing_eval_final3.json")
-    if args.final4 and args.out == RESULTS:
-        args.out = RESULTS.with_name("routing_eval_final4.json")
+    final = next((name for name in FINALS if getattr(args, name)), None)
+    if final is not None and args.out == RESULTS:
+        args.out = RESULTS.with_name(f"routing_eval_{final}.json")
 
     import torch
 
@@ -347,24 +324,9 @@ def main(argv: list[str] | None = None) -> int:
     summary: list[tuple[str, str, str, dict[str, Any]]] = []
     for dom in domains:
         path, splits, dev_splits, holdout = DOMAINS[dom]
-        if args.final4:
-            data = load_final(dom, FINAL4, "final4")
-        elif args.final3:
-            data = load_final(dom, FINAL3, "final3")
-        elif args.final2:
-            data = load_final(dom, FINAL2, "final2")
-        elif args.final:
-            data = load_final(dom)
-        else:
-            data = load_data(path, sealed=args.sealed)
-        if args.final4:
-            splits = ("final4",)
-        elif args.final3:
-            splits = ("final3",)
-        elif args.final2:
-            splits = ("final2",)
-        elif args.final:
-            splits = ("final",)
+        data = load_final(dom, final) if final is not None else load_data(path, sealed=args.sealed)
+        if final is not None:
+            splits = (final,)
         elif args.sealed:
             splits = (SEALED,)
         elif args.dev:
