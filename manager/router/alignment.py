@@ -260,9 +260,7 @@ class AlignmentAnalyzer(WordEvidence):
             # bottle on the *wine* rack")
             if u in cbag or any(u in w.split() for w in cbag if " " in w and view.bag[w] > 0):
                 matched.append((u, u, "said again"))
-            elif self._modifier_for(u, c_left) is not None:
-                v = self._modifier_for(u, c_left)
-                assert v is not None
+            elif (v := self._modifier_for(u, c_left)) is not None:
                 c_left[v] -= 1
                 mapping[u] = v
                 matched.append((u, v, "a compound named by its first word"))

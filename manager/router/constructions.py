@@ -226,8 +226,11 @@ def verb_base(tok: str, wn: WordNet) -> str | None:
     return next((lemma for lemma, pos in wn.lemmas(tok) if pos == "v"), None)
 
 
+_NUMBER_UNITS = frozenset(english.NUMBER_WORDS.values())
+
+
 def is_number(tok: str) -> bool:
-    return tok.isdigit() or tok in english.NUMBER_WORDS or tok in english.NUMBER_WORDS.values()
+    return tok.isdigit() or tok in english.NUMBER_WORDS or tok in _NUMBER_UNITS
 
 
 def relation_next(toks: list[str], k: int) -> bool:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 
@@ -14,7 +15,7 @@ pytest.importorskip("sentence_transformers")
 from benchmarks.difflib_router import DifflibRouter  # noqa: E402
 from manager import InstructionRouter  # noqa: E402
 from manager.errors import ConfigError  # noqa: E402
-from manager.router import EmbeddingStore, Lexicon, get_encoder, resolve_model_path  # noqa: E402
+from manager.router import EmbeddingStore, Lexicon, RouteResult, get_encoder, resolve_model_path  # noqa: E402
 from manager.router.alignment import _contrasts  # noqa: E402
 from manager.router.wordnet import get_wordnet  # noqa: E402
 
@@ -44,6 +45,17 @@ def lexicon_router(catalog: list[str]) -> InstructionRouter:
     """The LIBERO lexicon, as tuned (threshold 0.75): the option the default replaced."""
     torch.set_num_threads(1)
     return InstructionRouter.from_instructions(catalog, threshold=0.75, margin=0.03, lexicon=Lexicon(), cache_dir=False)
+
+
+@functools.cache
+def _router(catalog: tuple[str, ...]) -> InstructionRouter:
+    """One router per catalog for the whole module: the tables route many texts over a few catalogs."""
+    torch.set_num_threads(1)
+    return InstructionRouter.from_instructions(list(catalog), cache_dir=False)
+
+
+def _route(catalog: list[str], text: str) -> RouteResult:
+    return _router(tuple(catalog)).route(text)
 
 
 @pytest.fixture(scope="module")
@@ -181,7 +193,7 @@ KITCHEN = [
     ],
 )
 def test_words_that_do_and_do_not_change_the_task(text: str, expected: str | None) -> None:
-    r = InstructionRouter.from_instructions(KITCHEN, cache_dir=False).route(text)
+    r = _route(KITCHEN, text)
     assert r.instruction == expected, r.reason
 
 
@@ -198,7 +210,7 @@ def test_words_that_do_and_do_not_change_the_task(text: str, expected: str | Non
     ],
 )
 def test_general_english_that_does_not_change_the_task(text: str, expected: str) -> None:
-    r = InstructionRouter.from_instructions(KITCHEN, cache_dir=False).route(text)
+    r = _route(KITCHEN, text)
     assert r.instruction == expected, r.reason
 
 
@@ -222,7 +234,7 @@ WAREHOUSE = [
     ],
 )
 def test_verbs_count_in_a_verbs_place(text: str, expected: str | None) -> None:
-    r = InstructionRouter.from_instructions(WAREHOUSE, cache_dir=False).route(text)
+    r = _route(WAREHOUSE, text)
     assert r.instruction == expected, r.reason
 
 
@@ -277,7 +289,7 @@ APPLIANCES = [
     ],
 )
 def test_closures_positions_and_verbless_placements(text: str, expected: str | None) -> None:
-    r = InstructionRouter.from_instructions(APPLIANCES, cache_dir=False).route(text)
+    r = _route(APPLIANCES, text)
     assert r.instruction == expected, r.reason
 
 
@@ -342,7 +354,7 @@ WAREHOUSE_UK = [
     ],
 )
 def test_british_nouns_are_read_the_american_way(text: str, expected: str | None) -> None:
-    r = InstructionRouter.from_instructions(WAREHOUSE_UK, cache_dir=False).route(text)
+    r = _route(WAREHOUSE_UK, text)
     assert r.instruction == expected, r.reason
 
 
@@ -398,7 +410,7 @@ CHORES = [
     ],
 )
 def test_constructions_that_do_and_do_not_change_the_task(text: str, expected: str | None) -> None:
-    r = InstructionRouter.from_instructions(CHORES, cache_dir=False).route(text)
+    r = _route(CHORES, text)
     assert r.instruction == expected, r.reason
 
 
@@ -464,7 +476,7 @@ def test_a_catalog_verb_said_in_another_sense() -> None:
 def test_a_british_noun_with_two_readings_takes_the_catalogs(
     catalog: list[str], text: str, expected: str | None
 ) -> None:
-    r = InstructionRouter.from_instructions(catalog, cache_dir=False).route(text)
+    r = _route(catalog, text)
     assert r.instruction == expected, r.reason
 
 
