@@ -10,7 +10,9 @@ catch unbounded allocation and hangs.
 
 from __future__ import annotations
 
+import atexit
 import json
+import signal
 import struct
 import sys
 
@@ -62,8 +64,17 @@ def TestOneInput(data: bytes) -> None:
         pass
 
 
+def _disarm_timeout_alarm() -> None:
+    # With -timeout, libFuzzer re-arms SIGALRM every timeout/2+1 s and atheris handles it through a Python
+    # handler. Python resets that handler to the default (terminate) during finalisation, so an alarm that
+    # fires while a finished run tears down kills it with SIGALRM after "Done": cancel the timer first.
+    signal.setitimer(signal.ITIMER_REAL, 0)
+    signal.signal(signal.SIGALRM, signal.SIG_IGN)
+
+
 def main() -> None:
     atheris.Setup(sys.argv, TestOneInput)
+    atexit.register(_disarm_timeout_alarm)
     atheris.Fuzz()
 
 
