@@ -45,6 +45,7 @@ from manager.expert import Expert, save_expert
 from manager.format import ExpertMetadata
 from manager.loading import load_expert
 from manager.merge import ExpertManager, kernel_info
+from manager.merge.plan import bf16_exact
 from manager.peft import import_peft
 from manager.types import Resolution
 from tests.support.factories import fake_backbone_hash
@@ -664,7 +665,10 @@ def test_multihead_attention_targets_match_peft(dtype: torch.dtype, path: str, t
     # 2 encoder layers x (self_attn, its out_proj, linear1)
     # + the decoder's self_attn, multihead_attn, their out_projs, linear1 + head
     assert report.targets == len(expert.lora) == 2 * 3 + 5 + 1
-    assert report.kernel == path
+    # PEFT keeps adapter weights in float32 whatever the model's dtype, and random factors are not all exact in
+    # bfloat16: a forced AMX path merges such pairs on AVX-512 and reports AMX only if some pair took it.
+    exact = any(bf16_exact(a) and bf16_exact(b) for a, b in expert.lora.values())
+    assert report.kernel == expected_kernel(path, exact)
     eps32, s = torch.finfo(torch.float32).eps, expert.scale
     ours, peft_state = snapshot(model), theirs.state_dict()
     for target, (a, b) in expert.lora.items():
