@@ -6,6 +6,10 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.coral-installed
 DATA_DIR ?= $(HOME)/.local/share/coral
+# pytest-xdist workers for `make test`: most tests wait on a server, a compiler or a subprocess, so two
+# workers take the suite from ~11 to ~7 minutes on two cores. Each test file stays on one worker
+# (--dist loadfile), so a module's fixtures are built once. TEST_WORKERS=0 runs it in one process.
+TEST_WORKERS ?= 2
 
 .PHONY: install serve test lint bench clean
 
@@ -32,7 +36,7 @@ test: $(STAMP)
 	bash scripts/setup_openpi.sh $(PYTHON) || echo "openpi-client environment not built; tests/sim_eval/test_openpi_client.py will skip"
 	bash scripts/setup_lerobot.sh $(PYTHON) || echo "LeRobot environment not built; tests/manager/test_lerobot.py will skip"
 	$(MAKE) --no-print-directory lint
-	$(PY) -m pytest -q --durations=15 --ignore=tests/sim_eval/test_ray.py
+	$(PY) -m pytest -q --durations=15 -n $(TEST_WORKERS) --dist loadfile --ignore=tests/sim_eval/test_ray.py
 	# Ray listens on every interface whatever its node address: its tests run where loopback is the only one.
 	bash scripts/loopback_only.sh $(PY) -m pytest -q --durations=5 tests/sim_eval/test_ray.py
 
