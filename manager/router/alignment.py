@@ -275,6 +275,8 @@ class AlignmentAnalyzer(WordEvidence):
                 matched.append((u, "", "packaging"))
             elif self._participle(u, view):
                 matched.append((u, "", "describes where the object is"))
+            elif (v := self._undone(u, verbs, mapping)) is not None:
+                matched.append((u, v, "what the undoing verb undoes"))
             else:
                 conflicts.append(u)
         return conflicts
@@ -492,6 +494,19 @@ class AlignmentAnalyzer(WordEvidence):
             return False
         before = sequence[sequence.index(u) - 1]
         return mapping.get(before, before).split(JOIN)[0] in cbag and wn.is_kind_of(u, "container")
+
+    def _undone(self, u: str, verbs: list[str], mapping: dict[str, str]) -> str | None:
+        """ "take *the stacked blocks* apart", "*the stack* of blocks" for "unstack the blocks":
+        where the query's verb is the candidate's "un-" verb, the query may name what that verb
+        undoes (the verb "stack" in any form, or its noun)."""
+        wn = self.wordnet
+        if wn is None:
+            return None
+        said = set(mapping.values())
+        for v in verbs:
+            if v.startswith("un") and v in said and v[2:] in {lemma for lemma, _ in wn.lemmas(u)}:
+                return v
+        return None
 
     def _participle(self, u: str, view: QueryView) -> bool:
         """ "the black bowl *sitting* next to the plate", "the bowl *that sits* on the box": a

@@ -25,6 +25,7 @@ _RANKS = (
     "WordNet synonym",
     "WordNet hypernym",
     "WordNet hyponym",
+    "a handling verb of the same action",
     "derived adjective",
 )
 

@@ -23,7 +23,7 @@ FUNCTION_WORDS = frozenset(
     need needs want wants like belong belongs
     and or but so as well
     some any all every each other another more much very really quite
-    up down over away around along about across through throughout toward towards to at of for with
+    up down over away around along about across through throughout toward towards to at of for with apart
     what which who whom whose where when how
     able using
     u ur thx
@@ -178,6 +178,12 @@ SHORTHANDS: tuple[tuple[str, str], ...] = (
     ("which is in", "from"),
     ("that is inside", "from"),
     ("that s inside", "from"),
+    # "spin the block *round* to the right": the British particle of turning, before a direction
+    ("round to", "to"),
+    ("round towards", "towards"),
+    ("round toward", "toward"),
+    ("round left", "left"),
+    ("round right", "right"),
 )
 
 #: Device verbs WordNet lacks as phrasal verbs: "power on the LED" is "turn on the LED"
@@ -304,6 +310,24 @@ BRITISH_IF: dict[str, tuple[str, frozenset[str]]] = {
     "bins": ("trash cans", frozenset({"trash", "garbage", "rubbish"})),
 }
 
+#: Verbs of handling a rigid object that everyday English uses for one action, where WordNet
+#: files them apart: "twist" and "swivel" under "turn" beside "rotate" (with "tilt" and
+#: "flip", other actions), "slide" under "glide" while "push" is under "move", "stow" under
+#: "pack". A word of a group may stand for another of its group in a verb's place, unless the
+#: catalog contrasts the two (a catalog with "twist" and "rotate" tasks keeps them apart).
+#: Only the handling verbs of a manipulator: nothing of one robot's objects or places.
+HANDLING_GROUPS: tuple[frozenset[str], ...] = tuple(
+    frozenset(g.split(","))
+    for g in (
+        "rotate,twist,spin,swivel,pivot,twirl",
+        "push,slide,shove,nudge,scoot",
+        "store,stow,put away,tuck away",
+        "stack,pile,heap,pile up",
+        "unstack,take apart,pull apart,dismantle,disassemble",
+    )
+)
+HANDLING: dict[str, frozenset[str]] = {w: g - {w} for g in HANDLING_GROUPS for w in g}
+
 #: "give the block a push", "take a look at": a light verb whose noun is the action.
 LIGHT_VERBS = frozenset({"give", "make", "do", "take", "have"})
 
@@ -311,7 +335,7 @@ LIGHT_VERBS = frozenset({"give", "make", "do", "take", "have"})
 DETERMINERS = frozenset({"the", "a", "an", "this", "that", "these", "those", "my", "your", "its", "their"})
 
 #: Particles a phrasal verb may carry ("switch the kettle on", "pick the block up").
-PARTICLES = ("on", "off", "up", "out", "down", "away", "in", "over", "back")
+PARTICLES = ("on", "off", "up", "out", "down", "away", "in", "over", "back", "apart")
 
 #: Words that introduce a relative clause ("the bowl *that* sits on the box").
 RELATIVES = frozenset({"that", "which", "who"})

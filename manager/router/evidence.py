@@ -13,8 +13,9 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Collection, Iterable
 
+from manager.router import english
 from manager.router.analyzer import _osa_distance
-from manager.router.units import NUMBERS, RELATIONS, WordUnits
+from manager.router.units import NUMBERS, PLACE, RELATIONS, WordUnits
 from manager.router.wordnet import WordNet
 
 
@@ -55,9 +56,10 @@ class WordEvidence(WordUnits):
             return "spelling"
         if wn is not None and _material(wn, u, v):
             return "derived adjective"
-        if wn is None:
-            return None
-        return self._same_wordnet(wn, u, v, cbag, verbs, catalog_word)
+        how = None if wn is None else self._same_wordnet(wn, u, v, cbag, verbs, catalog_word)
+        if how is None and self._handling(u, v, cbag, verbs, catalog_word):
+            return "a handling verb of the same action"
+        return how
 
     def _same_wordnet(
         self,
@@ -112,6 +114,23 @@ class WordEvidence(WordUnits):
         ]
         return None if rivals else f"WordNet {rel}"
 
+    def _handling(
+        self, u: str, v: str, cbag: Counter[str] | None, verbs: Collection[str] | None, catalog_word: bool
+    ) -> bool:
+        """ "twist" for the candidate's "rotate" (:data:`~manager.router.english.HANDLING_GROUPS`):
+        in the candidate's verb slot only, and a catalog verb only where the catalog uses it in
+        tasks apart from the candidate's ("push" of the blocks for "slide" of the door)."""
+        if v not in english.HANDLING.get(u, ()) or verbs is None or v not in verbs:
+            return False
+        if not catalog_word:
+            return True
+        if cbag is None:
+            return False
+        # what the two verbs act on, not where: "push the red block to the left" and "slide
+        # the door to the left" share a direction, not an object
+        things = {w for w in cbag if w not in PLACE and w not in NUMBERS and w not in verbs}
+        return all(not (things & set(self._bags[i])) for i in self._postings.get(u, ()))
+
     def _noun_synonyms(self, u: str, v: str) -> bool:
         wn = self.wordnet
         if wn is None:
@@ -143,7 +162,11 @@ class WordEvidence(WordUnits):
         cforms = [v] + [f"{v} {p}" for p in cp if " " not in v]
         for a in qforms:
             for b in cforms:
-                if (a, b) == (u, v) or not (wn.knows(a) and wn.knows(b)):
+                if (a, b) == (u, v):
+                    continue
+                if " " in a and b in english.HANDLING.get(a, ()):  # "take ... apart" for "unstack"
+                    return f"a handling verb of the same action ({a!r}/{b!r})"
+                if not (wn.knows(a) and wn.knows(b)):
                     continue
                 rel, pos = wn.relation_pos(a, b, senses=self.senses)
                 if rel == "synonym" or (rel in ("hyponym", "hypernym") and pos == "v" and u not in self.vocab):

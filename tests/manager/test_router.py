@@ -156,7 +156,8 @@ def test_a_catalog_outside_libero_needs_no_lexicon(
         ("rotate the pink block to the left", "left"),  # a direction the catalog has for other blocks only
         ("turn on the fan", "fan"),
         # WordNet files these verbs beside the candidate's ("move", "turn"), as it does the
-        # paraphrases "slide" and "twist": a sibling verb is no evidence of the same action
+        # handling verbs "slide" and "twist": a sibling verb outside english.HANDLING_GROUPS is
+        # no evidence of the same action
         ("pull the red block to the left", "pull"),
         ("raise the blue block to the right", "raise"),
         ("knock the red block off the table", "knock"),
@@ -167,6 +168,37 @@ def test_a_catalog_outside_libero_needs_no_lexicon(
 def test_an_unknown_attribute_or_object_is_a_contradiction(tabletop: InstructionRouter, text: str, word: str) -> None:
     r = tabletop.route(text)
     assert r.instruction is None and f"'{word}'" in r.reason, r.reason
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("twist the red block to the left", "rotate the red block to the left"),
+        ("spin the red block round to the right", "rotate the red block to the right"),  # "round": turning
+        ("swivel the blue block round to the left", "rotate the blue block to the left"),
+        ("slide the red block to the left", "push the red block to the left"),  # "slide", a catalog verb of the door
+        ("push the door left", "slide the door to the left"),  # and "push", one of the blocks
+        ("stow the grasped block in the cabinet", "store the grasped block in the cabinet"),
+        ("put away the block in your gripper in the cabinet", "store the grasped block in the cabinet"),
+        ("take the stacked blocks apart", "unstack the blocks"),  # what "unstack" undoes, said as it is
+        ("pull apart the stack of blocks", "unstack the blocks"),
+        # the same verbs where the task differs in anything else
+        ("twist the pink block to the left", None),  # the catalog rotates the pink block to the right only
+        ("slide the orange block to the left", None),
+        ("flip the red block to the left", None),  # WordNet's sibling of "rotate" under "turn", another action
+        ("take the drawer apart", None),  # to dismantle the drawer
+    ],
+)
+def test_handling_verbs_of_the_same_action(tabletop: InstructionRouter, text: str, expected: str | None) -> None:
+    r = tabletop.route(text)
+    assert r.instruction == expected, r.reason
+
+
+def test_a_handling_verb_the_catalog_uses_on_the_same_things_keeps_its_own_task() -> None:
+    catalog = ["twist the red block", "rotate the blue block", "push the cart to the dock"]
+    assert _route(catalog, "twist the blue block").instruction is None  # the catalog twists blocks itself
+    assert _route(catalog, "spin the blue block").instruction == "rotate the blue block"
+    assert _route(catalog, "slide the cart to the dock").instruction == "push the cart to the dock"
 
 
 KITCHEN = [
