@@ -226,7 +226,7 @@ class AlignmentAnalyzer(WordEvidence):
             other = u in self.vocab and u in view.verbs and self.other_sense(u, view.bag)
             for v in c_left:
                 how = self._same(u, v, cbag, verbs, other_sense=other) or self._same_phrasal(
-                    u, v, view.particles, cparts
+                    u, v, view.particles, cparts, verb=u in view.verbs and v in verbs
                 )
                 if how is not None:
                     pairs.append((rank(how), -self.idf.get(u, 10.0), u, v, how))

@@ -13,7 +13,8 @@ catalog and the query alike:
 * the action said after its object ("the floor needs a good sweep", "the drawer needs
   closing", "could use a wipe", "get the LED switched on"), said as a noun after a light
   verb ("give the block a push", "give the counter a good wipe", "a rotation"), or as the
-  place a thing is put in ("put the blocks in a stack").
+  place a thing is put in ("put the blocks in a stack"), or as things put on one another
+  ("pile the blocks on top of one another").
 
 Nothing here names an object or an action of one domain; the words a rule looks for are
 closed-class English (articles, light verbs, "needs", "door"/"lid" with "open"/"close").
@@ -41,6 +42,7 @@ def rewrite(toks: list[str], wn: WordNet | None, surface: frozenset[str], catalo
     if wn is not None:
         toks = object_first(toks, wn)
     toks = arranged(toks, catalog_verbs)
+    toks = reciprocal(toks, catalog_verbs)
     # "aisle *number* five": the marker says nothing the number does not.
     toks = [
         t
@@ -156,6 +158,27 @@ def arranged(toks: list[str], catalog_verbs: frozenset[str]) -> list[str]:
         if toks[k] in ("in", "into") and toks[k + 1] in ("a", "an") and toks[k + 2] in catalog_verbs:
             return [*toks[:first], toks[k + 2], *toks[first + 1 : k], *toks[k + 3 :]]
     return toks
+
+
+#: "on top of *one another*": the things put are put on each other.
+RECIPROCALS = (("one", "another"), ("each", "other"), ("the", "other"), ("another",), ("one", "on", "another"))
+
+
+def reciprocal(toks: list[str], catalog_verbs: frozenset[str]) -> list[str]:
+    """ "pile the blocks on top of one another", "put one block on top of the other" is "stack
+    the blocks" where the catalog stacks things: things put on each other are stacked."""
+    first = next((k for k, t in enumerate(toks) if t not in english.FUNCTION_WORDS), None)
+    if "stack" not in catalog_verbs or first is None or toks[first] not in STACKING_VERBS:
+        return toks
+    for k in range(first + 2, len(toks)):
+        if toks[k] in ("on", "onto", "upon", "atop") and tuple(toks[k + 1 :]) in RECIPROCALS:
+            things = [t for t in toks[first + 1 : k] if t != "one"]
+            return [*toks[:first], "stack", *things]
+    return toks
+
+
+#: Verbs that put things somewhere (see :func:`reciprocal`).
+STACKING_VERBS = frozenset({"put", "place", "set", "lay", "pile", "stack", "arrange"})
 
 
 def surfaces(toks: list[str], surface: frozenset[str]) -> list[str]:

@@ -70,6 +70,7 @@ from cachetools import LRUCache
 
 from manager import constants
 from manager.errors import ConfigError
+from manager.router import english
 from manager.router.alignment import AlignmentAnalyzer
 from manager.router.analyzer import CLAUSE_PUNCT, Alignment, Analyzer
 from manager.router.embeddings import EmbeddingStore
@@ -286,6 +287,19 @@ class InstructionRouter:
             text_in, fixes = self._analyzer.correct(norm)
             clause_in, _ = self._analyzer.correct(clause_in)
         note = ("; spelling: " + ", ".join(f"{a!r}->{b!r}" for a, b in fixes)) if fixes else ""
+        if self.discriminative and isinstance(self._analyzer, AlignmentAnalyzer):
+            # The encoder reads British nouns as it reads any rare word ("turn off the hob" scores
+            # 0.44 against "turn off the stove"): it gets them said the way the word check reads them.
+            self._ensure_words()
+            toks = text_in.split()
+            american = english.american(toks, self._analyzer.surface)
+            said = " ".join(american)
+            # not where the catalog itself says the British word ("empty the bin"): its own
+            # embedding has that word
+            gone = set(toks) - set(american)
+            if said != text_in and not {w for t in gone for w in (t, t[:-1], t[:-2])} & self._analyzer.surface:
+                note += f"; British nouns read the American way: {said!r}"
+                text_in = said
         q = self._embed_query(text_in)
         scores = self._scores(q)
         k = min(self.top_k, len(scores))

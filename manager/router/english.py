@@ -271,34 +271,58 @@ BRITISH: dict[str, str] = {
     "worktop": "counter",
 }
 
+
 #: What a robot says of the object it holds, after that object: "the block *in your
 #: gripper*", "the block *you grabbed*" are the block it is holding.
+def _with_perfect(phrases: tuple[str, ...]) -> tuple[str, ...]:
+    """Each "you grabbed" also as "you have grabbed", "you've grabbed" (normalized "you ve")."""
+    out = list(phrases)
+    for p in phrases:
+        head, _, rest = p.partition(" ")
+        if head == "you" and rest.split()[0] in PERFECT_PARTICIPLES:
+            out += [f"you have {rest}", f"you ve {rest}"]
+    return tuple(dict.fromkeys(out))
+
+
+def _longest_first(phrases: tuple[str, ...]) -> tuple[str, ...]:
+    """Perfect forms added (:func:`_with_perfect`), longest first: "you have grabbed" before "you have"."""
+    return tuple(sorted(_with_perfect(phrases), key=lambda p: -len(p.split())))
+
+
+#: Participles that take "have" in :data:`HELD_PHRASES` ("you've picked up").
+PERFECT_PARTICIPLES = frozenset({"grabbed", "picked", "taken", "grasped", "lifted", "just"})
+
 HELD_PHRASES: tuple[tuple[str, ...], ...] = tuple(
     tuple(p.split())
-    for p in (
-        "that you are holding",
-        "that you re holding",
-        "you are holding",
-        "you re holding",
-        "you are carrying",
-        "you re carrying",
-        "you are gripping",
-        "you re gripping",
-        "you have got",
-        "you ve got",
-        "you have",
-        "you got",
-        "you just grabbed",
-        "you grabbed",
-        "you just picked up",
-        "you picked up",
-        "you hold",
-        "in your hand",
-        "in your hands",
-        "in your gripper",
-        "in the gripper",
-        "in your grip",
-        "in hand",
+    for p in _longest_first(
+        (
+            "that you are holding",
+            "that you re holding",
+            "you are holding",
+            "you re holding",
+            "you are carrying",
+            "you re carrying",
+            "you are gripping",
+            "you re gripping",
+            "you have got",
+            "you ve got",
+            "you have",
+            "you got",
+            "you just grabbed",
+            "you grabbed",
+            "you just picked up",
+            "you picked up",
+            "you hold",
+            "in your hand",
+            "in your hands",
+            "in your gripper",
+            "in the gripper",
+            "in your grip",
+            "in hand",
+            "you took",
+            "you grasped",
+            "you lifted",
+        )
     )
 )
 

@@ -153,13 +153,20 @@ class WordEvidence(WordUnits):
         words = {w for w in cbag if w not in RELATIONS and w not in NUMBERS}
         return all(not (words & set(self._bags[i])) for i in self._postings.get(u, ()))
 
-    def _same_phrasal(self, u: str, v: str, qp: Iterable[str], cp: Iterable[str]) -> str | None:
-        """ "switch ... on" for "turn on", "pick ... up" for "lift": the verbs with their particles."""
+    def _same_phrasal(self, u: str, v: str, qp: Iterable[str], cp: Iterable[str], *, verb: bool = False) -> str | None:
+        """ "switch ... on" for "turn on", "pick ... up" for "lift": the verbs with their particles;
+        a query ``verb`` also as its synonyms' ("place ... in": "put in", a synonym of "store")."""
         wn = self.wordnet
         if wn is None or u in RELATIONS or v in RELATIONS:
             return None
+        qp = tuple(qp)
         qforms = [u] + [f"{u} {p}" for p in qp if " " not in u]
         cforms = [v] + [f"{v} {p}" for p in cp if " " not in v]
+        if verb and " " not in u and qp and " " not in v:
+            for x in wn.verb_synonyms(u):
+                for p in qp:
+                    if " " not in x and wn.relation(f"{x} {p}", v, senses=self.senses) == "synonym":
+                        return f"WordNet synonym ({u!r} as {x!r}: {x + ' ' + p!r}/{v!r})"
         for a in qforms:
             for b in cforms:
                 if (a, b) == (u, v):

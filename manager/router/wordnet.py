@@ -74,6 +74,7 @@ class WordNet:
         # synset id -> lexicographer file ("verb.change", ...), two base-36 digits each
         self._lex: str = raw.get("lex", "")
         self.version: str = raw.get("version", "")
+        self._members: dict[int, tuple[str, ...]] | None = None  # verb synset -> lemmas, built on first use
         self._pos: list[str] = [""] * len(self._hyper)
         for entry in self._lemmas.values():
             for part in entry.split():
@@ -160,6 +161,34 @@ class WordNet:
                 name = LEXNAMES[int(self._lex[2 * first : 2 * first + 2], 36)]
                 return name.split(".", 1)[1]
         return None
+
+    def verb_synonyms(self, word: str) -> tuple[str, ...]:
+        """The other lemmas of ``word``'s most frequent verb sense ("put", "set", "lay" for "place")."""
+        first = next(
+            (
+                int(p[1:].split(",")[0])
+                for lemma, pos in self.lemmas(word)
+                if pos == "v"
+                for p in self._lemmas[lemma].split()
+                if p[0] == "v"
+            ),
+            None,
+        )
+        if first is None:
+            return ()
+        return tuple(x for x in self._verb_members().get(first, ()) if x != word)
+
+    def _verb_members(self) -> dict[int, tuple[str, ...]]:
+        with _LOCK:
+            if self._members is None:
+                members: dict[int, list[str]] = {}
+                for lemma, entry in self._lemmas.items():
+                    for part in entry.split():
+                        if part[0] == "v":
+                            for x in part[1:].split(","):
+                                members.setdefault(int(x), []).append(lemma)
+                self._members = {k: tuple(v) for k, v in members.items()}
+            return self._members
 
     def is_verb(self, word: str) -> bool:
         return any(pos == "v" for _, pos in self.lemmas(word))

@@ -187,11 +187,27 @@ def test_an_unknown_attribute_or_object_is_a_contradiction(tabletop: Instruction
         ("slide the orange block to the left", None),
         ("flip the red block to the left", None),  # WordNet's sibling of "rotate" under "turn", another action
         ("take the drawer apart", None),  # to dismantle the drawer
+        # things put on one another are stacked (the catalog stacks)
+        ("pile the blocks on top of one another", "stack the blocks"),
+        ("put one block on top of the other", "stack the blocks"),
+        ("put the red block on top of the blue block", None),  # which block goes where: no catalog task
+        # "place ... in" as its WordNet synonym "lay in", a synonym of "store"; "you've grabbed" is held
+        ("place the block in your gripper in the cabinet", "store the grasped block in the cabinet"),
+        ("put the block you've grabbed into the drawer", "store the grasped block in the drawer"),
+        ("place the red block in the drawer", None),  # a red block, not the one in the gripper
     ],
 )
 def test_handling_verbs_of_the_same_action(tabletop: InstructionRouter, text: str, expected: str | None) -> None:
     r = tabletop.route(text)
     assert r.instruction == expected, r.reason
+
+
+def test_the_encoder_reads_british_nouns_the_american_way() -> None:
+    catalog = ["turn off the stove", "turn on the kettle", "empty the bin"]
+    r = _route(catalog, "turn off the hob")  # the encoder alone scores it 0.44 against "turn off the stove"
+    assert r.instruction == "turn off the stove" and "'turn off the stove'" in r.reason, r.reason
+    # where the catalog says the British word itself, its embedding has that word
+    assert _route(catalog, "please empty the bins").instruction == "empty the bin"
 
 
 def test_a_handling_verb_the_catalog_uses_on_the_same_things_keeps_its_own_task() -> None:
