@@ -178,6 +178,9 @@ SHORTHANDS: tuple[tuple[str, str], ...] = (
     ("which is in", "from"),
     ("that is inside", "from"),
     ("that s inside", "from"),
+    # abbreviations everyone says for a food, that WordNet lacks
+    ("bbq", "barbecue"),
+    ("oj", "orange juice"),
     # "spin the block *round* to the right": the British particle of turning, before a direction
     ("round to", "to"),
     ("round towards", "towards"),

@@ -18,7 +18,7 @@ from collections import Counter
 from collections.abc import Callable
 
 from manager.router import constructions, english
-from manager.router.analyzer import QueryView, nearest_spelling, unabbreviate
+from manager.router.analyzer import QueryView, _osa_distance, nearest_spelling, unabbreviate
 from manager.router.wordnet import WordNet, get_wordnet
 
 RELATIONS = frozenset(english.RELATION_WORDS.values())
@@ -40,6 +40,8 @@ class WordUnits:
         self.catalog_verbs: frozenset[str] = frozenset()  # each catalog instruction's first word
         self._compounds: dict[tuple[str, ...], str] = {}
         self._compounds_for: frozenset[str] | None = None
+        self._by_head: dict[str, tuple[str, ...]] = {}
+        self._by_head_for: frozenset[str] | None = None
         self._unit_cache: dict[tuple[tuple[str, ...], int], tuple[str, ...]] = {}
 
     # ------------------------------------------------------------------ words
@@ -151,6 +153,8 @@ class WordUnits:
             # "fry pan" is the catalog's "frying pan": the same words up to inflection
             hit = self._catalog_compounds().get(self._bases(spaced))
         if hit is None and " " in spaced:
+            hit = self._variant_compound(spaced, wn)
+        if hit is None and " " in spaced:
             # "picked up" is "pick up": WordNet inflects a phrasal verb's first word only.
             head, rest = spaced.split(" ", 1)
             for base in dict.fromkeys(x for x, pos in wn.lemmas(head) if pos == "v" and x != head):
@@ -158,6 +162,30 @@ class WordUnits:
                 if phrase in self.vocab or any(pos == "v" for _, pos in wn.lemmas(phrase)):
                     return phrase
         return hit
+
+    def _variant_compound(self, spaced: str, wn: WordNet) -> str | None:
+        """ "barbeque sauce" is the catalog's "barbecue sauce": a catalog compound with the same
+        head whose other words are each the same or a spelling variant (a WordNet synonym at
+        most two edits away)."""
+        words = spaced.split()
+        for compound in self._catalog_compounds_by_head().get(words[-1], ()):
+            other = compound.split()
+            if len(other) == len(words) and all(
+                a == b or (_osa_distance(a, b, 2) <= 2 and wn.relation(a, b) == "synonym")
+                for a, b in zip(words[:-1], other[:-1], strict=True)
+            ):
+                return compound
+        return None
+
+    def _catalog_compounds_by_head(self) -> dict[str, tuple[str, ...]]:
+        if self._by_head_for is not self.vocab:
+            heads: dict[str, list[str]] = {}
+            for w in self.vocab:
+                if " " in w:
+                    heads.setdefault(w.split()[-1], []).append(w)
+            self._by_head = {k: tuple(sorted(v)) for k, v in heads.items()}
+            self._by_head_for = self.vocab
+        return self._by_head
 
     def _bases(self, spaced: str) -> tuple[str, ...]:
         wn = self.wordnet

@@ -202,6 +202,21 @@ def test_handling_verbs_of_the_same_action(tabletop: InstructionRouter, text: st
     assert r.instruction == expected, r.reason
 
 
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("pick up the barbecue sauce and put it in the basket", "pick up the bbq sauce and place it in the basket"),
+        # a spelling variant inside a compound (WordNet: "barbeque" and "barbecue" share a synset)
+        ("pick up the barbeque sauce and put it in the basket", "pick up the bbq sauce and place it in the basket"),
+        ("pick up the oj and put it in the basket", "pick up the orange juice and place it in the basket"),
+        ("pick up the barbecue grill and put it in the basket", None),  # another thing of the barbecue
+    ],
+)
+def test_abbreviations_and_spelling_variants_in_compounds(router: InstructionRouter, text: str, expected: str) -> None:
+    r = router.route(text)
+    assert r.instruction == expected, r.reason
+
+
 def test_the_encoder_reads_british_nouns_the_american_way() -> None:
     catalog = ["turn off the stove", "turn on the kettle", "empty the bin"]
     r = _route(catalog, "turn off the hob")  # the encoder alone scores it 0.44 against "turn off the stove"
