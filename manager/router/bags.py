@@ -26,6 +26,7 @@ _RANKS = (
     "WordNet hypernym",
     "WordNet hyponym",
     "a handling verb of the same action",
+    "a device's other head",
     "derived adjective",
 )
 

@@ -355,6 +355,10 @@ HANDLING_GROUPS: tuple[frozenset[str], ...] = tuple(
 )
 HANDLING: dict[str, frozenset[str]] = {w: g - {w} for g in HANDLING_GROUPS for w in g}
 
+#: The heads of a device named by what it makes or does, said either way: "coffee maker" and
+#: "coffee machine", "ice maker" and "ice machine" (WordNet has the first of each only).
+DEVICE_HEADS: dict[str, str] = {"maker": "machine", "machine": "maker"}
+
 #: "give the block a push", "take a look at": a light verb whose noun is the action.
 LIGHT_VERBS = frozenset({"give", "make", "do", "take", "have"})
 

@@ -46,6 +46,8 @@ class WordEvidence(WordUnits):
             return "compound"
         if u in RELATIONS or v in RELATIONS or v in self.contrasts.get(u, ()):  # the catalog tells them apart
             return None
+        if english.DEVICE_HEADS.get(u) == v:  # "the coffee maker" for "the coffee machine"
+            return "a device's other head"
         wn = self.wordnet
         catalog_word = u in self.vocab and not other_sense
         if wn is not None:

@@ -165,10 +165,11 @@ class WordUnits:
 
     def _variant_compound(self, spaced: str, wn: WordNet) -> str | None:
         """ "barbeque sauce" is the catalog's "barbecue sauce": a catalog compound with the same
-        head whose other words are each the same or a spelling variant (a WordNet synonym at
-        most two edits away)."""
+        head (or its device head: "coffee maker" for "coffee machine") whose other words are
+        each the same or a spelling variant (a WordNet synonym at most two edits away)."""
         words = spaced.split()
-        for compound in self._catalog_compounds_by_head().get(words[-1], ()):
+        heads = self._catalog_compounds_by_head()
+        for compound in (*heads.get(words[-1], ()), *heads.get(english.DEVICE_HEADS.get(words[-1], ""), ())):
             other = compound.split()
             if len(other) == len(words) and all(
                 a == b or (_osa_distance(a, b, 2) <= 2 and wn.relation(a, b) == "synonym")

@@ -217,6 +217,13 @@ def test_abbreviations_and_spelling_variants_in_compounds(router: InstructionRou
     assert r.instruction == expected, r.reason
 
 
+def test_a_device_named_by_what_it_makes_either_way() -> None:
+    catalog = ["turn on the coffee machine", "turn on the kettle", "turn off the stove"]
+    assert _route(catalog, "switch on the coffee maker").instruction == "turn on the coffee machine"
+    assert _route(catalog, "turn on the ice maker").instruction is None  # another device
+    assert _route(["turn on the coffee maker"], "turn the coffee machine on").instruction == "turn on the coffee maker"
+
+
 def test_the_encoder_reads_british_nouns_the_american_way() -> None:
     catalog = ["turn off the stove", "turn on the kettle", "empty the bin"]
     r = _route(catalog, "turn off the hob")  # the encoder alone scores it 0.44 against "turn off the stove"
