@@ -271,7 +271,7 @@ class AlignmentAnalyzer(WordEvidence):
                 matched.append((u, " + ".join(glued_parts), "compound"))
             elif " " in u:
                 conflicts.extend(self._split(u, cbag, c_left, mapping, matched))
-            elif self._packaging(u, view.sequence, mapping, cbag, c_left, verbs):
+            elif self._packaging(u, view.sequence, mapping, cbag, c_left, verbs, view.raw):
                 matched.append((u, "", "packaging"))
             elif self._participle(u, view):
                 matched.append((u, "", "describes where the object is"))
@@ -483,17 +483,25 @@ class AlignmentAnalyzer(WordEvidence):
         cbag: Counter[str],
         c_left: Counter[str],
         verbs: Collection[str] = (),
+        raw: list[str] | None = None,
     ) -> bool:
         """ "the milk carton" is the milk: a kind of container right after an object the candidate
         names, where the candidate has no object left that it could stand for ("the crates" for
         "the boxes" is another object; its verbs may be left, another word may stand for them)."""
         wn = self.wordnet
-        if wn is None or u not in sequence or sequence.index(u) <= 1:
+        if wn is None or u not in sequence or sequence.index(u) < 1:
             return False
         if any(n > 0 and w not in RELATIONS and w not in NUMBERS and w not in verbs for w, n in c_left.items()):
             return False
-        before = sequence[sequence.index(u) - 1]
-        return mapping.get(before, before).split(JOIN)[0] in cbag and wn.is_kind_of(u, "container")
+        k = sequence.index(u)
+        # "the milk carton", or "the carton of milk" (the object after "of")
+        beside = [sequence[k - 1]] if k > 1 else []
+        if raw is not None and u in raw:
+            j = raw.index(u) + 1
+            if j < len(raw) and raw[j] == "of" and k + 1 < len(sequence):
+                beside.append(sequence[k + 1])
+        named = any(mapping.get(w, w).split(JOIN)[0] in cbag for w in beside)
+        return named and wn.is_kind_of(u, "container")
 
     def _undone(self, u: str, verbs: list[str], mapping: dict[str, str]) -> str | None:
         """ "take *the stacked blocks* apart", "*the stack* of blocks" for "unstack the blocks":

@@ -25,6 +25,7 @@ _RANKS = (
     "WordNet synonym",
     "WordNet hypernym",
     "WordNet hyponym",
+    "WordNet hyponym (the same compound said more fully)",
     "a handling verb of the same action",
     "a device's other head",
     "derived adjective",

@@ -182,12 +182,14 @@ STACKING_VERBS = frozenset({"put", "place", "set", "lay", "pile", "stack", "arra
 
 
 def surfaces(toks: list[str], surface: frozenset[str]) -> list[str]:
-    """ "on the stove top", "off the tabletop": a thing's top surface, as a place, is the
-    thing the catalog names ("tabletop" where the catalog says "table")."""
+    """ "on the stove top", "off the tabletop", "the table surface": a thing's top surface, as a
+    place, is the thing the catalog names ("tabletop" where the catalog says "table")."""
     out: list[str] = []
     for k, t in enumerate(toks):
         if t.endswith("top") and len(t) > 5 and t[:-3] in surface and t not in surface:
             t = t[:-3]
+        elif t == "surface" and out and out[-1] in surface and t not in surface:
+            continue  # "from the table surface": the table's surface is the table
         elif (
             t == "top"
             and out

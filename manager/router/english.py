@@ -163,6 +163,8 @@ FILLER_PHRASES: tuple[str, ...] = tuple(
             "robot please",
             "next up",
             "and now",
+            "one by one",
+            "one at a time",
         ),
         key=lambda p: -len(p),
     )
@@ -173,6 +175,17 @@ FILLER_PHRASES: tuple[str, ...] = tuple(
 SHORTHANDS: tuple[tuple[str, str], ...] = (
     ("w", "with"),
     ("full of", "with"),
+    # "the block that's in your hand" is held (:data:`HELD_PHRASES`), not taken from the hand
+    ("that is in your", "in your"),
+    ("that s in your", "in your"),
+    # "the block (that is) sitting in the drawer": where it is, as where it comes from
+    ("that is sitting in", "from"),
+    ("that s sitting in", "from"),
+    ("that is lying in", "from"),
+    ("that s lying in", "from"),
+    ("sitting in", "from"),
+    ("lying in", "from"),
+    ("sitting inside", "from"),
     ("that is in", "from"),
     ("that s in", "from"),
     ("which is in", "from"),
@@ -230,6 +243,7 @@ BRITISH: dict[str, str] = {
     "cooker": "stove",
     "cooker hood": "range hood",
     "coriander": "cilantro",
+    "cupboard": "cabinet",
     "courgette": "zucchini",
     "crisps": "chips",
     "drawing pin": "thumbtack",
@@ -293,7 +307,7 @@ def _longest_first(phrases: tuple[str, ...]) -> tuple[str, ...]:
 
 
 #: Participles that take "have" in :data:`HELD_PHRASES` ("you've picked up").
-PERFECT_PARTICIPLES = frozenset({"grabbed", "picked", "taken", "grasped", "lifted", "just"})
+PERFECT_PARTICIPLES = frozenset({"grabbed", "picked", "taken", "grasped", "lifted", "gripped", "got", "just"})
 
 HELD_PHRASES: tuple[tuple[str, ...], ...] = tuple(
     tuple(p.split())
@@ -325,6 +339,9 @@ HELD_PHRASES: tuple[tuple[str, ...], ...] = tuple(
             "you took",
             "you grasped",
             "you lifted",
+            "you gripped",
+            "you got gripped",
+            "you got hold of",
         )
     )
 )

@@ -109,6 +109,8 @@ class WordEvidence(WordUnits):
         # "boxes"), its hypernym the same thing named loosely ("refrigerator" for "fridge") when
         # that holds in the words' first senses ("hook" is a hypernym of a rare sense of
         # "rack") and fits no rival.
+        if pos != "v" and rel == "hyponym" and _said_more_fully(u, v):
+            return "WordNet hyponym (the same compound said more fully)"
         if pos != "v" and (rel == "hyponym" or wn.relation(u, v, senses=max(self.senses, 0) or 2) != "hypernym"):
             return None
         rivals = [
@@ -181,6 +183,13 @@ class WordEvidence(WordUnits):
                 if rel == "synonym" or (rel in ("hyponym", "hypernym") and pos == "v" and u not in self.vocab):
                     return f"WordNet {rel} ({a!r}/{b!r})"
         return None
+
+
+def _said_more_fully(u: str, v: str) -> bool:
+    """ "dining-room table" for "dining table": a compound whose words hold the candidate
+    compound's, first and last alike ("chocolate milk" is not "milk": the candidate is no compound)."""
+    uw, vw = u.replace("-", " ").split(), v.split()
+    return len(vw) > 1 and uw[0] == vw[0] and uw[-1] == vw[-1] and set(vw) <= set(uw)
 
 
 def _material(wn: WordNet, u: str, v: str) -> bool:

@@ -41,6 +41,8 @@ class WordUnits:
         self._compounds: dict[tuple[str, ...], str] = {}
         self._compounds_for: frozenset[str] | None = None
         self._by_head: dict[str, tuple[str, ...]] = {}
+        self._names: frozenset[str] = frozenset()
+        self._names_for: frozenset[str] | None = None
         self._by_head_for: frozenset[str] | None = None
         self._unit_cache: dict[tuple[tuple[str, ...], int], tuple[str, ...]] = {}
 
@@ -122,6 +124,18 @@ class WordUnits:
                         out.append(flipped)
                         i = k + 1
                         continue
+            if i + 2 < len(toks) and not any(
+                t in english.FUNCTION_WORDS or t in english.RELATION_WORDS or t.isdigit() for t in toks[i : i + 3]
+            ):
+                # "dining room table": WordNet writes it "dining-room table"
+                a3, b3, c3 = toks[i : i + 3]
+                three = next(
+                    (x for f in (f"{a3}-{b3} {c3}", f"{a3} {b3}-{c3}") for x, _ in wn.lemmas(f) if " " in x), None
+                )
+                if three is not None:
+                    out.append(three)
+                    i += 3
+                    continue
             if i + 1 < len(toks):
                 b = toks[i + 1]
                 b_ok = b not in english.FUNCTION_WORDS or b in english.PARTICLES or b == "can"
@@ -341,10 +355,23 @@ class WordUnits:
             result = nearest_spelling(word, [w for w in self.surface if len(w) == 4])
         if result is None:
             result = unabbreviate(word, self.surface)
+        if result is None and len(word) >= 6:
+            # "refridgerator": a misspelt word another name of a catalog thing ("refrigerator"
+            # for the catalog's "fridge"); the word check then relates the two
+            result = nearest_spelling(word, self._names_pool())
         if len(self._typo_cache) > 10_000:
             self._typo_cache.clear()
         self._typo_cache[word] = result
         return result
+
+    def _names_pool(self) -> frozenset[str]:
+        """Every other one-word name WordNet gives the catalog's words (see :meth:`WordNet.names`)."""
+        if self._names_for is not self.surface:
+            wn = self.wordnet
+            pool = {n for w in self.surface for n in wn.names(w)} if wn is not None else set()
+            self._names = frozenset(pool - self.surface)
+            self._names_for = self.surface
+        return self._names
 
     def correct(self, normalized: str) -> tuple[str, list[tuple[str, str]]]:
         out, fixes = [], []

@@ -174,21 +174,29 @@ class WordNet:
             ),
             None,
         )
-        if first is None:
-            return ()
-        return tuple(x for x in self._verb_members().get(first, ()) if x != word)
+        return () if first is None else tuple(x for x in self.members(first) if x != word)
 
-    def _verb_members(self) -> dict[int, tuple[str, ...]]:
+    def names(self, word: str, senses: int = 2) -> frozenset[str]:
+        """One-word lemmas that name ``word``'s thing in its first ``senses`` senses: its synonyms
+        and its direct hypernyms' lemmas ("refrigerator" and "icebox" for "fridge")."""
+        out: set[str] = set()
+        for s in self.synsets(word, senses):
+            for x in (s, *self.hypernyms(s)):
+                out.update(w for w in self.members(x) if " " not in w and "-" not in w)
+        out.discard(word)
+        return frozenset(out)
+
+    def members(self, synset: int) -> tuple[str, ...]:
+        """The lemmas of ``synset`` (an index over every lemma, built on first use: about 0.1 s)."""
         with _LOCK:
             if self._members is None:
                 members: dict[int, list[str]] = {}
                 for lemma, entry in self._lemmas.items():
                     for part in entry.split():
-                        if part[0] == "v":
-                            for x in part[1:].split(","):
-                                members.setdefault(int(x), []).append(lemma)
+                        for x in part[1:].split(","):
+                            members.setdefault(int(x), []).append(lemma)
                 self._members = {k: tuple(v) for k, v in members.items()}
-            return self._members
+            return self._members.get(synset, ())
 
     def is_verb(self, word: str) -> bool:
         return any(pos == "v" for _, pos in self.lemmas(word))

@@ -217,6 +217,39 @@ def test_abbreviations_and_spelling_variants_in_compounds(router: InstructionRou
     assert r.instruction == expected, r.reason
 
 
+HOUSE = [
+    "put the milk in the fridge",
+    "take the milk out of the fridge",
+    "wipe the dining table",
+    "lift the red block from the drawer",
+    "lift the red block from the table",
+    "store the grasped block in the cabinet",
+    "unstack the blocks",
+    "stack the blocks",
+]
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        # a misspelt other name of a catalog thing ("refrigerator" for "fridge")
+        ("fetch the milk out of the refridgerator", "take the milk out of the fridge"),
+        ("put the carton of milk in the fridge", "put the milk in the fridge"),  # packaging, before "of"
+        ("put the carton of juice in the fridge", None),  # another thing in the carton
+        ("wipe down the dining room table", "wipe the dining table"),  # WordNet's "dining-room table"
+        ("wipe the coffee table", None),
+        ("lift the red block that is sitting in the drawer", "lift the red block from the drawer"),
+        ("could you raise the red block up from the table surface", "lift the red block from the table"),
+        ("store the block you've got gripped in the cupboard", "store the grasped block in the cabinet"),
+        ("put the block that's in your hand away in the cabinet", "store the grasped block in the cabinet"),
+        ("take the block stack apart, one by one", "unstack the blocks"),
+    ],
+)
+def test_other_names_places_and_holds(text: str, expected: str | None) -> None:
+    r = _route(HOUSE, text)
+    assert r.instruction == expected, r.reason
+
+
 def test_a_device_named_by_what_it_makes_either_way() -> None:
     catalog = ["turn on the coffee machine", "turn on the kettle", "turn off the stove"]
     assert _route(catalog, "switch on the coffee maker").instruction == "turn on the coffee machine"
