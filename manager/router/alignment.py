@@ -171,6 +171,8 @@ class AlignmentAnalyzer(WordEvidence):
             if self._verbless(view, cbag, verbs, mapping)
             else None
         )
+        if said_as is None and self._instrument_verb(view, index, cbag) is not None:
+            said_as = "the instrument said as the verb"
         if said_as is not None:
             for v in dict.fromkeys(verbs):
                 if bag[v] < cbag[v]:
@@ -277,6 +279,10 @@ class AlignmentAnalyzer(WordEvidence):
                 matched.append((u, "", "describes where the object is"))
             elif (v := self._undone(u, verbs, mapping)) is not None:
                 matched.append((u, v, "what the undoing verb undoes"))
+            elif (v := self._named_with(u, view.sequence, mapping, cbag)) is not None:
+                matched.append((u, v, "the modifier of another of its names"))
+            elif (v := self._result_again(u, view, verbs, mapping)) is not None:
+                matched.append((u, v, "the verb's result said again"))
             else:
                 conflicts.append(u)
         return conflicts
@@ -502,6 +508,53 @@ class AlignmentAnalyzer(WordEvidence):
                 beside.append(sequence[k + 1])
         named = any(mapping.get(w, w).split(JOIN)[0] in cbag for w in beside)
         return named and wn.is_kind_of(u, "container")
+
+    def _result_again(self, u: str, view: QueryView, verbs: list[str], mapping: dict[str, str]) -> str | None:
+        """ "seal the box *shut*": a word after the verb that WordNet relates to the candidate's
+        verb, which the query already says, repeats what that verb does."""
+        wn = self.wordnet
+        if wn is None or u in view.verbs or u not in view.raw:
+            return None
+        k = view.raw.index(u)
+        # right after the object ("the box shut"), not a modifier after an article ("the front compartment")
+        if k == 0 or view.raw[k - 1] in english.FUNCTION_WORDS or view.raw[k - 1] in english.RELATION_WORDS:
+            return None
+        said = {mapping.get(w, w) for w in view.verbs}
+        for v in verbs:
+            if v in said and wn.relation(u, v, senses=self.senses) in ("synonym", "hypernym", "hyponym"):
+                return v
+        return None
+
+    def _instrument_verb(self, view: QueryView, index: int, cbag: Counter[str]) -> str | None:
+        """ "tape up the box" for "seal the box with tape": the query's verb is the noun the
+        candidate does its verb *with*, so it says that verb too."""
+        raw = self._raws[index] if index < len(self._raws) else []
+        if not view.verbs or view.verbs[0] not in cbag:
+            return None
+        tool = view.verbs[0]
+        for k, t in enumerate(raw):
+            if t == "with":
+                after = [x for x in raw[k + 1 :] if x not in english.DETERMINERS]
+                if after and self._unit(after[0]) == tool:
+                    return tool
+        return None
+
+    def _named_with(self, u: str, sequence: list[str], mapping: dict[str, str], cbag: Counter[str]) -> str | None:
+        """ "the *weighing* scale" for "the scale": a modifier before a candidate noun that one of
+        that noun's WordNet synonyms carries ("weighing machine"), so it says nothing new."""
+        wn = self.wordnet
+        if wn is None or u not in sequence:
+            return None
+        k = sequence.index(u)
+        if k + 1 >= len(sequence):
+            return None
+        noun = mapping.get(sequence[k + 1], sequence[k + 1]).split(JOIN)[0]
+        if noun not in cbag or noun in RELATIONS:
+            return None
+        prefix = u + " "
+        if any(m.startswith(prefix) for s in wn.synsets(noun) for m in wn.members(s)):
+            return noun
+        return None
 
     def _undone(self, u: str, verbs: list[str], mapping: dict[str, str]) -> str | None:
         """ "take *the stacked blocks* apart", "*the stack* of blocks" for "unstack the blocks":

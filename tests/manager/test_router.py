@@ -250,6 +250,33 @@ def test_other_names_places_and_holds(text: str, expected: str | None) -> None:
     assert r.instruction == expected, r.reason
 
 
+SHIPPING = [
+    "put the package on the scale",
+    "seal the cardboard box with tape",
+    "open the cardboard box",
+    "empty the trash can",
+    "stick the shipping label on the box",
+]
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        # a modifier one of the noun's WordNet synonyms carries ("weighing machine", "garbage can")
+        ("set the package on the weighing scale", "put the package on the scale"),
+        ("empty the garbage bin", "empty the trash can"),
+        ("put the package on the bathroom scale", None),  # a kind of scale, not another name for it
+        # the noun the candidate does its verb with, said as the verb
+        ("tape up the cardboard box", "seal the cardboard box with tape"),
+        ("tape the shipping label on the box", None),  # "stick" is not done with tape
+        ("seal the cardboard box shut with tape", "seal the cardboard box with tape"),  # the result said again
+    ],
+)
+def test_modifiers_instruments_and_results(text: str, expected: str | None) -> None:
+    r = _route(SHIPPING, text)
+    assert r.instruction == expected, r.reason
+
+
 def test_a_device_named_by_what_it_makes_either_way() -> None:
     catalog = ["turn on the coffee machine", "turn on the kettle", "turn off the stove"]
     assert _route(catalog, "switch on the coffee maker").instruction == "turn on the coffee machine"
