@@ -161,9 +161,15 @@ class AlignmentAnalyzer(WordEvidence):
         conflicts = self._unmatched(left_q, view, cbag, c_left, verbs, mapping, matched)
         c_rest = {w for w, n in c_left.items() if n > 0}
         conflicts = self._counted(conflicts, view, index, matched)
+        located = self._located_source(conflicts, c_rest, view, index, matched)
+        if located is not None:
+            conflicts = [c for c in conflicts if c != located]
         conflicts = self._forgive(conflicts, c_rest, view, seq, verbs, mapping, matched, score)
         unsaid = self._unsaid(view, cbag, c_rest, mapping)
         bag = rewrite(view.bag, mapping)
+        if located is not None:
+            bag[located] -= 1
+            bag["off"] += 1
         said_as = (
             "a placement said as where the object goes"
             if placement(view.raw)  # "the milk goes in the fridge": the candidate's verbs are said
@@ -190,6 +196,20 @@ class AlignmentAnalyzer(WordEvidence):
         if not conflicts and swapped([mapping.get(w, w).split(JOIN)[0] for w in view.sequence], seq):
             return Alignment(bag, clauses, [], matched, swapped=True)
         return Alignment(bag, clauses, sorted(set(conflicts)), matched, unsaid=unsaid)
+
+    def _located_source(
+        self, conflicts: list[str], c_rest: set[str], view: QueryView, index: int, matched: list[tuple[str, str, str]]
+    ) -> str | None:
+        """ "take the bowl *in* the middle of the table and put it ..." for "pick up the bowl
+        *from* table center and place it ...": where the object is, in the first of two clauses,
+        said as where the candidate takes it from."""
+        if "off" not in c_rest or len(view.clauses) < 2 or not self._first_clause_has(index, "off"):
+            return None
+        for v in ("in", "on"):
+            if v in conflicts and view.clauses[0][v] > 0:
+                matched.append((v, "off", "where the object is, said as where it is taken from"))
+                return v
+        return None
 
     def _first_clause_has(self, index: int, relation: str) -> bool:
         """Whether candidate ``index``'s first goal clause names ``relation`` (where its object is)."""

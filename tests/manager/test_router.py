@@ -277,6 +277,18 @@ def test_modifiers_instruments_and_results(text: str, expected: str | None) -> N
     assert r.instruction == expected, r.reason
 
 
+def test_where_the_object_is_said_as_where_it_is_taken_from() -> None:
+    catalog = [
+        "pick up the bowl from the cabinet and place it on the plate",
+        "pick up the cup on the stove and place it on the plate",
+    ]
+    r = _route(catalog, "pick up the bowl in the cabinet and put it on the plate")
+    assert r.instruction == catalog[0] and "where it is taken from" in r.reason, r.reason
+    assert _route(catalog, "pick up the bowl in the sink and put it on the plate").instruction is None
+    assert _route(catalog, "pick up the bowl from the stove and put it on the plate").instruction is None
+    assert _route(catalog, "put the bowl in the cabinet and pick up the plate").instruction is None
+
+
 def test_a_device_named_by_what_it_makes_either_way() -> None:
     catalog = ["turn on the coffee machine", "turn on the kettle", "turn off the stove"]
     assert _route(catalog, "switch on the coffee maker").instruction == "turn on the coffee machine"
