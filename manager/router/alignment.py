@@ -39,6 +39,8 @@ from manager.router.evidence import WordEvidence
 from manager.router.units import NUMBERS, RELATIONS
 from manager.router.wordnet import WordNet, get_wordnet
 
+_KINDS = frozenset({"WordNet hyponym", "WordNet hypernym"})
+
 
 class AlignmentAnalyzer(WordEvidence):
     """The catalog's statistics and the query/candidate alignment (see the module docstring);
@@ -197,6 +199,17 @@ class AlignmentAnalyzer(WordEvidence):
             return Alignment(bag, clauses, [], matched, swapped=True)
         return Alignment(bag, clauses, sorted(set(conflicts)), matched, unsaid=unsaid)
 
+    @staticmethod
+    def _after_article(u: str, view: QueryView) -> bool:
+        # a gerund after "the" ("the shipping area"); not "a" ("give the block *a turn*" names the action)
+        k = view.raw.index(u) if u in view.raw else -1
+        return (
+            u.endswith("ing")
+            and k > 0
+            and view.raw[k - 1] in english.DETERMINERS
+            and view.raw[k - 1] not in ("a", "an")
+        )
+
     def _located_source(
         self, conflicts: list[str], c_rest: set[str], view: QueryView, index: int, matched: list[tuple[str, str, str]]
     ) -> str | None:
@@ -227,6 +240,9 @@ class AlignmentAnalyzer(WordEvidence):
         said = [mapping.get(w, w).split(JOIN)[0] for w in view.verbs]
         if not all(w in cbag and w not in verbs for w in said):
             return False
+        if not any(w in RELATIONS for w in cbag):
+            # "pallet to the loading dock please" for "move the pallet to the loading dock"
+            return "to" in view.raw[1:]
         return any(w in RELATIONS and cbag[w] > 0 for w in view.bag)
 
     def _pair_up(
@@ -244,12 +260,22 @@ class AlignmentAnalyzer(WordEvidence):
         # Every possible pair with how good its evidence is; the best pairs are taken first,
         # so "take ... and put it" gives "put" (a synonym) the candidate's "place", not "take".
         pairs: list[tuple[int, float, str, str, str]] = []
+        # a candidate verb the catalog says only with a source ("take the milk *out of* the
+        # fridge"), where the query says none, is in another sense than any word of the query:
+        # "return the milk to the fridge" is no way to take it out
+        sourced = {v for v in c_left if v in verbs and not view.sources and self.other_sense(v, view.bag)}
         for u in q_left:
             other = u in self.vocab and u in view.verbs and self.other_sense(u, view.bag)
             for v in c_left:
+                if v in sourced:
+                    continue
                 how = self._same(u, v, cbag, verbs, other_sense=other) or self._same_phrasal(
                     u, v, view.particles, cparts, verb=u in view.verbs and v in verbs
                 )
+                # not the candidate's verb through a kind of it from a word after an article:
+                # "the *shipping* area" names a place, it does not ship the pallet
+                if how is not None and v in verbs and how in _KINDS and self._after_article(u, view):
+                    continue
                 if how is not None:
                     pairs.append((rank(how), -self.idf.get(u, 10.0), u, v, how))
         left_q = Counter(q_left)
@@ -425,6 +451,7 @@ class AlignmentAnalyzer(WordEvidence):
                 or not wn.is_verb(u)
                 or not (wn.is_verb(v) or " " in v)
                 or wn.relation(u, v, senses=self.senses) == "antonym"
+                or (not view.sources and self.other_sense(v, view.bag))  # taking out, from nowhere
             ):
                 return []
         return pairs

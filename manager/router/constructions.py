@@ -152,7 +152,7 @@ def arranged(toks: list[str], catalog_verbs: frozenset[str]) -> list[str]:
     "a" + one of the catalog's verbs as a noun says that action ("put the apple in a bowl"
     stays a placement)."""
     first = next((k for k, t in enumerate(toks) if t not in english.FUNCTION_WORDS), None)
-    if first is None or toks[first] not in ("put", "place", "set", "arrange"):
+    if first is None or toks[first] not in STACKING_VERBS:
         return toks
     for k in range(first + 2, len(toks) - 2):
         if toks[k] in ("in", "into") and toks[k + 1] in ("a", "an") and toks[k + 2] in catalog_verbs:

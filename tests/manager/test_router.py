@@ -189,6 +189,7 @@ def test_an_unknown_attribute_or_object_is_a_contradiction(tabletop: Instruction
         ("take the drawer apart", None),  # to dismantle the drawer
         # things put on one another are stacked (the catalog stacks)
         ("pile the blocks on top of one another", "stack the blocks"),
+        ("pile the blocks up into a stack", "stack the blocks"),
         ("put one block on top of the other", "stack the blocks"),
         ("put the red block on top of the blue block", None),  # which block goes where: no catalog task
         # "place ... in" as its WordNet synonym "lay in", a synonym of "store"; "you've grabbed" is held
@@ -277,6 +278,12 @@ def test_modifiers_instruments_and_results(text: str, expected: str | None) -> N
     assert r.instruction == expected, r.reason
 
 
+def test_a_verbless_move_said_with_to() -> None:
+    catalog = ["move the pallet to the loading dock", "move the pallet to the staging area", "wrap the pallet"]
+    assert _route(catalog, "pallet to the loading bay, please").instruction == "move the pallet to the loading dock"
+    assert _route(catalog, "pallet to the shipping area please").instruction is None
+
+
 def test_where_the_object_is_said_as_where_it_is_taken_from() -> None:
     catalog = [
         "pick up the bowl from the cabinet and place it on the plate",
@@ -332,6 +339,10 @@ KITCHEN = [
         ("hang the towel on the hook", None),  # a hook is not a rack (only a rare sense of "rack" is a hook)
         ("stack the crates on the pallet", None),  # crates are not the boxes, though both are containers
         ("take the milk out of the dishwasher", None),
+        # "take" is said only with a source here: "return" (WordNet's synonym of "take" in another
+        # sense) to the fridge is no way to take the milk out of it
+        ("return the milk to the fridge", None),
+        ("fetch the milk out of the fridge", "take the milk out of the fridge"),
     ],
 )
 def test_words_that_do_and_do_not_change_the_task(text: str, expected: str | None) -> None:
