@@ -39,6 +39,7 @@ from manager.router.evidence import WordEvidence
 from manager.router.units import NUMBERS, RELATIONS
 from manager.router.wordnet import WordNet, get_wordnet
 
+#: Evidence that a query word is a kind of the candidate's word, or the reverse.
 _KINDS = frozenset({"WordNet hyponym", "WordNet hypernym"})
 
 
@@ -163,6 +164,10 @@ class AlignmentAnalyzer(WordEvidence):
         conflicts = self._unmatched(left_q, view, cbag, c_left, verbs, mapping, matched)
         c_rest = {w for w, n in c_left.items() if n > 0}
         conflicts = self._counted(conflicts, view, index, matched)
+        if "off" in c_rest and not view.sources and view.bag["off"] == 0 and "to" in view.raw:
+            # "take the milk *to* the fridge" says where it goes, "take the milk out of the fridge"
+            # where it comes from
+            conflicts.append("to")
         located = self._located_source(conflicts, c_rest, view, index, matched)
         if located is not None:
             conflicts = [c for c in conflicts if c != located]

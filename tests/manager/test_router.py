@@ -342,6 +342,7 @@ KITCHEN = [
         # "take" is said only with a source here: "return" (WordNet's synonym of "take" in another
         # sense) to the fridge is no way to take the milk out of it
         ("return the milk to the fridge", None),
+        ("take the milk to the fridge", None),  # where it goes, not where it comes from
         ("fetch the milk out of the fridge", "take the milk out of the fridge"),
     ],
 )
