@@ -556,7 +556,8 @@ class AlignmentAnalyzer(WordEvidence):
         beside = [sequence[k - 1]] if k > 1 else []
         if raw is not None and u in raw:
             j = raw.index(u) + 1
-            if j < len(raw) and raw[j] == "of" and k + 1 < len(sequence):
+            # not a thing the catalog names itself ("the bowl of ketchup" where bowls are objects)
+            if j < len(raw) and raw[j] == "of" and k + 1 < len(sequence) and u not in self.vocab:
                 beside.append(sequence[k + 1])
         named = any(mapping.get(w, w).split(JOIN)[0] in cbag for w in beside)
         return named and wn.is_kind_of(u, "container")

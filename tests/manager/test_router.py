@@ -211,6 +211,7 @@ def test_handling_verbs_of_the_same_action(tabletop: InstructionRouter, text: st
         ("pick up the barbeque sauce and put it in the basket", "pick up the bbq sauce and place it in the basket"),
         ("pick up the oj and put it in the basket", "pick up the orange juice and place it in the basket"),
         ("pick up the barbecue grill and put it in the basket", None),  # another thing of the barbecue
+        ("pick up the bowl of ketchup and put it in the basket", None),  # bowls are catalog things, not packaging
     ],
 )
 def test_abbreviations_and_spelling_variants_in_compounds(router: InstructionRouter, text: str, expected: str) -> None:
