@@ -12,7 +12,11 @@ No word list is written per domain. What the check knows:
 * **WordNet** (:mod:`manager.router.wordnet`): whether two words name the same thing
   (a shared synset, or one directly a kind of the other: cube/block, lightbulb/light bulb,
   raise/lift, fridge/refrigerator), or are antonyms (open/close).
-* **Spelling**: an unknown word one edit from exactly one catalog word is that word.
+* **Spelling**: an unknown word one edit from exactly one catalog word is that word (or
+  from another WordNet name of one: "refridgerator" for the catalog's "fridge").
+* **Handling verbs** (:data:`manager.router.english.HANDLING_GROUPS`): the verbs of one action
+  on a rigid object that WordNet files apart ("twist" for "rotate", "slide" for "push"), in a
+  verb's place only, unless the catalog uses the word on the same things.
 
 Each content word of the query is matched with one of the candidate's: the same word
 (after inflection), the same word misspelt, a compound written in one or two words, or a

@@ -3,7 +3,8 @@
 :class:`WordEvidence` sits between :class:`~manager.router.units.WordUnits` (the word units)
 and :class:`~manager.router.alignment.AlignmentAnalyzer` (the whole query/candidate
 alignment, which sets the catalog's statistics these methods read). A pair is the same word,
-a compound, an inflection, a misspelling, or a WordNet synonym, hypernym or hyponym, unless
+a compound, an inflection, a misspelling, a WordNet synonym, hypernym or hyponym, a handling
+verb of the same action or a device's other head ("coffee maker" for "coffee machine"), unless
 the catalog contrasts the two words or the relation holds only in a sense that does not fit
 where the candidate uses the word (see :mod:`manager.router.alignment`).
 """
