@@ -332,7 +332,7 @@ class AlignmentAnalyzer(WordEvidence):
                 matched.append((u, "", "packaging"))
             elif self._participle(u, view):
                 matched.append((u, "", "describes where the object is"))
-            elif (v := self._undone(u, verbs, mapping)) is not None:
+            elif (v := self._undone(u, verbs, mapping, view.bag)) is not None:
                 matched.append((u, v, "what the undoing verb undoes"))
             elif (v := self._named_with(u, view.sequence, mapping, cbag)) is not None:
                 matched.append((u, v, "the modifier of another of its names"))
@@ -613,16 +613,22 @@ class AlignmentAnalyzer(WordEvidence):
             return noun
         return None
 
-    def _undone(self, u: str, verbs: list[str], mapping: dict[str, str]) -> str | None:
+    def _undone(self, u: str, verbs: list[str], mapping: dict[str, str], qbag: Counter[str]) -> str | None:
         """ "take *the stacked blocks* apart", "*the stack* of blocks" for "unstack the blocks":
         where the query's verb is the candidate's "un-" verb, the query may name what that verb
         undoes (the verb "stack" in any form, or its noun)."""
         wn = self.wordnet
         if wn is None:
             return None
-        said = set(mapping.values())
+        said = set(mapping.values()) | {w for w, n in qbag.items() if n > 0}
         for v in verbs:
-            if v.startswith("un") and v in said and v[2:] in {lemma for lemma, _ in wn.lemmas(u)}:
+            if (
+                v.startswith("un")
+                and v in said
+                and (
+                    v[2:] in {lemma for lemma, _ in wn.lemmas(u)} or wn.relation(u, v[2:]) == "synonym"  # "the pile"
+                )
+            ):
                 return v
         return None
 

@@ -80,7 +80,12 @@ def _fillers(toks: list[str], wn: WordNet | None) -> list[str]:
             and k > 1
             and toks[k - 2] in english.DETERMINERS
             and any(pos == "a" for _, pos in wn.lemmas(toks[k - 1]))
-            and (k + 1 == len(toks) or toks[k + 1] in english.FUNCTION_WORDS or relation_next(toks, k))
+            and (
+                k + 1 == len(toks)
+                or toks[k + 1] in english.FUNCTION_WORDS
+                or relation_next(toks, k)
+                or english.direction(toks[k + 1]) in ("left", "right")  # "the blue one rightwards"
+            )
         )
     ]
 

@@ -26,7 +26,7 @@ FUNCTION_WORDS = frozenset(
     up down over away around along about across through throughout toward towards to at of for with apart
     what which who whom whose where when how
     able using
-    u ur thx
+    u ur thx whatever
     whole entire
     s re ll ve d m t""".split()  # noqa: SIM905
 )
@@ -165,6 +165,8 @@ FILLER_PHRASES: tuple[str, ...] = tuple(
             "and now",
             "one by one",
             "one at a time",
+            "all the way",
+            "currently",
         ),
         key=lambda p: -len(p),
     )
@@ -342,6 +344,8 @@ HELD_PHRASES: tuple[tuple[str, ...], ...] = tuple(
             "you gripped",
             "you got gripped",
             "you got hold of",
+            "you got grasped",
+            "you got held",
         )
     )
 )

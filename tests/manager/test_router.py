@@ -187,6 +187,9 @@ def test_an_unknown_attribute_or_object_is_a_contradiction(tabletop: Instruction
         ("slide the orange block to the left", None),
         ("flip the red block to the left", None),  # WordNet's sibling of "rotate" under "turn", another action
         ("take the drawer apart", None),  # to dismantle the drawer
+        ("un-stack the pile of blocks", "unstack the blocks"),  # "pile", WordNet's synonym of the noun "stack"
+        ("could you push the blue one rightwards please", "push the blue block to the right"),
+        ("put whatever block you've got grasped into the cabinet", "store the grasped block in the cabinet"),
         # things put on one another are stacked (the catalog stacks)
         ("pile the blocks on top of one another", "stack the blocks"),
         ("pile the blocks up into a stack", "stack the blocks"),
@@ -283,6 +286,7 @@ def test_a_verbless_move_said_with_to() -> None:
     catalog = ["move the pallet to the loading dock", "move the pallet to the staging area", "wrap the pallet"]
     assert _route(catalog, "pallet to the loading bay, please").instruction == "move the pallet to the loading dock"
     assert _route(catalog, "pallet to the shipping area please").instruction is None
+    assert _route(catalog, "move the pallet all the way to the loading dock").instruction == catalog[0]
 
 
 def test_where_the_object_is_said_as_where_it_is_taken_from() -> None:
