@@ -508,15 +508,23 @@ def held(toks: list[str]) -> list[str]:
     return out
 
 
+#: Verbs that say a device's switch is worked, with "on"/"off": "flick the kettle on".
+SWITCHING_VERBS = frozenset({"power", "flick", "flip"})
+
+
 def powered(toks: list[str]) -> list[str]:
-    """ "power on/up X", "power X off/down" -> "turn on X", "turn X off" (see :data:`POWER_VERBS`)."""
-    if "power" not in toks:
+    """ "power on/up X", "power X off/down", "flick the kettle on" -> "turn on X", "turn X off",
+    "turn the kettle on" (see :data:`POWER_VERBS`, :data:`SWITCHING_VERBS`); "flip the block
+    over" has no "on"/"off" and stays."""
+    if not SWITCHING_VERBS.intersection(toks):
         return toks
     out = list(toks)
     for k, t in enumerate(toks):
-        if t != "power":
+        if t not in SWITCHING_VERBS:
             continue
-        particle = next((j for j in range(k + 1, min(k + 5, len(toks))) if toks[j] in POWER_VERBS), None)
+        # "up"/"down" only after "power": "flip the block up" is no switch
+        said = POWER_VERBS if t == "power" else ("on", "off")
+        particle = next((j for j in range(k + 1, min(k + 5, len(toks))) if toks[j] in said), None)
         if particle is not None:
             out[k] = "turn"
             out[particle] = POWER_VERBS[toks[particle]]

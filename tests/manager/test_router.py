@@ -186,6 +186,8 @@ def test_an_unknown_attribute_or_object_is_a_contradiction(tabletop: Instruction
         ("twist the pink block to the left", None),  # the catalog rotates the pink block to the right only
         ("slide the orange block to the left", None),
         ("flip the red block to the left", None),  # WordNet's sibling of "rotate" under "turn", another action
+        ("flick the light bulb on", "turn on the light bulb"),  # a switch worked: "on"/"off" only
+        ("flip the red block up", None),
         ("take the drawer apart", None),  # to dismantle the drawer
         ("un-stack the pile of blocks", "unstack the blocks"),  # "pile", WordNet's synonym of the noun "stack"
         ("could you push the blue one rightwards please", "push the blue block to the right"),
