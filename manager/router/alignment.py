@@ -273,6 +273,11 @@ class AlignmentAnalyzer(WordEvidence):
         # fridge"), where the query says none, is in another sense than any word of the query:
         # "return the milk to the fridge" is no way to take it out
         sourced = {v for v in c_left if v in verbs and not view.sources and self.other_sense(v, view.bag)}
+        # a candidate verb said with its particle ("turn on") is that phrasal verb: another phrasal
+        # verb that is a kind of the bare verb is no evidence ("fill up" is a kind of "turn" only
+        # as "change state")
+        wn = self.wordnet
+        phrasal = {v for v in c_left if v in verbs and wn is not None and any(wn.is_verb(f"{v} {p}") for p in cparts)}
         for u in q_left:
             other = u in self.vocab and u in view.verbs and self.other_sense(u, view.bag)
             for v in c_left:
@@ -284,6 +289,8 @@ class AlignmentAnalyzer(WordEvidence):
                 # not the candidate's verb through a kind of it from a word after an article:
                 # "the *shipping* area" names a place, it does not ship the pallet
                 if how is not None and v in verbs and how in _KINDS and self._after_article(u, view):
+                    continue
+                if how in _KINDS and v in phrasal and " " in u and not any(u.endswith(f" {p}") for p in cparts):
                     continue
                 if how is not None:
                     pairs.append((rank(how), -self.idf.get(u, 10.0), u, v, how))

@@ -303,6 +303,13 @@ def test_where_the_object_is_said_as_where_it_is_taken_from() -> None:
     assert _route(catalog, "put the bowl in the cabinet and pick up the plate").instruction is None
 
 
+def test_another_phrasal_verb_is_no_kind_of_the_candidates() -> None:
+    catalog = ["turn on the kettle", "fill the kettle with water", "turn off the stove"]
+    # WordNet files "fill up" under "turn" in its sense "change state": not "turn on"
+    assert _route(catalog, "fill up the kettle").instruction != "turn on the kettle"
+    assert _route(catalog, "switch on the kettle").instruction == "turn on the kettle"
+
+
 def test_a_device_named_by_what_it_makes_either_way() -> None:
     catalog = ["turn on the coffee machine", "turn on the kettle", "turn off the stove"]
     assert _route(catalog, "switch on the coffee maker").instruction == "turn on the coffee machine"
