@@ -169,12 +169,20 @@ def arranged(toks: list[str], catalog_verbs: frozenset[str]) -> list[str]:
 RECIPROCALS = (("one", "another"), ("each", "other"), ("the", "other"), ("another",), ("one", "on", "another"))
 
 
+#: What stacked things make: "stack the blocks *into a tower*" says what "stack" does.
+STACKS = frozenset({"tower", "stack", "pile", "heap"})
+
+
 def reciprocal(toks: list[str], catalog_verbs: frozenset[str]) -> list[str]:
     """ "pile the blocks on top of one another", "put one block on top of the other" is "stack
-    the blocks" where the catalog stacks things: things put on each other are stacked."""
+    the blocks" where the catalog stacks things: things put on each other are stacked; "stack
+    the blocks into a tower" says no more than "stack the blocks"."""
     first = next((k for k, t in enumerate(toks) if t not in english.FUNCTION_WORDS), None)
     if "stack" not in catalog_verbs or first is None or toks[first] not in STACKING_VERBS:
         return toks
+    for k in range(first + 2, len(toks) - 2):
+        if toks[k] in ("into", "in") and toks[k + 1] in ("a", "one") and toks[k + 2] in STACKS and k + 3 == len(toks):
+            return ["stack" if t == toks[first] else t for t in toks[:k]]
     for k in range(first + 2, len(toks)):
         if toks[k] in ("on", "onto", "upon", "atop") and tuple(toks[k + 1 :]) in RECIPROCALS:
             things = [t for t in toks[first + 1 : k] if t != "one"]

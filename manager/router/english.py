@@ -26,7 +26,7 @@ FUNCTION_WORDS = frozenset(
     up down over away around along about across through throughout toward towards to at of for with apart
     what which who whom whose where when how
     able using
-    u ur thx whatever
+    u ur thx ta whatever
     whole entire
     s re ll ve d m t""".split()  # noqa: SIM905
 )
@@ -178,6 +178,7 @@ SHORTHANDS: tuple[tuple[str, str], ...] = (
     ("w", "with"),
     ("full of", "with"),
     # "the block that's in your hand" is held (:data:`HELD_PHRASES`), not taken from the hand
+    ("n", "and"),  # texting: "grab the bottle n put it in the basket"
     ("that is in your", "in your"),
     ("that s in your", "in your"),
     # "the block (that is) sitting in the drawer": where it is, as where it comes from
@@ -185,6 +186,8 @@ SHORTHANDS: tuple[tuple[str, str], ...] = (
     ("that s sitting in", "from"),
     ("that is lying in", "from"),
     ("that s lying in", "from"),
+    ("that is on", "from"),
+    ("that s on", "from"),
     ("sitting in", "from"),
     ("lying in", "from"),
     ("sitting inside", "from"),

@@ -195,6 +195,8 @@ def test_an_unknown_attribute_or_object_is_a_contradiction(tabletop: Instruction
         # things put on one another are stacked (the catalog stacks)
         ("pile the blocks on top of one another", "stack the blocks"),
         ("pile the blocks up into a stack", "stack the blocks"),
+        ("stack the blocks into a tower", "stack the blocks"),
+        ("lift up the blue block that's on the table", "lift the blue block from the table"),
         ("put one block on top of the other", "stack the blocks"),
         ("put the red block on top of the blue block", None),  # which block goes where: no catalog task
         # "place ... in" as its WordNet synonym "lay in", a synonym of "store"; "you've grabbed" is held
@@ -250,6 +252,7 @@ HOUSE = [
         ("store the block you've got gripped in the cupboard", "store the grasped block in the cabinet"),
         ("put the block that's in your hand away in the cabinet", "store the grasped block in the cabinet"),
         ("take the block stack apart, one by one", "unstack the blocks"),
+        ("lift the red block that's sitting in the drawer, ta", "lift the red block from the drawer"),
     ],
 )
 def test_other_names_places_and_holds(text: str, expected: str | None) -> None:
