@@ -186,8 +186,6 @@ SHORTHANDS: tuple[tuple[str, str], ...] = (
     ("that s sitting in", "from"),
     ("that is lying in", "from"),
     ("that s lying in", "from"),
-    ("that is on", "from"),
-    ("that s on", "from"),
     ("sitting in", "from"),
     ("lying in", "from"),
     ("sitting inside", "from"),
@@ -511,14 +509,27 @@ def held(toks: list[str]) -> list[str]:
     return out
 
 
+#: What may follow a request's last word: "put the kettle on, *would you*", "... on *please*".
+AFTER_REQUEST = frozenset({"please", "would", "could", "can", "you", "thanks", "thank", "ta", "love", "then", "now"})
+
 #: Verbs that say a device's switch is worked, with "on"/"off": "flick the kettle on".
 SWITCHING_VERBS = frozenset({"power", "flick", "flip"})
 
 
 def powered(toks: list[str]) -> list[str]:
-    """ "power on/up X", "power X off/down", "flick the kettle on" -> "turn on X", "turn X off",
-    "turn the kettle on" (see :data:`POWER_VERBS`, :data:`SWITCHING_VERBS`); "flip the block
-    over" has no "on"/"off" and stays."""
+    """ "power on/up X", "power X off/down", "flick the kettle on", "put the kettle on" -> "turn
+    on X", "turn X off", "turn the kettle on" (see :data:`POWER_VERBS`, :data:`SWITCHING_VERBS`);
+    "flip the block over" has no "on"/"off" and stays."""
+    content = [k for k, t in enumerate(toks) if t not in FUNCTION_WORDS]
+    if (
+        len(content) > 2
+        and toks[content[0]] == "put"
+        and toks[content[-1]] == "on"
+        and toks[content[0] + 1] in DETERMINERS
+        and set(toks[content[-1] + 1 :]) <= AFTER_REQUEST  # not "on *it*", "on top of *another*"
+    ):
+        # British "put the kettle on": with nothing after "on", it is switched on, not put somewhere
+        return [*toks[: content[0]], "turn", *toks[content[0] + 1 :]]
     if not SWITCHING_VERBS.intersection(toks):
         return toks
     out = list(toks)

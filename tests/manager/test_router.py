@@ -196,7 +196,6 @@ def test_an_unknown_attribute_or_object_is_a_contradiction(tabletop: Instruction
         ("pile the blocks on top of one another", "stack the blocks"),
         ("pile the blocks up into a stack", "stack the blocks"),
         ("stack the blocks into a tower", "stack the blocks"),
-        ("lift up the blue block that's on the table", "lift the blue block from the table"),
         ("put one block on top of the other", "stack the blocks"),
         ("put the red block on top of the blue block", None),  # which block goes where: no catalog task
         # "place ... in" as its WordNet synonym "lay in", a synonym of "store"; "you've grabbed" is held
@@ -311,6 +310,9 @@ def test_another_phrasal_verb_is_no_kind_of_the_candidates() -> None:
     # WordNet files "fill up" under "turn" in its sense "change state": not "turn on"
     assert _route(catalog, "fill up the kettle").instruction != "turn on the kettle"
     assert _route(catalog, "switch on the kettle").instruction == "turn on the kettle"
+    # British "put the kettle on": nothing after "on" but the request's politeness
+    assert _route(catalog, "can you put the kettle on, please").instruction == "turn on the kettle"
+    assert _route(catalog, "put the kettle on the stove").instruction is None
 
 
 def test_a_device_named_by_what_it_makes_either_way() -> None:
