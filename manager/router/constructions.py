@@ -43,6 +43,8 @@ def rewrite(toks: list[str], wn: WordNet | None, surface: frozenset[str], catalo
         toks = object_first(toks, wn)
     toks = arranged(toks, catalog_verbs)
     toks = reciprocal(toks, catalog_verbs)
+    if wn is not None:
+        toks = state_first(toks, wn)
     # "aisle *number* five": the marker says nothing the number does not.
     toks = [
         t
@@ -160,9 +162,39 @@ def arranged(toks: list[str], catalog_verbs: frozenset[str]) -> list[str]:
     if first is None or toks[first] not in STACKING_VERBS:
         return toks
     for k in range(first + 2, len(toks) - 2):
-        if toks[k] in ("in", "into") and toks[k + 1] in ("a", "an") and toks[k + 2] in catalog_verbs:
+        if toks[k] in ("in", "into") and toks[k + 1] in ("a", "an", "one") and toks[k + 2] in catalog_verbs:
             return [*toks[:first], toks[k + 2], *toks[first + 1 : k], *toks[k + 3 :]]
     return toks
+
+
+#: Verbs that say what state a thing is in: "the frying pan *is* dirty", "the plants *look* dry".
+COPULAS = frozenset({"is", "are", "s", "looks", "look", "seems", "seem", "got", "gets"})
+#: Words of degree and time in a state: "it's *still* on", "*really* dirty", "*no longer*".
+STATE_ADVERBS = frozenset({"still", "really", "very", "so", "quite", "pretty", "a", "bit", "no", "longer", "all"})
+
+
+def state_first(toks: list[str], wn: WordNet) -> list[str]:
+    """ "the frying pan is dirty, wash it", "the drawer is open, please close it": a thing's state
+    said before the request that refers to it ("it", "them") names the thing; the state itself
+    is no part of the task (the request says what to do about it). Read as the request with the
+    thing in the pronoun's place: "wash the frying pan"."""
+    first = next((k for k, t in enumerate(toks) if t not in english.FUNCTION_WORDS), None)
+    if first is None or toks[first] in english.RELATION_WORDS:
+        return toks
+    cop = next((k for k in range(first + 1, len(toks)) if toks[k] in COPULAS), None)
+    join = next((k for k in range(first + 1, len(toks)) if toks[k] in ("then", "so")), None)
+    if cop is None or join is None or not cop < join or not {"it", "them"} & set(toks[join:]):
+        return toks
+    state = toks[cop + 1 : join]
+    if not state or not all(
+        t in STATE_ADVERBS or t in ("on", "off") or any(pos in ("a", "r") for _, pos in wn.lemmas(t)) for t in state
+    ):
+        return toks
+    # the thing said where the request refers to it: "wash the frying pan for me"
+    thing = [t for t in toks[:cop] if t not in english.FUNCTION_WORDS or t in english.DETERMINERS]
+    rest = toks[join + 1 :]
+    k = next(i for i, t in enumerate(rest) if t in ("it", "them"))
+    return [*rest[:k], *thing, *rest[k + 1 :]]
 
 
 #: "on top of *one another*": the things put are put on each other.

@@ -371,6 +371,7 @@ HANDLING_GROUPS: tuple[frozenset[str], ...] = tuple(
         "rotate,twist,spin,swivel,pivot,twirl",
         "push,slide,shove,nudge,scoot",
         "store,stow,put away,tuck away",
+        "put,pop",
         "stack,pile,heap,pile up",
         "unstack,take apart,pull apart,dismantle,disassemble",
     )

@@ -300,7 +300,8 @@ class WordUnits:
             bag,
             [c for c in clauses if c],
             self.particles(clause_normalized),
-            self.tokens(clause_normalized.replace(" then ", " ")),
+            # the units in order, from the same rewritten words as the clauses ("then" only joins)
+            self._units([t for t in raw if t != "then"]),
             raw,
             self.verb_slots(raw),
             sources,

@@ -192,6 +192,8 @@ def test_an_unknown_attribute_or_object_is_a_contradiction(tabletop: Instruction
         ("un-stack the pile of blocks", "unstack the blocks"),  # "pile", WordNet's synonym of the noun "stack"
         ("could you push the blue one rightwards please", "push the blue block to the right"),
         ("put whatever block you've got grasped into the cabinet", "store the grasped block in the cabinet"),
+        ("the drawer is open, please close it", "close the drawer"),
+        ("put the blocks into one stack, please", "stack the blocks"),
         # things put on one another are stacked (the catalog stacks)
         ("pile the blocks on top of one another", "stack the blocks"),
         ("pile the blocks up into a stack", "stack the blocks"),
@@ -360,6 +362,9 @@ KITCHEN = [
         ("take the milk out of the dishwasher", None),
         # "take" is said only with a source here: "return" (WordNet's synonym of "take" in another
         # sense) to the fridge is no way to take the milk out of it
+        # a state said before the request that refers to the thing: the request is the task
+        ("the milk is warm, put it in the fridge", "put the milk in the fridge"),
+        ("the milk is warm, take it out of the dishwasher", None),
         ("return the milk to the fridge", None),
         ("take the milk to the fridge", None),  # where it goes, not where it comes from
         ("fetch the milk out of the fridge", "take the milk out of the fridge"),
