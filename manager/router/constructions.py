@@ -223,7 +223,7 @@ def reciprocal(toks: list[str], catalog_verbs: frozenset[str]) -> list[str]:
 
 
 #: Verbs that put things somewhere (see :func:`reciprocal`).
-STACKING_VERBS = frozenset({"put", "place", "set", "lay", "pile", "stack", "arrange"})
+STACKING_VERBS = frozenset({"put", "place", "set", "lay", "pile", "stack", "arrange", "load"})
 
 
 def surfaces(toks: list[str], surface: frozenset[str]) -> list[str]:

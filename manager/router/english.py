@@ -179,6 +179,7 @@ SHORTHANDS: tuple[tuple[str, str], ...] = (
     ("full of", "with"),
     # "the block that's in your hand" is held (:data:`HELD_PHRASES`), not taken from the hand
     ("n", "and"),  # texting: "grab the bottle n put it in the basket"
+    ("outta", "out of"),
     ("that is in your", "in your"),
     ("that s in your", "in your"),
     # "the block (that is) sitting in the drawer": where it is, as where it comes from
@@ -373,7 +374,7 @@ HANDLING_GROUPS: tuple[frozenset[str], ...] = tuple(
         "store,stow,put away,tuck away",
         "put,pop",
         "stack,pile,heap,pile up",
-        "unstack,take apart,pull apart,dismantle,disassemble",
+        "unstack,take apart,pull apart,dismantle,disassemble,undo",
     )
 )
 HANDLING: dict[str, frozenset[str]] = {w: g - {w} for g in HANDLING_GROUPS for w in g}

@@ -370,6 +370,8 @@ class WordUnits:
         if self._names_for is not self.surface:
             wn = self.wordnet
             pool = {n for w in self.surface for n in wn.names(w)} if wn is not None else set()
+            # "trolly": a British word whose American form the catalog uses ("trolley", "cart")
+            pool |= {gb for gb, us in english.BRITISH.items() if " " not in gb and set(us.split()) <= self.surface}
             self._names = frozenset(pool - self.surface)
             self._names_for = self.surface
         return self._names

@@ -190,6 +190,7 @@ def test_an_unknown_attribute_or_object_is_a_contradiction(tabletop: Instruction
         ("flip the red block up", None),
         ("take the drawer apart", None),  # to dismantle the drawer
         ("un-stack the pile of blocks", "unstack the blocks"),  # "pile", WordNet's synonym of the noun "stack"
+        ("undo the stack of blocks", "unstack the blocks"),
         ("could you push the blue one rightwards please", "push the blue block to the right"),
         ("put whatever block you've got grasped into the cabinet", "store the grasped block in the cabinet"),
         ("the drawer is open, please close it", "close the drawer"),
@@ -293,6 +294,13 @@ def test_a_verbless_move_said_with_to() -> None:
     assert _route(catalog, "pallet to the loading bay, please").instruction == "move the pallet to the loading dock"
     assert _route(catalog, "pallet to the shipping area please").instruction is None
     assert _route(catalog, "move the pallet all the way to the loading dock").instruction == catalog[0]
+
+
+def test_a_misspelt_british_word_for_a_catalog_thing() -> None:
+    catalog = ["push the cart to aisle five", "push the cart to aisle three", "stack the boxes on the pallet"]
+    assert _route(catalog, "push the trolly to aisle 5").instruction == "push the cart to aisle five"
+    assert _route(catalog, "load the boxes onto the pallet in a stack").instruction == catalog[2]
+    assert _route(catalog, "push the trolly to aisle 4").instruction is None
 
 
 def test_where_the_object_is_said_as_where_it_is_taken_from() -> None:
