@@ -18,9 +18,9 @@ before any change and at the end, never tuned on). A second holdout (``holdout2`
 holdout's misses suggested, and is measured before and after them (``--holdout2``). Out-of-catalog rows are near-misses
 (another object, colour, size, direction, number or verb) and unrelated commands.
 
-Ten more files, ``manager/data/routing_holdout_final*.json``, hold 224 rows each for the
+Eleven more files, ``manager/data/routing_holdout_final*.json``, hold 224 rows each for the
 same catalogs, written from the catalogs alone by someone who saw neither the router nor any
-other row; each is read only by its own option (``--final`` to ``--final10``), measured once,
+other row; each is read only by its own option (``--final`` to ``--final11``), measured once,
 before the router was changed on its misses.
 
 For a paraphrase the answer is *correct* (its task), *wrong* (another task) or
@@ -45,6 +45,7 @@ without the word check, plain MiniLM cosine >= 0.85 (without and with a
     .venv/bin/python benchmarks/routing_eval.py --final8           # routing_holdout_final8.json (run once)
     .venv/bin/python benchmarks/routing_eval.py --final9           # routing_holdout_final9.json (run once)
     .venv/bin/python benchmarks/routing_eval.py --final10          # routing_holdout_final10.json (run once)
+    .venv/bin/python benchmarks/routing_eval.py --final11          # routing_holdout_final11.json (run once)
 """
 
 from __future__ import annotations
@@ -97,7 +98,19 @@ SEALED = "sealed"
 #: later file was written after the one before was measured.
 FINALS: dict[str, Path] = {
     name: DATA_DIR / f"routing_holdout_{name}.json"
-    for name in ("final", "final2", "final3", "final4", "final5", "final6", "final7", "final8", "final9", "final10")
+    for name in (
+        "final",
+        "final2",
+        "final3",
+        "final4",
+        "final5",
+        "final6",
+        "final7",
+        "final8",
+        "final9",
+        "final10",
+        "final11",
+    )
 }
 
 
