@@ -214,7 +214,7 @@ def reciprocal(toks: list[str], catalog_verbs: frozenset[str]) -> list[str]:
         return toks
     for k in range(first + 2, len(toks) - 2):
         if toks[k] in ("into", "in") and toks[k + 1] in ("a", "one") and toks[k + 2] in STACKS and k + 3 == len(toks):
-            return ["stack" if t == toks[first] else t for t in toks[:k]]
+            return [*toks[:first], "stack", *toks[first + 1 : k]]
     for k in range(first + 2, len(toks)):
         if toks[k] in ("on", "onto", "upon", "atop") and tuple(toks[k + 1 :]) in RECIPROCALS:
             things = [t for t in toks[first + 1 : k] if t != "one"]

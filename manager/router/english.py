@@ -295,19 +295,15 @@ BRITISH: dict[str, str] = {
 
 #: What a robot says of the object it holds, after that object: "the block *in your
 #: gripper*", "the block *you grabbed*" are the block it is holding.
-def _with_perfect(phrases: tuple[str, ...]) -> tuple[str, ...]:
-    """Each "you grabbed" also as "you have grabbed", "you've grabbed" (normalized "you ve")."""
+def _longest_first(phrases: tuple[str, ...]) -> tuple[str, ...]:
+    """Each "you grabbed" also as "you have grabbed" and "you've grabbed" (normalized "you ve"),
+    longest first: "you have grabbed" before "you have"."""
     out = list(phrases)
     for p in phrases:
         head, _, rest = p.partition(" ")
         if head == "you" and rest.split()[0] in PERFECT_PARTICIPLES:
             out += [f"you have {rest}", f"you ve {rest}"]
-    return tuple(dict.fromkeys(out))
-
-
-def _longest_first(phrases: tuple[str, ...]) -> tuple[str, ...]:
-    """Perfect forms added (:func:`_with_perfect`), longest first: "you have grabbed" before "you have"."""
-    return tuple(sorted(_with_perfect(phrases), key=lambda p: -len(p.split())))
+    return tuple(sorted(dict.fromkeys(out), key=lambda p: -len(p.split())))
 
 
 #: Participles that take "have" in :data:`HELD_PHRASES` ("you've picked up").

@@ -127,14 +127,9 @@ class WordEvidence(WordUnits):
         tasks apart from the candidate's ("push" of the blocks for "slide" of the door)."""
         if v not in english.HANDLING.get(u, ()) or verbs is None or v not in verbs:
             return False
-        if not catalog_word:
-            return True
-        if cbag is None:
-            return False
         # what the two verbs act on, not where: "push the red block to the left" and "slide
         # the door to the left" share a direction, not an object
-        things = {w for w in cbag if w not in PLACE and w not in NUMBERS and w not in verbs}
-        return all(not (things & set(self._bags[i])) for i in self._postings.get(u, ()))
+        return not catalog_word or (cbag is not None and self._apart(u, cbag, ignore={*PLACE, *verbs}))
 
     def _noun_synonyms(self, u: str, v: str) -> bool:
         wn = self.wordnet
@@ -150,12 +145,12 @@ class WordEvidence(WordUnits):
         uses = self._postings.get(u, ())
         return bool(uses) and qbag["off"] == 0 and all(self._bags[i]["off"] > 0 for i in uses)
 
-    def _apart(self, u: str, cbag: Counter[str]) -> bool:
+    def _apart(self, u: str, cbag: Counter[str], ignore: Collection[str] = ()) -> bool:
         """Whether the catalog uses ``u`` only in tasks that share no object, place or
-        attribute with the candidate: then "turn" (as in "turn on the light bulb") may be
-        the candidate's "rotate", while "wipe" ("wipe the kitchen counter") may not be the
-        "sweep" of "sweep the kitchen floor"."""
-        words = {w for w in cbag if w not in RELATIONS and w not in NUMBERS}
+        attribute with the candidate (words in ``ignore`` aside): then "turn" (as in "turn on
+        the light bulb") may be the candidate's "rotate", while "wipe" ("wipe the kitchen
+        counter") may not be the "sweep" of "sweep the kitchen floor"."""
+        words = {w for w in cbag if w not in RELATIONS and w not in NUMBERS and w not in ignore}
         return all(not (words & set(self._bags[i])) for i in self._postings.get(u, ()))
 
     def _same_phrasal(self, u: str, v: str, qp: Iterable[str], cp: Iterable[str], *, verb: bool = False) -> str | None:
